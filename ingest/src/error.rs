@@ -1,0 +1,43 @@
+//! The one error type of `fieldcal-ingest`.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong reading, writing or recording trial data.
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("I/O: {0}")]
+    Stream(#[from] std::io::Error),
+    #[error("{path}: not an MCAP file (bad magic bytes)")]
+    NotMcap { path: PathBuf },
+    #[error("{path}: MCAP error: {source}")]
+    Mcap { path: PathBuf, source: mcap::McapError },
+    #[error("MCAP write error: {0}")]
+    McapWrite(#[from] mcap::McapError),
+    #[error("topic {topic}: cannot decode {type_name}: {reason}")]
+    Decode { topic: String, type_name: String, reason: String },
+    #[error("topic {topic}: unknown message type `{type_name}`")]
+    UnknownType { topic: String, type_name: String },
+    #[error("trial metadata field `{field}`: {reason}")]
+    Metadata { field: String, reason: String },
+    #[error("unknown trial kind `{0}` (known: laser_box, odometry_runs, marker_sphere, marker_chessboard, initial_pose, topological)")]
+    UnknownKind(String),
+    #[error("environment.json: {0}")]
+    Environment(String),
+    #[error("trial event on /trial/events: {0}")]
+    Event(String),
+    #[error("frame error: {0}")]
+    Frame(#[from] crate::frame::FrameError),
+    #[error("recorder: {0}")]
+    Recorder(String),
+}
+
+/// `Result` with [`IngestError`].
+pub type Result<T, E = IngestError> = std::result::Result<T, E>;
+
+impl IngestError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        IngestError::Io { path: path.into(), source }
+    }
+}

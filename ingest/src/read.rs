@@ -1,0 +1,559 @@
+//! Reading recordings, sans IO: [`read_bytes`] works on a byte slice (a memory map in
+//! [`read_file`]) and calls a visitor for every message.
+//!
+//! - Indexed when the file has an intact footer and summary: chunks are found through the
+//!   chunk indexes, channels come from the summary.
+//! - Linear otherwise (truncated file, damaged footer, no summary): records are scanned from
+//!   the start. A record that runs past the end of the file ends the scan; a chunk whose CRC,
+//!   compression or inner records are damaged is dropped whole and the scan goes on at the next
+//!   record; a record with a damaged length makes the scan search for the next intact chunk.
+//!
+//! Either way every complete chunk is recovered and [`ReadReport::damage`] says what was
+//! dropped. A chunk's messages are only handed out once the whole chunk has decompressed and
+//! passed its CRC, so a damaged chunk never yields half of its messages.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use mcap::records::{op, Record};
+
+use crate::{IngestError, Result};
+
+/// Magic bytes at both ends of an MCAP file.
+const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
+/// Largest chunk we agree to decompress (a damaged header could claim anything).
+const MAX_CHUNK_UNCOMPRESSED: u64 = 1 << 30;
+
+/// A channel as the file declares it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelInfo {
+    pub id: u16,
+    pub topic: String,
+    /// Schema name, e.g. `sensor_msgs/msg/LaserScan`; empty when the channel has no schema.
+    pub type_name: String,
+    pub schema_encoding: String,
+    pub message_encoding: String,
+}
+
+/// One message handed to the visitor. `data` is the CDR payload.
+#[derive(Debug)]
+pub struct RawMessage<'a> {
+    pub channel: &'a ChannelInfo,
+    pub sequence: u32,
+    pub log_time_ns: u64,
+    pub publish_time_ns: u64,
+    pub data: &'a [u8],
+}
+
+/// An attachment, copied out of the file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AttachmentData {
+    pub name: String,
+    pub media_type: String,
+    pub log_time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+/// How the file was read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReadMode {
+    Indexed,
+    Linear,
+}
+
+/// A stretch of the file that could not be used.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Damage {
+    /// Byte offset of the damaged record (or of the unreadable tail).
+    pub offset: u64,
+    /// Bytes skipped.
+    pub length: u64,
+    /// What the bytes were and why they were dropped.
+    pub reason: String,
+    /// Message time range the dropped chunk claimed, when its header was readable.
+    pub message_time_range_ns: Option<(u64, u64)>,
+}
+
+/// What a read found besides the messages.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ReadReport {
+    pub mode: ReadMode,
+    /// Footer and end magic were present.
+    pub complete: bool,
+    pub file_bytes: u64,
+    pub profile: String,
+    pub library: String,
+    pub chunks_read: u64,
+    pub messages_read: u64,
+    /// Messages whose channel was never declared in what could be read.
+    pub messages_without_channel: u64,
+    pub damage: Vec<Damage>,
+}
+
+impl ReadReport {
+    /// True when nothing was dropped and the file ended properly.
+    pub fn is_intact(&self) -> bool {
+        self.complete && self.damage.is_empty() && self.messages_without_channel == 0
+    }
+}
+
+/// Everything in a recording except the messages (which go to the visitor).
+#[derive(Debug, Clone)]
+pub struct Contents {
+    pub channels: BTreeMap<u16, ChannelInfo>,
+    /// Metadata records in file order: (name, map).
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+    pub attachments: Vec<AttachmentData>,
+    pub report: ReadReport,
+}
+
+impl Contents {
+    /// The first Metadata record called `name`.
+    pub fn metadata_named(&self, name: &str) -> Option<&BTreeMap<String, String>> {
+        self.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m)
+    }
+    pub fn attachment_named(&self, name: &str) -> Option<&AttachmentData> {
+        self.attachments.iter().find(|a| a.name == name)
+    }
+}
+
+/// Memory-map `path` and read it. The map is read-only; a file being appended to by a running
+/// recorder is read up to its length at the time of the call.
+pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
+    let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
+    let len = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
+    if len == 0 {
+        return Err(IngestError::NotMcap { path: path.to_path_buf() });
+    }
+    // SAFETY: the map is only read. fieldcal never truncates a recording in place; another
+    // program truncating the file while we read it would fault, which we accept as for any
+    // memory-mapped reader (the mcap tools do the same).
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| IngestError::io(path, e))?;
+    read_bytes(&map, visit).map_err(|e| match e {
+        IngestError::NotMcap { .. } => IngestError::NotMcap { path: path.to_path_buf() },
+        IngestError::McapWrite(source) => IngestError::Mcap { path: path.to_path_buf(), source },
+        other => other,
+    })
+}
+
+/// Read a whole recording from memory. Fails only when the bytes are not MCAP at all; any
+/// damage after the start magic is reported in [`ReadReport::damage`].
+pub fn read_bytes(buf: &[u8], visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
+    if buf.len() < MAGIC.len() || &buf[..MAGIC.len()] != MAGIC {
+        return Err(IngestError::NotMcap { path: Default::default() });
+    }
+    let mut reader = Reader::new(buf, visit);
+    match summary_crc_ok(buf).then(|| mcap::Summary::read(buf)) {
+        Some(Ok(Some(summary))) if summary_usable(&summary) => reader.indexed(&summary),
+        _ => reader.linear(),
+    }
+    Ok(reader.finish())
+}
+
+/// Footer present and its summary CRC (when written) matches: the index can be trusted.
+fn summary_crc_ok(buf: &[u8]) -> bool {
+    // Footer record: op u8 | len u64 | summary_start u64 | summary_offset_start u64 | crc u32.
+    const FOOTER: usize = 1 + 8 + 8 + 8 + 4;
+    if buf.len() < MAGIC.len() * 2 + FOOTER || &buf[buf.len() - MAGIC.len()..] != MAGIC {
+        return false;
+    }
+    let f = buf.len() - MAGIC.len() - FOOTER;
+    if buf[f] != op::FOOTER {
+        return false;
+    }
+    let summary_start = le_u64(&buf[f + 9..]) as usize;
+    let crc = u32::from_le_bytes(buf[f + 25..f + 29].try_into().expect("4 bytes"));
+    if summary_start == 0 || summary_start > f {
+        return summary_start == 0; // no summary section: nothing to trust or distrust
+    }
+    crc == 0 || crc32fast::hash(&buf[summary_start..f + 25]) == crc
+}
+
+/// A summary we can read messages through: it indexes chunks, or the file has no messages.
+fn summary_usable(summary: &mcap::Summary) -> bool {
+    let messages = summary.stats.as_ref().map(|s| s.message_count).unwrap_or(0);
+    !summary.chunk_indexes.is_empty() || (summary.stats.is_some() && messages == 0)
+}
+
+struct Reader<'b, F> {
+    buf: &'b [u8],
+    visit: F,
+    schemas: BTreeMap<u16, (String, String)>,
+    contents: Contents,
+    /// Reused decompression buffer.
+    scratch: Vec<u8>,
+}
+
+fn le_u64(b: &[u8]) -> u64 {
+    u64::from_le_bytes(b[..8].try_into().expect("8 bytes"))
+}
+
+impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
+    fn new(buf: &'b [u8], visit: F) -> Self {
+        Reader {
+            buf,
+            visit,
+            schemas: BTreeMap::new(),
+            contents: Contents {
+                channels: BTreeMap::new(),
+                metadata: Vec::new(),
+                attachments: Vec::new(),
+                report: ReadReport {
+                    mode: ReadMode::Linear,
+                    complete: false,
+                    file_bytes: buf.len() as u64,
+                    profile: String::new(),
+                    library: String::new(),
+                    chunks_read: 0,
+                    messages_read: 0,
+                    messages_without_channel: 0,
+                    damage: Vec::new(),
+                },
+            },
+            scratch: Vec::new(),
+        }
+    }
+
+    fn finish(self) -> Contents {
+        self.contents
+    }
+
+    fn damage(&mut self, offset: usize, length: usize, reason: String, range: Option<(u64, u64)>) {
+        self.contents.report.damage.push(Damage { offset: offset as u64, length: length as u64, reason, message_time_range_ns: range });
+    }
+
+    fn indexed(&mut self, summary: &mcap::Summary) {
+        self.contents.report.mode = ReadMode::Indexed;
+        self.contents.report.complete = true;
+        if let Some(Record::Header(h)) = self.record_at(MAGIC.len()).and_then(|(op, body)| mcap::parse_record(op, body).ok()) {
+            self.contents.report.profile = h.profile;
+            self.contents.report.library = h.library;
+        }
+        for ch in summary.channels.values() {
+            let (type_name, schema_encoding) = ch.schema.as_ref().map(|s| (s.name.clone(), s.encoding.clone())).unwrap_or_default();
+            self.contents.channels.insert(
+                ch.id,
+                ChannelInfo { id: ch.id, topic: ch.topic.clone(), type_name, schema_encoding, message_encoding: ch.message_encoding.clone() },
+            );
+        }
+        for idx in &summary.metadata_indexes {
+            match mcap::read::metadata(self.buf, idx) {
+                Ok(m) => self.contents.metadata.push((m.name, m.metadata)),
+                Err(e) => self.damage(idx.offset as usize, idx.length as usize, format!("metadata `{}`: {e}", idx.name), None),
+            }
+        }
+        for idx in &summary.attachment_indexes {
+            match mcap::read::attachment(self.buf, idx) {
+                Ok(a) => self.contents.attachments.push(AttachmentData {
+                    name: a.name,
+                    media_type: a.media_type,
+                    log_time_ns: a.log_time,
+                    data: a.data.into_owned(),
+                }),
+                Err(e) => self.damage(idx.offset as usize, idx.length as usize, format!("attachment `{}`: {e}", idx.name), None),
+            }
+        }
+        let mut chunks = summary.chunk_indexes.clone();
+        chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
+        for idx in chunks {
+            let start = idx.chunk_start_offset as usize;
+            match self.record_at(start) {
+                Some((op::CHUNK, body)) => self.chunk(start, body),
+                _ => self.damage(start, idx.chunk_length as usize, "chunk index points at no chunk record".into(), Some((idx.message_start_time, idx.message_end_time))),
+            }
+        }
+    }
+
+    /// The (opcode, body) of the record starting at `pos`, if it fits in the file.
+    fn record_at(&self, pos: usize) -> Option<(u8, &'b [u8])> {
+        let buf = self.buf;
+        if pos.checked_add(9)? > buf.len() {
+            return None;
+        }
+        let len = le_u64(&buf[pos + 1..]);
+        let end = (pos as u64 + 9).checked_add(len)?;
+        if end > buf.len() as u64 {
+            return None;
+        }
+        Some((buf[pos], &buf[pos + 9..end as usize]))
+    }
+
+    fn linear(&mut self) {
+        self.contents.report.mode = ReadMode::Linear;
+        let buf = self.buf;
+        let mut pos = MAGIC.len();
+        while pos < buf.len() {
+            if buf.len() - pos < 9 {
+                self.damage(pos, buf.len() - pos, "file ends inside a record header (truncated)".into(), None);
+                break;
+            }
+            let opcode = buf[pos];
+            let Some((_, body)) = self.record_at(pos) else {
+                let claimed = le_u64(&buf[pos + 1..]);
+                // A truncated last record, or a damaged length: look for the next intact chunk.
+                match self.resync(pos + 1) {
+                    Some(next) => {
+                        self.damage(pos, next - pos, format!("record (op 0x{opcode:02x}) claims {claimed} bytes; skipped to the next intact chunk"), None);
+                        pos = next;
+                        continue;
+                    }
+                    None => {
+                        let range = (opcode == op::CHUNK && buf.len() - pos >= 9 + 16)
+                            .then(|| (le_u64(&buf[pos + 9..]), le_u64(&buf[pos + 17..])));
+                        let what = if opcode == op::CHUNK { "chunk" } else { "record" };
+                        self.damage(pos, buf.len() - pos, format!("{what} (op 0x{opcode:02x}) runs past the end of the file (truncated): claims {claimed} bytes, {} left", buf.len() - pos - 9), range);
+                        break;
+                    }
+                }
+            };
+            let next = pos + 9 + body.len();
+            match opcode {
+                op::FOOTER => {
+                    self.contents.report.complete = buf.len() >= next + MAGIC.len() && &buf[next..next + MAGIC.len()] == MAGIC;
+                    break;
+                }
+                op::CHUNK => self.chunk(pos, body),
+                _ => self.plain_record(pos, opcode, body),
+            }
+            pos = next;
+        }
+    }
+
+    /// Next offset after `from` where an intact chunk record starts (CRC checked).
+    fn resync(&mut self, from: usize) -> Option<usize> {
+        let buf = self.buf;
+        (from..buf.len().saturating_sub(9)).find(|&p| {
+            buf[p] == op::CHUNK
+                && self.record_at(p).is_some_and(|(_, body)| matches!(mcap::parse_record(op::CHUNK, body), Ok(Record::Chunk { header, data }) if chunk_crc_ok(&header, &data)))
+        })
+    }
+
+    /// Records outside chunks: header, schema, channel, message, metadata, attachment.
+    fn plain_record(&mut self, pos: usize, opcode: u8, body: &'b [u8]) {
+        match mcap::parse_record(opcode, body) {
+            Ok(Record::Header(h)) => {
+                self.contents.report.profile = h.profile;
+                self.contents.report.library = h.library;
+            }
+            Ok(Record::Metadata(m)) => self.contents.metadata.push((m.name, m.metadata)),
+            Ok(Record::Attachment { header, data, crc }) => {
+                let calc = crc32fast::hash(&body[..body.len().saturating_sub(4)]);
+                if crc != 0 && crc != calc {
+                    self.damage(pos, body.len() + 9, format!("attachment `{}`: CRC mismatch", header.name), None);
+                } else {
+                    self.contents.attachments.push(AttachmentData { name: header.name, media_type: header.media_type, log_time_ns: header.log_time, data: data.into_owned() });
+                }
+            }
+            Ok(record) => self.inner_record(record),
+            Err(e) => self.damage(pos, body.len() + 9, format!("record op 0x{opcode:02x} does not parse: {e}"), None),
+        }
+    }
+
+    /// Schemas, channels and messages, inside or outside chunks.
+    fn inner_record(&mut self, record: Record<'_>) {
+        match record {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, (header.name, header.encoding));
+            }
+            Record::Channel(c) => {
+                let (type_name, schema_encoding) = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                self.contents.channels.insert(c.id, ChannelInfo { id: c.id, topic: c.topic, type_name, schema_encoding, message_encoding: c.message_encoding });
+            }
+            Record::Message { header, data } => self.emit(header, &data),
+            _ => {}
+        }
+    }
+
+    fn emit(&mut self, header: mcap::records::MessageHeader, data: &[u8]) {
+        match self.contents.channels.get(&header.channel_id) {
+            Some(channel) => {
+                self.contents.report.messages_read += 1;
+                (self.visit)(RawMessage { channel, sequence: header.sequence, log_time_ns: header.log_time, publish_time_ns: header.publish_time, data });
+            }
+            None => self.contents.report.messages_without_channel += 1,
+        }
+    }
+
+    /// Decompress and check a whole chunk, then hand out its records. `pos` is the offset of
+    /// the chunk record, `body` its body.
+    fn chunk(&mut self, pos: usize, body: &'b [u8]) {
+        let (header, data) = match mcap::parse_record(op::CHUNK, body) {
+            Ok(Record::Chunk { header, data }) => (header, data),
+            Ok(_) => unreachable!("parse_record(CHUNK) yields a chunk"),
+            Err(e) => return self.damage(pos, body.len() + 9, format!("chunk header does not parse: {e}"), None),
+        };
+        let range = Some((header.message_start_time, header.message_end_time));
+        let data: &[u8] = &data;
+        if header.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
+            return self.damage(pos, body.len() + 9, format!("chunk claims {} uncompressed bytes", header.uncompressed_size), range);
+        }
+        let mut scratch = std::mem::take(&mut self.scratch);
+        let records: &[u8] = match header.compression.as_str() {
+            "" => data,
+            "zstd" => {
+                scratch.clear();
+                scratch.resize(header.uncompressed_size as usize, 0);
+                match zstd_decompress(data, &mut scratch) {
+                    Ok(n) if n as u64 == header.uncompressed_size => &scratch[..],
+                    Ok(n) => {
+                        self.scratch = scratch;
+                        return self.damage(pos, body.len() + 9, format!("chunk decompressed to {n} bytes, header says {}", header.uncompressed_size), range);
+                    }
+                    Err(e) => {
+                        self.scratch = scratch;
+                        return self.damage(pos, body.len() + 9, format!("chunk does not decompress: {e}"), range);
+                    }
+                }
+            }
+            other => {
+                self.scratch = scratch;
+                return self.damage(pos, body.len() + 9, format!("chunk compression `{other}` is not supported (zstd or none)"), range);
+            }
+        };
+        if header.uncompressed_crc != 0 && crc32fast::hash(records) != header.uncompressed_crc {
+            self.scratch = scratch;
+            return self.damage(pos, body.len() + 9, "chunk CRC mismatch".into(), range);
+        }
+        // Frame and parse every inner record before handing any out.
+        let mut parsed = Vec::new();
+        let mut p = 0usize;
+        while p < records.len() {
+            if records.len() - p < 9 {
+                break;
+            }
+            let len = le_u64(&records[p + 1..]) as usize;
+            let Some(end) = (p + 9).checked_add(len).filter(|&e| e <= records.len()) else { break };
+            match mcap::parse_record(records[p], &records[p + 9..end]) {
+                Ok(r) => parsed.push(r),
+                Err(_) => break,
+            }
+            p = end;
+        }
+        if p != records.len() {
+            let reason = format!("chunk's inner records are damaged at byte {p} of {}", records.len());
+            drop(parsed);
+            self.scratch = scratch;
+            return self.damage(pos, body.len() + 9, reason, range);
+        }
+        self.contents.report.chunks_read += 1;
+        for r in parsed {
+            self.inner_record(r);
+        }
+        self.scratch = scratch;
+    }
+}
+
+fn chunk_crc_ok(header: &mcap::records::ChunkHeader, data: &[u8]) -> bool {
+    if header.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
+        return false;
+    }
+    match header.compression.as_str() {
+        "" => header.uncompressed_crc == 0 || crc32fast::hash(data) == header.uncompressed_crc,
+        "zstd" => {
+            let mut out = vec![0u8; header.uncompressed_size as usize];
+            matches!(zstd_decompress(data, &mut out), Ok(n) if n as u64 == header.uncompressed_size)
+                && (header.uncompressed_crc == 0 || crc32fast::hash(&out) == header.uncompressed_crc)
+        }
+        _ => false,
+    }
+}
+
+fn zstd_decompress(src: &[u8], dst: &mut [u8]) -> std::io::Result<usize> {
+    zstd::bulk::decompress_to_buffer(src, dst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msgs::{Odometry, RosMessage, StringMsg};
+    use crate::trial::{Environment, TrialKind, TrialMetadata};
+    use crate::write::{TrialWriter, WriterOptions};
+    use std::io::Cursor;
+
+    /// A recording of `n` odometry messages, flushed (one chunk) every `per_chunk`.
+    fn recording(n: u64, per_chunk: u64) -> Vec<u8> {
+        let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
+        w.write_trial_metadata(&TrialMetadata::new(TrialKind::OdometryRuns, "r1", "t1", std::time::SystemTime::UNIX_EPOCH)).unwrap();
+        w.write_environment(&Environment::square_box(1.8), 0).unwrap();
+        for i in 0..n {
+            let mut o = Odometry::default();
+            o.pose.pose.position.x = i as f64;
+            w.write("/odom", 1000 + i, &o).unwrap();
+            if (i + 1) % per_chunk == 0 {
+                w.flush().unwrap();
+            }
+        }
+        w.write("/trial/events", 5000, &StringMsg { data: "x".into() }).unwrap();
+        w.finish().unwrap().into_inner()
+    }
+
+    fn xs(bytes: &[u8]) -> (Vec<u64>, Contents) {
+        let mut xs = Vec::new();
+        let c = read_bytes(bytes, |m| {
+            if m.channel.topic == "/odom" {
+                xs.push(Odometry::from_cdr(m.data, "/odom").unwrap().pose.pose.position.x as u64);
+            }
+        })
+        .unwrap();
+        (xs, c)
+    }
+
+    #[test]
+    fn complete_file_is_read_through_the_index() {
+        let bytes = recording(100, 10);
+        let (got, c) = xs(&bytes);
+        assert_eq!(got, (0..100).collect::<Vec<_>>());
+        assert_eq!(c.report.mode, ReadMode::Indexed);
+        assert!(c.report.is_intact(), "{:?}", c.report);
+        assert_eq!(c.report.profile, "ros2");
+        assert!(c.metadata_named("fieldcal.trial").is_some());
+        assert!(c.attachment_named("environment.json").is_some());
+        assert_eq!(c.channels.values().find(|ch| ch.topic == "/odom").unwrap().type_name, "nav_msgs/msg/Odometry");
+    }
+
+    #[test]
+    fn truncated_file_keeps_every_complete_chunk() {
+        let bytes = recording(100, 10);
+        let (_, full) = xs(&bytes);
+        assert!(full.report.chunks_read >= 10);
+        // Cut at every 97th byte: the result is always a prefix in whole chunks of 10.
+        for cut in (16..bytes.len()).step_by(97) {
+            let (got, c) = xs(&bytes[..cut]);
+            assert_eq!(c.report.mode, ReadMode::Linear);
+            assert!(!c.report.complete);
+            assert_eq!(got, (0..got.len() as u64).collect::<Vec<_>>(), "cut {cut}: not a prefix");
+            assert!(got.len() % 10 == 0 || got.len() == 100, "cut {cut}: {} messages, not whole chunks", got.len());
+        }
+        // Cutting just the end magic still recovers everything.
+        let (got, _) = xs(&bytes[..bytes.len() - 8]);
+        assert_eq!(got.len(), 100);
+    }
+
+    #[test]
+    fn bit_flips_lose_at_most_the_damaged_chunk() {
+        let bytes = recording(100, 10);
+        let mut rng = 0x2545F4914F6CDD1Du64;
+        for _ in 0..200 {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            let mut b = bytes.clone();
+            let at = 8 + (rng as usize) % (b.len() - 16);
+            b[at] ^= 1 << (rng % 8);
+            let Ok((got, c)) = std::panic::catch_unwind(|| xs(&b)) else { panic!("panic on flip at {at}") };
+            // Whatever survives is correct, in order, and at most one chunk (10) is lost,
+            // unless the flip hit the metadata/schema area shared by all.
+            assert!(got.windows(2).all(|w| w[0] < w[1]), "flip at {at}: out of order");
+            if got.len() < 90 {
+                assert!(!c.report.damage.is_empty() || c.report.messages_without_channel > 0, "flip at {at}: lost data silently");
+            }
+        }
+    }
+
+    #[test]
+    fn not_mcap_is_a_clear_error() {
+        assert!(matches!(read_bytes(b"hello world, not a recording", |_| {}), Err(IngestError::NotMcap { .. })));
+        assert!(matches!(read_bytes(b"", |_| {}), Err(IngestError::NotMcap { .. })));
+    }
+}

@@ -1,0 +1,323 @@
+//! The trial format's metadata, environment and segment events (see `docs/trial-format.md`).
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::str::FromStr;
+use std::time::SystemTime;
+
+use serde::{Deserialize, Serialize};
+
+use crate::{IngestError, Result};
+
+/// Name of the MCAP Metadata record holding the trial metadata.
+pub const METADATA_NAME: &str = "fieldcal.trial";
+/// Value of the `format` key.
+pub const FORMAT_V1: &str = "fieldcal.trial/1";
+/// Name of the environment attachment.
+pub const ENVIRONMENT_ATTACHMENT: &str = "environment.json";
+
+/// Topic names fixed by the trial format.
+pub mod topics {
+    pub const SCAN: &str = "/scan";
+    pub const IMU: &str = "/imu";
+    pub const ODOM: &str = "/odom";
+    pub const IMAGE: &str = "/camera/image/compressed";
+    pub const CAMERA_INFO: &str = "/camera/camera_info";
+    pub const TF_STATIC: &str = "/tf_static";
+    pub const GROUND_TRUTH: &str = "/ground_truth/pose";
+    pub const EVENTS: &str = "/trial/events";
+}
+
+/// The kinds of trial the format knows. Parse, don't validate: an unknown kind is an error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrialKind {
+    LaserBox,
+    OdometryRuns,
+    MarkerSphere,
+    MarkerChessboard,
+    InitialPose,
+    Topological,
+}
+
+impl TrialKind {
+    pub const ALL: [TrialKind; 6] = [
+        TrialKind::LaserBox,
+        TrialKind::OdometryRuns,
+        TrialKind::MarkerSphere,
+        TrialKind::MarkerChessboard,
+        TrialKind::InitialPose,
+        TrialKind::Topological,
+    ];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TrialKind::LaserBox => "laser_box",
+            TrialKind::OdometryRuns => "odometry_runs",
+            TrialKind::MarkerSphere => "marker_sphere",
+            TrialKind::MarkerChessboard => "marker_chessboard",
+            TrialKind::InitialPose => "initial_pose",
+            TrialKind::Topological => "topological",
+        }
+    }
+}
+
+impl fmt::Display for TrialKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for TrialKind {
+    type Err = IngestError;
+    fn from_str(s: &str) -> Result<Self> {
+        TrialKind::ALL.into_iter().find(|k| k.as_str() == s).ok_or_else(|| IngestError::UnknownKind(s.to_string()))
+    }
+}
+
+/// The `fieldcal.trial` metadata, parsed. Invariant: `started_at` is valid RFC 3339.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrialMetadata {
+    pub kind: TrialKind,
+    pub robot: String,
+    pub trial_id: String,
+    pub started_at: SystemTime,
+    pub laser_powered_at: Option<SystemTime>,
+    pub site: Option<String>,
+    pub operator: Option<String>,
+    pub notes: Option<String>,
+}
+
+fn parse_time(field: &str, value: &str) -> Result<SystemTime> {
+    humantime::parse_rfc3339_weak(value)
+        .map_err(|e| IngestError::Metadata { field: field.to_string(), reason: format!("`{value}` is not RFC 3339: {e}") })
+}
+
+/// RFC 3339 with nanoseconds, UTC.
+pub fn format_time(t: SystemTime) -> String {
+    humantime::format_rfc3339_nanos(t).to_string()
+}
+
+impl TrialMetadata {
+    pub fn new(kind: TrialKind, robot: &str, trial_id: &str, started_at: SystemTime) -> Self {
+        TrialMetadata {
+            kind,
+            robot: robot.to_string(),
+            trial_id: trial_id.to_string(),
+            started_at,
+            laser_powered_at: None,
+            site: None,
+            operator: None,
+            notes: None,
+        }
+    }
+
+    /// The string map stored in the MCAP Metadata record.
+    pub fn to_map(&self) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        m.insert("format".into(), FORMAT_V1.into());
+        m.insert("kind".into(), self.kind.as_str().into());
+        m.insert("robot".into(), self.robot.clone());
+        m.insert("trial_id".into(), self.trial_id.clone());
+        m.insert("started_at".into(), format_time(self.started_at));
+        if let Some(t) = self.laser_powered_at {
+            m.insert("laser_powered_at".into(), format_time(t));
+        }
+        for (k, v) in [("site", &self.site), ("operator", &self.operator), ("notes", &self.notes)] {
+            if let Some(v) = v {
+                m.insert(k.into(), v.clone());
+            }
+        }
+        m
+    }
+
+    /// Parse the metadata map; errors name the offending key.
+    pub fn from_map(m: &BTreeMap<String, String>) -> Result<Self> {
+        let get = |k: &str| {
+            m.get(k).filter(|v| !v.is_empty()).ok_or_else(|| IngestError::Metadata { field: k.into(), reason: "required key is missing or empty".into() })
+        };
+        let format = get("format")?;
+        if format != FORMAT_V1 {
+            return Err(IngestError::Metadata { field: "format".into(), reason: format!("`{format}` is not `{FORMAT_V1}`") });
+        }
+        let kind: TrialKind = get("kind")?.parse()?;
+        Ok(TrialMetadata {
+            kind,
+            robot: get("robot")?.clone(),
+            trial_id: get("trial_id")?.clone(),
+            started_at: parse_time("started_at", get("started_at")?)?,
+            laser_powered_at: m.get("laser_powered_at").map(|v| parse_time("laser_powered_at", v)).transpose()?,
+            site: m.get("site").cloned(),
+            operator: m.get("operator").cloned(),
+            notes: m.get("notes").cloned(),
+        })
+    }
+}
+
+/// A wall segment of the environment, metres in `map`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Wall {
+    pub id: String,
+    pub a: [f64; 2],
+    pub b: [f64; 2],
+}
+
+/// `environment.json`: the known surroundings in the `map` frame. Later kinds add `markers`
+/// and `nodes`; unknown keys are kept in `extra`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Environment {
+    pub frame: String,
+    #[serde(default)]
+    pub walls: Vec<Wall>,
+    #[serde(flatten)]
+    pub extra: BTreeMap<String, serde_json::Value>,
+}
+
+impl Environment {
+    /// Parse and check: frame is `map`, every wall has finite end points and non-zero length.
+    pub fn from_json(bytes: &[u8]) -> Result<Self> {
+        let env: Environment = serde_json::from_slice(bytes).map_err(|e| IngestError::Environment(e.to_string()))?;
+        if env.frame != "map" {
+            return Err(IngestError::Environment(format!("field `frame` is `{}`, expected `map`", env.frame)));
+        }
+        for (i, w) in env.walls.iter().enumerate() {
+            let finite = w.a.iter().chain(w.b.iter()).all(|v| v.is_finite());
+            let len = ((w.a[0] - w.b[0]).powi(2) + (w.a[1] - w.b[1]).powi(2)).sqrt();
+            if !finite || len < 1e-9 {
+                return Err(IngestError::Environment(format!("walls[{i}] (`{}`): end points must be finite and distinct", w.id)));
+            }
+        }
+        Ok(env)
+    }
+
+    pub fn to_json(&self) -> Vec<u8> {
+        // A struct of strings, numbers and JSON values always serialises.
+        serde_json::to_vec_pretty(self).expect("environment serialises")
+    }
+
+    /// The 1.80 m square box of the DTU laser protocol, corner at the origin.
+    pub fn square_box(edge_m: f64) -> Self {
+        let e = edge_m;
+        let wall = |id: &str, a: [f64; 2], b: [f64; 2]| Wall { id: id.into(), a, b };
+        Environment {
+            frame: "map".into(),
+            walls: vec![
+                wall("south", [0.0, 0.0], [e, 0.0]),
+                wall("east", [e, 0.0], [e, e]),
+                wall("north", [e, e], [0.0, e]),
+                wall("west", [0.0, e], [0.0, 0.0]),
+            ],
+            extra: BTreeMap::new(),
+        }
+    }
+}
+
+/// Direction of an odometry run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Direction {
+    Forward,
+    Backward,
+}
+
+/// Path of an odometry run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PathType {
+    Straight,
+    SquareCw,
+    SquareCcw,
+}
+
+/// One JSON object on `/trial/events`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum TrialEvent {
+    SegmentStart {
+        segment: u32,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        direction: Option<Direction>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        commanded_m: Option<f64>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        compensation_pct: Option<f64>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        path: Option<PathType>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        side_m: Option<f64>,
+        /// Free-form extra fields (e.g. a pose label), kept as written.
+        #[serde(flatten)]
+        extra: BTreeMap<String, serde_json::Value>,
+    },
+    SegmentEnd {
+        segment: u32,
+    },
+}
+
+impl TrialEvent {
+    pub fn start(segment: u32) -> Self {
+        TrialEvent::SegmentStart {
+            segment,
+            direction: None,
+            commanded_m: None,
+            compensation_pct: None,
+            path: None,
+            side_m: None,
+            extra: BTreeMap::new(),
+        }
+    }
+    pub fn segment(&self) -> u32 {
+        match self {
+            TrialEvent::SegmentStart { segment, .. } | TrialEvent::SegmentEnd { segment } => *segment,
+        }
+    }
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("event serialises")
+    }
+    pub fn from_json(s: &str) -> Result<Self> {
+        serde_json::from_str(s).map_err(|e| IngestError::Event(format!("`{s}`: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metadata_round_trips_and_names_bad_fields() {
+        let mut md = TrialMetadata::new(TrialKind::LaserBox, "dtu-field-1", "t1", SystemTime::UNIX_EPOCH);
+        md.site = Some("DTU".into());
+        let back = TrialMetadata::from_map(&md.to_map()).unwrap();
+        assert_eq!(back, md);
+        let mut m = md.to_map();
+        m.insert("kind".into(), "juggling".into());
+        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::UnknownKind(k)) if k == "juggling"));
+        let mut m = md.to_map();
+        m.remove("robot");
+        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::Metadata { field, .. }) if field == "robot"));
+        let mut m = md.to_map();
+        m.insert("started_at".into(), "yesterday".into());
+        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::Metadata { field, .. }) if field == "started_at"));
+    }
+
+    #[test]
+    fn events_parse_as_the_format_writes_them() {
+        let e = TrialEvent::from_json(r#"{"event": "segment_start", "segment": 3, "direction": "forward", "commanded_m": 7.0, "path": "straight", "label": "p1"}"#).unwrap();
+        match &e {
+            TrialEvent::SegmentStart { segment, direction, commanded_m, path, extra, .. } => {
+                assert_eq!((*segment, *direction, *commanded_m, *path), (3, Some(Direction::Forward), Some(7.0), Some(PathType::Straight)));
+                assert_eq!(extra["label"], "p1");
+            }
+            _ => panic!("wrong variant"),
+        }
+        assert_eq!(TrialEvent::from_json(&e.to_json()).unwrap(), e);
+        assert!(TrialEvent::from_json(r#"{"event": "segment_explode", "segment": 1}"#).is_err());
+    }
+
+    #[test]
+    fn environment_rejects_wrong_frame_and_degenerate_walls() {
+        let env = Environment::square_box(1.8);
+        assert_eq!(Environment::from_json(&env.to_json()).unwrap(), env);
+        assert!(Environment::from_json(br#"{"frame": "odom", "walls": []}"#).is_err());
+        assert!(Environment::from_json(br#"{"frame": "map", "walls": [{"id": "w", "a": [1, 1], "b": [1, 1]}]}"#).is_err());
+    }
+}
