@@ -1,1 +1,187 @@
-fn main(){}
+//! `fieldcal`: record, publish, inspect and simulate trial recordings; benchmarks.
+
+mod bench;
+mod cli_record;
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use fieldcal_analysis::sim::{self, Scenario};
+use fieldcal_ingest::inspect::{self, Inspection};
+use fieldcal_ingest::trial::TrialKind;
+use fieldcal_ingest::write::{write_items, WriterOptions};
+
+#[derive(Parser)]
+#[command(name = "fieldcal", version, about = "Record robot sensor trials to MCAP and recompute what the sensors get wrong")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Record a trial from a source into MCAP (Ctrl-C closes the file cleanly).
+    Record(cli_record::RecordArgs),
+    /// Replay a recording into a recorder over the bridge protocol.
+    Publish(cli_record::PublishArgs),
+    /// Show topics, counts, time range, trial metadata and a validation report.
+    Inspect {
+        /// Recordings to inspect.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Print one JSON document on standard output instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Simulate a trial (deterministic for a given seed) and write it as a recording.
+    Simulate {
+        /// Trial kind: laser_box or odometry_runs.
+        kind: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Hidden effect, repeatable: `name:key=value,...` (see docs/effects.md).
+        #[arg(long = "effect")]
+        effects: Vec<String>,
+        /// Scenario TOML with protocol overrides; --seed and --effect add to it.
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+    },
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: bench::BenchWhat,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Record(args) => cli_record::record(args),
+        Command::Publish(args) => cli_record::publish(args),
+        Command::Inspect { files, json } => inspect_files(&files, json),
+        Command::Simulate { kind, seed, out, effects, scenario } => simulate(&kind, seed, &out, effects, scenario),
+        Command::Bench { what } => bench::run(what),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("fieldcal: error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn simulate(kind: &str, seed: u64, out: &PathBuf, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
+    let kind: TrialKind = kind.parse()?;
+    let mut sc = match &scenario {
+        Some(path) => {
+            let sc = Scenario::from_file(path)?;
+            if sc.kind != kind {
+                bail!("{}: scenario is a {} trial, the command asks for {kind}", path.display(), sc.kind);
+            }
+            sc
+        }
+        None => Scenario::new(kind, seed),
+    };
+    sc.seed = seed;
+    sc.effects.extend(effects);
+    let items = sim::simulate(&sc)?;
+    let summary = write_items(out, items, &WriterOptions::default()).with_context(|| format!("writing {}", out.display()))?;
+    eprintln!(
+        "simulated {} trial (seed {}, effects: {}) → {}: {} messages, {:.2} MB",
+        sc.kind,
+        sc.seed,
+        if sc.effects.is_empty() { "none".to_string() } else { sc.effects.join("; ") },
+        out.display(),
+        summary.messages,
+        summary.bytes as f64 / 1e6
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn inspect_files(files: &[PathBuf], json: bool) -> Result<ExitCode> {
+    let mut all = Vec::new();
+    for f in files {
+        let ins = inspect::inspect_file(f).with_context(|| format!("inspecting {}", f.display()))?;
+        all.push(ins);
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "recordings": all }))?);
+    } else {
+        let colour = std::io::stdout().is_terminal();
+        for ins in &all {
+            print!("{}", render_inspection(ins, colour));
+        }
+    }
+    Ok(if all.iter().all(Inspection::is_valid) { ExitCode::SUCCESS } else { ExitCode::from(2) })
+}
+
+fn fmt_time(ns: u64) -> String {
+    fieldcal_ingest::trial::format_time(std::time::UNIX_EPOCH + std::time::Duration::from_nanos(ns))
+}
+
+fn render_inspection(ins: &Inspection, colour: bool) -> String {
+    use std::fmt::Write;
+    let (red, yellow, green, reset) = if colour { ("\x1b[31m", "\x1b[33m", "\x1b[32m", "\x1b[0m") } else { ("", "", "", "") };
+    let mut s = String::new();
+    let r = &ins.recovery;
+    let _ = writeln!(s, "{}", ins.file);
+    let _ = writeln!(s, "  read: {:?}, {} bytes, profile `{}`, library `{}`, {} chunks, {} messages{}", r.mode, r.file_bytes, r.profile, r.library, r.chunks_read, r.messages_read, if r.complete { "" } else { " (no footer)" });
+    if !ins.metadata.is_empty() {
+        let _ = writeln!(s, "  trial:");
+        for (k, v) in &ins.metadata {
+            let _ = writeln!(s, "    {k:<17} {v}");
+        }
+    }
+    if let (Some(a), Some(b)) = (ins.start_ns, ins.end_ns) {
+        let _ = writeln!(s, "  time: {} → {} ({:.1} s)", fmt_time(a), fmt_time(b), (b - a) as f64 * 1e-9);
+    }
+    let _ = writeln!(s, "  topics:");
+    for t in &ins.topics {
+        let _ = writeln!(s, "    {:<28} {:<34} {:>8} msgs {:>8.1} Hz {:>10.2} MB", t.topic, t.type_name, t.count, t.rate_hz, t.bytes as f64 / 1e6);
+    }
+    if !ins.attachments.is_empty() {
+        let _ = writeln!(s, "  attachments: {}", ins.attachments.join(", "));
+    }
+    if !ins.segments.is_empty() {
+        let closed = ins.segments.iter().filter(|x| x.end_ns.is_some()).count();
+        let _ = writeln!(s, "  segments: {} ({} closed), ground-truth poses per segment: {}", ins.segments.len(), closed, summarize(ins.segments.iter().map(|x| x.ground_truth_poses)));
+    }
+    for d in &r.damage {
+        let _ = writeln!(s, "  {red}dropped{reset} {} bytes at offset {}: {}", d.length, d.offset, d.reason);
+    }
+    for f in &ins.errors {
+        let _ = writeln!(s, "  {red}error{reset}   {}", where_what(f));
+    }
+    for f in &ins.warnings {
+        let _ = writeln!(s, "  {yellow}warning{reset} {}", where_what(f));
+    }
+    if ins.errors.is_empty() {
+        let _ = writeln!(s, "  {green}valid{reset} fieldcal.trial/1 ({} warnings)", ins.warnings.len());
+    } else {
+        let _ = writeln!(s, "  {red}invalid{reset}: {} errors, {} warnings", ins.errors.len(), ins.warnings.len());
+    }
+    s
+}
+
+fn summarize(values: impl Iterator<Item = usize>) -> String {
+    let mut counts = std::collections::BTreeMap::new();
+    for v in values {
+        *counts.entry(v).or_insert(0) += 1;
+    }
+    counts.iter().map(|(v, n)| format!("{v} in {n}")).collect::<Vec<_>>().join(", ")
+}
+
+fn where_what(f: &inspect::Finding) -> String {
+    match (&f.topic, &f.field) {
+        (Some(t), Some(fl)) => format!("{t} {fl}: {}", f.message),
+        (Some(t), None) => format!("{t}: {}", f.message),
+        (None, Some(fl)) => format!("{fl}: {}", f.message),
+        (None, None) => f.message.clone(),
+    }
+}

@@ -7,7 +7,6 @@ use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::SystemTime;
 
 use crate::msgs::RosMessage;
 use crate::schema;
@@ -100,10 +99,10 @@ impl<W: Write + Seek> TrialWriter<W> {
 
     /// Write any Attachment record.
     pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8], log_time_ns: u64) -> Result<()> {
-        let create_time = SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+        // create_time = log_time keeps simulated recordings byte-for-byte reproducible.
         self.inner.attach(&mcap::Attachment {
             log_time: log_time_ns,
-            create_time,
+            create_time: log_time_ns,
             name: name.to_string(),
             media_type: media_type.to_string(),
             data: std::borrow::Cow::Borrowed(data),
@@ -175,4 +174,34 @@ impl<W: Write + Seek> TrialWriter<W> {
         counting.flush()?;
         Ok(counting.inner)
     }
+}
+
+/// Counts of a finished write.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct WriteSummary {
+    pub messages: u64,
+    pub bytes: u64,
+}
+
+/// Write recorder items to a finished recording with log time = stamp (simulations and
+/// replays). Items keep their order; unknown types are an error naming the topic.
+pub fn write_items(path: &Path, items: impl IntoIterator<Item = crate::record::Item>, options: &WriterOptions) -> Result<WriteSummary> {
+    use crate::record::Item;
+    let mut w = TrialWriter::create(path, options)?;
+    let mut last_stamp = 0;
+    for item in items {
+        match item {
+            Item::Metadata { name, map } => w.write_metadata(&name, map)?,
+            Item::Attachment { name, media_type, data } => w.attach(&name, &media_type, &data, last_stamp)?,
+            Item::Message(e) => {
+                let id = w.channel(&e.topic, &e.type_name)?;
+                w.write_raw(id, e.stamp_ns, e.stamp_ns, &e.data)?;
+                last_stamp = e.stamp_ns;
+            }
+        }
+    }
+    let messages = w.messages_written();
+    let bytes_counter = w.bytes_counter();
+    w.finish()?;
+    Ok(WriteSummary { messages, bytes: bytes_counter.load(Ordering::Relaxed) })
 }

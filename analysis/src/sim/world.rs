@@ -1,0 +1,74 @@
+//! A wall map and a 2-D ray caster. Frames: everything here is in `map`.
+
+use fieldcal_ingest::trial::Environment;
+use nalgebra::{Point2, Vector2};
+
+/// Where a ray hits a wall.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hit {
+    pub range_m: f64,
+    pub wall: usize,
+    /// Angle between the ray and the wall normal, in [0, pi/2].
+    pub incidence_rad: f64,
+}
+
+/// Wall segments, each stored as (a, b - a, unit normal).
+#[derive(Debug, Clone)]
+pub struct World {
+    walls: Vec<(Point2<f64>, Vector2<f64>, Vector2<f64>)>,
+}
+
+impl World {
+    pub fn new(env: &Environment) -> Self {
+        let walls = env
+            .walls
+            .iter()
+            .map(|w| {
+                let a = Point2::new(w.a[0], w.a[1]);
+                let d = Point2::new(w.b[0], w.b[1]) - a;
+                let n = Vector2::new(-d.y, d.x).normalize();
+                (a, d, n)
+            })
+            .collect();
+        World { walls }
+    }
+
+    /// Nearest wall hit by the ray from `origin_in_map` along `heading_rad`, if any.
+    pub fn cast(&self, origin_in_map: Point2<f64>, heading_rad: f64) -> Option<Hit> {
+        let dir = Vector2::new(heading_rad.cos(), heading_rad.sin());
+        let mut best: Option<Hit> = None;
+        for (i, (a, d, n)) in self.walls.iter().enumerate() {
+            // Solve origin + t * dir = a + u * d.
+            let denom = dir.x * d.y - dir.y * d.x;
+            if denom.abs() < 1e-12 {
+                continue;
+            }
+            let ao = a - origin_in_map;
+            let t = (ao.x * d.y - ao.y * d.x) / denom;
+            let u = (ao.x * dir.y - ao.y * dir.x) / denom;
+            if t > 1e-9 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b.range_m) {
+                let incidence_rad = dir.dot(n).abs().clamp(0.0, 1.0).acos();
+                best = Some(Hit { range_m: t, wall: i, incidence_rad });
+            }
+        }
+        best
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_centre_sees_walls_at_half_edge_and_diagonals_at_sqrt2() {
+        let w = World::new(&Environment::square_box(1.8));
+        let c = Point2::new(0.9, 0.9);
+        for (heading, wall) in [(0.0, 1), (std::f64::consts::FRAC_PI_2, 2), (std::f64::consts::PI, 3), (-std::f64::consts::FRAC_PI_2, 0)] {
+            let h = w.cast(c, heading).unwrap();
+            assert!((h.range_m - 0.9).abs() < 1e-12 && h.wall == wall && h.incidence_rad.abs() < 1e-9, "{heading}: {h:?}");
+        }
+        let h = w.cast(c, std::f64::consts::FRAC_PI_4 * 0.999).unwrap();
+        assert!((h.range_m - 0.9 * 2f64.sqrt()).abs() < 1e-2 && (h.incidence_rad - std::f64::consts::FRAC_PI_4).abs() < 1e-2);
+        assert!(w.cast(Point2::new(5.0, 5.0), 0.0).is_none());
+    }
+}

@@ -1,0 +1,142 @@
+//! `fieldcal bench record`: recorder throughput on a realistic sensor mix.
+
+use std::process::ExitCode;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Subcommand;
+use fieldcal_ingest::msgs::{CompressedImage, Header, Imu, LaserScan, Odometry, RosMessage};
+use fieldcal_ingest::record::{self, Envelope, Item, ItemSource, RecorderOptions};
+use fieldcal_ingest::trial::{topics, TrialKind, TrialMetadata};
+
+#[derive(Subcommand)]
+pub enum BenchWhat {
+    /// Recorder throughput: 512-beam scans at 10 Hz, odometry and gyro at 100 Hz,
+    /// 640x480 PNG at 10 Hz, recorded as fast as the machine allows.
+    Record {
+        /// Seconds of sensor data to record.
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Print the result as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub fn run(what: BenchWhat) -> Result<ExitCode> {
+    match what {
+        BenchWhat::Record { seconds, json } => bench_record(seconds, json),
+    }
+}
+
+/// A 640x480 grey PNG that compresses like a camera frame: smooth shading plus sensor noise.
+fn camera_png(frame: u32) -> Vec<u8> {
+    let (w, h) = (640u32, 480u32);
+    let mut px = Vec::with_capacity((w * h * 3) as usize);
+    let mut noise = 0x9E3779B9u32.wrapping_mul(frame + 1);
+    for y in 0..h {
+        for x in 0..w {
+            noise ^= noise << 13;
+            noise ^= noise >> 17;
+            noise ^= noise << 5;
+            let base = ((x + frame * 7) / 3 + y / 4) as u8;
+            let n = (noise & 0x0f) as u8;
+            px.extend_from_slice(&[base.wrapping_add(n), base / 2 + n, 255 - base + n / 2]);
+        }
+    }
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        // Encoding a fixed, valid RGB buffer into a Vec cannot fail.
+        enc.write_header().expect("png header").write_image_data(&px).expect("png data");
+    }
+    out
+}
+
+fn cpu_seconds() -> f64 {
+    // utime + stime of this process, from /proc (clock ticks, 100 per second on Linux).
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            let rest = s.rsplit_once(')')?.1;
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            Some((f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?) / 100.0)
+        })
+        .unwrap_or(f64::NAN)
+}
+
+fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
+    let frames: Vec<Vec<u8>> = (0..4).map(camera_png).collect();
+    let t0 = 1_767_600_000_000_000_000u64;
+    let steps = (seconds * 100.0) as u64;
+    let mut items = Vec::with_capacity(steps as usize * 3);
+    let mut ranges = vec![1.5f32; 512];
+    for k in 0..steps {
+        let ts = t0 + k * 10_000_000;
+        let mut odom = Odometry { header: Header::new(ts, "odom"), child_frame_id: "base_link".into(), ..Default::default() };
+        odom.pose.pose.position.x = k as f64 * 0.005;
+        let mut imu = Imu { header: Header::new(ts, "base_link"), ..Default::default() };
+        imu.angular_velocity.z = 0.001 * (k % 7) as f64;
+        items.push(env(topics::ODOM, ts, &odom));
+        items.push(env(topics::IMU, ts, &imu));
+        if k % 10 == 0 {
+            for (i, r) in ranges.iter_mut().enumerate() {
+                *r = 1.0 + ((i as u64 * 31 + k) % 997) as f32 * 1e-3;
+            }
+            let scan = LaserScan { header: Header::new(ts, "laser"), angle_min: -1.5708, angle_max: 1.5647, angle_increment: 0.006137, scan_time: 0.1, range_min: 0.02, range_max: 5.6, ranges: ranges.clone(), ..Default::default() };
+            items.push(env(topics::SCAN, ts, &scan));
+            let img = CompressedImage { header: Header::new(ts, "camera"), format: "png".into(), data: frames[(k / 10) as usize % frames.len()].clone() };
+            items.push(env(topics::IMAGE, ts, &img));
+        }
+    }
+    let n_items = items.len();
+    let payload: u64 = items.iter().map(|i| if let Item::Message(e) = i { e.data.len() as u64 } else { 0 }).sum();
+    let dir = std::env::temp_dir().join(format!("fieldcal-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let out = dir.join("bench.mcap");
+    let mut opts = RecorderOptions::new(&out);
+    opts.metadata = Some(TrialMetadata::new(TrialKind::OdometryRuns, "bench", "bench", std::time::SystemTime::now()));
+    let cpu0 = cpu_seconds();
+    let start = Instant::now();
+    let status = record::record(Box::new(ItemSource { name: "bench".into(), items: items.into_iter(), speed: 0.0 }), &opts, Arc::new(AtomicBool::new(false)), |_| {})?;
+    let wall = start.elapsed().as_secs_f64();
+    let cpu = cpu_seconds() - cpu0;
+    let file_bytes = std::fs::metadata(&out)?.len();
+    std::fs::remove_dir_all(&dir).ok();
+    let result = serde_json::json!({
+        "recorded_seconds": seconds,
+        "messages": n_items,
+        "dropped": status.dropped(),
+        "payload_mb": payload as f64 / 1e6,
+        "file_mb": file_bytes as f64 / 1e6,
+        "wall_s": wall,
+        "messages_per_s": n_items as f64 / wall,
+        "payload_mb_per_s": payload as f64 / 1e6 / wall,
+        "cpu_s_per_recorded_s": cpu / seconds,
+        "realtime_factor": seconds / wall,
+    });
+    if json {
+        println!("{}", serde_json::to_string_pretty(&result)?);
+    } else {
+        println!(
+            "recorder: {} messages ({:.1} MB payload, {seconds:.0} s of data) in {wall:.2} s → {:.0} msg/s, {:.1} MB/s, {:.3} CPU-s per recorded second ({:.0}x real time); file {:.1} MB, dropped {}",
+            n_items,
+            payload as f64 / 1e6,
+            n_items as f64 / wall,
+            payload as f64 / 1e6 / wall,
+            cpu / seconds,
+            seconds / wall,
+            file_bytes as f64 / 1e6,
+            status.dropped()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn env<M: RosMessage>(topic: &str, ts: u64, m: &M) -> Item {
+    Item::Message(Envelope { topic: topic.into(), type_name: M::TYPE_NAME.into(), stamp_ns: ts, data: m.to_cdr() })
+}
