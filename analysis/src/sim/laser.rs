@@ -56,6 +56,8 @@ pub struct LaserConfig {
     /// Tape-measure noise of the recorded reference pose.
     pub reference_noise_m: f64,
     pub reference_noise_deg: f64,
+    /// Chance per scan of one NaN beam (a dropout, as real scanners have).
+    pub dropout_prob: f64,
 }
 
 impl Default for LaserConfig {
@@ -83,6 +85,7 @@ impl Default for LaserConfig {
             sweep_headings_deg: (0..19).map(|i| i as f64 * 5.0).collect(),
             reference_noise_m: 0.001,
             reference_noise_deg: 0.05,
+            dropout_prob: 0.02,
         }
     }
 }
@@ -190,8 +193,7 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
                     _ => f32::INFINITY,
                 };
             }
-            // A rare dropout, as real scanners have: NaN is an invalid beam.
-            if rng.gen_bool(0.02) {
+            if cfg.dropout_prob > 0.0 && rng.gen_bool(cfg.dropout_prob.min(1.0)) {
                 let i = rng.gen_range(0..cfg.beams);
                 ranges[i] = f32::NAN;
             }

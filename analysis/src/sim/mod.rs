@@ -11,6 +11,9 @@ pub mod laser;
 pub mod odometry;
 pub mod world;
 
+#[cfg(test)]
+mod tests;
+
 use std::path::Path;
 use std::time::{Duration, SystemTime};
 

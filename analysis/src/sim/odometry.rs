@@ -134,8 +134,19 @@ impl PathShape {
         }
         PathShape { pieces, total_m: s }
     }
-    fn curvature(&self, s: f64) -> f64 {
-        self.pieces.iter().find(|(end, _)| s < *end).map(|(_, k)| *k).unwrap_or(0.0)
+    /// Heading change from the start of the path to arc length `s` (exact, piecewise).
+    fn heading_at(&self, s: f64) -> f64 {
+        let mut start = 0.0;
+        let mut heading = 0.0;
+        for (end, k) in &self.pieces {
+            let seg = (s.min(*end) - start).max(0.0);
+            heading += k * seg;
+            if s <= *end {
+                break;
+            }
+            start = *end;
+        }
+        heading
     }
 }
 
@@ -248,10 +259,10 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
             for k in 1..=steps {
                 let s_now = s_of_t(k as f64 * dt);
                 let ds_odo = s_now - s_prev;
-                let kappa = shape.curvature(0.5 * (s_now + s_prev));
+                let dheading = shape.heading_at(s_now) - shape.heading_at(s_prev);
                 s_prev = s_now;
                 // The controller makes the gyro read the path's heading rate.
-                let g = kappa * ds_odo / dt;
+                let g = dheading / dt;
                 let n = gyro_noise.sample(rng);
                 let ds_true = ds_odo * true_per_odo;
                 let true_rate = (g - fx.gyro_bias_rad_per_s - n) / (1.0 + fx.gyro_scale_pct / 100.0) + fx.heading_drift_rad_per_m * ds_true / dt;
