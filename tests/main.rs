@@ -1,1 +1,5 @@
+//! Workspace integration tests: one binary, one module per area (ripgrep style).
 
+mod damaged;
+mod interop;
+mod recorder;
