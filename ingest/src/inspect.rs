@@ -30,14 +30,15 @@ pub struct Finding {
     pub message: String,
 }
 
-/// Per-topic statistics.
+/// Per-topic statistics. Times are acquisition stamps (MCAP publish time; log time when a
+/// writer left publish time at 0), so a recording made faster than real time keeps its rates.
 #[derive(Debug, Clone, Serialize)]
 pub struct TopicSummary {
     pub topic: String,
     pub type_name: String,
     pub count: u64,
-    pub first_log_time_ns: u64,
-    pub last_log_time_ns: u64,
+    pub first_stamp_ns: u64,
+    pub last_stamp_ns: u64,
     pub rate_hz: f64,
     pub bytes: u64,
 }
@@ -113,16 +114,16 @@ impl Validator {
             topic: topic.to_string(),
             type_name: m.channel.type_name.clone(),
             count: 0,
-            first_log_time_ns: u64::MAX,
-            last_log_time_ns: 0,
+            first_stamp_ns: u64::MAX,
+            last_stamp_ns: 0,
             rate_hz: 0.0,
             bytes: 0,
         });
         s.count += 1;
         s.bytes += m.data.len() as u64;
-        s.first_log_time_ns = s.first_log_time_ns.min(m.log_time_ns);
-        s.last_log_time_ns = s.last_log_time_ns.max(m.log_time_ns);
         let time_ns = if m.publish_time_ns != 0 { m.publish_time_ns } else { m.log_time_ns };
+        s.first_stamp_ns = s.first_stamp_ns.min(time_ns);
+        s.last_stamp_ns = s.last_stamp_ns.max(time_ns);
         match m.channel.type_name.as_str() {
             LaserScan::TYPE_NAME => match LaserScan::from_cdr(m.data, topic) {
                 Ok(scan) => {
@@ -397,11 +398,11 @@ fn finish(file: String, mut v: Validator, contents: Contents) -> Inspection {
     }
     let mut topics: Vec<TopicSummary> = v.topics.into_values().collect();
     for t in &mut topics {
-        let span_s = (t.last_log_time_ns.saturating_sub(t.first_log_time_ns)) as f64 * 1e-9;
+        let span_s = (t.last_stamp_ns.saturating_sub(t.first_stamp_ns)) as f64 * 1e-9;
         t.rate_hz = if t.count > 1 && span_s > 0.0 { (t.count - 1) as f64 / span_s } else { 0.0 };
     }
-    let start_ns = topics.iter().map(|t| t.first_log_time_ns).min();
-    let end_ns = topics.iter().map(|t| t.last_log_time_ns).max();
+    let start_ns = topics.iter().map(|t| t.first_stamp_ns).min();
+    let end_ns = topics.iter().map(|t| t.last_stamp_ns).max();
     let (errors, warnings) = out.into_iter().partition(|f| f.severity == Severity::Error);
     Inspection {
         file,
