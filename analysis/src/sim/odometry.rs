@@ -238,20 +238,8 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
                 )
             };
             // Rest before moving: gyro sees only bias and noise.
-            let mut ts = t + dt_ns;
-            let end_rest = t + rest_ns;
-            let mut gt_done = false;
-            while ts < end_rest {
-                if !gt_done && ts >= t + rest_ns / 2 {
-                    let p = reference(&truth, rng);
-                    items.push(message(topics::GROUND_TRUTH, ts, &PoseStamped { header: Header::new(ts, "map"), pose: p }));
-                    gt_done = true;
-                }
-                let g = fx.gyro_bias_rad_per_s + gyro_noise.sample(rng);
-                odo.yaw += g * dt;
-                push_sensors(&mut items, ts, &odo, 0.0, g);
-                ts += dt_ns;
-            }
+            let p = reference(&truth, rng);
+            let mut ts = rest(&mut items, t + dt_ns, t + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
             // Motion along the odometric path.
             let (duration_s, s_of_t) = trapezoid(odo_total, cfg.speed_mps, cfg.accel_mps2);
             let steps = (duration_s / dt).ceil() as usize;
@@ -279,25 +267,47 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
                 ts += dt_ns;
             }
             // Rest after stopping, reference pose in the middle of it.
-            let stop_at = ts;
-            gt_done = false;
-            while ts < stop_at + rest_ns {
-                if !gt_done && ts >= stop_at + rest_ns / 2 {
-                    let p = reference(&truth, rng);
-                    items.push(message(topics::GROUND_TRUTH, ts, &PoseStamped { header: Header::new(ts, "map"), pose: p }));
-                    gt_done = true;
-                }
-                let g = fx.gyro_bias_rad_per_s + gyro_noise.sample(rng);
-                odo.yaw += g * dt;
-                push_sensors(&mut items, ts, &odo, 0.0, g);
-                ts += dt_ns;
-            }
+            let p = reference(&truth, rng);
+            ts = rest(&mut items, ts, ts + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
             items.push(event(ts, &TrialEvent::SegmentEnd { segment }));
             // The robot is carried back to the start; odometry is not streamed meanwhile.
             t = ts + 10 * NS;
         }
     }
     items
+}
+
+/// The robot at rest from `from_ns` until `until_ns`: the gyro reads bias + noise and the
+/// odometric heading integrates it; the reference pose `reference` is taken half way.
+/// Returns the first time step after the rest.
+#[allow(clippy::too_many_arguments)]
+fn rest(
+    items: &mut Vec<Item>,
+    from_ns: u64,
+    until_ns: u64,
+    dt_ns: u64,
+    odo: &mut State,
+    reference: Pose,
+    fx: &OdometryEffects,
+    gyro_noise: &Normal<f64>,
+    rng: &mut ChaCha8Rng,
+) -> u64 {
+    let dt = dt_ns as f64 / NS as f64;
+    let half = from_ns + (until_ns - from_ns) / 2;
+    let mut reference = Some(reference);
+    let mut ts = from_ns;
+    while ts < until_ns {
+        if ts >= half {
+            if let Some(pose) = reference.take() {
+                items.push(message(topics::GROUND_TRUTH, ts, &PoseStamped { header: Header::new(ts, "map"), pose }));
+            }
+        }
+        let g = fx.gyro_bias_rad_per_s + gyro_noise.sample(rng);
+        odo.yaw += g * dt;
+        push_sensors(items, ts, odo, 0.0, g);
+        ts += dt_ns;
+    }
+    ts
 }
 
 fn push_sensors(items: &mut Vec<Item>, ts: u64, odo: &State, v_mps: f64, gyro_rad_per_s: f64) {
