@@ -15,7 +15,7 @@ fn every_type_recording() -> Vec<u8> {
     let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
     let h = |t: u64, f: &str| Header::new(1_765_000_000_000_000_000 + t, f);
     for i in 0..3u64 {
-        w.write("/scan", i, &LaserScan { header: h(i, "laser"), angle_min: -1.5708, angle_max: 1.5708, angle_increment: 0.5236, time_increment: 1e-4, scan_time: 0.1, range_min: 0.02, range_max: 5.6, ranges: vec![0.5, 1.25, f32::NAN, 2.0, 3.5, f32::INFINITY, 1.0], intensities: vec![10.0; 7] }).unwrap();
+        w.write("/scan", i, &LaserScan { header: h(i, "laser"), angle_min: -std::f32::consts::FRAC_PI_2, angle_max: std::f32::consts::FRAC_PI_2, angle_increment: std::f32::consts::FRAC_PI_6, time_increment: 1e-4, scan_time: 0.1, range_min: 0.02, range_max: 5.6, ranges: vec![0.5, 1.25, f32::NAN, 2.0, 3.5, f32::INFINITY, 1.0], intensities: vec![10.0; 7] }).unwrap();
         let mut imu = Imu { header: h(i, "base_link"), ..Default::default() };
         imu.angular_velocity = Vector3 { x: 0.001, y: -0.002, z: 0.25 + i as f64 };
         imu.linear_acceleration.z = 9.81;

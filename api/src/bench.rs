@@ -87,7 +87,7 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
             for (i, r) in ranges.iter_mut().enumerate() {
                 *r = 1.0 + ((i as u64 * 31 + k) % 997) as f32 * 1e-3;
             }
-            let scan = LaserScan { header: Header::new(ts, "laser"), angle_min: -1.5708, angle_max: 1.5647, angle_increment: 0.006137, scan_time: 0.1, range_min: 0.02, range_max: 5.6, ranges: ranges.clone(), ..Default::default() };
+            let scan = LaserScan { header: Header::new(ts, "laser"), angle_min: -std::f32::consts::FRAC_PI_2, angle_max: 1.5647, angle_increment: 0.006137, scan_time: 0.1, range_min: 0.02, range_max: 5.6, ranges: ranges.clone(), ..Default::default() };
             items.push(env(topics::SCAN, ts, &scan));
             let img = CompressedImage { header: Header::new(ts, "camera"), format: "png".into(), data: frames[(k / 10) as usize % frames.len()].clone() };
             items.push(env(topics::IMAGE, ts, &img));

@@ -76,7 +76,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn simulate(kind: &str, seed: u64, out: &PathBuf, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
+fn simulate(kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
     let kind: TrialKind = kind.parse()?;
     let mut sc = match &scenario {
         Some(path) => {

@@ -206,7 +206,7 @@ impl Validator {
                 );
             }
         }
-        if !(scan.range_min < scan.range_max) {
+        if scan.range_min.partial_cmp(&scan.range_max) != Some(std::cmp::Ordering::Less) {
             self.problem(Severity2::Error, topic, "range_min", format!("range_min {} is not below range_max {}", scan.range_min, scan.range_max));
         }
         if scan.ranges.is_empty() {

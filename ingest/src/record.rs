@@ -360,7 +360,7 @@ impl Source for TcpSource {
     fn run(&mut self, sink: &Sink, stop: &AtomicBool) -> Result<()> {
         let ended = Arc::new(AtomicBool::new(false));
         std::thread::scope(|scope| {
-            while !stop.load(Ordering::SeqCst) && !(self.stop_after_end && ended.load(Ordering::SeqCst)) {
+            while !(stop.load(Ordering::SeqCst) || self.stop_after_end && ended.load(Ordering::SeqCst)) {
                 match self.listener.accept() {
                     Ok((stream, peer)) => {
                         let sink = sink.clone();

@@ -149,7 +149,9 @@ fn odometry(effects: &[String], runs: Vec<RunSpec>) -> Vec<Item> {
 }
 
 /// Per run: (true start, true end) poses as (x, y, yaw).
-fn truth(items: &[Item]) -> Vec<((f64, f64, f64), (f64, f64, f64))> {
+type Xyy = (f64, f64, f64);
+
+fn truth(items: &[Item]) -> Vec<(Xyy, Xyy)> {
     let gt: Vec<PoseStamped> = decode(items, topics::GROUND_TRUTH);
     gt.chunks(2)
         .map(|p| {
