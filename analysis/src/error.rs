@@ -7,6 +7,10 @@ pub enum AnalysisError {
     Effect { effect: String, reason: String },
     #[error("scenario {origin}: {reason}")]
     Scenario { origin: String, reason: String },
+    #[error("{origin}: {reason}")]
+    Data { origin: String, reason: String },
+    #[error("writing table {path}: {reason}")]
+    Table { path: String, reason: String },
     #[error(transparent)]
     Ingest(#[from] fieldcal_ingest::IngestError),
 }

@@ -1,6 +1,7 @@
 //! `fieldcal`: record, publish, inspect and simulate trial recordings; benchmarks.
 
 mod bench;
+mod cli_analyze;
 mod cli_record;
 
 use std::io::IsTerminal;
@@ -51,6 +52,17 @@ enum Command {
         #[arg(long)]
         scenario: Option<PathBuf>,
     },
+    /// Analyse recordings: find what each sensor gets wrong, fit compensations, write tables.
+    Analyze {
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Directory for the tables (Parquet and CSV) and findings.json.
+        #[arg(long, default_value = "out/analysis")]
+        out: PathBuf,
+        /// Print one JSON document `{"analyses": [...]}` on standard output.
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -65,6 +77,7 @@ fn main() -> ExitCode {
         Command::Publish(args) => cli_record::publish(args),
         Command::Inspect { files, json } => inspect_files(&files, json),
         Command::Simulate { kind, seed, out, effects, scenario } => simulate(&kind, seed, &out, effects, scenario),
+        Command::Analyze { files, out, json } => cli_analyze::analyze(&files, &out, json),
         Command::Bench { what } => bench::run(what),
     };
     match result {

@@ -58,6 +58,8 @@ pub struct LaserConfig {
     pub reference_noise_deg: f64,
     /// Chance per scan of one NaN beam (a dropout, as real scanners have).
     pub dropout_prob: f64,
+    /// Walls to use instead of the square box (for designs other than the DTU box).
+    pub walls: Option<Vec<fieldcal_ingest::trial::Wall>>,
 }
 
 impl Default for LaserConfig {
@@ -68,7 +70,7 @@ impl Default for LaserConfig {
             beams: 512,
             angle_min_deg: -90.0,
             angle_increment_deg: 0.3516,
-            range_noise_m: 0.005,
+            range_noise_m: 0.002,
             range_min_m: 0.02,
             range_max_m: 5.6,
             range_quantum_m: 0.001,
@@ -86,6 +88,7 @@ impl Default for LaserConfig {
             reference_noise_m: 0.001,
             reference_noise_deg: 0.05,
             dropout_prob: 0.02,
+            walls: None,
         }
     }
 }
@@ -124,7 +127,11 @@ impl LaserConfig {
     }
 
     pub fn environment(&self) -> Environment {
-        Environment::square_box(self.box_edge_m)
+        let mut env = Environment::square_box(self.box_edge_m);
+        if let Some(walls) = &self.walls {
+            env.walls = walls.clone();
+        }
+        env
     }
 }
 
@@ -165,13 +172,10 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
             extra.insert("protocol".into(), pose.protocol.into());
         }
         items.push(event(t, &start));
-        // The recorded reference: the true pose minus the hidden offset, plus tape noise.
+        // The recorded reference is the designed pose (plus tape noise); with
+        // `reference_pose_offset` the robot truly stands at recorded + (dx, dy).
         let rec = map_from_base.translation.vector;
-        let recorded = Pose::planar(
-            rec.x - fx.reference_dx_m + ref_noise.sample(rng),
-            rec.y - fx.reference_dy_m + ref_noise.sample(rng),
-            map_from_base.rotation.angle() + ref_noise_yaw.sample(rng),
-        );
+        let recorded = Pose::planar(rec.x + ref_noise.sample(rng), rec.y + ref_noise.sample(rng), map_from_base.rotation.angle() + ref_noise_yaw.sample(rng));
         items.push(message(topics::GROUND_TRUTH, t + NS / 5, &PoseStamped { header: Header::new(t + NS / 5, "map"), pose: recorded }));
         // Where the laser really is when the box is offset.
         let true_laser = Isometry2::new(Vector2::new(fx.reference_dx_m, fx.reference_dy_m), 0.0) * map_from_laser;

@@ -126,7 +126,8 @@ fn reference_pose_offset_moves_the_robot_not_the_record() {
     let (scans, gt) = laser_centre(&[format!("reference_pose_offset:dx_m={dx},dy_m={dy}")], 1);
     let (_, gt0) = laser_centre(&[], 1);
     let (p, p0) = (gt[0].pose.position, gt0[0].pose.position);
-    assert!((p0.x - p.x - dx).abs() < 1e-12 && (p0.y - p.y - dy).abs() < 1e-12, "record = truth - offset");
+    assert!((p0.x - p.x).abs() < 1e-12 && (p0.y - p.y).abs() < 1e-12, "the record is the designed pose either way");
+    // true = recorded + (dx, dy): the east wall, ahead at 0.9 m from the record, is dx closer.
     let centre = scans[0].ranges.len() / 2;
     let theta0 = scans[0].angle_min as f64 + centre as f64 * scans[0].angle_increment as f64;
     let want = (HALF - dx) / theta0.cos();

@@ -1,0 +1,240 @@
+//! Weighted non-linear least squares for one model (Levenberg–Marquardt from the
+//! `levenberg-marquardt` crate), with bounded parameters mapped through a logistic function,
+//! and the cluster-robust (by group) sandwich covariance of the fitted parameters.
+
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::{DMatrix, DVector, Dyn, Owned};
+
+use super::{ParamSpec, Problem};
+
+/// A fitted model.
+#[derive(Debug, Clone)]
+pub struct Fit {
+    /// Parameters in catalogue units, in the order of the effects.
+    pub params: Vec<f64>,
+    /// Standard errors (cluster-robust by group); NaN when the fit is singular.
+    pub se: Vec<f64>,
+    pub cov: DMatrix<f64>,
+    /// Weighted residual sum of squares over the rows fitted.
+    pub wrss: f64,
+    /// A bounded parameter ended within 1 % of its bound.
+    pub at_bound: bool,
+}
+
+fn sigmoid(u: f64) -> f64 {
+    1.0 / (1.0 + (-u).exp())
+}
+
+/// Internal (unconstrained, scaled) ↔ external (catalogue units).
+fn to_external(spec: &ParamSpec, u: f64) -> f64 {
+    match spec.bounds {
+        Some((lo, hi)) => lo + (hi - lo) * sigmoid(u),
+        None => spec.initial + spec.scale * u,
+    }
+}
+
+fn to_internal(spec: &ParamSpec, p: f64) -> f64 {
+    match spec.bounds {
+        Some((lo, hi)) => {
+            let x = ((p - lo) / (hi - lo)).clamp(1e-6, 1.0 - 1e-6);
+            (x / (1.0 - x)).ln()
+        }
+        None => (p - spec.initial) / spec.scale,
+    }
+}
+
+struct Lm<'a> {
+    problem: &'a dyn Problem,
+    effects: &'a [usize],
+    specs: Vec<&'a ParamSpec>,
+    rows: Vec<usize>,
+    sqrt_w: Vec<f64>,
+    u: DVector<f64>,
+}
+
+impl Lm<'_> {
+    fn external(&self, u: &DVector<f64>) -> Vec<f64> {
+        self.specs.iter().zip(u.iter()).map(|(s, &v)| to_external(s, v)).collect()
+    }
+    fn residuals_at(&self, u: &DVector<f64>) -> DVector<f64> {
+        let mut pred = vec![0.0; self.problem.observed().len()];
+        self.problem.predict(self.effects, &self.external(u), &mut pred);
+        let y = self.problem.observed();
+        DVector::from_iterator(self.rows.len(), self.rows.iter().zip(&self.sqrt_w).map(|(&i, &sw)| sw * (pred[i] - y[i])))
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for Lm<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, x: &DVector<f64>) {
+        self.u.copy_from(x);
+    }
+    fn params(&self) -> DVector<f64> {
+        self.u.clone()
+    }
+    fn residuals(&self) -> Option<DVector<f64>> {
+        let r = self.residuals_at(&self.u);
+        r.iter().all(|v| v.is_finite()).then_some(r)
+    }
+    fn jacobian(&self) -> Option<DMatrix<f64>> {
+        // Central differences in internal units (parameters are O(1) there).
+        let h = 1e-4;
+        let mut j = DMatrix::zeros(self.rows.len(), self.u.len());
+        for k in 0..self.u.len() {
+            let mut up = self.u.clone();
+            let mut dn = self.u.clone();
+            up[k] += h;
+            dn[k] -= h;
+            let col = (self.residuals_at(&up) - self.residuals_at(&dn)) / (2.0 * h);
+            j.set_column(k, &col);
+        }
+        j.iter().all(|v| v.is_finite()).then_some(j)
+    }
+}
+
+/// Fit the model `effects` on the rows where `train` is true (all rows when `None`).
+pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]>) -> Fit {
+    let cands = problem.candidates();
+    let specs: Vec<&ParamSpec> = effects.iter().flat_map(|&e| cands[e].params.iter()).collect();
+    let w = problem.weights();
+    let rows: Vec<usize> = (0..problem.observed().len()).filter(|&i| train.is_none_or(|t| t[i]) && w[i] > 0.0).collect();
+    let sqrt_w: Vec<f64> = rows.iter().map(|&i| w[i].sqrt()).collect();
+    let u0 = DVector::from_iterator(specs.len(), specs.iter().map(|s| to_internal(s, s.initial)));
+    let lm = Lm { problem, effects, specs, rows, sqrt_w, u: u0 };
+    let (lm, _report) = if lm.u.is_empty() {
+        (lm, None)
+    } else {
+        let (p, r) = LevenbergMarquardt::new().with_patience(60).minimize(lm);
+        (p, Some(r))
+    };
+    let params = lm.external(&lm.u);
+    let r = lm.residuals_at(&lm.u);
+    let wrss = r.norm_squared();
+    let at_bound = lm.specs.iter().zip(&params).any(|(s, &p)| s.bounds.is_some_and(|(lo, hi)| (p - lo) < 0.01 * (hi - lo) || (hi - p) < 0.01 * (hi - lo)));
+    let (se, cov) = robust_covariance(&lm, &params, &r);
+    Fit { params, se, cov, wrss, at_bound }
+}
+
+/// Cluster-robust sandwich covariance in external units:
+/// (JᵀJ)⁻¹ (Σ_g J_gᵀ r_g r_gᵀ J_g) (JᵀJ)⁻¹ · G/(G−1), J the Jacobian of the weighted
+/// residuals with respect to the external parameters.
+fn robust_covariance(lm: &Lm<'_>, params: &[f64], r: &DVector<f64>) -> (Vec<f64>, DMatrix<f64>) {
+    let k = params.len();
+    if k == 0 {
+        return (vec![], DMatrix::zeros(0, 0));
+    }
+    let mut j = DMatrix::zeros(lm.rows.len(), k);
+    for c in 0..k {
+        let spec = lm.specs[c];
+        let h = 1e-3 * spec.scale.max(1e-12);
+        let eval = |delta: f64| {
+            let mut u = lm.u.clone();
+            u[c] = to_internal(spec, params[c] + delta);
+            lm.residuals_at(&u)
+        };
+        let col = (eval(h) - eval(-h)) / (2.0 * h);
+        j.set_column(c, &col);
+    }
+    let groups = lm.problem.groups();
+    let n_groups = lm.problem.n_groups();
+    let mut scores = DMatrix::zeros(n_groups, k);
+    for (row, &i) in lm.rows.iter().enumerate() {
+        let g = groups[i] as usize;
+        for c in 0..k {
+            scores[(g, c)] += j[(row, c)] * r[row];
+        }
+    }
+    let used = (0..n_groups).filter(|&g| scores.row(g).iter().any(|v| *v != 0.0)).count() as f64;
+    let meat = scores.transpose() * &scores * (used / (used - 1.0).max(1.0));
+    let jtj = j.transpose() * &j;
+    let Some(bread) = jtj.try_inverse() else {
+        return (vec![f64::NAN; k], DMatrix::from_element(k, k, f64::NAN));
+    };
+    let cov = &bread * meat * &bread;
+    ((0..k).map(|c| cov[(c, c)].max(0.0).sqrt()).collect(), cov)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Candidate, ParamSpec, Problem};
+    use super::*;
+
+    /// y = a + b·x over groups, with a per-group random shift the model does not know.
+    struct Line {
+        x: Vec<f64>,
+        y: Vec<f64>,
+        w: Vec<f64>,
+        g: Vec<u32>,
+        cands: Vec<Candidate>,
+    }
+
+    impl Problem for Line {
+        fn observed(&self) -> &[f64] {
+            &self.y
+        }
+        fn weights(&self) -> &[f64] {
+            &self.w
+        }
+        fn groups(&self) -> &[u32] {
+            &self.g
+        }
+        fn n_groups(&self) -> usize {
+            20
+        }
+        fn candidates(&self) -> &[Candidate] {
+            &self.cands
+        }
+        fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
+            let mut k = 0;
+            out.fill(0.0);
+            for &e in effects {
+                for (i, o) in out.iter_mut().enumerate() {
+                    *o += if e == 0 { params[k] } else { params[k] * self.x[i] };
+                }
+                k += 1;
+            }
+        }
+    }
+
+    #[test]
+    fn recovers_line_parameters_with_honest_intervals() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let n01 = Normal::new(0.0, 1.0).unwrap();
+        let mut covered = 0;
+        for _trial in 0..40 {
+            let mut p = Line { x: vec![], y: vec![], w: vec![], g: vec![], cands: vec![Candidate { name: "a".into(), params: vec![ParamSpec::free("a", 1.0)] }, Candidate { name: "b".into(), params: vec![ParamSpec::free("b", 1.0)] }] };
+            for g in 0..20u32 {
+                let shift = 0.3 * n01.sample(&mut rng);
+                for i in 0..30 {
+                    let x = i as f64 / 10.0;
+                    p.x.push(x);
+                    p.y.push(2.0 + 0.5 * x + shift + 0.1 * n01.sample(&mut rng));
+                    p.w.push(1.0);
+                    p.g.push(g);
+                }
+            }
+            let fit = fit_model(&p, &[0, 1], None);
+            assert!((fit.params[1] - 0.5).abs() < 0.05, "{:?}", fit.params);
+            // The intercept's interval must account for the group shifts (0.3/sqrt(20) ≈ 0.07).
+            assert!(fit.se[0] > 0.04, "se {:?} ignores the clustering", fit.se);
+            if (fit.params[0] - 2.0).abs() <= 1.96 * fit.se[0] {
+                covered += 1;
+            }
+        }
+        assert!(covered >= 32, "95 % intervals covered the truth {covered}/40 times");
+    }
+
+    #[test]
+    fn bounded_parameters_stay_inside_and_flag_the_bound() {
+        let spec = ParamSpec::bounded("tau", 100.0, 10.0, 1000.0);
+        for p in [10.5, 100.0, 999.0] {
+            assert!((to_external(&spec, to_internal(&spec, p)) - p).abs() < 1e-6 * p);
+        }
+        assert!(to_external(&spec, 50.0) <= 1000.0 && to_external(&spec, -50.0) >= 10.0);
+    }
+}

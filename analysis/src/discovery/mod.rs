@@ -1,0 +1,406 @@
+//! The effect-discovery engine, shared by every domain.
+//!
+//! A domain supplies observations (with weights and a group per observation: a pose, a run),
+//! a catalogue of candidate effects (named, parametrised, with physical bounds) and a forward
+//! model. The engine:
+//!
+//! 1. scores the baseline (no effect) by grouped K-fold cross-validation: whole groups are
+//!    held out, never single observations;
+//! 2. greedily adds the candidate that most lowers the held-out RMS, and keeps it only when
+//!    all of these hold ([`Criteria`]): held-out RMS gain ≥ `min_gain_pct`; the per-group
+//!    held-out MSE improvement is significant (paired z ≥ `min_z` over groups); ΔBIC ≤
+//!    `max_delta_bic` on the full data; no parameter ends on a physical bound;
+//! 3. then tries removing each chosen effect and swapping it for another candidate with no
+//!    more parameters, preferring the model with fewer parameters when held-out errors are
+//!    within one standard error (forward selection alone lets a flexible term soak up the
+//!    residual of an effect not yet added); two effects whose swap changes the held-out error by
+//!    less than one standard error are reported as confounded instead of one being picked;
+//! 4. fits the final model on all data, with 95 % intervals from the cluster-robust (by group)
+//!    sandwich covariance, so correlated observations within a pose do not shrink them.
+
+mod fit;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+pub use fit::{fit_model, Fit};
+
+/// One parameter of a candidate effect. `scale` is its typical magnitude (the optimiser works
+/// in units of it); `bounds` are physical limits (a bounded parameter is fitted through a
+/// logistic map, and a fit that ends within 1 % of a bound is not accepted).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ParamSpec {
+    pub key: String,
+    pub initial: f64,
+    pub scale: f64,
+    pub bounds: Option<(f64, f64)>,
+}
+
+impl ParamSpec {
+    pub fn free(key: &str, scale: f64) -> Self {
+        ParamSpec { key: key.into(), initial: 0.0, scale, bounds: None }
+    }
+    pub fn bounded(key: &str, initial: f64, lo: f64, hi: f64) -> Self {
+        ParamSpec { key: key.into(), initial, scale: (hi - lo) / 4.0, bounds: Some((lo, hi)) }
+    }
+}
+
+/// A candidate effect: a catalogue name and its parameters.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Candidate {
+    pub name: String,
+    pub params: Vec<ParamSpec>,
+}
+
+/// What a domain gives the engine.
+pub trait Problem: Sync {
+    /// Observed values, one per observation.
+    fn observed(&self) -> &[f64];
+    /// Weight of each observation (e.g. the number of scans averaged into it).
+    fn weights(&self) -> &[f64];
+    /// Group of each observation, in `0..n_groups()`.
+    fn groups(&self) -> &[u32];
+    fn n_groups(&self) -> usize;
+    fn candidates(&self) -> &[Candidate];
+    /// Predict every observation under the model made of `effects` (indices into
+    /// `candidates()`), whose parameters are concatenated in that order in `params`.
+    fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]);
+    /// Which extra measurements would separate two candidates the design cannot tell apart.
+    fn separation_hint(&self, a: usize, b: usize) -> String {
+        let c = self.candidates();
+        format!("add poses or runs along which {} and {} predict different errors", c[a].name, c[b].name)
+    }
+}
+
+/// Acceptance thresholds; the defaults are what the findings report states.
+#[derive(Debug, Clone, Serialize)]
+pub struct Criteria {
+    pub folds: usize,
+    pub min_gain_pct: f64,
+    pub min_z: f64,
+    pub max_delta_bic: f64,
+    pub max_effects: usize,
+}
+
+impl Default for Criteria {
+    fn default() -> Self {
+        Criteria { folds: 6, min_gain_pct: 1.0, min_z: 3.0, max_delta_bic: -10.0, max_effects: 4 }
+    }
+}
+
+/// Held-out score of one model: per-group held-out MSE and the pooled RMS.
+#[derive(Debug, Clone)]
+pub struct CvScore {
+    pub effects: Vec<usize>,
+    pub rms: f64,
+    pub group_mse: Vec<f64>,
+    pub at_bound: bool,
+}
+
+/// Paired comparison over groups: mean and standard error of (a − b) per-group MSE
+/// (positive: b is better).
+pub fn paired(a: &CvScore, b: &CvScore) -> (f64, f64) {
+    let d: Vec<f64> = a.group_mse.iter().zip(&b.group_mse).map(|(x, y)| x - y).filter(|v| v.is_finite()).collect();
+    let n = d.len() as f64;
+    if n < 2.0 {
+        return (0.0, f64::INFINITY);
+    }
+    let mean = d.iter().sum::<f64>() / n;
+    let var = d.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, (var / n).sqrt())
+}
+
+/// Deterministic assignment of groups to folds (round robin over group ids).
+pub fn fold_of_group(n_groups: usize, folds: usize) -> Vec<usize> {
+    let k = folds.clamp(2, n_groups.max(2));
+    (0..n_groups).map(|g| (g * 7919) % k).collect()
+}
+
+/// Grouped K-fold cross-validation of the model `effects`.
+pub fn cross_validate(problem: &dyn Problem, effects: &[usize], folds: usize) -> CvScore {
+    let n_groups = problem.n_groups();
+    let fold_of = fold_of_group(n_groups, folds);
+    let k = fold_of.iter().copied().max().unwrap_or(0) + 1;
+    let groups = problem.groups();
+    let y = problem.observed();
+    let w = problem.weights();
+    let per_fold: Vec<(Vec<f64>, bool)> = (0..k)
+        .into_par_iter()
+        .map(|f| {
+            let train: Vec<bool> = groups.iter().map(|&g| fold_of[g as usize] != f).collect();
+            let mut pred = vec![0.0; y.len()];
+            let at_bound = if effects.is_empty() {
+                problem.predict(&[], &[], &mut pred);
+                false
+            } else {
+                let fit = fit_model(problem, effects, Some(&train));
+                problem.predict(effects, &fit.params, &mut pred);
+                fit.at_bound
+            };
+            // (sse, weight) per group, for held-out groups only.
+            let mut sse = vec![0.0; 2 * n_groups];
+            for i in 0..y.len() {
+                if !train[i] {
+                    let g = groups[i] as usize;
+                    sse[2 * g] += w[i] * (y[i] - pred[i]).powi(2);
+                    sse[2 * g + 1] += w[i];
+                }
+            }
+            (sse, at_bound)
+        })
+        .collect();
+    let mut group_mse = vec![f64::NAN; n_groups];
+    let (mut tot, mut wt) = (0.0, 0.0);
+    for (sse, _) in &per_fold {
+        for g in 0..n_groups {
+            if sse[2 * g + 1] > 0.0 {
+                group_mse[g] = sse[2 * g] / sse[2 * g + 1];
+                tot += sse[2 * g];
+                wt += sse[2 * g + 1];
+            }
+        }
+    }
+    CvScore { effects: effects.to_vec(), rms: (tot / wt.max(1e-300)).sqrt(), group_mse, at_bound: per_fold.iter().any(|(_, b)| *b) }
+}
+
+/// One effect the engine kept.
+#[derive(Debug, Clone, Serialize)]
+pub struct Finding {
+    pub effect: String,
+    pub parameters: Vec<(String, f64)>,
+    pub ci95: Vec<(String, f64, f64)>,
+    /// Held-out RMS reduction from adding this effect to the others, in percent.
+    pub gain_pct: f64,
+    /// z of the paired per-group held-out improvement, ΔBIC of adding it last.
+    pub z: f64,
+    pub delta_bic: f64,
+}
+
+/// Two or more effects the trial's design cannot tell apart.
+#[derive(Debug, Clone, Serialize)]
+pub struct Confounded {
+    pub effects: Vec<String>,
+    pub reason: String,
+    pub separate_by: String,
+}
+
+/// A step of the search, for the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct Step {
+    pub action: String,
+    pub effects: Vec<String>,
+    pub heldout_rms: f64,
+}
+
+/// What the engine concluded.
+#[derive(Debug, Clone, Serialize)]
+pub struct Discovery {
+    pub baseline_heldout_rms: f64,
+    pub final_heldout_rms: f64,
+    pub n: usize,
+    pub groups: usize,
+    pub findings: Vec<Finding>,
+    pub confounded: Vec<Confounded>,
+    pub steps: Vec<Step>,
+    pub criteria: Criteria,
+    /// Indices of the chosen effects and their fitted parameters (all data).
+    #[serde(skip)]
+    pub chosen: Vec<usize>,
+    #[serde(skip)]
+    pub params: Vec<f64>,
+}
+
+fn names(problem: &dyn Problem, effects: &[usize]) -> Vec<String> {
+    effects.iter().map(|&e| problem.candidates()[e].name.clone()).collect()
+}
+
+fn bic(problem: &dyn Problem, effects: &[usize]) -> (f64, Fit) {
+    let fit = fit_model(problem, effects, None);
+    let n = problem.observed().len() as f64;
+    let k = fit.params.len() as f64;
+    (n * (fit.wrss / n).max(1e-300).ln() + k * n.ln(), fit)
+}
+
+/// Run the search described in the module documentation.
+pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
+    let cands = problem.candidates();
+    let cv = |effects: &[usize]| cross_validate(problem, effects, criteria.folds);
+    let base = cv(&[]);
+    let mut steps = vec![Step { action: "baseline".into(), effects: vec![], heldout_rms: base.rms }];
+    let mut current = base.clone();
+    let mut current_bic = bic(problem, &[]).0;
+    // Forward selection.
+    while current.effects.len() < criteria.max_effects {
+        let tries: Vec<CvScore> = (0..cands.len())
+            .filter(|c| !current.effects.contains(c))
+            .map(|c| {
+                let mut e = current.effects.clone();
+                e.push(c);
+                cv(&e)
+            })
+            .collect();
+        let Some(best) = tries.into_iter().filter(|s| !s.at_bound).min_by(|a, b| a.rms.total_cmp(&b.rms)) else { break };
+        let gain = (current.rms - best.rms) / current.rms * 100.0;
+        let (d, se) = paired(&current, &best);
+        let z = d / se;
+        let (new_bic, _) = bic(problem, &best.effects);
+        let dbic = new_bic - current_bic;
+        let added = cands[*best.effects.last().expect("one added")].name.clone();
+        let accept = gain >= criteria.min_gain_pct && z >= criteria.min_z && dbic <= criteria.max_delta_bic;
+        steps.push(Step {
+            action: format!("{} {added} (gain {gain:.2} %, z {z:.1}, ΔBIC {dbic:.1})", if accept { "add" } else { "reject" }),
+            effects: names(problem, &best.effects),
+            heldout_rms: best.rms,
+        });
+        if !accept {
+            break;
+        }
+        current = best;
+        current_bic = new_bic;
+    }
+    // Backward elimination and swaps, one-standard-error rule.
+    let mut confounded: Vec<Confounded> = Vec::new();
+    let mut changed = true;
+    let mut rounds = 0;
+    while changed && rounds < 4 && !current.effects.is_empty() {
+        changed = false;
+        rounds += 1;
+        for i in 0..current.effects.len() {
+            let without: Vec<usize> = current.effects.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, e)| *e).collect();
+            let s = cv(&without);
+            let (d, se) = paired(&s, &current); // positive: current (with the effect) better
+            if d < se || current.rms >= s.rms {
+                steps.push(Step { action: format!("drop {} (within one standard error without it)", cands[current.effects[i]].name), effects: names(problem, &without), heldout_rms: s.rms });
+                current = s;
+                current_bic = bic(problem, &current.effects).0;
+                changed = true;
+                break;
+            }
+        }
+        if changed {
+            continue;
+        }
+        'swap: for i in 0..current.effects.len() {
+            let e = current.effects[i];
+            for c in 0..cands.len() {
+                if current.effects.contains(&c) {
+                    continue;
+                }
+                let mut swapped = current.effects.clone();
+                swapped[i] = c;
+                let s = cv(&swapped);
+                if s.at_bound {
+                    continue;
+                }
+                let (d, se) = paired(&current, &s); // positive: swapped better
+                let simpler_or_equal = cands[c].params.len() <= cands[e].params.len();
+                if simpler_or_equal && (d > se || (d.abs() <= se && cands[c].params.len() < cands[e].params.len())) {
+                    steps.push(Step { action: format!("swap {} for {}", cands[e].name, cands[c].name), effects: names(problem, &swapped), heldout_rms: s.rms });
+                    current = s;
+                    current_bic = bic(problem, &current.effects).0;
+                    changed = true;
+                    break 'swap;
+                }
+                // An alternative the design cannot exclude (with any number of parameters).
+                if d.abs() <= se && !confounded.iter().any(|k| k.effects.contains(&cands[e].name) && k.effects.contains(&cands[c].name)) {
+                    confounded.push(Confounded {
+                        effects: vec![cands[e].name.clone(), cands[c].name.clone()],
+                        reason: format!("swapping one for the other changes the held-out RMS by {:.3} mm, less than its standard error", (current.rms - s.rms).abs() * 1e3),
+                        separate_by: problem.separation_hint(e, c),
+                    });
+                }
+            }
+        }
+    }
+    let _ = current_bic;
+    // Final fit and per-effect evidence.
+    let (full_bic, fit) = bic(problem, &current.effects);
+    let mut findings = Vec::new();
+    let mut offset = 0;
+    for (i, &e) in current.effects.iter().enumerate() {
+        let cand = &cands[e];
+        let np = cand.params.len();
+        let others: Vec<usize> = current.effects.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, e)| *e).collect();
+        let s = cv(&others);
+        let (d, se) = paired(&s, &current);
+        let gain = (s.rms - current.rms) / s.rms * 100.0;
+        let dbic = full_bic - bic(problem, &others).0;
+        let parameters = cand.params.iter().zip(&fit.params[offset..offset + np]).map(|(p, v)| (p.key.clone(), *v)).collect();
+        let ci95 = cand.params.iter().enumerate().map(|(k, p)| {
+            let v = fit.params[offset + k];
+            let h = 1.96 * fit.se[offset + k];
+            (p.key.clone(), v - h, v + h)
+        }).collect();
+        findings.push(Finding { effect: cand.name.clone(), parameters, ci95, gain_pct: gain, z: d / se, delta_bic: dbic });
+        offset += np;
+    }
+    // Confounded effects are reported as such, not as findings.
+    findings.retain(|f| !confounded.iter().any(|c| c.effects.contains(&f.effect)));
+    // Strongly correlated parameters of two chosen effects are also confounded.
+    let mut starts = Vec::new();
+    let mut o = 0;
+    for &e in &current.effects {
+        starts.push(o);
+        o += cands[e].params.len();
+    }
+    for a in 0..current.effects.len() {
+        for b in a + 1..current.effects.len() {
+            for pa in 0..cands[current.effects[a]].params.len() {
+                for pb in 0..cands[current.effects[b]].params.len() {
+                    let (i, j) = (starts[a] + pa, starts[b] + pb);
+                    let rho = fit.cov[(i, j)] / (fit.cov[(i, i)] * fit.cov[(j, j)]).sqrt();
+                    if rho.abs() > 0.95 {
+                        let (ea, eb) = (current.effects[a], current.effects[b]);
+                        confounded.push(Confounded {
+                            effects: vec![cands[ea].name.clone(), cands[eb].name.clone()],
+                            reason: format!("their fitted parameters are correlated at {rho:.3}"),
+                            separate_by: problem.separation_hint(ea, eb),
+                        });
+                        findings.retain(|f| f.effect != cands[ea].name && f.effect != cands[eb].name);
+                    }
+                }
+            }
+        }
+    }
+    steps.push(Step { action: "final".into(), effects: names(problem, &current.effects), heldout_rms: current.rms });
+    Discovery {
+        baseline_heldout_rms: base.rms,
+        final_heldout_rms: current.rms,
+        n: problem.observed().len(),
+        groups: problem.n_groups(),
+        findings,
+        confounded,
+        steps,
+        criteria: criteria.clone(),
+        chosen: current.effects.clone(),
+        params: fit.params,
+    }
+}
+
+/// Held-out predictions of every observation under the model `effects`: each fold's rows are
+/// predicted by the model fitted without them (grouped K-fold, as in [`cross_validate`]).
+pub fn heldout_predictions(problem: &dyn Problem, effects: &[usize], folds: usize) -> Vec<f64> {
+    let fold_of = fold_of_group(problem.n_groups(), folds);
+    let k = fold_of.iter().copied().max().unwrap_or(0) + 1;
+    let groups = problem.groups();
+    let n = problem.observed().len();
+    let parts: Vec<(usize, Vec<f64>)> = (0..k)
+        .into_par_iter()
+        .map(|f| {
+            let train: Vec<bool> = groups.iter().map(|&g| fold_of[g as usize] != f).collect();
+            let mut pred = vec![0.0; n];
+            let params = if effects.is_empty() { vec![] } else { fit_model(problem, effects, Some(&train)).params };
+            problem.predict(effects, &params, &mut pred);
+            (f, pred)
+        })
+        .collect();
+    let mut out = vec![0.0; n];
+    for (f, pred) in parts {
+        for i in 0..n {
+            if fold_of[groups[i] as usize] == f {
+                out[i] = pred[i];
+            }
+        }
+    }
+    out
+}

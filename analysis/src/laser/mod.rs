@@ -1,0 +1,141 @@
+//! Laser calibration (`laser_box` trials): extract → model → estimate → report.
+//!
+//! [`analyze`] reads recordings, builds the beam table, runs the discovery engine with the
+//! laser catalogue, compares no / fixed / flexible / physical-model compensation on held-out
+//! poses, explains the averaging result, and measures RANSAC wall-fit errors before and
+//! after each compensation.
+
+pub mod estimate;
+pub mod extract;
+pub mod model;
+pub mod report;
+
+#[cfg(test)]
+mod tests;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use crate::discovery::{self, Criteria};
+use crate::Result;
+use estimate::{Averaging, BeamOffset, WallFit};
+use extract::{BeamTable, LaserTrial};
+use model::LaserProblem;
+
+/// Knobs of a laser analysis.
+#[derive(Debug, Clone)]
+pub struct LaserOptions {
+    /// Discovery runs on every n-th beam (the final comparisons use all beams).
+    pub beam_stride: u32,
+    pub criteria: Criteria,
+    /// Poses with at least this many scans enter the averaging study.
+    pub averaging_min_scans: usize,
+    pub ransac: bool,
+}
+
+impl Default for LaserOptions {
+    fn default() -> Self {
+        LaserOptions { beam_stride: 2, criteria: Criteria::default(), averaging_min_scans: 20, ransac: true }
+    }
+}
+
+/// A recording that went into the analysis.
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordingUsed {
+    pub path: String,
+    pub trial_id: String,
+    pub segments: usize,
+    pub scans: usize,
+    pub skipped: Vec<String>,
+}
+
+/// One kept effect, in the JSON shape of `fieldcal analyze`.
+#[derive(Debug, Clone, Serialize)]
+pub struct FindingOut {
+    pub effect: String,
+    pub parameters: BTreeMap<String, f64>,
+    pub ci95: BTreeMap<String, [f64; 2]>,
+    pub gain_pct: f64,
+    pub evidence: String,
+    pub cause: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Baseline {
+    pub model: String,
+    pub heldout_rms_m: f64,
+    pub n: usize,
+    pub groups: usize,
+}
+
+/// Held-out RMS of the range residual under each compensation.
+#[derive(Debug, Clone, Serialize)]
+pub struct CompensationComparison {
+    pub validation: String,
+    pub heldout_rms_m: BTreeMap<String, f64>,
+    /// Paired z of flexible against fixed over poses (positive: flexible better).
+    pub flexible_vs_fixed_z: f64,
+}
+
+/// RANSAC wall-fit errors per compensation (held-out compensations).
+#[derive(Debug, Clone, Serialize)]
+pub struct RansacSummary {
+    pub compensation: String,
+    pub fits: usize,
+    pub mean_abs_angle_error_deg: f64,
+    pub rms_angle_error_deg: f64,
+    pub mean_offset_error_m: f64,
+}
+
+/// The DTU figures, measured on this data.
+#[derive(Debug, Clone, Serialize)]
+pub struct Signatures {
+    /// Mean per-beam offset for θ in [−90°, 0°) and (0°, 90°].
+    pub right_half_offset_m: f64,
+    pub left_half_offset_m: f64,
+    pub offset_near_0deg_m: f64,
+    /// Offset at 30–60° incidence minus near 0°: how much the walls bend.
+    pub bend_m: f64,
+    pub averaging_gain_pct: f64,
+}
+
+/// Everything a laser analysis concludes (serialised by the binary).
+#[derive(Debug, Clone, Serialize)]
+pub struct LaserAnalysis {
+    pub kind: String,
+    pub robot: String,
+    pub recordings: Vec<RecordingUsed>,
+    pub engine_version: String,
+    pub baseline: Baseline,
+    pub findings: Vec<FindingOut>,
+    pub confounded: Vec<discovery::Confounded>,
+    pub constants: BTreeMap<String, serde_json::Value>,
+    pub compensation: CompensationComparison,
+    pub averaging: Vec<Averaging>,
+    pub ransac: Vec<RansacSummary>,
+    pub signatures: Signatures,
+    pub search: Vec<discovery::Step>,
+    pub criteria: Criteria,
+    pub tables: BTreeMap<String, String>,
+}
+
+/// Tables behind an analysis, written by [`report::write_tables`].
+pub struct LaserTables {
+    pub beams: BeamTable,
+    pub beam_offsets: Vec<BeamOffset>,
+    pub averaging: Vec<Averaging>,
+    pub wall_fits: Vec<WallFit>,
+    pub group_labels: Vec<(u32, String, String)>,
+}
+
+/// Analyse `laser_box` recordings together.
+pub fn analyze(paths: &[PathBuf], opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
+    let trials: Vec<LaserTrial> = paths.iter().map(|p| extract::load(p)).collect::<Result<_>>()?;
+    let trial_refs = &trials;
+    let table = extract::beam_table(trial_refs);
+    let disc_problem = LaserProblem::new(trial_refs, &table, opts.beam_stride);
+    let d = discovery::discover(&disc_problem, &opts.criteria);
+    report::assemble(trial_refs, table, &disc_problem, &d, opts)
+}

@@ -1,0 +1,144 @@
+//! Hidden-effect tests: an effect and its magnitude are drawn from a seeded RNG, hidden in a
+//! simulated laser-box trial, and the engine runs blind. It must name the effect, recover its
+//! magnitude within the reported interval, and claim nothing on clean data.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{analyze, LaserAnalysis, LaserOptions};
+use crate::sim::laser::LaserProtocol;
+use crate::sim::{simulate, Scenario};
+use fieldcal_ingest::trial::TrialKind;
+use fieldcal_ingest::write::{write_items, WriterOptions};
+
+/// Realistic magnitudes (characterisation literature of URG/LMS-class scanners): name and
+/// (key, low, high); the sign of symmetric effects is drawn too.
+const RANGES: &[(&str, &[(&str, f64, f64)], bool)] = &[
+    ("range_offset", &[("offset_m", 0.005, 0.015)], true),
+    ("range_scale", &[("scale_pct", 0.3, 1.0)], true),
+    ("mount_yaw", &[("yaw_deg", 0.2, 1.0)], true),
+    ("angular_scale", &[("scale_pct", 0.1, 0.5)], true),
+    ("incidence_bias", &[("bias_at_60deg_m", 0.005, 0.015)], false),
+    ("side_asymmetry", &[("left_minus_right_m", 0.005, 0.015)], true),
+    ("warmup_drift", &[("amplitude_m", 0.008, 0.015), ("time_constant_s", 900.0, 1800.0)], false),
+    ("reference_pose_offset", &[("dx_m", 0.01, 0.03), ("dy_m", 0.01, 0.03)], true),
+];
+
+fn draw(rng: &mut ChaCha8Rng, name: &str) -> (String, Vec<(String, f64)>) {
+    let (_, keys, signed) = RANGES.iter().find(|r| r.0 == name).expect("known effect");
+    let vals: Vec<(String, f64)> = keys
+        .iter()
+        .map(|(k, lo, hi)| {
+            let v = rng.gen_range(*lo..*hi);
+            let flip = *signed && !k.starts_with("time") && rng.gen_bool(0.5);
+            (k.to_string(), if flip { -v } else { v })
+        })
+        .collect();
+    let spec = format!("{name}:{}", vals.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(","));
+    (spec, vals)
+}
+
+/// The DTU design (27 nine-point poses, 19-heading sweep), fewer sweep scans for speed.
+fn scenario(seed: u64, effects: Vec<String>) -> Scenario {
+    let mut sc = Scenario::new(TrialKind::LaserBox, seed);
+    sc.laser.protocol = LaserProtocol::Both;
+    sc.laser.scans_per_pose = 5;
+    sc.laser.sweep_scans_per_heading = 5;
+    sc.effects = effects;
+    sc
+}
+
+fn run(sc: &Scenario) -> LaserAnalysis {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("trial.mcap");
+    write_items(&path, simulate(sc).unwrap(), &WriterOptions::default()).unwrap();
+    let opts = LaserOptions { ransac: false, beam_stride: 4, ..Default::default() };
+    analyze(&[path], &opts).unwrap().0
+}
+
+/// Checks one analysis against the hidden truth; returns (covered, total) parameter counts.
+fn check(a: &LaserAnalysis, truth: &[(String, Vec<(String, f64)>)], what: &str) -> (usize, usize) {
+    let found: Vec<&str> = a.findings.iter().map(|f| f.effect.as_str()).collect();
+    let want: Vec<&str> = truth.iter().map(|(s, _)| s.split(':').next().unwrap()).collect();
+    let mut sorted_found = found.clone();
+    sorted_found.sort();
+    let mut sorted_want = want.clone();
+    sorted_want.sort();
+    assert_eq!(sorted_found, sorted_want, "{what}: engine found {found:?}, hidden {want:?}; search: {:#?}", a.search);
+    let (mut covered, mut total) = (0, 0);
+    for ((spec, vals), name) in truth.iter().zip(&want) {
+        let f = a.findings.iter().find(|f| f.effect == *name).unwrap();
+        for (k, v) in vals {
+            let est = f.parameters[k];
+            let [lo, hi] = f.ci95[k];
+            total += 1;
+            if lo <= *v && *v <= hi {
+                covered += 1;
+            }
+            // Never far off: within three half-widths of the 95 % interval.
+            let half = (hi - lo) / 2.0;
+            assert!((est - v).abs() <= 3.0 * half || (est - v).abs() < 0.1 * v.abs(), "{what} {spec}: {k} = {est} [{lo}, {hi}], truth {v}");
+        }
+    }
+    (covered, total)
+}
+
+#[test]
+fn every_laser_effect_is_found_and_measured_blind() {
+    let mut rng = ChaCha8Rng::seed_from_u64(0x1a5e);
+    let (mut covered, mut total) = (0, 0);
+    for (name, _, _) in RANGES {
+        for k in 0..3 {
+            let (spec, vals) = draw(&mut rng, name);
+            let a = run(&scenario(100 + k, vec![spec.clone()]));
+            let (c, t) = check(&a, &[(spec.clone(), vals)], &format!("{name} seed {k}"));
+            covered += c;
+            total += t;
+        }
+    }
+    // 95 % intervals: allow the expected few misses, not a systematic under-coverage.
+    assert!(covered as f64 >= 0.85 * total as f64, "intervals covered the truth {covered}/{total} times");
+}
+
+#[test]
+fn pairs_of_effects_are_both_found() {
+    let mut rng = ChaCha8Rng::seed_from_u64(0x9a1);
+    let pairs = [("incidence_bias", "side_asymmetry"), ("range_offset", "mount_yaw"), ("warmup_drift", "reference_pose_offset"), ("range_scale", "angular_scale")];
+    for (k, (a, b)) in pairs.iter().enumerate() {
+        let ta = draw(&mut rng, a);
+        let tb = draw(&mut rng, b);
+        let res = run(&scenario(200 + k as u64, vec![ta.0.clone(), tb.0.clone()]));
+        check(&res, &[ta, tb], &format!("pair {a}+{b}"));
+    }
+}
+
+#[test]
+fn clean_trials_claim_nothing() {
+    let mut claims = Vec::new();
+    for seed in 0..20 {
+        let a = run(&scenario(300 + seed, vec![]));
+        if !a.findings.is_empty() || !a.confounded.is_empty() {
+            claims.push((seed, a.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>(), a.confounded.len()));
+        }
+    }
+    assert!(claims.len() <= 1, "effects claimed on clean data: {claims:?}");
+}
+
+#[test]
+fn a_design_that_cannot_separate_two_effects_says_so() {
+    // One long wall straight ahead, the same pose six times: a range scale and a box offset
+    // along the wall's normal predict the same ranges at every beam.
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    let scale: f64 = rng.gen_range(0.5..1.0);
+    let mut sc = scenario(400, vec![format!("range_scale:scale_pct={scale}")]);
+    sc.laser.protocol = LaserProtocol::NinePoint;
+    sc.laser.walls = Some(vec![fieldcal_ingest::trial::Wall { id: "front".into(), a: [2.0, -20.0], b: [2.0, 20.0] }]);
+    sc.laser.nine_point_positions_m = vec![[0.9, 0.9]; 6];
+    sc.laser.nine_point_headings_deg = vec![0.0];
+    sc.laser.scans_per_pose = 10;
+    let a = run(&sc);
+    assert!(a.findings.iter().all(|f| f.effect != "range_scale"), "picked range_scale although the design cannot tell: {:?}", a.findings);
+    let c = a.confounded.iter().find(|c| c.effects.contains(&"range_scale".to_string())).unwrap_or_else(|| panic!("no confounding reported: {:#?}", a.search));
+    assert!(c.effects.contains(&"reference_pose_offset".to_string()), "{c:?}");
+    assert!(!c.separate_by.is_empty());
+}

@@ -1,0 +1,88 @@
+//! `fieldcal analyze`: batch analysis of recordings, grouped by trial kind and robot.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use fieldcal_analysis::laser::{self, LaserAnalysis, LaserOptions};
+use fieldcal_ingest::read::read_file;
+use fieldcal_ingest::trial::{TrialKind, TrialMetadata, METADATA_NAME};
+
+/// Kind and robot of a recording, from its metadata (the messages are not decoded).
+fn kind_of(path: &Path) -> Result<(TrialKind, String)> {
+    let contents = read_file(path, |_| {}).with_context(|| format!("reading {}", path.display()))?;
+    let md = contents.metadata_named(METADATA_NAME).with_context(|| format!("{}: no fieldcal.trial metadata", path.display()))?;
+    let md = TrialMetadata::from_map(md).with_context(|| format!("{}", path.display()))?;
+    Ok((md.kind, md.robot))
+}
+
+pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
+    let mut groups: BTreeMap<(String, String), Vec<PathBuf>> = BTreeMap::new();
+    for f in files {
+        let (kind, robot) = kind_of(f)?;
+        groups.entry((kind.as_str().to_string(), robot)).or_default().push(f.clone());
+    }
+    let mut analyses: Vec<serde_json::Value> = Vec::new();
+    let mut texts = Vec::new();
+    for ((kind, robot), paths) in &groups {
+        let started = Instant::now();
+        match kind.as_str() {
+            "laser_box" => {
+                eprintln!("analysing {} laser_box recording(s) of {robot}: extracting beams, searching the effect catalogue, comparing compensations…", paths.len());
+                let (mut a, tables) = laser::analyze(paths, &LaserOptions::default())?;
+                let dir = out.join(format!("{robot}-laser_box"));
+                a.tables = laser::report::write_tables(&tables, &dir)?;
+                let scans: usize = a.recordings.iter().map(|r| r.scans).sum();
+                eprintln!("  done in {:.1} s ({} scans, {} beams); tables in {}", started.elapsed().as_secs_f64(), scans, tables.beams.len(), dir.display());
+                std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
+                texts.push(render_laser(&a));
+                analyses.push(serde_json::to_value(&a)?);
+            }
+            other => bail!("analysis of `{other}` trials is not implemented yet ({} recording(s) of {robot}); laser_box is", paths.len()),
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "analyses": analyses }))?);
+    } else {
+        for t in texts {
+            print!("{t}");
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn mm(m: f64) -> String {
+    format!("{:.2} mm", m * 1e3)
+}
+
+fn render_laser(a: &LaserAnalysis) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "laser_box analysis of {} ({} recording(s), {} poses, engine {})", a.robot, a.recordings.len(), a.baseline.groups, a.engine_version);
+    let _ = writeln!(s, "  baseline: {} — held-out RMS {}", a.baseline.model, mm(a.baseline.heldout_rms_m));
+    if a.findings.is_empty() {
+        let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough (gain ≥ {} %, z ≥ {}, ΔBIC ≤ {})", a.criteria.min_gain_pct, a.criteria.min_z, a.criteria.max_delta_bic);
+    }
+    for f in &a.findings {
+        let params: Vec<String> = f.parameters.iter().map(|(k, v)| format!("{k} = {v:.5} [{:.5}, {:.5}]", f.ci95[k][0], f.ci95[k][1])).collect();
+        let _ = writeln!(s, "  FOUND {}: {}", f.effect, params.join(", "));
+        let _ = writeln!(s, "        {}", f.cause);
+        let _ = writeln!(s, "        evidence: {}", f.evidence);
+    }
+    for c in &a.confounded {
+        let _ = writeln!(s, "  CANNOT SEPARATE {}: {}; to tell them apart: {}", c.effects.join(" / "), c.reason, c.separate_by);
+    }
+    let h = &a.compensation.heldout_rms_m;
+    let _ = writeln!(s, "  compensation, held-out RMS ({}): none {}, fixed {}, flexible {}, physical model {}", a.compensation.validation, mm(h["none"]), mm(h["fixed"]), mm(h["flexible"]), mm(h["model"]));
+    for r in &a.ransac {
+        let _ = writeln!(s, "  RANSAC wall fits, {:<9} {} fits: |angle error| {:.3}° (RMS {:.3}°), offset {}", r.compensation, r.fits, r.mean_abs_angle_error_deg, r.rms_angle_error_deg, mm(r.mean_offset_error_m));
+    }
+    let g = &a.signatures;
+    let _ = writeln!(s, "  DTU signatures: mean offset right half (θ<0) {}, left half {}, near 0° {}, bend (30–60° minus 0°) {}, averaging gain {:.2} %", mm(g.right_half_offset_m), mm(g.left_half_offset_m), mm(g.offset_near_0deg_m), mm(g.bend_m), g.averaging_gain_pct);
+    if let Some(av) = a.averaging.first() {
+        let _ = writeln!(s, "  averaging ({} poses with ≥ 20 scans): e.g. {}: single {} vs averaged {} ({:.2} %); noise {} is all averaging removes, the systematic {} stays", a.averaging.len(), av.pose, mm(av.single_rms_m), mm(av.averaged_rms_m), av.gain_pct, mm(av.noise_sd_m), mm(av.systematic_rms_m));
+    }
+    s
+}
