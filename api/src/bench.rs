@@ -23,12 +23,67 @@ pub enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
+    /// Laser analysis throughput (scans/s) with and without decoding, one core and all cores.
+    Analyze {
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(what: BenchWhat) -> Result<ExitCode> {
     match what {
         BenchWhat::Record { seconds, json } => bench_record(seconds, json),
+        BenchWhat::Analyze { json } => bench_analyze(json),
     }
+}
+
+/// Laser analysis throughput on the full DTU protocol (27 poses x 10 scans + 19 headings x
+/// 50 scans), with and without MCAP decoding, on one core and on all cores.
+fn bench_analyze(json: bool) -> Result<ExitCode> {
+    use fieldcal_analysis::laser::{self, extract, LaserOptions};
+    use fieldcal_analysis::sim::{simulate, Scenario};
+    let dir = std::env::temp_dir().join(format!("fieldcal-bench-analyze-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("laser.mcap");
+    let mut sc = Scenario::new(TrialKind::LaserBox, 1);
+    sc.effects = vec!["incidence_bias:bias_at_60deg_m=0.012".into(), "side_asymmetry:left_minus_right_m=-0.01".into()];
+    fieldcal_ingest::write::write_items(&path, simulate(&sc)?, &Default::default())?;
+    let paths = vec![path.clone()];
+    let mut rows = Vec::new();
+    let all = rayon::current_num_threads();
+    for threads in [1, all] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+        let (decode_s, extract_s, full_s, scans, beams) = pool.install(|| -> Result<_> {
+            let t = Instant::now();
+            let trial = extract::load(&path)?;
+            let decode_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let table = extract::beam_table(std::slice::from_ref(&trial));
+            let extract_s = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let (a, _) = laser::analyze(&paths, &LaserOptions::default())?;
+            let full_s = t.elapsed().as_secs_f64();
+            Ok((decode_s, extract_s, full_s, a.recordings[0].scans, table.len()))
+        })?;
+        rows.push(serde_json::json!({
+            "threads": threads, "scans": scans, "beams": beams,
+            "decode_s": decode_s, "decode_scans_per_s": scans as f64 / decode_s,
+            "beam_table_s": extract_s, "beam_table_scans_per_s": scans as f64 / extract_s,
+            "full_analysis_s": full_s, "full_analysis_scans_per_s": scans as f64 / full_s,
+        }));
+    }
+    std::fs::remove_dir_all(&dir).ok();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        for r in &rows {
+            println!(
+                "laser analysis, {} thread(s): {} scans; decode {:.0} scans/s; beam table (ray casting, no decoding) {:.0} scans/s; full analysis incl. decoding, discovery, compensations, RANSAC {:.1} s = {:.0} scans/s",
+                r["threads"], r["scans"], r["decode_scans_per_s"].as_f64().unwrap_or(0.0), r["beam_table_scans_per_s"].as_f64().unwrap_or(0.0), r["full_analysis_s"].as_f64().unwrap_or(0.0), r["full_analysis_scans_per_s"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// A 640x480 grey PNG that compresses like a camera frame: smooth shading plus sensor noise.

@@ -81,6 +81,9 @@ fn render_laser(a: &LaserAnalysis) -> String {
     }
     let g = &a.signatures;
     let _ = writeln!(s, "  DTU signatures: mean offset right half (θ<0) {}, left half {}, near 0° {}, bend (30–60° minus 0°) {}, averaging gain {:.2} %", mm(g.right_half_offset_m), mm(g.left_half_offset_m), mm(g.offset_near_0deg_m), mm(g.bend_m), g.averaging_gain_pct);
+    for h in &a.hypotheses {
+        let _ = writeln!(s, "  hypothesis \"{}\": {}", h.claim, h.verdict);
+    }
     if let Some(av) = a.averaging.first() {
         let _ = writeln!(s, "  averaging ({} poses with ≥ 20 scans): e.g. {}: single {} vs averaged {} ({:.2} %); noise {} is all averaging removes, the systematic {} stays", a.averaging.len(), av.pose, mm(av.single_rms_m), mm(av.averaged_rms_m), av.gain_pct, mm(av.noise_sd_m), mm(av.systematic_rms_m));
     }

@@ -9,12 +9,14 @@
 //! 2. greedily adds the candidate that most lowers the held-out RMS, and keeps it only when
 //!    all of these hold ([`Criteria`]): held-out RMS gain ≥ `min_gain_pct`; the per-group
 //!    held-out MSE improvement is significant (paired z ≥ `min_z` over groups); ΔBIC ≤
-//!    `max_delta_bic` on the full data; no parameter ends on a physical bound;
+//!    `max_delta_bic` on the full data; no parameter ends on a physical bound; every parameter
+//!    is identifiable (finite cluster-robust standard error);
 //! 3. then tries removing each chosen effect and swapping it for another candidate with no
 //!    more parameters, preferring the model with fewer parameters when held-out errors are
 //!    within one standard error (forward selection alone lets a flexible term soak up the
 //!    residual of an effect not yet added); two effects whose swap changes the held-out error by
-//!    less than one standard error are reported as confounded instead of one being picked;
+//!    less than one standard error (or by less than 0.5 %) are reported as confounded instead of
+//!    one being picked, whatever their number of parameters;
 //! 4. fits the final model on all data, with 95 % intervals from the cluster-robust (by group)
 //!    sandwich covariance, so correlated observations within a pose do not shrink them.
 
@@ -239,11 +241,26 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 cv(&e)
             })
             .collect();
-        let Some(best) = tries.into_iter().filter(|s| !s.at_bound).min_by(|a, b| a.rms.total_cmp(&b.rms)) else { break };
+        let mut tries: Vec<CvScore> = tries.into_iter().filter(|s| !s.at_bound).collect();
+        tries.sort_by(|a, b| a.rms.total_cmp(&b.rms));
+        // The best candidate whose parameters this design can identify (finite standard
+        // errors, not on a physical bound); the ones skipped are logged.
+        let mut chosen = None;
+        for t in tries {
+            let (t_bic, t_fit) = bic(problem, &t.effects);
+            let name = &cands[*t.effects.last().expect("one added")].name;
+            if t_fit.se.iter().all(|s| s.is_finite() && *s > 0.0) && !t_fit.at_bound {
+                chosen = Some((t, t_bic));
+                break;
+            }
+            if t.rms < current.rms {
+                steps.push(Step { action: format!("skip {name} (a parameter is not identifiable with this design)"), effects: names(problem, &t.effects), heldout_rms: t.rms });
+            }
+        }
+        let Some((best, new_bic)) = chosen else { break };
         let gain = (current.rms - best.rms) / current.rms * 100.0;
         let (d, se) = paired(&current, &best);
         let z = d / se;
-        let (new_bic, _) = bic(problem, &best.effects);
         let dbic = new_bic - current_bic;
         let added = cands[*best.effects.last().expect("one added")].name.clone();
         let accept = gain >= criteria.min_gain_pct && z >= criteria.min_z && dbic <= criteria.max_delta_bic;
@@ -301,11 +318,13 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                     changed = true;
                     break 'swap;
                 }
-                // An alternative the design cannot exclude (with any number of parameters).
-                if d.abs() <= se && !confounded.iter().any(|k| k.effects.contains(&cands[e].name) && k.effects.contains(&cands[c].name)) {
+                // An alternative the design cannot exclude (with any number of parameters):
+                // within one standard error, or a held-out RMS within 0.5 %.
+                let indistinguishable = d.abs() <= se || (current.rms - s.rms).abs() < 0.005 * current.rms;
+                if indistinguishable && !confounded.iter().any(|k| k.effects.contains(&cands[e].name) && k.effects.contains(&cands[c].name)) {
                     confounded.push(Confounded {
                         effects: vec![cands[e].name.clone(), cands[c].name.clone()],
-                        reason: format!("swapping one for the other changes the held-out RMS by {:.3} mm, less than its standard error", (current.rms - s.rms).abs() * 1e3),
+                        reason: format!("swapping one for the other changes the held-out RMS by {:.3} mm (within one standard error or 0.5 %): this design cannot tell them apart", (current.rms - s.rms).abs() * 1e3),
                         separate_by: problem.separation_hint(e, c),
                     });
                 }

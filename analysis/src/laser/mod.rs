@@ -101,6 +101,17 @@ pub struct Signatures {
     pub averaging_gain_pct: f64,
 }
 
+/// A cause proposed by the source document, tested against what the engine found.
+#[derive(Debug, Clone, Serialize)]
+pub struct Hypothesis {
+    pub claim: String,
+    pub effect: String,
+    /// Held-out RMS of the baseline plus that effect alone, and of the discovered model.
+    pub heldout_rms_m: f64,
+    pub discovered_heldout_rms_m: f64,
+    pub verdict: String,
+}
+
 /// Everything a laser analysis concludes (serialised by the binary).
 #[derive(Debug, Clone, Serialize)]
 pub struct LaserAnalysis {
@@ -116,6 +127,7 @@ pub struct LaserAnalysis {
     pub averaging: Vec<Averaging>,
     pub ransac: Vec<RansacSummary>,
     pub signatures: Signatures,
+    pub hypotheses: Vec<Hypothesis>,
     pub search: Vec<discovery::Step>,
     pub criteria: Criteria,
     pub tables: BTreeMap<String, String>,

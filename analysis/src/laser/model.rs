@@ -11,21 +11,25 @@ use crate::sim::world::World;
 
 /// The laser catalogue as discovery candidates, in catalogue order. `t_max_s` is the longest
 /// time since power-on in the data: a warm-up time constant is only a drift if the trial can
-/// observe it, so it is bounded to [t_max/20, 3 t_max].
+/// observe it, so it is bounded to [t_max/20, 3 t_max]. Every other parameter has a physical
+/// bound too (e.g. 20 cm of offset, 10 % of scale, 10° of yaw).
 pub fn candidates(t_max_s: f64) -> Vec<Candidate> {
     let t = t_max_s.max(60.0);
     let c = |name: &str, params: Vec<ParamSpec>| Candidate { name: name.into(), params };
+    // Physical bounds: a fit that needs more than these is not that effect.
+    let b = |key: &str, limit: f64| ParamSpec { key: key.into(), initial: 0.0, scale: limit / 2.0, bounds: Some((-limit, limit)) };
     vec![
-        c("range_offset", vec![ParamSpec::free("offset_m", 0.005)]),
-        c("range_scale", vec![ParamSpec::free("scale_pct", 0.3)]),
-        c("mount_yaw", vec![ParamSpec::free("yaw_deg", 0.3)]),
-        c("angular_scale", vec![ParamSpec::free("scale_pct", 0.2)]),
-        c("incidence_bias", vec![ParamSpec::free("bias_at_60deg_m", 0.005)]),
-        c("side_asymmetry", vec![ParamSpec::free("left_minus_right_m", 0.005)]),
-        c("warmup_drift", vec![ParamSpec { key: "amplitude_m".into(), initial: 0.005, scale: 0.005, bounds: None }, ParamSpec::bounded("time_constant_s", t / 3.0, t / 20.0, 3.0 * t)]),
-        c("reference_pose_offset", vec![ParamSpec::free("dx_m", 0.01), ParamSpec::free("dy_m", 0.01)]),
+        c("range_offset", vec![b("offset_m", 0.2)]),
+        c("range_scale", vec![b("scale_pct", 10.0)]),
+        c("mount_yaw", vec![b("yaw_deg", 10.0)]),
+        c("angular_scale", vec![b("scale_pct", 5.0)]),
+        c("incidence_bias", vec![b("bias_at_60deg_m", 0.1)]),
+        c("side_asymmetry", vec![b("left_minus_right_m", 0.1)]),
+        c("warmup_drift", vec![ParamSpec { key: "amplitude_m".into(), initial: 0.005, scale: 0.05, bounds: Some((-0.1, 0.1)) }, ParamSpec::bounded("time_constant_s", t / 3.0, t / 20.0, 3.0 * t)]),
+        c("reference_pose_offset", vec![b("dx_m", 0.5), b("dy_m", 0.5)]),
     ]
 }
+
 
 /// Effects built from a model (candidate indices) and its parameter vector.
 pub fn effects_from(cands: &[Candidate], effects: &[usize], params: &[f64]) -> (LaserEffects, bool) {
@@ -176,6 +180,8 @@ impl Problem for LaserProblem {
         let pair = |x: &str, y: &str| (na == x && nb == y) || (na == y && nb == x);
         if pair("range_offset", "reference_pose_offset") {
             "poses facing each wall of the box in turn (the 19-heading sweep): an offset box moves opposite walls in opposite directions, a range offset lengthens every beam".into()
+        } else if pair("range_scale", "reference_pose_offset") {
+            "poses at clearly different distances from the same wall, or facing other walls: a range scale grows with distance, a misplaced pose shifts each wall by a constant".into()
         } else if pair("range_offset", "range_scale") {
             "poses at clearly different distances: close to one wall and across the box from it".into()
         } else if pair("range_scale", "incidence_bias") || pair("range_offset", "incidence_bias") {

@@ -118,7 +118,31 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
         "laser.flexible_compensation".into(),
         serde_json::json!({ "terms": ["P0..P4(theta/90deg)", "P0..P4(theta/90deg) * expected_m", "1/cos(incidence) - 1"], "coefficients": flex_coef, "apply": "range_m - sum(coefficients * terms)", "heldout_rms_m": rms_flex }),
     );
-    let _ = cands;
+    // The DTU report's guess: "a slightly incorrect determination of the midpoint".
+    let mut hypotheses = Vec::new();
+    if let Some(idx) = cands.iter().position(|c| c.name == "reference_pose_offset") {
+        let alone = discovery::cross_validate(disc_problem, &[idx], opts.criteria.folds);
+        let found: Vec<&str> = d.findings.iter().map(|f| f.effect.as_str()).collect();
+        let verdict = if d.chosen.contains(&idx) {
+            "supported: the engine itself chose a reference-pose offset".to_string()
+        } else if alone.rms > d.final_heldout_rms * 1.05 {
+            format!(
+                "not supported: a misplaced midpoint alone leaves {:.2} mm held-out RMS, the discovered model ({}) {:.2} mm",
+                alone.rms * 1e3,
+                if found.is_empty() { "no effect".to_string() } else { found.join(" + ") },
+                d.final_heldout_rms * 1e3
+            )
+        } else {
+            "cannot be excluded: a misplaced midpoint explains the data about as well".to_string()
+        };
+        hypotheses.push(Hypothesis {
+            claim: "DTU 3.2: the larger offsets on one side come from a slightly incorrect midpoint of the box".into(),
+            effect: "reference_pose_offset".into(),
+            heldout_rms_m: alone.rms,
+            discovered_heldout_rms_m: d.final_heldout_rms,
+            verdict,
+        });
+    }
     let robot = trials.first().map(|t| t.robot.clone()).unwrap_or_default();
     let analysis = LaserAnalysis {
         kind: "laser_box".into(),
@@ -136,6 +160,7 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
         averaging: averaging.clone(),
         ransac,
         signatures,
+        hypotheses,
         search: d.steps.clone(),
         criteria: d.criteria.clone(),
         tables: BTreeMap::new(),

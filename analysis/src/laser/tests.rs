@@ -96,6 +96,7 @@ fn every_laser_effect_is_found_and_measured_blind() {
             total += t;
         }
     }
+    eprintln!("95 % intervals covered the hidden truth for {covered} of {total} parameters");
     // 95 % intervals: allow the expected few misses, not a systematic under-coverage.
     assert!(covered as f64 >= 0.85 * total as f64, "intervals covered the truth {covered}/{total} times");
 }
