@@ -1,5 +1,6 @@
 //! Workspace integration tests: one binary, one module per area (ripgrep style).
 
+mod analyze;
 mod damaged;
 mod interop;
 mod recorder;

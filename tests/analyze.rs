@@ -1,0 +1,69 @@
+//! `fieldcal analyze` as a user runs it: a recorded laser-box trial with hidden effects in,
+//! findings in the documented JSON shape and readable tables out.
+
+use fieldcal_tests::*;
+
+#[test]
+fn analyze_json_names_the_hidden_laser_effects_and_writes_tables() {
+    let dir = tempdir();
+    let rec = dir.path().join("laser.mcap");
+    let scenario = workspace_root().join("datasets/scenarios/demo_laser_box.toml");
+    let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", scenario.display()), "--speed", "0", "--out", rec.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let out = dir.path().join("analysis");
+    let (code, stdout, err) = run_fieldcal(&["analyze", "--json", "--out", out.to_str().unwrap(), rec.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let doc: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let a = &doc["analyses"][0];
+    assert_eq!(a["kind"], "laser_box");
+    assert_eq!(a["robot"], "dtu-field-1");
+    assert_eq!(a["recordings"][0]["path"], rec.to_str().unwrap());
+    for k in ["model", "heldout_rms_m", "n"] {
+        assert!(!a["baseline"][k].is_null(), "baseline.{k}");
+    }
+    // The demo hides incidence_bias 12 mm and side_asymmetry -10 mm (datasets/scenarios).
+    let findings = a["findings"].as_array().unwrap();
+    let mut names: Vec<&str> = findings.iter().map(|f| f["effect"].as_str().unwrap()).collect();
+    names.sort();
+    assert_eq!(names, ["incidence_bias", "side_asymmetry"], "{}", serde_json::to_string_pretty(&a["search"]).unwrap());
+    for f in findings {
+        for k in ["parameters", "ci95", "gain_pct", "evidence", "cause"] {
+            assert!(!f[k].is_null(), "finding.{k}");
+        }
+        let (key, truth) = if f["effect"] == "incidence_bias" { ("bias_at_60deg_m", 0.012) } else { ("left_minus_right_m", -0.010) };
+        let ci = f["ci95"][key].as_array().unwrap();
+        assert!(ci[0].as_f64().unwrap() <= truth && truth <= ci[1].as_f64().unwrap(), "{key}: {ci:?} misses {truth}");
+        assert!(f["cause"].as_str().unwrap().len() > 40);
+    }
+    assert!(a["confounded"].as_array().unwrap().is_empty());
+    assert!(a["constants"]["laser.model"]["side_asymmetry"]["parameters"]["left_minus_right_m"].is_number());
+    // Compensation and RANSAC on held-out poses: the model beats doing nothing.
+    let h = &a["compensation"]["heldout_rms_m"];
+    assert!(h["model"].as_f64().unwrap() < h["fixed"].as_f64().unwrap() && h["fixed"].as_f64().unwrap() < h["none"].as_f64().unwrap(), "{h}");
+    let ransac = a["ransac"].as_array().unwrap();
+    let angle = |c: &str| ransac.iter().find(|r| r["compensation"] == c).unwrap()["mean_abs_angle_error_deg"].as_f64().unwrap();
+    assert!(angle("model") < 0.5 * angle("none"), "RANSAC angle error {} → {}", angle("none"), angle("model"));
+    // The DTU guess is tested, not assumed.
+    assert!(a["hypotheses"][0]["verdict"].as_str().unwrap().starts_with("not supported"));
+    // Tables: Parquet and CSV for each, plus findings.json.
+    for name in ["laser_beams", "laser_beam_offsets", "laser_averaging", "laser_wall_fits"] {
+        let pq = a["tables"][name].as_str().unwrap();
+        let bytes = std::fs::read(pq).unwrap();
+        assert_eq!(&bytes[..4], b"PAR1", "{pq}");
+        let csv = std::fs::read_to_string(a["tables"][format!("{name}_csv")].as_str().unwrap()).unwrap();
+        assert!(csv.lines().count() > 2, "{name}.csv is empty");
+    }
+    let header = std::fs::read_to_string(a["tables"]["laser_beam_offsets_csv"].as_str().unwrap()).unwrap();
+    assert!(header.starts_with("beam,angle_deg,offset_m,sd_m,n_poses,n_scans,ci95_low_m,ci95_high_m"), "{}", header.lines().next().unwrap());
+    assert!(out.join("dtu-field-1-laser_box/findings.json").exists());
+}
+
+#[test]
+fn analyze_refuses_what_it_cannot_analyse_with_a_clear_reason() {
+    let dir = tempdir();
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"not a recording").unwrap();
+    let (code, _, err) = run_fieldcal(&["analyze", junk.to_str().unwrap()]);
+    assert_eq!(code, 1);
+    assert!(err.contains("junk.mcap") && err.contains("not an MCAP file"), "{err}");
+}
