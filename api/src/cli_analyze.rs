@@ -36,8 +36,11 @@ pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
                 a.tables = laser::report::write_tables(&tables, &dir)?;
                 let scans: usize = a.recordings.iter().map(|r| r.scans).sum();
                 eprintln!("  done in {:.1} s ({} scans, {} beams); tables in {}", started.elapsed().as_secs_f64(), scans, tables.beams.len(), dir.display());
+                a.tables.insert("report".into(), dir.join("report.txt").display().to_string());
+                let text = render_laser(&a);
                 std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
-                texts.push(render_laser(&a));
+                std::fs::write(dir.join("report.txt"), &text)?;
+                texts.push(text);
                 analyses.push(serde_json::to_value(&a)?);
             }
             other => bail!("analysis of `{other}` trials is not implemented yet ({} recording(s) of {robot}); laser_box is", paths.len()),
