@@ -38,13 +38,13 @@ build: setup
 	$(CARGO) build --workspace --all-targets
 
 # Record a simulated laser-box trial and an odometry trial (each with hidden effects),
-# inspect both, and analyse the laser trial blind.
+# inspect both, and analyse both blind.
 demo: build
 	@mkdir -p $(DEMO)
 	$(BIN) record --source sim:datasets/scenarios/demo_laser_box.toml --speed 0 --out $(DEMO)/laser_box.mcap
 	$(BIN) record --source sim:datasets/scenarios/demo_odometry_runs.toml --speed 0 --out $(DEMO)/odometry_runs.mcap
 	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap
-	$(BIN) analyze $(DEMO)/laser_box.mcap --out $(DEMO)/analysis
+	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap --out $(DEMO)/analysis
 	@echo; echo "demo recordings are in $(DEMO)/, tables and findings.json in $(DEMO)/analysis/ (try: $(BIN) analyze --json $(DEMO)/laser_box.mcap)"
 
 test: build

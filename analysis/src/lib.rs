@@ -7,6 +7,7 @@
 pub mod discovery;
 pub mod error;
 pub mod laser;
+pub mod odometry;
 pub mod sim;
 
 pub use error::{AnalysisError, Result};

@@ -6,7 +6,9 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use fieldcal_analysis::discovery::Criteria;
 use fieldcal_analysis::laser::{self, LaserAnalysis, LaserOptions};
+use fieldcal_analysis::odometry::{self, OdometryAnalysis};
 use fieldcal_ingest::read::read_file;
 use fieldcal_ingest::trial::{TrialKind, TrialMetadata, METADATA_NAME};
 
@@ -43,7 +45,20 @@ pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
                 texts.push(text);
                 analyses.push(serde_json::to_value(&a)?);
             }
-            other => bail!("analysis of `{other}` trials is not implemented yet ({} recording(s) of {robot}); laser_box is", paths.len()),
+            "odometry_runs" => {
+                eprintln!("analysing {} odometry_runs recording(s) of {robot}: extracting runs, searching the effect catalogue…", paths.len());
+                let mut a = odometry::analyze(paths, &Criteria::default())?;
+                let dir = out.join(format!("{robot}-odometry_runs"));
+                a.tables = odometry::write_tables(&a, &dir)?;
+                eprintln!("  done in {:.1} s ({} runs); tables in {}", started.elapsed().as_secs_f64(), a.runs.len(), dir.display());
+                a.tables.insert("report".into(), dir.join("report.txt").display().to_string());
+                let text = render_odometry(&a);
+                std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
+                std::fs::write(dir.join("report.txt"), &text)?;
+                texts.push(text);
+                analyses.push(serde_json::to_value(&a)?);
+            }
+            other => bail!("analysis of `{other}` trials is not implemented yet ({} recording(s) of {robot}); laser_box and odometry_runs are", paths.len()),
         }
     }
     if json {
@@ -89,6 +104,32 @@ fn render_laser(a: &LaserAnalysis) -> String {
     }
     if let Some(av) = a.averaging.first() {
         let _ = writeln!(s, "  averaging ({} poses with ≥ 20 scans): e.g. {}: single {} vs averaged {} ({:.2} %); noise {} is all averaging removes, the systematic {} stays", a.averaging.len(), av.pose, mm(av.single_rms_m), mm(av.averaged_rms_m), av.gain_pct, mm(av.noise_sd_m), mm(av.systematic_rms_m));
+    }
+    s
+}
+
+fn render_odometry(a: &OdometryAnalysis) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "odometry_runs analysis of {} ({} recording(s), {} runs, engine {})", a.robot, a.recordings.len(), a.baseline.groups, a.engine_version);
+    let _ = writeln!(s, "  baseline: {} — held-out RMS {:.1} mm (end position, heading × 1 m)", a.baseline.model, a.baseline.heldout_rms_m * 1e3);
+    for p in &a.percentage_method {
+        let _ = writeln!(s, "  DTU percentage method, {:?} {} m ({} runs): mean along-track error {:+.1} cm → compensation {:.3} % [{:.3}, {:.3}]", p.direction, p.commanded_m, p.runs, p.mean_along_error_m * 100.0, p.compensation_pct, p.ci95_pct[0], p.ci95_pct[1]);
+    }
+    if a.findings.is_empty() {
+        let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough");
+    }
+    for f in &a.findings {
+        let params: Vec<String> = f.parameters.iter().map(|(k, v)| format!("{k} = {v:.5} [{:.5}, {:.5}]", f.ci95[k][0], f.ci95[k][1])).collect();
+        let _ = writeln!(s, "  FOUND {}: {}", f.effect, params.join(", "));
+        let _ = writeln!(s, "        {}", f.cause);
+        let _ = writeln!(s, "        evidence: {}", f.evidence);
+    }
+    for c in &a.confounded {
+        let _ = writeln!(s, "  CANNOT SEPARATE {}: {}; to tell them apart: {}", c.effects.join(" / "), c.reason, c.separate_by);
+    }
+    for u in &a.unobservable {
+        let _ = writeln!(s, "  NOT OBSERVABLE with this design: {} ({})", u.effect, u.reason);
     }
     s
 }

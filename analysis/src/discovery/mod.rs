@@ -67,6 +67,11 @@ pub trait Problem: Sync {
     /// Predict every observation under the model made of `effects` (indices into
     /// `candidates()`), whose parameters are concatenated in that order in `params`.
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]);
+    /// True when candidate `general` contains candidate `special` as a special case (e.g. one
+    /// scale per direction contains one scale for both): never a confound, the simpler wins.
+    fn nests(&self, _general: usize, _special: usize) -> bool {
+        false
+    }
     /// Which extra measurements would separate two candidates the design cannot tell apart.
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let c = self.candidates();
@@ -99,10 +104,20 @@ pub struct CvScore {
     pub at_bound: bool,
 }
 
-/// Paired comparison over groups: mean and standard error of (a − b) per-group MSE
-/// (positive: b is better).
+/// Paired comparison over groups: mean and standard error of ln(MSE_a / MSE_b) per group
+/// (positive: b is better). The log ratio is scale-free, so groups of very different size (a
+/// 3 m and a 15 m run, a near and a far pose) weigh alike. Groups whose held-out MSE the
+/// change leaves within 1 % carry no evidence either way (a gyro scale does not touch a
+/// straight run) and are left out; with fewer than two left the models are indistinguishable.
 pub fn paired(a: &CvScore, b: &CvScore) -> (f64, f64) {
-    let d: Vec<f64> = a.group_mse.iter().zip(&b.group_mse).map(|(x, y)| x - y).filter(|v| v.is_finite()).collect();
+    let eps = 1e-24;
+    let d: Vec<f64> = a
+        .group_mse
+        .iter()
+        .zip(&b.group_mse)
+        .map(|(x, y)| (x + eps).ln() - (y + eps).ln())
+        .filter(|v| v.is_finite() && v.abs() > 0.01)
+        .collect();
     let n = d.len() as f64;
     if n < 2.0 {
         return (0.0, f64::INFINITY);
@@ -110,6 +125,13 @@ pub fn paired(a: &CvScore, b: &CvScore) -> (f64, f64) {
     let mean = d.iter().sum::<f64>() / n;
     let var = d.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
     (mean, (var / n).sqrt())
+}
+
+/// Every parameter of a fit is identifiable with the design: a finite, positive standard error
+/// below a tenth of its physical range (bounded parameters).
+pub fn identifiable(problem: &dyn Problem, effects: &[usize], fit: &Fit) -> bool {
+    let specs = effects.iter().flat_map(|&e| problem.candidates()[e].params.iter());
+    specs.zip(&fit.se).all(|(p, &se)| se.is_finite() && se > 0.0 && p.bounds.is_none_or(|(lo, hi)| se < 0.1 * (hi - lo)))
 }
 
 /// Deterministic assignment of groups to folds (round robin over group ids).
@@ -249,7 +271,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         for t in tries {
             let (t_bic, t_fit) = bic(problem, &t.effects);
             let name = &cands[*t.effects.last().expect("one added")].name;
-            if t_fit.se.iter().all(|s| s.is_finite() && *s > 0.0) && !t_fit.at_bound {
+            if identifiable(problem, &t.effects, &t_fit) && !t_fit.at_bound {
                 chosen = Some((t, t_bic));
                 break;
             }
@@ -321,7 +343,8 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 // An alternative the design cannot exclude (with any number of parameters):
                 // within one standard error, or a held-out RMS within 0.5 %.
                 let indistinguishable = d.abs() <= se || (current.rms - s.rms).abs() < 0.005 * current.rms;
-                if indistinguishable && !confounded.iter().any(|k| k.effects.contains(&cands[e].name) && k.effects.contains(&cands[c].name)) {
+                let nested = problem.nests(c, e) || problem.nests(e, c);
+                if indistinguishable && !nested && !confounded.iter().any(|k| k.effects.contains(&cands[e].name) && k.effects.contains(&cands[c].name)) {
                     confounded.push(Confounded {
                         effects: vec![cands[e].name.clone(), cands[c].name.clone()],
                         reason: format!("swapping one for the other changes the held-out RMS by {:.3} mm (within one standard error or 0.5 %): this design cannot tell them apart", (current.rms - s.rms).abs() * 1e3),

@@ -1,0 +1,199 @@
+//! Odometry compensation (`odometry_runs` trials): extract → model → estimate → report.
+//!
+//! [`analyze`] extracts the runs, computes the DTU report's per-direction percentage
+//! compensation, runs the discovery engine with the odometry catalogue (grouped by run),
+//! states which effects the trial design cannot observe, and returns constants with their
+//! intervals and the design they are valid for.
+
+pub mod extract;
+pub mod model;
+
+#[cfg(test)]
+mod tests;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use fieldcal_ingest::trial::{Direction, PathType};
+use polars::prelude::*;
+use serde::Serialize;
+
+use crate::discovery::{self, fit_model, Criteria, Problem};
+use crate::laser::estimate::t95;
+use crate::laser::{Baseline, FindingOut, RecordingUsed};
+use crate::{AnalysisError, Result};
+use extract::Run;
+use model::OdometryProblem;
+
+/// The DTU method (section 4.2): compensation % = −mean along-track error / commanded, per
+/// direction and commanded length, over uncompensated straight runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct PercentageFactor {
+    pub direction: Direction,
+    pub commanded_m: f64,
+    pub runs: usize,
+    pub mean_along_error_m: f64,
+    pub compensation_pct: f64,
+    pub ci95_pct: [f64; 2],
+}
+
+/// An effect this trial's design cannot observe.
+#[derive(Debug, Clone, Serialize)]
+pub struct Unobservable {
+    pub effect: String,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct OdometryAnalysis {
+    pub kind: String,
+    pub robot: String,
+    pub recordings: Vec<RecordingUsed>,
+    pub engine_version: String,
+    pub baseline: Baseline,
+    pub findings: Vec<FindingOut>,
+    pub confounded: Vec<discovery::Confounded>,
+    pub unobservable: Vec<Unobservable>,
+    pub percentage_method: Vec<PercentageFactor>,
+    pub constants: BTreeMap<String, serde_json::Value>,
+    pub search: Vec<discovery::Step>,
+    pub criteria: Criteria,
+    pub tables: BTreeMap<String, String>,
+    #[serde(skip)]
+    pub runs: Vec<Run>,
+}
+
+fn design(runs: &[Run]) -> serde_json::Value {
+    let mut lengths: Vec<f64> = runs.iter().filter(|r| r.path == PathType::Straight).map(|r| r.commanded_m).collect();
+    lengths.sort_by(f64::total_cmp);
+    lengths.dedup();
+    let count = |f: &dyn Fn(&Run) -> bool| runs.iter().filter(|r| f(r)).count();
+    serde_json::json!({
+        "runs": runs.len(),
+        "straight_forward": count(&|r| r.path == PathType::Straight && r.direction == Direction::Forward),
+        "straight_backward": count(&|r| r.path == PathType::Straight && r.direction == Direction::Backward),
+        "squares_cw": count(&|r| r.path == PathType::SquareCw),
+        "squares_ccw": count(&|r| r.path == PathType::SquareCcw),
+        "straight_lengths_m": lengths,
+    })
+}
+
+pub fn percentage_method(runs: &[Run]) -> Vec<PercentageFactor> {
+    let mut groups: BTreeMap<(u8, i64), Vec<f64>> = BTreeMap::new();
+    for r in runs.iter().filter(|r| r.path == PathType::Straight && r.compensation_pct == 0.0) {
+        groups.entry((r.direction as u8, (r.commanded_m * 1000.0).round() as i64)).or_default().push(r.along_error_m);
+    }
+    groups
+        .into_iter()
+        .map(|((dir, mm), errs)| {
+            let n = errs.len() as f64;
+            let mean = errs.iter().sum::<f64>() / n;
+            let sd = if n > 1.0 { (errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { f64::NAN };
+            let commanded = mm as f64 / 1000.0;
+            let pct = -mean / commanded * 100.0;
+            let h = t95(n - 1.0) * sd / n.sqrt() / commanded * 100.0;
+            PercentageFactor { direction: if dir == 0 { Direction::Forward } else { Direction::Backward }, commanded_m: commanded, runs: errs.len(), mean_along_error_m: mean, compensation_pct: pct, ci95_pct: [pct - h, pct + h] }
+        })
+        .collect()
+}
+
+/// Analyse `odometry_runs` recordings together.
+pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysis> {
+    let mut runs = Vec::new();
+    let mut recordings = Vec::new();
+    let mut robot = String::new();
+    for (i, p) in paths.iter().enumerate() {
+        let (r, trial_id, mut rs, skipped) = extract::load(p, i as u32)?;
+        robot = r;
+        recordings.push(RecordingUsed { path: p.display().to_string(), trial_id, segments: rs.len(), scans: 0, skipped });
+        runs.append(&mut rs);
+    }
+    let problem = OdometryProblem::new(runs);
+    let d = discovery::discover(&problem, criteria);
+    // Effects this design cannot observe: alone, a parameter has no finite standard error.
+    let cands = problem.candidates();
+    let unobservable: Vec<Unobservable> = (0..cands.len())
+        .filter_map(|c| {
+            let fit = fit_model(&problem, &[c], None);
+            let bad: Vec<&str> = cands[c]
+                .params
+                .iter()
+                .zip(&fit.se)
+                .filter(|(p, s)| !(s.is_finite() && **s > 0.0 && p.bounds.is_none_or(|(lo, hi)| **s < 0.1 * (hi - lo))))
+                .map(|(p, _)| p.key.as_str())
+                .collect();
+            (!bad.is_empty()).then(|| Unobservable {
+                effect: cands[c].name.clone(),
+                reason: match cands[c].name.as_str() {
+                    "gyro_scale" => "no run turns (straight runs only): a gyro scale error needs turns, e.g. UMBmark squares".into(),
+                    "direction_asymmetry" => "runs in one direction only".into(),
+                    _ => format!("{} not identifiable with these runs", bad.join(", ")),
+                },
+            })
+        })
+        .collect();
+    let findings: Vec<FindingOut> = d
+        .findings
+        .iter()
+        .map(|f| FindingOut {
+            effect: f.effect.clone(),
+            parameters: f.parameters.iter().cloned().collect(),
+            ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
+            gain_pct: f.gain_pct,
+            evidence: format!("held-out RMS −{:.1} % when added to the others; paired z {:.1} over runs; ΔBIC {:.0}", f.gain_pct, f.z, f.delta_bic),
+            cause: model::cause(&f.effect, &f.parameters),
+        })
+        .collect();
+    let validity = design(&problem.runs);
+    let mut constants = BTreeMap::new();
+    for f in &findings {
+        for (k, v) in &f.parameters {
+            constants.insert(format!("odometry.{}.{k}", f.effect), serde_json::json!({ "value": v, "ci95": f.ci95[k], "valid_for": validity }));
+        }
+    }
+    Ok(OdometryAnalysis {
+        kind: "odometry_runs".into(),
+        robot,
+        recordings,
+        engine_version: env!("CARGO_PKG_VERSION").into(),
+        baseline: Baseline { model: "odometry as reported: true motion = wheel distance along the gyro-integrated heading".into(), heldout_rms_m: d.baseline_heldout_rms, n: d.n, groups: d.groups },
+        findings,
+        confounded: d.confounded.clone(),
+        unobservable,
+        percentage_method: percentage_method(&problem.runs),
+        constants,
+        search: d.steps.clone(),
+        criteria: d.criteria.clone(),
+        tables: BTreeMap::new(),
+        runs: problem.runs,
+    })
+}
+
+/// Write the runs table (Parquet and CSV) into `dir`.
+pub fn write_tables(a: &OdometryAnalysis, dir: &Path) -> Result<BTreeMap<String, String>> {
+    let err = |p: &Path, e: &dyn std::fmt::Display| AnalysisError::Table { path: p.display().to_string(), reason: e.to_string() };
+    std::fs::create_dir_all(dir).map_err(|e| err(dir, &e))?;
+    let r = &a.runs;
+    let col = |f: &dyn Fn(&Run) -> f64| r.iter().map(f).collect::<Vec<f64>>();
+    let mut df = df!(
+        "trial" => r.iter().map(|x| x.trial).collect::<Vec<_>>(), "segment" => r.iter().map(|x| x.segment).collect::<Vec<_>>(),
+        "direction" => r.iter().map(|x| format!("{:?}", x.direction).to_lowercase()).collect::<Vec<_>>(),
+        "path" => r.iter().map(|x| format!("{:?}", x.path).to_lowercase()).collect::<Vec<_>>(),
+        "commanded_m" => col(&|x| x.commanded_m), "compensation_pct" => col(&|x| x.compensation_pct), "odometric_m" => col(&|x| x.odometric_m),
+        "start_x_m" => col(&|x| x.true_start.x_m), "start_y_m" => col(&|x| x.true_start.y_m), "start_yaw_deg" => col(&|x| x.true_start.yaw_rad.to_degrees()),
+        "end_x_m" => col(&|x| x.true_end.x_m), "end_y_m" => col(&|x| x.true_end.y_m), "end_yaw_deg" => col(&|x| x.true_end.yaw_rad.to_degrees()),
+        "along_error_m" => col(&|x| x.along_error_m), "lateral_error_m" => col(&|x| x.lateral_error_m),
+        "true_heading_change_deg" => col(&|x| x.true_heading_change_deg), "gyro_heading_change_deg" => col(&|x| x.gyro_heading_change_deg),
+        "odometry_heading_change_deg" => col(&|x| x.odometry_heading_change_deg), "moving_s" => col(&|x| x.moving_s),
+        "mean_speed_mps" => col(&|x| x.mean_speed_mps), "rest_gyro_deg_per_s" => col(&|x| x.rest_gyro_deg_per_s)
+    )
+    .map_err(|e| err(dir, &e))?;
+    let mut out = BTreeMap::new();
+    let pq = dir.join("odometry_runs.parquet");
+    ParquetWriter::new(std::fs::File::create(&pq).map_err(|e| err(&pq, &e))?).finish(&mut df).map_err(|e| err(&pq, &e))?;
+    let csv = dir.join("odometry_runs.csv");
+    CsvWriter::new(std::fs::File::create(&csv).map_err(|e| err(&csv, &e))?).finish(&mut df).map_err(|e| err(&csv, &e))?;
+    out.insert("odometry_runs".into(), pq.display().to_string());
+    out.insert("odometry_runs_csv".into(), csv.display().to_string());
+    Ok(out)
+}

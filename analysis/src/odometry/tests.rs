@@ -1,0 +1,130 @@
+//! Hidden-effect tests for odometry: straight runs of several lengths in both directions and
+//! UMBmark squares; effect and magnitude drawn from a seeded RNG; a null test over 20 seeds.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{analyze, OdometryAnalysis};
+use crate::discovery::Criteria;
+use crate::sim::odometry::RunSpec;
+use crate::sim::{simulate, Scenario};
+use fieldcal_ingest::trial::{Direction, PathType, TrialKind};
+use fieldcal_ingest::write::{write_items, WriterOptions};
+
+/// Realistic magnitudes (UMBmark literature, the DTU runs): (name, [(key, low, high)], signed).
+const RANGES: &[(&str, &[(&str, f64, f64)], bool)] = &[
+    ("distance_scale", &[("scale_pct", 1.0, 3.0)], true),
+    ("direction_asymmetry", &[("forward_scale_pct", 1.5, 3.0), ("backward_scale_pct", -1.0, 1.0)], false),
+    ("start_stop_offset", &[("offset_m", 0.02, 0.08)], true),
+    ("heading_drift", &[("curvature_deg_per_m", 0.05, 0.3)], true),
+    ("gyro_bias", &[("bias_deg_per_s", 0.005, 0.03)], true),
+    ("gyro_scale", &[("scale_pct", 0.5, 2.0)], true),
+];
+
+fn draw(rng: &mut ChaCha8Rng, name: &str) -> (String, Vec<(String, f64)>) {
+    let (_, keys, signed) = RANGES.iter().find(|r| r.0 == name).expect("known");
+    let vals: Vec<(String, f64)> = keys.iter().map(|(k, lo, hi)| (k.to_string(), rng.gen_range(*lo..*hi) * if *signed && rng.gen_bool(0.5) { -1.0 } else { 1.0 })).collect();
+    (format!("{name}:{}", vals.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(",")), vals)
+}
+
+fn plan() -> Vec<RunSpec> {
+    use Direction::*;
+    vec![
+        RunSpec::straight(Forward, 3.0, 2),
+        RunSpec::straight(Backward, 3.0, 2),
+        RunSpec::straight(Forward, 7.0, 2),
+        RunSpec::straight(Backward, 7.0, 2),
+        RunSpec::straight(Forward, 12.0, 2),
+        RunSpec::straight(Backward, 12.0, 2),
+        RunSpec::square(PathType::SquareCw, 4.0, 2),
+        RunSpec::square(PathType::SquareCcw, 4.0, 2),
+    ]
+}
+
+fn run(seed: u64, effects: Vec<String>, runs: Vec<RunSpec>) -> OdometryAnalysis {
+    let mut sc = Scenario::new(TrialKind::OdometryRuns, seed);
+    sc.odometry.runs = runs;
+    sc.effects = effects;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("odo.mcap");
+    write_items(&path, simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
+    analyze(&[path], &Criteria::default()).unwrap()
+}
+
+fn check(a: &OdometryAnalysis, truth: &[(String, Vec<(String, f64)>)], what: &str) -> (usize, usize) {
+    let mut found: Vec<&str> = a.findings.iter().map(|f| f.effect.as_str()).collect();
+    let mut want: Vec<&str> = truth.iter().map(|(s, _)| s.split(':').next().unwrap()).collect();
+    found.sort();
+    want.sort();
+    assert_eq!(found, want, "{what}: found {found:?}; search {:#?}; confounded {:?}", a.search, a.confounded);
+    let (mut covered, mut total) = (0, 0);
+    for (spec, vals) in truth {
+        let f = a.findings.iter().find(|f| spec.starts_with(&f.effect)).unwrap();
+        for (k, v) in vals {
+            let [lo, hi] = f.ci95[k];
+            total += 1;
+            covered += usize::from(lo <= *v && *v <= hi);
+            assert!((f.parameters[k] - v).abs() <= 1.5 * (hi - lo) || (f.parameters[k] - v).abs() < 0.1 * v.abs(), "{what} {spec}: {k} = {} [{lo}, {hi}]", f.parameters[k]);
+        }
+    }
+    (covered, total)
+}
+
+#[test]
+fn every_odometry_effect_is_found_and_measured_blind() {
+    let mut rng = ChaCha8Rng::seed_from_u64(0x0d0);
+    let (mut covered, mut total) = (0, 0);
+    for (name, _, _) in RANGES {
+        for k in 0..3 {
+            let t = draw(&mut rng, name);
+            let a = run(500 + k, vec![t.0.clone()], plan());
+            let (c, n) = check(&a, &[t], &format!("{name} seed {k}"));
+            covered += c;
+            total += n;
+        }
+    }
+    eprintln!("95 % intervals covered the hidden truth for {covered} of {total} parameters");
+    assert!(covered as f64 >= 0.85 * total as f64, "coverage {covered}/{total}");
+}
+
+#[test]
+fn pairs_of_odometry_effects_are_both_found() {
+    let mut rng = ChaCha8Rng::seed_from_u64(0x0d1);
+    for (k, (a, b)) in [("direction_asymmetry", "start_stop_offset"), ("heading_drift", "gyro_bias"), ("distance_scale", "gyro_scale")].iter().enumerate() {
+        let ta = draw(&mut rng, a);
+        let tb = draw(&mut rng, b);
+        let res = run(600 + k as u64, vec![ta.0.clone(), tb.0.clone()], plan());
+        check(&res, &[ta, tb], &format!("pair {a}+{b}"));
+    }
+}
+
+#[test]
+fn clean_odometry_trials_claim_nothing() {
+    let mut claims = Vec::new();
+    for seed in 0..20 {
+        let a = run(700 + seed, vec![], plan());
+        if !a.findings.is_empty() {
+            claims.push((seed, a.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>()));
+        }
+    }
+    assert!(claims.len() <= 1, "claimed on clean data: {claims:?}");
+}
+
+#[test]
+fn straight_runs_only_cannot_observe_gyro_scale_and_say_so() {
+    let runs: Vec<RunSpec> = plan().into_iter().filter(|r| r.path == PathType::Straight).collect();
+    let a = run(800, vec!["distance_scale:scale_pct=2.5".into()], runs);
+    assert!(a.unobservable.iter().any(|u| u.effect == "gyro_scale"), "{:?}", a.unobservable);
+    assert!(a.findings.iter().any(|f| f.effect == "distance_scale"));
+}
+
+#[test]
+fn the_percentage_method_reproduces_the_dtu_arithmetic() {
+    // DTU: 7 m forward fell 18.1 cm short → 2.586 %; our simulated equivalent scale.
+    let a = run(801, vec!["direction_asymmetry:forward_scale_pct=2.655,backward_scale_pct=1.612".into()], vec![RunSpec::straight(Direction::Forward, 7.0, 10), RunSpec::straight(Direction::Backward, 7.0, 10)]);
+    let f = a.percentage_method.iter().find(|p| p.direction == Direction::Forward).unwrap();
+    assert!((f.mean_along_error_m - -0.181).abs() < 0.01, "{f:?}");
+    assert!((f.compensation_pct - 2.586).abs() < 0.15, "{f:?}");
+    let b = a.percentage_method.iter().find(|p| p.direction == Direction::Backward).unwrap();
+    assert!((b.mean_along_error_m - -0.111).abs() < 0.01 && (b.compensation_pct - 1.587).abs() < 0.15, "{b:?}");
+}
