@@ -6,7 +6,8 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use fieldcal_analysis::discovery::Criteria;
+use fieldcal_analysis::discovery::{Confounded, Criteria};
+use fieldcal_analysis::laser::FindingOut;
 use fieldcal_analysis::laser::{self, LaserAnalysis, LaserOptions};
 use fieldcal_analysis::odometry::{self, OdometryAnalysis};
 use fieldcal_ingest::read::read_file;
@@ -80,18 +81,7 @@ fn render_laser(a: &LaserAnalysis) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "laser_box analysis of {} ({} recording(s), {} poses, engine {})", a.robot, a.recordings.len(), a.baseline.groups, a.engine_version);
     let _ = writeln!(s, "  baseline: {} — held-out RMS {}", a.baseline.model, mm(a.baseline.heldout_rms_m));
-    if a.findings.is_empty() {
-        let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough (gain ≥ {} %, z ≥ {}, ΔBIC ≤ {})", a.criteria.min_gain_pct, a.criteria.min_z, a.criteria.max_delta_bic);
-    }
-    for f in &a.findings {
-        let params: Vec<String> = f.parameters.iter().map(|(k, v)| format!("{k} = {v:.5} [{:.5}, {:.5}]", f.ci95[k][0], f.ci95[k][1])).collect();
-        let _ = writeln!(s, "  FOUND {}: {}", f.effect, params.join(", "));
-        let _ = writeln!(s, "        {}", f.cause);
-        let _ = writeln!(s, "        evidence: {}", f.evidence);
-    }
-    for c in &a.confounded {
-        let _ = writeln!(s, "  CANNOT SEPARATE {}: {}; to tell them apart: {}", c.effects.join(" / "), c.reason, c.separate_by);
-    }
+    s.push_str(&render_findings(&a.findings, &a.confounded, &a.criteria));
     let h = &a.compensation.heldout_rms_m;
     let _ = writeln!(s, "  compensation, held-out RMS ({}): none {}, fixed {}, flexible {}, physical model {}", a.compensation.validation, mm(h["none"]), mm(h["fixed"]), mm(h["flexible"]), mm(h["model"]));
     for r in &a.ransac {
@@ -116,20 +106,28 @@ fn render_odometry(a: &OdometryAnalysis) -> String {
     for p in &a.percentage_method {
         let _ = writeln!(s, "  DTU percentage method, {:?} {} m ({} runs): mean along-track error {:+.1} cm → compensation {:.3} % [{:.3}, {:.3}]", p.direction, p.commanded_m, p.runs, p.mean_along_error_m * 100.0, p.compensation_pct, p.ci95_pct[0], p.ci95_pct[1]);
     }
-    if a.findings.is_empty() {
-        let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough");
+    s.push_str(&render_findings(&a.findings, &a.confounded, &a.criteria));
+    for u in &a.unobservable {
+        let _ = writeln!(s, "  NOT OBSERVABLE with this design: {} ({})", u.effect, u.reason);
     }
-    for f in &a.findings {
+    s
+}
+
+/// Findings and confounded effects, as both domains print them.
+fn render_findings(findings: &[FindingOut], confounded: &[Confounded], c: &Criteria) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    if findings.is_empty() {
+        let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough (gain ≥ {} %, z ≥ {}, ΔBIC ≤ {})", c.min_gain_pct, c.min_z, c.max_delta_bic);
+    }
+    for f in findings {
         let params: Vec<String> = f.parameters.iter().map(|(k, v)| format!("{k} = {v:.5} [{:.5}, {:.5}]", f.ci95[k][0], f.ci95[k][1])).collect();
         let _ = writeln!(s, "  FOUND {}: {}", f.effect, params.join(", "));
         let _ = writeln!(s, "        {}", f.cause);
         let _ = writeln!(s, "        evidence: {}", f.evidence);
     }
-    for c in &a.confounded {
-        let _ = writeln!(s, "  CANNOT SEPARATE {}: {}; to tell them apart: {}", c.effects.join(" / "), c.reason, c.separate_by);
-    }
-    for u in &a.unobservable {
-        let _ = writeln!(s, "  NOT OBSERVABLE with this design: {} ({})", u.effect, u.reason);
+    for k in confounded {
+        let _ = writeln!(s, "  CANNOT SEPARATE {}: {}; to tell them apart: {}", k.effects.join(" / "), k.reason, k.separate_by);
     }
     s
 }

@@ -188,13 +188,11 @@ mod tests {
             &self.cands
         }
         fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
-            let mut k = 0;
             out.fill(0.0);
-            for &e in effects {
+            for (k, &e) in effects.iter().enumerate() {
                 for (i, o) in out.iter_mut().enumerate() {
                     *o += if e == 0 { params[k] } else { params[k] * self.x[i] };
                 }
-                k += 1;
             }
         }
     }

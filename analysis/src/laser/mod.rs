@@ -62,6 +62,20 @@ pub struct FindingOut {
     pub cause: String,
 }
 
+impl FindingOut {
+    /// From an engine finding; `cause` writes the sentence, `groups` names what a group is.
+    pub fn from_finding(f: &discovery::Finding, cause: impl Fn(&str, &[(String, f64)]) -> String, groups: &str) -> Self {
+        FindingOut {
+            effect: f.effect.clone(),
+            parameters: f.parameters.iter().cloned().collect(),
+            ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
+            gain_pct: f.gain_pct,
+            evidence: format!("held-out RMS −{:.1} % when added to the others; paired z {:.1} over {groups}; ΔBIC {:.0}", f.gain_pct, f.z, f.delta_bic),
+            cause: cause(&f.effect, &f.parameters),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Baseline {
     pub model: String,

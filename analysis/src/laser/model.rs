@@ -110,7 +110,7 @@ impl LaserProblem {
             cands: candidates(table.t_powered_s.iter().copied().fold(0.0, f64::max)),
         };
         for i in 0..table.len() {
-            if table.beam[i] % beam_stride.max(1) != 0 {
+            if !table.beam[i].is_multiple_of(beam_stride.max(1)) {
                 continue;
             }
             let key = (table.group[i], table.beam[i]);
@@ -210,6 +210,6 @@ pub fn cause(effect: &str, p: &[(String, f64)]) -> String {
         "side_asymmetry" => format!("The {} half of the scan reads {:.1} mm longer than the other: a left/right asymmetry of the scanner itself, not a misplaced box midpoint.", if v("left_minus_right_m") >= 0.0 { "left (θ > 0)" } else { "right (θ < 0)" }, v("left_minus_right_m").abs() * 1e3),
         "warmup_drift" => format!("Ranges drift by {:.1} mm after power-on, decaying with a {:.0} min time constant: warm the scanner up for about {:.0} min before calibrating.", v("amplitude_m") * 1e3, v("time_constant_s") / 60.0, 3.0 * v("time_constant_s") / 60.0),
         "reference_pose_offset" => format!("The robot stood ({:.1}, {:.1}) mm from where the trial records it: the reference positions (box or midpoint) are offset, not the scanner.", v("dx_m") * 1e3, v("dy_m") * 1e3),
-        other => format!("{other}"),
+        other => other.to_string(),
     }
 }

@@ -12,26 +12,11 @@ use super::*;
 use crate::discovery::{self, Discovery};
 use crate::{AnalysisError, Result};
 
-fn evidence(f: &discovery::Finding) -> String {
-    format!("held-out RMS −{:.1} % when added to the others; paired z {:.1} over poses; ΔBIC {:.0}", f.gain_pct, f.z, f.delta_bic)
-}
-
 pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &LaserProblem, d: &Discovery, opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
     let full = LaserProblem::new(trials, &table, 1);
     let cands = &disc_problem.cands;
     // Findings in the JSON shape, with a cause sentence.
-    let findings: Vec<FindingOut> = d
-        .findings
-        .iter()
-        .map(|f| FindingOut {
-            effect: f.effect.clone(),
-            parameters: f.parameters.iter().cloned().collect(),
-            ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
-            gain_pct: f.gain_pct,
-            evidence: evidence(f),
-            cause: model::cause(&f.effect, &f.parameters),
-        })
-        .collect();
+    let findings: Vec<FindingOut> = d.findings.iter().map(|f| FindingOut::from_finding(f, model::cause, "poses")).collect();
     // Compensations, all judged on held-out poses.
     let (fixed, flexible, flex_coef) = estimate::lopo_compensations(&full);
     let model_pred = discovery::heldout_predictions(&full, &d.chosen, opts.criteria.folds);
@@ -67,7 +52,8 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
         let fixed_l = lookup(&fixed);
         let flex_l = lookup(&flexible);
         let model_l = lookup(&model_offset);
-        let methods: [(&str, &(dyn Fn(u32, u32) -> f64 + Sync)); 4] = [("none", &none), ("fixed", &fixed_l), ("flexible", &flex_l), ("model", &model_l)];
+        type Offset<'a> = &'a (dyn Fn(u32, u32) -> f64 + Sync);
+        let methods: [(&str, Offset); 4] = [("none", &none), ("fixed", &fixed_l), ("flexible", &flex_l), ("model", &model_l)];
         for (name, f) in methods {
             let fits = estimate::wall_fits(trials, &table, name, f);
             let n = fits.len() as f64;

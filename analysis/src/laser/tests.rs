@@ -13,7 +13,10 @@ use fieldcal_ingest::write::{write_items, WriterOptions};
 
 /// Realistic magnitudes (characterisation literature of URG/LMS-class scanners): name and
 /// (key, low, high); the sign of symmetric effects is drawn too.
-const RANGES: &[(&str, &[(&str, f64, f64)], bool)] = &[
+/// (effect, [(parameter, low, high)], sign drawn too).
+type Range = (&'static str, &'static [(&'static str, f64, f64)], bool);
+
+const RANGES: &[Range] = &[
     ("range_offset", &[("offset_m", 0.005, 0.015)], true),
     ("range_scale", &[("scale_pct", 0.3, 1.0)], true),
     ("mount_yaw", &[("yaw_deg", 0.2, 1.0)], true),

@@ -132,18 +132,7 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
             })
         })
         .collect();
-    let findings: Vec<FindingOut> = d
-        .findings
-        .iter()
-        .map(|f| FindingOut {
-            effect: f.effect.clone(),
-            parameters: f.parameters.iter().cloned().collect(),
-            ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
-            gain_pct: f.gain_pct,
-            evidence: format!("held-out RMS −{:.1} % when added to the others; paired z {:.1} over runs; ΔBIC {:.0}", f.gain_pct, f.z, f.delta_bic),
-            cause: model::cause(&f.effect, &f.parameters),
-        })
-        .collect();
+    let findings: Vec<FindingOut> = d.findings.iter().map(|f| FindingOut::from_finding(f, model::cause, "runs")).collect();
     let validity = design(&problem.runs);
     let mut constants = BTreeMap::new();
     for f in &findings {

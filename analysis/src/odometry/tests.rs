@@ -12,7 +12,10 @@ use fieldcal_ingest::trial::{Direction, PathType, TrialKind};
 use fieldcal_ingest::write::{write_items, WriterOptions};
 
 /// Realistic magnitudes (UMBmark literature, the DTU runs): (name, [(key, low, high)], signed).
-const RANGES: &[(&str, &[(&str, f64, f64)], bool)] = &[
+/// (effect, [(parameter, low, high)], sign drawn too).
+type Range = (&'static str, &'static [(&'static str, f64, f64)], bool);
+
+const RANGES: &[Range] = &[
     ("distance_scale", &[("scale_pct", 1.0, 3.0)], true),
     ("direction_asymmetry", &[("forward_scale_pct", 1.5, 3.0), ("backward_scale_pct", -1.0, 1.0)], false),
     ("start_stop_offset", &[("offset_m", 0.02, 0.08)], true),
