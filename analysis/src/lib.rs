@@ -8,6 +8,7 @@ pub mod discovery;
 pub mod error;
 pub mod laser;
 pub mod odometry;
+pub mod report;
 pub mod sim;
 
 pub use error::{AnalysisError, Result};

@@ -63,7 +63,7 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             let t = Instant::now();
             let (a, _) = laser::analyze(&paths, &LaserOptions::default())?;
             let full_s = t.elapsed().as_secs_f64();
-            Ok((decode_s, extract_s, full_s, a.recordings[0].scans, table.len()))
+            Ok((decode_s, extract_s, full_s, a.header.recordings[0].scans, table.len()))
         })?;
         rows.push(serde_json::json!({
             "threads": threads, "scans": scans, "beams": beams,

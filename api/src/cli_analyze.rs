@@ -36,10 +36,10 @@ pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
                 eprintln!("analysing {} laser_box recording(s) of {robot}: extracting beams, searching the effect catalogue, comparing compensations…", paths.len());
                 let (mut a, tables) = laser::analyze(paths, &LaserOptions::default())?;
                 let dir = out.join(format!("{robot}-laser_box"));
-                a.tables = laser::report::write_tables(&tables, &dir)?;
-                let scans: usize = a.recordings.iter().map(|r| r.scans).sum();
+                a.header.tables = laser::report::write_tables(&tables, &dir)?;
+                let scans: usize = a.header.recordings.iter().map(|r| r.scans).sum();
                 eprintln!("  done in {:.1} s ({} scans, {} beams); tables in {}", started.elapsed().as_secs_f64(), scans, tables.beams.len(), dir.display());
-                a.tables.insert("report".into(), dir.join("report.txt").display().to_string());
+                a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
                 let text = render_laser(&a);
                 std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
                 std::fs::write(dir.join("report.txt"), &text)?;
@@ -50,9 +50,9 @@ pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
                 eprintln!("analysing {} odometry_runs recording(s) of {robot}: extracting runs, searching the effect catalogue…", paths.len());
                 let mut a = odometry::analyze(paths, &Criteria::default())?;
                 let dir = out.join(format!("{robot}-odometry_runs"));
-                a.tables = odometry::write_tables(&a, &dir)?;
+                a.header.tables = odometry::write_tables(&a, &dir)?;
                 eprintln!("  done in {:.1} s ({} runs); tables in {}", started.elapsed().as_secs_f64(), a.runs.len(), dir.display());
-                a.tables.insert("report".into(), dir.join("report.txt").display().to_string());
+                a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
                 let text = render_odometry(&a);
                 std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
                 std::fs::write(dir.join("report.txt"), &text)?;
@@ -79,9 +79,9 @@ fn mm(m: f64) -> String {
 fn render_laser(a: &LaserAnalysis) -> String {
     use std::fmt::Write;
     let mut s = String::new();
-    let _ = writeln!(s, "laser_box analysis of {} ({} recording(s), {} poses, engine {})", a.robot, a.recordings.len(), a.baseline.groups, a.engine_version);
-    let _ = writeln!(s, "  baseline: {} — held-out RMS {}", a.baseline.model, mm(a.baseline.heldout_rms_m));
-    s.push_str(&render_findings(&a.findings, &a.confounded, &a.criteria));
+    let _ = writeln!(s, "laser_box analysis of {} ({} recording(s), {} poses, engine {})", a.header.robot, a.header.recordings.len(), a.header.baseline.groups, a.header.engine_version);
+    let _ = writeln!(s, "  baseline: {} — held-out RMS {}", a.header.baseline.model, mm(a.header.baseline.heldout_rms_m));
+    s.push_str(&render_findings(&a.header.findings, &a.header.confounded, &a.header.criteria));
     let h = &a.compensation.heldout_rms_m;
     let _ = writeln!(s, "  compensation, held-out RMS ({}): none {}, fixed {}, flexible {}, physical model {}", a.compensation.validation, mm(h["none"]), mm(h["fixed"]), mm(h["flexible"]), mm(h["model"]));
     for r in &a.ransac {
@@ -101,12 +101,12 @@ fn render_laser(a: &LaserAnalysis) -> String {
 fn render_odometry(a: &OdometryAnalysis) -> String {
     use std::fmt::Write;
     let mut s = String::new();
-    let _ = writeln!(s, "odometry_runs analysis of {} ({} recording(s), {} runs, engine {})", a.robot, a.recordings.len(), a.baseline.groups, a.engine_version);
-    let _ = writeln!(s, "  baseline: {} — held-out RMS {:.1} mm (end position, heading × 1 m)", a.baseline.model, a.baseline.heldout_rms_m * 1e3);
+    let _ = writeln!(s, "odometry_runs analysis of {} ({} recording(s), {} runs, engine {})", a.header.robot, a.header.recordings.len(), a.header.baseline.groups, a.header.engine_version);
+    let _ = writeln!(s, "  baseline: {} — held-out RMS {:.1} mm (end position, heading × 1 m)", a.header.baseline.model, a.header.baseline.heldout_rms_m * 1e3);
     for p in &a.percentage_method {
         let _ = writeln!(s, "  DTU percentage method, {:?} {} m ({} runs): mean along-track error {:+.1} cm → compensation {:.3} % [{:.3}, {:.3}]", p.direction, p.commanded_m, p.runs, p.mean_along_error_m * 100.0, p.compensation_pct, p.ci95_pct[0], p.ci95_pct[1]);
     }
-    s.push_str(&render_findings(&a.findings, &a.confounded, &a.criteria));
+    s.push_str(&render_findings(&a.header.findings, &a.header.confounded, &a.header.criteria));
     for u in &a.unobservable {
         let _ = writeln!(s, "  NOT OBSERVABLE with this design: {} ({})", u.effect, u.reason);
     }

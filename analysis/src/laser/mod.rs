@@ -19,6 +19,7 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 use crate::discovery::{self, Criteria};
+pub use crate::report::{AnalysisHeader, Baseline, FindingOut, RecordingUsed};
 use crate::Result;
 use estimate::{Averaging, BeamOffset, WallFit};
 use extract::{BeamTable, LaserTrial};
@@ -39,49 +40,6 @@ impl Default for LaserOptions {
     fn default() -> Self {
         LaserOptions { beam_stride: 2, criteria: Criteria::default(), averaging_min_scans: 20, ransac: true }
     }
-}
-
-/// A recording that went into the analysis.
-#[derive(Debug, Clone, Serialize)]
-pub struct RecordingUsed {
-    pub path: String,
-    pub trial_id: String,
-    pub segments: usize,
-    pub scans: usize,
-    pub skipped: Vec<String>,
-}
-
-/// One kept effect, in the JSON shape of `fieldcal analyze`.
-#[derive(Debug, Clone, Serialize)]
-pub struct FindingOut {
-    pub effect: String,
-    pub parameters: BTreeMap<String, f64>,
-    pub ci95: BTreeMap<String, [f64; 2]>,
-    pub gain_pct: f64,
-    pub evidence: String,
-    pub cause: String,
-}
-
-impl FindingOut {
-    /// From an engine finding; `cause` writes the sentence, `groups` names what a group is.
-    pub fn from_finding(f: &discovery::Finding, cause: impl Fn(&str, &[(String, f64)]) -> String, groups: &str) -> Self {
-        FindingOut {
-            effect: f.effect.clone(),
-            parameters: f.parameters.iter().cloned().collect(),
-            ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
-            gain_pct: f.gain_pct,
-            evidence: format!("held-out RMS −{:.1} % when added to the others; paired z {:.1} over {groups}; ΔBIC {:.0}", f.gain_pct, f.z, f.delta_bic),
-            cause: cause(&f.effect, &f.parameters),
-        }
-    }
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct Baseline {
-    pub model: String,
-    pub heldout_rms_m: f64,
-    pub n: usize,
-    pub groups: usize,
 }
 
 /// Held-out RMS of the range residual under each compensation.
@@ -129,22 +87,13 @@ pub struct Hypothesis {
 /// Everything a laser analysis concludes (serialised by the binary).
 #[derive(Debug, Clone, Serialize)]
 pub struct LaserAnalysis {
-    pub kind: String,
-    pub robot: String,
-    pub recordings: Vec<RecordingUsed>,
-    pub engine_version: String,
-    pub baseline: Baseline,
-    pub findings: Vec<FindingOut>,
-    pub confounded: Vec<discovery::Confounded>,
-    pub constants: BTreeMap<String, serde_json::Value>,
+    #[serde(flatten)]
+    pub header: AnalysisHeader,
     pub compensation: CompensationComparison,
     pub averaging: Vec<Averaging>,
     pub ransac: Vec<RansacSummary>,
     pub signatures: Signatures,
     pub hypotheses: Vec<Hypothesis>,
-    pub search: Vec<discovery::Step>,
-    pub criteria: Criteria,
-    pub tables: BTreeMap<String, String>,
 }
 
 /// Tables behind an analysis, written by [`report::write_tables`].

@@ -16,7 +16,12 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
     let full = LaserProblem::new(trials, &table, 1);
     let cands = &disc_problem.cands;
     // Findings in the JSON shape, with a cause sentence.
-    let findings: Vec<FindingOut> = d.findings.iter().map(|f| FindingOut::from_finding(f, model::cause, "poses")).collect();
+    let robot = trials.first().map(|t| t.robot.clone()).unwrap_or_default();
+    let recordings = trials
+        .iter()
+        .map(|t| RecordingUsed { path: t.source.clone(), trial_id: t.trial_id.clone(), segments: t.segments.len(), scans: t.segments.iter().map(|s| s.scans.len()).sum(), skipped: t.skipped.clone() })
+        .collect();
+    let mut header = AnalysisHeader::new("laser_box", robot, recordings, "nominal scanner: ranges ray-cast from the recorded reference pose and nominal mounting", d, model::cause, "poses");
     // Compensations, all judged on held-out poses.
     let (fixed, flexible, flex_coef) = estimate::lopo_compensations(&full);
     let model_pred = discovery::heldout_predictions(&full, &d.chosen, opts.criteria.folds);
@@ -92,7 +97,7 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
     // Constants to apply.
     let mut constants = BTreeMap::new();
     let mut model_params = serde_json::Map::new();
-    for f in &findings {
+    for f in &header.findings {
         model_params.insert(f.effect.clone(), serde_json::json!({ "parameters": f.parameters, "ci95": f.ci95 }));
     }
     constants.insert("laser.model".into(), serde_json::Value::Object(model_params));
@@ -129,28 +134,8 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
             verdict,
         });
     }
-    let robot = trials.first().map(|t| t.robot.clone()).unwrap_or_default();
-    let analysis = LaserAnalysis {
-        kind: "laser_box".into(),
-        robot,
-        recordings: trials
-            .iter()
-            .map(|t| RecordingUsed { path: t.source.clone(), trial_id: t.trial_id.clone(), segments: t.segments.len(), scans: t.segments.iter().map(|s| s.scans.len()).sum(), skipped: t.skipped.clone() })
-            .collect(),
-        engine_version: env!("CARGO_PKG_VERSION").into(),
-        baseline: Baseline { model: "nominal scanner: ranges ray-cast from the recorded reference pose and nominal mounting".into(), heldout_rms_m: d.baseline_heldout_rms, n: d.n, groups: d.groups },
-        findings,
-        confounded: d.confounded.clone(),
-        constants,
-        compensation,
-        averaging: averaging.clone(),
-        ransac,
-        signatures,
-        hypotheses,
-        search: d.steps.clone(),
-        criteria: d.criteria.clone(),
-        tables: BTreeMap::new(),
-    };
+    header.constants = constants;
+    let analysis = LaserAnalysis { header, compensation, averaging: averaging.clone(), ransac, signatures, hypotheses };
     let group_labels = table.groups.clone();
     Ok((analysis, LaserTables { beams: table, beam_offsets, averaging, wall_fits, group_labels }))
 }

@@ -61,16 +61,16 @@ fn run(sc: &Scenario) -> LaserAnalysis {
 
 /// Checks one analysis against the hidden truth; returns (covered, total) parameter counts.
 fn check(a: &LaserAnalysis, truth: &[(String, Vec<(String, f64)>)], what: &str) -> (usize, usize) {
-    let found: Vec<&str> = a.findings.iter().map(|f| f.effect.as_str()).collect();
+    let found: Vec<&str> = a.header.findings.iter().map(|f| f.effect.as_str()).collect();
     let want: Vec<&str> = truth.iter().map(|(s, _)| s.split(':').next().unwrap()).collect();
     let mut sorted_found = found.clone();
     sorted_found.sort();
     let mut sorted_want = want.clone();
     sorted_want.sort();
-    assert_eq!(sorted_found, sorted_want, "{what}: engine found {found:?}, hidden {want:?}; search: {:#?}", a.search);
+    assert_eq!(sorted_found, sorted_want, "{what}: engine found {found:?}, hidden {want:?}; search: {:#?}", a.header.search);
     let (mut covered, mut total) = (0, 0);
     for ((spec, vals), name) in truth.iter().zip(&want) {
-        let f = a.findings.iter().find(|f| f.effect == *name).unwrap();
+        let f = a.header.findings.iter().find(|f| f.effect == *name).unwrap();
         for (k, v) in vals {
             let est = f.parameters[k];
             let [lo, hi] = f.ci95[k];
@@ -121,8 +121,8 @@ fn clean_trials_claim_nothing() {
     let mut claims = Vec::new();
     for seed in 0..20 {
         let a = run(&scenario(300 + seed, vec![]));
-        if !a.findings.is_empty() || !a.confounded.is_empty() {
-            claims.push((seed, a.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>(), a.confounded.len()));
+        if !a.header.findings.is_empty() || !a.header.confounded.is_empty() {
+            claims.push((seed, a.header.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>(), a.header.confounded.len()));
         }
     }
     assert!(claims.len() <= 1, "effects claimed on clean data: {claims:?}");
@@ -141,8 +141,8 @@ fn a_design_that_cannot_separate_two_effects_says_so() {
     sc.laser.nine_point_headings_deg = vec![0.0];
     sc.laser.scans_per_pose = 10;
     let a = run(&sc);
-    assert!(a.findings.iter().all(|f| f.effect != "range_scale"), "picked range_scale although the design cannot tell: {:?}", a.findings);
-    let c = a.confounded.iter().find(|c| c.effects.contains(&"range_scale".to_string())).unwrap_or_else(|| panic!("no confounding reported: {:#?}", a.search));
+    assert!(a.header.findings.iter().all(|f| f.effect != "range_scale"), "picked range_scale although the design cannot tell: {:?}", a.header.findings);
+    let c = a.header.confounded.iter().find(|c| c.effects.contains(&"range_scale".to_string())).unwrap_or_else(|| panic!("no confounding reported: {:#?}", a.header.search));
     assert!(c.effects.contains(&"reference_pose_offset".to_string()), "{c:?}");
     assert!(!c.separate_by.is_empty());
 }

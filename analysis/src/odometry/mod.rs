@@ -20,7 +20,7 @@ use serde::Serialize;
 
 use crate::discovery::{self, fit_model, Criteria, Problem};
 use crate::laser::estimate::t95;
-use crate::laser::{Baseline, FindingOut, RecordingUsed};
+use crate::report::{AnalysisHeader, RecordingUsed};
 use crate::{AnalysisError, Result};
 use extract::Run;
 use model::OdometryProblem;
@@ -46,19 +46,10 @@ pub struct Unobservable {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct OdometryAnalysis {
-    pub kind: String,
-    pub robot: String,
-    pub recordings: Vec<RecordingUsed>,
-    pub engine_version: String,
-    pub baseline: Baseline,
-    pub findings: Vec<FindingOut>,
-    pub confounded: Vec<discovery::Confounded>,
+    #[serde(flatten)]
+    pub header: AnalysisHeader,
     pub unobservable: Vec<Unobservable>,
     pub percentage_method: Vec<PercentageFactor>,
-    pub constants: BTreeMap<String, serde_json::Value>,
-    pub search: Vec<discovery::Step>,
-    pub criteria: Criteria,
-    pub tables: BTreeMap<String, String>,
     #[serde(skip)]
     pub runs: Vec<Run>,
 }
@@ -132,30 +123,16 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
             })
         })
         .collect();
-    let findings: Vec<FindingOut> = d.findings.iter().map(|f| FindingOut::from_finding(f, model::cause, "runs")).collect();
+    let mut header = AnalysisHeader::new("odometry_runs", robot, recordings, "odometry as reported: true motion = wheel distance along the gyro-integrated heading", &d, model::cause, "runs");
     let validity = design(&problem.runs);
     let mut constants = BTreeMap::new();
-    for f in &findings {
+    for f in &header.findings {
         for (k, v) in &f.parameters {
             constants.insert(format!("odometry.{}.{k}", f.effect), serde_json::json!({ "value": v, "ci95": f.ci95[k], "valid_for": validity }));
         }
     }
-    Ok(OdometryAnalysis {
-        kind: "odometry_runs".into(),
-        robot,
-        recordings,
-        engine_version: env!("CARGO_PKG_VERSION").into(),
-        baseline: Baseline { model: "odometry as reported: true motion = wheel distance along the gyro-integrated heading".into(), heldout_rms_m: d.baseline_heldout_rms, n: d.n, groups: d.groups },
-        findings,
-        confounded: d.confounded.clone(),
-        unobservable,
-        percentage_method: percentage_method(&problem.runs),
-        constants,
-        search: d.steps.clone(),
-        criteria: d.criteria.clone(),
-        tables: BTreeMap::new(),
-        runs: problem.runs,
-    })
+    header.constants = constants;
+    Ok(OdometryAnalysis { header, unobservable, percentage_method: percentage_method(&problem.runs), runs: problem.runs })
 }
 
 /// Write the runs table (Parquet and CSV) into `dir`.

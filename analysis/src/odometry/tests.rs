@@ -55,14 +55,14 @@ fn run(seed: u64, effects: Vec<String>, runs: Vec<RunSpec>) -> OdometryAnalysis 
 }
 
 fn check(a: &OdometryAnalysis, truth: &[(String, Vec<(String, f64)>)], what: &str) -> (usize, usize) {
-    let mut found: Vec<&str> = a.findings.iter().map(|f| f.effect.as_str()).collect();
+    let mut found: Vec<&str> = a.header.findings.iter().map(|f| f.effect.as_str()).collect();
     let mut want: Vec<&str> = truth.iter().map(|(s, _)| s.split(':').next().unwrap()).collect();
     found.sort();
     want.sort();
-    assert_eq!(found, want, "{what}: found {found:?}; search {:#?}; confounded {:?}", a.search, a.confounded);
+    assert_eq!(found, want, "{what}: found {found:?}; search {:#?}; confounded {:?}", a.header.search, a.header.confounded);
     let (mut covered, mut total) = (0, 0);
     for (spec, vals) in truth {
-        let f = a.findings.iter().find(|f| spec.starts_with(&f.effect)).unwrap();
+        let f = a.header.findings.iter().find(|f| spec.starts_with(&f.effect)).unwrap();
         for (k, v) in vals {
             let [lo, hi] = f.ci95[k];
             total += 1;
@@ -106,8 +106,8 @@ fn clean_odometry_trials_claim_nothing() {
     let mut claims = Vec::new();
     for seed in 0..20 {
         let a = run(700 + seed, vec![], plan());
-        if !a.findings.is_empty() {
-            claims.push((seed, a.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>()));
+        if !a.header.findings.is_empty() {
+            claims.push((seed, a.header.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>()));
         }
     }
     assert!(claims.len() <= 1, "claimed on clean data: {claims:?}");
@@ -118,7 +118,7 @@ fn straight_runs_only_cannot_observe_gyro_scale_and_say_so() {
     let runs: Vec<RunSpec> = plan().into_iter().filter(|r| r.path == PathType::Straight).collect();
     let a = run(800, vec!["distance_scale:scale_pct=2.5".into()], runs);
     assert!(a.unobservable.iter().any(|u| u.effect == "gyro_scale"), "{:?}", a.unobservable);
-    assert!(a.findings.iter().any(|f| f.effect == "distance_scale"));
+    assert!(a.header.findings.iter().any(|f| f.effect == "distance_scale"));
 }
 
 #[test]

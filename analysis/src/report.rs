@@ -1,0 +1,88 @@
+//! What every analysis reports, whatever its domain: the common head of the
+//! `fieldcal analyze` JSON (`kind`, `robot`, `recordings`, `baseline`, `findings`,
+//! `confounded`, `constants`, `search`, `criteria`, `tables`) and the finding shape.
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
+use crate::discovery::{self, Criteria, Discovery};
+
+/// A recording that went into the analysis.
+#[derive(Debug, Clone, Serialize)]
+pub struct RecordingUsed {
+    pub path: String,
+    pub trial_id: String,
+    pub segments: usize,
+    pub scans: usize,
+    pub skipped: Vec<String>,
+}
+
+/// One kept effect, in the JSON shape of `fieldcal analyze`.
+#[derive(Debug, Clone, Serialize)]
+pub struct FindingOut {
+    pub effect: String,
+    pub parameters: BTreeMap<String, f64>,
+    pub ci95: BTreeMap<String, [f64; 2]>,
+    pub gain_pct: f64,
+    pub evidence: String,
+    pub cause: String,
+}
+
+impl FindingOut {
+    /// From an engine finding; `cause` writes the sentence, `groups` names what a group is.
+    pub fn from_finding(f: &discovery::Finding, cause: impl Fn(&str, &[(String, f64)]) -> String, groups: &str) -> Self {
+        FindingOut {
+            effect: f.effect.clone(),
+            parameters: f.parameters.iter().cloned().collect(),
+            ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
+            gain_pct: f.gain_pct,
+            evidence: format!("held-out RMS −{:.1} % when added to the others; paired z {:.1} over {groups}; ΔBIC {:.0}", f.gain_pct, f.z, f.delta_bic),
+            cause: cause(&f.effect, &f.parameters),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Baseline {
+    pub model: String,
+    pub heldout_rms_m: f64,
+    pub n: usize,
+    pub groups: usize,
+}
+
+/// The fields every analysis shares; flattened into each domain's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct AnalysisHeader {
+    pub kind: String,
+    pub robot: String,
+    pub recordings: Vec<RecordingUsed>,
+    pub engine_version: String,
+    pub baseline: Baseline,
+    pub findings: Vec<FindingOut>,
+    pub confounded: Vec<discovery::Confounded>,
+    pub constants: BTreeMap<String, serde_json::Value>,
+    pub search: Vec<discovery::Step>,
+    pub criteria: Criteria,
+    pub tables: BTreeMap<String, String>,
+}
+
+impl AnalysisHeader {
+    /// The head of an analysis from the engine's result; `cause` and `groups` as in
+    /// [`FindingOut::from_finding`]. Constants and tables start empty.
+    pub fn new(kind: &str, robot: String, recordings: Vec<RecordingUsed>, baseline_model: &str, d: &Discovery, cause: impl Fn(&str, &[(String, f64)]) -> String, groups: &str) -> Self {
+        AnalysisHeader {
+            kind: kind.into(),
+            robot,
+            recordings,
+            engine_version: env!("CARGO_PKG_VERSION").into(),
+            baseline: Baseline { model: baseline_model.into(), heldout_rms_m: d.baseline_heldout_rms, n: d.n, groups: d.groups },
+            findings: d.findings.iter().map(|f| FindingOut::from_finding(f, &cause, groups)).collect(),
+            confounded: d.confounded.clone(),
+            constants: BTreeMap::new(),
+            search: d.steps.clone(),
+            criteria: d.criteria.clone(),
+            tables: BTreeMap::new(),
+        }
+    }
+}
