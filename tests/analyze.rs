@@ -67,3 +67,42 @@ fn analyze_refuses_what_it_cannot_analyse_with_a_clear_reason() {
     assert_eq!(code, 1);
     assert!(err.contains("junk.mcap") && err.contains("not an MCAP file"), "{err}");
 }
+
+/// The published DTU tables go through `fieldcal analyze` like recordings and come out in the
+/// same JSON shape.
+#[test]
+fn analyze_published_dtu_tables() {
+    let dir = tempdir();
+    let m = workspace_root().join("datasets/measured");
+    let files: Vec<String> = ["dtu_odometry_straight.csv", "dtu_initial_pose_laser.csv", "dtu_initial_pose_vision.csv", "dtu_initial_pose_combined.csv"].iter().map(|f| m.join(f).display().to_string()).collect();
+    let mut args = vec!["analyze", "--json", "--out", dir.path().to_str().unwrap()];
+    args.extend(files.iter().map(String::as_str));
+    let (code, stdout, err) = run_fieldcal(&args);
+    assert_eq!(code, 0, "{err}");
+    let doc: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    let analyses = doc["analyses"].as_array().unwrap();
+    assert_eq!(analyses.len(), 2);
+    for a in analyses {
+        for k in ["kind", "robot", "recordings", "engine_version", "baseline", "findings", "confounded", "constants", "search", "criteria"] {
+            assert!(!a[k].is_null(), "{}: {k}", a["kind"]);
+        }
+    }
+    let s = &analyses[0];
+    assert_eq!(s["kind"], "odometry_straight_table");
+    // The report's percentage model, fitted at 7 m, misses both long rows by far.
+    for p in s["percentage_model"]["predictions"].as_array().unwrap().iter().filter(|p| p["commanded_m"].as_f64().unwrap() > 7.5) {
+        assert!(p["z"].as_f64().unwrap() < -3.0, "{p}");
+    }
+    assert!(s["findings"].as_array().unwrap().iter().any(|f| f["effect"] == "direction_asymmetry"));
+    assert!(s["verdict"].as_str().unwrap().contains("percentage model fails"));
+    let p = &analyses[1];
+    assert_eq!(p["kind"], "initial_pose_table");
+    assert_eq!(p["drives"].as_array().unwrap().len(), 24);
+    assert!(p["estimator_biases_deg"]["laser"]["value"].as_f64().unwrap() > 0.0);
+    assert!(p["estimator_biases_deg"]["vision"]["value"].as_f64().unwrap() < 0.0);
+    assert_eq!(p["difference_check"]["consistent"], true);
+    // A table fieldcal does not know is refused by name.
+    let (code, _, err) = run_fieldcal(&["analyze", "--out", dir.path().to_str().unwrap(), m.join("dtu_camera_alignment.csv").to_str().unwrap()]);
+    assert_ne!(code, 0);
+    assert!(err.contains("dtu_camera_alignment.csv") && err.contains("not a table"), "{err}");
+}

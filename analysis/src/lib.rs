@@ -6,7 +6,9 @@
 
 pub mod discovery;
 pub mod error;
+pub mod initial_pose;
 pub mod laser;
+pub mod measured;
 pub mod odometry;
 pub mod report;
 pub mod sim;

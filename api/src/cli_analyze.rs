@@ -9,6 +9,9 @@ use anyhow::{bail, Context, Result};
 use fieldcal_analysis::discovery::{Confounded, Criteria};
 use fieldcal_analysis::laser::FindingOut;
 use fieldcal_analysis::laser::{self, LaserAnalysis, LaserOptions};
+use fieldcal_analysis::initial_pose::{self, Geometry, InitialPoseAnalysis};
+use fieldcal_analysis::measured::{Table, TableKind};
+use fieldcal_analysis::odometry::table::StraightTableAnalysis;
 use fieldcal_analysis::odometry::{self, OdometryAnalysis};
 use fieldcal_ingest::read::read_file;
 use fieldcal_ingest::trial::{TrialKind, TrialMetadata, METADATA_NAME};
@@ -23,12 +26,37 @@ fn kind_of(path: &Path) -> Result<(TrialKind, String)> {
 
 pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
     let mut groups: BTreeMap<(String, String), Vec<PathBuf>> = BTreeMap::new();
+    let mut straight_tables = Vec::new();
+    let mut pose_tables = Vec::new();
     for f in files {
+        if f.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
+            let t = Table::read(f)?;
+            match t.kind() {
+                Some(TableKind::OdometryStraight) => straight_tables.push((f.clone(), t)),
+                Some(TableKind::InitialPoseSingle | TableKind::InitialPoseCombined) => pose_tables.push((f.clone(), t)),
+                None => bail!("{}: not a table fieldcal analyses (known: the DTU straight-run table and the DTU initial-pose tables; columns are {:?})", f.display(), t.df.get_column_names()),
+            }
+            continue;
+        }
         let (kind, robot) = kind_of(f)?;
         groups.entry((kind.as_str().to_string(), robot)).or_default().push(f.clone());
     }
     let mut analyses: Vec<serde_json::Value> = Vec::new();
     let mut texts = Vec::new();
+    for (path, t) in &straight_tables {
+        let a = odometry::table::analyze(t)?;
+        texts.push(render_straight_table(&a, path));
+        analyses.push(serde_json::to_value(&a)?);
+    }
+    if !pose_tables.is_empty() {
+        let mut drives = Vec::new();
+        for (path, t) in &pose_tables {
+            drives.extend(initial_pose::read_drives(t, path)?);
+        }
+        let a = initial_pose::analyze(drives, pose_tables.iter().map(|(p, _)| p.display().to_string()).collect(), Geometry::default(), &Criteria::default())?;
+        texts.push(render_initial_pose(&a));
+        analyses.push(serde_json::to_value(&a)?);
+    }
     for ((kind, robot), paths) in &groups {
         let started = Instant::now();
         match kind.as_str() {
@@ -110,6 +138,57 @@ fn render_odometry(a: &OdometryAnalysis) -> String {
     for u in &a.unobservable {
         let _ = writeln!(s, "  NOT OBSERVABLE with this design: {} ({})", u.effect, u.reason);
     }
+    s
+}
+
+fn cm(m: f64) -> String {
+    format!("{:+.1} cm", m * 100.0)
+}
+
+fn render_straight_table(a: &StraightTableAnalysis, path: &Path) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "straight-run table {} ({} rows, engine {})", path.display(), a.rows.len(), a.header.engine_version);
+    for r in &a.rows {
+        let _ = writeln!(s, "  {:<8} {:>4} m, compensation {:>5.3} %: along-track {} ± {:.1} cm (n {}) → implies odometry over-report {:.2} %", format!("{:?}", r.direction).to_lowercase(), r.commanded_m, r.compensation_pct, cm(r.along_error_m), r.mean_sd_m * 100.0, r.n_runs, r.implied_scale_pct);
+    }
+    let p = &a.percentage_model;
+    let ex: Vec<String> = p.exact.iter().map(|q| format!("{} {:.3} % [{:.3}, {:.3}]", q.key, q.value, q.ci95[0], q.ci95[1])).collect();
+    let _ = writeln!(s, "  percentage model (report: forward {:.3} %, backward {:.3} %; exact from the same rows: {}):", p.report_forward_pct, p.report_backward_pct, ex.join(", "));
+    for q in &p.predictions {
+        let _ = writeln!(s, "    predicts {:?} {} m: {} [{}, {}], measured {} (z {:.1})", q.direction, q.commanded_m, cm(q.predicted_along_error_m), cm(q.pi95_m[0]), cm(q.pi95_m[1]), cm(q.measured_along_error_m), q.z);
+    }
+    for m in &a.models {
+        let res: Vec<String> = m.residuals_m.iter().map(|r| cm(*r)).collect();
+        let _ = writeln!(s, "  model {:<55} χ² {:>8.1} / {} dof {}; residuals {}", m.effects.join(" + "), m.chi2, m.dof, if m.fits_all_rows { "FITS" } else { "misfits" }, res.join(" "));
+    }
+    if let Some(m) = &a.extended_model {
+        let params: Vec<String> = m.params.iter().map(|q| format!("{} {:.3} [{:.3}, {:.3}]", q.key, q.value, q.ci95[0], q.ci95[1])).collect();
+        let _ = writeln!(s, "  extended model {}: {}", m.effects.join(" + "), params.join(", "));
+        for q in &m.heldout {
+            let _ = writeln!(s, "    predicts (held out) {} m: {} [{}, {}], measured {}", q.commanded_m, cm(q.predicted_along_error_m), cm(q.pi95_m[0]), cm(q.pi95_m[1]), cm(q.measured_along_error_m));
+        }
+    }
+    for u in &a.unobservable {
+        let _ = writeln!(s, "  NOT OBSERVABLE with this table: {} ({})", u.effect, u.reason);
+    }
+    let _ = writeln!(s, "  verdict: {}", a.verdict);
+    s
+}
+
+fn render_initial_pose(a: &InitialPoseAnalysis) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "initial-pose tables ({} drives of {:.1} m, {:.1} cm lateral per degree, engine {})", a.drives.len(), a.geometry.goal_m[0] - a.geometry.start_m[0], a.offset_per_deg_m * 100.0, a.header.engine_version);
+    s.push_str(&render_findings(&a.header.findings, &a.header.confounded, &a.header.criteria));
+    if let Some(f) = &a.fusion {
+        let p: Vec<String> = f.predicted_rms_m.iter().map(|(k, v)| format!("{k} {:.1} cm", v * 100.0)).collect();
+        let r: Vec<String> = f.replayed_rms_m.iter().map(|(k, v)| format!("{k} {:.1} cm", v * 100.0)).collect();
+        let _ = writeln!(s, "  predicted lateral RMS: {}", p.join(", "));
+        let _ = writeln!(s, "  replayed on the mean-table drives: {}", r.join(", "));
+    }
+    let _ = writeln!(s, "  {}", a.x_offsets);
+    let _ = writeln!(s, "  verdict: {}", a.verdict);
     s
 }
 

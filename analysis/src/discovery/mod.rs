@@ -73,6 +73,10 @@ pub trait Problem: Sync {
         false
     }
     /// Which extra measurements would separate two candidates the design cannot tell apart.
+    /// The paired test's statistic; the default suits groups with many observations.
+    fn paired_statistic(&self) -> PairedStatistic {
+        PairedStatistic::LogRatio
+    }
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let c = self.candidates();
         format!("add poses or runs along which {} and {} predict different errors", c[a].name, c[b].name)
@@ -110,13 +114,34 @@ pub struct CvScore {
 /// change leaves within 1 % carry no evidence either way (a gyro scale does not touch a
 /// straight run) and are left out; with fewer than two left the models are indistinguishable.
 pub fn paired(a: &CvScore, b: &CvScore) -> (f64, f64) {
+    paired_by(a, b, PairedStatistic::LogRatio)
+}
+
+/// How groups are compared in the paired test (see [`Problem::paired_statistic`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PairedStatistic {
+    /// ln(MSE_a / MSE_b): scale-free, for groups of different size with several
+    /// observations each.
+    LogRatio,
+    /// (MSE_a − MSE_b) / mean MSE_a (Diebold–Mariano): for groups of one observation of
+    /// alike scale, where the log of a squared residual ratio is heavy-tailed.
+    Difference,
+}
+
+/// [`paired`] with a chosen statistic; a group counts as touched when its MSE moves by > 1 %.
+pub fn paired_by(a: &CvScore, b: &CvScore, stat: PairedStatistic) -> (f64, f64) {
     let eps = 1e-24;
-    let d: Vec<f64> = a
-        .group_mse
-        .iter()
-        .zip(&b.group_mse)
-        .map(|(x, y)| (x + eps).ln() - (y + eps).ln())
-        .filter(|v| v.is_finite() && v.abs() > 0.01)
+    let touched = |x: f64, y: f64| ((x + eps).ln() - (y + eps).ln()).abs() > 0.01;
+    let pairs = a.group_mse.iter().zip(&b.group_mse).filter(|(x, y)| x.is_finite() && y.is_finite() && touched(**x, **y));
+    let scale = {
+        let v: Vec<f64> = a.group_mse.iter().copied().filter(|x| x.is_finite()).collect();
+        (v.iter().sum::<f64>() / v.len().max(1) as f64).max(eps)
+    };
+    let d: Vec<f64> = pairs
+        .map(|(x, y)| match stat {
+            PairedStatistic::LogRatio => (x + eps).ln() - (y + eps).ln(),
+            PairedStatistic::Difference => (x - y) / scale,
+        })
         .collect();
     let n = d.len() as f64;
     if n < 2.0 {
@@ -281,7 +306,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         }
         let Some((best, new_bic)) = chosen else { break };
         let gain = (current.rms - best.rms) / current.rms * 100.0;
-        let (d, se) = paired(&current, &best);
+        let (d, se) = paired_by(&current, &best, problem.paired_statistic());
         let z = d / se;
         let dbic = new_bic - current_bic;
         let added = cands[*best.effects.last().expect("one added")].name.clone();
@@ -307,7 +332,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         for i in 0..current.effects.len() {
             let without: Vec<usize> = current.effects.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, e)| *e).collect();
             let s = cv(&without);
-            let (d, se) = paired(&s, &current); // positive: current (with the effect) better
+            let (d, se) = paired_by(&s, &current, problem.paired_statistic()); // positive: current (with the effect) better
             if d < se || current.rms >= s.rms {
                 steps.push(Step { action: format!("drop {} (within one standard error without it)", cands[current.effects[i]].name), effects: names(problem, &without), heldout_rms: s.rms });
                 current = s;
@@ -364,7 +389,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         let np = cand.params.len();
         let others: Vec<usize> = current.effects.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, e)| *e).collect();
         let s = cv(&others);
-        let (d, se) = paired(&s, &current);
+        let (d, se) = paired_by(&s, &current, problem.paired_statistic());
         let gain = (s.rms - current.rms) / s.rms * 100.0;
         let dbic = full_bic - bic(problem, &others).0;
         let parameters = cand.params.iter().zip(&fit.params[offset..offset + np]).map(|(p, v)| (p.key.clone(), *v)).collect();

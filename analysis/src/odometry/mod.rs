@@ -7,6 +7,7 @@
 
 pub mod extract;
 pub mod model;
+pub mod table;
 
 #[cfg(test)]
 mod tests;

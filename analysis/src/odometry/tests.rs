@@ -131,3 +131,54 @@ fn the_percentage_method_reproduces_the_dtu_arithmetic() {
     let b = a.percentage_method.iter().find(|p| p.direction == Direction::Backward).unwrap();
     assert!((b.mean_along_error_m - -0.111).abs() < 0.01 && (b.compensation_pct - 1.587).abs() < 0.15, "{b:?}");
 }
+
+/// A straight-run table made from a seeded truth (per-direction scale and a per-run offset):
+/// the table analysis finds that the report's percentage model fails at long runs and that
+/// direction_asymmetry + start_stop_offset fits, with the truth inside its intervals; a table
+/// with scale only is fitted by the percentage model.
+#[test]
+fn straight_table_from_a_hidden_truth() {
+    use super::table::analyze as analyze_table;
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    for case in 0..4 {
+        let fwd = rng.gen_range(1.5..3.5);
+        let bwd = rng.gen_range(0.5..2.0);
+        let offset = if case % 2 == 0 { 0.0 } else { rng.gen_range(0.06..0.12) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 } };
+        // true = (odo − offset) / (1 + s); the report's layout: 7 m both ways uncompensated,
+        // then compensated with its own percentages, then 24 and 30 m forward.
+        let err = |odo: f64, cmd: f64, s: f64| (odo - offset) / (1.0 + s / 100.0) - cmd;
+        let (e_f, e_b) = (err(7.0, 7.0, fwd), err(7.0, 7.0, bwd));
+        let (cf, cb) = (-e_f / 7.0 * 100.0, -e_b / 7.0 * 100.0);
+        let rows = [
+            ("forward", 7.0, 0.0, "10", e_f, "1.2"),
+            ("backward", 7.0, 0.0, "10", e_b, "1.1"),
+            ("forward", 7.0, cf, "10", err(7.0 * (1.0 + cf / 100.0), 7.0, fwd), "1.2"),
+            ("backward", 7.0, cb, "10", err(7.0 * (1.0 + cb / 100.0), 7.0, bwd), "1.1"),
+            ("forward", 30.0, cf, "2", err(30.0 * (1.0 + cf / 100.0), 30.0, fwd), ""),
+            ("forward", 24.0, cf, "2", err(24.0 * (1.0 + cf / 100.0), 24.0, fwd), ""),
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("straight.csv");
+        let mut csv = String::from("direction,commanded_m,compensation_pct,n_runs,mean_offset_x_cm,spread_cm,note\n");
+        for (d, c, comp, n, e, sp) in rows {
+            let offset_x_cm = if d == "forward" { e * 100.0 } else { -e * 100.0 };
+            csv.push_str(&format!("{d},{c},{comp},{n},{offset_x_cm:.2},{sp},\n"));
+        }
+        std::fs::write(&path, csv).unwrap();
+        let t = crate::measured::Table::read(&path).unwrap();
+        let a = analyze_table(&t).unwrap();
+        let long_z: Vec<f64> = a.percentage_model.predictions.iter().filter(|p| p.commanded_m > 7.5).map(|p| p.z).collect();
+        let ext = a.models.iter().find(|m| m.effects == ["direction_asymmetry", "start_stop_offset"]).unwrap();
+        let pct = a.models.iter().find(|m| m.effects == ["direction_asymmetry"]).unwrap();
+        if offset == 0.0 {
+            assert!(long_z.iter().all(|z| z.abs() < 3.0), "case {case}: scale only, percentage model should hold: {long_z:?}");
+            assert!(pct.fits_all_rows, "case {case}: {pct:?}");
+        } else {
+            assert!(long_z.iter().all(|z| z.abs() > 3.0), "case {case}: offset {offset}, percentage model should fail: {long_z:?}");
+            assert!(!pct.fits_all_rows && ext.fits_all_rows, "case {case}");
+            let o = ext.params.iter().find(|p| p.key == "offset_m").unwrap();
+            assert!(o.ci95[0] <= offset && offset <= o.ci95[1], "case {case}: offset {offset} outside {:?}", o.ci95);
+            assert!(a.verdict.contains("start_stop_offset"), "{}", a.verdict);
+        }
+    }
+}

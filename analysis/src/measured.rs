@@ -1,0 +1,96 @@
+//! Published measurement tables (`datasets/measured/*.csv`): reading them with clear errors
+//! and telling which analysis a table belongs to from its columns.
+
+use std::path::Path;
+
+use polars::prelude::*;
+
+use crate::{AnalysisError, Result};
+
+/// Which published table a CSV file is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TableKind {
+    /// DTU chapter 4: straight runs (direction, commanded_m, compensation_pct, …).
+    OdometryStraight,
+    /// DTU tables 5.1 / 5.2: one estimator drove (est_x_m, est_y_m, est_theta_deg).
+    InitialPoseSingle,
+    /// DTU table 5.3: both estimators, the robot drove on their mean.
+    InitialPoseCombined,
+}
+
+/// A table read into memory.
+pub struct Table {
+    pub origin: String,
+    pub df: DataFrame,
+}
+
+impl Table {
+    pub fn read(path: &Path) -> Result<Table> {
+        let origin = path.display().to_string();
+        let bad = |e: PolarsError| AnalysisError::Data { origin: origin.clone(), reason: format!("not a readable CSV table: {e}") };
+        let df = CsvReadOptions::default()
+            .with_has_header(true)
+            .try_into_reader_with_file_path(Some(path.to_path_buf()))
+            .map_err(bad)?
+            .finish()
+            .map_err(bad)?;
+        if df.height() == 0 {
+            return Err(AnalysisError::Data { origin, reason: "the table has no rows".into() });
+        }
+        Ok(Table { origin, df })
+    }
+
+    pub fn has(&self, col: &str) -> bool {
+        self.df.get_column_names().iter().any(|c| c.as_str() == col)
+    }
+
+    pub fn kind(&self) -> Option<TableKind> {
+        if ["direction", "commanded_m", "compensation_pct", "mean_offset_x_cm"].iter().all(|c| self.has(c)) {
+            Some(TableKind::OdometryStraight)
+        } else if ["final_offset_y_cm", "laser_theta_deg", "vision_theta_deg"].iter().all(|c| self.has(c)) {
+            Some(TableKind::InitialPoseCombined)
+        } else if ["final_offset_y_cm", "est_theta_deg"].iter().all(|c| self.has(c)) {
+            Some(TableKind::InitialPoseSingle)
+        } else {
+            None
+        }
+    }
+
+    fn column(&self, name: &str) -> Result<&Column> {
+        self.df.column(name).map_err(|_| AnalysisError::Data { origin: self.origin.clone(), reason: format!("no column `{name}`") })
+    }
+
+    /// A numeric column; empty cells are `None`, anything else that is not a finite number
+    /// is an error naming the column and row.
+    pub fn f64s(&self, name: &str) -> Result<Vec<Option<f64>>> {
+        let c = self.column(name)?;
+        let s = c.cast(&DataType::String).map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
+        let s = s.str().map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
+        (0..s.len()).map(|i| s.get(i))
+            .enumerate()
+            .map(|(i, v)| match v.map(str::trim) {
+                None | Some("") => Ok(None),
+                Some(t) => match t.trim_start_matches('+').parse::<f64>() {
+                    Ok(x) if x.is_finite() => Ok(Some(x)),
+                    _ => Err(AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`, data row {}: `{t}` is not a finite number", i + 1) }),
+                },
+            })
+            .collect()
+    }
+
+    /// A numeric column that must be filled in every row.
+    pub fn f64s_required(&self, name: &str) -> Result<Vec<f64>> {
+        self.f64s(name)?
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| v.ok_or_else(|| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`, data row {}: empty", i + 1) }))
+            .collect()
+    }
+
+    pub fn strs(&self, name: &str) -> Result<Vec<String>> {
+        let c = self.column(name)?;
+        let s = c.cast(&DataType::String).map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
+        let s = s.str().map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
+        Ok((0..s.len()).map(|i| s.get(i).unwrap_or("").to_string()).collect())
+    }
+}
