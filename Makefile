@@ -1,5 +1,7 @@
 # fieldcal: the two commands a newcomer runs are `make demo` and `make test`.
 # Both first install what is missing (Debian packages, the Python interop decoder).
+# `make test` also starts a local PostgreSQL server (.ci/postgres.sh) for the store tests and
+# uses Debian's Chromium for the report test.
 
 SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
@@ -7,7 +9,7 @@ CARGO ?= cargo
 VENV := .venv
 PY_PACKAGES := mcap-ros2-support==0.6.0 mcap==1.6.0
 # Debian packages the build and the tests need (checked one by one, installed if missing).
-APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv
+APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv postgresql postgresql-client chromium
 DEMO := out/demo
 BIN := target/debug/fieldcal
 
@@ -37,18 +39,23 @@ $(VENV)/.installed: Makefile
 build: setup
 	$(CARGO) build --workspace --all-targets
 
-# Record a simulated laser-box trial and an odometry trial (each with hidden effects),
-# inspect both, and analyse both blind.
+# A simulated trial day: record a laser-box trial and an odometry trial (each with hidden
+# effects), inspect both, analyse both blind, ingest them into the store, run the
+# reanalysis, and serve the API and report on 127.0.0.1:8080 (Ctrl-C stops).
 demo: build
 	@mkdir -p $(DEMO)
 	$(BIN) record --source sim:datasets/scenarios/demo_laser_box.toml --speed 0 --out $(DEMO)/laser_box.mcap
 	$(BIN) record --source sim:datasets/scenarios/demo_odometry_runs.toml --speed 0 --out $(DEMO)/odometry_runs.mcap
 	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap
 	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap --out $(DEMO)/analysis
-	@echo; echo "demo recordings are in $(DEMO)/, tables and findings.json in $(DEMO)/analysis/ (try: $(BIN) analyze --json $(DEMO)/laser_box.mcap)"
+	$(BIN) analyze datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv --out $(DEMO)/analysis
+	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap
+	$(BIN) reanalyze --data $(DEMO)/data > $(DEMO)/reanalysis.json
+	@echo; echo "demo recordings are in $(DEMO)/, tables and findings.json in $(DEMO)/analysis/, the store in $(DEMO)/data/"
+	$(BIN) serve --data $(DEMO)/data --listen 127.0.0.1:8080
 
 test: build
-	FIELDCAL_PYTHON=$(CURDIR)/$(VENV)/bin/python FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace
+	FIELDCAL_TEST_PG_URL=$$(.ci/postgres.sh) FIELDCAL_PYTHON=$(CURDIR)/$(VENV)/bin/python FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace
 
 bench: build
 	$(CARGO) run --release -p fieldcal -- bench record --seconds 60

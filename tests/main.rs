@@ -4,3 +4,4 @@ mod analyze;
 mod damaged;
 mod interop;
 mod recorder;
+mod service;

@@ -94,3 +94,23 @@ impl Table {
         Ok((0..s.len()).map(|i| s.get(i).unwrap_or("").to_string()).collect())
     }
 }
+
+impl Table {
+    /// Rows as JSON objects: numeric columns as numbers (empty cells null), the rest as text.
+    pub fn to_json_rows(&self) -> Vec<serde_json::Map<String, serde_json::Value>> {
+        let names: Vec<String> = self.df.get_column_names().iter().map(|c| c.to_string()).collect();
+        let cols: Vec<Vec<serde_json::Value>> = names
+            .iter()
+            .map(|n| {
+                let col = self.df.column(n).expect("listed column");
+                let as_f64 = if col.dtype().is_primitive_numeric() { col.cast(&DataType::Float64).ok() } else { None };
+                match as_f64.as_ref().and_then(|c| c.f64().ok()) {
+                    // NaN and missing both become null (JSON has no NaN).
+                    Some(v) => (0..v.len()).map(|i| v.get(i).filter(|x| x.is_finite()).map_or(serde_json::Value::Null, serde_json::Value::from)).collect(),
+                    None => self.strs(n).unwrap_or_default().into_iter().map(serde_json::Value::from).collect(),
+                }
+            })
+            .collect();
+        (0..self.df.height()).map(|i| names.iter().zip(&cols).map(|(n, c)| (n.clone(), c.get(i).cloned().unwrap_or(serde_json::Value::Null))).collect()).collect()
+    }
+}

@@ -58,37 +58,9 @@ pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
         analyses.push(serde_json::to_value(&a)?);
     }
     for ((kind, robot), paths) in &groups {
-        let started = Instant::now();
-        match kind.as_str() {
-            "laser_box" => {
-                eprintln!("analysing {} laser_box recording(s) of {robot}: extracting beams, searching the effect catalogue, comparing compensations…", paths.len());
-                let (mut a, tables) = laser::analyze(paths, &LaserOptions::default())?;
-                let dir = out.join(format!("{robot}-laser_box"));
-                a.header.tables = laser::report::write_tables(&tables, &dir)?;
-                let scans: usize = a.header.recordings.iter().map(|r| r.scans).sum();
-                eprintln!("  done in {:.1} s ({} scans, {} beams); tables in {}", started.elapsed().as_secs_f64(), scans, tables.beams.len(), dir.display());
-                a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
-                let text = render_laser(&a);
-                std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
-                std::fs::write(dir.join("report.txt"), &text)?;
-                texts.push(text);
-                analyses.push(serde_json::to_value(&a)?);
-            }
-            "odometry_runs" => {
-                eprintln!("analysing {} odometry_runs recording(s) of {robot}: extracting runs, searching the effect catalogue…", paths.len());
-                let mut a = odometry::analyze(paths, &Criteria::default())?;
-                let dir = out.join(format!("{robot}-odometry_runs"));
-                a.header.tables = odometry::write_tables(&a, &dir)?;
-                eprintln!("  done in {:.1} s ({} runs); tables in {}", started.elapsed().as_secs_f64(), a.runs.len(), dir.display());
-                a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
-                let text = render_odometry(&a);
-                std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
-                std::fs::write(dir.join("report.txt"), &text)?;
-                texts.push(text);
-                analyses.push(serde_json::to_value(&a)?);
-            }
-            other => bail!("analysis of `{other}` trials is not implemented yet ({} recording(s) of {robot}); laser_box and odometry_runs are", paths.len()),
-        }
+        let (doc, text) = run_group(kind, robot, paths, out)?;
+        texts.push(text);
+        analyses.push(doc);
     }
     if json {
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "analyses": analyses }))?);
@@ -98,6 +70,45 @@ pub fn analyze(files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Analyse one (kind, robot) group of recordings: tables, findings.json and report.txt into
+/// `out/ROBOT-KIND/`; returns the JSON document and the text report.
+pub fn run_group(kind: &str, robot: &str, paths: &[PathBuf], out: &Path) -> Result<(serde_json::Value, String)> {
+    let started = Instant::now();
+    match kind {
+        "laser_box" => {
+            eprintln!("analysing {} laser_box recording(s) of {robot}: extracting beams, searching the effect catalogue, comparing compensations…", paths.len());
+            let (mut a, tables) = laser::analyze(paths, &LaserOptions::default())?;
+            let dir = out.join(format!("{robot}-laser_box"));
+            a.header.tables = laser::report::write_tables(&tables, &dir)?;
+            let scans: usize = a.header.recordings.iter().map(|r| r.scans).sum();
+            eprintln!("  done in {:.1} s ({} scans, {} beams); tables in {}", started.elapsed().as_secs_f64(), scans, tables.beams.len(), dir.display());
+            a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
+            let text = render_laser(&a);
+            std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
+            std::fs::write(dir.join("report.txt"), &text)?;
+            Ok((serde_json::to_value(&a)?, text))
+        }
+        "odometry_runs" => {
+            eprintln!("analysing {} odometry_runs recording(s) of {robot}: extracting runs, searching the effect catalogue…", paths.len());
+            let mut a = odometry::analyze(paths, &Criteria::default())?;
+            let dir = out.join(format!("{robot}-odometry_runs"));
+            a.header.tables = odometry::write_tables(&a, &dir)?;
+            eprintln!("  done in {:.1} s ({} runs); tables in {}", started.elapsed().as_secs_f64(), a.runs.len(), dir.display());
+            a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
+            let text = render_odometry(&a);
+            std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
+            std::fs::write(dir.join("report.txt"), &text)?;
+            Ok((serde_json::to_value(&a)?, text))
+        }
+        other => bail!("analysis of `{other}` trials is not implemented yet ({} recording(s) of {robot}); laser_box and odometry_runs are", paths.len()),
+    }
+}
+
+/// Kind and robot of a recording (for grouping), from its metadata.
+pub fn recording_kind(path: &Path) -> Result<(String, String)> {
+    kind_of(path).map(|(k, r)| (k.as_str().to_string(), r))
 }
 
 fn mm(m: f64) -> String {

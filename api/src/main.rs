@@ -1,8 +1,10 @@
-//! `fieldcal`: record, publish, inspect and simulate trial recordings; benchmarks.
+//! `fieldcal`: record, publish, inspect and simulate trial recordings; analyse them; the
+//! service (store, HTTP API, jobs, nightly reanalysis, report); benchmarks.
 
 mod bench;
 mod cli_analyze;
 mod cli_record;
+mod service;
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -63,11 +65,66 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Serve the HTTP API and report, run queued jobs and the scheduled reanalysis.
+    Serve {
+        #[command(flatten)]
+        svc: ServiceArgs,
+        /// Address to listen on (default 127.0.0.1:8080).
+        #[arg(long)]
+        listen: Option<String>,
+        /// Reanalysis schedule, cron with seconds in UTC (default `0 0 2 * * *`, nightly 02:00); `off` disables it.
+        #[arg(long)]
+        schedule: Option<String>,
+        /// Upload size limit in MiB (default 4096).
+        #[arg(long)]
+        max_upload_mb: Option<u64>,
+    },
+    /// Store local recordings as an upload would (validated, by content hash).
+    Ingest {
+        #[command(flatten)]
+        svc: ServiceArgs,
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
+    /// Recompute everything now (or one robot), as the nightly schedule does.
+    Reanalyze {
+        #[command(flatten)]
+        svc: ServiceArgs,
+        #[arg(long)]
+        robot: Option<String>,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
         what: bench::BenchWhat,
     },
+}
+
+/// Where the service keeps its data.
+#[derive(clap::Args)]
+struct ServiceArgs {
+    /// Service config (TOML: listen, data_dir, database_url, schedule, max_upload_mb, token).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Data directory (recordings, tables, the SQLite store, the token); default fieldcal-data.
+    #[arg(long)]
+    data: Option<PathBuf>,
+    /// Store URL (sqlite://… or postgres://…); also DATABASE_URL.
+    #[arg(long)]
+    database_url: Option<String>,
+}
+
+impl ServiceArgs {
+    fn config(&self) -> Result<service::Config> {
+        let mut c = service::Config::load(self.config.as_deref())?;
+        if let Some(d) = &self.data {
+            c.data_dir = d.clone();
+        }
+        if let Some(u) = &self.database_url {
+            c.database_url = Some(u.clone());
+        }
+        Ok(c)
+    }
 }
 
 fn main() -> ExitCode {
@@ -78,6 +135,20 @@ fn main() -> ExitCode {
         Command::Inspect { files, json } => inspect_files(&files, json),
         Command::Simulate { kind, seed, out, effects, scenario } => simulate(&kind, seed, &out, effects, scenario),
         Command::Analyze { files, out, json } => cli_analyze::analyze(&files, &out, json),
+        Command::Serve { svc, listen, schedule, max_upload_mb } => svc.config().and_then(|mut c| {
+            if let Some(l) = listen {
+                c.listen = l;
+            }
+            if let Some(s) = schedule {
+                c.schedule = if s == "off" { String::new() } else { s };
+            }
+            if let Some(m) = max_upload_mb {
+                c.max_upload_mb = m;
+            }
+            service::serve(c)
+        }),
+        Command::Ingest { svc, files } => svc.config().and_then(|c| service::ingest(c, &files)),
+        Command::Reanalyze { svc, robot } => svc.config().and_then(|c| service::reanalyze(c, robot)),
         Command::Bench { what } => bench::run(what),
     };
     match result {

@@ -95,3 +95,117 @@ pub fn run_fieldcal(args: &[&str]) -> (i32, String, String) {
     let out = Command::new(fieldcal_bin()).args(args).output().expect("running fieldcal");
     (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
+
+/// A running `fieldcal serve` on a free loopback port, killed when dropped.
+pub struct Server {
+    pub child: std::process::Child,
+    pub base: String,
+    pub log: std::sync::Arc<std::sync::Mutex<String>>,
+}
+
+pub const TEST_TOKEN: &str = "test-token-0123456789";
+
+impl Server {
+    /// Start the service on `data` (and `database_url`, else SQLite in `data`).
+    pub fn start(data: &Path, database_url: Option<&str>) -> Server {
+        use std::io::BufRead;
+        let mut cmd = Command::new(fieldcal_bin());
+        cmd.args(["serve", "--listen", "127.0.0.1:0", "--schedule", "off", "--data"]).arg(data);
+        cmd.env("FIELDCAL_TOKEN", TEST_TOKEN).env_remove("DATABASE_URL");
+        if let Some(u) = database_url {
+            cmd.env("DATABASE_URL", u);
+        }
+        cmd.stderr(std::process::Stdio::piped()).stdout(std::process::Stdio::null());
+        let mut child = cmd.spawn().expect("starting fieldcal serve");
+        let stderr = child.stderr.take().expect("piped");
+        let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let (tx, rx) = std::sync::mpsc::channel();
+        let l = log.clone();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                if let Some(rest) = line.strip_prefix("fieldcal service on ") {
+                    let _ = tx.send(rest.split_whitespace().next().unwrap_or("").to_string());
+                }
+                l.lock().unwrap().push_str(&line);
+                l.lock().unwrap().push('\n');
+            }
+        });
+        let base = rx.recv_timeout(std::time::Duration::from_secs(60)).unwrap_or_else(|_| panic!("the service did not start: {}", log.lock().unwrap()));
+        Server { child, base, log }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// (status, headers lookup, body) of a request; never panics on 4xx/5xx.
+    pub fn request(&self, method: &str, path: &str, token: Option<&str>, body: Option<&[u8]>, headers: &[(&str, &str)]) -> Reply {
+        let mut req = ureq::request(method, &self.url(path));
+        if let Some(t) = token {
+            req = req.set("Authorization", &format!("Bearer {t}"));
+        }
+        for (k, v) in headers {
+            req = req.set(k, v);
+        }
+        let res = match body {
+            Some(b) => req.send_bytes(b),
+            None => req.call(),
+        };
+        let resp = match res {
+            Ok(r) => r,
+            Err(ureq::Error::Status(_, r)) => r,
+            Err(e) => panic!("{method} {path}: {e}\nservice log:\n{}", self.log.lock().unwrap()),
+        };
+        let status = resp.status();
+        let etag = resp.header("ETag").map(str::to_string);
+        let content_type = resp.header("Content-Type").map(str::to_string);
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut resp.into_reader(), &mut bytes).expect("reading body");
+        Reply { status, etag, content_type, bytes }
+    }
+
+    pub fn get(&self, path: &str) -> Reply {
+        self.request("GET", path, None, None, &[])
+    }
+
+    pub fn kill(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub struct Reply {
+    pub status: u16,
+    pub etag: Option<String>,
+    pub content_type: Option<String>,
+    pub bytes: Vec<u8>,
+}
+
+impl Reply {
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::from_slice(&self.bytes).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.bytes)))
+    }
+}
+
+/// Simulate a trial with `fieldcal simulate` into `out`.
+pub fn simulate(kind: &str, seed: u64, effects: &[&str], out: &Path) {
+    let mut args = vec!["simulate", kind, "--seed"];
+    let seed = seed.to_string();
+    args.push(&seed);
+    for e in effects {
+        args.push("--effect");
+        args.push(e);
+    }
+    args.push("--out");
+    let o = out.to_str().unwrap().to_string();
+    args.push(&o);
+    let (code, _, err) = run_fieldcal(&args);
+    assert_eq!(code, 0, "{err}");
+}

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Start the local PostgreSQL server (Debian's `postgresql` package, installed by `make setup`)
+# for the store tests, make sure the test role exists, and print the admin URL the tests use
+# (FIELDCAL_TEST_PG_URL). Idempotent: a running server is left as it is.
+set -euo pipefail
+as_postgres() { if [ "$(id -u)" = 0 ]; then runuser -u postgres -- "$@"; else sudo -u postgres "$@"; fi; }
+SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
+if ! pg_lsclusters -h 2>/dev/null | grep -q .; then
+  ver=$(ls /usr/lib/postgresql | sort -V | tail -1)
+  $SUDO pg_createcluster "$ver" main >/dev/null
+fi
+read -r ver name port status _ < <(pg_lsclusters -h | head -1)
+if [ "$status" != online ]; then
+  $SUDO pg_ctlcluster "$ver" "$name" start
+fi
+for _ in $(seq 1 50); do as_postgres psql -p "$port" -Atqc 'select 1' >/dev/null 2>&1 && break; sleep 0.2; done
+as_postgres psql -p "$port" -v ON_ERROR_STOP=1 -Atqc \
+  "DO \$\$ BEGIN IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = 'fieldcal') THEN CREATE ROLE fieldcal LOGIN SUPERUSER PASSWORD 'fieldcal'; END IF; END \$\$;" >/dev/null
+echo "postgres://fieldcal:fieldcal@127.0.0.1:$port/postgres"

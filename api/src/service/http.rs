@@ -1,0 +1,343 @@
+//! The HTTP API (axum). Errors are JSON `{"error": …, "field": …}`; 5xx bodies carry no
+//! internals (the log has them, under the same id).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use axum::body::Body;
+use axum::extract::{DefaultBodyLimit, Path as UrlPath, Query, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use futures_util::StreamExt;
+use serde::Deserialize;
+use sha2::{Digest, Sha256};
+use tokio::io::AsyncWriteExt;
+
+use super::jobs::{self, hex, new_job_id, random_id};
+use super::store::{canonical_time, Store};
+
+pub struct AppState {
+    pub store: Store,
+    pub data_dir: PathBuf,
+    pub token: String,
+    pub max_upload_bytes: u64,
+    pub wake: Arc<tokio::sync::Notify>,
+}
+
+type S = State<Arc<AppState>>;
+
+#[derive(Debug)]
+pub struct ApiError {
+    status: StatusCode,
+    message: String,
+    field: Option<String>,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, message: impl Into<String>, field: Option<&str>) -> Self {
+        ApiError { status, message: message.into(), field: field.map(str::to_string) }
+    }
+}
+
+impl From<anyhow::Error> for ApiError {
+    fn from(e: anyhow::Error) -> Self {
+        let id = random_id();
+        eprintln!("internal error {id}: {e:#}");
+        ApiError { status: StatusCode::INTERNAL_SERVER_ERROR, message: format!("internal error (id {id}; details are in the service log)"), field: None }
+    }
+}
+
+impl From<std::io::Error> for ApiError {
+    fn from(e: std::io::Error) -> Self {
+        anyhow::Error::from(e).into()
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let mut body = serde_json::json!({ "error": self.message });
+        if let Some(f) = self.field {
+            body["field"] = f.into();
+        }
+        let mut r = (self.status, Json(body)).into_response();
+        if self.status == StatusCode::UNAUTHORIZED {
+            r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        r
+    }
+}
+
+type ApiResult<T> = Result<T, ApiError>;
+
+fn authorize(s: &AppState, headers: &HeaderMap) -> ApiResult<()> {
+    let got = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+    match got {
+        Some(t) if constant_time_eq(t.trim().as_bytes(), s.token.as_bytes()) => Ok(()),
+        Some(_) => Err(ApiError::new(StatusCode::UNAUTHORIZED, "the bearer token is not valid", Some("Authorization"))),
+        None => Err(ApiError::new(StatusCode::UNAUTHORIZED, "write endpoints need `Authorization: Bearer TOKEN` (printed at the service's first start, kept in DATA/token)", Some("Authorization"))),
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+pub fn router(state: Arc<AppState>) -> Router {
+    Router::new()
+        .route("/v1/openapi.json", get(openapi))
+        .route("/v1/recordings", post(upload).get(list_recordings).layer(DefaultBodyLimit::disable()))
+        .route("/v1/recordings/{id}", get(get_recording))
+        .route("/v1/jobs", post(create_job).get(list_jobs))
+        .route("/v1/jobs/{id}", get(get_job))
+        .route("/v1/robots/{robot}/calibration", get(calibration))
+        .route("/v1/robots/{robot}/calibration/{name}", get(calibration_at))
+        .route("/v1/robots/{robot}/calibration/{name}/history", get(calibration_history))
+        .route("/v1/tables", get(list_tables))
+        .route("/v1/tables/{name}", get(get_table))
+        .route("/v1/findings", get(findings))
+        .route("/report", get(report))
+        .route("/", get(|| async { axum::response::Redirect::to("/report") }))
+        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint; see /v1/openapi.json", None) })
+        .with_state(state)
+}
+
+async fn openapi() -> Json<serde_json::Value> {
+    Json(super::openapi::document())
+}
+
+/// Streamed upload: written to `DATA/incoming/*.part` while hashed, refused beyond the size
+/// limit, validated, then moved under its content hash. Nothing is stored on any refusal.
+async fn upload(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+    authorize(&s, &headers)?;
+    if let Some(len) = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok()) {
+        if len > s.max_upload_bytes {
+            return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("the upload is {len} bytes; the limit is {} bytes", s.max_upload_bytes), Some("Content-Length")));
+        }
+    }
+    let incoming = s.data_dir.join("incoming");
+    tokio::fs::create_dir_all(&incoming).await?;
+    let tmp = incoming.join(format!("{}.part", random_id()));
+    let mut file = tokio::fs::File::create(&tmp).await?;
+    let mut hasher = Sha256::new();
+    let mut size = 0u64;
+    let mut stream = body.into_data_stream();
+    let outcome: ApiResult<()> = async {
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, format!("the upload was interrupted: {e}"), Some("body")))?;
+            size += chunk.len() as u64;
+            if size > s.max_upload_bytes {
+                return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("the upload exceeds the limit of {} bytes", s.max_upload_bytes), Some("body")));
+            }
+            hasher.update(&chunk);
+            file.write_all(&chunk).await?;
+        }
+        file.flush().await?;
+        file.sync_all().await?;
+        Ok(())
+    }
+    .await;
+    drop(file);
+    if let Err(e) = outcome {
+        let _ = tokio::fs::remove_file(&tmp).await;
+        return Err(e);
+    }
+    if size == 0 {
+        let _ = tokio::fs::remove_file(&tmp).await;
+        return Err(ApiError::new(StatusCode::BAD_REQUEST, "the body is empty; send the MCAP file as the request body", Some("body")));
+    }
+    let hash = hex(&hasher.finalize());
+    match jobs::admit(&s.store, &s.data_dir, &tmp, &hash, size).await? {
+        Ok((row, new)) => {
+            let mut r = (if new { StatusCode::CREATED } else { StatusCode::OK }, Json(serde_json::json!({ "recording": row, "new": new }))).into_response();
+            r.headers_mut().insert(header::LOCATION, HeaderValue::from_str(&format!("/v1/recordings/{}", row.id)).expect("hex"));
+            Ok(r)
+        }
+        Err(rej) => Err(ApiError { status: StatusCode::from_u16(rej.status).unwrap_or(StatusCode::UNPROCESSABLE_ENTITY), message: rej.message, field: rej.field }),
+    }
+}
+
+#[derive(Deserialize)]
+struct RobotQuery {
+    robot: Option<String>,
+}
+
+async fn list_recordings(State(s): S, Query(q): Query<RobotQuery>) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(serde_json::json!({ "recordings": s.store.recordings(q.robot.as_deref()).await? })))
+}
+
+async fn get_recording(State(s): S, UrlPath(id): UrlPath<String>) -> ApiResult<Json<serde_json::Value>> {
+    let r = s.store.recording(&id).await?.ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no recording {id}"), Some("id")))?;
+    Ok(Json(serde_json::json!({ "recording": r, "validation": s.store.validation(&id).await? })))
+}
+
+async fn create_job(State(s): S, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
+    authorize(&s, &headers)?;
+    let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, format!("the body is not JSON: {e}"), Some("body")))?;
+    let obj = v.as_object().ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "the body must be an object: {\"recordings\": [ids]}, {\"robot\": name} or {\"all\": true}", Some("body")))?;
+    if let Some(k) = obj.keys().find(|k| !["recordings", "robot", "all"].contains(&k.as_str())) {
+        return Err(ApiError::new(StatusCode::BAD_REQUEST, format!("unknown field `{k}`; known: recordings, robot, all"), Some(k)));
+    }
+    let request = if let Some(ids) = obj.get("recordings") {
+        let ids = ids.as_array().filter(|a| !a.is_empty()).ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "`recordings` must be a non-empty array of recording ids", Some("recordings")))?;
+        for (i, id) in ids.iter().enumerate() {
+            let id = id.as_str().ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "recording ids are strings", Some(&format!("recordings[{i}]"))))?;
+            if s.store.recording(id).await?.is_none() {
+                return Err(ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("no recording {id}"), Some(&format!("recordings[{i}]"))));
+            }
+        }
+        serde_json::json!({ "recordings": ids })
+    } else if let Some(robot) = obj.get("robot") {
+        let robot = robot.as_str().ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "`robot` is a string", Some("robot")))?;
+        if s.store.recordings(Some(robot)).await?.is_empty() {
+            return Err(ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("no recordings of robot {robot}"), Some("robot")));
+        }
+        serde_json::json!({ "robot": robot })
+    } else if obj.get("all") == Some(&serde_json::Value::Bool(true)) {
+        serde_json::json!({ "all": true })
+    } else {
+        return Err(ApiError::new(StatusCode::BAD_REQUEST, "say what to analyse: {\"recordings\": [ids]}, {\"robot\": name} or {\"all\": true}", Some("body")));
+    };
+    let id = new_job_id();
+    s.store.create_job(&id, &request).await?;
+    s.wake.notify_one();
+    let job = s.store.job(&id).await?;
+    let mut r = (StatusCode::ACCEPTED, Json(serde_json::json!({ "job": job }))).into_response();
+    r.headers_mut().insert(header::LOCATION, HeaderValue::from_str(&format!("/v1/jobs/{id}")).expect("ascii"));
+    Ok(r)
+}
+
+async fn list_jobs(State(s): S) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(serde_json::json!({ "jobs": s.store.jobs().await? })))
+}
+
+async fn get_job(State(s): S, UrlPath(id): UrlPath<String>) -> ApiResult<Json<serde_json::Value>> {
+    let j = s.store.job(&id).await?.ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no job {id}"), Some("id")))?;
+    Ok(Json(serde_json::json!({ "job": j })))
+}
+
+/// A JSON response with a strong ETag over its bytes; 304 when the client has it.
+fn with_etag(headers: &HeaderMap, value: serde_json::Value) -> Response {
+    let body = serde_json::to_vec(&value).expect("serialisable");
+    let tag = format!("\"{}\"", &hex(&Sha256::digest(&body))[..32]);
+    let hit = headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok()).is_some_and(|v| v.split(',').any(|t| t.trim() == tag || t.trim() == "*"));
+    let mut r = if hit { StatusCode::NOT_MODIFIED.into_response() } else { ([(header::CONTENT_TYPE, "application/json")], body).into_response() };
+    r.headers_mut().insert(header::ETAG, HeaderValue::from_str(&tag).expect("hex"));
+    r.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    r
+}
+
+async fn calibration(State(s): S, headers: HeaderMap, UrlPath(robot): UrlPath<String>) -> ApiResult<Response> {
+    let c = s.store.constants_in_force(&robot).await?;
+    if c.is_empty() && !s.store.robots().await?.contains(&robot) {
+        return Err(ApiError::new(StatusCode::NOT_FOUND, format!("no robot {robot}"), Some("robot")));
+    }
+    Ok(with_etag(&headers, serde_json::json!({ "robot": robot, "constants": c })))
+}
+
+#[derive(Deserialize)]
+struct AtQuery {
+    at: Option<String>,
+}
+
+async fn calibration_at(State(s): S, headers: HeaderMap, UrlPath((robot, name)): UrlPath<(String, String)>, Query(q): Query<AtQuery>) -> ApiResult<Response> {
+    let at = match &q.at {
+        Some(t) => Some(canonical_time(humantime::parse_rfc3339_weak(t).map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, format!("`{t}` is not an RFC 3339 time: {e}"), Some("at")))?)),
+        None => None,
+    };
+    let c = s.store.constant_at(&robot, &name, at.as_deref()).await?.ok_or_else(|| {
+        ApiError::new(StatusCode::NOT_FOUND, match &q.at { Some(t) => format!("no version of {name} for {robot} was in force at {t}"), None => format!("no constant {name} for {robot}") }, Some(if q.at.is_some() { "at" } else { "name" }))
+    })?;
+    Ok(with_etag(&headers, serde_json::to_value(c).map_err(anyhow::Error::from)?))
+}
+
+async fn calibration_history(State(s): S, UrlPath((robot, name)): UrlPath<(String, String)>) -> ApiResult<Json<serde_json::Value>> {
+    let versions = s.store.constant_history(&robot, &name).await?;
+    if versions.is_empty() {
+        return Err(ApiError::new(StatusCode::NOT_FOUND, format!("no constant {name} for {robot}"), Some("name")));
+    }
+    Ok(Json(serde_json::json!({ "robot": robot, "name": name, "versions": versions, "drift": s.store.drift(&robot, &name).await? })))
+}
+
+/// Tables of the newest analyses: name → (robot, kind, parquet path, csv path).
+async fn tables(s: &AppState) -> ApiResult<Vec<(String, String, String, PathBuf, PathBuf)>> {
+    let mut out = Vec::new();
+    for (robot, kind, _doc, tables) in s.store.latest_analyses().await? {
+        for (name, p) in tables.as_object().into_iter().flatten() {
+            let Some(p) = p.as_str() else { continue };
+            if !p.ends_with(".parquet") {
+                continue;
+            }
+            let pq = s.data_dir.join(p);
+            out.push((name.clone(), robot.clone(), kind.clone(), pq.clone(), pq.with_extension("csv")));
+        }
+    }
+    Ok(out)
+}
+
+async fn list_tables(State(s): S) -> ApiResult<Json<serde_json::Value>> {
+    let t: Vec<serde_json::Value> = tables(&s).await?.into_iter().map(|(n, r, k, _, _)| serde_json::json!({ "name": n, "robot": r, "kind": k, "formats": ["csv", "parquet", "json"] })).collect();
+    Ok(Json(serde_json::json!({ "tables": t })))
+}
+
+#[derive(Deserialize)]
+struct TableQuery {
+    format: Option<String>,
+    robot: Option<String>,
+}
+
+async fn get_table(State(s): S, UrlPath(name): UrlPath<String>, Query(q): Query<TableQuery>) -> ApiResult<Response> {
+    let all = tables(&s).await?;
+    let matching: Vec<_> = all.iter().filter(|t| t.0 == name && q.robot.as_ref().is_none_or(|r| &t.1 == r)).collect();
+    let t = match matching.as_slice() {
+        [] => return Err(ApiError::new(StatusCode::NOT_FOUND, format!("no table {name}{}; GET /v1/tables lists them", q.robot.as_ref().map(|r| format!(" for robot {r}")).unwrap_or_default()), Some("name"))),
+        [one] => *one,
+        _ => return Err(ApiError::new(StatusCode::BAD_REQUEST, format!("table {name} exists for several robots; add ?robot=…"), Some("robot"))),
+    };
+    let format = q.format.as_deref().unwrap_or("csv");
+    match format {
+        "csv" => Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], tokio::fs::read(&t.4).await?).into_response()),
+        "parquet" => Ok(([(header::CONTENT_TYPE, "application/vnd.apache.parquet")], tokio::fs::read(&t.3).await?).into_response()),
+        "json" => {
+            let csv = t.4.clone();
+            let rows = tokio::task::spawn_blocking(move || fieldcal_analysis::measured::Table::read(&csv).map(|t| t.to_json_rows())).await.map_err(anyhow::Error::from)?.map_err(anyhow::Error::from)?;
+            Ok(Json(serde_json::json!({ "name": name, "robot": t.1, "kind": t.2, "rows": rows })).into_response())
+        }
+        other => Err(ApiError::new(StatusCode::BAD_REQUEST, format!("format `{other}`: csv, parquet or json"), Some("format"))),
+    }
+}
+
+async fn findings(State(s): S, Query(q): Query<RobotQuery>) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(serde_json::json!({ "findings": s.store.findings(q.robot.as_deref()).await? })))
+}
+
+async fn report(State(s): S) -> ApiResult<Html<String>> {
+    use super::report::*;
+    let mut sections = Vec::new();
+    let mut engine = env!("CARGO_PKG_VERSION").to_string();
+    for (robot, kind, doc, tables) in s.store.latest_analyses().await? {
+        let path = |n: &str| tables[n].as_str().map(|p| s.data_dir.join(p).with_extension("csv"));
+        if let Some(e) = doc["engine_version"].as_str() {
+            engine = e.to_string();
+        }
+        match kind.as_str() {
+            "laser_box" => sections.push(laser_section(&robot, &doc, path("laser_beam_offsets").as_deref())),
+            "odometry_runs" => sections.push(odometry_section(&robot, &doc, path("odometry_runs").as_deref())),
+            _ => {}
+        }
+        let text = match tables["report"].as_str() {
+            Some(p) => tokio::fs::read_to_string(s.data_dir.join(p)).await.ok(),
+            None => None,
+        };
+        sections.push(plain_words(text.as_deref()));
+    }
+    sections.push(findings_table(&s.store.findings(None).await?));
+    for robot in s.store.robots().await? {
+        let c = s.store.constants_in_force(&robot).await?;
+        if !c.is_empty() {
+            sections.push(constants_table(&robot, &c));
+        }
+    }
+    Ok(Html(page(&sections, &engine, &super::store::now())))
+}

@@ -1,0 +1,287 @@
+//! Admitting recordings into the store, and the analysis jobs (background worker, restart
+//! recovery, per-group failure isolation, constant versions with drift).
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use fieldcal_ingest::inspect::inspect_file;
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+
+use super::store::{now, RecordingRow, Store};
+
+/// Why a recording was refused (becomes a 4xx with `field`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Rejection {
+    pub status: u16,
+    pub message: String,
+    pub field: Option<String>,
+}
+
+impl std::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.message)?;
+        if let Some(field) = &self.field {
+            write!(f, " (field {field})")?;
+        }
+        Ok(())
+    }
+}
+
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex(&h.finalize()))
+}
+
+pub fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+/// Validate a file already written to `tmp` (under the data directory) and admit it as
+/// `recordings/HASH.mcap`. Returns the row and whether it was new. On any rejection the
+/// temporary file is removed and nothing is stored.
+pub async fn admit(store: &Store, data_dir: &Path, tmp: &Path, hash: &str, size: u64) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+    let reject = |status: u16, message: String, field: Option<String>| Ok(Err(Rejection { status, message, field }));
+    if let Some(existing) = store.recording(hash).await? {
+        let _ = std::fs::remove_file(tmp);
+        return Ok(Ok((existing, false)));
+    }
+    let t = tmp.to_path_buf();
+    let inspection = tokio::task::spawn_blocking(move || inspect_file(&t)).await?;
+    let fail = |r: Result<std::result::Result<(RecordingRow, bool), Rejection>>| {
+        let _ = std::fs::remove_file(tmp);
+        r
+    };
+    let inspection = match inspection {
+        Ok(i) => i,
+        Err(e) => return fail(reject(422, format!("not a readable MCAP recording: {e}"), Some("body".into()))),
+    };
+    if !inspection.recovery.is_intact() {
+        let what: Vec<String> = inspection.recovery.damage.iter().take(3).map(|d| format!("{d:?}")).collect();
+        return fail(reject(
+            422,
+            format!(
+                "the recording is truncated or damaged ({}{}); re-upload the complete file (`fieldcal inspect` shows what is missing)",
+                if inspection.recovery.complete { "footer present" } else { "no footer: the file ends early" },
+                if what.is_empty() { String::new() } else { format!("; {}", what.join("; ")) }
+            ),
+            Some("body".into()),
+        ));
+    }
+    if let Some(e) = inspection.errors.first() {
+        let field = match (&e.topic, &e.field) {
+            (Some(t), Some(f)) => Some(format!("{t}.{f}")),
+            (Some(t), None) => Some(t.clone()),
+            (None, Some(f)) => Some(f.clone()),
+            _ => None,
+        };
+        return fail(reject(422, format!("not a valid trial: {} ({} error(s) in all)", e.message, inspection.errors.len()), field));
+    }
+    let md = &inspection.metadata;
+    let (Some(kind), Some(robot), Some(trial_id)) = (md.get("kind"), md.get("robot"), md.get("trial_id")) else {
+        return fail(reject(422, "no fieldcal.trial metadata (kind, robot, trial_id)".into(), Some("metadata.fieldcal.trial".into())));
+    };
+    let rel = format!("recordings/{hash}.mcap");
+    let dest = data_dir.join(&rel);
+    std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
+    std::fs::rename(tmp, &dest).with_context(|| format!("moving the upload to {}", dest.display()))?;
+    let row = RecordingRow {
+        id: hash.to_string(),
+        robot: robot.clone(),
+        kind: kind.clone(),
+        trial_id: trial_id.clone(),
+        start_ns: inspection.start_ns.map(|v| v as i64),
+        end_ns: inspection.end_ns.map(|v| v as i64),
+        size_bytes: size as i64,
+        status: if inspection.warnings.is_empty() { "valid".into() } else { "valid_with_warnings".into() },
+        path: rel,
+        uploaded_at: now(),
+    };
+    let validation = serde_json::to_value(&inspection)?;
+    match store.insert_recording(&row, &validation).await {
+        Ok(new) => Ok(Ok((if new { row } else { store.recording(hash).await?.expect("exists") }, new))),
+        Err(e) => {
+            if store.recording(hash).await.ok().flatten().is_none() {
+                let _ = std::fs::remove_file(&dest);
+            }
+            Err(e)
+        }
+    }
+}
+
+/// Admit a local file (the `fieldcal ingest` path): copied under the data directory first.
+pub async fn admit_local(store: &Store, data_dir: &Path, file: &Path) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+    let incoming = data_dir.join("incoming");
+    std::fs::create_dir_all(&incoming)?;
+    let tmp = incoming.join(format!("{}.part", random_id()));
+    std::fs::copy(file, &tmp).with_context(|| format!("copying {}", file.display()))?;
+    let size = std::fs::metadata(&tmp)?.len();
+    let hash = sha256_file(&tmp)?;
+    admit(store, data_dir, &tmp, &hash, size).await
+}
+
+pub fn random_id() -> String {
+    use rand::RngCore;
+    let mut b = [0u8; 8];
+    rand::rngs::OsRng.fill_bytes(&mut b);
+    hex(&b)
+}
+
+pub fn new_job_id() -> String {
+    // Sortable by creation: time then randomness.
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    format!("job-{:013x}-{}", t.as_millis(), &random_id()[..6])
+}
+
+/// Largest number of times a job is started before it is marked failed.
+pub const MAX_ATTEMPTS: i64 = 3;
+
+/// Progress sink: the store, and optionally a terminal progress bar.
+pub type Progress = Arc<dyn Fn(f64, &str) + Send + Sync>;
+
+/// Run one claimed job to the end. Recordings that cannot be read, and groups whose
+/// analysis fails, are reported in the result; the others are analysed and stored.
+pub async fn run_job(store: &Store, data_dir: &Path, job: &super::store::JobRow, progress: Option<Progress>) -> Result<()> {
+    let report = |p: f64, stage: String| {
+        let store = store.clone();
+        let id = job.id.clone();
+        let progress = progress.clone();
+        async move {
+            if let Some(cb) = &progress {
+                cb(p, &stage);
+            }
+            let _ = store.job_progress(&id, p, &stage).await;
+        }
+    };
+    if job.attempts > MAX_ATTEMPTS {
+        store.finish_job(&job.id, "failed", &serde_json::json!({}), Some(&format!("gave up after {} attempts (the service stopped during each)", job.attempts - 1))).await?;
+        return Ok(());
+    }
+    let req = &job.request;
+    let rows: Vec<RecordingRow> = if let Some(ids) = req["recordings"].as_array() {
+        let mut v = Vec::new();
+        for id in ids.iter().filter_map(|i| i.as_str()) {
+            if let Some(r) = store.recording(id).await? {
+                v.push(r);
+            }
+        }
+        v
+    } else if let Some(robot) = req["robot"].as_str() {
+        store.recordings(Some(robot)).await?
+    } else {
+        store.recordings(None).await?
+    };
+    report(0.02, format!("checking {} recording(s)", rows.len())).await;
+    let mut failed_recordings = Vec::new();
+    let mut groups: BTreeMap<(String, String), Vec<(PathBuf, String)>> = BTreeMap::new();
+    for r in &rows {
+        let path = data_dir.join(&r.path);
+        let p = path.clone();
+        match tokio::task::spawn_blocking(move || crate::cli_analyze::recording_kind(&p)).await? {
+            Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push((path, r.id.clone())),
+            Err(e) => failed_recordings.push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") })),
+        }
+    }
+    let n = groups.len().max(1) as f64;
+    let out = data_dir.join("analyses").join(&job.id);
+    let mut results = Vec::new();
+    let mut analysed = 0;
+    for (i, ((kind, robot), recs)) in groups.iter().enumerate() {
+        report(0.05 + 0.9 * i as f64 / n, format!("analysing {kind} of {robot} ({} recording(s))", recs.len())).await;
+        let (k, r, o) = (kind.clone(), robot.clone(), out.clone());
+        let paths: Vec<PathBuf> = recs.iter().map(|(p, _)| p.clone()).collect();
+        let outcome = tokio::task::spawn_blocking(move || crate::cli_analyze::run_group(&k, &r, &paths, &o)).await?;
+        let ids: Vec<&String> = recs.iter().map(|(_, id)| id).collect();
+        match outcome {
+            Ok((doc, _text)) => {
+                let tables: BTreeMap<String, String> = doc["tables"]
+                    .as_object()
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|(k, v)| v.as_str().map(|p| (k.clone(), Path::new(p).strip_prefix(data_dir).map(|x| x.display().to_string()).unwrap_or_else(|_| p.to_string()))))
+                    .collect();
+                store.insert_analysis(&job.id, robot, kind, &doc, &serde_json::to_value(&tables)?).await?;
+                let versions = offer_constants(store, job, robot, kind, &doc, &ids).await?;
+                analysed += 1;
+                results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "analysed", "findings": doc["findings"].as_array().map_or(0, |f| f.len()), "constants": versions }));
+            }
+            Err(e) => results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "failed", "error": format!("{e:#}") })),
+        }
+    }
+    let result = serde_json::json!({ "groups": results, "failed_recordings": failed_recordings });
+    if analysed == 0 && !(groups.is_empty() && failed_recordings.is_empty()) {
+        store.finish_job(&job.id, "failed", &result, Some("no group could be analysed")).await?;
+    } else {
+        store.finish_job(&job.id, "done", &result, None).await?;
+    }
+    if let Some(cb) = &progress {
+        cb(1.0, "done");
+    }
+    Ok(())
+}
+
+fn domain(kind: &str) -> &str {
+    match kind {
+        "laser_box" => "laser",
+        "odometry_runs" => "odometry",
+        other => other,
+    }
+}
+
+/// Every finding parameter becomes a scalar constant `DOMAIN.EFFECT.KEY`.
+async fn offer_constants(store: &Store, job: &super::store::JobRow, robot: &str, kind: &str, doc: &serde_json::Value, ids: &[&String]) -> Result<Vec<serde_json::Value>> {
+    let mut out = Vec::new();
+    for f in doc["findings"].as_array().into_iter().flatten() {
+        let effect = f["effect"].as_str().unwrap_or("");
+        for (key, v) in f["parameters"].as_object().into_iter().flatten() {
+            let (Some(value), Some(ci)) = (v.as_f64(), f["ci95"][key].as_array()) else { continue };
+            let ci95 = [ci[0].as_f64().unwrap_or(f64::NAN), ci[1].as_f64().unwrap_or(f64::NAN)];
+            let name = format!("{}.{effect}.{key}", domain(kind));
+            let valid_for = doc["constants"][&name]["valid_for"].clone();
+            let valid_for = if valid_for.is_null() { serde_json::json!({ "kind": kind, "recordings": ids.len() }) } else { valid_for };
+            let provenance = serde_json::json!({ "recordings": ids, "engine_version": doc["engine_version"], "parameters": doc["criteria"], "job_id": job.id, "kind": kind });
+            let version = store.offer_constant(robot, &name, value, ci95, &valid_for, &provenance, &job.id).await?;
+            out.push(serde_json::json!({ "name": name, "value": value, "ci95": ci95, "new_version": version }));
+        }
+    }
+    Ok(out)
+}
+
+/// The background worker: claims queued jobs one at a time until `stop` is set.
+pub async fn worker(store: Store, data_dir: PathBuf, wake: Arc<tokio::sync::Notify>) {
+    loop {
+        match store.claim_job().await {
+            Ok(Some(job)) => {
+                eprintln!("job {}: started (attempt {})", job.id, job.attempts);
+                if let Err(e) = run_job(&store, &data_dir, &job, None).await {
+                    eprintln!("job {}: failed: {e:#}", job.id);
+                    let _ = store.finish_job(&job.id, "failed", &serde_json::json!({}), Some("internal error; see the service log")).await;
+                } else {
+                    eprintln!("job {}: finished", job.id);
+                }
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = wake.notified() => {}
+                    _ = tokio::time::sleep(std::time::Duration::from_secs(2)) => {}
+                }
+            }
+            Err(e) => {
+                eprintln!("job queue: {e:#}");
+                tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+            }
+        }
+    }
+}

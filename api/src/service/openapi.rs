@@ -1,0 +1,56 @@
+//! The OpenAPI 3.1 document served at `/v1/openapi.json` (written by hand, checked against
+//! the router by the integration tests).
+
+use serde_json::{json, Value};
+
+fn err() -> Value {
+    json!({ "description": "error", "content": { "application/json": { "schema": { "$ref": "#/components/schemas/Error" } } } })
+}
+
+fn ok(desc: &str, schema: Value) -> Value {
+    json!({ "description": desc, "content": { "application/json": { "schema": schema } } })
+}
+
+fn param(name: &str, inn: &str, desc: &str, required: bool) -> Value {
+    json!({ "name": name, "in": inn, "required": required, "description": desc, "schema": { "type": "string" } })
+}
+
+pub fn document() -> Value {
+    let obj = json!({ "type": "object" });
+    let secured = json!([{ "bearer": [] }]);
+    json!({
+        "openapi": "3.1.0",
+        "info": { "title": "fieldcal", "version": env!("CARGO_PKG_VERSION"), "description": "Recordings in, versioned calibration constants with intervals out. Write endpoints need a bearer token." },
+        "components": {
+            "securitySchemes": { "bearer": { "type": "http", "scheme": "bearer" } },
+            "schemas": {
+                "Error": { "type": "object", "required": ["error"], "properties": { "error": { "type": "string" }, "field": { "type": "string", "description": "the offending field, header or parameter" } } },
+                "Recording": { "type": "object", "properties": { "id": { "type": "string", "description": "SHA-256 of the file" }, "robot": { "type": "string" }, "kind": { "type": "string" }, "trial_id": { "type": "string" }, "start_ns": { "type": ["integer", "null"] }, "end_ns": { "type": ["integer", "null"] }, "size_bytes": { "type": "integer" }, "status": { "type": "string" }, "path": { "type": "string" }, "uploaded_at": { "type": "string", "format": "date-time" } } },
+                "Job": { "type": "object", "properties": { "id": { "type": "string" }, "request": { "type": "object" }, "status": { "enum": ["queued", "running", "done", "failed"] }, "progress": { "type": "number", "minimum": 0, "maximum": 1 }, "stage": { "type": "string" }, "attempts": { "type": "integer" }, "result": { "type": ["object", "null"] }, "error": { "type": ["string", "null"] }, "created_at": { "type": "string" }, "updated_at": { "type": "string" } } },
+                "ConstantVersion": { "type": "object", "properties": { "robot": { "type": "string" }, "name": { "type": "string" }, "version": { "type": "integer" }, "value": { "type": "number" }, "ci95": { "type": "array", "items": { "type": "number" }, "minItems": 2, "maxItems": 2 }, "valid_from": { "type": "string", "format": "date-time" }, "valid_for": { "type": "object" }, "provenance": { "type": "object", "description": "recordings, engine_version, parameters, job_id" } } },
+                "JobRequest": { "type": "object", "description": "exactly one of the three", "properties": { "recordings": { "type": "array", "items": { "type": "string" } }, "robot": { "type": "string" }, "all": { "type": "boolean" } } }
+            }
+        },
+        "paths": {
+            "/v1/openapi.json": { "get": { "summary": "this document", "responses": { "200": ok("OpenAPI document", obj.clone()) } } },
+            "/v1/recordings": {
+                "post": { "summary": "upload an MCAP recording (streamed; idempotent by content hash)", "security": secured, "requestBody": { "required": true, "content": { "application/octet-stream": { "schema": { "type": "string", "format": "binary" } } } },
+                    "responses": { "201": ok("stored", json!({ "type": "object", "properties": { "recording": { "$ref": "#/components/schemas/Recording" }, "new": { "type": "boolean" } } })), "200": ok("already stored", obj.clone()), "400": err(), "401": err(), "413": err(), "422": err() } },
+                "get": { "summary": "list recordings", "parameters": [param("robot", "query", "only this robot's", false)], "responses": { "200": ok("recordings", json!({ "type": "object", "properties": { "recordings": { "type": "array", "items": { "$ref": "#/components/schemas/Recording" } } } })) } }
+            },
+            "/v1/recordings/{id}": { "get": { "summary": "one recording with its validation report", "parameters": [param("id", "path", "content hash", true)], "responses": { "200": ok("recording", obj.clone()), "404": err() } } },
+            "/v1/jobs": {
+                "post": { "summary": "analyse given recordings, a robot, or everything", "security": secured, "requestBody": { "required": true, "content": { "application/json": { "schema": { "$ref": "#/components/schemas/JobRequest" } } } }, "responses": { "202": ok("queued", json!({ "type": "object", "properties": { "job": { "$ref": "#/components/schemas/Job" } } })), "400": err(), "401": err(), "422": err() } },
+                "get": { "summary": "recent jobs", "responses": { "200": ok("jobs", obj.clone()) } }
+            },
+            "/v1/jobs/{id}": { "get": { "summary": "one job with its progress", "parameters": [param("id", "path", "job id", true)], "responses": { "200": ok("job", json!({ "type": "object", "properties": { "job": { "$ref": "#/components/schemas/Job" } } })), "404": err() } } },
+            "/v1/robots/{robot}/calibration": { "get": { "summary": "the constants in force (ETag; If-None-Match gives 304)", "parameters": [param("robot", "path", "robot name", true), param("If-None-Match", "header", "a previous ETag", false)], "responses": { "200": ok("constants", json!({ "type": "object", "properties": { "robot": { "type": "string" }, "constants": { "type": "array", "items": { "$ref": "#/components/schemas/ConstantVersion" } } } })), "304": { "description": "unchanged" }, "404": err() } } },
+            "/v1/robots/{robot}/calibration/{name}": { "get": { "summary": "the version in force at a time (newest without `at`)", "parameters": [param("robot", "path", "robot name", true), param("name", "path", "constant name, e.g. odometry.direction_asymmetry.forward_scale_pct", true), param("at", "query", "RFC 3339 time", false)], "responses": { "200": ok("version", json!({ "$ref": "#/components/schemas/ConstantVersion" })), "304": { "description": "unchanged" }, "400": err(), "404": err() } } },
+            "/v1/robots/{robot}/calibration/{name}/history": { "get": { "summary": "every version and every re-estimate (drift)", "parameters": [param("robot", "path", "robot name", true), param("name", "path", "constant name", true)], "responses": { "200": ok("history", obj.clone()), "404": err() } } },
+            "/v1/tables": { "get": { "summary": "tables of the newest analyses", "responses": { "200": ok("tables", obj.clone()) } } },
+            "/v1/tables/{name}": { "get": { "summary": "one table", "parameters": [param("name", "path", "e.g. laser_beam_offsets, odometry_runs", true), param("format", "query", "csv (default), parquet or json", false), param("robot", "query", "when several robots have it", false)], "responses": { "200": { "description": "the table", "content": { "text/csv": {}, "application/vnd.apache.parquet": {}, "application/json": {} } }, "400": err(), "404": err() } } },
+            "/v1/findings": { "get": { "summary": "findings of the newest analyses", "parameters": [param("robot", "query", "only this robot's", false)], "responses": { "200": ok("findings", obj.clone()) } } },
+            "/report": { "get": { "summary": "HTML report with plots", "responses": { "200": { "description": "HTML", "content": { "text/html": {} } } } } }
+        }
+    })
+}
