@@ -1,5 +1,7 @@
 //! fieldcal-analysis: the science. The simulator ([`sim`]), the shared effect-discovery
-//! engine ([`discovery`]) and one module per domain ([`laser`]).
+//! engine ([`discovery`]), one module per domain ([`laser`], [`odometry`],
+//! [`initial_pose`]), the published tables ([`measured`]) and the common report head
+//! ([`report`]).
 //!
 //! Architecture invariant: this crate knows nothing about HTTP, SQL or MCAP framing; it reads
 //! and writes through `fieldcal-ingest` types only.
