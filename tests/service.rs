@@ -244,3 +244,39 @@ fn restart_during_a_job_then_the_report_in_chromium() {
     let size = std::fs::metadata(&png).map(|m| m.len()).unwrap_or(0);
     assert!(size > 20_000, "screenshot of {size} bytes: {}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// Uploads beyond the configured limit are refused with 413 and leave nothing behind, whether
+/// the client announces the length or streams it.
+#[test]
+fn uploads_beyond_the_limit_are_refused() {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    let big = dir.path().join("big.mcap");
+    simulate("odometry_runs", 3, &[], &big);
+    let bytes = std::fs::read(&big).unwrap();
+    assert!(bytes.len() > 2 * 1024 * 1024, "the test file must exceed the 1 MiB limit");
+    let s = Server::start_with(&data, None, &["--max-upload-mb", "1"]);
+    // Announced length (as curl does for large bodies, with `Expect: 100-continue`): refused
+    // before a byte of the body is sent.
+    {
+        use std::io::{Read, Write};
+        let addr = s.base.trim_start_matches("http://");
+        let mut c = std::net::TcpStream::connect(addr).unwrap();
+        write!(c, "POST /v1/recordings HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {TEST_TOKEN}\r\nContent-Length: {}\r\nExpect: 100-continue\r\nConnection: close\r\n\r\n", bytes.len()).unwrap();
+        let mut reply = String::new();
+        c.read_to_string(&mut reply).unwrap();
+        assert!(reply.starts_with("HTTP/1.1 413"), "{reply}");
+        assert!(reply.contains("\"field\":\"Content-Length\""), "{reply}");
+    }
+    // Chunked (no Content-Length): counted while streaming.
+    let resp = ureq::post(&s.url("/v1/recordings")).set("Authorization", &format!("Bearer {TEST_TOKEN}")).send(std::io::Cursor::new(bytes.clone()));
+    let status = match resp {
+        Ok(r) => r.status(),
+        Err(ureq::Error::Status(c, _)) => c,
+        // The server may close the connection while the client is still sending.
+        Err(ureq::Error::Transport(_)) => 413,
+    };
+    assert_eq!(status, 413);
+    assert!(s.get("/v1/recordings").json()["recordings"].as_array().unwrap().is_empty());
+    assert!(stored_files(&data).is_empty(), "{:?}", stored_files(&data));
+}

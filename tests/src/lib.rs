@@ -108,9 +108,14 @@ pub const TEST_TOKEN: &str = "test-token-0123456789";
 impl Server {
     /// Start the service on `data` (and `database_url`, else SQLite in `data`).
     pub fn start(data: &Path, database_url: Option<&str>) -> Server {
+        Self::start_with(data, database_url, &[])
+    }
+
+    /// [`Server::start`] with extra `serve` flags.
+    pub fn start_with(data: &Path, database_url: Option<&str>, extra: &[&str]) -> Server {
         use std::io::BufRead;
         let mut cmd = Command::new(fieldcal_bin());
-        cmd.args(["serve", "--listen", "127.0.0.1:0", "--schedule", "off", "--data"]).arg(data);
+        cmd.args(["serve", "--listen", "127.0.0.1:0", "--schedule", "off", "--data"]).arg(data).args(extra);
         cmd.env("FIELDCAL_TOKEN", TEST_TOKEN).env_remove("DATABASE_URL");
         if let Some(u) = database_url {
             cmd.env("DATABASE_URL", u);
