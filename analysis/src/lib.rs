@@ -14,5 +14,6 @@ pub mod measured;
 pub mod odometry;
 pub mod report;
 pub mod sim;
+pub mod stats;
 
 pub use error::{AnalysisError, Result};

@@ -86,9 +86,7 @@ pub fn run_group(kind: &str, robot: &str, paths: &[PathBuf], out: &Path) -> Resu
             eprintln!("  done in {:.1} s ({} scans, {} beams); tables in {}", started.elapsed().as_secs_f64(), scans, tables.beams.len(), dir.display());
             a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
             let text = render_laser(&a);
-            std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
-            std::fs::write(dir.join("report.txt"), &text)?;
-            Ok((serde_json::to_value(&a)?, text))
+            finish(&dir, &a, text)
         }
         "odometry_runs" => {
             eprintln!("analysing {} odometry_runs recording(s) of {robot}: extracting runs, searching the effect catalogue…", paths.len());
@@ -98,12 +96,17 @@ pub fn run_group(kind: &str, robot: &str, paths: &[PathBuf], out: &Path) -> Resu
             eprintln!("  done in {:.1} s ({} runs); tables in {}", started.elapsed().as_secs_f64(), a.runs.len(), dir.display());
             a.header.tables.insert("report".into(), dir.join("report.txt").display().to_string());
             let text = render_odometry(&a);
-            std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(&a)?)?;
-            std::fs::write(dir.join("report.txt"), &text)?;
-            Ok((serde_json::to_value(&a)?, text))
+            finish(&dir, &a, text)
         }
         other => bail!("analysis of `{other}` trials is not implemented yet ({} recording(s) of {robot}); laser_box and odometry_runs are", paths.len()),
     }
+}
+
+/// Write findings.json and report.txt beside the tables; the document and text as returned.
+fn finish(dir: &Path, analysis: &impl serde::Serialize, text: String) -> Result<(serde_json::Value, String)> {
+    std::fs::write(dir.join("findings.json"), serde_json::to_vec_pretty(analysis)?)?;
+    std::fs::write(dir.join("report.txt"), &text)?;
+    Ok((serde_json::to_value(analysis)?, text))
 }
 
 /// Kind and robot of a recording (for grouping), from its metadata.

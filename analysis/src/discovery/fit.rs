@@ -159,7 +159,7 @@ fn robust_covariance(lm: &Lm<'_>, params: &[f64], r: &DVector<f64>) -> (Vec<f64>
 
 #[cfg(test)]
 mod tests {
-    use super::super::{Candidate, ParamSpec, Problem};
+    use super::super::{Candidate, ParamSpec, Problem, ProblemData};
     use super::*;
 
     /// y = a + b·x over groups, with a per-group random shift the model does not know.
@@ -172,20 +172,8 @@ mod tests {
     }
 
     impl Problem for Line {
-        fn observed(&self) -> &[f64] {
-            &self.y
-        }
-        fn weights(&self) -> &[f64] {
-            &self.w
-        }
-        fn groups(&self) -> &[u32] {
-            &self.g
-        }
-        fn n_groups(&self) -> usize {
-            20
-        }
-        fn candidates(&self) -> &[Candidate] {
-            &self.cands
+        fn data(&self) -> ProblemData<'_> {
+            ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: 20, candidates: &self.cands }
         }
         fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
             out.fill(0.0);

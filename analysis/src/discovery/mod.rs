@@ -54,16 +54,39 @@ pub struct Candidate {
     pub params: Vec<ParamSpec>,
 }
 
+/// What every [`Problem`] hands the engine besides its forward model.
+#[derive(Clone, Copy)]
+pub struct ProblemData<'a> {
+    pub observed: &'a [f64],
+    pub weights: &'a [f64],
+    pub groups: &'a [u32],
+    pub n_groups: usize,
+    pub candidates: &'a [Candidate],
+}
+
 /// What a domain gives the engine.
 pub trait Problem: Sync {
+    /// The observations, their weights and groups, and the catalogue (borrowed from the
+    /// domain's own columns).
+    fn data(&self) -> ProblemData<'_>;
     /// Observed values, one per observation.
-    fn observed(&self) -> &[f64];
+    fn observed(&self) -> &[f64] {
+        self.data().observed
+    }
     /// Weight of each observation (e.g. the number of scans averaged into it).
-    fn weights(&self) -> &[f64];
+    fn weights(&self) -> &[f64] {
+        self.data().weights
+    }
     /// Group of each observation, in `0..n_groups()`.
-    fn groups(&self) -> &[u32];
-    fn n_groups(&self) -> usize;
-    fn candidates(&self) -> &[Candidate];
+    fn groups(&self) -> &[u32] {
+        self.data().groups
+    }
+    fn n_groups(&self) -> usize {
+        self.data().n_groups
+    }
+    fn candidates(&self) -> &[Candidate] {
+        self.data().candidates
+    }
     /// Predict every observation under the model made of `effects` (indices into
     /// `candidates()`), whose parameters are concatenated in that order in `params`.
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]);
@@ -72,11 +95,11 @@ pub trait Problem: Sync {
     fn nests(&self, _general: usize, _special: usize) -> bool {
         false
     }
-    /// Which extra measurements would separate two candidates the design cannot tell apart.
     /// The paired test's statistic; the default suits groups with many observations.
     fn paired_statistic(&self) -> PairedStatistic {
         PairedStatistic::LogRatio
     }
+    /// Which extra measurements would separate two candidates the design cannot tell apart.
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let c = self.candidates();
         format!("add poses or runs along which {} and {} predict different errors", c[a].name, c[b].name)

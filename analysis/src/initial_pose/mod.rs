@@ -25,8 +25,8 @@ mod tests;
 
 use serde::Serialize;
 
-use crate::discovery::{self, Candidate, Criteria, ParamSpec, Problem};
-use crate::laser::estimate::t95;
+use crate::discovery::{self, Candidate, Criteria, ParamSpec, Problem, ProblemData};
+use crate::stats::{summary, t95, Summary};
 use crate::measured::{Table, TableKind};
 use crate::report::{AnalysisHeader, RecordingUsed};
 use crate::{AnalysisError, Result};
@@ -176,20 +176,8 @@ impl PoseProblem {
 }
 
 impl Problem for PoseProblem {
-    fn observed(&self) -> &[f64] {
-        &self.y
-    }
-    fn weights(&self) -> &[f64] {
-        &self.w
-    }
-    fn groups(&self) -> &[u32] {
-        &self.g
-    }
-    fn n_groups(&self) -> usize {
-        self.drives.len()
-    }
-    fn candidates(&self) -> &[Candidate] {
-        &self.cands
+    fn data(&self) -> ProblemData<'_> {
+        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.drives.len(), candidates: &self.cands }
     }
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let (mut diff, mut common) = (0.0, 0.0);
@@ -217,23 +205,6 @@ impl Problem for PoseProblem {
     fn separation_hint(&self, _a: usize, _b: usize) -> String {
         "drives on each estimator alone (tables 5.1 and 5.2) as well as on their mean".into()
     }
-}
-
-/// Mean, standard deviation, count and 95 % t interval of a sample.
-#[derive(Debug, Clone, Serialize)]
-pub struct Summary {
-    pub mean: f64,
-    pub sd: f64,
-    pub n: usize,
-    pub ci95: [f64; 2],
-}
-
-pub fn summary(v: &[f64]) -> Summary {
-    let n = v.len() as f64;
-    let mean = v.iter().sum::<f64>() / n;
-    let sd = if n > 1.0 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { f64::NAN };
-    let h = t95(n - 1.0) * sd / n.sqrt();
-    Summary { mean, sd, n: v.len(), ci95: [mean - h, mean + h] }
 }
 
 /// One estimator's heading error, from the drives on it alone.

@@ -10,23 +10,7 @@ use serde::Serialize;
 
 use super::extract::{BeamTable, LaserTrial};
 use super::model::LaserProblem;
-
-/// Two-sided 95 % Student t quantile: exact for ν = 1, 2; a third-order Cornish–Fisher
-/// expansion above (within 0.03 at ν = 3, 0.005 from ν = 5).
-pub fn t95(dof: f64) -> f64 {
-    let z: f64 = 1.959964;
-    if dof < 1.0 {
-        return f64::NAN;
-    }
-    if dof < 1.5 {
-        return 12.706;
-    }
-    if dof < 2.5 {
-        return 4.303;
-    }
-    let v = dof;
-    z + (z.powi(3) + z) / (4.0 * v) + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * v * v) + (3.0 * z.powi(7) + 19.0 * z.powi(5) + 17.0 * z.powi(3) - 15.0 * z) / (384.0 * v.powi(3))
-}
+use crate::stats::t95;
 
 /// Residual (measured − expected) of each (pose, beam) row of `p`, in metres.
 pub fn residuals(p: &LaserProblem) -> Vec<f64> {
@@ -325,13 +309,6 @@ pub fn wall_fits(trials: &[LaserTrial], table: &BeamTable, name: &str, offset_of
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn t_quantiles_match_tables() {
-        for (dof, t, tol) in [(1.0, 12.706, 1e-3), (3.0, 3.182, 0.03), (5.0, 2.571, 0.005), (10.0, 2.228, 0.005), (30.0, 2.042, 0.005), (1000.0, 1.962, 0.005)] {
-            assert!((t95(dof) - t).abs() < tol, "{dof}: {}", t95(dof));
-        }
-    }
 
     #[test]
     fn ransac_finds_a_rotated_line_through_outliers() {

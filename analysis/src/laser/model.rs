@@ -5,7 +5,7 @@ use nalgebra::Point2;
 use rayon::prelude::*;
 
 use super::extract::{BeamTable, LaserTrial};
-use crate::discovery::{Candidate, ParamSpec, Problem};
+use crate::discovery::{Candidate, ParamSpec, Problem, ProblemData};
 use crate::sim::effects::LaserEffects;
 use crate::sim::world::World;
 
@@ -142,20 +142,8 @@ impl LaserProblem {
 }
 
 impl Problem for LaserProblem {
-    fn observed(&self) -> &[f64] {
-        &self.y
-    }
-    fn weights(&self) -> &[f64] {
-        &self.w
-    }
-    fn groups(&self) -> &[u32] {
-        &self.g
-    }
-    fn n_groups(&self) -> usize {
-        self.n_groups
-    }
-    fn candidates(&self) -> &[Candidate] {
-        &self.cands
+    fn data(&self) -> ProblemData<'_> {
+        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.n_groups, candidates: &self.cands }
     }
 
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {

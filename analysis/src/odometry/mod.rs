@@ -20,7 +20,7 @@ use polars::prelude::*;
 use serde::Serialize;
 
 use crate::discovery::{self, fit_model, Criteria, Problem};
-use crate::laser::estimate::t95;
+use crate::stats::summary;
 use crate::report::{AnalysisHeader, RecordingUsed};
 use crate::{AnalysisError, Result};
 use extract::Run;
@@ -78,13 +78,10 @@ pub fn percentage_method(runs: &[Run]) -> Vec<PercentageFactor> {
     groups
         .into_iter()
         .map(|((dir, mm), errs)| {
-            let n = errs.len() as f64;
-            let mean = errs.iter().sum::<f64>() / n;
-            let sd = if n > 1.0 { (errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { f64::NAN };
+            let s = summary(&errs);
             let commanded = mm as f64 / 1000.0;
-            let pct = -mean / commanded * 100.0;
-            let h = t95(n - 1.0) * sd / n.sqrt() / commanded * 100.0;
-            PercentageFactor { direction: if dir == 0 { Direction::Forward } else { Direction::Backward }, commanded_m: commanded, runs: errs.len(), mean_along_error_m: mean, compensation_pct: pct, ci95_pct: [pct - h, pct + h] }
+            let pct = |e: f64| -e / commanded * 100.0;
+            PercentageFactor { direction: if dir == 0 { Direction::Forward } else { Direction::Backward }, commanded_m: commanded, runs: s.n, mean_along_error_m: s.mean, compensation_pct: pct(s.mean), ci95_pct: [pct(s.ci95[1]), pct(s.ci95[0])] }
         })
         .collect()
 }

@@ -10,7 +10,7 @@
 use fieldcal_ingest::trial::Direction;
 
 use super::extract::Run;
-use crate::discovery::{Candidate, ParamSpec, Problem};
+use crate::discovery::{Candidate, ParamSpec, Problem, ProblemData};
 
 /// Seconds that turn a gyro rate at rest into a heading-equivalent row.
 pub const REST_ROW_S: f64 = 60.0;
@@ -122,20 +122,8 @@ impl OdometryProblem {
 }
 
 impl Problem for OdometryProblem {
-    fn observed(&self) -> &[f64] {
-        &self.y
-    }
-    fn weights(&self) -> &[f64] {
-        &self.w
-    }
-    fn groups(&self) -> &[u32] {
-        &self.g
-    }
-    fn n_groups(&self) -> usize {
-        self.runs.len()
-    }
-    fn candidates(&self) -> &[Candidate] {
-        &self.cands
+    fn data(&self) -> ProblemData<'_> {
+        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.runs.len(), candidates: &self.cands }
     }
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let fx = effects_from(&self.cands, effects, params);

@@ -19,8 +19,8 @@ use serde::Serialize;
 
 use super::extract::{OdoStep, Pose2, Run};
 use super::model::{self, integrate};
-use crate::discovery::{self, fit_model, Candidate, Criteria, ParamSpec, Problem};
-use crate::laser::estimate::t95;
+use crate::discovery::{self, fit_model, Candidate, Criteria, ParamSpec, Problem, ProblemData};
+use crate::stats::t95;
 use crate::measured::Table;
 use crate::report::{AnalysisHeader, RecordingUsed};
 use crate::{AnalysisError, Result};
@@ -179,20 +179,8 @@ impl TableProblem {
 }
 
 impl Problem for TableProblem {
-    fn observed(&self) -> &[f64] {
-        &self.y
-    }
-    fn weights(&self) -> &[f64] {
-        &self.w
-    }
-    fn groups(&self) -> &[u32] {
-        &self.g
-    }
-    fn n_groups(&self) -> usize {
-        self.runs.len()
-    }
-    fn candidates(&self) -> &[Candidate] {
-        &self.cands
+    fn data(&self) -> ProblemData<'_> {
+        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.runs.len(), candidates: &self.cands }
     }
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let fx = model::effects_from(&self.cands, effects, params);
@@ -215,30 +203,37 @@ struct Wls {
     t: f64,
 }
 
+/// d prediction / d parameter for every row, by central differences (step 1e-4 of each
+/// parameter's typical scale).
+fn prediction_jacobian(p: &TableProblem, effects: &[usize], params: &[f64]) -> DMatrix<f64> {
+    let specs: Vec<&ParamSpec> = effects.iter().flat_map(|&e| p.cands[e].params.iter()).collect();
+    let n = p.y.len();
+    let mut j = DMatrix::zeros(n, params.len());
+    let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
+    for c in 0..params.len() {
+        let h = 1e-4 * specs[c].scale;
+        let (mut up, mut dn) = (params.to_vec(), params.to_vec());
+        up[c] += h;
+        dn[c] -= h;
+        p.predict(effects, &up, &mut a);
+        p.predict(effects, &dn, &mut b);
+        for i in 0..n {
+            j[(i, c)] = (a[i] - b[i]) / (2.0 * h);
+        }
+    }
+    j
+}
+
 fn wls(p: &TableProblem, effects: &[usize], train: &[bool]) -> Wls {
     let fit = fit_model(p, effects, Some(train));
     let k = fit.params.len();
     let rows: Vec<usize> = (0..p.y.len()).filter(|&i| train[i]).collect();
-    let specs: Vec<&ParamSpec> = effects.iter().flat_map(|&e| p.cands[e].params.iter()).collect();
-    let pred = |params: &[f64]| {
-        let mut out = vec![0.0; p.y.len()];
-        p.predict(effects, params, &mut out);
-        out
-    };
-    let base = pred(&fit.params);
+    let mut base = vec![0.0; p.y.len()];
+    p.predict(effects, &fit.params, &mut base);
     let chi2: f64 = rows.iter().map(|&i| p.w[i] * (p.y[i] - base[i]).powi(2)).sum();
     let dof = rows.len().saturating_sub(k);
-    let mut j = DMatrix::zeros(rows.len(), k);
-    for c in 0..k {
-        let h = 1e-4 * specs[c].scale;
-        let (mut up, mut dn) = (fit.params.clone(), fit.params.clone());
-        up[c] += h;
-        dn[c] -= h;
-        let (a, b) = (pred(&up), pred(&dn));
-        for (ri, &i) in rows.iter().enumerate() {
-            j[(ri, c)] = p.w[i].sqrt() * (a[i] - b[i]) / (2.0 * h);
-        }
-    }
+    let jp = prediction_jacobian(p, effects, &fit.params);
+    let j = DMatrix::from_fn(rows.len(), k, |ri, c| p.w[rows[ri]].sqrt() * jp[(rows[ri], c)]);
     let inflate = if dof > 0 { (chi2 / dof as f64).max(1.0) } else { 1.0 };
     let cov = (j.transpose() * &j).try_inverse().map(|m| m * inflate).unwrap_or_else(|| DMatrix::from_element(k, k, f64::NAN));
     // dof 0 (exactly determined): the row uncertainties alone, with the normal quantile.
@@ -260,23 +255,11 @@ fn param_outs(p: &TableProblem, effects: &[usize], w: &Wls) -> Vec<ParamOut> {
 /// that row's runs.
 fn predict_row(p: &TableProblem, rows: &[TableRow], effects: &[usize], w: &Wls, i: usize, held_out: bool) -> Prediction {
     let sign = if rows[i].direction == Direction::Forward { 1.0 } else { -1.0 };
-    let along = |params: &[f64]| {
-        let mut out = vec![0.0; p.y.len()];
-        p.predict(effects, params, &mut out);
-        sign * out[i] - rows[i].commanded_m
-    };
-    let e = along(&w.params);
-    let specs: Vec<&ParamSpec> = effects.iter().flat_map(|&e| p.cands[e].params.iter()).collect();
-    let g = DVector::from_iterator(
-        w.params.len(),
-        (0..w.params.len()).map(|c| {
-            let h = 1e-4 * specs[c].scale;
-            let (mut up, mut dn) = (w.params.clone(), w.params.clone());
-            up[c] += h;
-            dn[c] -= h;
-            (along(&up) - along(&dn)) / (2.0 * h)
-        }),
-    );
+    let mut out = vec![0.0; p.y.len()];
+    p.predict(effects, &w.params, &mut out);
+    let e = sign * out[i] - rows[i].commanded_m;
+    let jp = prediction_jacobian(p, effects, &w.params);
+    let g = DVector::from_fn(w.params.len(), |c, _| sign * jp[(i, c)]);
     let var_param = if g.is_empty() { 0.0 } else { (g.transpose() * &w.cov * &g)[(0, 0)] };
     let se = (var_param + rows[i].mean_sd_m.powi(2)).sqrt();
     let h = w.t * se;

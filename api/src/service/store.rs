@@ -196,10 +196,7 @@ impl Store {
         match q.execute(&self.pool).await {
             Ok(_) => Ok(true),
             // Two uploads of the same file at once: the other one won.
-            Err(e) if self.recording(&r.id).await?.is_some() => {
-                let _ = e;
-                Ok(false)
-            }
+            Err(_) if self.recording(&r.id).await?.is_some() => Ok(false),
             Err(e) => Err(e.into()),
         }
     }
