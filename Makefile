@@ -55,7 +55,8 @@ demo: build
 	$(BIN) serve --data $(DEMO)/data --listen 127.0.0.1:8080
 
 test: build
-	FIELDCAL_TEST_PG_URL=$$(.ci/postgres.sh) FIELDCAL_PYTHON=$(CURDIR)/$(VENV)/bin/python FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace
+	pg_url=$$(.ci/postgres.sh); \
+	FIELDCAL_TEST_PG_URL=$$pg_url FIELDCAL_PYTHON=$(CURDIR)/$(VENV)/bin/python FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace
 
 bench: build
 	$(CARGO) run --release -p fieldcal -- bench record --seconds 60

@@ -3,6 +3,9 @@
 # for the store tests, make sure the test role exists, and print the admin URL the tests use
 # (FIELDCAL_TEST_PG_URL). Idempotent: a running server is left as it is.
 set -euo pipefail
+# Only the URL goes to stdout: pg_ctlcluster prints notices there ("Removed stale pid file.").
+# (No extra descriptor is opened for it: the server would inherit it and hold $(...) open.)
+{
 as_postgres() { if [ "$(id -u)" = 0 ]; then runuser -u postgres -- "$@"; else sudo -u postgres "$@"; fi; }
 SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo
 if ! pg_lsclusters -h 2>/dev/null | grep -q .; then
@@ -16,4 +19,5 @@ fi
 for _ in $(seq 1 50); do as_postgres psql -p "$port" -Atqc 'select 1' >/dev/null 2>&1 && break; sleep 0.2; done
 as_postgres psql -p "$port" -v ON_ERROR_STOP=1 -Atqc \
   "DO \$\$ BEGIN IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = 'fieldcal') THEN CREATE ROLE fieldcal LOGIN SUPERUSER PASSWORD 'fieldcal'; END IF; END \$\$;" >/dev/null
+} >&2
 echo "postgres://fieldcal:fieldcal@127.0.0.1:$port/postgres"

@@ -165,6 +165,10 @@ fn service_on_sqlite() {
 #[test]
 fn service_on_postgresql() {
     let admin = std::env::var("FIELDCAL_TEST_PG_URL").expect("FIELDCAL_TEST_PG_URL is not set: `make test` (and .ci/run) start a local PostgreSQL server and set it");
+    assert!(
+        admin.starts_with("postgres://") && !admin.contains(char::is_whitespace),
+        "FIELDCAL_TEST_PG_URL must be one postgres:// URL, got {admin:?}"
+    );
     // A fresh database per run.
     let db = format!("fieldcal_test_{}_{}", std::process::id(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis());
     let out = std::process::Command::new("psql").args([admin.as_str(), "-v", "ON_ERROR_STOP=1", "-c", &format!("CREATE DATABASE {db}")]).output().expect("psql");
