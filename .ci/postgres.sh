@@ -14,9 +14,19 @@ if ! pg_lsclusters -h 2>/dev/null | grep -q .; then
 fi
 read -r ver name port status _ < <(pg_lsclusters -h | head -1)
 if [ "$status" != online ]; then
-  $SUDO pg_ctlcluster "$ver" "$name" start
+  # A server started some other way answers even when the cluster reads as down; the wait
+  # below decides.
+  $SUDO pg_ctlcluster "$ver" "$name" start || echo "pg_ctlcluster $ver $name start failed; waiting for a server on port $port anyway"
 fi
-for _ in $(seq 1 50); do as_postgres psql -p "$port" -Atqc 'select 1' >/dev/null 2>&1 && break; sleep 0.2; done
+answers=no
+for _ in $(seq 1 100); do
+  if as_postgres psql -p "$port" -Atqc 'select 1' >/dev/null 2>&1; then answers=yes; break; fi
+  sleep 0.2
+done
+if [ "$answers" != yes ]; then
+  echo "no PostgreSQL server answers on port $port (cluster $ver/$name); see /var/log/postgresql/"
+  exit 1
+fi
 as_postgres psql -p "$port" -v ON_ERROR_STOP=1 -Atqc \
   "DO \$\$ BEGIN IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = 'fieldcal') THEN CREATE ROLE fieldcal LOGIN SUPERUSER PASSWORD 'fieldcal'; END IF; END \$\$;" >/dev/null
 } >&2
