@@ -3,7 +3,8 @@
 //!
 //! - Indexed when the file has an intact footer and summary: chunks are found through the
 //!   chunk indexes, channels come from the summary.
-//! - Linear otherwise (truncated file, damaged footer, no summary): records are scanned from
+//! - Linear otherwise (truncated file, damaged footer, no summary, or a summary whose chunk,
+//!   metadata or attachment index points outside the file): records are scanned from
 //!   the start. A record that runs past the end of the file ends the scan; a chunk whose CRC,
 //!   compression or inner records are damaged is dropped whole and the scan goes on at the next
 //!   record; a record with a damaged length makes the scan search for the next intact chunk.
@@ -145,10 +146,54 @@ pub fn read_bytes(buf: &[u8], visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
     }
     let mut reader = Reader::new(buf, visit);
     match summary_crc_ok(buf).then(|| mcap::Summary::read(buf)) {
-        Some(Ok(Some(summary))) if summary_usable(&summary) => reader.indexed(&summary),
+        Some(Ok(Some(summary))) if summary_usable(&summary) => match index_outside_file(&summary, buf.len()) {
+            None => reader.indexed(&summary),
+            // A summary that is not CRC-checked (CRC 0) can claim anything. The mcap crate's
+            // index readers add offset + length unchecked and slice with it, so such a summary
+            // is not used at all: the records it points at are found by the scan instead.
+            Some(why) => {
+                reader.linear();
+                let (start, len) = summary_section(buf);
+                reader.damage(start, len, format!("summary not used, {why}; read linearly"), None);
+            }
+        },
         _ => reader.linear(),
     }
     Ok(reader.finish())
+}
+
+/// `offset .. offset + length` when that lies inside a file of `file_len` bytes; `None` when it
+/// overflows or runs past the end.
+fn span(offset: u64, length: u64, file_len: usize) -> Option<std::ops::Range<usize>> {
+    let end = offset.checked_add(length)?;
+    if end > file_len as u64 {
+        return None;
+    }
+    Some(usize::try_from(offset).ok()?..usize::try_from(end).ok()?)
+}
+
+/// The first chunk, metadata or attachment index of `summary` that points outside the file,
+/// described.
+fn index_outside_file(summary: &mcap::Summary, file_len: usize) -> Option<String> {
+    let outside = |what: &str, offset: u64, length: u64| {
+        span(offset, length, file_len)
+            .is_none()
+            .then(|| format!("{what} points outside the file (offset {offset}, length {length}, file {file_len} bytes)"))
+    };
+    summary
+        .chunk_indexes
+        .iter()
+        .find_map(|c| outside("chunk index", c.chunk_start_offset, c.chunk_length))
+        .or_else(|| summary.metadata_indexes.iter().find_map(|m| outside(&format!("metadata index `{}`", m.name), m.offset, m.length)))
+        .or_else(|| summary.attachment_indexes.iter().find_map(|a| outside(&format!("attachment index `{}`", a.name), a.offset, a.length)))
+}
+
+/// Offset and length of the summary section (only called once [`summary_crc_ok`] has checked
+/// the footer's summary_start).
+fn summary_section(buf: &[u8]) -> (usize, usize) {
+    let f = buf.len() - MAGIC.len() - (1 + 8 + 8 + 8 + 4);
+    let start = le_u64(&buf[f + 9..]) as usize;
+    (start, f.saturating_sub(start))
 }
 
 /// Footer present and its summary CRC (when written) matches: the index can be trusted.
@@ -237,13 +282,23 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 ChannelInfo { id: ch.id, topic: ch.topic.clone(), type_name, schema_encoding, message_encoding: ch.message_encoding.clone() },
             );
         }
+        // read_bytes has checked every index against the file; check again here anyway, since
+        // mcap::read::{metadata, attachment} panic on an index that does not fit.
         for idx in &summary.metadata_indexes {
+            if span(idx.offset, idx.length, self.buf.len()).is_none() {
+                self.damage(idx.offset as usize, idx.length as usize, format!("metadata `{}`: index points outside the file", idx.name), None);
+                continue;
+            }
             match mcap::read::metadata(self.buf, idx) {
                 Ok(m) => self.contents.metadata.push((m.name, m.metadata)),
                 Err(e) => self.damage(idx.offset as usize, idx.length as usize, format!("metadata `{}`: {e}", idx.name), None),
             }
         }
         for idx in &summary.attachment_indexes {
+            if span(idx.offset, idx.length, self.buf.len()).is_none() {
+                self.damage(idx.offset as usize, idx.length as usize, format!("attachment `{}`: index points outside the file", idx.name), None);
+                continue;
+            }
             match mcap::read::attachment(self.buf, idx) {
                 Ok(a) => self.contents.attachments.push(AttachmentData {
                     name: a.name,
@@ -474,7 +529,7 @@ mod tests {
     /// A recording of `n` odometry messages, flushed (one chunk) every `per_chunk`.
     fn recording(n: u64, per_chunk: u64) -> Vec<u8> {
         let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
-        w.write_trial_metadata(&TrialMetadata::new(TrialKind::OdometryRuns, "r1", "t1", std::time::SystemTime::UNIX_EPOCH)).unwrap();
+        w.write_trial_metadata(&TrialMetadata::new(TrialKind::new("odometry_runs").unwrap(), "r1", "t1", std::time::SystemTime::UNIX_EPOCH)).unwrap();
         w.write_environment(&Environment::square_box(1.8), 0).unwrap();
         for i in 0..n {
             let mut o = Odometry::default();
@@ -549,6 +604,137 @@ mod tests {
                 assert!(!c.report.damage.is_empty() || c.report.messages_without_channel > 0, "flip at {at}: lost data silently");
             }
         }
+    }
+
+    /// Offset of the footer record and its summary_start, for a file written by TrialWriter.
+    fn footer_of(bytes: &[u8]) -> (usize, usize) {
+        let f = bytes.len() - MAGIC.len() - (1 + 8 + 20);
+        assert_eq!(bytes[f], op::FOOTER);
+        (f, le_u64(&bytes[f + 9..]) as usize)
+    }
+
+    /// The crafted-file recipe: set the footer's summary CRC to 0 ("not checked") and let
+    /// `patch` rewrite the body of the first summary record with opcode `opcode`.
+    fn crafted(mut bytes: Vec<u8>, opcode: u8, patch: impl FnOnce(&mut [u8])) -> Vec<u8> {
+        let (f, summary_start) = footer_of(&bytes);
+        assert!(summary_start > 0 && summary_start < f, "the writer wrote a summary");
+        bytes[f + 25..f + 29].copy_from_slice(&0u32.to_le_bytes());
+        let mut p = summary_start;
+        while p < f {
+            let len = le_u64(&bytes[p + 1..]) as usize;
+            if bytes[p] == opcode {
+                patch(&mut bytes[p + 9..p + 9 + len]);
+                return bytes;
+            }
+            p += 9 + len;
+        }
+        panic!("no summary record with opcode 0x{opcode:02x}");
+    }
+
+    /// Rewrite the (offset, length) that MetadataIndex and AttachmentIndex bodies start with.
+    fn set_offset_length(offset: u64, length: u64) -> impl FnOnce(&mut [u8]) {
+        move |body| {
+            body[..8].copy_from_slice(&offset.to_le_bytes());
+            body[8..16].copy_from_slice(&length.to_le_bytes());
+        }
+    }
+
+    /// Read a crafted file: no panic, all messages, and the index damage reported.
+    fn assert_recovers(bytes: &[u8], n: u64) -> Contents {
+        let (got, c) = xs(bytes);
+        assert_eq!(got, (0..n).collect::<Vec<_>>(), "{:?}", c.report);
+        assert!(!c.report.is_intact(), "a summary pointing outside the file is damage: {:?}", c.report);
+        assert!(c.report.damage.iter().any(|d| d.reason.contains("outside the file")), "{:?}", c.report.damage);
+        // The records the bad index pointed at are still in the file and are found by the scan.
+        assert!(c.metadata_named("fieldcal.trial").is_some(), "{:?}", c.metadata);
+        assert!(c.attachment_named("environment.json").is_some(), "{:?}", c.attachments);
+        assert_eq!(c.channels.values().find(|ch| ch.topic == "/odom").unwrap().type_name, "nav_msgs/msg/Odometry");
+        c
+    }
+
+    #[test]
+    fn crafted_metadata_index_overflow_does_not_panic() {
+        let good = recording(30, 10);
+        for (offset, length) in [(u64::MAX, 2), (u64::MAX - 8, 100), (16, u64::MAX), (u64::MAX, u64::MAX)] {
+            let bytes = crafted(good.clone(), op::METADATA_INDEX, set_offset_length(offset, length));
+            assert!(summary_crc_ok(&bytes), "CRC 0 means the summary is not checked");
+            assert_recovers(&bytes, 30);
+        }
+    }
+
+    #[test]
+    fn crafted_attachment_index_overflow_does_not_panic() {
+        let good = recording(30, 10);
+        for (offset, length) in [(u64::MAX, 2), (u64::MAX - 8, 100), (16, u64::MAX), (u64::MAX, u64::MAX)] {
+            let bytes = crafted(good.clone(), op::ATTACHMENT_INDEX, set_offset_length(offset, length));
+            assert_recovers(&bytes, 30);
+        }
+    }
+
+    #[test]
+    fn crafted_metadata_index_out_of_range_does_not_panic() {
+        // No overflow, but past the end of the file (mcap::read::metadata says BadIndex).
+        let good = recording(30, 10);
+        let len = good.len() as u64;
+        for (offset, length) in [(len - 4, 100), (len + 1000, 10), (8, len)] {
+            let bytes = crafted(good.clone(), op::METADATA_INDEX, set_offset_length(offset, length));
+            assert_recovers(&bytes, 30);
+        }
+    }
+
+    #[test]
+    fn crafted_attachment_index_out_of_range_does_not_panic() {
+        let good = recording(30, 10);
+        let len = good.len() as u64;
+        for (offset, length) in [(len - 4, 100), (len + 1000, 10), (8, len)] {
+            let bytes = crafted(good.clone(), op::ATTACHMENT_INDEX, set_offset_length(offset, length));
+            assert_recovers(&bytes, 30);
+        }
+    }
+
+    #[test]
+    fn crafted_chunk_index_out_of_range_does_not_panic() {
+        // ChunkIndex body: message_start_time u64 | message_end_time u64 | chunk_start_offset u64
+        // | chunk_length u64 | ...
+        let good = recording(30, 10);
+        for (offset, length) in [(u64::MAX, 2), (u64::MAX - 8, 100), (16, u64::MAX), (good.len() as u64 + 7, 10)] {
+            let bytes = crafted(good.clone(), op::CHUNK_INDEX, |body| {
+                body[16..24].copy_from_slice(&offset.to_le_bytes());
+                body[24..32].copy_from_slice(&length.to_le_bytes());
+            });
+            assert_recovers(&bytes, 30);
+        }
+    }
+
+    #[test]
+    fn crafted_index_overflow_in_small_file_without_messages_does_not_panic() {
+        // The minimal form of the crafted file: header, one metadata record, a summary with
+        // statistics (no messages, so no chunk indexes) and a metadata index claiming
+        // offset u64::MAX.
+        let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
+        w.write_metadata("m", BTreeMap::from([("k".to_string(), "v".to_string())])).unwrap();
+        let good = w.finish().unwrap().into_inner();
+        let c = read_bytes(&good, |_| {}).unwrap();
+        assert_eq!(c.report.mode, ReadMode::Indexed, "{:?}", c.report);
+        assert!(c.report.is_intact());
+        for (offset, length) in [(u64::MAX, 2), (16, u64::MAX), (good.len() as u64, 1)] {
+            let bytes = crafted(good.clone(), op::METADATA_INDEX, set_offset_length(offset, length));
+            let c = read_bytes(&bytes, |_| {}).unwrap();
+            assert_eq!(c.report.messages_read, 0);
+            assert!(c.report.damage.iter().any(|d| d.reason.contains("outside the file")), "{:?}", c.report.damage);
+            assert_eq!(c.metadata_named("m").and_then(|m| m.get("k")).map(String::as_str), Some("v"));
+        }
+    }
+
+    #[test]
+    fn in_range_but_wrong_index_is_reported_not_fatal() {
+        // In bounds but pointing at the wrong record: still indexed, reported as before.
+        let good = recording(30, 10);
+        let bytes = crafted(good, op::METADATA_INDEX, set_offset_length(MAGIC.len() as u64, 10));
+        let (got, c) = xs(&bytes);
+        assert_eq!(got, (0..30).collect::<Vec<_>>());
+        assert_eq!(c.report.mode, ReadMode::Indexed);
+        assert!(c.report.damage.iter().any(|d| d.reason.starts_with("metadata `fieldcal.trial`")), "{:?}", c.report.damage);
     }
 
     #[test]
