@@ -13,7 +13,7 @@ APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv 
 DEMO := out/demo
 BIN := target/debug/fieldcal
 
-.PHONY: setup system-packages toolchain python-env build demo test bench clean
+.PHONY: setup system-packages toolchain python-env build demo test lint bench clean
 
 setup: system-packages toolchain python-env
 
@@ -27,7 +27,8 @@ system-packages:
 
 toolchain:
 	@command -v $(CARGO) >/dev/null || { echo "cargo not found: install Rust (rustup, or Debian's cargo package)"; exit 1; }
-	@command -v rustup >/dev/null && { rustup component list --installed 2>/dev/null | grep -q rustfmt || rustup component add rustfmt clippy; } || true
+	@command -v rustup >/dev/null && { installed=$$(rustup component list --installed 2>/dev/null); \
+	  for c in rustfmt clippy; do echo "$$installed" | grep -q "^$$c" || rustup component add $$c; done; } || true
 
 python-env: $(VENV)/.installed
 
@@ -57,6 +58,11 @@ demo: build
 test: build
 	pg_url=$$(.ci/postgres.sh); \
 	FIELDCAL_TEST_PG_URL=$$pg_url FIELDCAL_PYTHON=$(CURDIR)/$(VENV)/bin/python FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace
+
+# Formatting and lints, as CI checks them (warnings are errors).
+lint: setup
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
 
 bench: build
 	$(CARGO) run --release -p fieldcal -- bench record --seconds 60

@@ -75,7 +75,7 @@ fn inspect_names_topic_and_field_of_format_violations() {
     let dir = tempdir();
     let p = dir.path().join("bad.mcap");
     let mut w = TrialWriter::create(&p, &WriterOptions::default()).unwrap();
-    let mut md = TrialMetadata::new(TrialKind::LaserBox, "r", "t", std::time::SystemTime::UNIX_EPOCH).to_map();
+    let mut md = TrialMetadata::new(TrialKind::new("laser_box").unwrap(), "r", "t", std::time::SystemTime::UNIX_EPOCH).to_map();
     md.remove("robot");
     w.write_metadata(METADATA_NAME, md).unwrap();
     w.write("/scan", 10, &LaserScan { header: Header::new(10, "lidar"), angle_min: -1.0, angle_max: 1.0, angle_increment: 0.5, range_min: 0.1, range_max: 5.0, ranges: vec![1.0, f32::NAN, 1.0], ..Default::default() }).unwrap();

@@ -234,8 +234,14 @@ fn restart_during_a_job_then_the_report_in_chromium() {
     let flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--hide-scrollbars"];
     let out = std::process::Command::new(chromium).args(flags).arg(format!("--user-data-dir={}", profile.display())).args(["--virtual-time-budget=5000", "--dump-dom"]).arg(s.url("/report")).output().expect("running chromium");
     let dom = String::from_utf8_lossy(&out.stdout);
-    assert!(dom.contains("data-plots-rendered=\"2\""), "chromium did not run the page's script or found no plots: {}\n{}", String::from_utf8_lossy(&out.stderr), &dom[..dom.len().min(2000)]);
-    for id in ["plot-laser-offsets-", "plot-odometry-error-"] {
+    // Two domain plots, and one history plot per constant in force.
+    let mut robots: Vec<String> = s.get("/v1/recordings").json()["recordings"].as_array().unwrap().iter().map(|r| r["robot"].as_str().unwrap().to_string()).collect();
+    robots.sort();
+    robots.dedup();
+    let constants: usize = robots.iter().map(|r| s.get(&format!("/v1/robots/{r}/calibration")).json()["constants"].as_array().map_or(0, |c| c.len())).sum();
+    assert!(constants >= 2, "{constants} constants in force");
+    assert!(dom.contains(&format!("data-plots-rendered=\"{}\"", 2 + constants)), "chromium did not run the page's script or found not {} plots: {}\n{}", 2 + constants, String::from_utf8_lossy(&out.stderr), &dom[..dom.len().min(2000)]);
+    for id in ["plot-laser-offsets-", "plot-odometry-error-", "plot-constant-"] {
         let at = dom.find(&format!("id=\"{id}")).unwrap_or_else(|| panic!("no {id} plot"));
         let tag = &dom[at..at + dom[at..].find('>').unwrap()];
         let attr = |k: &str| tag.split(&format!("{k}=\"")).nth(1).and_then(|r| r.split('"').next()).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);

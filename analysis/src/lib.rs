@@ -7,6 +7,7 @@
 //! and writes through `fieldcal-ingest` types only.
 
 pub mod discovery;
+pub mod domain;
 pub mod error;
 pub mod initial_pose;
 pub mod laser;

@@ -86,3 +86,22 @@ impl AnalysisHeader {
         }
     }
 }
+
+/// Findings and confounded effects in words, as every domain's text report prints them.
+pub fn render_findings(findings: &[FindingOut], confounded: &[discovery::Confounded], c: &Criteria) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    if findings.is_empty() {
+        let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough (gain ≥ {} %, z ≥ {}, ΔBIC ≤ {})", c.min_gain_pct, c.min_z, c.max_delta_bic);
+    }
+    for f in findings {
+        let params: Vec<String> = f.parameters.iter().map(|(k, v)| format!("{k} = {v:.5} [{:.5}, {:.5}]", f.ci95[k][0], f.ci95[k][1])).collect();
+        let _ = writeln!(s, "  FOUND {}: {}", f.effect, params.join(", "));
+        let _ = writeln!(s, "        {}", f.cause);
+        let _ = writeln!(s, "        evidence: {}", f.evidence);
+    }
+    for k in confounded {
+        let _ = writeln!(s, "  CANNOT SEPARATE {}: {}; to tell them apart: {}", k.effects.join(" / "), k.reason, k.separate_by);
+    }
+    s
+}

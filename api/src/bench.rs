@@ -45,7 +45,7 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
     let dir = std::env::temp_dir().join(format!("fieldcal-bench-analyze-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("laser.mcap");
-    let mut sc = Scenario::new(TrialKind::LaserBox, 1);
+    let mut sc = Scenario::new(TrialKind::new(laser::KIND)?, 1);
     sc.effects = vec!["incidence_bias:bias_at_60deg_m=0.012".into(), "side_asymmetry:left_minus_right_m=-0.01".into()];
     fieldcal_ingest::write::write_items(&path, simulate(&sc)?, &Default::default())?;
     let paths = vec![path.clone()];
@@ -154,7 +154,7 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
     std::fs::create_dir_all(&dir)?;
     let out = dir.join("bench.mcap");
     let mut opts = RecorderOptions::new(&out);
-    opts.metadata = Some(TrialMetadata::new(TrialKind::OdometryRuns, "bench", "bench", std::time::SystemTime::now()));
+    opts.metadata = Some(TrialMetadata::new(TrialKind::new(fieldcal_analysis::odometry::KIND)?, "bench", "bench", std::time::SystemTime::now()));
     let cpu0 = cpu_seconds();
     let start = Instant::now();
     let status = record::record(Box::new(ItemSource { name: "bench".into(), items: items.into_iter(), speed: 0.0 }), &opts, Arc::new(AtomicBool::new(false)), |_| {})?;

@@ -79,7 +79,10 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
             src.stop_after_end = args.once;
             eprintln!("listening on tcp:{} for bridge frames (docs/bridge-protocol.md)", src.local_addr());
             let md = match (&args.kind, &args.robot, &args.trial_id) {
-                (Some(k), Some(r), Some(t)) => Some(TrialMetadata::new(k.parse::<TrialKind>()?, r, t, std::time::SystemTime::now())),
+                (Some(k), Some(r), Some(t)) => {
+                    fieldcal_analysis::domain::Registry::builtin().domain_of(k).context("--kind")?;
+                    Some(TrialMetadata::new(k.parse::<TrialKind>()?, r, t, std::time::SystemTime::now()))
+                }
                 (None, None, None) => None,
                 _ => bail!("give all of --kind, --robot and --trial-id, or none (then the bridge must send fieldcal.trial metadata)"),
             };

@@ -12,7 +12,8 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use fieldcal_analysis::sim::{self, Scenario};
+use fieldcal_analysis::domain::Registry;
+use fieldcal_analysis::sim::Scenario;
 use fieldcal_ingest::inspect::{self, Inspection};
 use fieldcal_ingest::trial::TrialKind;
 use fieldcal_ingest::write::{write_items, WriterOptions};
@@ -20,6 +21,7 @@ use fieldcal_ingest::write::{write_items, WriterOptions};
 #[derive(Parser)]
 #[command(name = "fieldcal", version, about = "Record robot sensor trials to MCAP and recompute what the sensors get wrong")]
 struct Cli {
+    // The domains and their kinds are listed after the commands (from the registry).
     #[command(subcommand)]
     command: Command,
 }
@@ -41,7 +43,7 @@ enum Command {
     },
     /// Simulate a trial (deterministic for a given seed) and write it as a recording.
     Simulate {
-        /// Trial kind: laser_box or odometry_runs.
+        /// Trial kind (see the domains listed in `fieldcal --help`).
         kind: String,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -128,13 +130,21 @@ impl ServiceArgs {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    use clap::CommandFactory;
+    let registry = std::sync::Arc::new(Registry::builtin());
+    let help = format!("Analysis domains (kinds of recordings and tables):\n{}", registry.help());
+    let matches = Cli::command().after_help(help).get_matches();
+    let cli = match <Cli as clap::FromArgMatches>::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
+    let reg = registry.clone();
     let result = match cli.command {
         Command::Record(args) => cli_record::record(args),
         Command::Publish(args) => cli_record::publish(args),
-        Command::Inspect { files, json } => inspect_files(&files, json),
-        Command::Simulate { kind, seed, out, effects, scenario } => simulate(&kind, seed, &out, effects, scenario),
-        Command::Analyze { files, out, json } => cli_analyze::analyze(&files, &out, json),
+        Command::Inspect { files, json } => inspect_files(&reg, &files, json),
+        Command::Simulate { kind, seed, out, effects, scenario } => simulate(&reg, &kind, seed, &out, effects, scenario),
+        Command::Analyze { files, out, json } => cli_analyze::analyze(&reg, &files, &out, json),
         Command::Serve { svc, listen, schedule, max_upload_mb } => svc.config().and_then(|mut c| {
             if let Some(l) = listen {
                 c.listen = l;
@@ -145,10 +155,10 @@ fn main() -> ExitCode {
             if let Some(m) = max_upload_mb {
                 c.max_upload_mb = m;
             }
-            service::serve(c)
+            service::serve(c, reg.clone())
         }),
-        Command::Ingest { svc, files } => svc.config().and_then(|c| service::ingest(c, &files)),
-        Command::Reanalyze { svc, robot } => svc.config().and_then(|c| service::reanalyze(c, robot)),
+        Command::Ingest { svc, files } => svc.config().and_then(|c| service::ingest(c, &reg, &files)),
+        Command::Reanalyze { svc, robot } => svc.config().and_then(|c| service::reanalyze(c, reg.clone(), robot)),
         Command::Bench { what } => bench::run(what),
     };
     match result {
@@ -160,7 +170,8 @@ fn main() -> ExitCode {
     }
 }
 
-fn simulate(kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
+fn simulate(reg: &Registry, kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
+    reg.domain_of(kind)?;
     let kind: TrialKind = kind.parse()?;
     let mut sc = match &scenario {
         Some(path) => {
@@ -174,7 +185,7 @@ fn simulate(kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, 
     };
     sc.seed = seed;
     sc.effects.extend(effects);
-    let items = sim::simulate(&sc)?;
+    let items = reg.simulate(&sc)?;
     let summary = write_items(out, items, &WriterOptions::default()).with_context(|| format!("writing {}", out.display()))?;
     eprintln!(
         "simulated {} trial (seed {}, effects: {}) → {}: {} messages, {:.2} MB",
@@ -188,10 +199,11 @@ fn simulate(kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, 
     Ok(ExitCode::SUCCESS)
 }
 
-fn inspect_files(files: &[PathBuf], json: bool) -> Result<ExitCode> {
+fn inspect_files(reg: &Registry, files: &[PathBuf], json: bool) -> Result<ExitCode> {
     let mut all = Vec::new();
+    let rules = reg.inspect_rules();
     for f in files {
-        let ins = inspect::inspect_file(f).with_context(|| format!("inspecting {}", f.display()))?;
+        let ins = inspect::inspect_file(f, &rules).with_context(|| format!("inspecting {}", f.display()))?;
         all.push(ins);
     }
     if json {

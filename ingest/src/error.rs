@@ -21,7 +21,7 @@ pub enum IngestError {
     UnknownType { topic: String, type_name: String },
     #[error("trial metadata field `{field}`: {reason}")]
     Metadata { field: String, reason: String },
-    #[error("unknown trial kind `{0}` (known: laser_box, odometry_runs, marker_sphere, marker_chessboard, initial_pose, topological)")]
+    #[error("trial kind `{0}` is not a lowercase identifier ([a-z][a-z0-9_]*, at most 64 bytes)")]
     UnknownKind(String),
     #[error("environment.json: {0}")]
     Environment(String),

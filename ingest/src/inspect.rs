@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use crate::msgs::{self, Imu, LaserScan, Odometry, PoseStamped, RosMessage, StringMsg};
 use crate::read::{self, Contents, RawMessage, ReadReport};
-use crate::trial::{topics, Environment, TrialEvent, TrialKind, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
+use crate::trial::{topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
 use crate::Result;
 
 /// How bad a finding is.
@@ -74,6 +74,24 @@ impl Inspection {
     pub fn is_valid(&self) -> bool {
         self.errors.is_empty()
     }
+}
+
+/// What one trial kind requires of a recording. The analysis domain that owns the kind
+/// declares it (ingest knows no kinds itself); `inspect` checks a recording against the
+/// rules of its kind and refuses a kind that no rules name.
+#[derive(Debug, Clone, Default)]
+pub struct KindRules {
+    pub kind: String,
+    /// Topics that must have messages, and how bad it is when they have none.
+    pub topics: Vec<(&'static str, Severity)>,
+    /// Attachments that must be present: (name, what they hold).
+    pub attachments: Vec<(&'static str, &'static str)>,
+    /// Exactly this many `/ground_truth/pose` messages inside every segment.
+    pub ground_truth_per_segment: Option<usize>,
+    /// Keys every `segment_start` event must carry.
+    pub segment_fields: Vec<&'static str>,
+    /// Warn about segments with no `/scan` message inside.
+    pub warn_segments_without_scans: bool,
 }
 
 /// Per-topic decode problems, reported once per (topic, field) with a count.
@@ -226,18 +244,19 @@ fn finding(severity: Severity, topic: Option<&str>, field: Option<&str>, message
     Finding { severity, topic: topic.map(str::to_string), field: field.map(str::to_string), message: message.into() }
 }
 
-/// Read and validate one recording.
-pub fn inspect_file(path: &Path) -> Result<Inspection> {
+/// Read and validate one recording against the rules of its kind (`rules` lists every kind
+/// the caller knows; a kind not in it is an error naming the known ones).
+pub fn inspect_file(path: &Path, rules: &[KindRules]) -> Result<Inspection> {
     let mut v = Validator::default();
     let contents = read::read_file(path, |m| v.visit(m))?;
-    Ok(finish(path.display().to_string(), v, contents))
+    Ok(finish(path.display().to_string(), v, contents, rules))
 }
 
 /// Read and validate a recording held in memory.
-pub fn inspect_bytes(name: &str, bytes: &[u8]) -> Result<Inspection> {
+pub fn inspect_bytes(name: &str, bytes: &[u8], rules: &[KindRules]) -> Result<Inspection> {
     let mut v = Validator::default();
     let contents = read::read_bytes(bytes, |m| v.visit(m))?;
-    Ok(finish(name.to_string(), v, contents))
+    Ok(finish(name.to_string(), v, contents, rules))
 }
 
 /// Expected type of each topic the format names.
@@ -252,7 +271,7 @@ const TOPIC_TYPES: &[(&str, &str)] = &[
     (topics::EVENTS, StringMsg::TYPE_NAME),
 ];
 
-fn finish(file: String, mut v: Validator, contents: Contents) -> Inspection {
+fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindRules]) -> Inspection {
     let mut out: Vec<Finding> = Vec::new();
     let report = &contents.report;
     if report.profile != "ros2" {
@@ -300,21 +319,31 @@ fn finish(file: String, mut v: Validator, contents: Contents) -> Inspection {
             }
         },
     };
+    let rules = match &kind {
+        Some(k) => match all_rules.iter().find(|r| r.kind == k.as_str()) {
+            Some(r) => Some(r),
+            None => {
+                let known: Vec<&str> = all_rules.iter().map(|r| r.kind.as_str()).collect();
+                out.push(finding(Severity::Error, None, Some(&format!("{METADATA_NAME}.kind")), format!("unknown trial kind `{k}`; known: {}", known.join(", "))));
+                None
+            }
+        },
+        None => None,
+    };
+    let kind_name = kind.as_ref().map(|k| k.as_str()).unwrap_or("");
     let env = contents.attachment_named(ENVIRONMENT_ATTACHMENT);
-    match env.map(|a| Environment::from_json(&a.data)) {
-        Some(Err(e)) => out.push(finding(Severity::Error, None, Some(ENVIRONMENT_ATTACHMENT), e.to_string())),
-        None if kind == Some(TrialKind::LaserBox) => out.push(finding(Severity::Error, None, Some(ENVIRONMENT_ATTACHMENT), "laser_box trials need the environment.json attachment (walls)")),
-        _ => {}
+    if let Some(Err(e)) = env.map(|a| Environment::from_json(&a.data)) {
+        out.push(finding(Severity::Error, None, Some(ENVIRONMENT_ATTACHMENT), e.to_string()));
+    }
+    for (name, what) in rules.map(|r| r.attachments.as_slice()).unwrap_or_default() {
+        if contents.attachment_named(name).is_none() {
+            out.push(finding(Severity::Error, None, Some(name), format!("{kind_name} trials need the {name} attachment ({what})")));
+        }
     }
     let count = |t: &str| v.topics.get(t).map(|s| s.count).unwrap_or(0);
-    let required: &[(&str, Severity)] = match kind {
-        Some(TrialKind::LaserBox) => &[(topics::SCAN, Severity::Error), (topics::GROUND_TRUTH, Severity::Error), (topics::EVENTS, Severity::Error)],
-        Some(TrialKind::OdometryRuns) => &[(topics::ODOM, Severity::Error), (topics::GROUND_TRUTH, Severity::Error), (topics::EVENTS, Severity::Error), (topics::IMU, Severity::Warning)],
-        _ => &[],
-    };
-    for (t, sev) in required {
+    for (t, sev) in rules.map(|r| r.topics.as_slice()).unwrap_or_default() {
         if count(t) == 0 {
-            out.push(finding(*sev, Some(t), None, format!("no messages; {} trials need this topic", kind.map(|k| k.as_str()).unwrap_or(""))));
+            out.push(finding(*sev, Some(t), None, format!("no messages; {kind_name} trials need this topic")));
         }
     }
     // Segments.
@@ -340,12 +369,9 @@ fn finish(file: String, mut v: Validator, contents: Contents) -> Inspection {
                 put("compensation_pct", compensation_pct.map(|d| serde_json::json!(d)));
                 put("path", path.map(|d| serde_json::json!(d)));
                 put("side_m", side_m.map(|d| serde_json::json!(d)));
-                if kind == Some(TrialKind::OdometryRuns) {
-                    if direction.is_none() {
-                        out.push(finding(Severity::Error, Some(topics::EVENTS), Some("direction"), format!("segment {segment}: odometry runs need `direction`")));
-                    }
-                    if commanded_m.is_none() {
-                        out.push(finding(Severity::Error, Some(topics::EVENTS), Some("commanded_m"), format!("segment {segment}: odometry runs need `commanded_m`")));
+                for key in rules.map(|r| r.segment_fields.as_slice()).unwrap_or_default() {
+                    if !fields.contains_key(*key) {
+                        out.push(finding(Severity::Error, Some(topics::EVENTS), Some(key), format!("segment {segment}: {kind_name} trials need `{key}`")));
                     }
                 }
                 segments.push(SegmentSummary { segment: *segment, start_ns: *t, end_ns: None, ground_truth_poses: 0, scans: 0, fields });
@@ -372,22 +398,17 @@ fn finish(file: String, mut v: Validator, contents: Contents) -> Inspection {
         };
         s.ground_truth_poses = in_range(&v.ground_truth_ns, s.start_ns, end);
         s.scans = in_range(&v.scan_ns, s.start_ns, end);
-        let want = match kind {
-            Some(TrialKind::LaserBox) => Some(1),
-            Some(TrialKind::OdometryRuns) => Some(2),
-            _ => None,
-        };
-        if let Some(want) = want {
+        if let Some(want) = rules.and_then(|r| r.ground_truth_per_segment) {
             if s.ground_truth_poses != want {
                 out.push(finding(
                     Severity::Error,
                     Some(topics::GROUND_TRUTH),
                     None,
-                    format!("segment {}: {} ground-truth poses, {} trials need {want}", s.segment, s.ground_truth_poses, kind.map(|k| k.as_str()).unwrap_or("")),
+                    format!("segment {}: {} ground-truth poses, {kind_name} trials need {want}", s.segment, s.ground_truth_poses),
                 ));
             }
         }
-        if kind == Some(TrialKind::LaserBox) && s.scans == 0 {
+        if rules.is_some_and(|r| r.warn_segments_without_scans) && s.scans == 0 {
             out.push(finding(Severity::Warning, Some(topics::SCAN), None, format!("segment {}: no scans inside the segment", s.segment)));
         }
     }

@@ -28,49 +28,58 @@ pub mod topics {
     pub const EVENTS: &str = "/trial/events";
 }
 
-/// The kinds of trial the format knows. Parse, don't validate: an unknown kind is an error.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TrialKind {
-    LaserBox,
-    OdometryRuns,
-    MarkerSphere,
-    MarkerChessboard,
-    InitialPose,
-    Topological,
-}
+/// A trial kind: a lowercase identifier (`[a-z][a-z0-9_]*`, at most 64 bytes). Parse, don't
+/// validate: a malformed kind is an error here. Which kinds fieldcal *analyses* is not the
+/// format's business: the analysis registry (`fieldcal_analysis::domain::Registry`) owns the
+/// list and refuses a kind no domain declares, naming the known ones.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct TrialKind(String);
 
 impl TrialKind {
-    pub const ALL: [TrialKind; 6] = [
-        TrialKind::LaserBox,
-        TrialKind::OdometryRuns,
-        TrialKind::MarkerSphere,
-        TrialKind::MarkerChessboard,
-        TrialKind::InitialPose,
-        TrialKind::Topological,
-    ];
-    pub fn as_str(self) -> &'static str {
-        match self {
-            TrialKind::LaserBox => "laser_box",
-            TrialKind::OdometryRuns => "odometry_runs",
-            TrialKind::MarkerSphere => "marker_sphere",
-            TrialKind::MarkerChessboard => "marker_chessboard",
-            TrialKind::InitialPose => "initial_pose",
-            TrialKind::Topological => "topological",
+    /// Longest accepted kind, in bytes.
+    pub const MAX_LEN: usize = 64;
+
+    pub fn new(s: &str) -> Result<Self> {
+        let ok = !s.is_empty()
+            && s.len() <= Self::MAX_LEN
+            && s.as_bytes()[0].is_ascii_lowercase()
+            && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
+        if ok {
+            Ok(TrialKind(s.to_string()))
+        } else {
+            Err(IngestError::UnknownKind(s.chars().take(Self::MAX_LEN).collect()))
         }
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl TryFrom<String> for TrialKind {
+    type Error = IngestError;
+    fn try_from(s: String) -> Result<Self> {
+        TrialKind::new(&s)
+    }
+}
+
+impl From<TrialKind> for String {
+    fn from(k: TrialKind) -> String {
+        k.0
     }
 }
 
 impl fmt::Display for TrialKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
+        f.write_str(&self.0)
     }
 }
 
 impl FromStr for TrialKind {
     type Err = IngestError;
     fn from_str(s: &str) -> Result<Self> {
-        TrialKind::ALL.into_iter().find(|k| k.as_str() == s).ok_or_else(|| IngestError::UnknownKind(s.to_string()))
+        TrialKind::new(s)
     }
 }
 
@@ -284,13 +293,17 @@ mod tests {
 
     #[test]
     fn metadata_round_trips_and_names_bad_fields() {
-        let mut md = TrialMetadata::new(TrialKind::LaserBox, "dtu-field-1", "t1", SystemTime::UNIX_EPOCH);
+        let mut md = TrialMetadata::new(TrialKind::new("some_kind").unwrap(), "dtu-field-1", "t1", SystemTime::UNIX_EPOCH);
         md.site = Some("DTU".into());
         let back = TrialMetadata::from_map(&md.to_map()).unwrap();
         assert_eq!(back, md);
         let mut m = md.to_map();
-        m.insert("kind".into(), "juggling".into());
-        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::UnknownKind(k)) if k == "juggling"));
+        m.insert("kind".into(), "Juggling!".into());
+        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::UnknownKind(k)) if k == "Juggling!"));
+        for bad in ["", "9lives", "a-b", "laser box", &"k".repeat(65)] {
+            assert!(TrialKind::new(bad).is_err(), "{bad:?}");
+        }
+        assert_eq!(TrialKind::new("marker_sphere2").unwrap().as_str(), "marker_sphere2");
         let mut m = md.to_map();
         m.remove("robot");
         assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::Metadata { field, .. }) if field == "robot"));

@@ -23,6 +23,8 @@ pub mod sim;
 #[cfg(test)]
 mod tests;
 
+pub mod domain;
+
 use serde::Serialize;
 
 use crate::discovery::{self, Candidate, Criteria, ParamSpec, Problem, ProblemData};
@@ -30,6 +32,7 @@ use crate::stats::{summary, t95, Summary};
 use crate::measured::{Table, TableKind};
 use crate::report::{AnalysisHeader, RecordingUsed};
 use crate::{AnalysisError, Result};
+pub use domain::{InitialPoseDomain, KIND};
 
 /// The validation geometry (`setups.toml`, `[dtu_field_robot]`).
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -323,7 +326,7 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
         }
     };
     let recordings = origins.iter().map(|o| RecordingUsed { path: o.clone(), trial_id: "dtu_initial_pose (published table)".into(), segments: 0, scans: 0, skipped: vec![] }).collect();
-    let mut header = AnalysisHeader::new("initial_pose_table", "dtu_field_robot".into(), recordings, "unbiased pose estimators: the drive ends on the goal line up to noise", &d, cause, "drives");
+    let mut header = AnalysisHeader::new(KIND, crate::domain::TABLE_ROBOT.into(), recordings, "unbiased pose estimators: the drive ends on the goal line up to noise", &d, cause, "drives");
     // Each estimator's bias: the mean heading error of the drives on it alone (t interval);
     // relative to the drive, since a drive heading error adds to both alike.
     let estimator_biases: std::collections::BTreeMap<String, ParamCi> = estimators.iter().map(|e| (e.estimator.clone(), ParamCi { value: e.heading_error_deg.mean, ci95: e.heading_error_deg.ci95 })).collect();

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use fieldcal_ingest::msgs::{LaserScan, PoseStamped, RosMessage, StringMsg, TfMessage};
 use fieldcal_ingest::read::read_file;
-use fieldcal_ingest::trial::{topics, Environment, TrialEvent, TrialKind, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
+use fieldcal_ingest::trial::{topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
 use nalgebra::{Isometry2, Point2, Vector2};
 use rayon::prelude::*;
 
@@ -88,8 +88,8 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
     })?;
     let md = contents.metadata_named(METADATA_NAME).ok_or_else(|| bad(path, "no fieldcal.trial metadata"))?;
     let md = TrialMetadata::from_map(md)?;
-    if md.kind != TrialKind::LaserBox {
-        return Err(bad(path, format!("is a {} trial, not laser_box", md.kind)));
+    if md.kind.as_str() != super::KIND {
+        return Err(bad(path, format!("is a {} trial, not {}", md.kind, super::KIND)));
     }
     let env = contents.attachment_named(ENVIRONMENT_ATTACHMENT).ok_or_else(|| bad(path, "no environment.json attachment"))?;
     let env = Environment::from_json(&env.data)?;

@@ -5,6 +5,7 @@
 //! poses, explains the averaging result, and measures RANSAC wall-fit errors before and
 //! after each compensation.
 
+pub mod domain;
 pub mod estimate;
 pub mod extract;
 pub mod model;
@@ -21,6 +22,7 @@ use serde::Serialize;
 use crate::discovery::{self, Criteria};
 pub use crate::report::{AnalysisHeader, Baseline, FindingOut, RecordingUsed};
 use crate::Result;
+pub use domain::{LaserDomain, KIND};
 use estimate::{Averaging, BeamOffset, WallFit};
 use extract::{BeamTable, LaserTrial};
 use model::LaserProblem;
@@ -96,7 +98,7 @@ pub struct LaserAnalysis {
     pub hypotheses: Vec<Hypothesis>,
 }
 
-/// Tables behind an analysis, written by [`report::write_tables`].
+/// Tables behind an analysis, named by [`report::named_tables`].
 pub struct LaserTables {
     pub beams: BeamTable,
     pub beam_offsets: Vec<BeamOffset>,

@@ -10,6 +10,7 @@ use super::extract::{BeamTable, LaserTrial};
 use super::model::{self, LaserProblem};
 use super::*;
 use crate::discovery::{self, Discovery};
+use crate::domain::NamedTable;
 use crate::{AnalysisError, Result};
 
 pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &LaserProblem, d: &Discovery, opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
@@ -21,7 +22,7 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
         .iter()
         .map(|t| RecordingUsed { path: t.source.clone(), trial_id: t.trial_id.clone(), segments: t.segments.len(), scans: t.segments.iter().map(|s| s.scans.len()).sum(), skipped: t.skipped.clone() })
         .collect();
-    let mut header = AnalysisHeader::new("laser_box", robot, recordings, "nominal scanner: ranges ray-cast from the recorded reference pose and nominal mounting", d, model::cause, "poses");
+    let mut header = AnalysisHeader::new(KIND, robot, recordings, "nominal scanner: ranges ray-cast from the recorded reference pose and nominal mounting", d, model::cause, "poses");
     // Compensations, all judged on held-out poses.
     let (fixed, flexible, flex_coef) = estimate::lopo_compensations(&full);
     let model_pred = discovery::heldout_predictions(&full, &d.chosen, opts.criteria.folds);
@@ -144,25 +145,12 @@ fn table_err(path: &Path, e: impl std::fmt::Display) -> AnalysisError {
     AnalysisError::Table { path: path.display().to_string(), reason: e.to_string() }
 }
 
-fn write_both(df: &mut DataFrame, dir: &Path, name: &str, tables: &mut BTreeMap<String, String>) -> Result<()> {
-    let pq = dir.join(format!("{name}.parquet"));
-    let f = std::fs::File::create(&pq).map_err(|e| table_err(&pq, e))?;
-    ParquetWriter::new(f).finish(df).map_err(|e| table_err(&pq, e))?;
-    let csv = dir.join(format!("{name}.csv"));
-    let f = std::fs::File::create(&csv).map_err(|e| table_err(&csv, e))?;
-    CsvWriter::new(f).finish(df).map_err(|e| table_err(&csv, e))?;
-    tables.insert(name.to_string(), pq.display().to_string());
-    tables.insert(format!("{name}_csv"), csv.display().to_string());
-    Ok(())
-}
-
-/// Write the tables as Parquet and CSV into `dir`; returns name → path.
-pub fn write_tables(t: &LaserTables, dir: &Path) -> Result<BTreeMap<String, String>> {
-    std::fs::create_dir_all(dir).map_err(|e| table_err(dir, e))?;
-    let mut out = BTreeMap::new();
+/// The tidy tables of a laser analysis, named as they are written and served.
+pub fn named_tables(t: &LaserTables) -> Result<Vec<NamedTable>> {
+    let dir = Path::new("laser tables");
     let b = &t.beams;
     let pose: Vec<&str> = b.group.iter().map(|&g| t.group_labels[g as usize].1.as_str()).collect();
-    let mut beams = df!(
+    let beams = df!(
         "trial" => &b.trial, "segment" => &b.segment, "pose" => pose, "scan" => &b.scan, "beam" => &b.beam,
         "angle_deg" => b.angle_rad.iter().map(|a| a.to_degrees()).collect::<Vec<_>>(),
         "range_m" => &b.range_m, "expected_m" => &b.expected_m,
@@ -171,33 +159,30 @@ pub fn write_tables(t: &LaserTables, dir: &Path) -> Result<BTreeMap<String, Stri
         "t_powered_s" => &b.t_powered_s
     )
     .map_err(|e| table_err(dir, e))?;
-    write_both(&mut beams, dir, "laser_beams", &mut out)?;
     let o = &t.beam_offsets;
-    let mut offsets = df!(
+    let offsets = df!(
         "beam" => o.iter().map(|x| x.beam).collect::<Vec<_>>(), "angle_deg" => o.iter().map(|x| x.angle_deg).collect::<Vec<_>>(),
         "offset_m" => o.iter().map(|x| x.offset_m).collect::<Vec<_>>(), "sd_m" => o.iter().map(|x| x.sd_m).collect::<Vec<_>>(),
         "n_poses" => o.iter().map(|x| x.n_poses as u32).collect::<Vec<_>>(), "n_scans" => o.iter().map(|x| x.n_scans).collect::<Vec<_>>(),
         "ci95_low_m" => o.iter().map(|x| x.ci95_low_m).collect::<Vec<_>>(), "ci95_high_m" => o.iter().map(|x| x.ci95_high_m).collect::<Vec<_>>()
     )
     .map_err(|e| table_err(dir, e))?;
-    write_both(&mut offsets, dir, "laser_beam_offsets", &mut out)?;
     let a = &t.averaging;
-    let mut avg = df!(
+    let avg = df!(
         "pose" => a.iter().map(|x| x.pose.clone()).collect::<Vec<_>>(), "scans" => a.iter().map(|x| x.scans as u32).collect::<Vec<_>>(),
         "single_rms_m" => a.iter().map(|x| x.single_rms_m).collect::<Vec<_>>(), "averaged_rms_m" => a.iter().map(|x| x.averaged_rms_m).collect::<Vec<_>>(),
         "gain_pct" => a.iter().map(|x| x.gain_pct).collect::<Vec<_>>(), "noise_sd_m" => a.iter().map(|x| x.noise_sd_m).collect::<Vec<_>>(),
         "systematic_rms_m" => a.iter().map(|x| x.systematic_rms_m).collect::<Vec<_>>(), "predicted_gain_pct" => a.iter().map(|x| x.predicted_gain_pct).collect::<Vec<_>>()
     )
     .map_err(|e| table_err(dir, e))?;
-    write_both(&mut avg, dir, "laser_averaging", &mut out)?;
     let w = &t.wall_fits;
-    let mut walls = df!(
+    let walls = df!(
         "pose" => w.iter().map(|x| x.pose.clone()).collect::<Vec<_>>(), "scan" => w.iter().map(|x| x.scan).collect::<Vec<_>>(),
         "wall" => w.iter().map(|x| x.wall.clone()).collect::<Vec<_>>(), "compensation" => w.iter().map(|x| x.compensation.clone()).collect::<Vec<_>>(),
         "points" => w.iter().map(|x| x.points as u32).collect::<Vec<_>>(), "inliers" => w.iter().map(|x| x.inliers as u32).collect::<Vec<_>>(),
         "angle_error_deg" => w.iter().map(|x| x.angle_error_deg).collect::<Vec<_>>(), "offset_error_m" => w.iter().map(|x| x.offset_error_m).collect::<Vec<_>>()
     )
     .map_err(|e| table_err(dir, e))?;
-    write_both(&mut walls, dir, "laser_wall_fits", &mut out)?;
-    Ok(out)
+    let n = |name: &str, df: DataFrame| NamedTable { name: name.into(), df };
+    Ok(vec![n("laser_beams", beams), n("laser_beam_offsets", offsets), n("laser_averaging", avg), n("laser_wall_fits", walls)])
 }

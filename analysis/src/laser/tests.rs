@@ -43,7 +43,7 @@ fn draw(rng: &mut ChaCha8Rng, name: &str) -> (String, Vec<(String, f64)>) {
 
 /// The DTU design (27 nine-point poses, 19-heading sweep), fewer sweep scans for speed.
 fn scenario(seed: u64, effects: Vec<String>) -> Scenario {
-    let mut sc = Scenario::new(TrialKind::LaserBox, seed);
+    let mut sc = Scenario::new(TrialKind::new(crate::laser::KIND).unwrap(), seed);
     sc.laser.protocol = LaserProtocol::Both;
     sc.laser.scans_per_pose = 5;
     sc.laser.sweep_scans_per_heading = 5;

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use fieldcal_ingest::msgs::{Imu, Odometry, PoseStamped, RosMessage, StringMsg};
 use fieldcal_ingest::read::read_file;
-use fieldcal_ingest::trial::{topics, Direction, PathType, TrialEvent, TrialKind, TrialMetadata, METADATA_NAME};
+use fieldcal_ingest::trial::{topics, Direction, PathType, TrialEvent, TrialMetadata, METADATA_NAME};
 
 use crate::{AnalysisError, Result};
 
@@ -85,8 +85,8 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
         }
     })?;
     let md = TrialMetadata::from_map(contents.metadata_named(METADATA_NAME).ok_or_else(|| bad("no fieldcal.trial metadata".into()))?)?;
-    if md.kind != TrialKind::OdometryRuns {
-        return Err(bad(format!("is a {} trial, not odometry_runs", md.kind)));
+    if md.kind.as_str() != super::KIND {
+        return Err(bad(format!("is a {} trial, not {}", md.kind, super::KIND)));
     }
     events.sort_by_key(|e| e.0);
     gt.sort_by_key(|g| g.0);

@@ -5,6 +5,7 @@
 //! states which effects the trial design cannot observe, and returns constants with their
 //! intervals and the design they are valid for.
 
+pub mod domain;
 pub mod extract;
 pub mod model;
 pub mod table;
@@ -13,18 +14,20 @@ pub mod table;
 mod tests;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use fieldcal_ingest::trial::{Direction, PathType};
 use polars::prelude::*;
 use serde::Serialize;
 
 use crate::discovery::{self, fit_model, Criteria, Problem};
+use crate::domain::NamedTable;
 use crate::stats::summary;
 use crate::report::{AnalysisHeader, RecordingUsed};
 use crate::{AnalysisError, Result};
 use extract::Run;
 use model::OdometryProblem;
+pub use domain::{OdometryDomain, KIND};
 
 /// The DTU method (section 4.2): compensation % = −mean along-track error / commanded, per
 /// direction and commanded length, over uncompensated straight runs.
@@ -121,25 +124,24 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
             })
         })
         .collect();
-    let mut header = AnalysisHeader::new("odometry_runs", robot, recordings, "odometry as reported: true motion = wheel distance along the gyro-integrated heading", &d, model::cause, "runs");
+    let mut header = AnalysisHeader::new(KIND, robot, recordings, "odometry as reported: true motion = wheel distance along the gyro-integrated heading", &d, model::cause, "runs");
     let validity = design(&problem.runs);
     let mut constants = BTreeMap::new();
     for f in &header.findings {
         for (k, v) in &f.parameters {
-            constants.insert(format!("odometry.{}.{k}", f.effect), serde_json::json!({ "value": v, "ci95": f.ci95[k], "valid_for": validity }));
+            constants.insert(format!("{}.{}.{k}", crate::sim::effects::ODOMETRY, f.effect), serde_json::json!({ "value": v, "ci95": f.ci95[k], "valid_for": validity }));
         }
     }
     header.constants = constants;
     Ok(OdometryAnalysis { header, unobservable, percentage_method: percentage_method(&problem.runs), runs: problem.runs })
 }
 
-/// Write the runs table (Parquet and CSV) into `dir`.
-pub fn write_tables(a: &OdometryAnalysis, dir: &Path) -> Result<BTreeMap<String, String>> {
-    let err = |p: &Path, e: &dyn std::fmt::Display| AnalysisError::Table { path: p.display().to_string(), reason: e.to_string() };
-    std::fs::create_dir_all(dir).map_err(|e| err(dir, &e))?;
+/// The runs table, one row per run.
+pub fn named_tables(a: &OdometryAnalysis) -> Result<Vec<NamedTable>> {
+    let err = |e: &dyn std::fmt::Display| AnalysisError::Table { path: "odometry_runs".into(), reason: e.to_string() };
     let r = &a.runs;
     let col = |f: &dyn Fn(&Run) -> f64| r.iter().map(f).collect::<Vec<f64>>();
-    let mut df = df!(
+    let df = df!(
         "trial" => r.iter().map(|x| x.trial).collect::<Vec<_>>(), "segment" => r.iter().map(|x| x.segment).collect::<Vec<_>>(),
         "direction" => r.iter().map(|x| format!("{:?}", x.direction).to_lowercase()).collect::<Vec<_>>(),
         "path" => r.iter().map(|x| format!("{:?}", x.path).to_lowercase()).collect::<Vec<_>>(),
@@ -151,13 +153,7 @@ pub fn write_tables(a: &OdometryAnalysis, dir: &Path) -> Result<BTreeMap<String,
         "odometry_heading_change_deg" => col(&|x| x.odometry_heading_change_deg), "moving_s" => col(&|x| x.moving_s),
         "mean_speed_mps" => col(&|x| x.mean_speed_mps), "rest_gyro_deg_per_s" => col(&|x| x.rest_gyro_deg_per_s)
     )
-    .map_err(|e| err(dir, &e))?;
-    let mut out = BTreeMap::new();
-    let pq = dir.join("odometry_runs.parquet");
-    ParquetWriter::new(std::fs::File::create(&pq).map_err(|e| err(&pq, &e))?).finish(&mut df).map_err(|e| err(&pq, &e))?;
-    let csv = dir.join("odometry_runs.csv");
-    CsvWriter::new(std::fs::File::create(&csv).map_err(|e| err(&csv, &e))?).finish(&mut df).map_err(|e| err(&csv, &e))?;
-    out.insert("odometry_runs".into(), pq.display().to_string());
-    out.insert("odometry_runs_csv".into(), csv.display().to_string());
-    Ok(out)
+    .map_err(|e| err(&e))?;
+    Ok(vec![NamedTable { name: "odometry_runs".into(), df }])
 }
+

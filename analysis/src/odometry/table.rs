@@ -25,6 +25,9 @@ use crate::measured::Table;
 use crate::report::{AnalysisHeader, RecordingUsed};
 use crate::{AnalysisError, Result};
 
+/// The analysis kind of the published straight-run table.
+pub const KIND: &str = "odometry_straight_table";
+
 /// One row of the published table, as the analysis reads it.
 #[derive(Debug, Clone, Serialize)]
 pub struct TableRow {
@@ -399,7 +402,7 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
     let criteria = Criteria { folds: n, ..Criteria::default() };
     let d = discovery::discover(&p, &criteria);
     let recordings = vec![RecordingUsed { path: t.origin.clone(), trial_id: "dtu_odometry_straight (published table)".into(), segments: n, scans: 0, skipped: vec![] }];
-    let header = AnalysisHeader::new("odometry_straight_table", "dtu_field_robot".into(), recordings, "odometry as reported (no effect): true distance = odometric distance", &d, model::cause, "table rows");
+    let header = AnalysisHeader::new(KIND, crate::domain::TABLE_ROBOT.into(), recordings, "odometry as reported (no effect): true distance = odometric distance", &d, model::cause, "table rows");
 
     let unobservable = vec![
         super::Unobservable { effect: "gyro_scale".into(), reason: "straight runs only: a gyro scale error needs turns".into() },

@@ -45,7 +45,7 @@ fn plan() -> Vec<RunSpec> {
 }
 
 fn run(seed: u64, effects: Vec<String>, runs: Vec<RunSpec>) -> OdometryAnalysis {
-    let mut sc = Scenario::new(TrialKind::OdometryRuns, seed);
+    let mut sc = Scenario::new(TrialKind::new(crate::odometry::KIND).unwrap(), seed);
     sc.odometry.runs = runs;
     sc.effects = effects;
     let dir = tempfile::tempdir().unwrap();

@@ -8,18 +8,17 @@ use std::str::FromStr;
 
 use crate::{AnalysisError, Result};
 
-/// Which sensor model an effect belongs to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Domain {
-    Laser,
-    Odometry,
-}
+/// The domain names of the built-in catalogue (`Domain::name` of the laser and odometry
+/// domains).
+pub const LASER: &str = "laser";
+pub const ODOMETRY: &str = "odometry";
 
 /// One catalogue entry.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EffectSpec {
     pub name: &'static str,
-    pub domain: Domain,
+    /// The name of the domain whose model has this term.
+    pub domain: &'static str,
     pub params: &'static [&'static str],
     /// What the sensor reports, in words (the equation is in `docs/effects.md`).
     pub summary: &'static str,
@@ -27,25 +26,30 @@ pub struct EffectSpec {
 
 /// The catalogue, in the order of `docs/effects.md`.
 pub const CATALOGUE: &[EffectSpec] = &[
-    EffectSpec { name: "range_offset", domain: Domain::Laser, params: &["offset_m"], summary: "r = r_true + offset_m" },
-    EffectSpec { name: "range_scale", domain: Domain::Laser, params: &["scale_pct"], summary: "r = r_true * (1 + scale_pct/100)" },
-    EffectSpec { name: "mount_yaw", domain: Domain::Laser, params: &["yaw_deg"], summary: "beam reported at theta travels at theta + yaw_deg" },
-    EffectSpec { name: "angular_scale", domain: Domain::Laser, params: &["scale_pct"], summary: "beam reported at theta travels at theta * (1 + scale_pct/100)" },
-    EffectSpec { name: "incidence_bias", domain: Domain::Laser, params: &["bias_at_60deg_m"], summary: "r = r_true + bias_at_60deg_m * (1/cos(alpha) - 1)" },
-    EffectSpec { name: "side_asymmetry", domain: Domain::Laser, params: &["left_minus_right_m"], summary: "r = r_true +/- left_minus_right_m/2 for theta >/< 0" },
-    EffectSpec { name: "warmup_drift", domain: Domain::Laser, params: &["amplitude_m", "time_constant_s"], summary: "r = r_true + amplitude_m * exp(-t/time_constant_s)" },
-    EffectSpec { name: "reference_pose_offset", domain: Domain::Laser, params: &["dx_m", "dy_m"], summary: "true position = recorded reference position + (dx_m, dy_m)" },
-    EffectSpec { name: "distance_scale", domain: Domain::Odometry, params: &["scale_pct"], summary: "odometric distance = d * (1 + scale_pct/100)" },
-    EffectSpec { name: "direction_asymmetry", domain: Domain::Odometry, params: &["forward_scale_pct", "backward_scale_pct"], summary: "distance_scale with one value per direction" },
-    EffectSpec { name: "start_stop_offset", domain: Domain::Odometry, params: &["offset_m"], summary: "odometric distance = d + offset_m, once per run" },
-    EffectSpec { name: "heading_drift", domain: Domain::Odometry, params: &["curvature_deg_per_m"], summary: "true heading turns left by curvature_deg_per_m per metre relative to odometry" },
-    EffectSpec { name: "gyro_bias", domain: Domain::Odometry, params: &["bias_deg_per_s"], summary: "gyro rate = true rate + bias_deg_per_s" },
-    EffectSpec { name: "gyro_scale", domain: Domain::Odometry, params: &["scale_pct"], summary: "gyro rate = true rate * (1 + scale_pct/100)" },
+    EffectSpec { name: "range_offset", domain: LASER, params: &["offset_m"], summary: "r = r_true + offset_m" },
+    EffectSpec { name: "range_scale", domain: LASER, params: &["scale_pct"], summary: "r = r_true * (1 + scale_pct/100)" },
+    EffectSpec { name: "mount_yaw", domain: LASER, params: &["yaw_deg"], summary: "beam reported at theta travels at theta + yaw_deg" },
+    EffectSpec { name: "angular_scale", domain: LASER, params: &["scale_pct"], summary: "beam reported at theta travels at theta * (1 + scale_pct/100)" },
+    EffectSpec { name: "incidence_bias", domain: LASER, params: &["bias_at_60deg_m"], summary: "r = r_true + bias_at_60deg_m * (1/cos(alpha) - 1)" },
+    EffectSpec { name: "side_asymmetry", domain: LASER, params: &["left_minus_right_m"], summary: "r = r_true +/- left_minus_right_m/2 for theta >/< 0" },
+    EffectSpec { name: "warmup_drift", domain: LASER, params: &["amplitude_m", "time_constant_s"], summary: "r = r_true + amplitude_m * exp(-t/time_constant_s)" },
+    EffectSpec { name: "reference_pose_offset", domain: LASER, params: &["dx_m", "dy_m"], summary: "true position = recorded reference position + (dx_m, dy_m)" },
+    EffectSpec { name: "distance_scale", domain: ODOMETRY, params: &["scale_pct"], summary: "odometric distance = d * (1 + scale_pct/100)" },
+    EffectSpec { name: "direction_asymmetry", domain: ODOMETRY, params: &["forward_scale_pct", "backward_scale_pct"], summary: "distance_scale with one value per direction" },
+    EffectSpec { name: "start_stop_offset", domain: ODOMETRY, params: &["offset_m"], summary: "odometric distance = d + offset_m, once per run" },
+    EffectSpec { name: "heading_drift", domain: ODOMETRY, params: &["curvature_deg_per_m"], summary: "true heading turns left by curvature_deg_per_m per metre relative to odometry" },
+    EffectSpec { name: "gyro_bias", domain: ODOMETRY, params: &["bias_deg_per_s"], summary: "gyro rate = true rate + bias_deg_per_s" },
+    EffectSpec { name: "gyro_scale", domain: ODOMETRY, params: &["scale_pct"], summary: "gyro rate = true rate * (1 + scale_pct/100)" },
 ];
 
-/// Look an effect up by name.
+/// Look an effect up by name in the built-in catalogue.
 pub fn spec(name: &str) -> Option<&'static EffectSpec> {
     CATALOGUE.iter().find(|s| s.name == name)
+}
+
+/// The built-in catalogue entries of one domain.
+pub fn of_domain(domain: &str) -> Vec<&'static EffectSpec> {
+    CATALOGUE.iter().filter(|s| s.domain == domain).collect()
 }
 
 /// One effect with all its parameters. Invariant: `name` is in the catalogue and `params` has
@@ -57,11 +61,18 @@ pub struct Effect {
 }
 
 impl Effect {
-    /// Build from a name and key/value pairs; errors list the valid names or keys.
+    /// Build from a name and key/value pairs (built-in catalogue); errors list the valid
+    /// names or keys.
     pub fn new(name: &str, values: &[(&str, f64)]) -> Result<Self> {
-        let spec = spec(name).ok_or_else(|| AnalysisError::Effect {
+        let builtin: Vec<&'static EffectSpec> = CATALOGUE.iter().collect();
+        Effect::new_in(name, values, &builtin)
+    }
+
+    /// Build from a name and key/value pairs, looked up in `catalogue`.
+    pub fn new_in(name: &str, values: &[(&str, f64)], catalogue: &[&'static EffectSpec]) -> Result<Self> {
+        let spec = catalogue.iter().copied().find(|s| s.name == name).ok_or_else(|| AnalysisError::Effect {
             effect: name.to_string(),
-            reason: format!("unknown effect; known: {}", CATALOGUE.iter().map(|s| s.name).collect::<Vec<_>>().join(", ")),
+            reason: format!("unknown effect; known: {}", catalogue.iter().map(|s| s.name).collect::<Vec<_>>().join(", ")),
         })?;
         let mut params = BTreeMap::new();
         for (k, v) in values {
@@ -86,7 +97,7 @@ impl Effect {
     pub fn name(&self) -> &'static str {
         self.spec.name
     }
-    pub fn domain(&self) -> Domain {
+    pub fn domain(&self) -> &'static str {
         self.spec.domain
     }
     pub fn get(&self, key: &str) -> f64 {
@@ -108,6 +119,14 @@ impl fmt::Display for Effect {
 impl FromStr for Effect {
     type Err = AnalysisError;
     fn from_str(s: &str) -> Result<Self> {
+        let builtin: Vec<&'static EffectSpec> = CATALOGUE.iter().collect();
+        Effect::parse_in(s, &builtin)
+    }
+}
+
+impl Effect {
+    /// `name:key=value,...` looked up in `catalogue`.
+    pub fn parse_in(s: &str, catalogue: &[&'static EffectSpec]) -> Result<Self> {
         let (name, rest) = s.split_once(':').unwrap_or((s, ""));
         let mut values = Vec::new();
         for kv in rest.split(',').filter(|kv| !kv.trim().is_empty()) {
@@ -115,7 +134,7 @@ impl FromStr for Effect {
             let v: f64 = v.trim().parse().map_err(|_| AnalysisError::Effect { effect: name.to_string(), reason: format!("`{v}` for `{k}` is not a number") })?;
             values.push((k.trim(), v));
         }
-        Effect::new(name.trim(), &values)
+        Effect::new_in(name.trim(), &values, catalogue)
     }
 }
 
@@ -218,7 +237,8 @@ impl EffectSet {
                 "heading_drift" => odo.heading_drift_rad_per_m = p("curvature_deg_per_m").to_radians(),
                 "gyro_bias" => odo.gyro_bias_rad_per_s = p("bias_deg_per_s").to_radians(),
                 "gyro_scale" => odo.gyro_scale_pct = p("scale_pct"),
-                other => unreachable!("catalogue entry {other} without a simulator term"),
+                // Another domain's effect: its simulator reads it from `effects`.
+                _ => {}
             }
         }
         Ok(EffectSet { effects, laser, odometry: odo })

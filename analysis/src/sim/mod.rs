@@ -15,13 +15,11 @@ pub mod world;
 mod tests;
 
 use std::path::Path;
-use std::time::{Duration, SystemTime};
+use std::time::SystemTime;
 
 use fieldcal_ingest::msgs::{RosMessage, StringMsg};
 use fieldcal_ingest::record::{Envelope, Item};
-use fieldcal_ingest::trial::{topics, TrialEvent, TrialKind, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use fieldcal_ingest::trial::{topics, TrialEvent, TrialKind, ENVIRONMENT_ATTACHMENT};
 use serde::Deserialize;
 
 use crate::{AnalysisError, Result};
@@ -87,18 +85,9 @@ impl Scenario {
         Scenario::from_toml(&text, &path.display().to_string())
     }
 
+    /// The scenario's effects, checked against its kind's domain in the built-in registry.
     pub fn effect_set(&self) -> Result<EffectSet> {
-        let effects = self.effects.iter().map(|e| e.parse()).collect::<Result<Vec<Effect>>>()?;
-        let set = EffectSet::new(effects)?;
-        let wrong = set.effects.iter().find(|e| match self.kind {
-            TrialKind::LaserBox => e.domain() != effects::Domain::Laser,
-            TrialKind::OdometryRuns => e.domain() != effects::Domain::Odometry,
-            _ => false,
-        });
-        if let Some(e) = wrong {
-            return Err(AnalysisError::Effect { effect: e.name().into(), reason: format!("does not apply to {} trials", self.kind) });
-        }
-        Ok(set)
+        crate::domain::Registry::builtin().effect_set(self)
     }
 
     pub fn started_at(&self) -> Result<SystemTime> {
@@ -115,43 +104,29 @@ impl Scenario {
 }
 
 /// Encode a typed message as a recorder item.
-pub(crate) fn message<M: RosMessage>(topic: &str, stamp_ns: u64, m: &M) -> Item {
+pub fn message<M: RosMessage>(topic: &str, stamp_ns: u64, m: &M) -> Item {
     Item::Message(Envelope { topic: topic.into(), type_name: M::TYPE_NAME.into(), stamp_ns, data: m.to_cdr() })
 }
 
-pub(crate) fn event(stamp_ns: u64, e: &TrialEvent) -> Item {
+pub fn event(stamp_ns: u64, e: &TrialEvent) -> Item {
     message(topics::EVENTS, stamp_ns, &StringMsg { data: e.to_json() })
 }
 
-/// Simulate a scenario: trial metadata, attachments, then messages in stamp order.
+/// Simulate a scenario with the built-in domains: trial metadata, attachments, then messages
+/// in stamp order ([`crate::domain::Registry::simulate`]).
 pub fn simulate(sc: &Scenario) -> Result<Vec<Item>> {
-    let fx = sc.effect_set()?;
-    let started = sc.started_at()?;
-    let t0_ns = started.duration_since(SystemTime::UNIX_EPOCH).unwrap_or(Duration::ZERO).as_nanos() as u64;
-    let mut rng = ChaCha8Rng::seed_from_u64(sc.seed);
-    let mut md = TrialMetadata::new(sc.kind, &sc.robot, &sc.trial_id(), started);
-    md.site = Some("fieldcal simulator".into());
-    md.notes = Some(if fx.effects.is_empty() {
-        "simulated, no effects".to_string()
-    } else {
-        // The truth is written down, so a test can always tell what was hidden.
-        format!("simulated, effects: {}", fx.effects.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
-    });
-    let mut items = Vec::new();
-    let mut messages = match sc.kind {
-        TrialKind::LaserBox => {
-            md.laser_powered_at = Some(started);
-            items.push(Item::Attachment { name: ENVIRONMENT_ATTACHMENT.into(), media_type: "application/json".into(), data: sc.laser.environment().to_json() });
-            laser::simulate(&sc.laser, &fx.laser, &mut rng, t0_ns)
-        }
-        TrialKind::OdometryRuns => odometry::simulate(&sc.odometry, &fx.odometry, &mut rng, t0_ns),
-        other => return Err(AnalysisError::Scenario { origin: "kind".into(), reason: format!("the simulator has no `{other}` model yet (laser_box, odometry_runs)") }),
-    };
-    items.insert(0, Item::Metadata { name: METADATA_NAME.into(), map: md.to_map() });
-    messages.sort_by_key(|i| match i {
-        Item::Message(e) => e.stamp_ns,
-        _ => 0,
-    });
-    items.extend(messages);
-    Ok(items)
+    crate::domain::Registry::builtin().simulate(sc)
+}
+
+/// The laser-box simulation of a scenario (the laser domain's simulator).
+pub(crate) fn simulate_laser(sim: &mut crate::domain::Simulation<'_>) {
+    sim.metadata.laser_powered_at = Some(sim.started);
+    let sc = sim.scenario;
+    sim.attachments.push(Item::Attachment { name: ENVIRONMENT_ATTACHMENT.into(), media_type: "application/json".into(), data: sc.laser.environment().to_json() });
+    sim.messages = laser::simulate(&sc.laser, &sim.effects.laser, &mut sim.rng, sim.t0_ns);
+}
+
+/// The odometry-runs simulation of a scenario (the odometry domain's simulator).
+pub(crate) fn simulate_odometry(sim: &mut crate::domain::Simulation<'_>) {
+    sim.messages = odometry::simulate(&sim.scenario.odometry, &sim.effects.odometry, &mut sim.rng, sim.t0_ns);
 }

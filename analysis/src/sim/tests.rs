@@ -24,7 +24,7 @@ fn decode<M: RosMessage>(items: &[Item], topic: &str) -> Vec<M> {
 
 /// Noise-free laser trial: one pose at the box centre facing east, `scans` scans.
 fn laser_centre(effects: &[String], scans: usize) -> (Vec<LaserScan>, Vec<PoseStamped>) {
-    let mut sc = Scenario::new(TrialKind::LaserBox, 1);
+    let mut sc = Scenario::new(TrialKind::new(crate::laser::KIND).unwrap(), 1);
     sc.laser.protocol = LaserProtocol::HeadingSweep;
     sc.laser.sweep_headings_deg = vec![0.0];
     sc.laser.sweep_scans_per_heading = scans;
@@ -136,7 +136,7 @@ fn reference_pose_offset_moves_the_robot_not_the_record() {
 
 /// Noise-free odometry trial with the given runs.
 fn odometry(effects: &[String], runs: Vec<RunSpec>) -> Vec<Item> {
-    let mut sc = Scenario::new(TrialKind::OdometryRuns, 2);
+    let mut sc = Scenario::new(TrialKind::new(crate::odometry::KIND).unwrap(), 2);
     let o = &mut sc.odometry;
     o.gyro_noise_deg_per_s = 0.0;
     o.run_scale_sigma = 0.0;
@@ -224,17 +224,17 @@ fn gyro_scale_leaves_a_square_short_of_a_full_turn() {
 
 #[test]
 fn same_seed_same_items_other_seed_other_items() {
-    let sc = Scenario::new(TrialKind::LaserBox, 11);
+    let sc = Scenario::new(TrialKind::new(crate::laser::KIND).unwrap(), 11);
     let a = simulate(&sc).unwrap();
     let b = simulate(&sc).unwrap();
     assert_eq!(a, b);
-    let c = simulate(&Scenario::new(TrialKind::LaserBox, 12)).unwrap();
+    let c = simulate(&Scenario::new(TrialKind::new(crate::laser::KIND).unwrap(), 12)).unwrap();
     assert_ne!(a, c);
 }
 
 #[test]
 fn effects_of_the_wrong_domain_are_refused() {
-    let mut sc = Scenario::new(TrialKind::OdometryRuns, 1);
+    let mut sc = Scenario::new(TrialKind::new(crate::odometry::KIND).unwrap(), 1);
     sc.effects = vec!["mount_yaw:yaw_deg=0.5".into()];
     assert!(simulate(&sc).unwrap_err().to_string().contains("does not apply to odometry_runs"));
 }

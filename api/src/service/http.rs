@@ -20,6 +20,8 @@ use super::store::{canonical_time, Store};
 
 pub struct AppState {
     pub store: Store,
+    /// The analysis domains: inspect rules for uploads, report sections.
+    pub registry: Arc<fieldcal_analysis::domain::Registry>,
     pub data_dir: PathBuf,
     pub token: String,
     pub max_upload_bytes: u64,
@@ -148,7 +150,7 @@ async fn upload(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Respon
         return Err(ApiError::new(StatusCode::BAD_REQUEST, "the body is empty; send the MCAP file as the request body", Some("body")));
     }
     let hash = hex(&hasher.finalize());
-    match jobs::admit(&s.store, &s.data_dir, &tmp, &hash, size).await? {
+    match jobs::admit(&s.store, &s.registry, &s.data_dir, &tmp, &hash, size).await? {
         Ok((row, new)) => {
             let mut r = (if new { StatusCode::CREATED } else { StatusCode::OK }, Json(serde_json::json!({ "recording": row, "new": new }))).into_response();
             r.headers_mut().insert(header::LOCATION, HeaderValue::from_str(&format!("/v1/recordings/{}", row.id)).expect("hex"));
@@ -313,31 +315,41 @@ async fn findings(State(s): S, Query(q): Query<RobotQuery>) -> ApiResult<Json<se
 }
 
 async fn report(State(s): S) -> ApiResult<Html<String>> {
+    Ok(Html(build_report(&s).await?))
+}
+
+/// The report page: one section per stored analysis (the domain's own section, in registry
+/// order), the findings, the constants in force.
+pub async fn build_report(s: &AppState) -> ApiResult<String> {
     use super::report::*;
     let mut sections = Vec::new();
     let mut engine = env!("CARGO_PKG_VERSION").to_string();
-    for (robot, kind, doc, tables) in s.store.latest_analyses().await? {
-        let path = |n: &str| tables[n].as_str().map(|p| s.data_dir.join(p).with_extension("csv"));
+    let mut analyses = s.store.latest_analyses().await?;
+    // In registry order, then robot.
+    let order = |kind: &str| s.registry.domain_of(kind).map(|(i, _)| i).unwrap_or(usize::MAX);
+    analyses.sort_by(|a, b| (order(&a.1), &a.0).cmp(&(order(&b.1), &b.0)));
+    for (robot, _kind, doc, tables) in analyses {
         if let Some(e) = doc["engine_version"].as_str() {
             engine = e.to_string();
         }
-        match kind.as_str() {
-            "laser_box" => sections.push(laser_section(&robot, &doc, path("laser_beam_offsets").as_deref())),
-            "odometry_runs" => sections.push(odometry_section(&robot, &doc, path("odometry_runs").as_deref())),
-            _ => {}
-        }
+        let section: Option<ReportSection> = serde_json::from_value(doc["report_section"].clone()).ok();
         let text = match tables["report"].as_str() {
             Some(p) => tokio::fs::read_to_string(s.data_dir.join(p)).await.ok(),
             None => None,
         };
-        sections.push(plain_words(text.as_deref()));
+        sections.push(domain_section(&robot, section.as_ref(), text.as_deref()));
     }
     sections.push(findings_table(&s.store.findings(None).await?));
     for robot in s.store.robots().await? {
         let c = s.store.constants_in_force(&robot).await?;
         if !c.is_empty() {
             sections.push(constants_table(&robot, &c));
+            let mut drifts = Vec::new();
+            for k in &c {
+                drifts.push(s.store.drift(&robot, &k.name).await?);
+            }
+            sections.push(history_section(&robot, &c, &drifts));
         }
     }
-    Ok(Html(page(&sections, &engine, &super::store::now())))
+    Ok(page(&sections, &engine, &super::store::now()))
 }

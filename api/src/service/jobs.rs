@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
+use fieldcal_analysis::domain::{recording_kind, run_group, GroupAnalysis, Input, Registry};
 use fieldcal_ingest::inspect::inspect_file;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -52,14 +53,15 @@ pub fn hex(b: &[u8]) -> String {
 /// Validate a file already written to `tmp` (under the data directory) and admit it as
 /// `recordings/HASH.mcap`. Returns the row and whether it was new. On any rejection the
 /// temporary file is removed and nothing is stored.
-pub async fn admit(store: &Store, data_dir: &Path, tmp: &Path, hash: &str, size: u64) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+pub async fn admit(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, hash: &str, size: u64) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let reject = |status: u16, message: String, field: Option<String>| Ok(Err(Rejection { status, message, field }));
     if let Some(existing) = store.recording(hash).await? {
         let _ = std::fs::remove_file(tmp);
         return Ok(Ok((existing, false)));
     }
     let t = tmp.to_path_buf();
-    let inspection = tokio::task::spawn_blocking(move || inspect_file(&t)).await?;
+    let rules = reg.inspect_rules();
+    let inspection = tokio::task::spawn_blocking(move || inspect_file(&t, &rules)).await?;
     let fail = |r: Result<std::result::Result<(RecordingRow, bool), Rejection>>| {
         let _ = std::fs::remove_file(tmp);
         r
@@ -122,14 +124,14 @@ pub async fn admit(store: &Store, data_dir: &Path, tmp: &Path, hash: &str, size:
 }
 
 /// Admit a local file (the `fieldcal ingest` path): copied under the data directory first.
-pub async fn admit_local(store: &Store, data_dir: &Path, file: &Path) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+pub async fn admit_local(store: &Store, reg: &Registry, data_dir: &Path, file: &Path) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let incoming = data_dir.join("incoming");
     std::fs::create_dir_all(&incoming)?;
     let tmp = incoming.join(format!("{}.part", random_id()));
     std::fs::copy(file, &tmp).with_context(|| format!("copying {}", file.display()))?;
     let size = std::fs::metadata(&tmp)?.len();
     let hash = sha256_file(&tmp)?;
-    admit(store, data_dir, &tmp, &hash, size).await
+    admit(store, reg, data_dir, &tmp, &hash, size).await
 }
 
 pub fn random_id() -> String {
@@ -153,7 +155,7 @@ pub type Progress = Arc<dyn Fn(f64, &str) + Send + Sync>;
 
 /// Run one claimed job to the end. Recordings that cannot be read, and groups whose
 /// analysis fails, are reported in the result; the others are analysed and stored.
-pub async fn run_job(store: &Store, data_dir: &Path, job: &super::store::JobRow, progress: Option<Progress>) -> Result<()> {
+pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &super::store::JobRow, progress: Option<Progress>) -> Result<()> {
     let report = |p: f64, stage: String| {
         let store = store.clone();
         let id = job.id.clone();
@@ -189,7 +191,7 @@ pub async fn run_job(store: &Store, data_dir: &Path, job: &super::store::JobRow,
     for r in &rows {
         let path = data_dir.join(&r.path);
         let p = path.clone();
-        match tokio::task::spawn_blocking(move || crate::cli_analyze::recording_kind(&p)).await? {
+        match tokio::task::spawn_blocking(move || recording_kind(&p)).await? {
             Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push((path, r.id.clone())),
             Err(e) => failed_recordings.push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") })),
         }
@@ -200,22 +202,18 @@ pub async fn run_job(store: &Store, data_dir: &Path, job: &super::store::JobRow,
     let mut analysed = 0;
     for (i, ((kind, robot), recs)) in groups.iter().enumerate() {
         report(0.05 + 0.9 * i as f64 / n, format!("analysing {kind} of {robot} ({} recording(s))", recs.len())).await;
-        let (k, r, o) = (kind.clone(), robot.clone(), out.clone());
+        let (k, r, o, reg) = (kind.clone(), robot.clone(), out.clone(), reg.clone());
         let paths: Vec<PathBuf> = recs.iter().map(|(p, _)| p.clone()).collect();
-        let outcome = tokio::task::spawn_blocking(move || crate::cli_analyze::run_group(&k, &r, &paths, &o)).await?;
+        let outcome = tokio::task::spawn_blocking(move || run_group(&reg, &k, &r, Input::Recordings(&paths), &o)).await?;
         let ids: Vec<&String> = recs.iter().map(|(_, id)| id).collect();
         match outcome {
-            Ok((doc, _text)) => {
-                let tables: BTreeMap<String, String> = doc["tables"]
-                    .as_object()
-                    .into_iter()
-                    .flatten()
-                    .filter_map(|(k, v)| v.as_str().map(|p| (k.clone(), Path::new(p).strip_prefix(data_dir).map(|x| x.display().to_string()).unwrap_or_else(|_| p.to_string()))))
-                    .collect();
-                store.insert_analysis(&job.id, robot, kind, &doc, &serde_json::to_value(&tables)?).await?;
-                let versions = offer_constants(store, job, robot, kind, &doc, &ids).await?;
+            Ok(g) => {
+                let tables: BTreeMap<String, String> =
+                    g.table_paths.iter().map(|(k, p)| (k.clone(), Path::new(p).strip_prefix(data_dir).map(|x| x.display().to_string()).unwrap_or_else(|_| p.to_string()))).collect();
+                store.insert_analysis(&job.id, robot, kind, &g.document, &serde_json::to_value(&tables)?).await?;
+                let versions = offer_constants(store, job, &g, &ids).await?;
                 analysed += 1;
-                results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "analysed", "findings": doc["findings"].as_array().map_or(0, |f| f.len()), "constants": versions }));
+                results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "analysed", "findings": g.document["findings"].as_array().map_or(0, |f| f.len()), "constants": versions }));
             }
             Err(e) => results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "failed", "error": format!("{e:#}") })),
         }
@@ -232,40 +230,25 @@ pub async fn run_job(store: &Store, data_dir: &Path, job: &super::store::JobRow,
     Ok(())
 }
 
-fn domain(kind: &str) -> &str {
-    match kind {
-        "laser_box" => "laser",
-        "odometry_runs" => "odometry",
-        other => other,
-    }
-}
-
-/// Every finding parameter becomes a scalar constant `DOMAIN.EFFECT.KEY`.
-async fn offer_constants(store: &Store, job: &super::store::JobRow, robot: &str, kind: &str, doc: &serde_json::Value, ids: &[&String]) -> Result<Vec<serde_json::Value>> {
+/// Offer the group's constants ([`fieldcal_analysis::domain::constants_of`], the one naming
+/// rule) to the store as versions with drift.
+async fn offer_constants(store: &Store, job: &super::store::JobRow, g: &GroupAnalysis, ids: &[&String]) -> Result<Vec<serde_json::Value>> {
     let mut out = Vec::new();
-    for f in doc["findings"].as_array().into_iter().flatten() {
-        let effect = f["effect"].as_str().unwrap_or("");
-        for (key, v) in f["parameters"].as_object().into_iter().flatten() {
-            let (Some(value), Some(ci)) = (v.as_f64(), f["ci95"][key].as_array()) else { continue };
-            let ci95 = [ci[0].as_f64().unwrap_or(f64::NAN), ci[1].as_f64().unwrap_or(f64::NAN)];
-            let name = format!("{}.{effect}.{key}", domain(kind));
-            let valid_for = doc["constants"][&name]["valid_for"].clone();
-            let valid_for = if valid_for.is_null() { serde_json::json!({ "kind": kind, "recordings": ids.len() }) } else { valid_for };
-            let provenance = serde_json::json!({ "recordings": ids, "engine_version": doc["engine_version"], "parameters": doc["criteria"], "job_id": job.id, "kind": kind });
-            let version = store.offer_constant(robot, &name, value, ci95, &valid_for, &provenance, &job.id).await?;
-            out.push(serde_json::json!({ "name": name, "value": value, "ci95": ci95, "new_version": version }));
-        }
+    for c in &g.constants {
+        let provenance = serde_json::json!({ "recordings": ids, "engine_version": g.document["engine_version"], "parameters": g.document["criteria"], "job_id": job.id, "kind": g.kind });
+        let version = store.offer_constant(&g.robot, c, &provenance, &job.id).await?;
+        out.push(serde_json::json!({ "name": c.name, "value": c.value, "ci95": c.ci95, "unit": c.unit, "new_version": version }));
     }
     Ok(out)
 }
 
 /// The background worker: claims queued jobs one at a time until `stop` is set.
-pub async fn worker(store: Store, data_dir: PathBuf, wake: Arc<tokio::sync::Notify>) {
+pub async fn worker(store: Store, reg: Arc<Registry>, data_dir: PathBuf, wake: Arc<tokio::sync::Notify>) {
     loop {
         match store.claim_job().await {
             Ok(Some(job)) => {
                 eprintln!("job {}: started (attempt {})", job.id, job.attempts);
-                if let Err(e) = run_job(&store, &data_dir, &job, None).await {
+                if let Err(e) = run_job(&store, &reg, &data_dir, &job, None).await {
                     eprintln!("job {}: failed: {e:#}", job.id);
                     let _ = store.finish_job(&job.id, "failed", &serde_json::json!({}), Some("internal error; see the service log")).await;
                 } else {

@@ -6,6 +6,7 @@ pub mod openapi;
 pub mod report;
 pub mod store;
 
+use fieldcal_analysis::domain::Registry;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
@@ -90,7 +91,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 }
 
 /// `fieldcal serve`.
-pub fn serve(cfg: Config) -> Result<std::process::ExitCode> {
+pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
         let token = cfg.token()?;
@@ -99,12 +100,12 @@ pub fn serve(cfg: Config) -> Result<std::process::ExitCode> {
             eprintln!("{requeued} job(s) were running when the service stopped; they will be retried");
         }
         let wake = Arc::new(tokio::sync::Notify::new());
-        tokio::spawn(jobs::worker(store.clone(), cfg.data_dir.clone(), wake.clone()));
+        tokio::spawn(jobs::worker(store.clone(), reg.clone(), cfg.data_dir.clone(), wake.clone()));
         if !cfg.schedule.trim().is_empty() {
             let schedule = cron::Schedule::from_str(&cfg.schedule).with_context(|| format!("schedule `{}` (cron with seconds: sec min hour day month weekday)", cfg.schedule))?;
             tokio::spawn(nightly(store.clone(), schedule, wake.clone()));
         }
-        let state = Arc::new(http::AppState { store: store.clone(), data_dir: cfg.data_dir.clone(), token, max_upload_bytes: cfg.max_upload_mb * 1024 * 1024, wake });
+        let state = Arc::new(http::AppState { store: store.clone(), registry: reg, data_dir: cfg.data_dir.clone(), token, max_upload_bytes: cfg.max_upload_mb * 1024 * 1024, wake });
         let listener = tokio::net::TcpListener::bind(&cfg.listen).await.with_context(|| format!("listening on {}", cfg.listen))?;
         let addr = listener.local_addr()?;
         eprintln!("fieldcal service on http://{addr} ({} store, data in {})", store.backend, cfg.data_dir.display());
@@ -149,14 +150,14 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 }
 
 /// `fieldcal ingest`: admit local recordings into the store (as an upload would).
-pub fn ingest(cfg: Config, files: &[PathBuf]) -> Result<std::process::ExitCode> {
+pub fn ingest(cfg: Config, reg: &Registry, files: &[PathBuf]) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
         let pb = bar(files.len() as u64, "ingesting");
         let mut refused = 0;
         for f in files {
             pb.set_message(f.display().to_string());
-            match jobs::admit_local(&store, &cfg.data_dir, f).await? {
+            match jobs::admit_local(&store, reg, &cfg.data_dir, f).await? {
                 Ok((row, new)) => pb.println(format!("{} {} → {} ({} {})", if new { "stored" } else { "already stored" }, f.display(), &row.id[..12], row.kind, row.robot)),
                 Err(rej) => {
                     refused += 1;
@@ -172,7 +173,7 @@ pub fn ingest(cfg: Config, files: &[PathBuf]) -> Result<std::process::ExitCode> 
 
 /// `fieldcal reanalyze`: recompute everything (or one robot) now, as the schedule does,
 /// with a progress bar; for external schedulers (cron, systemd timers).
-pub fn reanalyze(cfg: Config, robot: Option<String>) -> Result<std::process::ExitCode> {
+pub fn reanalyze(cfg: Config, reg: Arc<Registry>, robot: Option<String>) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
         if store.recordings(robot.as_deref()).await?.is_empty() {
@@ -193,10 +194,13 @@ pub fn reanalyze(cfg: Config, robot: Option<String>) -> Result<std::process::Exi
             p.set_position((f * 1000.0) as u64);
             p.set_message(stage.to_string());
         });
-        jobs::run_job(&store, &cfg.data_dir, &job, Some(progress)).await?;
+        jobs::run_job(&store, &reg, &cfg.data_dir, &job, Some(progress)).await?;
         pb.finish_and_clear();
         let job = store.job(&id).await?.context("job vanished")?;
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "job": job }))?);
         Ok(if job.status == "done" { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })
     })
 }
+
+#[cfg(test)]
+mod seam_tests;

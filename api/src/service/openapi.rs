@@ -1,5 +1,5 @@
-//! The OpenAPI 3.1 document served at `/v1/openapi.json` (written by hand, checked against
-//! the router by the integration tests).
+//! The OpenAPI 3.1 document served at `/v1/openapi.json` (written by hand; a test compares its
+//! paths and methods with the routes `http::router` registers, read from its source).
 
 use serde_json::{json, Value};
 
@@ -27,7 +27,7 @@ pub fn document() -> Value {
                 "Error": { "type": "object", "required": ["error"], "properties": { "error": { "type": "string" }, "field": { "type": "string", "description": "the offending field, header or parameter" } } },
                 "Recording": { "type": "object", "properties": { "id": { "type": "string", "description": "SHA-256 of the file" }, "robot": { "type": "string" }, "kind": { "type": "string" }, "trial_id": { "type": "string" }, "start_ns": { "type": ["integer", "null"] }, "end_ns": { "type": ["integer", "null"] }, "size_bytes": { "type": "integer" }, "status": { "type": "string" }, "path": { "type": "string" }, "uploaded_at": { "type": "string", "format": "date-time" } } },
                 "Job": { "type": "object", "properties": { "id": { "type": "string" }, "request": { "type": "object" }, "status": { "enum": ["queued", "running", "done", "failed"] }, "progress": { "type": "number", "minimum": 0, "maximum": 1 }, "stage": { "type": "string" }, "attempts": { "type": "integer" }, "result": { "type": ["object", "null"] }, "error": { "type": ["string", "null"] }, "created_at": { "type": "string" }, "updated_at": { "type": "string" } } },
-                "ConstantVersion": { "type": "object", "properties": { "robot": { "type": "string" }, "name": { "type": "string" }, "version": { "type": "integer" }, "value": { "type": "number" }, "ci95": { "type": "array", "items": { "type": "number" }, "minItems": 2, "maxItems": 2 }, "valid_from": { "type": "string", "format": "date-time" }, "valid_for": { "type": "object" }, "provenance": { "type": "object", "description": "recordings, engine_version, parameters, job_id" } } },
+                "ConstantVersion": { "type": "object", "properties": { "robot": { "type": "string" }, "name": { "type": "string" }, "version": { "type": "integer" }, "value": { "type": "number" }, "ci95": { "type": "array", "items": { "type": "number" }, "minItems": 2, "maxItems": 2 }, "valid_from": { "type": "string", "format": "date-time" }, "valid_for": { "type": "object" }, "provenance": { "type": "object", "description": "recordings, engine_version, parameters, job_id" }, "unit": { "type": "string", "description": "unit of value and ci95 (from the key's suffix: m, %, deg, deg/s, ...); empty for versions stored before units were recorded" } } },
                 "JobRequest": { "type": "object", "description": "exactly one of the three", "properties": { "recordings": { "type": "array", "items": { "type": "string" } }, "robot": { "type": "string" }, "all": { "type": "boolean" } } }
             }
         },
@@ -53,4 +53,44 @@ pub fn document() -> Value {
             "/report": { "get": { "summary": "HTML report with plots", "responses": { "200": { "description": "HTML", "content": { "text/html": {} } } } } }
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    /// Every `.route(PATH, METHOD(..).METHOD(..))` of the router, from its source.
+    fn router_routes() -> Vec<(String, Vec<String>)> {
+        let src = include_str!("http.rs");
+        let start = src.find("pub fn router(").expect("router()");
+        let body = &src[start..start + src[start..].find("\n}\n").expect("end of router()")];
+        let mut out = Vec::new();
+        for part in body.split(".route(\"").skip(1) {
+            let (path, rest) = part.split_once('"').expect("quoted path");
+            let rest = &rest[..rest.find(".route(").unwrap_or(rest.len())];
+            let methods = ["get", "post", "put", "delete", "patch"].iter().filter(|m| rest.contains(&format!("{m}(")) || rest.contains(&format!(".{m}("))).map(|m| m.to_string()).collect();
+            out.push((path.to_string(), methods));
+        }
+        out
+    }
+
+    #[test]
+    fn openapi_document_matches_the_router() {
+        let routes = router_routes();
+        assert!(routes.len() >= 12, "read only {} routes from http.rs", routes.len());
+        let doc = super::document();
+        let paths = doc["paths"].as_object().expect("paths");
+        for (path, methods) in &routes {
+            if path == "/" {
+                continue; // the redirect to /report
+            }
+            let p = paths.get(path).unwrap_or_else(|| panic!("route {path} is not in the OpenAPI document"));
+            let mut documented: Vec<String> = p.as_object().expect("path item").keys().cloned().collect();
+            documented.sort();
+            let mut m = methods.clone();
+            m.sort();
+            assert_eq!(documented, m, "methods of {path}");
+        }
+        for path in paths.keys() {
+            assert!(routes.iter().any(|(r, _)| r == path), "the document has {path}, the router does not");
+        }
+    }
 }

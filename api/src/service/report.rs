@@ -1,17 +1,11 @@
 //! `GET /report`: one HTML page, plots drawn as inline SVG on the server (no scripts or fonts
-//! to fetch), readable in any browser: per-beam laser offsets with their interval band,
-//! odometry along-track error against distance before and after compensation, findings.
+//! to fetch), readable in any browser. Each stored analysis brings its domain's
+//! [`ReportSection`] (title, sentences, plot series, all computed by the domain); this module
+//! only draws them, with the findings and the constants in force.
 
 use std::fmt::Write;
-use std::path::Path;
 
-use fieldcal_analysis::measured::Table;
-
-pub enum Series {
-    Line { name: String, color: &'static str, pts: Vec<(f64, f64)> },
-    Band { name: String, color: &'static str, pts: Vec<(f64, f64, f64)> },
-    Points { name: String, color: &'static str, pts: Vec<(f64, f64)> },
-}
+pub use fieldcal_analysis::domain::{ReportSection, Series};
 
 fn esc(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
@@ -89,21 +83,21 @@ pub fn plot(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Serie
                 for &(x, lo, _) in pts.iter().rev() {
                     let _ = write!(d, "L{:.1},{:.1} ", px(x), py(lo));
                 }
-                let _ = write!(s, "<path class=\"band\" data-series=\"{}\" d=\"{d}Z\" fill=\"{color}\" fill-opacity=\"0.25\" stroke=\"none\"/>", esc(name));
-                (name, *color)
+                let _ = write!(s, "<path class=\"band\" data-series=\"{}\" d=\"{d}Z\" fill=\"{}\" fill-opacity=\"0.25\" stroke=\"none\"/>", esc(name), esc(color));
+                (name, esc(color))
             }
             Series::Line { name, color, pts } => {
                 let p: Vec<String> = pts.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y))).collect();
-                let _ = write!(s, "<polyline class=\"line\" data-series=\"{}\" data-points=\"{}\" points=\"{}\" fill=\"none\" stroke=\"{color}\" stroke-width=\"1.5\"/>", esc(name), p.len(), p.join(" "));
-                (name, *color)
+                let _ = write!(s, "<polyline class=\"line\" data-series=\"{}\" data-points=\"{}\" points=\"{}\" fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\"/>", esc(name), p.len(), p.join(" "), esc(color));
+                (name, esc(color))
             }
             Series::Points { name, color, pts } => {
                 let _ = write!(s, "<g class=\"points\" data-series=\"{}\" data-points=\"{}\">", esc(name), pts.len());
                 for &(x, y) in pts.iter().filter(|(x, y)| x.is_finite() && y.is_finite()) {
-                    let _ = write!(s, "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3.5\" fill=\"{color}\" fill-opacity=\"0.8\"/>", px(x), py(y));
+                    let _ = write!(s, "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3.5\" fill=\"{}\" fill-opacity=\"0.8\"/>", px(x), py(y), esc(color));
                 }
                 s.push_str("</g>");
-                (name, *color)
+                (name, esc(color))
             }
         };
         let _ = write!(s, "<rect x=\"{}\" y=\"{}\" width=\"12\" height=\"10\" fill=\"{color}\"/><text x=\"{}\" y=\"{}\" font-size=\"11\">{}</text>", w - r - 230.0, ly - 9.0, w - r - 214.0, ly, esc(name));
@@ -118,65 +112,24 @@ fn fmt_tick(v: f64) -> String {
     s.trim_end_matches('0').trim_end_matches('.').to_string()
 }
 
-fn column(t: &Table, name: &str) -> Vec<f64> {
-    t.f64s(name).map(|v| v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect()).unwrap_or_default()
-}
-
-/// The laser section: per-beam offsets (mm) with their 95 % band.
-pub fn laser_section(robot: &str, doc: &serde_json::Value, offsets_csv: Option<&Path>) -> String {
-    let mut s = format!("<section class=\"laser\"><h2>Laser — {}</h2>", esc(robot));
-    if let Some(p) = offsets_csv {
-        if let Ok(t) = Table::read(p) {
-            let (a, o, lo, hi) = (column(&t, "angle_deg"), column(&t, "offset_m"), column(&t, "ci95_low_m"), column(&t, "ci95_high_m"));
-            let band: Vec<(f64, f64, f64)> = (0..a.len()).filter(|&i| lo[i].is_finite() && hi[i].is_finite()).map(|i| (a[i], lo[i] * 1e3, hi[i] * 1e3)).collect();
-            let line: Vec<(f64, f64)> = (0..a.len()).map(|i| (a[i], o[i] * 1e3)).collect();
-            s.push_str(&plot(
-                &format!("plot-laser-offsets-{}", slug(robot)),
-                "Per-beam range offset (measured − expected) with 95 % interval",
-                "beam angle (deg)",
-                "offset (mm)",
-                &[Series::Band { name: "95 % interval".into(), color: "#6aa0d8", pts: band }, Series::Line { name: "mean offset".into(), color: "#1d4f91", pts: line }],
-            ));
-        }
-    }
-    if let Some(h) = doc["compensation"]["heldout_rms_m"].as_object() {
-        let parts: Vec<String> = h.iter().map(|(k, v)| format!("{k} {:.2} mm", v.as_f64().unwrap_or(f64::NAN) * 1e3)).collect();
-        let _ = write!(s, "<p>Held-out RMS by compensation: {}.</p>", esc(&parts.join(", ")));
-    }
-    s.push_str("</section>");
-    s
-}
-
-/// The odometry section: along-track error against commanded distance, as measured and after
-/// the fitted compensation (the model's predicted error removed).
-pub fn odometry_section(robot: &str, doc: &serde_json::Value, runs_csv: Option<&Path>) -> String {
-    let mut s = format!("<section class=\"odometry\"><h2>Odometry — {}</h2>", esc(robot));
-    let p = |effect: &str, key: &str| doc["findings"].as_array().into_iter().flatten().find(|f| f["effect"] == effect).and_then(|f| f["parameters"][key].as_f64()).unwrap_or(0.0);
-    let (scale, fwd, bwd, offset) = (p("distance_scale", "scale_pct"), p("direction_asymmetry", "forward_scale_pct"), p("direction_asymmetry", "backward_scale_pct"), p("start_stop_offset", "offset_m"));
-    if let Some(path) = runs_csv {
-        if let Ok(t) = Table::read(path) {
-            let dirs = t.strs("direction").unwrap_or_default();
-            let paths = t.strs("path").unwrap_or_default();
-            let (cmd, odo, err) = (column(&t, "commanded_m"), column(&t, "odometric_m"), column(&t, "along_error_m"));
-            let straight: Vec<usize> = (0..cmd.len()).filter(|&i| paths.get(i).is_some_and(|p| p == "straight")).collect();
-            let after = |i: usize| {
-                let sc = (1.0 + scale / 100.0) * (1.0 + if dirs[i] == "forward" { fwd } else { bwd } / 100.0);
-                let predicted_true = (odo[i] - offset) / sc;
-                // compensated: the robot is commanded so that the model's true distance = commanded
-                err[i] - (predicted_true - odo[i]) - (odo[i] - cmd[i])
-            };
-            let mut series = Vec::new();
-            for (d, c1, c2) in [("forward", "#c0392b", "#27ae60"), ("backward", "#e67e22", "#16a085")] {
-                let idx: Vec<usize> = straight.iter().copied().filter(|&i| dirs[i] == d).collect();
-                if idx.is_empty() {
-                    continue;
-                }
-                series.push(Series::Points { name: format!("{d}, as measured"), color: c1, pts: idx.iter().map(|&i| (cmd[i], err[i] * 100.0)).collect() });
-                series.push(Series::Points { name: format!("{d}, after compensation"), color: c2, pts: idx.iter().map(|&i| (cmd[i], after(i) * 100.0)).collect() });
+/// One analysis's section: the domain's title, sentences and plots, then its text report.
+pub fn domain_section(robot: &str, section: Option<&ReportSection>, text: Option<&str>) -> String {
+    let mut s = String::new();
+    match section {
+        Some(sec) => {
+            let _ = write!(s, "<section class=\"domain\"><h2>{} — {}</h2>", esc(&sec.title), esc(robot));
+            for p in &sec.paragraphs {
+                let _ = write!(s, "<p>{}</p>", esc(p));
             }
-            s.push_str(&plot(&format!("plot-odometry-error-{}", slug(robot)), "Along-track error of straight runs before and after compensation", "commanded distance (m)", "along-track error (cm)", &series));
+            for p in &sec.plots {
+                s.push_str(&plot(&format!("{}-{}", p.id, slug(robot)), &p.title, &p.x_label, &p.y_label, &p.series));
+            }
+        }
+        None => {
+            let _ = write!(s, "<section class=\"domain\"><h2>{}</h2><p>This analysis was stored by an older engine without a report section; run a job to recompute it.</p>", esc(robot));
         }
     }
+    s.push_str(&plain_words(text));
     s.push_str("</section>");
     s
 }
@@ -195,17 +148,18 @@ pub fn plain_words(text: Option<&str>) -> String {
 
 /// The constants a robot fetches, with their intervals and provenance.
 pub fn constants_table(robot: &str, constants: &[super::store::ConstantRow]) -> String {
-    let mut s = format!("<section><h2>Constants in force — {}</h2><table class=\"constants\"><thead><tr><th>name</th><th>version</th><th>value</th><th>95 % interval</th><th>valid from</th><th>from recordings</th><th>engine</th></tr></thead><tbody>", esc(robot));
+    let mut s = format!("<section><h2>Constants in force — {}</h2><table class=\"constants\"><thead><tr><th>name</th><th>version</th><th>value</th><th>95 % interval</th><th>unit</th><th>valid from</th><th>from recordings</th><th>engine</th></tr></thead><tbody>", esc(robot));
     for c in constants {
         let recs: Vec<String> = c.provenance["recordings"].as_array().into_iter().flatten().filter_map(|r| r.as_str()).map(|r| r[..12.min(r.len())].to_string()).collect();
         let _ = write!(
             s,
-            "<tr><td>{}</td><td>{}</td><td>{:.5}</td><td>[{:.5}, {:.5}]</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            "<tr><td>{}</td><td>{}</td><td>{:.5}</td><td>[{:.5}, {:.5}]</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             esc(&c.name),
             c.version,
             c.value,
             c.ci95[0],
             c.ci95[1],
+            esc(&c.unit),
             esc(&c.valid_from),
             esc(&recs.join(", ")),
             esc(c.provenance["engine_version"].as_str().unwrap_or(""))
@@ -254,4 +208,57 @@ td,th{{border:1px solid #ccc;padding:4px;vertical-align:top}}th{{background:#f2f
 <script>for(const s of document.querySelectorAll('svg.plot')){{const b=s.getBoundingClientRect();s.dataset.renderedWidth=Math.round(b.width);s.dataset.renderedHeight=Math.round(b.height);s.dataset.marks=s.querySelectorAll('polyline,circle,path.band').length;}}document.body.dataset.plotsRendered=document.querySelectorAll('svg.plot').length;</script></body></html>",
         sections.join("\n")
     )
+}
+
+/// One constant's history: every re-estimate with its interval, and the version in force,
+/// against hours since its first estimate. `drift` rows are the store's (`at`, `new_value`,
+/// `new_ci95`, `new_version`).
+pub fn constant_history(robot: &str, c: &super::store::ConstantRow, drift: &[serde_json::Value]) -> String {
+    let t = |v: &serde_json::Value| v["at"].as_str().and_then(|a| humantime::parse_rfc3339_weak(a).ok());
+    let t0 = drift.iter().filter_map(t).min();
+    let hours = |v: &serde_json::Value| match (t(v), t0) {
+        (Some(a), Some(b)) => a.duration_since(b).unwrap_or_default().as_secs_f64() / 3600.0,
+        _ => f64::NAN,
+    };
+    let mut band = Vec::new();
+    let mut est = Vec::new();
+    let mut in_force = Vec::new();
+    let mut current = f64::NAN;
+    for d in drift {
+        let x = hours(d);
+        let v = d["new_value"].as_f64().unwrap_or(f64::NAN);
+        let ci = |i: usize| d["new_ci95"][i].as_f64().unwrap_or(f64::NAN);
+        band.push((x, ci(0), ci(1)));
+        est.push((x, v));
+        if d["new_version"].as_i64().is_some() {
+            current = v;
+        } else if current.is_nan() {
+            current = d["previous_value"].as_f64().unwrap_or(v);
+        }
+        in_force.push((x, current));
+    }
+    let unit = if c.unit.is_empty() { String::new() } else { format!(" ({})", c.unit) };
+    let id = format!("plot-constant-{}-{}", slug(&c.name), slug(robot));
+    let title = format!("{} — version {} in force; {} re-estimate(s)", c.name, c.version, drift.len());
+    plot(
+        &id,
+        &title,
+        "hours since the first estimate",
+        &format!("value{unit}"),
+        &[
+            Series::Band { name: "95 % interval of each estimate".into(), color: "#9ecae1".into(), pts: band },
+            Series::Points { name: "re-estimates".into(), color: "#3182bd".into(), pts: est },
+            Series::Line { name: "version in force".into(), color: "#e6550d".into(), pts: in_force },
+        ],
+    )
+}
+
+/// Every constant of a robot over time (one plot each).
+pub fn history_section(robot: &str, constants: &[super::store::ConstantRow], drifts: &[Vec<serde_json::Value>]) -> String {
+    let mut s = format!("<section class=\"history\"><h2>Constants over time — {}</h2>", esc(robot));
+    for (c, d) in constants.iter().zip(drifts) {
+        s.push_str(&constant_history(robot, c, d));
+    }
+    s.push_str("</section>");
+    s
 }

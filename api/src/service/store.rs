@@ -8,6 +8,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use fieldcal_analysis::domain::Constant;
 use serde::Serialize;
 use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::{AnyPool, Executor, Row};
@@ -65,6 +66,8 @@ pub struct ConstantRow {
     pub valid_from: String,
     pub valid_for: serde_json::Value,
     pub provenance: serde_json::Value,
+    /// Unit of the value (empty for a version stored before units were recorded).
+    pub unit: String,
 }
 
 fn json(s: &str) -> serde_json::Value {
@@ -111,12 +114,13 @@ fn constant(r: &AnyRow) -> Result<ConstantRow> {
         valid_from: r.try_get("valid_from")?,
         valid_for: json(&r.try_get::<String, _>("valid_for")?),
         provenance: json(&r.try_get::<String, _>("provenance")?),
+        unit: r.try_get("unit")?,
     })
 }
 
 const RECORDING_COLS: &str = "id, robot, kind, trial_id, start_ns, end_ns, size_bytes, status, path, uploaded_at";
 const JOB_COLS: &str = "id, request, status, progress, stage, attempts, result, error, created_at, updated_at";
-const CONSTANT_COLS: &str = "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance";
+const CONSTANT_COLS: &str = "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit";
 
 impl Store {
     /// Open (creating if needed) and migrate. `url` None: SQLite `fieldcal.sqlite` in `data_dir`.
@@ -365,15 +369,15 @@ impl Store {
 
     /// Record a re-estimate; write a new version only when it moved beyond the interval of
     /// the version in force (or there is none). Returns the new version, if any.
-    #[allow(clippy::too_many_arguments)]
-    pub async fn offer_constant(&self, robot: &str, name: &str, value: f64, ci95: [f64; 2], valid_for: &serde_json::Value, provenance: &serde_json::Value, job_id: &str) -> Result<Option<i64>> {
+    pub async fn offer_constant(&self, robot: &str, c: &Constant, provenance: &serde_json::Value, job_id: &str) -> Result<Option<i64>> {
+        let (name, value, ci95, valid_for) = (c.name.as_str(), c.value, c.ci95, &c.valid_for);
         let t = now();
         let current = self.constant_at(robot, name, None).await?;
         let moved = current.as_ref().is_none_or(|c| value < c.ci95[0] || value > c.ci95[1]);
         let new_version = moved.then(|| current.as_ref().map_or(1, |c| c.version + 1));
         let mut tx = self.pool.begin().await?;
         if let Some(v) = new_version {
-            sqlx::query("INSERT INTO constant_versions (robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)")
+            sqlx::query("INSERT INTO constant_versions (robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)")
                 .bind(robot)
                 .bind(name)
                 .bind(v)
@@ -383,6 +387,7 @@ impl Store {
                 .bind(&t)
                 .bind(valid_for.to_string())
                 .bind(provenance.to_string())
+                .bind(&c.unit)
                 .execute(&mut *tx)
                 .await?;
         }

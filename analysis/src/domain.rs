@@ -1,0 +1,607 @@
+//! The seam every analysis domain plugs into: the [`Domain`] trait and the [`Registry`] that
+//! the CLI (`analyze`, `simulate`, `inspect`, help text), the service's jobs and its report
+//! iterate. A domain declares its trial kinds and what `inspect` requires of them, the
+//! published tables it reads, its effect catalogue, its simulator, and its analysis; the
+//! registry turns that into the one way a group of inputs is analysed ([`run_group`]), with
+//! the one constant-naming rule ([`constants_of`]).
+//!
+//! Architecture invariant: no trial-kind string appears in the code outside the domain module
+//! that declares it (a tidy test greps the tree for each registered kind).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant, SystemTime};
+
+use fieldcal_ingest::inspect::KindRules;
+use fieldcal_ingest::read::read_file;
+use fieldcal_ingest::record::Item;
+use fieldcal_ingest::trial::{TrialMetadata, METADATA_NAME};
+use polars::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::measured::Table;
+use crate::report::AnalysisHeader;
+use crate::sim::effects::{Effect, EffectSet, EffectSpec};
+use crate::sim::Scenario;
+use crate::{AnalysisError, Result};
+
+/// The table type domains hand over (re-exported so a domain needs no polars import).
+pub use polars::prelude::{Column, DataFrame};
+
+/// A published table a domain reads, recognised by its columns.
+#[derive(Clone, Copy)]
+pub struct TableSpec {
+    /// The analysis kind its group gets (the `kind` of the `analyze` document).
+    pub kind: &'static str,
+    /// Does this CSV table have this spec's columns?
+    pub recognise: fn(&Table) -> bool,
+    /// What the table is, in words (for the error that lists known tables).
+    pub about: &'static str,
+}
+
+/// What one analysis reads: recordings of one kind and robot, or published tables of one kind.
+pub enum Input<'a> {
+    Recordings(&'a [PathBuf]),
+    Tables(&'a [(PathBuf, Table)]),
+}
+
+impl Input<'_> {
+    pub fn len(&self) -> usize {
+        match self {
+            Input::Recordings(p) => p.len(),
+            Input::Tables(t) => t.len(),
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// The recordings; an error naming `kind` when the input is tables.
+    pub fn recordings(&self, kind: &str) -> Result<&[PathBuf]> {
+        match self {
+            Input::Recordings(p) => Ok(p),
+            Input::Tables(_) => Err(AnalysisError::Data { origin: kind.into(), reason: "this analysis reads recordings, not tables".into() }),
+        }
+    }
+    /// The tables; an error naming `kind` when the input is recordings.
+    pub fn tables(&self, kind: &str) -> Result<&[(PathBuf, Table)]> {
+        match self {
+            Input::Tables(t) => Ok(t),
+            Input::Recordings(_) => Err(AnalysisError::Data { origin: kind.into(), reason: "this analysis reads published tables, not recordings".into() }),
+        }
+    }
+}
+
+/// A tidy table an analysis produces: written as Parquet and CSV, served by name.
+pub struct NamedTable {
+    pub name: String,
+    pub df: DataFrame,
+}
+
+/// One series of a report plot. Colours are CSS colours.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum Series {
+    Line { name: String, color: String, pts: Vec<(f64, f64)> },
+    Band { name: String, color: String, pts: Vec<(f64, f64, f64)> },
+    Points { name: String, color: String, pts: Vec<(f64, f64)> },
+}
+
+/// A plot of a report section, as data (the service draws it).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Plot {
+    /// Stable id prefix; the renderer appends the robot.
+    pub id: String,
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    pub series: Vec<Series>,
+}
+
+/// A domain's section of the report: a title, plain sentences and plots, all computed by the
+/// domain from its own model (the service re-derives nothing).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct ReportSection {
+    pub title: String,
+    pub paragraphs: Vec<String>,
+    pub plots: Vec<Plot>,
+}
+
+/// What a domain's analysis returns: the typed head (findings, constants), the full JSON
+/// document of `analyze --json`, the text report, tidy tables and the report section.
+pub struct DomainResult {
+    pub header: AnalysisHeader,
+    /// The whole analysis as `analyze --json` prints it (the head flattened in).
+    pub document: serde_json::Value,
+    pub text: String,
+    pub tables: Vec<NamedTable>,
+    pub section: ReportSection,
+    /// What was analysed, for the progress line (e.g. "1200 scans, 500000 beams").
+    pub summary: String,
+}
+
+impl DomainResult {
+    /// Build from a serialisable analysis whose head is `header`.
+    pub fn new(header: AnalysisHeader, analysis: &impl Serialize) -> Result<Self> {
+        let document = serde_json::to_value(analysis).map_err(|e| AnalysisError::Data { origin: header.kind.clone(), reason: format!("serialising the analysis: {e}") })?;
+        Ok(DomainResult { header, document, text: String::new(), tables: Vec::new(), section: ReportSection::default(), summary: String::new() })
+    }
+}
+
+/// A sensor domain: one module plus its simulator. Everything the CLI and the service do
+/// with a kind of data goes through these methods.
+pub trait Domain: Send + Sync {
+    /// The domain's name: the first part of its constant names and its effects' domain.
+    fn name(&self) -> &'static str;
+    /// One line for the help text.
+    fn about(&self) -> &'static str;
+    /// The trial kinds of recordings it analyses, each with what `inspect` requires.
+    fn recording_kinds(&self) -> Vec<KindRules> {
+        Vec::new()
+    }
+    /// The published tables it reads.
+    fn tables(&self) -> Vec<TableSpec> {
+        Vec::new()
+    }
+    /// Its effect catalogue.
+    fn effects(&self) -> Vec<&'static EffectSpec> {
+        Vec::new()
+    }
+    /// Simulate a scenario of one of its recording kinds: fill the metadata it owns, push the
+    /// attachments and the messages (the registry writes them after the metadata, messages in
+    /// stamp order).
+    fn simulate(&self, _sim: &mut Simulation<'_>) -> Result<()> {
+        Err(AnalysisError::Scenario { origin: "kind".into(), reason: format!("the {} domain has no simulator", self.name()) })
+    }
+    /// Analyse one group: inputs of one kind (and robot).
+    fn analyze(&self, kind: &str, robot: &str, input: &Input<'_>) -> Result<DomainResult>;
+}
+
+/// What a domain's simulator works with and writes into.
+pub struct Simulation<'a> {
+    pub scenario: &'a Scenario,
+    pub effects: &'a EffectSet,
+    pub rng: ChaCha8Rng,
+    /// Trial start, nanoseconds since the Unix epoch.
+    pub t0_ns: u64,
+    pub started: SystemTime,
+    pub metadata: &'a mut TrialMetadata,
+    pub attachments: Vec<Item>,
+    pub messages: Vec<Item>,
+}
+
+/// A domain's constants, one per finding parameter and per scalar constant it declares.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Constant {
+    /// `DOMAIN.EFFECT.KEY`.
+    pub name: String,
+    pub value: f64,
+    pub ci95: [f64; 2],
+    /// From the key's unit suffix (`_m`, `_pct`, `_deg`, …).
+    pub unit: String,
+    /// The design the estimate holds for.
+    pub valid_for: serde_json::Value,
+}
+
+/// The unit a key names by its suffix (units are in names: `offset_m`, `scale_pct`).
+pub fn unit_of(key: &str) -> &'static str {
+    const SUFFIXES: &[(&str, &str)] = &[
+        ("_deg_per_s", "deg/s"),
+        ("_deg_per_m", "deg/m"),
+        ("_rad_per_s", "rad/s"),
+        ("_mps", "m/s"),
+        ("_pct", "%"),
+        ("_deg", "deg"),
+        ("_rad", "rad"),
+        ("_mm", "mm"),
+        ("_cm", "cm"),
+        ("_m", "m"),
+        ("_s", "s"),
+        ("_px", "px"),
+    ];
+    SUFFIXES.iter().find(|(s, _)| key.ends_with(s)).map_or("", |(_, u)| u)
+}
+
+/// The one constant rule: every finding parameter is `DOMAIN.EFFECT.KEY` (valid for what the
+/// head's constant of that name says, else for the kind and number of inputs), and every
+/// scalar constant the head declares (`{"value", "ci95", "valid_for"}`) is served as it is.
+pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec<Constant> {
+    let mut out: Vec<Constant> = Vec::new();
+    for f in &header.findings {
+        for (key, value) in &f.parameters {
+            let name = format!("{domain}.{}.{key}", f.effect);
+            let ci95 = f.ci95.get(key).copied().unwrap_or([f64::NAN, f64::NAN]);
+            let declared = header.constants.get(&name).map(|c| c["valid_for"].clone()).filter(|v| !v.is_null());
+            let valid_for = declared.unwrap_or_else(|| serde_json::json!({ "kind": header.kind, "recordings": inputs }));
+            out.push(Constant { unit: unit_of(key).into(), name, value: *value, ci95, valid_for });
+        }
+    }
+    for (name, c) in &header.constants {
+        let (Some(value), Some(ci)) = (c["value"].as_f64(), c["ci95"].as_array()) else { continue };
+        if out.iter().any(|o| &o.name == name) || ci.len() != 2 {
+            continue;
+        }
+        let key = name.rsplit('.').next().unwrap_or("");
+        let ci95 = [ci[0].as_f64().unwrap_or(f64::NAN), ci[1].as_f64().unwrap_or(f64::NAN)];
+        out.push(Constant { name: name.clone(), value, ci95, unit: unit_of(key).into(), valid_for: c["valid_for"].clone() });
+    }
+    out
+}
+
+/// The domains this build knows, in report order.
+pub struct Registry {
+    domains: Vec<Box<dyn Domain>>,
+}
+
+impl Default for Registry {
+    fn default() -> Self {
+        Registry::builtin()
+    }
+}
+
+impl Registry {
+    /// No domains (tests build their own).
+    pub fn empty() -> Self {
+        Registry { domains: Vec::new() }
+    }
+
+    /// Every domain of this build.
+    pub fn builtin() -> Self {
+        Registry::empty().with(Box::new(crate::laser::LaserDomain)).with(Box::new(crate::odometry::OdometryDomain)).with(Box::new(crate::initial_pose::InitialPoseDomain))
+    }
+
+    /// Add a domain (one call: everything else follows from the trait).
+    pub fn with(mut self, d: Box<dyn Domain>) -> Self {
+        self.register(d);
+        self
+    }
+
+    pub fn register(&mut self, d: Box<dyn Domain>) {
+        self.domains.push(d);
+    }
+
+    pub fn domains(&self) -> impl Iterator<Item = &dyn Domain> {
+        self.domains.iter().map(|d| d.as_ref())
+    }
+
+    /// Every recording kind with its inspect rules.
+    pub fn inspect_rules(&self) -> Vec<KindRules> {
+        self.domains().flat_map(|d| d.recording_kinds()).collect()
+    }
+
+    /// Recording kinds, in registry order.
+    pub fn recording_kinds(&self) -> Vec<String> {
+        self.inspect_rules().into_iter().map(|r| r.kind).collect()
+    }
+
+    /// Every kind an analysis can have: recording kinds and table kinds.
+    pub fn kinds(&self) -> Vec<String> {
+        let mut k = self.recording_kinds();
+        for t in self.domains().flat_map(|d| d.tables()) {
+            if !k.iter().any(|x| x == t.kind) {
+                k.push(t.kind.to_string());
+            }
+        }
+        k
+    }
+
+    /// The domain of a kind (recording or table kind), and its position in the registry.
+    pub fn domain_of(&self, kind: &str) -> Result<(usize, &dyn Domain)> {
+        self.domains()
+            .enumerate()
+            .find(|(_, d)| d.recording_kinds().iter().any(|r| r.kind == kind) || d.tables().iter().any(|t| t.kind == kind))
+            .ok_or_else(|| AnalysisError::UnknownKind { kind: kind.into(), known: self.kinds().join(", ") })
+    }
+
+    /// Which table spec a CSV table matches (the first, in registry order).
+    pub fn table_spec(&self, t: &Table) -> Option<TableSpec> {
+        self.domains().flat_map(|d| d.tables()).find(|s| (s.recognise)(t))
+    }
+
+    /// Every effect of every domain.
+    pub fn effects(&self) -> Vec<&'static EffectSpec> {
+        self.domains().flat_map(|d| d.effects()).collect()
+    }
+
+    /// Parse `name:key=value,...` against the registry's catalogue.
+    pub fn parse_effect(&self, s: &str) -> Result<Effect> {
+        Effect::parse_in(s, &self.effects())
+    }
+
+    /// The effects of a scenario, checked against the domain of its kind.
+    pub fn effect_set(&self, sc: &Scenario) -> Result<EffectSet> {
+        let (_, domain) = self.domain_of(sc.kind.as_str())?;
+        let effects = sc.effects.iter().map(|e| self.parse_effect(e)).collect::<Result<Vec<Effect>>>()?;
+        let set = EffectSet::new(effects)?;
+        if let Some(e) = set.effects.iter().find(|e| e.domain() != domain.name()) {
+            return Err(AnalysisError::Effect { effect: e.name().into(), reason: format!("does not apply to {} trials", sc.kind) });
+        }
+        Ok(set)
+    }
+
+    /// Simulate a scenario: trial metadata, attachments, then messages in stamp order.
+    pub fn simulate(&self, sc: &Scenario) -> Result<Vec<Item>> {
+        let mut items = Vec::new();
+        self.simulate_into(sc, &mut |i| {
+            items.push(i);
+            Ok(())
+        })?;
+        Ok(items)
+    }
+
+    /// Simulate a scenario into `sink`, in the order a recorder writes: metadata, attachments,
+    /// messages by stamp.
+    pub fn simulate_into(&self, sc: &Scenario, sink: &mut dyn FnMut(Item) -> Result<()>) -> Result<()> {
+        let fx = self.effect_set(sc)?;
+        let (_, domain) = self.domain_of(sc.kind.as_str())?;
+        let started = sc.started_at()?;
+        let t0_ns = started.duration_since(SystemTime::UNIX_EPOCH).unwrap_or(Duration::ZERO).as_nanos() as u64;
+        let mut md = TrialMetadata::new(sc.kind.clone(), &sc.robot, &sc.trial_id(), started);
+        md.site = Some("fieldcal simulator".into());
+        md.notes = Some(if fx.effects.is_empty() {
+            "simulated, no effects".to_string()
+        } else {
+            // The truth is written down, so a test can always tell what was hidden.
+            format!("simulated, effects: {}", fx.effects.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+        });
+        let mut sim = Simulation { scenario: sc, effects: &fx, rng: ChaCha8Rng::seed_from_u64(sc.seed), t0_ns, started, metadata: &mut md, attachments: Vec::new(), messages: Vec::new() };
+        domain.simulate(&mut sim)?;
+        let Simulation { attachments, mut messages, .. } = sim;
+        sink(Item::Metadata { name: METADATA_NAME.into(), map: md.to_map() })?;
+        for a in attachments {
+            sink(a)?;
+        }
+        messages.sort_by_key(|i| match i {
+            Item::Message(e) => e.stamp_ns,
+            _ => 0,
+        });
+        for m in messages {
+            sink(m)?;
+        }
+        Ok(())
+    }
+
+    /// A few lines for `--help`: each domain, its kinds and tables.
+    pub fn help(&self) -> String {
+        let mut s = String::new();
+        for d in self.domains() {
+            let kinds: Vec<String> = d.recording_kinds().into_iter().map(|r| r.kind).collect();
+            let tables: Vec<&str> = d.tables().iter().map(|t| t.kind).collect();
+            s.push_str(&format!("  {:<13} {}", d.name(), d.about()));
+            if !kinds.is_empty() {
+                s.push_str(&format!("; recordings: {}", kinds.join(", ")));
+            }
+            if !tables.is_empty() {
+                s.push_str(&format!("; tables: {}", tables.join(", ")));
+            }
+            s.push('\n');
+        }
+        s
+    }
+}
+
+/// Kind and robot of a recording, from its metadata (messages are not decoded).
+pub fn recording_kind(path: &Path) -> Result<(String, String)> {
+    let contents = read_file(path, |_| {})?;
+    let md = contents.metadata_named(METADATA_NAME).ok_or_else(|| AnalysisError::Data { origin: path.display().to_string(), reason: "no fieldcal.trial metadata".into() })?;
+    let md = TrialMetadata::from_map(md).map_err(|e| AnalysisError::Data { origin: path.display().to_string(), reason: e.to_string() })?;
+    Ok((md.kind.as_str().to_string(), md.robot))
+}
+
+/// The robot name of published tables, which name none.
+pub const TABLE_ROBOT: &str = "dtu_field_robot";
+
+/// One analysed group, as the CLI prints it and the service stores it.
+pub struct GroupAnalysis {
+    pub domain: &'static str,
+    pub kind: String,
+    pub robot: String,
+    /// The `analyze --json` document, with `tables` naming the written files and
+    /// `report_section` the domain's section.
+    pub document: serde_json::Value,
+    pub text: String,
+    pub constants: Vec<Constant>,
+    pub section: ReportSection,
+    /// Table name → Parquet path (`NAME_csv` → CSV path, `report` → report.txt).
+    pub table_paths: BTreeMap<String, String>,
+}
+
+/// Write named tables as Parquet and CSV into `dir`; returns `name → parquet path` and
+/// `name_csv → csv path`.
+pub fn write_tables(tables: &mut [NamedTable], dir: &Path) -> Result<BTreeMap<String, String>> {
+    let err = |p: &Path, e: &dyn std::fmt::Display| AnalysisError::Table { path: p.display().to_string(), reason: e.to_string() };
+    std::fs::create_dir_all(dir).map_err(|e| err(dir, &e))?;
+    let mut out = BTreeMap::new();
+    for t in tables {
+        let pq = dir.join(format!("{}.parquet", t.name));
+        ParquetWriter::new(std::fs::File::create(&pq).map_err(|e| err(&pq, &e))?).finish(&mut t.df).map_err(|e| err(&pq, &e))?;
+        let csv = dir.join(format!("{}.csv", t.name));
+        CsvWriter::new(std::fs::File::create(&csv).map_err(|e| err(&csv, &e))?).finish(&mut t.df).map_err(|e| err(&csv, &e))?;
+        out.insert(t.name.clone(), pq.display().to_string());
+        out.insert(format!("{}_csv", t.name), csv.display().to_string());
+    }
+    Ok(out)
+}
+
+/// Analyse one group of inputs of `kind` (recordings of one robot, or published tables):
+/// tables, findings.json and report.txt into `out/ROBOT-KIND/`. The one place a group is
+/// analysed, for the CLI and the service's jobs alike.
+pub fn run_group(reg: &Registry, kind: &str, robot: &str, input: Input<'_>, out: &Path) -> Result<GroupAnalysis> {
+    let started = Instant::now();
+    let (_, domain) = reg.domain_of(kind)?;
+    eprintln!("analysing {} {kind} input(s) of {robot} ({} domain)…", input.len(), domain.name());
+    let mut r = domain.analyze(kind, robot, &input)?;
+    let dir = out.join(format!("{robot}-{kind}"));
+    let mut table_paths = write_tables(&mut r.tables, &dir)?;
+    table_paths.insert("report".into(), dir.join("report.txt").display().to_string());
+    eprintln!("  done in {:.1} s{}; tables in {}", started.elapsed().as_secs_f64(), if r.summary.is_empty() { String::new() } else { format!(" ({})", r.summary) }, dir.display());
+    let mut document = r.document;
+    if let Some(obj) = document.as_object_mut() {
+        obj.insert("tables".into(), serde_json::to_value(&table_paths).unwrap_or_default());
+        obj.insert("report_section".into(), serde_json::to_value(&r.section).unwrap_or_default());
+    }
+    let io = |p: &Path, e: std::io::Error| AnalysisError::Table { path: p.display().to_string(), reason: e.to_string() };
+    let findings = dir.join("findings.json");
+    std::fs::write(&findings, serde_json::to_vec_pretty(&document).unwrap_or_default()).map_err(|e| io(&findings, e))?;
+    let report = dir.join("report.txt");
+    std::fs::write(&report, &r.text).map_err(|e| io(&report, e))?;
+    let constants = constants_of(domain.name(), &r.header, input.len());
+    Ok(GroupAnalysis { domain: domain.name(), kind: kind.to_string(), robot: robot.to_string(), document, text: r.text, constants, section: r.section, table_paths })
+}
+
+/// Groups of inputs as [`run_group`] takes them: tables first, then recordings, each in
+/// registry order, then by robot.
+pub struct Groups {
+    pub tables: Vec<(String, Vec<(PathBuf, Table)>)>,
+    pub recordings: Vec<((String, String), Vec<PathBuf>)>,
+}
+
+/// Sort files into groups: CSV files by the table spec their columns match, recordings by
+/// their metadata's kind and robot. An unknown table or kind is an error naming the file and
+/// what is known.
+pub fn group_inputs(reg: &Registry, files: &[PathBuf]) -> Result<Groups> {
+    let mut tables: BTreeMap<(usize, String), Vec<(PathBuf, Table)>> = BTreeMap::new();
+    let mut recs: BTreeMap<(usize, String, String), Vec<PathBuf>> = BTreeMap::new();
+    for f in files {
+        if f.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
+            let t = Table::read(f)?;
+            let Some(spec) = reg.table_spec(&t) else {
+                let known: Vec<&str> = reg.domains().flat_map(|d| d.tables()).map(|s| s.about).collect();
+                return Err(AnalysisError::Data { origin: f.display().to_string(), reason: format!("not a table fieldcal analyses (known: {}; columns are {:?})", known.join("; "), t.df.get_column_names()) });
+            };
+            let (i, _) = reg.domain_of(spec.kind)?;
+            tables.entry((i, spec.kind.to_string())).or_default().push((f.clone(), t));
+            continue;
+        }
+        let (kind, robot) = recording_kind(f)?;
+        let (i, _) = reg.domain_of(&kind).map_err(|e| AnalysisError::Data { origin: f.display().to_string(), reason: e.to_string() })?;
+        recs.entry((i, kind, robot)).or_default().push(f.clone());
+    }
+    Ok(Groups { tables: tables.into_iter().map(|((_, k), v)| (k, v)).collect(), recordings: recs.into_iter().map(|((_, k, r), v)| ((k, r), v)).collect() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn workspace() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+    }
+
+    /// Production source of the three crates: every `.rs` file under `*/src`, without unit-test
+    /// files (`tests.rs`) and without what follows a `#[cfg(test)]` line.
+    fn production_sources() -> Vec<(PathBuf, String)> {
+        let mut out = Vec::new();
+        let mut stack: Vec<PathBuf> = ["ingest/src", "analysis/src", "api/src"].iter().map(|d| workspace().join(d)).collect();
+        while let Some(dir) = stack.pop() {
+            for e in std::fs::read_dir(&dir).expect("source dir") {
+                let p = e.expect("entry").path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.extension().is_some_and(|x| x == "rs") && p.file_name().is_some_and(|n| n != "tests.rs") {
+                    let text = std::fs::read_to_string(&p).expect("readable");
+                    let code = match text.find("#[cfg(test)]\nmod ") {
+                        Some(i) => text[..i].to_string(),
+                        None => text,
+                    };
+                    out.push((p, code));
+                }
+            }
+        }
+        out
+    }
+
+    /// Architecture invariant: each kind string appears once in the code, in the `KIND`
+    /// constant of the domain that declares it. Everything else asks the registry.
+    #[test]
+    fn tidy_no_kind_string_outside_its_domain() {
+        let reg = Registry::builtin();
+        let kinds = reg.kinds();
+        assert!(kinds.len() >= 4, "the registry lists {kinds:?}");
+        let sources = production_sources();
+        assert!(sources.len() > 30, "found only {} source files", sources.len());
+        for k in &kinds {
+            let lit = format!("\"{k}\"");
+            let places: Vec<String> = sources
+                .iter()
+                .flat_map(|(p, text)| text.lines().enumerate().filter(|(_, l)| l.contains(&lit)).map(move |(i, l)| format!("{}:{}: {}", p.display(), i + 1, l.trim())))
+                .collect();
+            assert_eq!(places.len(), 1, "kind {lit} must appear once, in its domain's KIND constant; found:\n{}", places.join("\n"));
+            assert!(places[0].contains("pub const KIND: &str"), "{lit} is declared outside a KIND constant: {}", places[0]);
+        }
+    }
+
+    /// `docs/effects.md` documents exactly the registry's effects and keys.
+    #[test]
+    fn tidy_effects_doc_matches_the_catalogue() {
+        let doc = std::fs::read_to_string(workspace().join("docs/effects.md")).expect("docs/effects.md");
+        let mut documented: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        for line in doc.lines().filter(|l| l.starts_with("| `")) {
+            let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+            let name = cells[1].trim_matches('`').to_string();
+            let keys = cells[2].split(',').map(|k| k.trim().trim_matches('`').to_string()).filter(|k| !k.is_empty()).collect();
+            documented.insert(name, keys);
+        }
+        let reg = Registry::builtin();
+        let effects = reg.effects();
+        assert!(effects.len() >= 14, "{} effects in the registry", effects.len());
+        let catalogue: BTreeMap<String, Vec<String>> = effects.iter().map(|e| (e.name.to_string(), e.params.iter().map(|k| k.to_string()).collect())).collect();
+        assert_eq!(documented, catalogue, "docs/effects.md and the catalogue differ");
+    }
+
+    #[test]
+    fn registry_names_unknown_kinds_and_every_domain_declares_its_parts() {
+        let reg = Registry::builtin();
+        let err = reg.domain_of("juggling").err().expect("unknown").to_string();
+        for k in reg.kinds() {
+            assert!(err.contains(&k), "{err} does not list {k}");
+        }
+        let names: Vec<&str> = reg.domains().map(|d| d.name()).collect();
+        assert_eq!(names.len(), 3, "{names:?}");
+        for d in reg.domains() {
+            assert!(!d.recording_kinds().is_empty() || !d.tables().is_empty(), "{} reads nothing", d.name());
+            for e in d.effects() {
+                assert_eq!(e.domain, d.name(), "{} is listed by {}", e.name, d.name());
+            }
+        }
+        let help = reg.help();
+        assert_eq!(help.lines().count(), 3, "{help}");
+    }
+
+    #[test]
+    fn constants_follow_the_one_naming_rule() {
+        use crate::report::{Baseline, FindingOut};
+        let finding = |effect: &str, key: &str, v: f64| FindingOut {
+            effect: effect.into(),
+            parameters: [(key.to_string(), v)].into_iter().collect(),
+            ci95: [(key.to_string(), [v - 1.0, v + 1.0])].into_iter().collect(),
+            gain_pct: 10.0,
+            evidence: String::new(),
+            cause: String::new(),
+        };
+        let mut header = AnalysisHeader {
+            kind: "k".into(),
+            robot: "r".into(),
+            recordings: vec![],
+            engine_version: "0".into(),
+            baseline: Baseline { model: "m".into(), heldout_rms_m: 1.0, n: 1, groups: 1 },
+            findings: vec![finding("mount_yaw", "yaw_deg", 0.4), finding("gyro_bias", "bias_deg_per_s", 0.01)],
+            confounded: vec![],
+            constants: BTreeMap::new(),
+            search: vec![],
+            criteria: Default::default(),
+            tables: BTreeMap::new(),
+        };
+        header.constants.insert("d.gyro_bias.bias_deg_per_s".into(), serde_json::json!({ "value": 0.01, "ci95": [0.0, 0.02], "valid_for": { "runs": 3 } }));
+        header.constants.insert("d.extra.heading_bias_deg".into(), serde_json::json!({ "value": 1.5, "ci95": [1.0, 2.0], "valid_for": { "drives": 8 } }));
+        header.constants.insert("d.model".into(), serde_json::json!({ "mount_yaw": {} }));
+        let c = constants_of("d", &header, 2);
+        let names: Vec<&str> = c.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(names, ["d.mount_yaw.yaw_deg", "d.gyro_bias.bias_deg_per_s", "d.extra.heading_bias_deg"]);
+        assert_eq!((c[0].unit.as_str(), c[1].unit.as_str(), c[2].unit.as_str()), ("deg", "deg/s", "deg"));
+        assert_eq!(c[0].valid_for, serde_json::json!({ "kind": "k", "recordings": 2 }));
+        assert_eq!(c[1].valid_for, serde_json::json!({ "runs": 3 }));
+        assert_eq!(c[2].ci95, [1.0, 2.0]);
+    }
+}

@@ -1,0 +1,184 @@
+//! The proof of the domain seam: a toy "constant bias" sensor domain, defined here and
+//! nowhere else, is added to a registry with one call and then goes through the entry points
+//! the CLI and the service use: simulate, inspect, `run_group`, admission and a job, the
+//! constants store and the report builder. Nothing outside this file knows it.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use fieldcal_analysis::discovery::Criteria;
+use fieldcal_analysis::domain::{run_group, Domain, DomainResult, Input, Plot, Registry, ReportSection, Series, Simulation};
+use fieldcal_analysis::report::{AnalysisHeader, Baseline, FindingOut, RecordingUsed};
+use fieldcal_analysis::sim::effects::EffectSpec;
+use fieldcal_analysis::sim::{self, Scenario, NS};
+use fieldcal_analysis::stats::summary;
+use fieldcal_analysis::AnalysisError;
+use fieldcal_ingest::inspect::{inspect_file, KindRules, Severity};
+use fieldcal_ingest::msgs::{Header, Imu, RosMessage};
+use fieldcal_ingest::read::read_file;
+use fieldcal_ingest::trial::{topics, TrialEvent, TrialKind};
+use fieldcal_ingest::write::{write_items, WriterOptions};
+use rand::Rng;
+
+const TOY_KIND: &str = "toy_bias";
+static TOY_EFFECTS: [EffectSpec; 1] = [EffectSpec { name: "constant_bias", domain: "toy", params: &["bias_rad_per_s"], summary: "rate = true rate + bias_rad_per_s" }];
+
+/// A gyro at rest that may read a constant bias; 5 segments of 200 samples.
+struct ToyDomain;
+
+impl Domain for ToyDomain {
+    fn name(&self) -> &'static str {
+        "toy"
+    }
+    fn about(&self) -> &'static str {
+        "a gyro at rest with a constant bias (test domain)"
+    }
+    fn recording_kinds(&self) -> Vec<KindRules> {
+        vec![KindRules { kind: TOY_KIND.into(), topics: vec![(topics::IMU, Severity::Error), (topics::EVENTS, Severity::Error)], ..Default::default() }]
+    }
+    fn effects(&self) -> Vec<&'static EffectSpec> {
+        TOY_EFFECTS.iter().collect()
+    }
+    fn simulate(&self, sim: &mut Simulation<'_>) -> fieldcal_analysis::Result<()> {
+        let bias = sim.effects.effects.iter().find(|e| e.name() == "constant_bias").map_or(0.0, |e| e.get("bias_rad_per_s"));
+        for seg in 0..5u32 {
+            let t0 = sim.t0_ns + u64::from(seg) * 30 * NS;
+            sim.messages.push(sim::event(t0, &TrialEvent::start(seg)));
+            for i in 0..200u64 {
+                let t = t0 + NS + i * NS / 10;
+                let mut imu = Imu { header: Header::new(t, "base_link"), ..Default::default() };
+                imu.angular_velocity.z = bias + sim.rng.gen_range(-0.01..0.01);
+                sim.messages.push(sim::message(topics::IMU, t, &imu));
+            }
+            sim.messages.push(sim::event(t0 + 25 * NS, &TrialEvent::SegmentEnd { segment: seg }));
+        }
+        Ok(())
+    }
+    fn analyze(&self, kind: &str, robot: &str, input: &Input<'_>) -> fieldcal_analysis::Result<DomainResult> {
+        let mut rates = Vec::new();
+        let mut recordings = Vec::new();
+        for p in input.recordings(kind)? {
+            let contents = read_file(p, |m| {
+                if m.channel.topic == topics::IMU {
+                    if let Ok(imu) = Imu::from_cdr(m.data, topics::IMU) {
+                        rates.push(imu.angular_velocity.z);
+                    }
+                }
+            })?;
+            recordings.push(RecordingUsed { path: p.display().to_string(), trial_id: contents.report.library.clone(), segments: 5, scans: 0, skipped: vec![] });
+        }
+        if rates.is_empty() {
+            return Err(AnalysisError::Data { origin: kind.into(), reason: "no /imu messages".into() });
+        }
+        let s = summary(&rates);
+        let found = s.ci95[0] > 0.0 || s.ci95[1] < 0.0;
+        let findings = if found {
+            vec![FindingOut {
+                effect: "constant_bias".into(),
+                parameters: [("bias_rad_per_s".to_string(), s.mean)].into_iter().collect(),
+                ci95: [("bias_rad_per_s".to_string(), s.ci95)].into_iter().collect(),
+                gain_pct: 50.0,
+                evidence: "t interval excludes zero".into(),
+                cause: "the gyro reads a constant rate at rest".into(),
+            }]
+        } else {
+            vec![]
+        };
+        let header = AnalysisHeader {
+            kind: kind.into(),
+            robot: robot.into(),
+            recordings,
+            engine_version: "test".into(),
+            baseline: Baseline { model: "no bias".into(), heldout_rms_m: s.sd, n: s.n, groups: 5 },
+            findings,
+            confounded: vec![],
+            constants: Default::default(),
+            search: vec![],
+            criteria: Criteria::default(),
+            tables: Default::default(),
+        };
+        let mut r = DomainResult::new(header.clone(), &header)?;
+        r.text = format!("toy bias: mean rate {:.5} rad/s\n", s.mean);
+        r.section = ReportSection {
+            title: "Toy bias".into(),
+            paragraphs: vec![format!("mean rate {:.5} rad/s", s.mean)],
+            plots: vec![Plot { id: "plot-toy-rates".into(), title: "rates".into(), x_label: "sample".into(), y_label: "rad/s".into(), series: vec![Series::Line { name: "rate".into(), color: "#000".into(), pts: rates.iter().enumerate().map(|(i, r)| (i as f64, *r)).collect() }] }],
+        };
+        r.tables = vec![fieldcal_analysis::domain::NamedTable { name: "toy_rates".into(), df: polars_frame(&rates) }];
+        Ok(r)
+    }
+}
+
+fn polars_frame(rates: &[f64]) -> fieldcal_analysis::domain::DataFrame {
+    fieldcal_analysis::domain::DataFrame::new(rates.len(), vec![fieldcal_analysis::domain::Column::new("rate_rad_per_s".into(), rates.to_vec())]).expect("one column")
+}
+
+fn simulate_toy(reg: &Registry, seed: u64, bias: Option<f64>, path: &Path) {
+    let mut sc = Scenario::new(TrialKind::new(TOY_KIND).unwrap(), seed);
+    sc.robot = "toy-1".into();
+    if let Some(b) = bias {
+        sc.effects.push(format!("constant_bias:bias_rad_per_s={b}"));
+    }
+    write_items(path, reg.simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
+}
+
+#[test]
+fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
+    let reg = Arc::new(Registry::builtin().with(Box::new(ToyDomain)));
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("toy.mcap");
+    // The bias is drawn from a seeded RNG; the null recording has none.
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(7);
+    let bias = rng.gen_range(0.004..0.02) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+    simulate_toy(&reg, 3, Some(bias), &rec);
+    // The built-in registry does not know the kind (and says which it knows).
+    let builtin = Registry::builtin();
+    let err = builtin.simulate(&Scenario::new(TrialKind::new(TOY_KIND).unwrap(), 1)).unwrap_err().to_string();
+    assert!(err.contains("toy_bias") && err.contains("known"), "{err}");
+    // inspect: valid with the toy rules; unknown kind to the built-in rules.
+    let ins = inspect_file(&rec, &reg.inspect_rules()).unwrap();
+    assert!(ins.is_valid(), "{:?}", ins.errors);
+    assert_eq!(ins.segments.len(), 5);
+    let ins = inspect_file(&rec, &builtin.inspect_rules()).unwrap();
+    assert!(ins.errors.iter().any(|e| e.message.contains("unknown trial kind `toy_bias`")), "{:?}", ins.errors);
+    // run_group, as `fieldcal analyze` calls it.
+    let out = dir.path().join("analysis");
+    let g = run_group(&reg, TOY_KIND, "toy-1", Input::Recordings(std::slice::from_ref(&rec)), &out).unwrap();
+    assert_eq!(g.domain, "toy");
+    assert_eq!(g.document["kind"], TOY_KIND);
+    assert_eq!(g.constants.len(), 1, "{:?}", g.constants);
+    let c = &g.constants[0];
+    assert_eq!((c.name.as_str(), c.unit.as_str()), ("toy.constant_bias.bias_rad_per_s", "rad/s"));
+    assert!(c.ci95[0] <= bias && bias <= c.ci95[1], "{bias} outside {:?}", c.ci95);
+    assert!(out.join("toy-1-toy_bias/toy_rates.parquet").exists() && out.join("toy-1-toy_bias/findings.json").exists());
+    // The null case: no bias hidden, no constant offered.
+    let null = dir.path().join("null.mcap");
+    simulate_toy(&reg, 4, None, &null);
+    let g0 = run_group(&reg, TOY_KIND, "toy-1", Input::Recordings(std::slice::from_ref(&null)), &dir.path().join("null")).unwrap();
+    assert!(g0.constants.is_empty(), "{:?}", g0.constants);
+    // The service: admission, a job, the constants store, the report.
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let data = dir.path().join("data");
+        std::fs::create_dir_all(&data).unwrap();
+        let store = super::store::Store::open(None, &data).await.unwrap();
+        let refused = super::jobs::admit_local(&store, &builtin, &data, &rec).await.unwrap();
+        assert!(refused.is_err(), "the built-in registry admitted an unknown kind");
+        let (row, new) = super::jobs::admit_local(&store, &reg, &data, &rec).await.unwrap().expect("admitted");
+        assert!(new && row.kind == TOY_KIND);
+        let id = super::jobs::new_job_id();
+        store.create_job(&id, &serde_json::json!({ "all": true })).await.unwrap();
+        let job = store.claim_job().await.unwrap().expect("queued");
+        super::jobs::run_job(&store, &reg, &data, &job, None).await.unwrap();
+        let job = store.job(&id).await.unwrap().unwrap();
+        assert_eq!(job.status, "done", "{:?}", job.result);
+        let constants = store.constants_in_force("toy-1").await.unwrap();
+        assert_eq!(constants.len(), 1);
+        assert_eq!((constants[0].name.as_str(), constants[0].unit.as_str(), constants[0].version), ("toy.constant_bias.bias_rad_per_s", "rad/s", 1));
+        let state = super::http::AppState { store: store.clone(), registry: reg.clone(), data_dir: data.clone(), token: "t".into(), max_upload_bytes: 1 << 20, wake: Arc::new(tokio::sync::Notify::new()) };
+        let html = super::http::build_report(&state).await.unwrap();
+        assert!(html.contains("Toy bias — toy-1"), "no toy section");
+        assert!(html.contains("id=\"plot-toy-rates-toy-1\""), "no toy plot");
+        assert!(html.contains("toy.constant_bias.bias_rad_per_s"), "no toy constant");
+    });
+}
