@@ -148,11 +148,16 @@ pub trait Domain: Send + Sync {
     fn effects(&self) -> Vec<&'static EffectSpec> {
         Vec::new()
     }
-    /// Simulate a scenario of one of its recording kinds: fill the metadata it owns, push the
-    /// attachments and the messages (the registry writes them after the metadata, messages in
-    /// stamp order).
+    /// Simulate a scenario of one of its recording kinds: set the metadata it owns and attach
+    /// its attachments (`sim.out.metadata`, `sim.out.attach`), then emit the messages in stamp
+    /// order (`sim.out.emit`); they stream to the writer as they are made.
     fn simulate(&self, _sim: &mut Simulation<'_>) -> Result<()> {
         Err(AnalysisError::Scenario { origin: "kind".into(), reason: format!("the {} domain has no simulator", self.name()) })
+    }
+    /// Check one published table of one of its table kinds before it is stored (every cell it
+    /// needs reads; errors name the column and the row). `name` is the table's file name.
+    fn check_table(&self, _kind: &str, _name: &Path, _table: &Table) -> Result<()> {
+        Ok(())
     }
     /// Analyse one group: inputs of one kind (and robot).
     fn analyze(&self, kind: &str, robot: &str, input: &Input<'_>) -> Result<DomainResult>;
@@ -166,9 +171,107 @@ pub struct Simulation<'a> {
     /// Trial start, nanoseconds since the Unix epoch.
     pub t0_ns: u64,
     pub started: SystemTime,
-    pub metadata: &'a mut TrialMetadata,
-    pub attachments: Vec<Item>,
-    pub messages: Vec<Item>,
+    pub out: Emitter<'a>,
+}
+
+/// Where a simulator's items go, streamed (nothing is collected): the trial metadata and the
+/// attachments go out just before the first message, so a simulator sets `metadata` and calls
+/// [`Emitter::attach`] first. Invariant: messages leave in stamp order (checked: a message
+/// older than the one before is an error).
+pub struct Emitter<'a> {
+    pub metadata: TrialMetadata,
+    attachments: Vec<Item>,
+    sink: &'a mut dyn FnMut(Item) -> Result<()>,
+    head_written: bool,
+    last_stamp_ns: u64,
+    messages: u64,
+    error: Option<AnalysisError>,
+}
+
+impl<'a> Emitter<'a> {
+    fn new(metadata: TrialMetadata, sink: &'a mut dyn FnMut(Item) -> Result<()>) -> Self {
+        Emitter { metadata, attachments: Vec::new(), sink, head_written: false, last_stamp_ns: 0, messages: 0, error: None }
+    }
+
+    fn send(&mut self, item: Item) {
+        if self.error.is_none() {
+            if let Err(e) = (self.sink)(item) {
+                self.error = Some(e);
+            }
+        }
+    }
+
+    fn head(&mut self) {
+        if !self.head_written {
+            self.head_written = true;
+            self.send(Item::Metadata { name: METADATA_NAME.into(), map: self.metadata.to_map() });
+            for a in std::mem::take(&mut self.attachments) {
+                self.send(a);
+            }
+        }
+    }
+
+    /// An attachment (written with the metadata, or at once after the first message).
+    pub fn attach(&mut self, item: Item) {
+        if self.head_written {
+            self.send(item);
+        } else {
+            self.attachments.push(item);
+        }
+    }
+
+    /// One item, in stamp order.
+    pub fn emit(&mut self, item: Item) {
+        self.head();
+        if let Item::Message(e) = &item {
+            if e.stamp_ns < self.last_stamp_ns {
+                let reason = format!("a message on {} stamped {} ns follows one stamped {} ns: simulators emit in stamp order", e.topic, e.stamp_ns, self.last_stamp_ns);
+                self.error.get_or_insert(AnalysisError::Scenario { origin: "simulator".into(), reason });
+                return;
+            }
+            self.last_stamp_ns = e.stamp_ns;
+            self.messages += 1;
+        }
+        self.send(item);
+    }
+
+    /// Has the sink refused an item (or the order been broken)? Simulators may stop early.
+    pub fn failed(&self) -> bool {
+        self.error.is_some()
+    }
+
+    /// Write the head if no message came, and report the first error; the message count.
+    fn finish(mut self) -> Result<u64> {
+        self.head();
+        match self.error {
+            Some(e) => Err(e),
+            None => Ok(self.messages),
+        }
+    }
+}
+
+/// A simulation running on its own thread into a bounded channel: an iterator over the items
+/// in recorder order, holding at most `capacity` of them. When the consumer drops the stream
+/// the simulation stops; an error during the simulation ends the stream and is kept in
+/// [`SimStream::outcome`].
+pub struct SimStream {
+    rx: std::sync::mpsc::Receiver<Item>,
+    outcome: std::sync::Arc<std::sync::Mutex<Option<String>>>,
+}
+
+impl SimStream {
+    /// The simulation's error, once the stream has ended (shared, so it can be read after the
+    /// stream was handed to a consumer).
+    pub fn outcome(&self) -> std::sync::Arc<std::sync::Mutex<Option<String>>> {
+        self.outcome.clone()
+    }
+}
+
+impl Iterator for SimStream {
+    type Item = Item;
+    fn next(&mut self) -> Option<Item> {
+        self.rx.recv().ok()
+    }
 }
 
 /// A domain's constants, one per finding parameter and per scalar constant it declares.
@@ -331,8 +434,8 @@ impl Registry {
     }
 
     /// Simulate a scenario into `sink`, in the order a recorder writes: metadata, attachments,
-    /// messages by stamp.
-    pub fn simulate_into(&self, sc: &Scenario, sink: &mut dyn FnMut(Item) -> Result<()>) -> Result<()> {
+    /// messages by stamp; nothing is collected. Returns the number of messages.
+    pub fn simulate_into(&self, sc: &Scenario, sink: &mut dyn FnMut(Item) -> Result<()>) -> Result<u64> {
         let fx = self.effect_set(sc)?;
         let (_, domain) = self.domain_of(sc.kind.as_str())?;
         let started = sc.started_at()?;
@@ -345,21 +448,35 @@ impl Registry {
             // The truth is written down, so a test can always tell what was hidden.
             format!("simulated, effects: {}", fx.effects.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
         });
-        let mut sim = Simulation { scenario: sc, effects: &fx, rng: ChaCha8Rng::seed_from_u64(sc.seed), t0_ns, started, metadata: &mut md, attachments: Vec::new(), messages: Vec::new() };
+        let mut sim = Simulation { scenario: sc, effects: &fx, rng: ChaCha8Rng::seed_from_u64(sc.seed), t0_ns, started, out: Emitter::new(md, sink) };
         domain.simulate(&mut sim)?;
-        let Simulation { attachments, mut messages, .. } = sim;
-        sink(Item::Metadata { name: METADATA_NAME.into(), map: md.to_map() })?;
-        for a in attachments {
-            sink(a)?;
-        }
-        messages.sort_by_key(|i| match i {
-            Item::Message(e) => e.stamp_ns,
-            _ => 0,
-        });
-        for m in messages {
-            sink(m)?;
-        }
-        Ok(())
+        sim.out.finish()
+    }
+
+    /// Simulate on a producer thread (see [`SimStream`]); the scenario is checked first, so a
+    /// bad effect or kind is an error here, not a short stream.
+    pub fn simulate_stream(self: std::sync::Arc<Self>, sc: Scenario, capacity: usize) -> Result<SimStream> {
+        self.effect_set(&sc)?;
+        sc.started_at()?;
+        let (tx, rx) = std::sync::mpsc::sync_channel(capacity.max(1));
+        let outcome = std::sync::Arc::new(std::sync::Mutex::new(None));
+        let slot = outcome.clone();
+        std::thread::Builder::new()
+            .name("simulator".into())
+            .spawn(move || {
+                let mut consumer_gone = false;
+                let r = self.simulate_into(&sc, &mut |i| {
+                    tx.send(i).map_err(|_| {
+                        consumer_gone = true;
+                        AnalysisError::Scenario { origin: "simulator".into(), reason: "the consumer stopped".into() }
+                    })
+                });
+                if let (Err(e), false) = (r, consumer_gone) {
+                    *slot.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.to_string());
+                }
+            })
+            .map_err(|e| AnalysisError::Scenario { origin: "simulator".into(), reason: format!("cannot start the simulator thread: {e}") })?;
+        Ok(SimStream { rx, outcome })
     }
 
     /// A few lines for `--help`: each domain, its kinds and tables.

@@ -11,7 +11,7 @@ pub enum AnalysisError {
     Data { origin: String, reason: String },
     #[error("writing table {path}: {reason}")]
     Table { path: String, reason: String },
-    #[error("unknown kind `{kind}`; known: {known}")]
+    #[error("unknown trial kind `{kind}`; known: {known}")]
     UnknownKind { kind: String, known: String },
     #[error(transparent)]
     Ingest(#[from] fieldcal_ingest::IngestError),

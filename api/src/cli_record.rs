@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use fieldcal_analysis::sim::{self, Scenario};
+use fieldcal_analysis::sim::Scenario;
 use fieldcal_ingest::frame::{encode, Frame};
 use fieldcal_ingest::read::read_file;
 use fieldcal_ingest::record::{self, ItemSource, RecorderOptions, Source, Status, TcpSource};
@@ -65,14 +65,16 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     opts.queue_capacity = args.queue;
     opts.split_bytes = args.split_size_mb.map(|mb| (mb * 1e6) as u64);
     opts.split_duration = args.split_duration_s.map(Duration::from_secs_f64);
+    let mut sim_outcome = None;
     let (source, metadata): (Box<dyn Source>, Option<TrialMetadata>) = match args.source.split_once(':') {
         Some(("sim", path)) => {
             let mut sc = Scenario::from_file(path.as_ref())?;
             if sc.started_at.is_none() {
                 sc.started_at = Some("now".into()); // a live recording is stamped with the wall clock
             }
-            let items = sim::simulate(&sc)?;
-            (Box::new(ItemSource { name: format!("sim:{path}"), items: items.into_iter(), speed: args.speed }), None)
+            let stream = Arc::new(fieldcal_analysis::domain::Registry::builtin()).simulate_stream(sc, 4096)?;
+            sim_outcome = Some(stream.outcome());
+            (Box::new(ItemSource { name: format!("sim:{path}"), items: stream, speed: args.speed }), None)
         }
         Some(("tcp", addr)) => {
             let mut src = TcpSource::bind(addr)?;
@@ -97,6 +99,9 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     let status = record::record(source, &opts, stop, |s| printer.show(s))?;
     printer.done();
     eprintln!("{}", summary(&status));
+    if let Some(e) = sim_outcome.and_then(|o| o.lock().unwrap_or_else(|p| p.into_inner()).take()) {
+        bail!("the simulator stopped early: {e} (the recording holds what was simulated until then)");
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&status)?);
     }

@@ -170,7 +170,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn simulate(reg: &Registry, kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
+fn simulate(reg: &std::sync::Arc<Registry>, kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
     reg.domain_of(kind)?;
     let kind: TrialKind = kind.parse()?;
     let mut sc = match &scenario {
@@ -185,8 +185,13 @@ fn simulate(reg: &Registry, kind: &str, seed: u64, out: &std::path::Path, effect
     };
     sc.seed = seed;
     sc.effects.extend(effects);
-    let items = reg.simulate(&sc)?;
-    let summary = write_items(out, items, &WriterOptions::default()).with_context(|| format!("writing {}", out.display()))?;
+    // Streamed: the simulator runs ahead of the writer by at most 4096 items.
+    let stream = reg.clone().simulate_stream(sc.clone(), 4096)?;
+    let outcome = stream.outcome();
+    let summary = write_items(out, stream, &WriterOptions::default()).with_context(|| format!("writing {}", out.display()))?;
+    if let Some(e) = outcome.lock().unwrap_or_else(|p| p.into_inner()).take() {
+        bail!("simulating {}: {e} ({} is incomplete)", sc.kind, out.display());
+    }
     eprintln!(
         "simulated {} trial (seed {}, effects: {}) → {}: {} messages, {:.2} MB",
         sc.kind,

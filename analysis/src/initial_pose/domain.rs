@@ -27,6 +27,9 @@ impl Domain for InitialPoseDomain {
             about: "the DTU initial-pose tables (final_offset_y_cm with est_theta_deg, or laser_theta_deg and vision_theta_deg)",
         }]
     }
+    fn check_table(&self, _kind: &str, name: &std::path::Path, t: &crate::measured::Table) -> Result<()> {
+        read_drives(t, name).map(|_| ())
+    }
     fn analyze(&self, kind: &str, _robot: &str, input: &Input<'_>) -> Result<DomainResult> {
         let tables = input.tables(kind)?;
         let mut drives = Vec::new();

@@ -47,6 +47,9 @@ impl Domain for OdometryDomain {
     fn effects(&self) -> Vec<&'static EffectSpec> {
         effects::of_domain(effects::ODOMETRY)
     }
+    fn check_table(&self, _kind: &str, _name: &std::path::Path, t: &crate::measured::Table) -> Result<()> {
+        table::read_rows(t, &mut Vec::new()).map(|_| ())
+    }
     fn simulate(&self, sim: &mut Simulation<'_>) -> Result<()> {
         crate::sim::simulate_odometry(sim);
         Ok(())

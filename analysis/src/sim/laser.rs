@@ -135,14 +135,14 @@ impl LaserConfig {
     }
 }
 
-/// Simulate a whole laser-box trial. `t0_ns` is the trial start (= laser power-on).
-pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_ns: u64) -> Vec<Item> {
+/// Simulate a whole laser-box trial into `out`, in stamp order (nothing is held in memory but
+/// one scan). `t0_ns` is the trial start (= laser power-on).
+pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_ns: u64, out: &mut dyn FnMut(Item)) {
     let env = cfg.environment();
     let world = World::new(&env);
     let base_from_laser = cfg.base_from_laser();
-    let mut items = Vec::new();
     let m = base_from_laser.translation.vector;
-    items.push(message(
+    out(message(
         topics::TF_STATIC,
         t0_ns,
         &TfMessage {
@@ -171,12 +171,12 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
             extra.insert("pose".into(), pose.label.clone().into());
             extra.insert("protocol".into(), pose.protocol.into());
         }
-        items.push(event(t, &start));
+        out(event(t, &start));
         // The recorded reference is the designed pose (plus tape noise); with
         // `reference_pose_offset` the robot truly stands at recorded + (dx, dy).
         let rec = map_from_base.translation.vector;
         let recorded = Pose::planar(rec.x + ref_noise.sample(rng), rec.y + ref_noise.sample(rng), map_from_base.rotation.angle() + ref_noise_yaw.sample(rng));
-        items.push(message(topics::GROUND_TRUTH, t + NS / 5, &PoseStamped { header: Header::new(t + NS / 5, "map"), pose: recorded }));
+        out(message(topics::GROUND_TRUTH, t + NS / 5, &PoseStamped { header: Header::new(t + NS / 5, "map"), pose: recorded }));
         // Where the laser really is when the box is offset.
         let true_laser = Isometry2::new(Vector2::new(fx.reference_dx_m, fx.reference_dy_m), 0.0) * map_from_laser;
         let origin = Point2::from(true_laser.translation.vector);
@@ -213,11 +213,10 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
                 ranges: ranges.clone(),
                 intensities: Vec::new(),
             };
-            items.push(message(topics::SCAN, ts, &scan));
+            out(message(topics::SCAN, ts, &scan));
             ts += scan_dt_ns;
         }
-        items.push(event(ts, &TrialEvent::SegmentEnd { segment }));
+        out(event(ts, &TrialEvent::SegmentEnd { segment }));
         t = ts + (cfg.move_time_s * NS as f64) as u64;
     }
-    items
 }

@@ -120,13 +120,17 @@ pub fn simulate(sc: &Scenario) -> Result<Vec<Item>> {
 
 /// The laser-box simulation of a scenario (the laser domain's simulator).
 pub(crate) fn simulate_laser(sim: &mut crate::domain::Simulation<'_>) {
-    sim.metadata.laser_powered_at = Some(sim.started);
     let sc = sim.scenario;
-    sim.attachments.push(Item::Attachment { name: ENVIRONMENT_ATTACHMENT.into(), media_type: "application/json".into(), data: sc.laser.environment().to_json() });
-    sim.messages = laser::simulate(&sc.laser, &sim.effects.laser, &mut sim.rng, sim.t0_ns);
+    sim.out.metadata.laser_powered_at = Some(sim.started);
+    sim.out.attach(Item::Attachment { name: ENVIRONMENT_ATTACHMENT.into(), media_type: "application/json".into(), data: sc.laser.environment().to_json() });
+    let fx = &sim.effects.laser;
+    let out = &mut sim.out;
+    laser::simulate(&sc.laser, fx, &mut sim.rng, sim.t0_ns, &mut |i| out.emit(i));
 }
 
 /// The odometry-runs simulation of a scenario (the odometry domain's simulator).
 pub(crate) fn simulate_odometry(sim: &mut crate::domain::Simulation<'_>) {
-    sim.messages = odometry::simulate(&sim.scenario.odometry, &sim.effects.odometry, &mut sim.rng, sim.t0_ns);
+    let fx = &sim.effects.odometry;
+    let out = &mut sim.out;
+    odometry::simulate(&sim.scenario.odometry, fx, &mut sim.rng, sim.t0_ns, &mut |i| out.emit(i));
 }

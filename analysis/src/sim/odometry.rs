@@ -186,13 +186,12 @@ struct State {
     yaw: f64,
 }
 
-/// Simulate the whole run plan, starting at `t0_ns`.
-pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng, t0_ns: u64) -> Vec<Item> {
+/// Simulate the whole run plan into `out`, in stamp order, starting at `t0_ns`.
+pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng, t0_ns: u64, out: &mut dyn FnMut(Item)) {
     let dt = 1.0 / cfg.rate_hz;
     let dt_ns = (NS as f64 * dt) as u64;
     let gyro_noise = Normal::new(0.0, cfg.gyro_noise_deg_per_s.max(0.0).to_radians()).expect("finite");
     let unit = Normal::new(0.0, 1.0).expect("finite");
-    let mut items = Vec::new();
     let mut odo = State::default();
     let mut t = t0_ns + NS;
     let mut segment = 0u32;
@@ -228,7 +227,7 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
                 *path = Some(spec.path);
                 *side_m = (spec.path != PathType::Straight).then_some(spec.side_m);
             }
-            items.push(event(t, &start));
+            out(event(t, &start));
             let rest_ns = (cfg.rest_s * NS as f64) as u64;
             let reference = |s: &State, rng: &mut ChaCha8Rng| {
                 Pose::planar(
@@ -239,7 +238,7 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
             };
             // Rest before moving: gyro sees only bias and noise.
             let p = reference(&truth, rng);
-            let mut ts = rest(&mut items, t + dt_ns, t + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
+            let mut ts = rest(out, t + dt_ns, t + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
             // Motion along the odometric path.
             let (duration_s, s_of_t) = trapezoid(odo_total, cfg.speed_mps, cfg.accel_mps2);
             let steps = (duration_s / dt).ceil() as usize;
@@ -263,18 +262,17 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
                 truth.x += sign * ds_true * true_mid.cos();
                 truth.y += sign * ds_true * true_mid.sin();
                 truth.yaw += true_rate * dt;
-                push_sensors(&mut items, ts, &odo, sign * ds_odo / dt, g);
+                push_sensors(out, ts, &odo, sign * ds_odo / dt, g);
                 ts += dt_ns;
             }
             // Rest after stopping, reference pose in the middle of it.
             let p = reference(&truth, rng);
-            ts = rest(&mut items, ts, ts + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
-            items.push(event(ts, &TrialEvent::SegmentEnd { segment }));
+            ts = rest(out, ts, ts + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
+            out(event(ts, &TrialEvent::SegmentEnd { segment }));
             // The robot is carried back to the start; odometry is not streamed meanwhile.
             t = ts + 10 * NS;
         }
     }
-    items
 }
 
 /// The robot at rest from `from_ns` until `until_ns`: the gyro reads bias + noise and the
@@ -282,7 +280,7 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
 /// Returns the first time step after the rest.
 #[allow(clippy::too_many_arguments)]
 fn rest(
-    items: &mut Vec<Item>,
+    out: &mut dyn FnMut(Item),
     from_ns: u64,
     until_ns: u64,
     dt_ns: u64,
@@ -299,24 +297,24 @@ fn rest(
     while ts < until_ns {
         if ts >= half {
             if let Some(pose) = reference.take() {
-                items.push(message(topics::GROUND_TRUTH, ts, &PoseStamped { header: Header::new(ts, "map"), pose }));
+                out(message(topics::GROUND_TRUTH, ts, &PoseStamped { header: Header::new(ts, "map"), pose }));
             }
         }
         let g = fx.gyro_bias_rad_per_s + gyro_noise.sample(rng);
         odo.yaw += g * dt;
-        push_sensors(items, ts, odo, 0.0, g);
+        push_sensors(out, ts, odo, 0.0, g);
         ts += dt_ns;
     }
     ts
 }
 
-fn push_sensors(items: &mut Vec<Item>, ts: u64, odo: &State, v_mps: f64, gyro_rad_per_s: f64) {
+fn push_sensors(out: &mut dyn FnMut(Item), ts: u64, odo: &State, v_mps: f64, gyro_rad_per_s: f64) {
     let mut o = Odometry { header: Header::new(ts, "odom"), child_frame_id: "base_link".into(), ..Default::default() };
     o.pose.pose = Pose::planar(odo.x, odo.y, odo.yaw);
     o.twist.twist.linear.x = v_mps;
     o.twist.twist.angular.z = gyro_rad_per_s;
-    items.push(message(topics::ODOM, ts, &o));
+    out(message(topics::ODOM, ts, &o));
     let mut imu = Imu { header: Header::new(ts, "base_link"), ..Default::default() };
     imu.angular_velocity.z = gyro_rad_per_s;
-    items.push(message(topics::IMU, ts, &imu));
+    out(message(topics::IMU, ts, &imu));
 }

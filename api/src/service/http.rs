@@ -111,8 +111,16 @@ async fn openapi() -> Json<serde_json::Value> {
 
 /// Streamed upload: written to `DATA/incoming/*.part` while hashed, refused beyond the size
 /// limit, validated, then moved under its content hash. Nothing is stored on any refusal.
-async fn upload(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Response> {
+///
+/// `Content-Type: text/csv` uploads a published table instead (`?name=FILE.csv`, optional
+/// `&robot=`): checked against the registry's table specs, a bad cell is a 422 naming the
+/// column and row.
+async fn upload(State(s): S, headers: HeaderMap, Query(q): Query<UploadQuery>, body: Body) -> ApiResult<Response> {
     authorize(&s, &headers)?;
+    let is_csv = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).is_some_and(|v| v.trim().to_ascii_lowercase().starts_with("text/csv"));
+    if is_csv && q.name.as_deref().is_none_or(str::is_empty) {
+        return Err(ApiError::new(StatusCode::BAD_REQUEST, "a CSV table upload needs ?name=FILE.csv (its file name)", Some("name")));
+    }
     if let Some(len) = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok()) {
         if len > s.max_upload_bytes {
             return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("the upload is {len} bytes; the limit is {} bytes", s.max_upload_bytes), Some("Content-Length")));
@@ -150,7 +158,12 @@ async fn upload(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Respon
         return Err(ApiError::new(StatusCode::BAD_REQUEST, "the body is empty; send the MCAP file as the request body", Some("body")));
     }
     let hash = hex(&hasher.finalize());
-    match jobs::admit(&s.store, &s.registry, &s.data_dir, &tmp, &hash, size).await? {
+    let admitted = if is_csv {
+        jobs::admit_table(&s.store, &s.registry, &s.data_dir, &tmp, &hash, size, q.name.as_deref().unwrap_or(""), q.robot.as_deref()).await?
+    } else {
+        jobs::admit(&s.store, &s.registry, &s.data_dir, &tmp, &hash, size).await?
+    };
+    match admitted {
         Ok((row, new)) => {
             let mut r = (if new { StatusCode::CREATED } else { StatusCode::OK }, Json(serde_json::json!({ "recording": row, "new": new }))).into_response();
             r.headers_mut().insert(header::LOCATION, HeaderValue::from_str(&format!("/v1/recordings/{}", row.id)).expect("hex"));
@@ -158,6 +171,12 @@ async fn upload(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Respon
         }
         Err(rej) => Err(ApiError { status: StatusCode::from_u16(rej.status).unwrap_or(StatusCode::UNPROCESSABLE_ENTITY), message: rej.message, field: rej.field }),
     }
+}
+
+#[derive(Deserialize)]
+struct UploadQuery {
+    name: Option<String>,
+    robot: Option<String>,
 }
 
 #[derive(Deserialize)]

@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use fieldcal_analysis::domain::{recording_kind, run_group, GroupAnalysis, Input, Registry};
+use fieldcal_analysis::domain::{recording_kind, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT};
+use fieldcal_analysis::measured::Table;
 use fieldcal_ingest::inspect::inspect_file;
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -124,6 +125,7 @@ pub async fn admit(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, h
 }
 
 /// Admit a local file (the `fieldcal ingest` path): copied under the data directory first.
+/// A published CSV table is admitted as a table (see [`admit_table`]), under its file name.
 pub async fn admit_local(store: &Store, reg: &Registry, data_dir: &Path, file: &Path) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let incoming = data_dir.join("incoming");
     std::fs::create_dir_all(&incoming)?;
@@ -131,7 +133,74 @@ pub async fn admit_local(store: &Store, reg: &Registry, data_dir: &Path, file: &
     std::fs::copy(file, &tmp).with_context(|| format!("copying {}", file.display()))?;
     let size = std::fs::metadata(&tmp)?.len();
     let hash = sha256_file(&tmp)?;
+    if file.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
+        let name = file.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        return admit_table(store, reg, data_dir, &tmp, &hash, size, &name, None).await;
+    }
     admit(store, reg, data_dir, &tmp, &hash, size).await
+}
+
+/// Validate a CSV table already written to `tmp` and admit it as `tables/HASH.csv`: its
+/// columns must match a table spec of the registry and its rows must read (a bad cell is a
+/// 422 naming the column and the row). `name` is the table's file name (a single-estimator
+/// initial-pose table says its estimator there); `robot` defaults to the published tables'.
+#[allow(clippy::too_many_arguments)]
+pub async fn admit_table(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, hash: &str, size: u64, name: &str, robot: Option<&str>) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+    let reject = |message: String, field: &str| {
+        let _ = std::fs::remove_file(tmp);
+        Ok(Err(Rejection { status: 422, message, field: Some(field.to_string()) }))
+    };
+    if let Some(existing) = store.recording(hash).await? {
+        let _ = std::fs::remove_file(tmp);
+        return Ok(Ok((existing, false)));
+    }
+    if name.is_empty() || name.contains('/') || name.contains('\\') || name.starts_with('.') || !name.to_ascii_lowercase().ends_with(".csv") {
+        return reject(format!("`{name}` is not a table file name (NAME.csv, no directories)"), "name");
+    }
+    let table = match Table::read(tmp) {
+        Ok(t) => t,
+        Err(e) => return reject(format!("{name}: {}", strip_origin(&e.to_string(), tmp)), "body"),
+    };
+    let Some(spec) = reg.table_spec(&table) else {
+        let known: Vec<&str> = reg.domains().flat_map(|d| d.tables()).map(|s| s.about).collect();
+        return reject(format!("{name}: not a table fieldcal analyses (known: {})", known.join("; ")), "body");
+    };
+    let (_, domain) = reg.domain_of(spec.kind)?;
+    if let Err(e) = domain.check_table(spec.kind, Path::new(name), &table) {
+        return reject(format!("{name}: {}", strip_origin(&e.to_string(), tmp)), "body");
+    }
+    let rel = format!("tables/{hash}.csv");
+    let dest = data_dir.join(&rel);
+    std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
+    std::fs::rename(tmp, &dest).with_context(|| format!("moving the upload to {}", dest.display()))?;
+    let row = RecordingRow {
+        id: hash.to_string(),
+        robot: robot.unwrap_or(TABLE_ROBOT).to_string(),
+        kind: spec.kind.to_string(),
+        trial_id: name.to_string(),
+        start_ns: None,
+        end_ns: None,
+        size_bytes: size as i64,
+        status: "valid".into(),
+        path: rel,
+        uploaded_at: now(),
+    };
+    let columns: Vec<String> = table.df.get_column_names().iter().map(|c| c.to_string()).collect();
+    let validation = serde_json::json!({ "table": name, "kind": spec.kind, "rows": table.df.height(), "columns": columns });
+    match store.insert_recording(&row, &validation).await {
+        Ok(new) => Ok(Ok((if new { row } else { store.recording(hash).await?.expect("exists") }, new))),
+        Err(e) => {
+            if store.recording(hash).await.ok().flatten().is_none() {
+                let _ = std::fs::remove_file(&dest);
+            }
+            Err(e)
+        }
+    }
+}
+
+/// An error about a temporary file, told about the table instead.
+fn strip_origin(message: &str, tmp: &Path) -> String {
+    message.replace(&format!("{}: ", tmp.display()), "").replace(&tmp.display().to_string(), "the table")
 }
 
 pub fn random_id() -> String {
@@ -188,24 +257,43 @@ pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &
     report(0.02, format!("checking {} recording(s)", rows.len())).await;
     let mut failed_recordings = Vec::new();
     let mut groups: BTreeMap<(String, String), Vec<(PathBuf, String)>> = BTreeMap::new();
+    let mut table_groups: BTreeMap<(String, String), Vec<(PathBuf, String, String)>> = BTreeMap::new();
     for r in &rows {
         let path = data_dir.join(&r.path);
+        if r.path.ends_with(".csv") {
+            table_groups.entry((r.kind.clone(), r.robot.clone())).or_default().push((path, r.id.clone(), r.trial_id.clone()));
+            continue;
+        }
         let p = path.clone();
         match tokio::task::spawn_blocking(move || recording_kind(&p)).await? {
             Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push((path, r.id.clone())),
             Err(e) => failed_recordings.push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") })),
         }
     }
-    let n = groups.len().max(1) as f64;
+    let n = (groups.len() + table_groups.len()).max(1) as f64;
     let out = data_dir.join("analyses").join(&job.id);
     let mut results = Vec::new();
     let mut analysed = 0;
-    for (i, ((kind, robot), recs)) in groups.iter().enumerate() {
-        report(0.05 + 0.9 * i as f64 / n, format!("analysing {kind} of {robot} ({} recording(s))", recs.len())).await;
+    // Published tables first, then recordings (the order `fieldcal analyze` uses).
+    let mut work: Vec<((String, String), Vec<(PathBuf, String, Option<String>)>)> =
+        table_groups.into_iter().map(|(k, v)| (k, v.into_iter().map(|(p, id, name)| (p, id, Some(name))).collect())).collect();
+    work.extend(groups.into_iter().map(|(k, v)| (k, v.into_iter().map(|(p, id)| (p, id, None)).collect())));
+    for (i, ((kind, robot), recs)) in work.iter().enumerate() {
+        report(0.05 + 0.9 * i as f64 / n, format!("analysing {kind} of {robot} ({} input(s))", recs.len())).await;
         let (k, r, o, reg) = (kind.clone(), robot.clone(), out.clone(), reg.clone());
-        let paths: Vec<PathBuf> = recs.iter().map(|(p, _)| p.clone()).collect();
-        let outcome = tokio::task::spawn_blocking(move || run_group(&reg, &k, &r, Input::Recordings(&paths), &o)).await?;
-        let ids: Vec<&String> = recs.iter().map(|(_, id)| id).collect();
+        let inputs: Vec<(PathBuf, Option<String>)> = recs.iter().map(|(p, _, name)| (p.clone(), name.clone())).collect();
+        let outcome = tokio::task::spawn_blocking(move || -> fieldcal_analysis::Result<GroupAnalysis> {
+            if inputs.iter().all(|(_, name)| name.is_some()) {
+                // Tables go in under their file names (an initial-pose table names its estimator).
+                let tables = inputs.iter().map(|(p, name)| Table::read(p).map(|t| (PathBuf::from(name.as_deref().unwrap_or("")), t))).collect::<fieldcal_analysis::Result<Vec<_>>>()?;
+                run_group(&reg, &k, &r, Input::Tables(&tables), &o)
+            } else {
+                let paths: Vec<PathBuf> = inputs.into_iter().map(|(p, _)| p).collect();
+                run_group(&reg, &k, &r, Input::Recordings(&paths), &o)
+            }
+        })
+        .await?;
+        let ids: Vec<&String> = recs.iter().map(|(_, id, _)| id).collect();
         match outcome {
             Ok(g) => {
                 let tables: BTreeMap<String, String> =
@@ -219,7 +307,7 @@ pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &
         }
     }
     let result = serde_json::json!({ "groups": results, "failed_recordings": failed_recordings });
-    if analysed == 0 && !(groups.is_empty() && failed_recordings.is_empty()) {
+    if analysed == 0 && !(work.is_empty() && failed_recordings.is_empty()) {
         store.finish_job(&job.id, "failed", &result, Some("no group could be analysed")).await?;
     } else {
         store.finish_job(&job.id, "done", &result, None).await?;

@@ -34,7 +34,7 @@ pub fn document() -> Value {
         "paths": {
             "/v1/openapi.json": { "get": { "summary": "this document", "responses": { "200": ok("OpenAPI document", obj.clone()) } } },
             "/v1/recordings": {
-                "post": { "summary": "upload an MCAP recording (streamed; idempotent by content hash)", "security": secured, "requestBody": { "required": true, "content": { "application/octet-stream": { "schema": { "type": "string", "format": "binary" } } } },
+                "post": { "summary": "upload an MCAP recording (streamed; idempotent by content hash), or with Content-Type text/csv a published table (?name=FILE.csv)", "security": secured, "parameters": [param("name", "query", "file name of a CSV table upload (required with text/csv)", false), param("robot", "query", "robot a CSV table belongs to (default dtu_field_robot)", false)], "requestBody": { "required": true, "content": { "application/octet-stream": { "schema": { "type": "string", "format": "binary" } }, "text/csv": { "schema": { "type": "string" } } } },
                     "responses": { "201": ok("stored", json!({ "type": "object", "properties": { "recording": { "$ref": "#/components/schemas/Recording" }, "new": { "type": "boolean" } } })), "200": ok("already stored", obj.clone()), "400": err(), "401": err(), "413": err(), "422": err() } },
                 "get": { "summary": "list recordings", "parameters": [param("robot", "query", "only this robot's", false)], "responses": { "200": ok("recordings", json!({ "type": "object", "properties": { "recordings": { "type": "array", "items": { "$ref": "#/components/schemas/Recording" } } } })) } }
             },

@@ -43,14 +43,14 @@ impl Domain for ToyDomain {
         let bias = sim.effects.effects.iter().find(|e| e.name() == "constant_bias").map_or(0.0, |e| e.get("bias_rad_per_s"));
         for seg in 0..5u32 {
             let t0 = sim.t0_ns + u64::from(seg) * 30 * NS;
-            sim.messages.push(sim::event(t0, &TrialEvent::start(seg)));
+            sim.out.emit(sim::event(t0, &TrialEvent::start(seg)));
             for i in 0..200u64 {
                 let t = t0 + NS + i * NS / 10;
                 let mut imu = Imu { header: Header::new(t, "base_link"), ..Default::default() };
                 imu.angular_velocity.z = bias + sim.rng.gen_range(-0.01..0.01);
-                sim.messages.push(sim::message(topics::IMU, t, &imu));
+                sim.out.emit(sim::message(topics::IMU, t, &imu));
             }
-            sim.messages.push(sim::event(t0 + 25 * NS, &TrialEvent::SegmentEnd { segment: seg }));
+            sim.out.emit(sim::event(t0 + 25 * NS, &TrialEvent::SegmentEnd { segment: seg }));
         }
         Ok(())
     }
@@ -180,5 +180,60 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         assert!(html.contains("Toy bias — toy-1"), "no toy section");
         assert!(html.contains("id=\"plot-toy-rates-toy-1\""), "no toy plot");
         assert!(html.contains("toy.constant_bias.bias_rad_per_s"), "no toy constant");
+    });
+}
+
+/// The published DTU tables through the service path: admitted by their columns (a bad cell
+/// is refused naming column and row), analysed by a job with `run_group`, their constants
+/// stored, their sections in the report.
+#[test]
+fn published_tables_are_admitted_analysed_and_served() {
+    let reg = Arc::new(Registry::builtin());
+    let measured = Path::new(env!("CARGO_MANIFEST_DIR")).join("../datasets/measured");
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    // A table with one bad cell, and one fieldcal does not know.
+    let text = std::fs::read_to_string(measured.join("dtu_initial_pose_laser.csv")).unwrap();
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    let header: Vec<&str> = lines[0].split(',').collect();
+    let col = header.iter().position(|c| *c == "final_offset_y_cm").expect("column");
+    let mut cells: Vec<String> = lines[3].split(',').map(str::to_string).collect();
+    cells[col] = "n/a".into();
+    lines[3] = cells.join(",");
+    let bad = dir.path().join("dtu_initial_pose_laser.csv");
+    std::fs::write(&bad, lines.join("\n") + "\n").unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let store = super::store::Store::open(None, &data).await.unwrap();
+        let rej = super::jobs::admit_local(&store, &reg, &data, &bad).await.unwrap().expect_err("a bad cell is refused");
+        assert_eq!(rej.status, 422);
+        assert!(rej.message.contains("final_offset_y_cm") && rej.message.contains("data row 3"), "{}", rej.message);
+        let rej = super::jobs::admit_local(&store, &reg, &data, &measured.join("dtu_camera_alignment.csv")).await.unwrap().expect_err("unknown table");
+        assert!(rej.message.contains("not a table fieldcal analyses"), "{}", rej.message);
+        assert!(store.recordings(None).await.unwrap().is_empty(), "a refused table left a row");
+        assert_eq!(std::fs::read_dir(data.join("incoming")).unwrap().count(), 0, "a refused table left its upload");
+        for f in ["dtu_odometry_straight.csv", "dtu_initial_pose_laser.csv", "dtu_initial_pose_vision.csv", "dtu_initial_pose_combined.csv"] {
+            let (row, new) = super::jobs::admit_local(&store, &reg, &data, &measured.join(f)).await.unwrap().expect("admitted");
+            assert!(new && row.path.ends_with(".csv") && row.trial_id == f, "{row:?}");
+        }
+        let id = super::jobs::new_job_id();
+        store.create_job(&id, &serde_json::json!({ "all": true })).await.unwrap();
+        let job = store.claim_job().await.unwrap().expect("queued");
+        super::jobs::run_job(&store, &reg, &data, &job, None).await.unwrap();
+        let job = store.job(&id).await.unwrap().unwrap();
+        assert_eq!(job.status, "done", "{:?}", job.result);
+        let groups = job.result.as_ref().unwrap()["groups"].as_array().unwrap().clone();
+        assert_eq!(groups.len(), 2, "{groups:?}");
+        assert!(groups.iter().all(|g| g["status"] == "analysed"), "{groups:?}");
+        let names: Vec<String> = store.constants_in_force(fieldcal_analysis::domain::TABLE_ROBOT).await.unwrap().into_iter().map(|c| c.name).collect();
+        for n in ["initial_pose.laser.heading_bias_deg", "initial_pose.vision.heading_bias_deg", "odometry.direction_asymmetry.forward_scale_pct"] {
+            assert!(names.iter().any(|x| x == n), "{n} not served; have {names:?}");
+        }
+        let state = super::http::AppState { store: store.clone(), registry: reg.clone(), data_dir: data.clone(), token: "t".into(), max_upload_bytes: 1 << 20, wake: Arc::new(tokio::sync::Notify::new()) };
+        let html = super::http::build_report(&state).await.unwrap();
+        for title in ["Odometry — published straight-run table", "Initial pose — published tables"] {
+            assert!(html.contains(title), "no section {title}");
+        }
     });
 }
