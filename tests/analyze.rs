@@ -8,10 +8,24 @@ fn analyze_json_names_the_hidden_laser_effects_and_writes_tables() {
     let dir = tempdir();
     let rec = dir.path().join("laser.mcap");
     let scenario = workspace_root().join("datasets/scenarios/demo_laser_box.toml");
-    let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", scenario.display()), "--speed", "0", "--out", rec.to_str().unwrap()]);
+    let (code, _, err) = run_fieldcal(&[
+        "record",
+        "--source",
+        &format!("sim:{}", scenario.display()),
+        "--speed",
+        "0",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     let out = dir.path().join("analysis");
-    let (code, stdout, err) = run_fieldcal(&["analyze", "--json", "--out", out.to_str().unwrap(), rec.to_str().unwrap()]);
+    let (code, stdout, err) = run_fieldcal(&[
+        "analyze",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+        rec.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     let doc: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     let a = &doc["analyses"][0];
@@ -23,38 +37,83 @@ fn analyze_json_names_the_hidden_laser_effects_and_writes_tables() {
     }
     // The demo hides incidence_bias 12 mm and side_asymmetry -10 mm (datasets/scenarios).
     let findings = a["findings"].as_array().unwrap();
-    let mut names: Vec<&str> = findings.iter().map(|f| f["effect"].as_str().unwrap()).collect();
+    let mut names: Vec<&str> = findings
+        .iter()
+        .map(|f| f["effect"].as_str().unwrap())
+        .collect();
     names.sort();
-    assert_eq!(names, ["incidence_bias", "side_asymmetry"], "{}", serde_json::to_string_pretty(&a["search"]).unwrap());
+    assert_eq!(
+        names,
+        ["incidence_bias", "side_asymmetry"],
+        "{}",
+        serde_json::to_string_pretty(&a["search"]).unwrap()
+    );
     for f in findings {
         for k in ["parameters", "ci95", "gain_pct", "evidence", "cause"] {
             assert!(!f[k].is_null(), "finding.{k}");
         }
-        let (key, truth) = if f["effect"] == "incidence_bias" { ("bias_at_60deg_m", 0.012) } else { ("left_minus_right_m", -0.010) };
+        let (key, truth) = if f["effect"] == "incidence_bias" {
+            ("bias_at_60deg_m", 0.012)
+        } else {
+            ("left_minus_right_m", -0.010)
+        };
         let ci = f["ci95"][key].as_array().unwrap();
-        assert!(ci[0].as_f64().unwrap() <= truth && truth <= ci[1].as_f64().unwrap(), "{key}: {ci:?} misses {truth}");
+        assert!(
+            ci[0].as_f64().unwrap() <= truth && truth <= ci[1].as_f64().unwrap(),
+            "{key}: {ci:?} misses {truth}"
+        );
         assert!(f["cause"].as_str().unwrap().len() > 40);
     }
     assert!(a["confounded"].as_array().unwrap().is_empty());
-    assert!(a["constants"]["laser.model"]["side_asymmetry"]["parameters"]["left_minus_right_m"].is_number());
+    assert!(
+        a["constants"]["laser.model"]["side_asymmetry"]["parameters"]["left_minus_right_m"]
+            .is_number()
+    );
     // Compensation and RANSAC on held-out poses: the model beats doing nothing.
     let h = &a["compensation"]["heldout_rms_m"];
-    assert!(h["model"].as_f64().unwrap() < h["fixed"].as_f64().unwrap() && h["fixed"].as_f64().unwrap() < h["none"].as_f64().unwrap(), "{h}");
+    assert!(
+        h["model"].as_f64().unwrap() < h["fixed"].as_f64().unwrap()
+            && h["fixed"].as_f64().unwrap() < h["none"].as_f64().unwrap(),
+        "{h}"
+    );
     let ransac = a["ransac"].as_array().unwrap();
-    let angle = |c: &str| ransac.iter().find(|r| r["compensation"] == c).unwrap()["mean_abs_angle_error_deg"].as_f64().unwrap();
-    assert!(angle("model") < 0.5 * angle("none"), "RANSAC angle error {} → {}", angle("none"), angle("model"));
+    let angle = |c: &str| {
+        ransac.iter().find(|r| r["compensation"] == c).unwrap()["mean_abs_angle_error_deg"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        angle("model") < 0.5 * angle("none"),
+        "RANSAC angle error {} → {}",
+        angle("none"),
+        angle("model")
+    );
     // The DTU guess is tested, not assumed.
-    assert!(a["hypotheses"][0]["verdict"].as_str().unwrap().starts_with("not supported"));
+    assert!(a["hypotheses"][0]["verdict"]
+        .as_str()
+        .unwrap()
+        .starts_with("not supported"));
     // Tables: Parquet and CSV for each, plus findings.json.
-    for name in ["laser_beams", "laser_beam_offsets", "laser_averaging", "laser_wall_fits"] {
+    for name in [
+        "laser_beams",
+        "laser_beam_offsets",
+        "laser_averaging",
+        "laser_wall_fits",
+    ] {
         let pq = a["tables"][name].as_str().unwrap();
         let bytes = std::fs::read(pq).unwrap();
         assert_eq!(&bytes[..4], b"PAR1", "{pq}");
-        let csv = std::fs::read_to_string(a["tables"][format!("{name}_csv")].as_str().unwrap()).unwrap();
+        let csv =
+            std::fs::read_to_string(a["tables"][format!("{name}_csv")].as_str().unwrap()).unwrap();
         assert!(csv.lines().count() > 2, "{name}.csv is empty");
     }
-    let header = std::fs::read_to_string(a["tables"]["laser_beam_offsets_csv"].as_str().unwrap()).unwrap();
-    assert!(header.starts_with("beam,angle_deg,offset_m,sd_m,n_poses,n_scans,ci95_low_m,ci95_high_m"), "{}", header.lines().next().unwrap());
+    let header =
+        std::fs::read_to_string(a["tables"]["laser_beam_offsets_csv"].as_str().unwrap()).unwrap();
+    assert!(
+        header.starts_with("beam,angle_deg,offset_m,sd_m,n_poses,n_scans,ci95_low_m,ci95_high_m"),
+        "{}",
+        header.lines().next().unwrap()
+    );
     assert!(out.join("dtu-field-1-laser_box/findings.json").exists());
 }
 
@@ -65,7 +124,10 @@ fn analyze_refuses_what_it_cannot_analyse_with_a_clear_reason() {
     std::fs::write(&junk, b"not a recording").unwrap();
     let (code, _, err) = run_fieldcal(&["analyze", junk.to_str().unwrap()]);
     assert_eq!(code, 1);
-    assert!(err.contains("junk.mcap") && err.contains("not an MCAP file"), "{err}");
+    assert!(
+        err.contains("junk.mcap") && err.contains("not an MCAP file"),
+        "{err}"
+    );
 }
 
 /// The published DTU tables go through `fieldcal analyze` like recordings and come out in the
@@ -74,7 +136,15 @@ fn analyze_refuses_what_it_cannot_analyse_with_a_clear_reason() {
 fn analyze_published_dtu_tables() {
     let dir = tempdir();
     let m = workspace_root().join("datasets/measured");
-    let files: Vec<String> = ["dtu_odometry_straight.csv", "dtu_initial_pose_laser.csv", "dtu_initial_pose_vision.csv", "dtu_initial_pose_combined.csv"].iter().map(|f| m.join(f).display().to_string()).collect();
+    let files: Vec<String> = [
+        "dtu_odometry_straight.csv",
+        "dtu_initial_pose_laser.csv",
+        "dtu_initial_pose_vision.csv",
+        "dtu_initial_pose_combined.csv",
+    ]
+    .iter()
+    .map(|f| m.join(f).display().to_string())
+    .collect();
     let mut args = vec!["analyze", "--json", "--out", dir.path().to_str().unwrap()];
     args.extend(files.iter().map(String::as_str));
     let (code, stdout, err) = run_fieldcal(&args);
@@ -83,26 +153,67 @@ fn analyze_published_dtu_tables() {
     let analyses = doc["analyses"].as_array().unwrap();
     assert_eq!(analyses.len(), 2);
     for a in analyses {
-        for k in ["kind", "robot", "recordings", "engine_version", "baseline", "findings", "confounded", "constants", "search", "criteria"] {
+        for k in [
+            "kind",
+            "robot",
+            "recordings",
+            "engine_version",
+            "baseline",
+            "findings",
+            "confounded",
+            "constants",
+            "search",
+            "criteria",
+        ] {
             assert!(!a[k].is_null(), "{}: {k}", a["kind"]);
         }
     }
     let s = &analyses[0];
     assert_eq!(s["kind"], "odometry_straight_table");
     // The report's percentage model, fitted at 7 m, misses both long rows by far.
-    for p in s["percentage_model"]["predictions"].as_array().unwrap().iter().filter(|p| p["commanded_m"].as_f64().unwrap() > 7.5) {
+    for p in s["percentage_model"]["predictions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["commanded_m"].as_f64().unwrap() > 7.5)
+    {
         assert!(p["z"].as_f64().unwrap() < -3.0, "{p}");
     }
-    assert!(s["findings"].as_array().unwrap().iter().any(|f| f["effect"] == "direction_asymmetry"));
-    assert!(s["verdict"].as_str().unwrap().contains("percentage model fails"));
+    assert!(s["findings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|f| f["effect"] == "direction_asymmetry"));
+    assert!(s["verdict"]
+        .as_str()
+        .unwrap()
+        .contains("percentage model fails"));
     let p = &analyses[1];
     assert_eq!(p["kind"], "initial_pose_table");
     assert_eq!(p["drives"].as_array().unwrap().len(), 24);
-    assert!(p["estimator_biases_deg"]["laser"]["value"].as_f64().unwrap() > 0.0);
-    assert!(p["estimator_biases_deg"]["vision"]["value"].as_f64().unwrap() < 0.0);
+    assert!(
+        p["estimator_biases_deg"]["laser"]["value"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+    assert!(
+        p["estimator_biases_deg"]["vision"]["value"]
+            .as_f64()
+            .unwrap()
+            < 0.0
+    );
     assert_eq!(p["difference_check"]["consistent"], true);
     // A table fieldcal does not know is refused by name.
-    let (code, _, err) = run_fieldcal(&["analyze", "--out", dir.path().to_str().unwrap(), m.join("dtu_camera_alignment.csv").to_str().unwrap()]);
+    let (code, _, err) = run_fieldcal(&[
+        "analyze",
+        "--out",
+        dir.path().to_str().unwrap(),
+        m.join("dtu_camera_alignment.csv").to_str().unwrap(),
+    ]);
     assert_ne!(code, 0);
-    assert!(err.contains("dtu_camera_alignment.csv") && err.contains("not a table"), "{err}");
+    assert!(
+        err.contains("dtu_camera_alignment.csv") && err.contains("not a table"),
+        "{err}"
+    );
 }

@@ -14,7 +14,10 @@ use fieldcal_tests::*;
 use rand::{Rng, SeedableRng};
 
 fn now_ns() -> u64 {
-    SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).unwrap().as_nanos() as u64
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64
 }
 
 /// An odometry scenario long enough to be recording whenever it is killed.
@@ -25,7 +28,14 @@ fn write_scenario(dir: &Path) -> std::path::PathBuf {
 }
 
 fn spawn_record(args: &[&str]) -> Child {
-    Command::new(fieldcal_bin()).arg("record").args(args).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("spawn recorder")
+    Command::new(fieldcal_bin())
+        .arg("record")
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn recorder")
 }
 
 #[test]
@@ -35,7 +45,14 @@ fn sigkill_at_random_moments_loses_at_most_one_second() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20261212);
     for k in 0..20 {
         let out = dir.path().join(format!("kill_{k:02}.mcap"));
-        let mut child = spawn_record(&["--source", &format!("sim:{}", scenario.display()), "--out", out.to_str().unwrap(), "--speed", "1"]);
+        let mut child = spawn_record(&[
+            "--source",
+            &format!("sim:{}", scenario.display()),
+            "--out",
+            out.to_str().unwrap(),
+            "--speed",
+            "1",
+        ]);
         let wait_ms = rng.gen_range(1500..3500);
         std::thread::sleep(Duration::from_millis(wait_ms));
         let killed_at_ns = now_ns();
@@ -51,11 +68,21 @@ fn sigkill_at_random_moments_loses_at_most_one_second() {
             n += 1;
         })
         .unwrap_or_else(|e| panic!("kill {k} after {wait_ms} ms: file unreadable: {e}"));
-        assert_eq!(contents.report.mode, ReadMode::Linear, "a killed file has no footer");
-        assert!(contents.metadata_named("fieldcal.trial").is_some(), "kill {k}: trial metadata lost");
+        assert_eq!(
+            contents.report.mode,
+            ReadMode::Linear,
+            "a killed file has no footer"
+        );
+        assert!(
+            contents.metadata_named("fieldcal.trial").is_some(),
+            "kill {k}: trial metadata lost"
+        );
         assert!(n > 0, "kill {k}: nothing recovered");
         let lost_s = (killed_at_ns.saturating_sub(last_log_ns)) as f64 * 1e-9;
-        assert!(lost_s <= 1.0, "kill {k} after {wait_ms} ms: {lost_s:.3} s lost (> 1 s)");
+        assert!(
+            lost_s <= 1.0,
+            "kill {k} after {wait_ms} ms: {lost_s:.3} s lost (> 1 s)"
+        );
     }
 }
 
@@ -64,23 +91,55 @@ fn sigint_closes_the_file_cleanly_with_its_summary() {
     let dir = tempdir();
     let scenario = write_scenario(dir.path());
     let out = dir.path().join("int.mcap");
-    let child = spawn_record(&["--source", &format!("sim:{}", scenario.display()), "--out", out.to_str().unwrap(), "--speed", "1"]);
+    let child = spawn_record(&[
+        "--source",
+        &format!("sim:{}", scenario.display()),
+        "--out",
+        out.to_str().unwrap(),
+        "--speed",
+        "1",
+    ]);
     std::thread::sleep(Duration::from_millis(1500));
-    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
     assert!(status.success());
     let output = child.wait_with_output().unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("recorded") && stderr.contains("dropped 0"), "{stderr}");
+    assert!(
+        stderr.contains("recorded") && stderr.contains("dropped 0"),
+        "{stderr}"
+    );
     let mut n = 0;
     let contents = read_file(&out, |_| n += 1).unwrap();
-    assert_eq!(contents.report.mode, ReadMode::Indexed, "a cleanly closed file has its index");
-    assert!(contents.report.is_intact() && n > 100, "{:?}", contents.report);
+    assert_eq!(
+        contents.report.mode,
+        ReadMode::Indexed,
+        "a cleanly closed file has its index"
+    );
+    assert!(
+        contents.report.is_intact() && n > 100,
+        "{:?}",
+        contents.report
+    );
 }
 
 /// Start `fieldcal record --source tcp:127.0.0.1:0 --once --json` and return it with its port.
 fn tcp_recorder(out: &Path, extra: &[&str]) -> (Child, u16) {
-    let mut args = vec!["--source", "tcp:127.0.0.1:0", "--out", out.to_str().unwrap(), "--once", "--json"];
+    let mut args = vec![
+        "--source",
+        "tcp:127.0.0.1:0",
+        "--out",
+        out.to_str().unwrap(),
+        "--once",
+        "--json",
+    ];
     args.extend_from_slice(extra);
     let mut child = spawn_record(&args);
     let stderr = child.stderr.take().unwrap();
@@ -103,11 +162,25 @@ fn tcp_recorder(out: &Path, extra: &[&str]) -> (Child, u16) {
 fn publish_into_a_tcp_recorder_reproduces_the_recording() {
     let dir = tempdir();
     let src = dir.path().join("src.mcap");
-    let (code, _, err) = run_fieldcal(&["simulate", "laser_box", "--seed", "2", "--out", src.to_str().unwrap(), "--effect", "range_offset:offset_m=0.01"]);
+    let (code, _, err) = run_fieldcal(&[
+        "simulate",
+        "laser_box",
+        "--seed",
+        "2",
+        "--out",
+        src.to_str().unwrap(),
+        "--effect",
+        "range_offset:offset_m=0.01",
+    ]);
     assert_eq!(code, 0, "{err}");
     let out = dir.path().join("via_tcp.mcap");
     let (child, port) = tcp_recorder(&out, &[]);
-    let (code, _, err) = run_fieldcal(&["publish", src.to_str().unwrap(), "--to", &format!("tcp:127.0.0.1:{port}")]);
+    let (code, _, err) = run_fieldcal(&[
+        "publish",
+        src.to_str().unwrap(),
+        "--to",
+        &format!("tcp:127.0.0.1:{port}"),
+    ]);
     assert_eq!(code, 0, "{err}");
     let output = child.wait_with_output().unwrap();
     assert!(output.status.success());
@@ -115,36 +188,83 @@ fn publish_into_a_tcp_recorder_reproduces_the_recording() {
     assert_eq!(status["frame_errors"], 0);
     let collect = |p: &Path| {
         let mut v = Vec::new();
-        let c = read_file(p, |m| v.push((m.channel.topic.clone(), m.channel.type_name.clone(), m.publish_time_ns, m.data.to_vec()))).unwrap();
+        let c = read_file(p, |m| {
+            v.push((
+                m.channel.topic.clone(),
+                m.channel.type_name.clone(),
+                m.publish_time_ns,
+                m.data.to_vec(),
+            ))
+        })
+        .unwrap();
         (v, c)
     };
     let (a, ca) = collect(&src);
     let (b, cb) = collect(&out);
     assert_eq!(a.len(), b.len());
     assert!(a == b, "messages differ after the TCP round trip");
-    assert_eq!(ca.metadata_named("fieldcal.trial"), cb.metadata_named("fieldcal.trial"));
-    assert_eq!(ca.attachment_named("environment.json").unwrap().data, cb.attachment_named("environment.json").unwrap().data);
+    assert_eq!(
+        ca.metadata_named("fieldcal.trial"),
+        cb.metadata_named("fieldcal.trial")
+    );
+    assert_eq!(
+        ca.attachment_named("environment.json").unwrap().data,
+        cb.attachment_named("environment.json").unwrap().data
+    );
 }
 
 #[test]
 fn bad_tcp_frames_are_counted_and_never_lose_the_good_ones() {
     let dir = tempdir();
     let out = dir.path().join("bad_frames.mcap");
-    let (child, port) = tcp_recorder(&out, &["--kind", "odometry_runs", "--robot", "r1", "--trial-id", "bad-frames"]);
+    let (child, port) = tcp_recorder(
+        &out,
+        &[
+            "--kind",
+            "odometry_runs",
+            "--robot",
+            "r1",
+            "--trial-id",
+            "bad-frames",
+        ],
+    );
     let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
-    let good = |i: u64| Frame::Message { topic: "/trial/events".into(), type_name: StringMsg::TYPE_NAME.into(), stamp_ns: 1000 + i, data: StringMsg { data: format!("{i}") }.to_cdr() };
+    let good = |i: u64| Frame::Message {
+        topic: "/trial/events".into(),
+        type_name: StringMsg::TYPE_NAME.into(),
+        stamp_ns: 1000 + i,
+        data: StringMsg {
+            data: format!("{i}"),
+        }
+        .to_cdr(),
+    };
     let mut bytes = encode(&good(1));
     bytes.extend(b"\x00\x01garbage that is not a frame");
     let mut bad_crc = encode(&good(2));
     let n = bad_crc.len();
     bad_crc[n - 5] ^= 0x40;
     bytes.extend(bad_crc);
-    bytes.extend(encode(&Frame::Message { topic: "/x".into(), type_name: "foo_msgs/msg/Bar".into(), stamp_ns: 5, data: vec![0, 1, 0, 0] }));
-    bytes.extend(encode(&Frame::Message { topic: "/trial/events".into(), type_name: StringMsg::TYPE_NAME.into(), stamp_ns: 6, data: b"not cdr".to_vec() }));
+    bytes.extend(encode(&Frame::Message {
+        topic: "/x".into(),
+        type_name: "foo_msgs/msg/Bar".into(),
+        stamp_ns: 5,
+        data: vec![0, 1, 0, 0],
+    }));
+    bytes.extend(encode(&Frame::Message {
+        topic: "/trial/events".into(),
+        type_name: StringMsg::TYPE_NAME.into(),
+        stamp_ns: 6,
+        data: b"not cdr".to_vec(),
+    }));
     let mut huge = encode(&good(3));
     huge[5..9].copy_from_slice(&u32::MAX.to_le_bytes());
     bytes.extend(&huge[..9]);
-    bytes.extend(encode(&Frame::Message { topic: "no-slash".into(), type_name: StringMsg::TYPE_NAME.into(), stamp_ns: 7, data: StringMsg::default().to_cdr() }));
+    bytes.extend(encode(&Frame::Message {
+        topic: "no-slash".into(),
+        type_name: StringMsg::TYPE_NAME.into(),
+        stamp_ns: 7,
+        data: StringMsg::default().to_cdr(),
+    }));
     bytes.extend(encode(&good(4)));
     bytes.extend(encode(&Frame::End));
     // Send in awkward pieces.
@@ -160,9 +280,15 @@ fn bad_tcp_frames_are_counted_and_never_lose_the_good_ones() {
     assert_eq!(status["topics"]["/trial/events"]["rejected"], 1, "{status}");
     assert_eq!(status["topics"]["/x"]["rejected"], 1, "{status}");
     let mut got = Vec::new();
-    let contents = read_file(&out, |m| got.push(StringMsg::from_cdr(m.data, "/trial/events").unwrap().data)).unwrap();
+    let contents = read_file(&out, |m| {
+        got.push(StringMsg::from_cdr(m.data, "/trial/events").unwrap().data)
+    })
+    .unwrap();
     assert_eq!(got, vec!["1", "4"]);
-    assert_eq!(contents.metadata_named("fieldcal.trial").unwrap()["trial_id"], "bad-frames");
+    assert_eq!(
+        contents.metadata_named("fieldcal.trial").unwrap()["trial_id"],
+        "bad-frames"
+    );
 }
 
 #[test]
@@ -170,12 +296,32 @@ fn split_by_duration_makes_parts_that_each_carry_the_trial_metadata() {
     let dir = tempdir();
     let scenario = write_scenario(dir.path());
     let out = dir.path().join("split.mcap");
-    let child = spawn_record(&["--source", &format!("sim:{}", scenario.display()), "--out", out.to_str().unwrap(), "--speed", "4", "--split-duration-s", "1"]);
+    let child = spawn_record(&[
+        "--source",
+        &format!("sim:{}", scenario.display()),
+        "--out",
+        out.to_str().unwrap(),
+        "--speed",
+        "4",
+        "--split-duration-s",
+        "1",
+    ]);
     std::thread::sleep(Duration::from_millis(3300));
-    Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
     let output = child.wait_with_output().unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
-    let mut parts: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().path()).filter(|p| p.to_string_lossy().contains("split_")).collect();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let mut parts: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().contains("split_"))
+        .collect();
     parts.sort();
     assert!(parts.len() >= 3, "{parts:?}");
     let mut last_end = 0;
@@ -188,7 +334,11 @@ fn split_by_duration_makes_parts_that_each_carry_the_trial_metadata() {
         })
         .unwrap();
         assert!(c.report.is_intact(), "{}", p.display());
-        assert!(c.metadata_named("fieldcal.trial").is_some(), "{} lacks the trial metadata", p.display());
+        assert!(
+            c.metadata_named("fieldcal.trial").is_some(),
+            "{} lacks the trial metadata",
+            p.display()
+        );
         if first != u64::MAX {
             assert!(first >= last_end, "parts overlap");
             last_end = last;

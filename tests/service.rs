@@ -14,17 +14,34 @@ fn wait_job(s: &Server, id: &str, timeout_s: u64) -> serde_json::Value {
         if j["status"] == "done" || j["status"] == "failed" {
             return j;
         }
-        assert!(t0.elapsed() < Duration::from_secs(timeout_s), "job {id} still {}: {}", j["status"], s.log.lock().unwrap());
+        assert!(
+            t0.elapsed() < Duration::from_secs(timeout_s),
+            "job {id} still {}: {}",
+            j["status"],
+            s.log.lock().unwrap()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
 }
 
 fn upload(s: &Server, bytes: &[u8]) -> Reply {
-    s.request("POST", "/v1/recordings", Some(TEST_TOKEN), Some(bytes), &[("Content-Type", "application/octet-stream")])
+    s.request(
+        "POST",
+        "/v1/recordings",
+        Some(TEST_TOKEN),
+        Some(bytes),
+        &[("Content-Type", "application/octet-stream")],
+    )
 }
 
 fn post_job(s: &Server, body: &str) -> Reply {
-    s.request("POST", "/v1/jobs", Some(TEST_TOKEN), Some(body.as_bytes()), &[("Content-Type", "application/json")])
+    s.request(
+        "POST",
+        "/v1/jobs",
+        Some(TEST_TOKEN),
+        Some(body.as_bytes()),
+        &[("Content-Type", "application/json")],
+    )
 }
 
 fn stored_files(data: &std::path::Path) -> Vec<String> {
@@ -43,13 +60,34 @@ fn exercise(database_url: Option<&str>) {
     let data = dir.path().join("data");
     let a = dir.path().join("a.mcap");
     let b = dir.path().join("b.mcap");
-    simulate("odometry_runs", 11, &["direction_asymmetry:forward_scale_pct=2.6,backward_scale_pct=1.6"], &a);
-    simulate("odometry_runs", 12, &["direction_asymmetry:forward_scale_pct=4.0,backward_scale_pct=1.6"], &b);
+    simulate(
+        "odometry_runs",
+        11,
+        &["direction_asymmetry:forward_scale_pct=2.6,backward_scale_pct=1.6"],
+        &a,
+    );
+    simulate(
+        "odometry_runs",
+        12,
+        &["direction_asymmetry:forward_scale_pct=4.0,backward_scale_pct=1.6"],
+        &b,
+    );
     let s = Server::start(&data, database_url);
 
     // The OpenAPI document lists every route.
     let doc = s.get("/v1/openapi.json").json();
-    for p in ["/v1/recordings", "/v1/recordings/{id}", "/v1/jobs", "/v1/jobs/{id}", "/v1/robots/{robot}/calibration", "/v1/robots/{robot}/calibration/{name}", "/v1/robots/{robot}/calibration/{name}/history", "/v1/tables/{name}", "/v1/findings", "/report"] {
+    for p in [
+        "/v1/recordings",
+        "/v1/recordings/{id}",
+        "/v1/jobs",
+        "/v1/jobs/{id}",
+        "/v1/robots/{robot}/calibration",
+        "/v1/robots/{robot}/calibration/{name}",
+        "/v1/robots/{robot}/calibration/{name}/history",
+        "/v1/tables/{name}",
+        "/v1/findings",
+        "/report",
+    ] {
         assert!(doc["paths"][p].is_object(), "openapi misses {p}");
     }
 
@@ -58,18 +96,37 @@ fn exercise(database_url: Option<&str>) {
     let r = s.request("POST", "/v1/recordings", None, Some(b"MCAP?"), &[]);
     assert_eq!(r.status, 401);
     assert_eq!(r.json()["field"], "Authorization");
-    assert_eq!(s.request("POST", "/v1/recordings", Some("wrong"), Some(b"MCAP?"), &[]).status, 401);
-    assert_eq!(s.request("POST", "/v1/jobs", None, Some(br#"{"all": true}"#), &[]).status, 401);
+    assert_eq!(
+        s.request("POST", "/v1/recordings", Some("wrong"), Some(b"MCAP?"), &[])
+            .status,
+        401
+    );
+    assert_eq!(
+        s.request("POST", "/v1/jobs", None, Some(br#"{"all": true}"#), &[])
+            .status,
+        401
+    );
 
     // A non-MCAP file and a truncated one are refused with a clear 4xx, and nothing stays.
     let r = upload(&s, b"this is not an MCAP file at all, just text\n");
     assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.bytes));
-    assert!(r.json()["error"].as_str().unwrap().contains("MCAP"), "{}", r.json());
+    assert!(
+        r.json()["error"].as_str().unwrap().contains("MCAP"),
+        "{}",
+        r.json()
+    );
     let r = upload(&s, &good[..good.len() * 6 / 10]);
     assert_eq!(r.status, 422);
-    assert!(r.json()["error"].as_str().unwrap().contains("truncated"), "{}", r.json());
+    assert!(
+        r.json()["error"].as_str().unwrap().contains("truncated"),
+        "{}",
+        r.json()
+    );
     assert_eq!(r.json()["field"], "body");
-    assert!(s.get("/v1/recordings").json()["recordings"].as_array().unwrap().is_empty());
+    assert!(s.get("/v1/recordings").json()["recordings"]
+        .as_array()
+        .unwrap()
+        .is_empty());
     assert!(stored_files(&data).is_empty(), "{:?}", stored_files(&data));
 
     // A good file is stored once (content hash).
@@ -80,17 +137,41 @@ fn exercise(database_url: Option<&str>) {
     let robot = rec["robot"].as_str().unwrap().to_string();
     let id_a = rec["id"].as_str().unwrap().to_string();
     let r = upload(&s, &good);
-    assert_eq!((r.status, r.json()["new"].clone()), (200, serde_json::Value::Bool(false)));
-    assert_eq!(s.get("/v1/recordings").json()["recordings"].as_array().unwrap().len(), 1);
-    assert_eq!(s.get(&format!("/v1/recordings/{id_a}")).json()["validation"]["errors"].as_array().unwrap().len(), 0);
+    assert_eq!(
+        (r.status, r.json()["new"].clone()),
+        (200, serde_json::Value::Bool(false))
+    );
+    assert_eq!(
+        s.get("/v1/recordings").json()["recordings"]
+            .as_array()
+            .unwrap()
+            .len(),
+        1
+    );
+    assert_eq!(
+        s.get(&format!("/v1/recordings/{id_a}")).json()["validation"]["errors"]
+            .as_array()
+            .unwrap()
+            .len(),
+        0
+    );
 
     // Bad job bodies name the field.
     let r = post_job(&s, "{not json");
-    assert_eq!((r.status, r.json()["field"].as_str().unwrap()), (400, "body"));
+    assert_eq!(
+        (r.status, r.json()["field"].as_str().unwrap()),
+        (400, "body")
+    );
     let r = post_job(&s, r#"{"recordings": ["nope"]}"#);
-    assert_eq!((r.status, r.json()["field"].as_str().unwrap()), (422, "recordings[0]"));
+    assert_eq!(
+        (r.status, r.json()["field"].as_str().unwrap()),
+        (422, "recordings[0]")
+    );
     let r = post_job(&s, r#"{"robots": "x"}"#);
-    assert_eq!((r.status, r.json()["field"].as_str().unwrap()), (400, "robots"));
+    assert_eq!(
+        (r.status, r.json()["field"].as_str().unwrap()),
+        (400, "robots")
+    );
 
     // Job 1: the first trial → version 1.
     let r = post_job(&s, &format!(r#"{{"recordings": ["{id_a}"]}}"#));
@@ -102,42 +183,98 @@ fn exercise(database_url: Option<&str>) {
     let cal = s.get(&format!("/v1/robots/{robot}/calibration"));
     assert_eq!(cal.status, 200);
     let etag = cal.etag.clone().expect("ETag");
-    let c = cal.json()["constants"].as_array().unwrap().iter().find(|c| c["name"] == name).cloned().unwrap_or_else(|| panic!("{}", cal.json()));
+    let c = cal.json()["constants"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == name)
+        .cloned()
+        .unwrap_or_else(|| panic!("{}", cal.json()));
     assert_eq!(c["version"], 1);
     let v1 = c["value"].as_f64().unwrap();
     assert!((v1 - 2.6).abs() < 0.3, "{c}");
     assert_eq!(c["provenance"]["recordings"][0], id_a.as_str());
     assert!(c["provenance"]["engine_version"].is_string() && c["provenance"]["job_id"].is_string());
     // Polling robots: unchanged → 304.
-    assert_eq!(s.request("GET", &format!("/v1/robots/{robot}/calibration"), None, None, &[("If-None-Match", &etag)]).status, 304);
+    assert_eq!(
+        s.request(
+            "GET",
+            &format!("/v1/robots/{robot}/calibration"),
+            None,
+            None,
+            &[("If-None-Match", &etag)]
+        )
+        .status,
+        304
+    );
 
     // Re-analysing the same data moves nothing: no new version, drift recorded.
-    let j = wait_job(&s, post_job(&s, &format!(r#"{{"robot": "{robot}"}}"#)).json()["job"]["id"].as_str().unwrap(), 300);
+    let j = wait_job(
+        &s,
+        post_job(&s, &format!(r#"{{"robot": "{robot}"}}"#)).json()["job"]["id"]
+            .as_str()
+            .unwrap(),
+        300,
+    );
     assert_eq!(j["status"], "done", "{j}\n{}", s.log.lock().unwrap());
-    assert_eq!(s.get(&format!("/v1/robots/{robot}/calibration/{name}")).json()["version"], 1);
-    assert_eq!(s.request("GET", &format!("/v1/robots/{robot}/calibration"), None, None, &[("If-None-Match", &etag)]).status, 304);
+    assert_eq!(
+        s.get(&format!("/v1/robots/{robot}/calibration/{name}"))
+            .json()["version"],
+        1
+    );
+    assert_eq!(
+        s.request(
+            "GET",
+            &format!("/v1/robots/{robot}/calibration"),
+            None,
+            None,
+            &[("If-None-Match", &etag)]
+        )
+        .status,
+        304
+    );
 
     // Job 3: a second trial whose forward scale moved (4.0 %): version 2.
     let r = upload(&s, &std::fs::read(&b).unwrap());
     assert_eq!(r.status, 201);
-    let j = wait_job(&s, post_job(&s, r#"{"all": true}"#).json()["job"]["id"].as_str().unwrap(), 300);
+    let j = wait_job(
+        &s,
+        post_job(&s, r#"{"all": true}"#).json()["job"]["id"]
+            .as_str()
+            .unwrap(),
+        300,
+    );
     assert_eq!(j["status"], "done", "{j}\n{}", s.log.lock().unwrap());
-    let hist = s.get(&format!("/v1/robots/{robot}/calibration/{name}/history")).json();
+    let hist = s
+        .get(&format!("/v1/robots/{robot}/calibration/{name}/history"))
+        .json();
     let versions = hist["versions"].as_array().unwrap();
     assert_eq!(versions.len(), 2, "{hist}");
     assert_eq!(hist["drift"].as_array().unwrap().len(), 3, "{hist}");
     assert_eq!(hist["drift"][1]["moved_beyond_interval"], false);
     assert_eq!(hist["drift"][2]["moved_beyond_interval"], true);
-    let (t1, t2) = (versions[0]["valid_from"].as_str().unwrap(), versions[1]["valid_from"].as_str().unwrap());
+    let (t1, t2) = (
+        versions[0]["valid_from"].as_str().unwrap(),
+        versions[1]["valid_from"].as_str().unwrap(),
+    );
     assert!(versions[1]["value"].as_f64().unwrap() > v1 + 0.3);
-    let cal2 = s.request("GET", &format!("/v1/robots/{robot}/calibration"), None, None, &[("If-None-Match", &etag)]);
+    let cal2 = s.request(
+        "GET",
+        &format!("/v1/robots/{robot}/calibration"),
+        None,
+        None,
+        &[("If-None-Match", &etag)],
+    );
     assert_eq!(cal2.status, 200, "a new version changes the ETag");
 
     // at= across the two versions.
     let at = |t: &str| s.get(&format!("/v1/robots/{robot}/calibration/{name}?at={t}"));
     assert_eq!(at(t1).json()["version"], 1);
     assert_eq!(at(t2).json()["version"], 2);
-    let between = humantime::format_rfc3339_nanos(humantime::parse_rfc3339(t2).unwrap() - Duration::from_nanos(1)).to_string();
+    let between = humantime::format_rfc3339_nanos(
+        humantime::parse_rfc3339(t2).unwrap() - Duration::from_nanos(1),
+    )
+    .to_string();
     assert_eq!(at(&between).json()["version"], 1);
     assert_eq!(at("2001-01-01T00:00:00Z").status, 404);
     let r = at("yesterday");
@@ -147,13 +284,30 @@ fn exercise(database_url: Option<&str>) {
     let csv = s.get("/v1/tables/odometry_runs?format=csv");
     assert_eq!(csv.status, 200);
     assert!(String::from_utf8_lossy(&csv.bytes).starts_with("trial,segment,direction"));
-    assert!(s.get("/v1/tables/odometry_runs?format=parquet").bytes.starts_with(b"PAR1"));
+    assert!(s
+        .get("/v1/tables/odometry_runs?format=parquet")
+        .bytes
+        .starts_with(b"PAR1"));
     let rows = s.get("/v1/tables/odometry_runs?format=json").json();
-    assert!(rows["rows"].as_array().unwrap().len() >= 20 && rows["rows"][0]["commanded_m"].is_number(), "{}", rows["rows"][0]);
-    assert_eq!(s.get("/v1/tables/odometry_runs?format=xml").json()["field"], "format");
+    assert!(
+        rows["rows"].as_array().unwrap().len() >= 20 && rows["rows"][0]["commanded_m"].is_number(),
+        "{}",
+        rows["rows"][0]
+    );
+    assert_eq!(
+        s.get("/v1/tables/odometry_runs?format=xml").json()["field"],
+        "format"
+    );
     assert_eq!(s.get("/v1/tables/nope").status, 404);
     let f = s.get("/v1/findings").json();
-    assert!(f["findings"].as_array().unwrap().iter().any(|f| f["effect"] == "direction_asymmetry"), "{f}");
+    assert!(
+        f["findings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|f| f["effect"] == "direction_asymmetry"),
+        "{f}"
+    );
     assert_eq!(s.get("/v1/nothing-here").status, 404);
 }
 
@@ -170,15 +324,41 @@ fn service_on_postgresql() {
         "FIELDCAL_TEST_PG_URL must be one postgres:// URL, got {admin:?}"
     );
     // A fresh database per run.
-    let db = format!("fieldcal_test_{}_{}", std::process::id(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_millis());
-    let out = std::process::Command::new("psql").args([admin.as_str(), "-v", "ON_ERROR_STOP=1", "-c", &format!("CREATE DATABASE {db}")]).output().expect("psql");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let db = format!(
+        "fieldcal_test_{}_{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_millis()
+    );
+    let out = std::process::Command::new("psql")
+        .args([
+            admin.as_str(),
+            "-v",
+            "ON_ERROR_STOP=1",
+            "-c",
+            &format!("CREATE DATABASE {db}"),
+        ])
+        .output()
+        .expect("psql");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let url = match admin.rfind('/') {
         Some(i) => format!("{}/{db}", &admin[..i]),
         None => panic!("FIELDCAL_TEST_PG_URL needs a database path"),
     };
     exercise(Some(&url));
-    let _ = std::process::Command::new("psql").args([admin.as_str(), "-c", &format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)")]).output();
+    let _ = std::process::Command::new("psql")
+        .args([
+            admin.as_str(),
+            "-c",
+            &format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)"),
+        ])
+        .output();
 }
 
 /// A job that is running when the service dies is retried after the restart; a recording
@@ -190,9 +370,24 @@ fn restart_during_a_job_then_the_report_in_chromium() {
     let laser = dir.path().join("laser.mcap");
     let odo = dir.path().join("odo.mcap");
     let spare = dir.path().join("spare.mcap");
-    simulate("laser_box", 5, &["incidence_bias:bias_at_60deg_m=0.012"], &laser);
-    simulate("odometry_runs", 6, &["direction_asymmetry:forward_scale_pct=2.6,backward_scale_pct=1.6"], &odo);
-    simulate("odometry_runs", 7, &["start_stop_offset:offset_m=0.03"], &spare);
+    simulate(
+        "laser_box",
+        5,
+        &["incidence_bias:bias_at_60deg_m=0.012"],
+        &laser,
+    );
+    simulate(
+        "odometry_runs",
+        6,
+        &["direction_asymmetry:forward_scale_pct=2.6,backward_scale_pct=1.6"],
+        &odo,
+    );
+    simulate(
+        "odometry_runs",
+        7,
+        &["start_stop_offset:offset_m=0.03"],
+        &spare,
+    );
     let s = Server::start(&data, None);
     let mut ids = Vec::new();
     for f in [&laser, &odo, &spare] {
@@ -202,20 +397,35 @@ fn restart_during_a_job_then_the_report_in_chromium() {
     }
     // The disk loses one stored recording's bytes: that recording fails, the rest is analysed.
     std::fs::write(data.join(format!("recordings/{}.mcap", ids[2])), b"garbage").unwrap();
-    let job = post_job(&s, &format!(r#"{{"recordings": ["{}", "{}", "{}"]}}"#, ids[0], ids[1], ids[2])).json()["job"]["id"].as_str().unwrap().to_string();
+    let job = post_job(
+        &s,
+        &format!(
+            r#"{{"recordings": ["{}", "{}", "{}"]}}"#,
+            ids[0], ids[1], ids[2]
+        ),
+    )
+    .json()["job"]["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let t0 = Instant::now();
     loop {
         let j = s.get(&format!("/v1/jobs/{job}")).json()["job"].clone();
         if j["status"] == "running" && j["stage"].as_str().unwrap_or("").contains("laser_box") {
             break;
         }
-        assert!(j["status"] != "done", "the job finished before the service could be killed: {j}");
+        assert!(
+            j["status"] != "done",
+            "the job finished before the service could be killed: {j}"
+        );
         assert!(t0.elapsed() < Duration::from_secs(120), "{j}");
         std::thread::sleep(Duration::from_millis(20));
     }
     s.kill();
     let s = Server::start(&data, None);
-    assert!(s.log.lock().unwrap().contains("will be retried") || wait_job(&s, &job, 1)["attempts"] == 2);
+    assert!(
+        s.log.lock().unwrap().contains("will be retried") || wait_job(&s, &job, 1)["attempts"] == 2
+    );
     let j = wait_job(&s, &job, 600);
     assert_eq!(j["status"], "done", "{j}\n{}", s.log.lock().unwrap());
     assert_eq!(j["attempts"], 2, "{j}");
@@ -223,36 +433,109 @@ fn restart_during_a_job_then_the_report_in_chromium() {
     assert_eq!(failed.len(), 1, "{j}");
     assert_eq!(failed[0]["id"], ids[2].as_str());
     let groups = j["result"]["groups"].as_array().unwrap();
-    assert_eq!(groups.iter().filter(|g| g["status"] == "analysed").count(), 2, "{j}");
+    assert_eq!(
+        groups.iter().filter(|g| g["status"] == "analysed").count(),
+        2,
+        "{j}"
+    );
 
     // The report, rendered by a real browser.
     let html = s.get("/report");
     assert_eq!(html.status, 200);
-    assert!(html.content_type.unwrap_or_default().starts_with("text/html"));
-    let chromium = ["/usr/bin/chromium", "/usr/bin/chromium-browser"].into_iter().find(|p| std::path::Path::new(p).exists()).expect("Debian chromium is not installed: `make test` installs it");
+    assert!(html
+        .content_type
+        .unwrap_or_default()
+        .starts_with("text/html"));
+    let chromium = ["/usr/bin/chromium", "/usr/bin/chromium-browser"]
+        .into_iter()
+        .find(|p| std::path::Path::new(p).exists())
+        .expect("Debian chromium is not installed: `make test` installs it");
     let profile = dir.path().join("chromium-profile");
-    let flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync", "--hide-scrollbars"];
-    let out = std::process::Command::new(chromium).args(flags).arg(format!("--user-data-dir={}", profile.display())).args(["--virtual-time-budget=5000", "--dump-dom"]).arg(s.url("/report")).output().expect("running chromium");
+    let flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--hide-scrollbars",
+    ];
+    let out = std::process::Command::new(chromium)
+        .args(flags)
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .args(["--virtual-time-budget=5000", "--dump-dom"])
+        .arg(s.url("/report"))
+        .output()
+        .expect("running chromium");
     let dom = String::from_utf8_lossy(&out.stdout);
     // Two domain plots, and one history plot per constant in force.
-    let mut robots: Vec<String> = s.get("/v1/recordings").json()["recordings"].as_array().unwrap().iter().map(|r| r["robot"].as_str().unwrap().to_string()).collect();
+    let mut robots: Vec<String> = s.get("/v1/recordings").json()["recordings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["robot"].as_str().unwrap().to_string())
+        .collect();
     robots.sort();
     robots.dedup();
-    let constants: usize = robots.iter().map(|r| s.get(&format!("/v1/robots/{r}/calibration")).json()["constants"].as_array().map_or(0, |c| c.len())).sum();
+    let constants: usize = robots
+        .iter()
+        .map(|r| {
+            s.get(&format!("/v1/robots/{r}/calibration")).json()["constants"]
+                .as_array()
+                .map_or(0, |c| c.len())
+        })
+        .sum();
     assert!(constants >= 2, "{constants} constants in force");
-    assert!(dom.contains(&format!("data-plots-rendered=\"{}\"", 2 + constants)), "chromium did not run the page's script or found not {} plots: {}\n{}", 2 + constants, String::from_utf8_lossy(&out.stderr), &dom[..dom.len().min(2000)]);
-    for id in ["plot-laser-offsets-", "plot-odometry-error-", "plot-constant-"] {
-        let at = dom.find(&format!("id=\"{id}")).unwrap_or_else(|| panic!("no {id} plot"));
+    assert!(
+        dom.contains(&format!("data-plots-rendered=\"{}\"", 2 + constants)),
+        "chromium did not run the page's script or found not {} plots: {}\n{}",
+        2 + constants,
+        String::from_utf8_lossy(&out.stderr),
+        &dom[..dom.len().min(2000)]
+    );
+    for id in [
+        "plot-laser-offsets-",
+        "plot-odometry-error-",
+        "plot-constant-",
+    ] {
+        let at = dom
+            .find(&format!("id=\"{id}"))
+            .unwrap_or_else(|| panic!("no {id} plot"));
         let tag = &dom[at..at + dom[at..].find('>').unwrap()];
-        let attr = |k: &str| tag.split(&format!("{k}=\"")).nth(1).and_then(|r| r.split('"').next()).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-        assert!(attr("data-rendered-width") > 300.0 && attr("data-rendered-height") > 100.0, "{id} not laid out: {tag}");
+        let attr = |k: &str| {
+            tag.split(&format!("{k}=\""))
+                .nth(1)
+                .and_then(|r| r.split('"').next())
+                .and_then(|v| v.parse::<f64>().ok())
+                .unwrap_or(0.0)
+        };
+        assert!(
+            attr("data-rendered-width") > 300.0 && attr("data-rendered-height") > 100.0,
+            "{id} not laid out: {tag}"
+        );
         assert!(attr("data-marks") >= 2.0, "{id} has no marks: {tag}");
     }
-    assert!(dom.contains("incidence_bias") && dom.contains("direction_asymmetry"), "findings table");
+    assert!(
+        dom.contains("incidence_bias") && dom.contains("direction_asymmetry"),
+        "findings table"
+    );
     let png = dir.path().join("report.png");
-    let out = std::process::Command::new(chromium).args(flags).arg(format!("--user-data-dir={}", profile.display())).args(["--window-size=1100,1600"]).arg(format!("--screenshot={}", png.display())).arg(s.url("/report")).output().expect("running chromium");
+    let out = std::process::Command::new(chromium)
+        .args(flags)
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .args(["--window-size=1100,1600"])
+        .arg(format!("--screenshot={}", png.display()))
+        .arg(s.url("/report"))
+        .output()
+        .expect("running chromium");
     let size = std::fs::metadata(&png).map(|m| m.len()).unwrap_or(0);
-    assert!(size > 20_000, "screenshot of {size} bytes: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        size > 20_000,
+        "screenshot of {size} bytes: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 /// Uploads beyond the configured limit are refused with 413 and leave nothing behind, whether
@@ -264,7 +547,10 @@ fn uploads_beyond_the_limit_are_refused() {
     let big = dir.path().join("big.mcap");
     simulate("odometry_runs", 3, &[], &big);
     let bytes = std::fs::read(&big).unwrap();
-    assert!(bytes.len() > 2 * 1024 * 1024, "the test file must exceed the 1 MiB limit");
+    assert!(
+        bytes.len() > 2 * 1024 * 1024,
+        "the test file must exceed the 1 MiB limit"
+    );
     let s = Server::start_with(&data, None, &["--max-upload-mb", "1"]);
     // Announced length (as curl does for large bodies, with `Expect: 100-continue`): refused
     // before a byte of the body is sent.
@@ -279,7 +565,9 @@ fn uploads_beyond_the_limit_are_refused() {
         assert!(reply.contains("\"field\":\"Content-Length\""), "{reply}");
     }
     // Chunked (no Content-Length): counted while streaming.
-    let resp = ureq::post(&s.url("/v1/recordings")).set("Authorization", &format!("Bearer {TEST_TOKEN}")).send(std::io::Cursor::new(bytes.clone()));
+    let resp = ureq::post(&s.url("/v1/recordings"))
+        .set("Authorization", &format!("Bearer {TEST_TOKEN}"))
+        .send(std::io::Cursor::new(bytes.clone()));
     let status = match resp {
         Ok(r) => r.status(),
         Err(ureq::Error::Status(c, _)) => c,
@@ -287,6 +575,9 @@ fn uploads_beyond_the_limit_are_refused() {
         Err(ureq::Error::Transport(_)) => 413,
     };
     assert_eq!(status, 413);
-    assert!(s.get("/v1/recordings").json()["recordings"].as_array().unwrap().is_empty());
+    assert!(s.get("/v1/recordings").json()["recordings"]
+        .as_array()
+        .unwrap()
+        .is_empty());
     assert!(stored_files(&data).is_empty(), "{:?}", stored_files(&data));
 }

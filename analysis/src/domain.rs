@@ -61,14 +61,20 @@ impl Input<'_> {
     pub fn recordings(&self, kind: &str) -> Result<&[PathBuf]> {
         match self {
             Input::Recordings(p) => Ok(p),
-            Input::Tables(_) => Err(AnalysisError::Data { origin: kind.into(), reason: "this analysis reads recordings, not tables".into() }),
+            Input::Tables(_) => Err(AnalysisError::Data {
+                origin: kind.into(),
+                reason: "this analysis reads recordings, not tables".into(),
+            }),
         }
     }
     /// The tables; an error naming `kind` when the input is recordings.
     pub fn tables(&self, kind: &str) -> Result<&[(PathBuf, Table)]> {
         match self {
             Input::Tables(t) => Ok(t),
-            Input::Recordings(_) => Err(AnalysisError::Data { origin: kind.into(), reason: "this analysis reads published tables, not recordings".into() }),
+            Input::Recordings(_) => Err(AnalysisError::Data {
+                origin: kind.into(),
+                reason: "this analysis reads published tables, not recordings".into(),
+            }),
         }
     }
 }
@@ -83,9 +89,21 @@ pub struct NamedTable {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum Series {
-    Line { name: String, color: String, pts: Vec<(f64, f64)> },
-    Band { name: String, color: String, pts: Vec<(f64, f64, f64)> },
-    Points { name: String, color: String, pts: Vec<(f64, f64)> },
+    Line {
+        name: String,
+        color: String,
+        pts: Vec<(f64, f64)>,
+    },
+    Band {
+        name: String,
+        color: String,
+        pts: Vec<(f64, f64, f64)>,
+    },
+    Points {
+        name: String,
+        color: String,
+        pts: Vec<(f64, f64)>,
+    },
 }
 
 /// A plot of a report section, as data (the service draws it).
@@ -124,8 +142,18 @@ pub struct DomainResult {
 impl DomainResult {
     /// Build from a serialisable analysis whose head is `header`.
     pub fn new(header: AnalysisHeader, analysis: &impl Serialize) -> Result<Self> {
-        let document = serde_json::to_value(analysis).map_err(|e| AnalysisError::Data { origin: header.kind.clone(), reason: format!("serialising the analysis: {e}") })?;
-        Ok(DomainResult { header, document, text: String::new(), tables: Vec::new(), section: ReportSection::default(), summary: String::new() })
+        let document = serde_json::to_value(analysis).map_err(|e| AnalysisError::Data {
+            origin: header.kind.clone(),
+            reason: format!("serialising the analysis: {e}"),
+        })?;
+        Ok(DomainResult {
+            header,
+            document,
+            text: String::new(),
+            tables: Vec::new(),
+            section: ReportSection::default(),
+            summary: String::new(),
+        })
     }
 }
 
@@ -152,7 +180,10 @@ pub trait Domain: Send + Sync {
     /// its attachments (`sim.out.metadata`, `sim.out.attach`), then emit the messages in stamp
     /// order (`sim.out.emit`); they stream to the writer as they are made.
     fn simulate(&self, _sim: &mut Simulation<'_>) -> Result<()> {
-        Err(AnalysisError::Scenario { origin: "kind".into(), reason: format!("the {} domain has no simulator", self.name()) })
+        Err(AnalysisError::Scenario {
+            origin: "kind".into(),
+            reason: format!("the {} domain has no simulator", self.name()),
+        })
     }
     /// Check one published table of one of its table kinds before it is stored (every cell it
     /// needs reads; errors name the column and the row). `name` is the table's file name.
@@ -190,7 +221,15 @@ pub struct Emitter<'a> {
 
 impl<'a> Emitter<'a> {
     fn new(metadata: TrialMetadata, sink: &'a mut dyn FnMut(Item) -> Result<()>) -> Self {
-        Emitter { metadata, attachments: Vec::new(), sink, head_written: false, last_stamp_ns: 0, messages: 0, error: None }
+        Emitter {
+            metadata,
+            attachments: Vec::new(),
+            sink,
+            head_written: false,
+            last_stamp_ns: 0,
+            messages: 0,
+            error: None,
+        }
     }
 
     fn send(&mut self, item: Item) {
@@ -204,7 +243,10 @@ impl<'a> Emitter<'a> {
     fn head(&mut self) {
         if !self.head_written {
             self.head_written = true;
-            self.send(Item::Metadata { name: METADATA_NAME.into(), map: self.metadata.to_map() });
+            self.send(Item::Metadata {
+                name: METADATA_NAME.into(),
+                map: self.metadata.to_map(),
+            });
             for a in std::mem::take(&mut self.attachments) {
                 self.send(a);
             }
@@ -226,7 +268,10 @@ impl<'a> Emitter<'a> {
         if let Item::Message(e) = &item {
             if e.stamp_ns < self.last_stamp_ns {
                 let reason = format!("a message on {} stamped {} ns follows one stamped {} ns: simulators emit in stamp order", e.topic, e.stamp_ns, self.last_stamp_ns);
-                self.error.get_or_insert(AnalysisError::Scenario { origin: "simulator".into(), reason });
+                self.error.get_or_insert(AnalysisError::Scenario {
+                    origin: "simulator".into(),
+                    reason,
+                });
                 return;
             }
             self.last_stamp_ns = e.stamp_ns;
@@ -303,7 +348,10 @@ pub fn unit_of(key: &str) -> &'static str {
         ("_s", "s"),
         ("_px", "px"),
     ];
-    SUFFIXES.iter().find(|(s, _)| key.ends_with(s)).map_or("", |(_, u)| u)
+    SUFFIXES
+        .iter()
+        .find(|(s, _)| key.ends_with(s))
+        .map_or("", |(_, u)| u)
 }
 
 /// The one constant rule: every finding parameter is `DOMAIN.EFFECT.KEY` (valid for what the
@@ -315,19 +363,42 @@ pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec
         for (key, value) in &f.parameters {
             let name = format!("{domain}.{}.{key}", f.effect);
             let ci95 = f.ci95.get(key).copied().unwrap_or([f64::NAN, f64::NAN]);
-            let declared = header.constants.get(&name).map(|c| c["valid_for"].clone()).filter(|v| !v.is_null());
-            let valid_for = declared.unwrap_or_else(|| serde_json::json!({ "kind": header.kind, "recordings": inputs }));
-            out.push(Constant { unit: unit_of(key).into(), name, value: *value, ci95, valid_for });
+            let declared = header
+                .constants
+                .get(&name)
+                .map(|c| c["valid_for"].clone())
+                .filter(|v| !v.is_null());
+            let valid_for = declared.unwrap_or_else(
+                || serde_json::json!({ "kind": header.kind, "recordings": inputs }),
+            );
+            out.push(Constant {
+                unit: unit_of(key).into(),
+                name,
+                value: *value,
+                ci95,
+                valid_for,
+            });
         }
     }
     for (name, c) in &header.constants {
-        let (Some(value), Some(ci)) = (c["value"].as_f64(), c["ci95"].as_array()) else { continue };
+        let (Some(value), Some(ci)) = (c["value"].as_f64(), c["ci95"].as_array()) else {
+            continue;
+        };
         if out.iter().any(|o| &o.name == name) || ci.len() != 2 {
             continue;
         }
         let key = name.rsplit('.').next().unwrap_or("");
-        let ci95 = [ci[0].as_f64().unwrap_or(f64::NAN), ci[1].as_f64().unwrap_or(f64::NAN)];
-        out.push(Constant { name: name.clone(), value, ci95, unit: unit_of(key).into(), valid_for: c["valid_for"].clone() });
+        let ci95 = [
+            ci[0].as_f64().unwrap_or(f64::NAN),
+            ci[1].as_f64().unwrap_or(f64::NAN),
+        ];
+        out.push(Constant {
+            name: name.clone(),
+            value,
+            ci95,
+            unit: unit_of(key).into(),
+            valid_for: c["valid_for"].clone(),
+        });
     }
     out
 }
@@ -346,12 +417,17 @@ impl Default for Registry {
 impl Registry {
     /// No domains (tests build their own).
     pub fn empty() -> Self {
-        Registry { domains: Vec::new() }
+        Registry {
+            domains: Vec::new(),
+        }
     }
 
     /// Every domain of this build.
     pub fn builtin() -> Self {
-        Registry::empty().with(Box::new(crate::laser::LaserDomain)).with(Box::new(crate::odometry::OdometryDomain)).with(Box::new(crate::initial_pose::InitialPoseDomain))
+        Registry::empty()
+            .with(Box::new(crate::laser::LaserDomain))
+            .with(Box::new(crate::odometry::OdometryDomain))
+            .with(Box::new(crate::initial_pose::InitialPoseDomain))
     }
 
     /// Add a domain (one call: everything else follows from the trait).
@@ -393,13 +469,21 @@ impl Registry {
     pub fn domain_of(&self, kind: &str) -> Result<(usize, &dyn Domain)> {
         self.domains()
             .enumerate()
-            .find(|(_, d)| d.recording_kinds().iter().any(|r| r.kind == kind) || d.tables().iter().any(|t| t.kind == kind))
-            .ok_or_else(|| AnalysisError::UnknownKind { kind: kind.into(), known: self.kinds().join(", ") })
+            .find(|(_, d)| {
+                d.recording_kinds().iter().any(|r| r.kind == kind)
+                    || d.tables().iter().any(|t| t.kind == kind)
+            })
+            .ok_or_else(|| AnalysisError::UnknownKind {
+                kind: kind.into(),
+                known: self.kinds().join(", "),
+            })
     }
 
     /// Which table spec a CSV table matches (the first, in registry order).
     pub fn table_spec(&self, t: &Table) -> Option<TableSpec> {
-        self.domains().flat_map(|d| d.tables()).find(|s| (s.recognise)(t))
+        self.domains()
+            .flat_map(|d| d.tables())
+            .find(|s| (s.recognise)(t))
     }
 
     /// Every effect of every domain.
@@ -415,10 +499,17 @@ impl Registry {
     /// The effects of a scenario, checked against the domain of its kind.
     pub fn effect_set(&self, sc: &Scenario) -> Result<EffectSet> {
         let (_, domain) = self.domain_of(sc.kind.as_str())?;
-        let effects = sc.effects.iter().map(|e| self.parse_effect(e)).collect::<Result<Vec<Effect>>>()?;
+        let effects = sc
+            .effects
+            .iter()
+            .map(|e| self.parse_effect(e))
+            .collect::<Result<Vec<Effect>>>()?;
         let set = EffectSet::new(effects)?;
         if let Some(e) = set.effects.iter().find(|e| e.domain() != domain.name()) {
-            return Err(AnalysisError::Effect { effect: e.name().into(), reason: format!("does not apply to {} trials", sc.kind) });
+            return Err(AnalysisError::Effect {
+                effect: e.name().into(),
+                reason: format!("does not apply to {} trials", sc.kind),
+            });
         }
         Ok(set)
     }
@@ -435,27 +526,52 @@ impl Registry {
 
     /// Simulate a scenario into `sink`, in the order a recorder writes: metadata, attachments,
     /// messages by stamp; nothing is collected. Returns the number of messages.
-    pub fn simulate_into(&self, sc: &Scenario, sink: &mut dyn FnMut(Item) -> Result<()>) -> Result<u64> {
+    pub fn simulate_into(
+        &self,
+        sc: &Scenario,
+        sink: &mut dyn FnMut(Item) -> Result<()>,
+    ) -> Result<u64> {
         let fx = self.effect_set(sc)?;
         let (_, domain) = self.domain_of(sc.kind.as_str())?;
         let started = sc.started_at()?;
-        let t0_ns = started.duration_since(SystemTime::UNIX_EPOCH).unwrap_or(Duration::ZERO).as_nanos() as u64;
+        let t0_ns = started
+            .duration_since(SystemTime::UNIX_EPOCH)
+            .unwrap_or(Duration::ZERO)
+            .as_nanos() as u64;
         let mut md = TrialMetadata::new(sc.kind.clone(), &sc.robot, &sc.trial_id(), started);
         md.site = Some("fieldcal simulator".into());
         md.notes = Some(if fx.effects.is_empty() {
             "simulated, no effects".to_string()
         } else {
             // The truth is written down, so a test can always tell what was hidden.
-            format!("simulated, effects: {}", fx.effects.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+            format!(
+                "simulated, effects: {}",
+                fx.effects
+                    .iter()
+                    .map(|e| e.to_string())
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            )
         });
-        let mut sim = Simulation { scenario: sc, effects: &fx, rng: ChaCha8Rng::seed_from_u64(sc.seed), t0_ns, started, out: Emitter::new(md, sink) };
+        let mut sim = Simulation {
+            scenario: sc,
+            effects: &fx,
+            rng: ChaCha8Rng::seed_from_u64(sc.seed),
+            t0_ns,
+            started,
+            out: Emitter::new(md, sink),
+        };
         domain.simulate(&mut sim)?;
         sim.out.finish()
     }
 
     /// Simulate on a producer thread (see [`SimStream`]); the scenario is checked first, so a
     /// bad effect or kind is an error here, not a short stream.
-    pub fn simulate_stream(self: std::sync::Arc<Self>, sc: Scenario, capacity: usize) -> Result<SimStream> {
+    pub fn simulate_stream(
+        self: std::sync::Arc<Self>,
+        sc: Scenario,
+        capacity: usize,
+    ) -> Result<SimStream> {
         self.effect_set(&sc)?;
         sc.started_at()?;
         let (tx, rx) = std::sync::mpsc::sync_channel(capacity.max(1));
@@ -468,14 +584,20 @@ impl Registry {
                 let r = self.simulate_into(&sc, &mut |i| {
                     tx.send(i).map_err(|_| {
                         consumer_gone = true;
-                        AnalysisError::Scenario { origin: "simulator".into(), reason: "the consumer stopped".into() }
+                        AnalysisError::Scenario {
+                            origin: "simulator".into(),
+                            reason: "the consumer stopped".into(),
+                        }
                     })
                 });
                 if let (Err(e), false) = (r, consumer_gone) {
                     *slot.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.to_string());
                 }
             })
-            .map_err(|e| AnalysisError::Scenario { origin: "simulator".into(), reason: format!("cannot start the simulator thread: {e}") })?;
+            .map_err(|e| AnalysisError::Scenario {
+                origin: "simulator".into(),
+                reason: format!("cannot start the simulator thread: {e}"),
+            })?;
         Ok(SimStream { rx, outcome })
     }
 
@@ -501,8 +623,16 @@ impl Registry {
 /// Kind and robot of a recording, from its metadata (messages are not decoded).
 pub fn recording_kind(path: &Path) -> Result<(String, String)> {
     let contents = read_file(path, |_| {})?;
-    let md = contents.metadata_named(METADATA_NAME).ok_or_else(|| AnalysisError::Data { origin: path.display().to_string(), reason: "no fieldcal.trial metadata".into() })?;
-    let md = TrialMetadata::from_map(md).map_err(|e| AnalysisError::Data { origin: path.display().to_string(), reason: e.to_string() })?;
+    let md = contents
+        .metadata_named(METADATA_NAME)
+        .ok_or_else(|| AnalysisError::Data {
+            origin: path.display().to_string(),
+            reason: "no fieldcal.trial metadata".into(),
+        })?;
+    let md = TrialMetadata::from_map(md).map_err(|e| AnalysisError::Data {
+        origin: path.display().to_string(),
+        reason: e.to_string(),
+    })?;
     Ok((md.kind.as_str().to_string(), md.robot))
 }
 
@@ -527,14 +657,21 @@ pub struct GroupAnalysis {
 /// Write named tables as Parquet and CSV into `dir`; returns `name → parquet path` and
 /// `name_csv → csv path`.
 pub fn write_tables(tables: &mut [NamedTable], dir: &Path) -> Result<BTreeMap<String, String>> {
-    let err = |p: &Path, e: &dyn std::fmt::Display| AnalysisError::Table { path: p.display().to_string(), reason: e.to_string() };
+    let err = |p: &Path, e: &dyn std::fmt::Display| AnalysisError::Table {
+        path: p.display().to_string(),
+        reason: e.to_string(),
+    };
     std::fs::create_dir_all(dir).map_err(|e| err(dir, &e))?;
     let mut out = BTreeMap::new();
     for t in tables {
         let pq = dir.join(format!("{}.parquet", t.name));
-        ParquetWriter::new(std::fs::File::create(&pq).map_err(|e| err(&pq, &e))?).finish(&mut t.df).map_err(|e| err(&pq, &e))?;
+        ParquetWriter::new(std::fs::File::create(&pq).map_err(|e| err(&pq, &e))?)
+            .finish(&mut t.df)
+            .map_err(|e| err(&pq, &e))?;
         let csv = dir.join(format!("{}.csv", t.name));
-        CsvWriter::new(std::fs::File::create(&csv).map_err(|e| err(&csv, &e))?).finish(&mut t.df).map_err(|e| err(&csv, &e))?;
+        CsvWriter::new(std::fs::File::create(&csv).map_err(|e| err(&csv, &e))?)
+            .finish(&mut t.df)
+            .map_err(|e| err(&csv, &e))?;
         out.insert(t.name.clone(), pq.display().to_string());
         out.insert(format!("{}_csv", t.name), csv.display().to_string());
     }
@@ -544,27 +681,71 @@ pub fn write_tables(tables: &mut [NamedTable], dir: &Path) -> Result<BTreeMap<St
 /// Analyse one group of inputs of `kind` (recordings of one robot, or published tables):
 /// tables, findings.json and report.txt into `out/ROBOT-KIND/`. The one place a group is
 /// analysed, for the CLI and the service's jobs alike.
-pub fn run_group(reg: &Registry, kind: &str, robot: &str, input: Input<'_>, out: &Path) -> Result<GroupAnalysis> {
+pub fn run_group(
+    reg: &Registry,
+    kind: &str,
+    robot: &str,
+    input: Input<'_>,
+    out: &Path,
+) -> Result<GroupAnalysis> {
     let started = Instant::now();
     let (_, domain) = reg.domain_of(kind)?;
-    eprintln!("analysing {} {kind} input(s) of {robot} ({} domain)…", input.len(), domain.name());
+    eprintln!(
+        "analysing {} {kind} input(s) of {robot} ({} domain)…",
+        input.len(),
+        domain.name()
+    );
     let mut r = domain.analyze(kind, robot, &input)?;
     let dir = out.join(format!("{robot}-{kind}"));
     let mut table_paths = write_tables(&mut r.tables, &dir)?;
-    table_paths.insert("report".into(), dir.join("report.txt").display().to_string());
-    eprintln!("  done in {:.1} s{}; tables in {}", started.elapsed().as_secs_f64(), if r.summary.is_empty() { String::new() } else { format!(" ({})", r.summary) }, dir.display());
+    table_paths.insert(
+        "report".into(),
+        dir.join("report.txt").display().to_string(),
+    );
+    eprintln!(
+        "  done in {:.1} s{}; tables in {}",
+        started.elapsed().as_secs_f64(),
+        if r.summary.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", r.summary)
+        },
+        dir.display()
+    );
     let mut document = r.document;
     if let Some(obj) = document.as_object_mut() {
-        obj.insert("tables".into(), serde_json::to_value(&table_paths).unwrap_or_default());
-        obj.insert("report_section".into(), serde_json::to_value(&r.section).unwrap_or_default());
+        obj.insert(
+            "tables".into(),
+            serde_json::to_value(&table_paths).unwrap_or_default(),
+        );
+        obj.insert(
+            "report_section".into(),
+            serde_json::to_value(&r.section).unwrap_or_default(),
+        );
     }
-    let io = |p: &Path, e: std::io::Error| AnalysisError::Table { path: p.display().to_string(), reason: e.to_string() };
+    let io = |p: &Path, e: std::io::Error| AnalysisError::Table {
+        path: p.display().to_string(),
+        reason: e.to_string(),
+    };
     let findings = dir.join("findings.json");
-    std::fs::write(&findings, serde_json::to_vec_pretty(&document).unwrap_or_default()).map_err(|e| io(&findings, e))?;
+    std::fs::write(
+        &findings,
+        serde_json::to_vec_pretty(&document).unwrap_or_default(),
+    )
+    .map_err(|e| io(&findings, e))?;
     let report = dir.join("report.txt");
     std::fs::write(&report, &r.text).map_err(|e| io(&report, e))?;
     let constants = constants_of(domain.name(), &r.header, input.len());
-    Ok(GroupAnalysis { domain: domain.name(), kind: kind.to_string(), robot: robot.to_string(), document, text: r.text, constants, section: r.section, table_paths })
+    Ok(GroupAnalysis {
+        domain: domain.name(),
+        kind: kind.to_string(),
+        robot: robot.to_string(),
+        document,
+        text: r.text,
+        constants,
+        section: r.section,
+        table_paths,
+    })
 }
 
 /// Groups of inputs as [`run_group`] takes them: tables first, then recordings, each in
@@ -584,18 +765,38 @@ pub fn group_inputs(reg: &Registry, files: &[PathBuf]) -> Result<Groups> {
         if f.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
             let t = Table::read(f)?;
             let Some(spec) = reg.table_spec(&t) else {
-                let known: Vec<&str> = reg.domains().flat_map(|d| d.tables()).map(|s| s.about).collect();
-                return Err(AnalysisError::Data { origin: f.display().to_string(), reason: format!("not a table fieldcal analyses (known: {}; columns are {:?})", known.join("; "), t.df.get_column_names()) });
+                let known: Vec<&str> = reg
+                    .domains()
+                    .flat_map(|d| d.tables())
+                    .map(|s| s.about)
+                    .collect();
+                return Err(AnalysisError::Data {
+                    origin: f.display().to_string(),
+                    reason: format!(
+                        "not a table fieldcal analyses (known: {}; columns are {:?})",
+                        known.join("; "),
+                        t.df.get_column_names()
+                    ),
+                });
             };
             let (i, _) = reg.domain_of(spec.kind)?;
-            tables.entry((i, spec.kind.to_string())).or_default().push((f.clone(), t));
+            tables
+                .entry((i, spec.kind.to_string()))
+                .or_default()
+                .push((f.clone(), t));
             continue;
         }
         let (kind, robot) = recording_kind(f)?;
-        let (i, _) = reg.domain_of(&kind).map_err(|e| AnalysisError::Data { origin: f.display().to_string(), reason: e.to_string() })?;
+        let (i, _) = reg.domain_of(&kind).map_err(|e| AnalysisError::Data {
+            origin: f.display().to_string(),
+            reason: e.to_string(),
+        })?;
         recs.entry((i, kind, robot)).or_default().push(f.clone());
     }
-    Ok(Groups { tables: tables.into_iter().map(|((_, k), v)| (k, v)).collect(), recordings: recs.into_iter().map(|((_, k, r), v)| ((k, r), v)).collect() })
+    Ok(Groups {
+        tables: tables.into_iter().map(|((_, k), v)| (k, v)).collect(),
+        recordings: recs.into_iter().map(|((_, k, r), v)| ((k, r), v)).collect(),
+    })
 }
 
 #[cfg(test)]
@@ -603,20 +804,28 @@ mod tests {
     use super::*;
 
     fn workspace() -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .parent()
+            .expect("workspace root")
+            .to_path_buf()
     }
 
     /// Production source of the three crates: every `.rs` file under `*/src`, without unit-test
     /// files (`tests.rs`) and without what follows a `#[cfg(test)]` line.
     fn production_sources() -> Vec<(PathBuf, String)> {
         let mut out = Vec::new();
-        let mut stack: Vec<PathBuf> = ["ingest/src", "analysis/src", "api/src"].iter().map(|d| workspace().join(d)).collect();
+        let mut stack: Vec<PathBuf> = ["ingest/src", "analysis/src", "api/src"]
+            .iter()
+            .map(|d| workspace().join(d))
+            .collect();
         while let Some(dir) = stack.pop() {
             for e in std::fs::read_dir(&dir).expect("source dir") {
                 let p = e.expect("entry").path();
                 if p.is_dir() {
                     stack.push(p);
-                } else if p.extension().is_some_and(|x| x == "rs") && p.file_name().is_some_and(|n| n != "tests.rs") {
+                } else if p.extension().is_some_and(|x| x == "rs")
+                    && p.file_name().is_some_and(|n| n != "tests.rs")
+                {
                     let text = std::fs::read_to_string(&p).expect("readable");
                     let code = match text.find("#[cfg(test)]\nmod ") {
                         Some(i) => text[..i].to_string(),
@@ -637,47 +846,93 @@ mod tests {
         let kinds = reg.kinds();
         assert!(kinds.len() >= 4, "the registry lists {kinds:?}");
         let sources = production_sources();
-        assert!(sources.len() > 30, "found only {} source files", sources.len());
+        assert!(
+            sources.len() > 30,
+            "found only {} source files",
+            sources.len()
+        );
         for k in &kinds {
             let lit = format!("\"{k}\"");
             let places: Vec<String> = sources
                 .iter()
-                .flat_map(|(p, text)| text.lines().enumerate().filter(|(_, l)| l.contains(&lit)).map(move |(i, l)| format!("{}:{}: {}", p.display(), i + 1, l.trim())))
+                .flat_map(|(p, text)| {
+                    text.lines()
+                        .enumerate()
+                        .filter(|(_, l)| l.contains(&lit))
+                        .map(move |(i, l)| format!("{}:{}: {}", p.display(), i + 1, l.trim()))
+                })
                 .collect();
-            assert_eq!(places.len(), 1, "kind {lit} must appear once, in its domain's KIND constant; found:\n{}", places.join("\n"));
-            assert!(places[0].contains("pub const KIND: &str"), "{lit} is declared outside a KIND constant: {}", places[0]);
+            assert_eq!(
+                places.len(),
+                1,
+                "kind {lit} must appear once, in its domain's KIND constant; found:\n{}",
+                places.join("\n")
+            );
+            assert!(
+                places[0].contains("pub const KIND: &str"),
+                "{lit} is declared outside a KIND constant: {}",
+                places[0]
+            );
         }
     }
 
     /// `docs/effects.md` documents exactly the registry's effects and keys.
     #[test]
     fn tidy_effects_doc_matches_the_catalogue() {
-        let doc = std::fs::read_to_string(workspace().join("docs/effects.md")).expect("docs/effects.md");
+        let doc =
+            std::fs::read_to_string(workspace().join("docs/effects.md")).expect("docs/effects.md");
         let mut documented: BTreeMap<String, Vec<String>> = BTreeMap::new();
         for line in doc.lines().filter(|l| l.starts_with("| `")) {
             let cells: Vec<&str> = line.split('|').map(str::trim).collect();
             let name = cells[1].trim_matches('`').to_string();
-            let keys = cells[2].split(',').map(|k| k.trim().trim_matches('`').to_string()).filter(|k| !k.is_empty()).collect();
+            let keys = cells[2]
+                .split(',')
+                .map(|k| k.trim().trim_matches('`').to_string())
+                .filter(|k| !k.is_empty())
+                .collect();
             documented.insert(name, keys);
         }
         let reg = Registry::builtin();
         let effects = reg.effects();
-        assert!(effects.len() >= 14, "{} effects in the registry", effects.len());
-        let catalogue: BTreeMap<String, Vec<String>> = effects.iter().map(|e| (e.name.to_string(), e.params.iter().map(|k| k.to_string()).collect())).collect();
-        assert_eq!(documented, catalogue, "docs/effects.md and the catalogue differ");
+        assert!(
+            effects.len() >= 14,
+            "{} effects in the registry",
+            effects.len()
+        );
+        let catalogue: BTreeMap<String, Vec<String>> = effects
+            .iter()
+            .map(|e| {
+                (
+                    e.name.to_string(),
+                    e.params.iter().map(|k| k.to_string()).collect(),
+                )
+            })
+            .collect();
+        assert_eq!(
+            documented, catalogue,
+            "docs/effects.md and the catalogue differ"
+        );
     }
 
     #[test]
     fn registry_names_unknown_kinds_and_every_domain_declares_its_parts() {
         let reg = Registry::builtin();
-        let err = reg.domain_of("juggling").err().expect("unknown").to_string();
+        let err = reg
+            .domain_of("juggling")
+            .err()
+            .expect("unknown")
+            .to_string();
         for k in reg.kinds() {
             assert!(err.contains(&k), "{err} does not list {k}");
         }
         let names: Vec<&str> = reg.domains().map(|d| d.name()).collect();
         assert_eq!(names.len(), 3, "{names:?}");
         for d in reg.domains() {
-            assert!(!d.recording_kinds().is_empty() || !d.tables().is_empty(), "{} reads nothing", d.name());
+            assert!(
+                !d.recording_kinds().is_empty() || !d.tables().is_empty(),
+                "{} reads nothing",
+                d.name()
+            );
             for e in d.effects() {
                 assert_eq!(e.domain, d.name(), "{} is listed by {}", e.name, d.name());
             }
@@ -692,7 +947,9 @@ mod tests {
         let finding = |effect: &str, key: &str, v: f64| FindingOut {
             effect: effect.into(),
             parameters: [(key.to_string(), v)].into_iter().collect(),
-            ci95: [(key.to_string(), [v - 1.0, v + 1.0])].into_iter().collect(),
+            ci95: [(key.to_string(), [v - 1.0, v + 1.0])]
+                .into_iter()
+                .collect(),
             gain_pct: 10.0,
             evidence: String::new(),
             cause: String::new(),
@@ -702,22 +959,51 @@ mod tests {
             robot: "r".into(),
             recordings: vec![],
             engine_version: "0".into(),
-            baseline: Baseline { model: "m".into(), heldout_rms_m: 1.0, n: 1, groups: 1 },
-            findings: vec![finding("mount_yaw", "yaw_deg", 0.4), finding("gyro_bias", "bias_deg_per_s", 0.01)],
+            baseline: Baseline {
+                model: "m".into(),
+                heldout_rms_m: 1.0,
+                n: 1,
+                groups: 1,
+            },
+            findings: vec![
+                finding("mount_yaw", "yaw_deg", 0.4),
+                finding("gyro_bias", "bias_deg_per_s", 0.01),
+            ],
             confounded: vec![],
             constants: BTreeMap::new(),
             search: vec![],
             criteria: Default::default(),
             tables: BTreeMap::new(),
         };
-        header.constants.insert("d.gyro_bias.bias_deg_per_s".into(), serde_json::json!({ "value": 0.01, "ci95": [0.0, 0.02], "valid_for": { "runs": 3 } }));
-        header.constants.insert("d.extra.heading_bias_deg".into(), serde_json::json!({ "value": 1.5, "ci95": [1.0, 2.0], "valid_for": { "drives": 8 } }));
-        header.constants.insert("d.model".into(), serde_json::json!({ "mount_yaw": {} }));
+        header.constants.insert(
+            "d.gyro_bias.bias_deg_per_s".into(),
+            serde_json::json!({ "value": 0.01, "ci95": [0.0, 0.02], "valid_for": { "runs": 3 } }),
+        );
+        header.constants.insert(
+            "d.extra.heading_bias_deg".into(),
+            serde_json::json!({ "value": 1.5, "ci95": [1.0, 2.0], "valid_for": { "drives": 8 } }),
+        );
+        header
+            .constants
+            .insert("d.model".into(), serde_json::json!({ "mount_yaw": {} }));
         let c = constants_of("d", &header, 2);
         let names: Vec<&str> = c.iter().map(|c| c.name.as_str()).collect();
-        assert_eq!(names, ["d.mount_yaw.yaw_deg", "d.gyro_bias.bias_deg_per_s", "d.extra.heading_bias_deg"]);
-        assert_eq!((c[0].unit.as_str(), c[1].unit.as_str(), c[2].unit.as_str()), ("deg", "deg/s", "deg"));
-        assert_eq!(c[0].valid_for, serde_json::json!({ "kind": "k", "recordings": 2 }));
+        assert_eq!(
+            names,
+            [
+                "d.mount_yaw.yaw_deg",
+                "d.gyro_bias.bias_deg_per_s",
+                "d.extra.heading_bias_deg"
+            ]
+        );
+        assert_eq!(
+            (c[0].unit.as_str(), c[1].unit.as_str(), c[2].unit.as_str()),
+            ("deg", "deg/s", "deg")
+        );
+        assert_eq!(
+            c[0].valid_for,
+            serde_json::json!({ "kind": "k", "recordings": 2 })
+        );
         assert_eq!(c[1].valid_for, serde_json::json!({ "runs": 3 }));
         assert_eq!(c[2].ci95, [1.0, 2.0]);
     }

@@ -27,7 +27,10 @@ pub struct Table {
 impl Table {
     pub fn read(path: &Path) -> Result<Table> {
         let origin = path.display().to_string();
-        let bad = |e: PolarsError| AnalysisError::Data { origin: origin.clone(), reason: format!("not a readable CSV table: {e}") };
+        let bad = |e: PolarsError| AnalysisError::Data {
+            origin: origin.clone(),
+            reason: format!("not a readable CSV table: {e}"),
+        };
         let df = CsvReadOptions::default()
             .with_has_header(true)
             .try_into_reader_with_file_path(Some(path.to_path_buf()))
@@ -35,7 +38,10 @@ impl Table {
             .finish()
             .map_err(bad)?;
         if df.height() == 0 {
-            return Err(AnalysisError::Data { origin, reason: "the table has no rows".into() });
+            return Err(AnalysisError::Data {
+                origin,
+                reason: "the table has no rows".into(),
+            });
         }
         Ok(Table { origin, df })
     }
@@ -45,11 +51,25 @@ impl Table {
     }
 
     pub fn kind(&self) -> Option<TableKind> {
-        if ["direction", "commanded_m", "compensation_pct", "mean_offset_x_cm"].iter().all(|c| self.has(c)) {
+        if [
+            "direction",
+            "commanded_m",
+            "compensation_pct",
+            "mean_offset_x_cm",
+        ]
+        .iter()
+        .all(|c| self.has(c))
+        {
             Some(TableKind::OdometryStraight)
-        } else if ["final_offset_y_cm", "laser_theta_deg", "vision_theta_deg"].iter().all(|c| self.has(c)) {
+        } else if ["final_offset_y_cm", "laser_theta_deg", "vision_theta_deg"]
+            .iter()
+            .all(|c| self.has(c))
+        {
             Some(TableKind::InitialPoseCombined)
-        } else if ["final_offset_y_cm", "est_theta_deg"].iter().all(|c| self.has(c)) {
+        } else if ["final_offset_y_cm", "est_theta_deg"]
+            .iter()
+            .all(|c| self.has(c))
+        {
             Some(TableKind::InitialPoseSingle)
         } else {
             None
@@ -57,22 +77,38 @@ impl Table {
     }
 
     fn column(&self, name: &str) -> Result<&Column> {
-        self.df.column(name).map_err(|_| AnalysisError::Data { origin: self.origin.clone(), reason: format!("no column `{name}`") })
+        self.df.column(name).map_err(|_| AnalysisError::Data {
+            origin: self.origin.clone(),
+            reason: format!("no column `{name}`"),
+        })
     }
 
     /// A numeric column; empty cells are `None`, anything else that is not a finite number
     /// is an error naming the column and row.
     pub fn f64s(&self, name: &str) -> Result<Vec<Option<f64>>> {
         let c = self.column(name)?;
-        let s = c.cast(&DataType::String).map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
-        let s = s.str().map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
-        (0..s.len()).map(|i| s.get(i))
+        let s = c.cast(&DataType::String).map_err(|e| AnalysisError::Data {
+            origin: self.origin.clone(),
+            reason: format!("column `{name}`: {e}"),
+        })?;
+        let s = s.str().map_err(|e| AnalysisError::Data {
+            origin: self.origin.clone(),
+            reason: format!("column `{name}`: {e}"),
+        })?;
+        (0..s.len())
+            .map(|i| s.get(i))
             .enumerate()
             .map(|(i, v)| match v.map(str::trim) {
                 None | Some("") => Ok(None),
                 Some(t) => match t.trim_start_matches('+').parse::<f64>() {
                     Ok(x) if x.is_finite() => Ok(Some(x)),
-                    _ => Err(AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`, data row {}: `{t}` is not a finite number", i + 1) }),
+                    _ => Err(AnalysisError::Data {
+                        origin: self.origin.clone(),
+                        reason: format!(
+                            "column `{name}`, data row {}: `{t}` is not a finite number",
+                            i + 1
+                        ),
+                    }),
                 },
             })
             .collect()
@@ -83,34 +119,80 @@ impl Table {
         self.f64s(name)?
             .into_iter()
             .enumerate()
-            .map(|(i, v)| v.ok_or_else(|| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`, data row {}: empty", i + 1) }))
+            .map(|(i, v)| {
+                v.ok_or_else(|| AnalysisError::Data {
+                    origin: self.origin.clone(),
+                    reason: format!("column `{name}`, data row {}: empty", i + 1),
+                })
+            })
             .collect()
     }
 
     pub fn strs(&self, name: &str) -> Result<Vec<String>> {
         let c = self.column(name)?;
-        let s = c.cast(&DataType::String).map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
-        let s = s.str().map_err(|e| AnalysisError::Data { origin: self.origin.clone(), reason: format!("column `{name}`: {e}") })?;
-        Ok((0..s.len()).map(|i| s.get(i).unwrap_or("").to_string()).collect())
+        let s = c.cast(&DataType::String).map_err(|e| AnalysisError::Data {
+            origin: self.origin.clone(),
+            reason: format!("column `{name}`: {e}"),
+        })?;
+        let s = s.str().map_err(|e| AnalysisError::Data {
+            origin: self.origin.clone(),
+            reason: format!("column `{name}`: {e}"),
+        })?;
+        Ok((0..s.len())
+            .map(|i| s.get(i).unwrap_or("").to_string())
+            .collect())
     }
 }
 
 impl Table {
     /// Rows as JSON objects: numeric columns as numbers (empty cells null), the rest as text.
     pub fn to_json_rows(&self) -> Vec<serde_json::Map<String, serde_json::Value>> {
-        let names: Vec<String> = self.df.get_column_names().iter().map(|c| c.to_string()).collect();
+        let names: Vec<String> = self
+            .df
+            .get_column_names()
+            .iter()
+            .map(|c| c.to_string())
+            .collect();
         let cols: Vec<Vec<serde_json::Value>> = names
             .iter()
             .map(|n| {
                 let col = self.df.column(n).expect("listed column");
-                let as_f64 = if col.dtype().is_primitive_numeric() { col.cast(&DataType::Float64).ok() } else { None };
+                let as_f64 = if col.dtype().is_primitive_numeric() {
+                    col.cast(&DataType::Float64).ok()
+                } else {
+                    None
+                };
                 match as_f64.as_ref().and_then(|c| c.f64().ok()) {
                     // NaN and missing both become null (JSON has no NaN).
-                    Some(v) => (0..v.len()).map(|i| v.get(i).filter(|x| x.is_finite()).map_or(serde_json::Value::Null, serde_json::Value::from)).collect(),
-                    None => self.strs(n).unwrap_or_default().into_iter().map(serde_json::Value::from).collect(),
+                    Some(v) => (0..v.len())
+                        .map(|i| {
+                            v.get(i)
+                                .filter(|x| x.is_finite())
+                                .map_or(serde_json::Value::Null, serde_json::Value::from)
+                        })
+                        .collect(),
+                    None => self
+                        .strs(n)
+                        .unwrap_or_default()
+                        .into_iter()
+                        .map(serde_json::Value::from)
+                        .collect(),
                 }
             })
             .collect();
-        (0..self.df.height()).map(|i| names.iter().zip(&cols).map(|(n, c)| (n.clone(), c.get(i).cloned().unwrap_or(serde_json::Value::Null))).collect()).collect()
+        (0..self.df.height())
+            .map(|i| {
+                names
+                    .iter()
+                    .zip(&cols)
+                    .map(|(n, c)| {
+                        (
+                            n.clone(),
+                            c.get(i).cloned().unwrap_or(serde_json::Value::Null),
+                        )
+                    })
+                    .collect()
+            })
+            .collect()
     }
 }

@@ -31,7 +31,11 @@ pub struct FindingOut {
 
 impl FindingOut {
     /// From an engine finding; `cause` writes the sentence, `groups` names what a group is.
-    pub fn from_finding(f: &discovery::Finding, cause: impl Fn(&str, &[(String, f64)]) -> String, groups: &str) -> Self {
+    pub fn from_finding(
+        f: &discovery::Finding,
+        cause: impl Fn(&str, &[(String, f64)]) -> String,
+        groups: &str,
+    ) -> Self {
         FindingOut {
             effect: f.effect.clone(),
             parameters: f.parameters.iter().cloned().collect(),
@@ -70,14 +74,31 @@ pub struct AnalysisHeader {
 impl AnalysisHeader {
     /// The head of an analysis from the engine's result; `cause` and `groups` as in
     /// [`FindingOut::from_finding`]. Constants and tables start empty.
-    pub fn new(kind: &str, robot: String, recordings: Vec<RecordingUsed>, baseline_model: &str, d: &Discovery, cause: impl Fn(&str, &[(String, f64)]) -> String, groups: &str) -> Self {
+    pub fn new(
+        kind: &str,
+        robot: String,
+        recordings: Vec<RecordingUsed>,
+        baseline_model: &str,
+        d: &Discovery,
+        cause: impl Fn(&str, &[(String, f64)]) -> String,
+        groups: &str,
+    ) -> Self {
         AnalysisHeader {
             kind: kind.into(),
             robot,
             recordings,
             engine_version: env!("CARGO_PKG_VERSION").into(),
-            baseline: Baseline { model: baseline_model.into(), heldout_rms_m: d.baseline_heldout_rms, n: d.n, groups: d.groups },
-            findings: d.findings.iter().map(|f| FindingOut::from_finding(f, &cause, groups)).collect(),
+            baseline: Baseline {
+                model: baseline_model.into(),
+                heldout_rms_m: d.baseline_heldout_rms,
+                n: d.n,
+                groups: d.groups,
+            },
+            findings: d
+                .findings
+                .iter()
+                .map(|f| FindingOut::from_finding(f, &cause, groups))
+                .collect(),
             confounded: d.confounded.clone(),
             constants: BTreeMap::new(),
             search: d.steps.clone(),
@@ -88,20 +109,34 @@ impl AnalysisHeader {
 }
 
 /// Findings and confounded effects in words, as every domain's text report prints them.
-pub fn render_findings(findings: &[FindingOut], confounded: &[discovery::Confounded], c: &Criteria) -> String {
+pub fn render_findings(
+    findings: &[FindingOut],
+    confounded: &[discovery::Confounded],
+    c: &Criteria,
+) -> String {
     use std::fmt::Write;
     let mut s = String::new();
     if findings.is_empty() {
         let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough (gain ≥ {} %, z ≥ {}, ΔBIC ≤ {})", c.min_gain_pct, c.min_z, c.max_delta_bic);
     }
     for f in findings {
-        let params: Vec<String> = f.parameters.iter().map(|(k, v)| format!("{k} = {v:.5} [{:.5}, {:.5}]", f.ci95[k][0], f.ci95[k][1])).collect();
+        let params: Vec<String> = f
+            .parameters
+            .iter()
+            .map(|(k, v)| format!("{k} = {v:.5} [{:.5}, {:.5}]", f.ci95[k][0], f.ci95[k][1]))
+            .collect();
         let _ = writeln!(s, "  FOUND {}: {}", f.effect, params.join(", "));
         let _ = writeln!(s, "        {}", f.cause);
         let _ = writeln!(s, "        evidence: {}", f.evidence);
     }
     for k in confounded {
-        let _ = writeln!(s, "  CANNOT SEPARATE {}: {}; to tell them apart: {}", k.effects.join(" / "), k.reason, k.separate_by);
+        let _ = writeln!(
+            s,
+            "  CANNOT SEPARATE {}: {}; to tell them apart: {}",
+            k.effects.join(" / "),
+            k.reason,
+            k.separate_by
+        );
     }
     s
 }

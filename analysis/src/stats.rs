@@ -17,7 +17,9 @@ pub fn t95(dof: f64) -> f64 {
         return 4.303;
     }
     let v = dof;
-    z + (z.powi(3) + z) / (4.0 * v) + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * v * v) + (3.0 * z.powi(7) + 19.0 * z.powi(5) + 17.0 * z.powi(3) - 15.0 * z) / (384.0 * v.powi(3))
+    z + (z.powi(3) + z) / (4.0 * v)
+        + (5.0 * z.powi(5) + 16.0 * z.powi(3) + 3.0 * z) / (96.0 * v * v)
+        + (3.0 * z.powi(7) + 19.0 * z.powi(5) + 17.0 * z.powi(3) - 15.0 * z) / (384.0 * v.powi(3))
 }
 
 /// Mean, standard deviation, count and 95 % t interval of a sample.
@@ -32,9 +34,18 @@ pub struct Summary {
 pub fn summary(v: &[f64]) -> Summary {
     let n = v.len() as f64;
     let mean = v.iter().sum::<f64>() / n;
-    let sd = if n > 1.0 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt() } else { f64::NAN };
+    let sd = if n > 1.0 {
+        (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+    } else {
+        f64::NAN
+    };
     let h = t95(n - 1.0) * sd / n.sqrt();
-    Summary { mean, sd, n: v.len(), ci95: [mean - h, mean + h] }
+    Summary {
+        mean,
+        sd,
+        n: v.len(),
+        ci95: [mean - h, mean + h],
+    }
 }
 
 #[cfg(test)]
@@ -43,7 +54,14 @@ mod tests {
 
     #[test]
     fn t_quantiles_match_tables() {
-        for (dof, t, tol) in [(1.0, 12.706, 1e-3), (3.0, 3.182, 0.03), (5.0, 2.571, 0.005), (10.0, 2.228, 0.005), (30.0, 2.042, 0.005), (1000.0, 1.962, 0.005)] {
+        for (dof, t, tol) in [
+            (1.0, 12.706, 1e-3),
+            (3.0, 3.182, 0.03),
+            (5.0, 2.571, 0.005),
+            (10.0, 2.228, 0.005),
+            (30.0, 2.042, 0.005),
+            (1000.0, 1.962, 0.005),
+        ] {
             assert!((t95(dof) - t).abs() < tol, "{dof}: {}", t95(dof));
         }
     }

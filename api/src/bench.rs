@@ -46,13 +46,18 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("laser.mcap");
     let mut sc = Scenario::new(TrialKind::new(laser::KIND)?, 1);
-    sc.effects = vec!["incidence_bias:bias_at_60deg_m=0.012".into(), "side_asymmetry:left_minus_right_m=-0.01".into()];
+    sc.effects = vec![
+        "incidence_bias:bias_at_60deg_m=0.012".into(),
+        "side_asymmetry:left_minus_right_m=-0.01".into(),
+    ];
     fieldcal_ingest::write::write_items(&path, simulate(&sc)?, &Default::default())?;
     let paths = vec![path.clone()];
     let mut rows = Vec::new();
     let all = rayon::current_num_threads();
     for threads in [1, all] {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
         let (decode_s, extract_s, full_s, scans, beams) = pool.install(|| -> Result<_> {
             let t = Instant::now();
             let trial = extract::load(&path)?;
@@ -63,7 +68,13 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             let t = Instant::now();
             let (a, _) = laser::analyze(&paths, &LaserOptions::default())?;
             let full_s = t.elapsed().as_secs_f64();
-            Ok((decode_s, extract_s, full_s, a.header.recordings[0].scans, table.len()))
+            Ok((
+                decode_s,
+                extract_s,
+                full_s,
+                a.header.recordings[0].scans,
+                table.len(),
+            ))
         })?;
         rows.push(serde_json::json!({
             "threads": threads, "scans": scans, "beams": beams,
@@ -107,7 +118,10 @@ fn camera_png(frame: u32) -> Vec<u8> {
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         // Encoding a fixed, valid RGB buffer into a Vec cannot fail.
-        enc.write_header().expect("png header").write_image_data(&px).expect("png data");
+        enc.write_header()
+            .expect("png header")
+            .write_image_data(&px)
+            .expect("png data");
     }
     out
 }
@@ -132,9 +146,16 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
     let mut ranges = vec![1.5f32; 512];
     for k in 0..steps {
         let ts = t0 + k * 10_000_000;
-        let mut odom = Odometry { header: Header::new(ts, "odom"), child_frame_id: "base_link".into(), ..Default::default() };
+        let mut odom = Odometry {
+            header: Header::new(ts, "odom"),
+            child_frame_id: "base_link".into(),
+            ..Default::default()
+        };
         odom.pose.pose.position.x = k as f64 * 0.005;
-        let mut imu = Imu { header: Header::new(ts, "base_link"), ..Default::default() };
+        let mut imu = Imu {
+            header: Header::new(ts, "base_link"),
+            ..Default::default()
+        };
         imu.angular_velocity.z = 0.001 * (k % 7) as f64;
         items.push(env(topics::ODOM, ts, &odom));
         items.push(env(topics::IMU, ts, &imu));
@@ -142,22 +163,59 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
             for (i, r) in ranges.iter_mut().enumerate() {
                 *r = 1.0 + ((i as u64 * 31 + k) % 997) as f32 * 1e-3;
             }
-            let scan = LaserScan { header: Header::new(ts, "laser"), angle_min: -std::f32::consts::FRAC_PI_2, angle_max: 1.5647, angle_increment: 0.006137, scan_time: 0.1, range_min: 0.02, range_max: 5.6, ranges: ranges.clone(), ..Default::default() };
+            let scan = LaserScan {
+                header: Header::new(ts, "laser"),
+                angle_min: -std::f32::consts::FRAC_PI_2,
+                angle_max: 1.5647,
+                angle_increment: 0.006137,
+                scan_time: 0.1,
+                range_min: 0.02,
+                range_max: 5.6,
+                ranges: ranges.clone(),
+                ..Default::default()
+            };
             items.push(env(topics::SCAN, ts, &scan));
-            let img = CompressedImage { header: Header::new(ts, "camera"), format: "png".into(), data: frames[(k / 10) as usize % frames.len()].clone() };
+            let img = CompressedImage {
+                header: Header::new(ts, "camera"),
+                format: "png".into(),
+                data: frames[(k / 10) as usize % frames.len()].clone(),
+            };
             items.push(env(topics::IMAGE, ts, &img));
         }
     }
     let n_items = items.len();
-    let payload: u64 = items.iter().map(|i| if let Item::Message(e) = i { e.data.len() as u64 } else { 0 }).sum();
+    let payload: u64 = items
+        .iter()
+        .map(|i| {
+            if let Item::Message(e) = i {
+                e.data.len() as u64
+            } else {
+                0
+            }
+        })
+        .sum();
     let dir = std::env::temp_dir().join(format!("fieldcal-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let out = dir.join("bench.mcap");
     let mut opts = RecorderOptions::new(&out);
-    opts.metadata = Some(TrialMetadata::new(TrialKind::new(fieldcal_analysis::odometry::KIND)?, "bench", "bench", std::time::SystemTime::now()));
+    opts.metadata = Some(TrialMetadata::new(
+        TrialKind::new(fieldcal_analysis::odometry::KIND)?,
+        "bench",
+        "bench",
+        std::time::SystemTime::now(),
+    ));
     let cpu0 = cpu_seconds();
     let start = Instant::now();
-    let status = record::record(Box::new(ItemSource { name: "bench".into(), items: items.into_iter(), speed: 0.0 }), &opts, Arc::new(AtomicBool::new(false)), |_| {})?;
+    let status = record::record(
+        Box::new(ItemSource {
+            name: "bench".into(),
+            items: items.into_iter(),
+            speed: 0.0,
+        }),
+        &opts,
+        Arc::new(AtomicBool::new(false)),
+        |_| {},
+    )?;
     let wall = start.elapsed().as_secs_f64();
     let cpu = cpu_seconds() - cpu0;
     let file_bytes = std::fs::metadata(&out)?.len();
@@ -193,5 +251,10 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
 }
 
 fn env<M: RosMessage>(topic: &str, ts: u64, m: &M) -> Item {
-    Item::Message(Envelope { topic: topic.into(), type_name: M::TYPE_NAME.into(), stamp_ns: ts, data: m.to_cdr() })
+    Item::Message(Envelope {
+        topic: topic.into(),
+        type_name: M::TYPE_NAME.into(),
+        stamp_ns: ts,
+        data: m.to_cdr(),
+    })
 }

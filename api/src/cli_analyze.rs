@@ -5,20 +5,31 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Result;
-use fieldcal_analysis::domain::{group_inputs, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT};
+use fieldcal_analysis::domain::{
+    group_inputs, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT,
+};
 
 pub fn analyze(reg: &Registry, files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
     let groups = group_inputs(reg, files)?;
     let mut done: Vec<GroupAnalysis> = Vec::new();
     for (kind, tables) in &groups.tables {
-        done.push(run_group(reg, kind, TABLE_ROBOT, Input::Tables(tables), out)?);
+        done.push(run_group(
+            reg,
+            kind,
+            TABLE_ROBOT,
+            Input::Tables(tables),
+            out,
+        )?);
     }
     for ((kind, robot), paths) in &groups.recordings {
         done.push(run_group(reg, kind, robot, Input::Recordings(paths), out)?);
     }
     if json {
         let analyses: Vec<&serde_json::Value> = done.iter().map(|g| &g.document).collect();
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "analyses": analyses }))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "analyses": analyses }))?
+        );
     } else {
         for g in &done {
             print!("{}", g.text);

@@ -66,20 +66,34 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     opts.split_bytes = args.split_size_mb.map(|mb| (mb * 1e6) as u64);
     opts.split_duration = args.split_duration_s.map(Duration::from_secs_f64);
     let mut sim_outcome = None;
-    let (source, metadata): (Box<dyn Source>, Option<TrialMetadata>) = match args.source.split_once(':') {
+    let (source, metadata): (Box<dyn Source>, Option<TrialMetadata>) = match args
+        .source
+        .split_once(':')
+    {
         Some(("sim", path)) => {
             let mut sc = Scenario::from_file(path.as_ref())?;
             if sc.started_at.is_none() {
                 sc.started_at = Some("now".into()); // a live recording is stamped with the wall clock
             }
-            let stream = Arc::new(fieldcal_analysis::domain::Registry::builtin()).simulate_stream(sc, 4096)?;
+            let stream = Arc::new(fieldcal_analysis::domain::Registry::builtin())
+                .simulate_stream(sc, 4096)?;
             sim_outcome = Some(stream.outcome());
-            (Box::new(ItemSource { name: format!("sim:{path}"), items: stream, speed: args.speed }), None)
+            (
+                Box::new(ItemSource {
+                    name: format!("sim:{path}"),
+                    items: stream,
+                    speed: args.speed,
+                }),
+                None,
+            )
         }
         Some(("tcp", addr)) => {
             let mut src = TcpSource::bind(addr)?;
             src.stop_after_end = args.once;
-            eprintln!("listening on tcp:{} for bridge frames (docs/bridge-protocol.md)", src.local_addr());
+            eprintln!(
+                "listening on tcp:{} for bridge frames (docs/bridge-protocol.md)",
+                src.local_addr()
+            );
             let md = match (&args.kind, &args.robot, &args.trial_id) {
                 (Some(k), Some(r), Some(t)) => {
                     fieldcal_analysis::domain::Registry::builtin().domain_of(k).context("--kind")?;
@@ -90,7 +104,10 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
             };
             (Box::new(src), md)
         }
-        _ => bail!("--source `{}`: expected sim:SCENARIO.toml or tcp:HOST:PORT", args.source),
+        _ => bail!(
+            "--source `{}`: expected sim:SCENARIO.toml or tcp:HOST:PORT",
+            args.source
+        ),
     };
     opts.metadata = metadata;
     eprintln!("recording {} → {}", source.describe(), args.out.display());
@@ -100,7 +117,9 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     printer.done();
     eprintln!("{}", summary(&status));
     if let Some(e) = sim_outcome.and_then(|o| o.lock().unwrap_or_else(|p| p.into_inner()).take()) {
-        bail!("the simulator stopped early: {e} (the recording holds what was simulated until then)");
+        bail!(
+            "the simulator stopped early: {e} (the recording holds what was simulated until then)"
+        );
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&status)?);
@@ -119,7 +138,10 @@ fn summary(s: &Status) -> String {
         s.frame_errors
     );
     for (topic, t) in &s.topics {
-        out.push_str(&format!("  {topic:<28} {:<34} written {:>8}  dropped {:>5}  rejected {:>5}\n", t.type_name, t.written, t.dropped, t.rejected));
+        out.push_str(&format!(
+            "  {topic:<28} {:<34} written {:>8}  dropped {:>5}  rejected {:>5}\n",
+            t.type_name, t.written, t.dropped, t.rejected
+        ));
     }
     if let Some(p) = &s.last_problem {
         out.push_str(&format!("  last problem: {p}\n"));
@@ -139,16 +161,32 @@ struct StatusPrinter {
 
 impl StatusPrinter {
     fn new(tty: bool) -> Self {
-        StatusPrinter { tty, last: None, calls: 0 }
+        StatusPrinter {
+            tty,
+            last: None,
+            calls: 0,
+        }
     }
     fn show(&mut self, s: &Status) {
         self.calls += 1;
         let now = Instant::now();
-        let counts: BTreeMap<String, u64> = s.topics.iter().map(|(k, v)| (k.clone(), v.written)).collect();
+        let counts: BTreeMap<String, u64> = s
+            .topics
+            .iter()
+            .map(|(k, v)| (k.clone(), v.written))
+            .collect();
         let rates = match &self.last {
             Some((t, prev)) => {
                 let dt = now.duration_since(*t).as_secs_f64().max(1e-3);
-                counts.iter().map(|(k, v)| (k.clone(), (v - prev.get(k).copied().unwrap_or(0)) as f64 / dt)).collect()
+                counts
+                    .iter()
+                    .map(|(k, v)| {
+                        (
+                            k.clone(),
+                            (v - prev.get(k).copied().unwrap_or(0)) as f64 / dt,
+                        )
+                    })
+                    .collect()
             }
             None => BTreeMap::new(),
         };
@@ -181,19 +219,33 @@ pub struct PublishArgs {
 }
 
 pub fn publish(args: PublishArgs) -> Result<ExitCode> {
-    let Some(addr) = args.to.strip_prefix("tcp:") else { bail!("--to `{}`: expected tcp:HOST:PORT", args.to) };
+    let Some(addr) = args.to.strip_prefix("tcp:") else {
+        bail!("--to `{}`: expected tcp:HOST:PORT", args.to)
+    };
     // Messages are replayed in log-time order; the whole recording is held in memory.
     let mut messages: Vec<(u64, Frame)> = Vec::new();
     let contents = read_file(&args.file, |m| {
-        let stamp = if m.publish_time_ns != 0 { m.publish_time_ns } else { m.log_time_ns };
+        let stamp = if m.publish_time_ns != 0 {
+            m.publish_time_ns
+        } else {
+            m.log_time_ns
+        };
         messages.push((
             m.log_time_ns,
-            Frame::Message { topic: m.channel.topic.clone(), type_name: m.channel.type_name.clone(), stamp_ns: stamp, data: m.data.to_vec() },
+            Frame::Message {
+                topic: m.channel.topic.clone(),
+                type_name: m.channel.type_name.clone(),
+                stamp_ns: stamp,
+                data: m.data.to_vec(),
+            },
         ));
     })
     .with_context(|| format!("reading {}", args.file.display()))?;
     if !contents.report.damage.is_empty() {
-        eprintln!("warning: {} is damaged; publishing what was recovered", args.file.display());
+        eprintln!(
+            "warning: {} is damaged; publishing what was recovered",
+            args.file.display()
+        );
     }
     messages.sort_by_key(|(t, _)| *t);
     let deadline = Instant::now() + Duration::from_secs(10);
@@ -210,10 +262,17 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
     stream.set_nodelay(true).ok();
     let mut w = std::io::BufWriter::new(stream);
     for (name, map) in &contents.metadata {
-        w.write_all(&encode(&Frame::Metadata { name: name.clone(), map: map.clone() }))?;
+        w.write_all(&encode(&Frame::Metadata {
+            name: name.clone(),
+            map: map.clone(),
+        }))?;
     }
     for a in &contents.attachments {
-        w.write_all(&encode(&Frame::Attachment { name: a.name.clone(), media_type: a.media_type.clone(), data: a.data.clone() }))?;
+        w.write_all(&encode(&Frame::Attachment {
+            name: a.name.clone(),
+            media_type: a.media_type.clone(),
+            data: a.data.clone(),
+        }))?;
     }
     let start = Instant::now();
     let t0 = messages.first().map(|(t, _)| *t).unwrap_or(0);
@@ -230,6 +289,10 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
     }
     w.write_all(&encode(&Frame::End))?;
     w.flush()?;
-    eprintln!("published {n} messages from {} to tcp:{addr} in {:.2} s", args.file.display(), start.elapsed().as_secs_f64());
+    eprintln!(
+        "published {n} messages from {} to tcp:{addr} in {:.2} s",
+        args.file.display(),
+        start.elapsed().as_secs_f64()
+    );
     Ok(ExitCode::SUCCESS)
 }

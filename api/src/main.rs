@@ -19,7 +19,11 @@ use fieldcal_ingest::trial::TrialKind;
 use fieldcal_ingest::write::{write_items, WriterOptions};
 
 #[derive(Parser)]
-#[command(name = "fieldcal", version, about = "Record robot sensor trials to MCAP and recompute what the sensors get wrong")]
+#[command(
+    name = "fieldcal",
+    version,
+    about = "Record robot sensor trials to MCAP and recompute what the sensors get wrong"
+)]
 struct Cli {
     // The domains and their kinds are listed after the commands (from the registry).
     #[command(subcommand)]
@@ -132,7 +136,10 @@ impl ServiceArgs {
 fn main() -> ExitCode {
     use clap::CommandFactory;
     let registry = std::sync::Arc::new(Registry::builtin());
-    let help = format!("Analysis domains (kinds of recordings and tables):\n{}", registry.help());
+    let help = format!(
+        "Analysis domains (kinds of recordings and tables):\n{}",
+        registry.help()
+    );
     let matches = Cli::command().after_help(help).get_matches();
     let cli = match <Cli as clap::FromArgMatches>::from_arg_matches(&matches) {
         Ok(c) => c,
@@ -143,9 +150,20 @@ fn main() -> ExitCode {
         Command::Record(args) => cli_record::record(args),
         Command::Publish(args) => cli_record::publish(args),
         Command::Inspect { files, json } => inspect_files(&reg, &files, json),
-        Command::Simulate { kind, seed, out, effects, scenario } => simulate(&reg, &kind, seed, &out, effects, scenario),
+        Command::Simulate {
+            kind,
+            seed,
+            out,
+            effects,
+            scenario,
+        } => simulate(&reg, &kind, seed, &out, effects, scenario),
         Command::Analyze { files, out, json } => cli_analyze::analyze(&reg, &files, &out, json),
-        Command::Serve { svc, listen, schedule, max_upload_mb } => svc.config().and_then(|mut c| {
+        Command::Serve {
+            svc,
+            listen,
+            schedule,
+            max_upload_mb,
+        } => svc.config().and_then(|mut c| {
             if let Some(l) = listen {
                 c.listen = l;
             }
@@ -157,8 +175,12 @@ fn main() -> ExitCode {
             }
             service::serve(c, reg.clone())
         }),
-        Command::Ingest { svc, files } => svc.config().and_then(|c| service::ingest(c, &reg, &files)),
-        Command::Reanalyze { svc, robot } => svc.config().and_then(|c| service::reanalyze(c, reg.clone(), robot)),
+        Command::Ingest { svc, files } => {
+            svc.config().and_then(|c| service::ingest(c, &reg, &files))
+        }
+        Command::Reanalyze { svc, robot } => svc
+            .config()
+            .and_then(|c| service::reanalyze(c, reg.clone(), robot)),
         Command::Bench { what } => bench::run(what),
     };
     match result {
@@ -170,14 +192,25 @@ fn main() -> ExitCode {
     }
 }
 
-fn simulate(reg: &std::sync::Arc<Registry>, kind: &str, seed: u64, out: &std::path::Path, effects: Vec<String>, scenario: Option<PathBuf>) -> Result<ExitCode> {
+fn simulate(
+    reg: &std::sync::Arc<Registry>,
+    kind: &str,
+    seed: u64,
+    out: &std::path::Path,
+    effects: Vec<String>,
+    scenario: Option<PathBuf>,
+) -> Result<ExitCode> {
     reg.domain_of(kind)?;
     let kind: TrialKind = kind.parse()?;
     let mut sc = match &scenario {
         Some(path) => {
             let sc = Scenario::from_file(path)?;
             if sc.kind != kind {
-                bail!("{}: scenario is a {} trial, the command asks for {kind}", path.display(), sc.kind);
+                bail!(
+                    "{}: scenario is a {} trial, the command asks for {kind}",
+                    path.display(),
+                    sc.kind
+                );
             }
             sc
         }
@@ -188,15 +221,24 @@ fn simulate(reg: &std::sync::Arc<Registry>, kind: &str, seed: u64, out: &std::pa
     // Streamed: the simulator runs ahead of the writer by at most 4096 items.
     let stream = reg.clone().simulate_stream(sc.clone(), 4096)?;
     let outcome = stream.outcome();
-    let summary = write_items(out, stream, &WriterOptions::default()).with_context(|| format!("writing {}", out.display()))?;
+    let summary = write_items(out, stream, &WriterOptions::default())
+        .with_context(|| format!("writing {}", out.display()))?;
     if let Some(e) = outcome.lock().unwrap_or_else(|p| p.into_inner()).take() {
-        bail!("simulating {}: {e} ({} is incomplete)", sc.kind, out.display());
+        bail!(
+            "simulating {}: {e} ({} is incomplete)",
+            sc.kind,
+            out.display()
+        );
     }
     eprintln!(
         "simulated {} trial (seed {}, effects: {}) → {}: {} messages, {:.2} MB",
         sc.kind,
         sc.seed,
-        if sc.effects.is_empty() { "none".to_string() } else { sc.effects.join("; ") },
+        if sc.effects.is_empty() {
+            "none".to_string()
+        } else {
+            sc.effects.join("; ")
+        },
         out.display(),
         summary.messages,
         summary.bytes as f64 / 1e6
@@ -208,18 +250,26 @@ fn inspect_files(reg: &Registry, files: &[PathBuf], json: bool) -> Result<ExitCo
     let mut all = Vec::new();
     let rules = reg.inspect_rules();
     for f in files {
-        let ins = inspect::inspect_file(f, &rules).with_context(|| format!("inspecting {}", f.display()))?;
+        let ins = inspect::inspect_file(f, &rules)
+            .with_context(|| format!("inspecting {}", f.display()))?;
         all.push(ins);
     }
     if json {
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "recordings": all }))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "recordings": all }))?
+        );
     } else {
         let colour = std::io::stdout().is_terminal();
         for ins in &all {
             print!("{}", render_inspection(ins, colour));
         }
     }
-    Ok(if all.iter().all(Inspection::is_valid) { ExitCode::SUCCESS } else { ExitCode::from(2) })
+    Ok(if all.iter().all(Inspection::is_valid) {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(2)
+    })
 }
 
 fn fmt_time(ns: u64) -> String {
@@ -228,11 +278,25 @@ fn fmt_time(ns: u64) -> String {
 
 fn render_inspection(ins: &Inspection, colour: bool) -> String {
     use std::fmt::Write;
-    let (red, yellow, green, reset) = if colour { ("\x1b[31m", "\x1b[33m", "\x1b[32m", "\x1b[0m") } else { ("", "", "", "") };
+    let (red, yellow, green, reset) = if colour {
+        ("\x1b[31m", "\x1b[33m", "\x1b[32m", "\x1b[0m")
+    } else {
+        ("", "", "", "")
+    };
     let mut s = String::new();
     let r = &ins.recovery;
     let _ = writeln!(s, "{}", ins.file);
-    let _ = writeln!(s, "  read: {:?}, {} bytes, profile `{}`, library `{}`, {} chunks, {} messages{}", r.mode, r.file_bytes, r.profile, r.library, r.chunks_read, r.messages_read, if r.complete { "" } else { " (no footer)" });
+    let _ = writeln!(
+        s,
+        "  read: {:?}, {} bytes, profile `{}`, library `{}`, {} chunks, {} messages{}",
+        r.mode,
+        r.file_bytes,
+        r.profile,
+        r.library,
+        r.chunks_read,
+        r.messages_read,
+        if r.complete { "" } else { " (no footer)" }
+    );
     if !ins.metadata.is_empty() {
         let _ = writeln!(s, "  trial:");
         for (k, v) in &ins.metadata {
@@ -240,21 +304,45 @@ fn render_inspection(ins: &Inspection, colour: bool) -> String {
         }
     }
     if let (Some(a), Some(b)) = (ins.start_ns, ins.end_ns) {
-        let _ = writeln!(s, "  time: {} → {} ({:.1} s)", fmt_time(a), fmt_time(b), (b - a) as f64 * 1e-9);
+        let _ = writeln!(
+            s,
+            "  time: {} → {} ({:.1} s)",
+            fmt_time(a),
+            fmt_time(b),
+            (b - a) as f64 * 1e-9
+        );
     }
     let _ = writeln!(s, "  topics:");
     for t in &ins.topics {
-        let _ = writeln!(s, "    {:<28} {:<34} {:>8} msgs {:>8.1} Hz {:>10.2} MB", t.topic, t.type_name, t.count, t.rate_hz, t.bytes as f64 / 1e6);
+        let _ = writeln!(
+            s,
+            "    {:<28} {:<34} {:>8} msgs {:>8.1} Hz {:>10.2} MB",
+            t.topic,
+            t.type_name,
+            t.count,
+            t.rate_hz,
+            t.bytes as f64 / 1e6
+        );
     }
     if !ins.attachments.is_empty() {
         let _ = writeln!(s, "  attachments: {}", ins.attachments.join(", "));
     }
     if !ins.segments.is_empty() {
         let closed = ins.segments.iter().filter(|x| x.end_ns.is_some()).count();
-        let _ = writeln!(s, "  segments: {} ({} closed), ground-truth poses per segment: {}", ins.segments.len(), closed, summarize(ins.segments.iter().map(|x| x.ground_truth_poses)));
+        let _ = writeln!(
+            s,
+            "  segments: {} ({} closed), ground-truth poses per segment: {}",
+            ins.segments.len(),
+            closed,
+            summarize(ins.segments.iter().map(|x| x.ground_truth_poses))
+        );
     }
     for d in &r.damage {
-        let _ = writeln!(s, "  {red}dropped{reset} {} bytes at offset {}: {}", d.length, d.offset, d.reason);
+        let _ = writeln!(
+            s,
+            "  {red}dropped{reset} {} bytes at offset {}: {}",
+            d.length, d.offset, d.reason
+        );
     }
     for f in &ins.errors {
         let _ = writeln!(s, "  {red}error{reset}   {}", where_what(f));
@@ -263,9 +351,18 @@ fn render_inspection(ins: &Inspection, colour: bool) -> String {
         let _ = writeln!(s, "  {yellow}warning{reset} {}", where_what(f));
     }
     if ins.errors.is_empty() {
-        let _ = writeln!(s, "  {green}valid{reset} fieldcal.trial/1 ({} warnings)", ins.warnings.len());
+        let _ = writeln!(
+            s,
+            "  {green}valid{reset} fieldcal.trial/1 ({} warnings)",
+            ins.warnings.len()
+        );
     } else {
-        let _ = writeln!(s, "  {red}invalid{reset}: {} errors, {} warnings", ins.errors.len(), ins.warnings.len());
+        let _ = writeln!(
+            s,
+            "  {red}invalid{reset}: {} errors, {} warnings",
+            ins.errors.len(),
+            ins.warnings.len()
+        );
     }
     s
 }
@@ -275,7 +372,11 @@ fn summarize(values: impl Iterator<Item = usize>) -> String {
     for v in values {
         *counts.entry(v).or_insert(0) += 1;
     }
-    counts.iter().map(|(v, n)| format!("{v} in {n}")).collect::<Vec<_>>().join(", ")
+    counts
+        .iter()
+        .map(|(v, n)| format!("{v} in {n}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 fn where_what(f: &inspect::Finding) -> String {

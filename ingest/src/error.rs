@@ -6,17 +6,27 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum IngestError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("I/O: {0}")]
     Stream(#[from] std::io::Error),
     #[error("{path}: not an MCAP file (bad magic bytes)")]
     NotMcap { path: PathBuf },
     #[error("{path}: MCAP error: {source}")]
-    Mcap { path: PathBuf, source: mcap::McapError },
+    Mcap {
+        path: PathBuf,
+        source: mcap::McapError,
+    },
     #[error("MCAP write error: {0}")]
     McapWrite(#[from] mcap::McapError),
     #[error("topic {topic}: cannot decode {type_name}: {reason}")]
-    Decode { topic: String, type_name: String, reason: String },
+    Decode {
+        topic: String,
+        type_name: String,
+        reason: String,
+    },
     #[error("topic {topic}: unknown message type `{type_name}`")]
     UnknownType { topic: String, type_name: String },
     #[error("trial metadata field `{field}`: {reason}")]
@@ -38,6 +48,9 @@ pub type Result<T, E = IngestError> = std::result::Result<T, E>;
 
 impl IngestError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        IngestError::Io { path: path.into(), source }
+        IngestError::Io {
+            path: path.into(),
+            source,
+        }
     }
 }

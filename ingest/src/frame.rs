@@ -25,9 +25,21 @@ const HEAD: usize = 4 + 1 + 4;
 /// One decoded frame.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Frame {
-    Message { topic: String, type_name: String, stamp_ns: u64, data: Vec<u8> },
-    Metadata { name: String, map: BTreeMap<String, String> },
-    Attachment { name: String, media_type: String, data: Vec<u8> },
+    Message {
+        topic: String,
+        type_name: String,
+        stamp_ns: u64,
+        data: Vec<u8>,
+    },
+    Metadata {
+        name: String,
+        map: BTreeMap<String, String>,
+    },
+    Attachment {
+        name: String,
+        media_type: String,
+        data: Vec<u8>,
+    },
     End,
 }
 
@@ -50,7 +62,12 @@ pub enum FrameError {
 pub fn encode(frame: &Frame) -> Vec<u8> {
     let mut body = Vec::new();
     let kind = match frame {
-        Frame::Message { topic, type_name, stamp_ns, data } => {
+        Frame::Message {
+            topic,
+            type_name,
+            stamp_ns,
+            data,
+        } => {
             put_str16(&mut body, topic);
             put_str16(&mut body, type_name);
             body.extend_from_slice(&stamp_ns.to_le_bytes());
@@ -63,7 +80,11 @@ pub fn encode(frame: &Frame) -> Vec<u8> {
             put_bytes32(&mut body, &serde_json::to_vec(map).expect("string map"));
             2
         }
-        Frame::Attachment { name, media_type, data } => {
+        Frame::Attachment {
+            name,
+            media_type,
+            data,
+        } => {
             put_str16(&mut body, name);
             put_str16(&mut body, media_type);
             put_bytes32(&mut body, data);
@@ -125,7 +146,9 @@ impl FrameDecoder {
         }
         if &avail[..4] != MAGIC {
             // Skip to the next possible magic; keep a partial magic at the end.
-            let skip = find_magic(&avail[1..]).map(|i| i + 1).unwrap_or(avail.len().saturating_sub(3).max(1));
+            let skip = find_magic(&avail[1..])
+                .map(|i| i + 1)
+                .unwrap_or(avail.len().saturating_sub(3).max(1));
             self.start += skip;
             return Some(Err(FrameError::Garbage { skipped: skip }));
         }
@@ -167,7 +190,10 @@ struct Cursor<'a> {
 impl<'a> Cursor<'a> {
     fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], FrameError> {
         if self.b.len() < n {
-            return Err(FrameError::Malformed { kind: self.kind, reason: format!("{what} runs past the end of the body") });
+            return Err(FrameError::Malformed {
+                kind: self.kind,
+                reason: format!("{what} runs past the end of the body"),
+            });
         }
         let (h, t) = self.b.split_at(n);
         self.b = t;
@@ -176,20 +202,28 @@ impl<'a> Cursor<'a> {
     fn str16(&mut self, what: &str) -> Result<String, FrameError> {
         let n = u16::from_le_bytes(self.take(2, what)?.try_into().expect("2 bytes")) as usize;
         let bytes = self.take(n, what)?;
-        String::from_utf8(bytes.to_vec()).map_err(|_| FrameError::Malformed { kind: self.kind, reason: format!("{what} is not UTF-8") })
+        String::from_utf8(bytes.to_vec()).map_err(|_| FrameError::Malformed {
+            kind: self.kind,
+            reason: format!("{what} is not UTF-8"),
+        })
     }
     fn bytes32(&mut self, what: &str) -> Result<Vec<u8>, FrameError> {
         let n = u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")) as usize;
         Ok(self.take(n, what)?.to_vec())
     }
     fn u64(&mut self, what: &str) -> Result<u64, FrameError> {
-        Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
+        Ok(u64::from_le_bytes(
+            self.take(8, what)?.try_into().expect("8 bytes"),
+        ))
     }
     fn done(&self) -> Result<(), FrameError> {
         if self.b.is_empty() {
             Ok(())
         } else {
-            Err(FrameError::Malformed { kind: self.kind, reason: format!("{} trailing bytes", self.b.len()) })
+            Err(FrameError::Malformed {
+                kind: self.kind,
+                reason: format!("{} trailing bytes", self.b.len()),
+            })
         }
     }
 }
@@ -203,22 +237,37 @@ fn parse_body(kind: u8, body: &[u8]) -> Result<Frame, FrameError> {
             let stamp_ns = c.u64("stamp_ns")?;
             let data = c.bytes32("data")?;
             if topic.is_empty() || !topic.starts_with('/') {
-                return Err(FrameError::Malformed { kind, reason: format!("topic `{topic}` must start with `/`") });
+                return Err(FrameError::Malformed {
+                    kind,
+                    reason: format!("topic `{topic}` must start with `/`"),
+                });
             }
-            Frame::Message { topic, type_name, stamp_ns, data }
+            Frame::Message {
+                topic,
+                type_name,
+                stamp_ns,
+                data,
+            }
         }
         2 => {
             let name = c.str16("name")?;
             let json = c.bytes32("json")?;
-            let map: BTreeMap<String, String> = serde_json::from_slice(&json)
-                .map_err(|e| FrameError::Malformed { kind, reason: format!("metadata json: {e}") })?;
+            let map: BTreeMap<String, String> =
+                serde_json::from_slice(&json).map_err(|e| FrameError::Malformed {
+                    kind,
+                    reason: format!("metadata json: {e}"),
+                })?;
             Frame::Metadata { name, map }
         }
         3 => {
             let name = c.str16("name")?;
             let media_type = c.str16("media_type")?;
             let data = c.bytes32("data")?;
-            Frame::Attachment { name, media_type, data }
+            Frame::Attachment {
+                name,
+                media_type,
+                data,
+            }
         }
         4 => Frame::End,
         other => return Err(FrameError::UnknownKind { kind: other }),
@@ -232,7 +281,12 @@ mod tests {
     use super::*;
 
     fn msg(i: u64) -> Frame {
-        Frame::Message { topic: "/scan".into(), type_name: "sensor_msgs/msg/LaserScan".into(), stamp_ns: i, data: vec![i as u8; 10] }
+        Frame::Message {
+            topic: "/scan".into(),
+            type_name: "sensor_msgs/msg/LaserScan".into(),
+            stamp_ns: i,
+            data: vec![i as u8; 10],
+        }
     }
 
     fn decode_all(bytes: &[u8], split: usize) -> (Vec<Frame>, Vec<FrameError>) {
@@ -278,14 +332,26 @@ mod tests {
         bytes.extend(encode(&msg(4)));
         let (ok, err) = decode_all(&bytes, 5);
         assert_eq!(ok, vec![msg(1), msg(4)]);
-        assert!(err.iter().any(|e| matches!(e, FrameError::BadCrc { .. })), "{err:?}");
-        assert!(err.iter().any(|e| matches!(e, FrameError::Garbage { .. })), "{err:?}");
-        assert!(err.iter().any(|e| matches!(e, FrameError::TooLarge { .. })), "{err:?}");
+        assert!(
+            err.iter().any(|e| matches!(e, FrameError::BadCrc { .. })),
+            "{err:?}"
+        );
+        assert!(
+            err.iter().any(|e| matches!(e, FrameError::Garbage { .. })),
+            "{err:?}"
+        );
+        assert!(
+            err.iter().any(|e| matches!(e, FrameError::TooLarge { .. })),
+            "{err:?}"
+        );
     }
 
     #[test]
     fn malformed_bodies_name_the_field() {
-        let mut f = encode(&Frame::Metadata { name: "fieldcal.trial".into(), map: BTreeMap::new() });
+        let mut f = encode(&Frame::Metadata {
+            name: "fieldcal.trial".into(),
+            map: BTreeMap::new(),
+        });
         // Claim a json length longer than the body, and fix the CRC so only the body is wrong.
         let json_len_at = 9 + 2 + "fieldcal.trial".len();
         f[json_len_at..json_len_at + 4].copy_from_slice(&1000u32.to_le_bytes());
@@ -294,6 +360,9 @@ mod tests {
         f[n - 4..].copy_from_slice(&crc.to_le_bytes());
         let (ok, err) = decode_all(&f, 100);
         assert!(ok.is_empty());
-        assert!(matches!(&err[..], [FrameError::Malformed { kind: 2, reason }] if reason.contains("json")), "{err:?}");
+        assert!(
+            matches!(&err[..], [FrameError::Malformed { kind: 2, reason }] if reason.contains("json")),
+            "{err:?}"
+        );
     }
 }

@@ -8,7 +8,9 @@ use serde::Serialize;
 
 use crate::msgs::{self, Imu, LaserScan, Odometry, PoseStamped, RosMessage, StringMsg};
 use crate::read::{self, Contents, RawMessage, ReadReport};
-use crate::trial::{topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
+use crate::trial::{
+    topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME,
+};
 use crate::Result;
 
 /// How bad a finding is.
@@ -119,7 +121,10 @@ enum Severity2 {
 
 impl Validator {
     fn problem(&mut self, sev: Severity2, topic: &str, field: &str, example: String) {
-        let t = self.problems.entry((sev, topic.to_string(), field.to_string())).or_default();
+        let t = self
+            .problems
+            .entry((sev, topic.to_string(), field.to_string()))
+            .or_default();
         t.count += 1;
         if t.example.is_empty() {
             t.example = example;
@@ -128,18 +133,25 @@ impl Validator {
 
     fn visit(&mut self, m: RawMessage<'_>) {
         let topic = m.channel.topic.as_str();
-        let s = self.topics.entry(topic.to_string()).or_insert_with(|| TopicSummary {
-            topic: topic.to_string(),
-            type_name: m.channel.type_name.clone(),
-            count: 0,
-            first_stamp_ns: u64::MAX,
-            last_stamp_ns: 0,
-            rate_hz: 0.0,
-            bytes: 0,
-        });
+        let s = self
+            .topics
+            .entry(topic.to_string())
+            .or_insert_with(|| TopicSummary {
+                topic: topic.to_string(),
+                type_name: m.channel.type_name.clone(),
+                count: 0,
+                first_stamp_ns: u64::MAX,
+                last_stamp_ns: 0,
+                rate_hz: 0.0,
+                bytes: 0,
+            });
         s.count += 1;
         s.bytes += m.data.len() as u64;
-        let time_ns = if m.publish_time_ns != 0 { m.publish_time_ns } else { m.log_time_ns };
+        let time_ns = if m.publish_time_ns != 0 {
+            m.publish_time_ns
+        } else {
+            m.log_time_ns
+        };
         s.first_stamp_ns = s.first_stamp_ns.min(time_ns);
         s.last_stamp_ns = s.last_stamp_ns.max(time_ns);
         match m.channel.type_name.as_str() {
@@ -155,22 +167,37 @@ impl Validator {
             Imu::TYPE_NAME => match Imu::from_cdr(m.data, topic) {
                 Ok(imu) => {
                     if imu.header.stamp.to_ns() == 0 {
-                        self.problem(Severity2::Warning, topic, "header.stamp", "header.stamp is zero".into());
+                        self.problem(
+                            Severity2::Warning,
+                            topic,
+                            "header.stamp",
+                            "header.stamp is zero".into(),
+                        );
                     }
                     if !imu.angular_velocity.z.is_finite() {
-                        self.problem(Severity2::Error, topic, "angular_velocity.z", "not finite".into());
+                        self.problem(
+                            Severity2::Error,
+                            topic,
+                            "angular_velocity.z",
+                            "not finite".into(),
+                        );
                     }
                 }
                 Err(e) => self.problem(Severity2::Error, topic, "", e.to_string()),
             },
             Odometry::TYPE_NAME => match Odometry::from_cdr(m.data, topic) {
                 Ok(o) => {
-                    if topic == topics::ODOM && (o.header.frame_id != "odom" || o.child_frame_id != "base_link") {
+                    if topic == topics::ODOM
+                        && (o.header.frame_id != "odom" || o.child_frame_id != "base_link")
+                    {
                         self.problem(
                             Severity2::Warning,
                             topic,
                             "header.frame_id",
-                            format!("expected odom → base_link, got {} → {}", o.header.frame_id, o.child_frame_id),
+                            format!(
+                                "expected odom → base_link, got {} → {}",
+                                o.header.frame_id, o.child_frame_id
+                            ),
                         );
                     }
                 }
@@ -180,7 +207,12 @@ impl Validator {
                 Ok(p) => {
                     if topic == topics::GROUND_TRUTH {
                         if p.header.frame_id != "map" {
-                            self.problem(Severity2::Warning, topic, "header.frame_id", format!("expected `map`, got `{}`", p.header.frame_id));
+                            self.problem(
+                                Severity2::Warning,
+                                topic,
+                                "header.frame_id",
+                                format!("expected `map`, got `{}`", p.header.frame_id),
+                            );
                         }
                         self.ground_truth_ns.push(p.header.stamp.to_ns());
                     }
@@ -206,13 +238,28 @@ impl Validator {
 
     fn check_scan(&mut self, topic: &str, scan: &LaserScan) {
         if scan.header.frame_id != "laser" {
-            self.problem(Severity2::Warning, topic, "header.frame_id", format!("expected `laser`, got `{}`", scan.header.frame_id));
+            self.problem(
+                Severity2::Warning,
+                topic,
+                "header.frame_id",
+                format!("expected `laser`, got `{}`", scan.header.frame_id),
+            );
         }
         if scan.header.stamp.to_ns() == 0 {
-            self.problem(Severity2::Warning, topic, "header.stamp", "header.stamp is zero".into());
+            self.problem(
+                Severity2::Warning,
+                topic,
+                "header.stamp",
+                "header.stamp is zero".into(),
+            );
         }
         if !(scan.angle_increment.is_finite() && scan.angle_increment > 0.0) {
-            self.problem(Severity2::Error, topic, "angle_increment", format!("must be positive, is {}", scan.angle_increment));
+            self.problem(
+                Severity2::Error,
+                topic,
+                "angle_increment",
+                format!("must be positive, is {}", scan.angle_increment),
+            );
         } else if !scan.ranges.is_empty() {
             let last = scan.angle_min + scan.angle_increment * (scan.ranges.len() - 1) as f32;
             if (last - scan.angle_max).abs() > scan.angle_increment * 0.5 {
@@ -220,28 +267,78 @@ impl Validator {
                     Severity2::Error,
                     topic,
                     "angle_max",
-                    format!("{} beams from angle_min {} by {} end at {last}, not angle_max {}", scan.ranges.len(), scan.angle_min, scan.angle_increment, scan.angle_max),
+                    format!(
+                        "{} beams from angle_min {} by {} end at {last}, not angle_max {}",
+                        scan.ranges.len(),
+                        scan.angle_min,
+                        scan.angle_increment,
+                        scan.angle_max
+                    ),
                 );
             }
         }
         if scan.range_min.partial_cmp(&scan.range_max) != Some(std::cmp::Ordering::Less) {
-            self.problem(Severity2::Error, topic, "range_min", format!("range_min {} is not below range_max {}", scan.range_min, scan.range_max));
+            self.problem(
+                Severity2::Error,
+                topic,
+                "range_min",
+                format!(
+                    "range_min {} is not below range_max {}",
+                    scan.range_min, scan.range_max
+                ),
+            );
         }
         if scan.ranges.is_empty() {
-            self.problem(Severity2::Error, topic, "ranges", "scan has no beams".into());
+            self.problem(
+                Severity2::Error,
+                topic,
+                "ranges",
+                "scan has no beams".into(),
+            );
         }
-        let invalid = scan.ranges.iter().filter(|r| !scan.is_valid_range(**r)).count();
+        let invalid = scan
+            .ranges
+            .iter()
+            .filter(|r| !scan.is_valid_range(**r))
+            .count();
         if invalid > 0 {
-            self.problem(Severity2::Warning, topic, "ranges", format!("{invalid} of {} beams invalid (NaN, inf or outside [range_min, range_max])", scan.ranges.len()));
+            self.problem(
+                Severity2::Warning,
+                topic,
+                "ranges",
+                format!(
+                    "{invalid} of {} beams invalid (NaN, inf or outside [range_min, range_max])",
+                    scan.ranges.len()
+                ),
+            );
         }
         if !scan.intensities.is_empty() && scan.intensities.len() != scan.ranges.len() {
-            self.problem(Severity2::Error, topic, "intensities", format!("{} intensities for {} ranges", scan.intensities.len(), scan.ranges.len()));
+            self.problem(
+                Severity2::Error,
+                topic,
+                "intensities",
+                format!(
+                    "{} intensities for {} ranges",
+                    scan.intensities.len(),
+                    scan.ranges.len()
+                ),
+            );
         }
     }
 }
 
-fn finding(severity: Severity, topic: Option<&str>, field: Option<&str>, message: impl Into<String>) -> Finding {
-    Finding { severity, topic: topic.map(str::to_string), field: field.map(str::to_string), message: message.into() }
+fn finding(
+    severity: Severity,
+    topic: Option<&str>,
+    field: Option<&str>,
+    message: impl Into<String>,
+) -> Finding {
+    Finding {
+        severity,
+        topic: topic.map(str::to_string),
+        field: field.map(str::to_string),
+        message: message.into(),
+    }
 }
 
 /// Read and validate one recording against the rules of its kind (`rules` lists every kind
@@ -271,47 +368,101 @@ const TOPIC_TYPES: &[(&str, &str)] = &[
     (topics::EVENTS, StringMsg::TYPE_NAME),
 ];
 
-fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindRules]) -> Inspection {
+fn finish(
+    file: String,
+    mut v: Validator,
+    contents: Contents,
+    all_rules: &[KindRules],
+) -> Inspection {
     let mut out: Vec<Finding> = Vec::new();
     let report = &contents.report;
     if report.profile != "ros2" {
-        out.push(finding(Severity::Error, None, Some("header.profile"), format!("MCAP profile is `{}`, the trial format needs `ros2`", report.profile)));
+        out.push(finding(
+            Severity::Error,
+            None,
+            Some("header.profile"),
+            format!(
+                "MCAP profile is `{}`, the trial format needs `ros2`",
+                report.profile
+            ),
+        ));
     }
     for d in &report.damage {
-        out.push(finding(Severity::Error, None, None, format!("damaged file: {} bytes at offset {} dropped: {}", d.length, d.offset, d.reason)));
+        out.push(finding(
+            Severity::Error,
+            None,
+            None,
+            format!(
+                "damaged file: {} bytes at offset {} dropped: {}",
+                d.length, d.offset, d.reason
+            ),
+        ));
     }
     if !report.complete {
         out.push(finding(Severity::Warning, None, None, "file has no footer (recording was interrupted); read linearly, every complete chunk recovered"));
     }
     if report.messages_without_channel > 0 {
-        out.push(finding(Severity::Error, None, None, format!("{} messages reference channels declared only in dropped chunks", report.messages_without_channel)));
+        out.push(finding(
+            Severity::Error,
+            None,
+            None,
+            format!(
+                "{} messages reference channels declared only in dropped chunks",
+                report.messages_without_channel
+            ),
+        ));
     }
     for ch in contents.channels.values() {
         let t = Some(ch.topic.as_str());
         if ch.message_encoding != "cdr" {
-            out.push(finding(Severity::Error, t, Some("message_encoding"), format!("`{}`, expected `cdr`", ch.message_encoding)));
+            out.push(finding(
+                Severity::Error,
+                t,
+                Some("message_encoding"),
+                format!("`{}`, expected `cdr`", ch.message_encoding),
+            ));
         }
         if !ch.type_name.is_empty() && ch.schema_encoding != "ros2msg" {
-            out.push(finding(Severity::Error, t, Some("schema.encoding"), format!("`{}`, expected `ros2msg`", ch.schema_encoding)));
+            out.push(finding(
+                Severity::Error,
+                t,
+                Some("schema.encoding"),
+                format!("`{}`, expected `ros2msg`", ch.schema_encoding),
+            ));
         }
         if let Some((_, want)) = TOPIC_TYPES.iter().find(|(name, _)| *name == ch.topic) {
             if ch.type_name != *want {
-                out.push(finding(Severity::Error, t, Some("schema.name"), format!("type `{}`, the trial format says `{want}`", ch.type_name)));
+                out.push(finding(
+                    Severity::Error,
+                    t,
+                    Some("schema.name"),
+                    format!("type `{}`, the trial format says `{want}`", ch.type_name),
+                ));
             }
         }
     }
     // Metadata.
-    let metadata = contents.metadata_named(METADATA_NAME).cloned().unwrap_or_default();
+    let metadata = contents
+        .metadata_named(METADATA_NAME)
+        .cloned()
+        .unwrap_or_default();
     let kind = match contents.metadata_named(METADATA_NAME) {
         None => {
-            out.push(finding(Severity::Error, None, Some(METADATA_NAME), "no `fieldcal.trial` metadata record"));
+            out.push(finding(
+                Severity::Error,
+                None,
+                Some(METADATA_NAME),
+                "no `fieldcal.trial` metadata record",
+            ));
             None
         }
         Some(m) => match TrialMetadata::from_map(m) {
             Ok(md) => Some(md.kind),
             Err(e) => {
                 let field = match &e {
-                    crate::IngestError::Metadata { field, .. } => format!("{METADATA_NAME}.{field}"),
+                    crate::IngestError::Metadata { field, .. } => {
+                        format!("{METADATA_NAME}.{field}")
+                    }
                     _ => format!("{METADATA_NAME}.kind"),
                 };
                 out.push(finding(Severity::Error, None, Some(&field), e.to_string()));
@@ -324,7 +475,12 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
             Some(r) => Some(r),
             None => {
                 let known: Vec<&str> = all_rules.iter().map(|r| r.kind.as_str()).collect();
-                out.push(finding(Severity::Error, None, Some(&format!("{METADATA_NAME}.kind")), format!("unknown trial kind `{k}`; known: {}", known.join(", "))));
+                out.push(finding(
+                    Severity::Error,
+                    None,
+                    Some(&format!("{METADATA_NAME}.kind")),
+                    format!("unknown trial kind `{k}`; known: {}", known.join(", ")),
+                ));
                 None
             }
         },
@@ -333,17 +489,32 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
     let kind_name = kind.as_ref().map(|k| k.as_str()).unwrap_or("");
     let env = contents.attachment_named(ENVIRONMENT_ATTACHMENT);
     if let Some(Err(e)) = env.map(|a| Environment::from_json(&a.data)) {
-        out.push(finding(Severity::Error, None, Some(ENVIRONMENT_ATTACHMENT), e.to_string()));
+        out.push(finding(
+            Severity::Error,
+            None,
+            Some(ENVIRONMENT_ATTACHMENT),
+            e.to_string(),
+        ));
     }
     for (name, what) in rules.map(|r| r.attachments.as_slice()).unwrap_or_default() {
         if contents.attachment_named(name).is_none() {
-            out.push(finding(Severity::Error, None, Some(name), format!("{kind_name} trials need the {name} attachment ({what})")));
+            out.push(finding(
+                Severity::Error,
+                None,
+                Some(name),
+                format!("{kind_name} trials need the {name} attachment ({what})"),
+            ));
         }
     }
     let count = |t: &str| v.topics.get(t).map(|s| s.count).unwrap_or(0);
     for (t, sev) in rules.map(|r| r.topics.as_slice()).unwrap_or_default() {
         if count(t) == 0 {
-            out.push(finding(*sev, Some(t), None, format!("no messages; {kind_name} trials need this topic")));
+            out.push(finding(
+                *sev,
+                Some(t),
+                None,
+                format!("no messages; {kind_name} trials need this topic"),
+            ));
         }
     }
     // Segments.
@@ -354,9 +525,25 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
     let mut open: Option<usize> = None;
     for (t, e) in &v.events {
         match e {
-            TrialEvent::SegmentStart { segment, direction, commanded_m, compensation_pct, path, side_m, extra } => {
+            TrialEvent::SegmentStart {
+                segment,
+                direction,
+                commanded_m,
+                compensation_pct,
+                path,
+                side_m,
+                extra,
+            } => {
                 if let Some(i) = open {
-                    out.push(finding(Severity::Error, Some(topics::EVENTS), Some("event"), format!("segment {} starts before segment {} ended", segment, segments[i].segment)));
+                    out.push(finding(
+                        Severity::Error,
+                        Some(topics::EVENTS),
+                        Some("event"),
+                        format!(
+                            "segment {} starts before segment {} ended",
+                            segment, segments[i].segment
+                        ),
+                    ));
                 }
                 let mut fields = extra.clone();
                 let mut put = |k: &str, val: Option<serde_json::Value>| {
@@ -366,15 +553,33 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
                 };
                 put("direction", direction.map(|d| serde_json::json!(d)));
                 put("commanded_m", commanded_m.map(|d| serde_json::json!(d)));
-                put("compensation_pct", compensation_pct.map(|d| serde_json::json!(d)));
+                put(
+                    "compensation_pct",
+                    compensation_pct.map(|d| serde_json::json!(d)),
+                );
                 put("path", path.map(|d| serde_json::json!(d)));
                 put("side_m", side_m.map(|d| serde_json::json!(d)));
-                for key in rules.map(|r| r.segment_fields.as_slice()).unwrap_or_default() {
+                for key in rules
+                    .map(|r| r.segment_fields.as_slice())
+                    .unwrap_or_default()
+                {
                     if !fields.contains_key(*key) {
-                        out.push(finding(Severity::Error, Some(topics::EVENTS), Some(key), format!("segment {segment}: {kind_name} trials need `{key}`")));
+                        out.push(finding(
+                            Severity::Error,
+                            Some(topics::EVENTS),
+                            Some(key),
+                            format!("segment {segment}: {kind_name} trials need `{key}`"),
+                        ));
                     }
                 }
-                segments.push(SegmentSummary { segment: *segment, start_ns: *t, end_ns: None, ground_truth_poses: 0, scans: 0, fields });
+                segments.push(SegmentSummary {
+                    segment: *segment,
+                    start_ns: *t,
+                    end_ns: None,
+                    ground_truth_poses: 0,
+                    scans: 0,
+                    fields,
+                });
                 open = Some(segments.len() - 1);
             }
             TrialEvent::SegmentEnd { segment } => match open {
@@ -382,7 +587,12 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
                     segments[i].end_ns = Some(*t);
                     open = None;
                 }
-                _ => out.push(finding(Severity::Error, Some(topics::EVENTS), Some("segment"), format!("segment_end for segment {segment}, which is not open"))),
+                _ => out.push(finding(
+                    Severity::Error,
+                    Some(topics::EVENTS),
+                    Some("segment"),
+                    format!("segment_end for segment {segment}, which is not open"),
+                )),
             },
         }
     }
@@ -393,7 +603,12 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
     };
     for s in &mut segments {
         let Some(end) = s.end_ns else {
-            out.push(finding(Severity::Error, Some(topics::EVENTS), Some("segment"), format!("segment {} never ends", s.segment)));
+            out.push(finding(
+                Severity::Error,
+                Some(topics::EVENTS),
+                Some("segment"),
+                format!("segment {} never ends", s.segment),
+            ));
             continue;
         };
         s.ground_truth_poses = in_range(&v.ground_truth_ns, s.start_ns, end);
@@ -404,23 +619,48 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
                     Severity::Error,
                     Some(topics::GROUND_TRUTH),
                     None,
-                    format!("segment {}: {} ground-truth poses, {kind_name} trials need {want}", s.segment, s.ground_truth_poses),
+                    format!(
+                        "segment {}: {} ground-truth poses, {kind_name} trials need {want}",
+                        s.segment, s.ground_truth_poses
+                    ),
                 ));
             }
         }
         if rules.is_some_and(|r| r.warn_segments_without_scans) && s.scans == 0 {
-            out.push(finding(Severity::Warning, Some(topics::SCAN), None, format!("segment {}: no scans inside the segment", s.segment)));
+            out.push(finding(
+                Severity::Warning,
+                Some(topics::SCAN),
+                None,
+                format!("segment {}: no scans inside the segment", s.segment),
+            ));
         }
     }
     for ((sev, topic, field), t) in &v.problems {
-        let severity = if *sev == Severity2::Error { Severity::Error } else { Severity::Warning };
-        let msg = if t.count > 1 { format!("{} (in {} messages)", t.example, t.count) } else { t.example.clone() };
-        out.push(finding(severity, Some(topic), (!field.is_empty()).then_some(field.as_str()), msg));
+        let severity = if *sev == Severity2::Error {
+            Severity::Error
+        } else {
+            Severity::Warning
+        };
+        let msg = if t.count > 1 {
+            format!("{} (in {} messages)", t.example, t.count)
+        } else {
+            t.example.clone()
+        };
+        out.push(finding(
+            severity,
+            Some(topic),
+            (!field.is_empty()).then_some(field.as_str()),
+            msg,
+        ));
     }
     let mut topics: Vec<TopicSummary> = v.topics.into_values().collect();
     for t in &mut topics {
         let span_s = (t.last_stamp_ns.saturating_sub(t.first_stamp_ns)) as f64 * 1e-9;
-        t.rate_hz = if t.count > 1 && span_s > 0.0 { (t.count - 1) as f64 / span_s } else { 0.0 };
+        t.rate_hz = if t.count > 1 && span_s > 0.0 {
+            (t.count - 1) as f64 / span_s
+        } else {
+            0.0
+        };
     }
     let start_ns = topics.iter().map(|t| t.first_stamp_ns).min();
     let end_ns = topics.iter().map(|t| t.last_stamp_ns).max();
@@ -432,7 +672,11 @@ fn finish(file: String, mut v: Validator, contents: Contents, all_rules: &[KindR
         start_ns,
         end_ns,
         segments,
-        attachments: contents.attachments.iter().map(|a| format!("{} ({}, {} bytes)", a.name, a.media_type, a.data.len())).collect(),
+        attachments: contents
+            .attachments
+            .iter()
+            .map(|a| format!("{} ({}, {} bytes)", a.name, a.media_type, a.data.len()))
+            .collect(),
         recovery: contents.report,
         errors,
         warnings,

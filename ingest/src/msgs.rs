@@ -22,7 +22,8 @@ pub trait RosMessage: Serialize + for<'de> Deserialize<'de> {
     /// Encode as CDR little endian with the encapsulation header.
     fn to_cdr(&self) -> Vec<u8> {
         // Serialising these plain structs into a Vec cannot fail: no maps, no unsized types.
-        cdr::serialize::<_, _, cdr::CdrLe>(self, cdr::Infinite).expect("CDR serialisation of a plain struct")
+        cdr::serialize::<_, _, cdr::CdrLe>(self, cdr::Infinite)
+            .expect("CDR serialisation of a plain struct")
     }
     /// Decode from CDR bytes; `topic` names the message in the error.
     fn from_cdr(bytes: &[u8], topic: &str) -> Result<Self> {
@@ -44,7 +45,10 @@ pub struct Time {
 impl Time {
     /// From nanoseconds since the epoch (or since any origin). Negative values are clamped to 0.
     pub fn from_ns(stamp_ns: u64) -> Self {
-        Time { sec: (stamp_ns / 1_000_000_000) as i32, nanosec: (stamp_ns % 1_000_000_000) as u32 }
+        Time {
+            sec: (stamp_ns / 1_000_000_000) as i32,
+            nanosec: (stamp_ns % 1_000_000_000) as u32,
+        }
     }
     /// Nanoseconds; a negative `sec` maps to 0.
     pub fn to_ns(self) -> u64 {
@@ -65,7 +69,10 @@ pub struct Header {
 
 impl Header {
     pub fn new(stamp_ns: u64, frame_id: &str) -> Self {
-        Header { stamp: Time::from_ns(stamp_ns), frame_id: frame_id.to_string() }
+        Header {
+            stamp: Time::from_ns(stamp_ns),
+            frame_id: frame_id.to_string(),
+        }
     }
 }
 
@@ -96,7 +103,12 @@ pub struct Quaternion {
 
 impl Default for Quaternion {
     fn default() -> Self {
-        Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }
+        Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 1.0,
+        }
     }
 }
 
@@ -104,7 +116,12 @@ impl Quaternion {
     /// Rotation about +z by `yaw_rad`.
     pub fn from_yaw(yaw_rad: f64) -> Self {
         let h = 0.5 * yaw_rad;
-        Quaternion { x: 0.0, y: 0.0, z: h.sin(), w: h.cos() }
+        Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: h.sin(),
+            w: h.cos(),
+        }
     }
     /// Yaw (rotation about +z) in radians, in (-pi, pi].
     pub fn yaw_rad(&self) -> f64 {
@@ -124,7 +141,14 @@ pub struct Pose {
 impl Pose {
     /// Planar pose: position (x, y, 0) and yaw.
     pub fn planar(x_m: f64, y_m: f64, yaw_rad: f64) -> Self {
-        Pose { position: Point { x: x_m, y: y_m, z: 0.0 }, orientation: Quaternion::from_yaw(yaw_rad) }
+        Pose {
+            position: Point {
+                x: x_m,
+                y: y_m,
+                z: 0.0,
+            },
+            orientation: Quaternion::from_yaw(yaw_rad),
+        }
     }
 }
 
@@ -138,7 +162,10 @@ pub struct PoseWithCovariance {
 
 impl Default for PoseWithCovariance {
     fn default() -> Self {
-        PoseWithCovariance { pose: Pose::default(), covariance: [0.0; 36] }
+        PoseWithCovariance {
+            pose: Pose::default(),
+            covariance: [0.0; 36],
+        }
     }
 }
 
@@ -159,7 +186,10 @@ pub struct TwistWithCovariance {
 
 impl Default for TwistWithCovariance {
     fn default() -> Self {
-        TwistWithCovariance { twist: Twist::default(), covariance: [0.0; 36] }
+        TwistWithCovariance {
+            twist: Twist::default(),
+            covariance: [0.0; 36],
+        }
     }
 }
 
@@ -333,7 +363,10 @@ pub fn check_decodes(type_name: &str, bytes: &[u8], topic: &str) -> Result<()> {
         "geometry_msgs/msg/PoseStamped" => PoseStamped::from_cdr(bytes, topic).map(drop),
         "tf2_msgs/msg/TFMessage" => TfMessage::from_cdr(bytes, topic).map(drop),
         "std_msgs/msg/String" => StringMsg::from_cdr(bytes, topic).map(drop),
-        other => Err(IngestError::UnknownType { topic: topic.to_string(), type_name: other.to_string() }),
+        other => Err(IngestError::UnknownType {
+            topic: topic.to_string(),
+            type_name: other.to_string(),
+        }),
     }
 }
 
@@ -343,14 +376,20 @@ mod tests {
 
     fn round_trip<M: RosMessage + PartialEq + std::fmt::Debug>(m: M) {
         let bytes = m.to_cdr();
-        assert_eq!(&bytes[..4], &[0, 1, 0, 0], "CDR little-endian encapsulation header");
+        assert_eq!(
+            &bytes[..4],
+            &[0, 1, 0, 0],
+            "CDR little-endian encapsulation header"
+        );
         let back = M::from_cdr(&bytes, "/t").unwrap();
         assert_eq!(back, m, "{}", M::TYPE_NAME);
         assert!(M::schema_text().len() > 10);
         check_decodes(M::TYPE_NAME, &bytes, "/t").unwrap();
         // Truncated bytes must fail with an error naming the topic, not panic.
         if bytes.len() > 8 {
-            let err = M::from_cdr(&bytes[..bytes.len() / 2], "/half").unwrap_err().to_string();
+            let err = M::from_cdr(&bytes[..bytes.len() / 2], "/half")
+                .unwrap_err()
+                .to_string();
             assert!(err.contains("/half") && err.contains(M::TYPE_NAME), "{err}");
         }
     }
@@ -361,24 +400,33 @@ mod tests {
 
     #[test]
     fn every_type_round_trips_through_cdr() {
-        round_trip(LaserScan {
+        round_trip(
+            LaserScan {
+                header: header(),
+                angle_min: -1.57,
+                angle_max: 1.57,
+                angle_increment: 0.006,
+                time_increment: 1e-5,
+                scan_time: 0.1,
+                range_min: 0.02,
+                range_max: 4.0,
+                ranges: vec![1.0, f32::NAN, 2.5],
+                intensities: vec![],
+            }
+            .with_nan_fixed(),
+        );
+        let mut imu = Imu {
             header: header(),
-            angle_min: -1.57,
-            angle_max: 1.57,
-            angle_increment: 0.006,
-            time_increment: 1e-5,
-            scan_time: 0.1,
-            range_min: 0.02,
-            range_max: 4.0,
-            ranges: vec![1.0, f32::NAN, 2.5],
-            intensities: vec![],
-        }
-        .with_nan_fixed());
-        let mut imu = Imu { header: header(), ..Default::default() };
+            ..Default::default()
+        };
         imu.angular_velocity.z = 0.25;
         imu.orientation_covariance[8] = 3.0;
         round_trip(imu);
-        round_trip(CompressedImage { header: header(), format: "png".into(), data: vec![137, 80, 78, 71, 0, 255] });
+        round_trip(CompressedImage {
+            header: header(),
+            format: "png".into(),
+            data: vec![137, 80, 78, 71, 0, 255],
+        });
         round_trip(CameraInfo {
             header: header(),
             height: 768,
@@ -390,22 +438,44 @@ mod tests {
             p: [1.0; 12],
             binning_x: 1,
             binning_y: 2,
-            roi: RegionOfInterest { x_offset: 1, y_offset: 2, height: 3, width: 4, do_rectify: true },
+            roi: RegionOfInterest {
+                x_offset: 1,
+                y_offset: 2,
+                height: 3,
+                width: 4,
+                do_rectify: true,
+            },
         });
-        let mut odom = Odometry { header: Header::new(5, "odom"), child_frame_id: "base_link".into(), ..Default::default() };
+        let mut odom = Odometry {
+            header: Header::new(5, "odom"),
+            child_frame_id: "base_link".into(),
+            ..Default::default()
+        };
         odom.pose.pose = Pose::planar(1.0, 2.0, 0.3);
         odom.pose.covariance[35] = 0.01;
         odom.twist.twist.linear.x = 0.5;
         round_trip(odom);
-        round_trip(PoseStamped { header: Header::new(9, "map"), pose: Pose::planar(0.9, 0.9, -2.35) });
+        round_trip(PoseStamped {
+            header: Header::new(9, "map"),
+            pose: Pose::planar(0.9, 0.9, -2.35),
+        });
         round_trip(TfMessage {
             transforms: vec![TransformStamped {
                 header: Header::new(0, "base_link"),
                 child_frame_id: "laser".into(),
-                transform: Transform { translation: Vector3 { x: 0.3, y: 0.0, z: 0.2 }, rotation: Quaternion::from_yaw(0.01) },
+                transform: Transform {
+                    translation: Vector3 {
+                        x: 0.3,
+                        y: 0.0,
+                        z: 0.2,
+                    },
+                    rotation: Quaternion::from_yaw(0.01),
+                },
             }],
         });
-        round_trip(StringMsg { data: r#"{"event":"segment_end","segment":1}"#.into() });
+        round_trip(StringMsg {
+            data: r#"{"event":"segment_end","segment":1}"#.into(),
+        });
     }
 
     #[test]
@@ -417,7 +487,10 @@ mod tests {
 
     #[test]
     fn unknown_type_is_an_error() {
-        assert!(matches!(check_decodes("foo/msg/Bar", &[0, 1, 0, 0], "/x"), Err(IngestError::UnknownType { .. })));
+        assert!(matches!(
+            check_decodes("foo/msg/Bar", &[0, 1, 0, 0], "/x"),
+            Err(IngestError::UnknownType { .. })
+        ));
     }
 
     impl LaserScan {

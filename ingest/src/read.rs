@@ -112,7 +112,10 @@ pub struct Contents {
 impl Contents {
     /// The first Metadata record called `name`.
     pub fn metadata_named(&self, name: &str) -> Option<&BTreeMap<String, String>> {
-        self.metadata.iter().find(|(n, _)| n == name).map(|(_, m)| m)
+        self.metadata
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, m)| m)
     }
     pub fn attachment_named(&self, name: &str) -> Option<&AttachmentData> {
         self.attachments.iter().find(|a| a.name == name)
@@ -125,15 +128,22 @@ pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
     let len = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
     if len == 0 {
-        return Err(IngestError::NotMcap { path: path.to_path_buf() });
+        return Err(IngestError::NotMcap {
+            path: path.to_path_buf(),
+        });
     }
     // SAFETY: the map is only read. fieldcal never truncates a recording in place; another
     // program truncating the file while we read it would fault, which we accept as for any
     // memory-mapped reader (the mcap tools do the same).
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| IngestError::io(path, e))?;
     read_bytes(&map, visit).map_err(|e| match e {
-        IngestError::NotMcap { .. } => IngestError::NotMcap { path: path.to_path_buf() },
-        IngestError::McapWrite(source) => IngestError::Mcap { path: path.to_path_buf(), source },
+        IngestError::NotMcap { .. } => IngestError::NotMcap {
+            path: path.to_path_buf(),
+        },
+        IngestError::McapWrite(source) => IngestError::Mcap {
+            path: path.to_path_buf(),
+            source,
+        },
         other => other,
     })
 }
@@ -142,21 +152,30 @@ pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
 /// damage after the start magic is reported in [`ReadReport::damage`].
 pub fn read_bytes(buf: &[u8], visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
     if buf.len() < MAGIC.len() || &buf[..MAGIC.len()] != MAGIC {
-        return Err(IngestError::NotMcap { path: Default::default() });
+        return Err(IngestError::NotMcap {
+            path: Default::default(),
+        });
     }
     let mut reader = Reader::new(buf, visit);
     match summary_crc_ok(buf).then(|| mcap::Summary::read(buf)) {
-        Some(Ok(Some(summary))) if summary_usable(&summary) => match index_outside_file(&summary, buf.len()) {
-            None => reader.indexed(&summary),
-            // A summary that is not CRC-checked (CRC 0) can claim anything. The mcap crate's
-            // index readers add offset + length unchecked and slice with it, so such a summary
-            // is not used at all: the records it points at are found by the scan instead.
-            Some(why) => {
-                reader.linear();
-                let (start, len) = summary_section(buf);
-                reader.damage(start, len, format!("summary not used, {why}; read linearly"), None);
+        Some(Ok(Some(summary))) if summary_usable(&summary) => {
+            match index_outside_file(&summary, buf.len()) {
+                None => reader.indexed(&summary),
+                // A summary that is not CRC-checked (CRC 0) can claim anything. The mcap crate's
+                // index readers add offset + length unchecked and slice with it, so such a summary
+                // is not used at all: the records it points at are found by the scan instead.
+                Some(why) => {
+                    reader.linear();
+                    let (start, len) = summary_section(buf);
+                    reader.damage(
+                        start,
+                        len,
+                        format!("summary not used, {why}; read linearly"),
+                        None,
+                    );
+                }
             }
-        },
+        }
         _ => reader.linear(),
     }
     Ok(reader.finish())
@@ -184,8 +203,21 @@ fn index_outside_file(summary: &mcap::Summary, file_len: usize) -> Option<String
         .chunk_indexes
         .iter()
         .find_map(|c| outside("chunk index", c.chunk_start_offset, c.chunk_length))
-        .or_else(|| summary.metadata_indexes.iter().find_map(|m| outside(&format!("metadata index `{}`", m.name), m.offset, m.length)))
-        .or_else(|| summary.attachment_indexes.iter().find_map(|a| outside(&format!("attachment index `{}`", a.name), a.offset, a.length)))
+        .or_else(|| {
+            summary
+                .metadata_indexes
+                .iter()
+                .find_map(|m| outside(&format!("metadata index `{}`", m.name), m.offset, m.length))
+        })
+        .or_else(|| {
+            summary.attachment_indexes.iter().find_map(|a| {
+                outside(
+                    &format!("attachment index `{}`", a.name),
+                    a.offset,
+                    a.length,
+                )
+            })
+        })
 }
 
 /// Offset and length of the summary section (only called once [`summary_crc_ok`] has checked
@@ -265,38 +297,71 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
     }
 
     fn damage(&mut self, offset: usize, length: usize, reason: String, range: Option<(u64, u64)>) {
-        self.contents.report.damage.push(Damage { offset: offset as u64, length: length as u64, reason, message_time_range_ns: range });
+        self.contents.report.damage.push(Damage {
+            offset: offset as u64,
+            length: length as u64,
+            reason,
+            message_time_range_ns: range,
+        });
     }
 
     fn indexed(&mut self, summary: &mcap::Summary) {
         self.contents.report.mode = ReadMode::Indexed;
         self.contents.report.complete = true;
-        if let Some(Record::Header(h)) = self.record_at(MAGIC.len()).and_then(|(op, body)| mcap::parse_record(op, body).ok()) {
+        if let Some(Record::Header(h)) = self
+            .record_at(MAGIC.len())
+            .and_then(|(op, body)| mcap::parse_record(op, body).ok())
+        {
             self.contents.report.profile = h.profile;
             self.contents.report.library = h.library;
         }
         for ch in summary.channels.values() {
-            let (type_name, schema_encoding) = ch.schema.as_ref().map(|s| (s.name.clone(), s.encoding.clone())).unwrap_or_default();
+            let (type_name, schema_encoding) = ch
+                .schema
+                .as_ref()
+                .map(|s| (s.name.clone(), s.encoding.clone()))
+                .unwrap_or_default();
             self.contents.channels.insert(
                 ch.id,
-                ChannelInfo { id: ch.id, topic: ch.topic.clone(), type_name, schema_encoding, message_encoding: ch.message_encoding.clone() },
+                ChannelInfo {
+                    id: ch.id,
+                    topic: ch.topic.clone(),
+                    type_name,
+                    schema_encoding,
+                    message_encoding: ch.message_encoding.clone(),
+                },
             );
         }
         // read_bytes has checked every index against the file; check again here anyway, since
         // mcap::read::{metadata, attachment} panic on an index that does not fit.
         for idx in &summary.metadata_indexes {
             if span(idx.offset, idx.length, self.buf.len()).is_none() {
-                self.damage(idx.offset as usize, idx.length as usize, format!("metadata `{}`: index points outside the file", idx.name), None);
+                self.damage(
+                    idx.offset as usize,
+                    idx.length as usize,
+                    format!("metadata `{}`: index points outside the file", idx.name),
+                    None,
+                );
                 continue;
             }
             match mcap::read::metadata(self.buf, idx) {
                 Ok(m) => self.contents.metadata.push((m.name, m.metadata)),
-                Err(e) => self.damage(idx.offset as usize, idx.length as usize, format!("metadata `{}`: {e}", idx.name), None),
+                Err(e) => self.damage(
+                    idx.offset as usize,
+                    idx.length as usize,
+                    format!("metadata `{}`: {e}", idx.name),
+                    None,
+                ),
             }
         }
         for idx in &summary.attachment_indexes {
             if span(idx.offset, idx.length, self.buf.len()).is_none() {
-                self.damage(idx.offset as usize, idx.length as usize, format!("attachment `{}`: index points outside the file", idx.name), None);
+                self.damage(
+                    idx.offset as usize,
+                    idx.length as usize,
+                    format!("attachment `{}`: index points outside the file", idx.name),
+                    None,
+                );
                 continue;
             }
             match mcap::read::attachment(self.buf, idx) {
@@ -306,7 +371,12 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                     log_time_ns: a.log_time,
                     data: a.data.into_owned(),
                 }),
-                Err(e) => self.damage(idx.offset as usize, idx.length as usize, format!("attachment `{}`: {e}", idx.name), None),
+                Err(e) => self.damage(
+                    idx.offset as usize,
+                    idx.length as usize,
+                    format!("attachment `{}`: {e}", idx.name),
+                    None,
+                ),
             }
         }
         let mut chunks = summary.chunk_indexes.clone();
@@ -315,7 +385,12 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             let start = idx.chunk_start_offset as usize;
             match self.record_at(start) {
                 Some((op::CHUNK, body)) => self.chunk(start, body),
-                _ => self.damage(start, idx.chunk_length as usize, "chunk index points at no chunk record".into(), Some((idx.message_start_time, idx.message_end_time))),
+                _ => self.damage(
+                    start,
+                    idx.chunk_length as usize,
+                    "chunk index points at no chunk record".into(),
+                    Some((idx.message_start_time, idx.message_end_time)),
+                ),
             }
         }
     }
@@ -340,7 +415,12 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         let mut pos = MAGIC.len();
         while pos < buf.len() {
             if buf.len() - pos < 9 {
-                self.damage(pos, buf.len() - pos, "file ends inside a record header (truncated)".into(), None);
+                self.damage(
+                    pos,
+                    buf.len() - pos,
+                    "file ends inside a record header (truncated)".into(),
+                    None,
+                );
                 break;
             }
             let opcode = buf[pos];
@@ -356,7 +436,11 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                     None => {
                         let range = (opcode == op::CHUNK && buf.len() - pos >= 9 + 16)
                             .then(|| (le_u64(&buf[pos + 9..]), le_u64(&buf[pos + 17..])));
-                        let what = if opcode == op::CHUNK { "chunk" } else { "record" };
+                        let what = if opcode == op::CHUNK {
+                            "chunk"
+                        } else {
+                            "record"
+                        };
                         self.damage(pos, buf.len() - pos, format!("{what} (op 0x{opcode:02x}) runs past the end of the file (truncated): claims {claimed} bytes, {} left", buf.len() - pos - 9), range);
                         break;
                     }
@@ -365,7 +449,8 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             let next = pos + 9 + body.len();
             match opcode {
                 op::FOOTER => {
-                    self.contents.report.complete = buf.len() >= next + MAGIC.len() && &buf[next..next + MAGIC.len()] == MAGIC;
+                    self.contents.report.complete =
+                        buf.len() >= next + MAGIC.len() && &buf[next..next + MAGIC.len()] == MAGIC;
                     break;
                 }
                 op::CHUNK => self.chunk(pos, body),
@@ -395,13 +480,28 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             Ok(Record::Attachment { header, data, crc }) => {
                 let calc = crc32fast::hash(&body[..body.len().saturating_sub(4)]);
                 if crc != 0 && crc != calc {
-                    self.damage(pos, body.len() + 9, format!("attachment `{}`: CRC mismatch", header.name), None);
+                    self.damage(
+                        pos,
+                        body.len() + 9,
+                        format!("attachment `{}`: CRC mismatch", header.name),
+                        None,
+                    );
                 } else {
-                    self.contents.attachments.push(AttachmentData { name: header.name, media_type: header.media_type, log_time_ns: header.log_time, data: data.into_owned() });
+                    self.contents.attachments.push(AttachmentData {
+                        name: header.name,
+                        media_type: header.media_type,
+                        log_time_ns: header.log_time,
+                        data: data.into_owned(),
+                    });
                 }
             }
             Ok(record) => self.inner_record(record),
-            Err(e) => self.damage(pos, body.len() + 9, format!("record op 0x{opcode:02x} does not parse: {e}"), None),
+            Err(e) => self.damage(
+                pos,
+                body.len() + 9,
+                format!("record op 0x{opcode:02x} does not parse: {e}"),
+                None,
+            ),
         }
     }
 
@@ -409,11 +509,22 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
     fn inner_record(&mut self, record: Record<'_>) {
         match record {
             Record::Schema { header, .. } => {
-                self.schemas.insert(header.id, (header.name, header.encoding));
+                self.schemas
+                    .insert(header.id, (header.name, header.encoding));
             }
             Record::Channel(c) => {
-                let (type_name, schema_encoding) = self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
-                self.contents.channels.insert(c.id, ChannelInfo { id: c.id, topic: c.topic, type_name, schema_encoding, message_encoding: c.message_encoding });
+                let (type_name, schema_encoding) =
+                    self.schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                self.contents.channels.insert(
+                    c.id,
+                    ChannelInfo {
+                        id: c.id,
+                        topic: c.topic,
+                        type_name,
+                        schema_encoding,
+                        message_encoding: c.message_encoding,
+                    },
+                );
             }
             Record::Message { header, data } => self.emit(header, &data),
             _ => {}
@@ -424,7 +535,13 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         match self.contents.channels.get(&header.channel_id) {
             Some(channel) => {
                 self.contents.report.messages_read += 1;
-                (self.visit)(RawMessage { channel, sequence: header.sequence, log_time_ns: header.log_time, publish_time_ns: header.publish_time, data });
+                (self.visit)(RawMessage {
+                    channel,
+                    sequence: header.sequence,
+                    log_time_ns: header.log_time,
+                    publish_time_ns: header.publish_time,
+                    data,
+                });
             }
             None => self.contents.report.messages_without_channel += 1,
         }
@@ -436,12 +553,27 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         let (header, data) = match mcap::parse_record(op::CHUNK, body) {
             Ok(Record::Chunk { header, data }) => (header, data),
             Ok(_) => unreachable!("parse_record(CHUNK) yields a chunk"),
-            Err(e) => return self.damage(pos, body.len() + 9, format!("chunk header does not parse: {e}"), None),
+            Err(e) => {
+                return self.damage(
+                    pos,
+                    body.len() + 9,
+                    format!("chunk header does not parse: {e}"),
+                    None,
+                )
+            }
         };
         let range = Some((header.message_start_time, header.message_end_time));
         let data: &[u8] = &data;
         if header.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
-            return self.damage(pos, body.len() + 9, format!("chunk claims {} uncompressed bytes", header.uncompressed_size), range);
+            return self.damage(
+                pos,
+                body.len() + 9,
+                format!(
+                    "chunk claims {} uncompressed bytes",
+                    header.uncompressed_size
+                ),
+                range,
+            );
         }
         let mut scratch = std::mem::take(&mut self.scratch);
         let records: &[u8] = match header.compression.as_str() {
@@ -453,17 +585,35 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                     Ok(n) if n as u64 == header.uncompressed_size => &scratch[..],
                     Ok(n) => {
                         self.scratch = scratch;
-                        return self.damage(pos, body.len() + 9, format!("chunk decompressed to {n} bytes, header says {}", header.uncompressed_size), range);
+                        return self.damage(
+                            pos,
+                            body.len() + 9,
+                            format!(
+                                "chunk decompressed to {n} bytes, header says {}",
+                                header.uncompressed_size
+                            ),
+                            range,
+                        );
                     }
                     Err(e) => {
                         self.scratch = scratch;
-                        return self.damage(pos, body.len() + 9, format!("chunk does not decompress: {e}"), range);
+                        return self.damage(
+                            pos,
+                            body.len() + 9,
+                            format!("chunk does not decompress: {e}"),
+                            range,
+                        );
                     }
                 }
             }
             other => {
                 self.scratch = scratch;
-                return self.damage(pos, body.len() + 9, format!("chunk compression `{other}` is not supported (zstd or none)"), range);
+                return self.damage(
+                    pos,
+                    body.len() + 9,
+                    format!("chunk compression `{other}` is not supported (zstd or none)"),
+                    range,
+                );
             }
         };
         if header.uncompressed_crc != 0 && crc32fast::hash(records) != header.uncompressed_crc {
@@ -478,7 +628,9 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 break;
             }
             let len = le_u64(&records[p + 1..]) as usize;
-            let Some(end) = (p + 9).checked_add(len).filter(|&e| e <= records.len()) else { break };
+            let Some(end) = (p + 9).checked_add(len).filter(|&e| e <= records.len()) else {
+                break;
+            };
             match mcap::parse_record(records[p], &records[p + 9..end]) {
                 Ok(r) => parsed.push(r),
                 Err(_) => break,
@@ -486,7 +638,10 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             p = end;
         }
         if p != records.len() {
-            let reason = format!("chunk's inner records are damaged at byte {p} of {}", records.len());
+            let reason = format!(
+                "chunk's inner records are damaged at byte {p} of {}",
+                records.len()
+            );
             drop(parsed);
             self.scratch = scratch;
             return self.damage(pos, body.len() + 9, reason, range);
@@ -508,7 +663,8 @@ fn chunk_crc_ok(header: &mcap::records::ChunkHeader, data: &[u8]) -> bool {
         "zstd" => {
             let mut out = vec![0u8; header.uncompressed_size as usize];
             matches!(zstd_decompress(data, &mut out), Ok(n) if n as u64 == header.uncompressed_size)
-                && (header.uncompressed_crc == 0 || crc32fast::hash(&out) == header.uncompressed_crc)
+                && (header.uncompressed_crc == 0
+                    || crc32fast::hash(&out) == header.uncompressed_crc)
         }
         _ => false,
     }
@@ -529,8 +685,15 @@ mod tests {
     /// A recording of `n` odometry messages, flushed (one chunk) every `per_chunk`.
     fn recording(n: u64, per_chunk: u64) -> Vec<u8> {
         let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
-        w.write_trial_metadata(&TrialMetadata::new(TrialKind::new("odometry_runs").unwrap(), "r1", "t1", std::time::SystemTime::UNIX_EPOCH)).unwrap();
-        w.write_environment(&Environment::square_box(1.8), 0).unwrap();
+        w.write_trial_metadata(&TrialMetadata::new(
+            TrialKind::new("odometry_runs").unwrap(),
+            "r1",
+            "t1",
+            std::time::SystemTime::UNIX_EPOCH,
+        ))
+        .unwrap();
+        w.write_environment(&Environment::square_box(1.8), 0)
+            .unwrap();
         for i in 0..n {
             let mut o = Odometry::default();
             o.pose.pose.position.x = i as f64;
@@ -539,7 +702,8 @@ mod tests {
                 w.flush().unwrap();
             }
         }
-        w.write("/trial/events", 5000, &StringMsg { data: "x".into() }).unwrap();
+        w.write("/trial/events", 5000, &StringMsg { data: "x".into() })
+            .unwrap();
         w.finish().unwrap().into_inner()
     }
 
@@ -547,7 +711,14 @@ mod tests {
         let mut xs = Vec::new();
         let c = read_bytes(bytes, |m| {
             if m.channel.topic == "/odom" {
-                xs.push(Odometry::from_cdr(m.data, "/odom").unwrap().pose.pose.position.x as u64);
+                xs.push(
+                    Odometry::from_cdr(m.data, "/odom")
+                        .unwrap()
+                        .pose
+                        .pose
+                        .position
+                        .x as u64,
+                );
             }
         })
         .unwrap();
@@ -564,7 +735,14 @@ mod tests {
         assert_eq!(c.report.profile, "ros2");
         assert!(c.metadata_named("fieldcal.trial").is_some());
         assert!(c.attachment_named("environment.json").is_some());
-        assert_eq!(c.channels.values().find(|ch| ch.topic == "/odom").unwrap().type_name, "nav_msgs/msg/Odometry");
+        assert_eq!(
+            c.channels
+                .values()
+                .find(|ch| ch.topic == "/odom")
+                .unwrap()
+                .type_name,
+            "nav_msgs/msg/Odometry"
+        );
     }
 
     #[test]
@@ -577,8 +755,16 @@ mod tests {
             let (got, c) = xs(&bytes[..cut]);
             assert_eq!(c.report.mode, ReadMode::Linear);
             assert!(!c.report.complete);
-            assert_eq!(got, (0..got.len() as u64).collect::<Vec<_>>(), "cut {cut}: not a prefix");
-            assert!(got.len() % 10 == 0 || got.len() == 100, "cut {cut}: {} messages, not whole chunks", got.len());
+            assert_eq!(
+                got,
+                (0..got.len() as u64).collect::<Vec<_>>(),
+                "cut {cut}: not a prefix"
+            );
+            assert!(
+                got.len() % 10 == 0 || got.len() == 100,
+                "cut {cut}: {} messages, not whole chunks",
+                got.len()
+            );
         }
         // Cutting just the end magic still recovers everything.
         let (got, _) = xs(&bytes[..bytes.len() - 8]);
@@ -596,12 +782,20 @@ mod tests {
             let mut b = bytes.clone();
             let at = 8 + (rng as usize) % (b.len() - 16);
             b[at] ^= 1 << (rng % 8);
-            let Ok((got, c)) = std::panic::catch_unwind(|| xs(&b)) else { panic!("panic on flip at {at}") };
+            let Ok((got, c)) = std::panic::catch_unwind(|| xs(&b)) else {
+                panic!("panic on flip at {at}")
+            };
             // Whatever survives is correct, in order, and at most one chunk (10) is lost,
             // unless the flip hit the metadata/schema area shared by all.
-            assert!(got.windows(2).all(|w| w[0] < w[1]), "flip at {at}: out of order");
+            assert!(
+                got.windows(2).all(|w| w[0] < w[1]),
+                "flip at {at}: out of order"
+            );
             if got.len() < 90 {
-                assert!(!c.report.damage.is_empty() || c.report.messages_without_channel > 0, "flip at {at}: lost data silently");
+                assert!(
+                    !c.report.damage.is_empty() || c.report.messages_without_channel > 0,
+                    "flip at {at}: lost data silently"
+                );
             }
         }
     }
@@ -617,7 +811,10 @@ mod tests {
     /// `patch` rewrite the body of the first summary record with opcode `opcode`.
     fn crafted(mut bytes: Vec<u8>, opcode: u8, patch: impl FnOnce(&mut [u8])) -> Vec<u8> {
         let (f, summary_start) = footer_of(&bytes);
-        assert!(summary_start > 0 && summary_start < f, "the writer wrote a summary");
+        assert!(
+            summary_start > 0 && summary_start < f,
+            "the writer wrote a summary"
+        );
         bytes[f + 25..f + 29].copy_from_slice(&0u32.to_le_bytes());
         let mut p = summary_start;
         while p < f {
@@ -643,21 +840,59 @@ mod tests {
     fn assert_recovers(bytes: &[u8], n: u64) -> Contents {
         let (got, c) = xs(bytes);
         assert_eq!(got, (0..n).collect::<Vec<_>>(), "{:?}", c.report);
-        assert!(!c.report.is_intact(), "a summary pointing outside the file is damage: {:?}", c.report);
-        assert!(c.report.damage.iter().any(|d| d.reason.contains("outside the file")), "{:?}", c.report.damage);
+        assert!(
+            !c.report.is_intact(),
+            "a summary pointing outside the file is damage: {:?}",
+            c.report
+        );
+        assert!(
+            c.report
+                .damage
+                .iter()
+                .any(|d| d.reason.contains("outside the file")),
+            "{:?}",
+            c.report.damage
+        );
         // The records the bad index pointed at are still in the file and are found by the scan.
-        assert!(c.metadata_named("fieldcal.trial").is_some(), "{:?}", c.metadata);
-        assert!(c.attachment_named("environment.json").is_some(), "{:?}", c.attachments);
-        assert_eq!(c.channels.values().find(|ch| ch.topic == "/odom").unwrap().type_name, "nav_msgs/msg/Odometry");
+        assert!(
+            c.metadata_named("fieldcal.trial").is_some(),
+            "{:?}",
+            c.metadata
+        );
+        assert!(
+            c.attachment_named("environment.json").is_some(),
+            "{:?}",
+            c.attachments
+        );
+        assert_eq!(
+            c.channels
+                .values()
+                .find(|ch| ch.topic == "/odom")
+                .unwrap()
+                .type_name,
+            "nav_msgs/msg/Odometry"
+        );
         c
     }
 
     #[test]
     fn crafted_metadata_index_overflow_does_not_panic() {
         let good = recording(30, 10);
-        for (offset, length) in [(u64::MAX, 2), (u64::MAX - 8, 100), (16, u64::MAX), (u64::MAX, u64::MAX)] {
-            let bytes = crafted(good.clone(), op::METADATA_INDEX, set_offset_length(offset, length));
-            assert!(summary_crc_ok(&bytes), "CRC 0 means the summary is not checked");
+        for (offset, length) in [
+            (u64::MAX, 2),
+            (u64::MAX - 8, 100),
+            (16, u64::MAX),
+            (u64::MAX, u64::MAX),
+        ] {
+            let bytes = crafted(
+                good.clone(),
+                op::METADATA_INDEX,
+                set_offset_length(offset, length),
+            );
+            assert!(
+                summary_crc_ok(&bytes),
+                "CRC 0 means the summary is not checked"
+            );
             assert_recovers(&bytes, 30);
         }
     }
@@ -665,8 +900,17 @@ mod tests {
     #[test]
     fn crafted_attachment_index_overflow_does_not_panic() {
         let good = recording(30, 10);
-        for (offset, length) in [(u64::MAX, 2), (u64::MAX - 8, 100), (16, u64::MAX), (u64::MAX, u64::MAX)] {
-            let bytes = crafted(good.clone(), op::ATTACHMENT_INDEX, set_offset_length(offset, length));
+        for (offset, length) in [
+            (u64::MAX, 2),
+            (u64::MAX - 8, 100),
+            (16, u64::MAX),
+            (u64::MAX, u64::MAX),
+        ] {
+            let bytes = crafted(
+                good.clone(),
+                op::ATTACHMENT_INDEX,
+                set_offset_length(offset, length),
+            );
             assert_recovers(&bytes, 30);
         }
     }
@@ -677,7 +921,11 @@ mod tests {
         let good = recording(30, 10);
         let len = good.len() as u64;
         for (offset, length) in [(len - 4, 100), (len + 1000, 10), (8, len)] {
-            let bytes = crafted(good.clone(), op::METADATA_INDEX, set_offset_length(offset, length));
+            let bytes = crafted(
+                good.clone(),
+                op::METADATA_INDEX,
+                set_offset_length(offset, length),
+            );
             assert_recovers(&bytes, 30);
         }
     }
@@ -687,7 +935,11 @@ mod tests {
         let good = recording(30, 10);
         let len = good.len() as u64;
         for (offset, length) in [(len - 4, 100), (len + 1000, 10), (8, len)] {
-            let bytes = crafted(good.clone(), op::ATTACHMENT_INDEX, set_offset_length(offset, length));
+            let bytes = crafted(
+                good.clone(),
+                op::ATTACHMENT_INDEX,
+                set_offset_length(offset, length),
+            );
             assert_recovers(&bytes, 30);
         }
     }
@@ -697,7 +949,12 @@ mod tests {
         // ChunkIndex body: message_start_time u64 | message_end_time u64 | chunk_start_offset u64
         // | chunk_length u64 | ...
         let good = recording(30, 10);
-        for (offset, length) in [(u64::MAX, 2), (u64::MAX - 8, 100), (16, u64::MAX), (good.len() as u64 + 7, 10)] {
+        for (offset, length) in [
+            (u64::MAX, 2),
+            (u64::MAX - 8, 100),
+            (16, u64::MAX),
+            (good.len() as u64 + 7, 10),
+        ] {
             let bytes = crafted(good.clone(), op::CHUNK_INDEX, |body| {
                 body[16..24].copy_from_slice(&offset.to_le_bytes());
                 body[24..32].copy_from_slice(&length.to_le_bytes());
@@ -712,17 +969,34 @@ mod tests {
         // statistics (no messages, so no chunk indexes) and a metadata index claiming
         // offset u64::MAX.
         let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
-        w.write_metadata("m", BTreeMap::from([("k".to_string(), "v".to_string())])).unwrap();
+        w.write_metadata("m", BTreeMap::from([("k".to_string(), "v".to_string())]))
+            .unwrap();
         let good = w.finish().unwrap().into_inner();
         let c = read_bytes(&good, |_| {}).unwrap();
         assert_eq!(c.report.mode, ReadMode::Indexed, "{:?}", c.report);
         assert!(c.report.is_intact());
         for (offset, length) in [(u64::MAX, 2), (16, u64::MAX), (good.len() as u64, 1)] {
-            let bytes = crafted(good.clone(), op::METADATA_INDEX, set_offset_length(offset, length));
+            let bytes = crafted(
+                good.clone(),
+                op::METADATA_INDEX,
+                set_offset_length(offset, length),
+            );
             let c = read_bytes(&bytes, |_| {}).unwrap();
             assert_eq!(c.report.messages_read, 0);
-            assert!(c.report.damage.iter().any(|d| d.reason.contains("outside the file")), "{:?}", c.report.damage);
-            assert_eq!(c.metadata_named("m").and_then(|m| m.get("k")).map(String::as_str), Some("v"));
+            assert!(
+                c.report
+                    .damage
+                    .iter()
+                    .any(|d| d.reason.contains("outside the file")),
+                "{:?}",
+                c.report.damage
+            );
+            assert_eq!(
+                c.metadata_named("m")
+                    .and_then(|m| m.get("k"))
+                    .map(String::as_str),
+                Some("v")
+            );
         }
     }
 
@@ -730,16 +1004,33 @@ mod tests {
     fn in_range_but_wrong_index_is_reported_not_fatal() {
         // In bounds but pointing at the wrong record: still indexed, reported as before.
         let good = recording(30, 10);
-        let bytes = crafted(good, op::METADATA_INDEX, set_offset_length(MAGIC.len() as u64, 10));
+        let bytes = crafted(
+            good,
+            op::METADATA_INDEX,
+            set_offset_length(MAGIC.len() as u64, 10),
+        );
         let (got, c) = xs(&bytes);
         assert_eq!(got, (0..30).collect::<Vec<_>>());
         assert_eq!(c.report.mode, ReadMode::Indexed);
-        assert!(c.report.damage.iter().any(|d| d.reason.starts_with("metadata `fieldcal.trial`")), "{:?}", c.report.damage);
+        assert!(
+            c.report
+                .damage
+                .iter()
+                .any(|d| d.reason.starts_with("metadata `fieldcal.trial`")),
+            "{:?}",
+            c.report.damage
+        );
     }
 
     #[test]
     fn not_mcap_is_a_clear_error() {
-        assert!(matches!(read_bytes(b"hello world, not a recording", |_| {}), Err(IngestError::NotMcap { .. })));
-        assert!(matches!(read_bytes(b"", |_| {}), Err(IngestError::NotMcap { .. })));
+        assert!(matches!(
+            read_bytes(b"hello world, not a recording", |_| {}),
+            Err(IngestError::NotMcap { .. })
+        ));
+        assert!(matches!(
+            read_bytes(b"", |_| {}),
+            Err(IngestError::NotMcap { .. })
+        ));
     }
 }

@@ -37,8 +37,15 @@ pub struct Envelope {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Item {
     Message(Envelope),
-    Metadata { name: String, map: BTreeMap<String, String> },
-    Attachment { name: String, media_type: String, data: Vec<u8> },
+    Metadata {
+        name: String,
+        map: BTreeMap<String, String>,
+    },
+    Attachment {
+        name: String,
+        media_type: String,
+        data: Vec<u8>,
+    },
 }
 
 /// Where items come from. `run` returns when the source is exhausted or `stop` is set.
@@ -81,9 +88,18 @@ impl Status {
     pub fn line(&self, rates_hz: &BTreeMap<String, f64>) -> String {
         let mut s = format!("{:>6.1}s", self.elapsed_s);
         for (topic, t) in &self.topics {
-            s.push_str(&format!("  {topic} {} ({:.0} Hz)", t.written, rates_hz.get(topic).copied().unwrap_or(0.0)));
+            s.push_str(&format!(
+                "  {topic} {} ({:.0} Hz)",
+                t.written,
+                rates_hz.get(topic).copied().unwrap_or(0.0)
+            ));
         }
-        s.push_str(&format!("  | {:.2} MB written | dropped {} | queue {}", self.bytes_written as f64 / 1e6, self.dropped(), self.queue_len));
+        s.push_str(&format!(
+            "  | {:.2} MB written | dropped {} | queue {}",
+            self.bytes_written as f64 / 1e6,
+            self.dropped(),
+            self.queue_len
+        ));
         if self.frame_errors > 0 {
             s.push_str(&format!(" | frame errors {}", self.frame_errors));
         }
@@ -100,7 +116,10 @@ pub struct Sink {
 }
 
 fn now_ns() -> u64 {
-    SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
 }
 
 impl Sink {
@@ -172,7 +191,11 @@ impl RecorderOptions {
         if self.split_bytes.is_none() && self.split_duration.is_none() {
             return self.out.clone();
         }
-        let stem = self.out.file_stem().and_then(|s| s.to_str()).unwrap_or("recording");
+        let stem = self
+            .out
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("recording");
         let dir = self.out.parent().unwrap_or(Path::new(""));
         dir.join(format!("{stem}_{part:03}.mcap"))
     }
@@ -189,17 +212,37 @@ struct Output {
 
 /// Record from `source` until it ends or `stop` is set. `on_status` is called about once a
 /// second and once at the end. Returns the final status.
-pub fn record(mut source: Box<dyn Source>, opts: &RecorderOptions, stop: Arc<AtomicBool>, mut on_status: impl FnMut(&Status)) -> Result<Status> {
+pub fn record(
+    mut source: Box<dyn Source>,
+    opts: &RecorderOptions,
+    stop: Arc<AtomicBool>,
+    mut on_status: impl FnMut(&Status),
+) -> Result<Status> {
     if opts.flush_interval > Duration::from_secs(1) {
-        return Err(IngestError::Recorder("flush interval above 1 s breaks the crash-safety promise".into()));
+        return Err(IngestError::Recorder(
+            "flush interval above 1 s breaks the crash-safety promise".into(),
+        ));
     }
     let (tx, rx) = bounded::<(u64, Item)>(opts.queue_capacity.max(1));
     let status = Arc::new(Mutex::new(Status::default()));
-    let sink = Sink { tx, status: status.clone(), block_timeout: opts.block_timeout };
+    let sink = Sink {
+        tx,
+        status: status.clone(),
+        block_timeout: opts.block_timeout,
+    };
     let started = Instant::now();
-    let mut out = Output { writer: None, part: 0, opened_at: started, bytes_before: 0, header_items: Vec::new() };
+    let mut out = Output {
+        writer: None,
+        part: 0,
+        opened_at: started,
+        bytes_before: 0,
+        header_items: Vec::new(),
+    };
     if let Some(md) = &opts.metadata {
-        out.header_items.push(Item::Metadata { name: METADATA_NAME.into(), map: md.to_map() });
+        out.header_items.push(Item::Metadata {
+            name: METADATA_NAME.into(),
+            map: md.to_map(),
+        });
     }
     open_part(opts, &mut out, &status)?;
 
@@ -217,7 +260,9 @@ pub fn record(mut source: Box<dyn Source>, opts: &RecorderOptions, stop: Arc<Ato
     // Whatever happened, stop the source and close the file cleanly.
     stop.store(true, Ordering::SeqCst);
     while rx.try_recv().is_ok() {}
-    let source_result = source_thread.join().map_err(|_| IngestError::Recorder("source thread panicked".into()))?;
+    let source_result = source_thread
+        .join()
+        .map_err(|_| IngestError::Recorder("source thread panicked".into()))?;
     if let Some(w) = out.writer.take() {
         w.finish()?;
     }
@@ -251,10 +296,18 @@ fn open_part(opts: &RecorderOptions, out: &mut Output, status: &Mutex<Status>) -
     Ok(())
 }
 
-fn write_item(w: &mut TrialWriter<std::io::BufWriter<std::fs::File>>, item: &Item, log_time_ns: u64) -> Result<()> {
+fn write_item(
+    w: &mut TrialWriter<std::io::BufWriter<std::fs::File>>,
+    item: &Item,
+    log_time_ns: u64,
+) -> Result<()> {
     match item {
         Item::Metadata { name, map } => w.write_metadata(name, map.clone()),
-        Item::Attachment { name, media_type, data } => w.attach(name, media_type, data, log_time_ns),
+        Item::Attachment {
+            name,
+            media_type,
+            data,
+        } => w.attach(name, media_type, data, log_time_ns),
         Item::Message(e) => {
             let id = w.channel(&e.topic, &e.type_name)?;
             w.write_raw(id, log_time_ns, e.stamp_ns, &e.data)
@@ -273,7 +326,10 @@ fn drain(
     let mut last_flush = Instant::now();
     let mut last_status = Instant::now();
     loop {
-        let wait = opts.flush_interval.saturating_sub(last_flush.elapsed()).max(Duration::from_millis(1));
+        let wait = opts
+            .flush_interval
+            .saturating_sub(last_flush.elapsed())
+            .max(Duration::from_millis(1));
         match rx.recv_timeout(wait) {
             Ok((log_time_ns, item)) => {
                 let w = out.writer.as_mut().expect("a part is open while draining");
@@ -281,7 +337,15 @@ fn drain(
                     Item::Message(e) => {
                         // CDR payloads start with an encapsulation header: 00 01 (LE) or 00 00 (BE).
                         let valid_header = e.data.len() >= 4 && e.data[0] == 0 && e.data[1] <= 1;
-                        let res = if valid_header { write_item(w, &item, log_time_ns) } else { Err(IngestError::Decode { topic: e.topic.clone(), type_name: e.type_name.clone(), reason: "payload has no CDR encapsulation header".into() }) };
+                        let res = if valid_header {
+                            write_item(w, &item, log_time_ns)
+                        } else {
+                            Err(IngestError::Decode {
+                                topic: e.topic.clone(),
+                                type_name: e.type_name.clone(),
+                                reason: "payload has no CDR encapsulation header".into(),
+                            })
+                        };
                         let mut st = status.lock().expect("status lock");
                         let t = st.topics.entry(e.topic.clone()).or_default();
                         match res {
@@ -289,7 +353,11 @@ fn drain(
                                 t.written += 1;
                                 t.bytes += e.data.len() as u64;
                             }
-                            Err(err @ (IngestError::UnknownType { .. } | IngestError::Decode { .. } | IngestError::Recorder(_))) => {
+                            Err(
+                                err @ (IngestError::UnknownType { .. }
+                                | IngestError::Decode { .. }
+                                | IngestError::Recorder(_)),
+                            ) => {
                                 t.rejected += 1;
                                 st.last_problem = Some(err.to_string());
                             }
@@ -314,7 +382,10 @@ fn drain(
             w.flush()?;
             last_flush = Instant::now();
             let part_bytes = w.bytes_written();
-            let split = opts.split_bytes.is_some_and(|b| part_bytes >= b) || opts.split_duration.is_some_and(|d| out.opened_at.elapsed() >= d);
+            let split = opts.split_bytes.is_some_and(|b| part_bytes >= b)
+                || opts
+                    .split_duration
+                    .is_some_and(|d| out.opened_at.elapsed() >= d);
             if split {
                 open_part(opts, out, status)?;
             }
@@ -324,7 +395,8 @@ fn drain(
             let snapshot = {
                 let mut st = status.lock().expect("status lock");
                 st.elapsed_s = started.elapsed().as_secs_f64();
-                st.bytes_written = out.bytes_before + out.writer.as_ref().map(|w| w.bytes_written()).unwrap_or(0);
+                st.bytes_written =
+                    out.bytes_before + out.writer.as_ref().map(|w| w.bytes_written()).unwrap_or(0);
                 st.queue_len = rx.len();
                 st.clone()
             };
@@ -342,13 +414,22 @@ pub struct TcpSource {
 
 impl TcpSource {
     pub fn bind(addr: &str) -> Result<Self> {
-        let addrs: Vec<_> = addr.to_socket_addrs().map_err(|e| IngestError::Recorder(format!("tcp:{addr}: {e}")))?.collect();
-        let listener = TcpListener::bind(&addrs[..]).map_err(|e| IngestError::Recorder(format!("tcp:{addr}: cannot listen: {e}")))?;
+        let addrs: Vec<_> = addr
+            .to_socket_addrs()
+            .map_err(|e| IngestError::Recorder(format!("tcp:{addr}: {e}")))?
+            .collect();
+        let listener = TcpListener::bind(&addrs[..])
+            .map_err(|e| IngestError::Recorder(format!("tcp:{addr}: cannot listen: {e}")))?;
         listener.set_nonblocking(true)?;
-        Ok(TcpSource { listener, stop_after_end: false })
+        Ok(TcpSource {
+            listener,
+            stop_after_end: false,
+        })
     }
     pub fn local_addr(&self) -> std::net::SocketAddr {
-        self.listener.local_addr().expect("bound listener has an address")
+        self.listener
+            .local_addr()
+            .expect("bound listener has an address")
     }
 }
 
@@ -360,7 +441,9 @@ impl Source for TcpSource {
     fn run(&mut self, sink: &Sink, stop: &AtomicBool) -> Result<()> {
         let ended = Arc::new(AtomicBool::new(false));
         std::thread::scope(|scope| {
-            while !(stop.load(Ordering::SeqCst) || self.stop_after_end && ended.load(Ordering::SeqCst)) {
+            while !(stop.load(Ordering::SeqCst)
+                || self.stop_after_end && ended.load(Ordering::SeqCst))
+            {
                 match self.listener.accept() {
                     Ok((stream, peer)) => {
                         let sink = sink.clone();
@@ -371,7 +454,9 @@ impl Source for TcpSource {
                             }
                         });
                     }
-                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        std::thread::sleep(Duration::from_millis(20))
+                    }
                     Err(e) => sink.problem(format!("accept: {e}")),
                 }
             }
@@ -380,7 +465,12 @@ impl Source for TcpSource {
     }
 }
 
-fn serve_bridge(mut stream: TcpStream, sink: &Sink, stop: &AtomicBool, ended: &AtomicBool) -> Result<()> {
+fn serve_bridge(
+    mut stream: TcpStream,
+    sink: &Sink,
+    stop: &AtomicBool,
+    ended: &AtomicBool,
+) -> Result<()> {
     stream.set_nonblocking(false)?;
     stream.set_read_timeout(Some(Duration::from_millis(100)))?;
     let mut decoder = FrameDecoder::new();
@@ -392,24 +482,52 @@ fn serve_bridge(mut stream: TcpStream, sink: &Sink, stop: &AtomicBool, ended: &A
         match stream.read(&mut buf) {
             Ok(0) => {
                 if decoder.pending() > 0 {
-                    sink.problem(format!("connection closed inside a frame ({} bytes pending)", decoder.pending()));
+                    sink.problem(format!(
+                        "connection closed inside a frame ({} bytes pending)",
+                        decoder.pending()
+                    ));
                 }
                 return Ok(());
             }
             Ok(n) => decoder.push(&buf[..n]),
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                continue
+            }
             Err(e) => return Err(e.into()),
         }
         while let Some(frame) = decoder.next_frame() {
             match frame {
-                Ok(Frame::Message { topic, type_name, stamp_ns, data }) => {
-                    sink.send(Item::Message(Envelope { topic, type_name, stamp_ns, data }));
+                Ok(Frame::Message {
+                    topic,
+                    type_name,
+                    stamp_ns,
+                    data,
+                }) => {
+                    sink.send(Item::Message(Envelope {
+                        topic,
+                        type_name,
+                        stamp_ns,
+                        data,
+                    }));
                 }
                 Ok(Frame::Metadata { name, map }) => {
                     sink.send(Item::Metadata { name, map });
                 }
-                Ok(Frame::Attachment { name, media_type, data }) => {
-                    sink.send(Item::Attachment { name, media_type, data });
+                Ok(Frame::Attachment {
+                    name,
+                    media_type,
+                    data,
+                }) => {
+                    sink.send(Item::Attachment {
+                        name,
+                        media_type,
+                        data,
+                    });
                 }
                 Ok(Frame::End) => {
                     ended.store(true, Ordering::SeqCst);
@@ -442,7 +560,9 @@ impl<I: Iterator<Item = Item> + Send> Source for ItemSource<I> {
             }
             if let (Item::Message(e), true) = (&item, self.speed > 0.0) {
                 let t0 = *first_stamp.get_or_insert(e.stamp_ns);
-                let due = Duration::from_secs_f64(e.stamp_ns.saturating_sub(t0) as f64 * 1e-9 / self.speed);
+                let due = Duration::from_secs_f64(
+                    e.stamp_ns.saturating_sub(t0) as f64 * 1e-9 / self.speed,
+                );
                 while let Some(wait) = due.checked_sub(start.elapsed()) {
                     if stop.load(Ordering::SeqCst) {
                         return Ok(());

@@ -96,8 +96,17 @@ mod tests {
     #[test]
     fn odometry_definition_has_every_dependency_once() {
         let text = full_definition("nav_msgs/msg/Odometry").unwrap();
-        for dep in ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Pose", "geometry_msgs/Twist"] {
-            assert_eq!(text.matches(&format!("MSG: {dep}\n")).count(), 1, "{dep} in\n{text}");
+        for dep in [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Pose",
+            "geometry_msgs/Twist",
+        ] {
+            assert_eq!(
+                text.matches(&format!("MSG: {dep}\n")).count(),
+                1,
+                "{dep} in\n{text}"
+            );
         }
         assert!(text.starts_with("std_msgs/Header header\n"));
         assert!(text.contains(&format!("\n{}\nMSG: ", "=".repeat(80))));

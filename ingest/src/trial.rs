@@ -44,11 +44,14 @@ impl TrialKind {
         let ok = !s.is_empty()
             && s.len() <= Self::MAX_LEN
             && s.as_bytes()[0].is_ascii_lowercase()
-            && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
+            && s.bytes()
+                .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_');
         if ok {
             Ok(TrialKind(s.to_string()))
         } else {
-            Err(IngestError::UnknownKind(s.chars().take(Self::MAX_LEN).collect()))
+            Err(IngestError::UnknownKind(
+                s.chars().take(Self::MAX_LEN).collect(),
+            ))
         }
     }
 
@@ -97,8 +100,10 @@ pub struct TrialMetadata {
 }
 
 fn parse_time(field: &str, value: &str) -> Result<SystemTime> {
-    humantime::parse_rfc3339_weak(value)
-        .map_err(|e| IngestError::Metadata { field: field.to_string(), reason: format!("`{value}` is not RFC 3339: {e}") })
+    humantime::parse_rfc3339_weak(value).map_err(|e| IngestError::Metadata {
+        field: field.to_string(),
+        reason: format!("`{value}` is not RFC 3339: {e}"),
+    })
 }
 
 /// RFC 3339 with nanoseconds, UTC.
@@ -131,7 +136,11 @@ impl TrialMetadata {
         if let Some(t) = self.laser_powered_at {
             m.insert("laser_powered_at".into(), format_time(t));
         }
-        for (k, v) in [("site", &self.site), ("operator", &self.operator), ("notes", &self.notes)] {
+        for (k, v) in [
+            ("site", &self.site),
+            ("operator", &self.operator),
+            ("notes", &self.notes),
+        ] {
             if let Some(v) = v {
                 m.insert(k.into(), v.clone());
             }
@@ -142,11 +151,19 @@ impl TrialMetadata {
     /// Parse the metadata map; errors name the offending key.
     pub fn from_map(m: &BTreeMap<String, String>) -> Result<Self> {
         let get = |k: &str| {
-            m.get(k).filter(|v| !v.is_empty()).ok_or_else(|| IngestError::Metadata { field: k.into(), reason: "required key is missing or empty".into() })
+            m.get(k)
+                .filter(|v| !v.is_empty())
+                .ok_or_else(|| IngestError::Metadata {
+                    field: k.into(),
+                    reason: "required key is missing or empty".into(),
+                })
         };
         let format = get("format")?;
         if format != FORMAT_V1 {
-            return Err(IngestError::Metadata { field: "format".into(), reason: format!("`{format}` is not `{FORMAT_V1}`") });
+            return Err(IngestError::Metadata {
+                field: "format".into(),
+                reason: format!("`{format}` is not `{FORMAT_V1}`"),
+            });
         }
         let kind: TrialKind = get("kind")?.parse()?;
         Ok(TrialMetadata {
@@ -154,7 +171,10 @@ impl TrialMetadata {
             robot: get("robot")?.clone(),
             trial_id: get("trial_id")?.clone(),
             started_at: parse_time("started_at", get("started_at")?)?,
-            laser_powered_at: m.get("laser_powered_at").map(|v| parse_time("laser_powered_at", v)).transpose()?,
+            laser_powered_at: m
+                .get("laser_powered_at")
+                .map(|v| parse_time("laser_powered_at", v))
+                .transpose()?,
             site: m.get("site").cloned(),
             operator: m.get("operator").cloned(),
             notes: m.get("notes").cloned(),
@@ -184,15 +204,22 @@ pub struct Environment {
 impl Environment {
     /// Parse and check: frame is `map`, every wall has finite end points and non-zero length.
     pub fn from_json(bytes: &[u8]) -> Result<Self> {
-        let env: Environment = serde_json::from_slice(bytes).map_err(|e| IngestError::Environment(e.to_string()))?;
+        let env: Environment =
+            serde_json::from_slice(bytes).map_err(|e| IngestError::Environment(e.to_string()))?;
         if env.frame != "map" {
-            return Err(IngestError::Environment(format!("field `frame` is `{}`, expected `map`", env.frame)));
+            return Err(IngestError::Environment(format!(
+                "field `frame` is `{}`, expected `map`",
+                env.frame
+            )));
         }
         for (i, w) in env.walls.iter().enumerate() {
             let finite = w.a.iter().chain(w.b.iter()).all(|v| v.is_finite());
             let len = ((w.a[0] - w.b[0]).powi(2) + (w.a[1] - w.b[1]).powi(2)).sqrt();
             if !finite || len < 1e-9 {
-                return Err(IngestError::Environment(format!("walls[{i}] (`{}`): end points must be finite and distinct", w.id)));
+                return Err(IngestError::Environment(format!(
+                    "walls[{i}] (`{}`): end points must be finite and distinct",
+                    w.id
+                )));
             }
         }
         Ok(env)
@@ -206,7 +233,11 @@ impl Environment {
     /// The 1.80 m square box of the DTU laser protocol, corner at the origin.
     pub fn square_box(edge_m: f64) -> Self {
         let e = edge_m;
-        let wall = |id: &str, a: [f64; 2], b: [f64; 2]| Wall { id: id.into(), a, b };
+        let wall = |id: &str, a: [f64; 2], b: [f64; 2]| Wall {
+            id: id.into(),
+            a,
+            b,
+        };
         Environment {
             frame: "map".into(),
             walls: vec![
@@ -276,7 +307,9 @@ impl TrialEvent {
     }
     pub fn segment(&self) -> u32 {
         match self {
-            TrialEvent::SegmentStart { segment, .. } | TrialEvent::SegmentEnd { segment } => *segment,
+            TrialEvent::SegmentStart { segment, .. } | TrialEvent::SegmentEnd { segment } => {
+                *segment
+            }
         }
     }
     pub fn to_json(&self) -> String {
@@ -293,31 +326,60 @@ mod tests {
 
     #[test]
     fn metadata_round_trips_and_names_bad_fields() {
-        let mut md = TrialMetadata::new(TrialKind::new("some_kind").unwrap(), "dtu-field-1", "t1", SystemTime::UNIX_EPOCH);
+        let mut md = TrialMetadata::new(
+            TrialKind::new("some_kind").unwrap(),
+            "dtu-field-1",
+            "t1",
+            SystemTime::UNIX_EPOCH,
+        );
         md.site = Some("DTU".into());
         let back = TrialMetadata::from_map(&md.to_map()).unwrap();
         assert_eq!(back, md);
         let mut m = md.to_map();
         m.insert("kind".into(), "Juggling!".into());
-        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::UnknownKind(k)) if k == "Juggling!"));
+        assert!(
+            matches!(TrialMetadata::from_map(&m), Err(IngestError::UnknownKind(k)) if k == "Juggling!")
+        );
         for bad in ["", "9lives", "a-b", "laser box", &"k".repeat(65)] {
             assert!(TrialKind::new(bad).is_err(), "{bad:?}");
         }
-        assert_eq!(TrialKind::new("marker_sphere2").unwrap().as_str(), "marker_sphere2");
+        assert_eq!(
+            TrialKind::new("marker_sphere2").unwrap().as_str(),
+            "marker_sphere2"
+        );
         let mut m = md.to_map();
         m.remove("robot");
-        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::Metadata { field, .. }) if field == "robot"));
+        assert!(
+            matches!(TrialMetadata::from_map(&m), Err(IngestError::Metadata { field, .. }) if field == "robot")
+        );
         let mut m = md.to_map();
         m.insert("started_at".into(), "yesterday".into());
-        assert!(matches!(TrialMetadata::from_map(&m), Err(IngestError::Metadata { field, .. }) if field == "started_at"));
+        assert!(
+            matches!(TrialMetadata::from_map(&m), Err(IngestError::Metadata { field, .. }) if field == "started_at")
+        );
     }
 
     #[test]
     fn events_parse_as_the_format_writes_them() {
         let e = TrialEvent::from_json(r#"{"event": "segment_start", "segment": 3, "direction": "forward", "commanded_m": 7.0, "path": "straight", "label": "p1"}"#).unwrap();
         match &e {
-            TrialEvent::SegmentStart { segment, direction, commanded_m, path, extra, .. } => {
-                assert_eq!((*segment, *direction, *commanded_m, *path), (3, Some(Direction::Forward), Some(7.0), Some(PathType::Straight)));
+            TrialEvent::SegmentStart {
+                segment,
+                direction,
+                commanded_m,
+                path,
+                extra,
+                ..
+            } => {
+                assert_eq!(
+                    (*segment, *direction, *commanded_m, *path),
+                    (
+                        3,
+                        Some(Direction::Forward),
+                        Some(7.0),
+                        Some(PathType::Straight)
+                    )
+                );
                 assert_eq!(extra["label"], "p1");
             }
             _ => panic!("wrong variant"),
@@ -331,6 +393,9 @@ mod tests {
         let env = Environment::square_box(1.8);
         assert_eq!(Environment::from_json(&env.to_json()).unwrap(), env);
         assert!(Environment::from_json(br#"{"frame": "odom", "walls": []}"#).is_err());
-        assert!(Environment::from_json(br#"{"frame": "map", "walls": [{"id": "w", "a": [1, 1], "b": [1, 1]}]}"#).is_err());
+        assert!(Environment::from_json(
+            br#"{"frame": "map", "walls": [{"id": "w", "a": [1, 1], "b": [1, 1]}]}"#
+        )
+        .is_err());
     }
 }

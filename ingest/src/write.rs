@@ -24,7 +24,10 @@ pub struct WriterOptions {
 
 impl Default for WriterOptions {
     fn default() -> Self {
-        WriterOptions { chunk_size_bytes: 4 * 1024 * 1024, zstd: true }
+        WriterOptions {
+            chunk_size_bytes: 4 * 1024 * 1024,
+            zstd: true,
+        }
     }
 }
 
@@ -71,14 +74,27 @@ impl TrialWriter<BufWriter<File>> {
 impl<W: Write + Seek> TrialWriter<W> {
     pub fn new(w: W, options: &WriterOptions) -> Result<Self> {
         let bytes = Arc::new(AtomicU64::new(0));
-        let compression = if options.zstd { Some(mcap::Compression::Zstd) } else { None };
+        let compression = if options.zstd {
+            Some(mcap::Compression::Zstd)
+        } else {
+            None
+        };
         let inner = mcap::WriteOptions::new()
             .profile("ros2")
             .library(concat!("fieldcal ", env!("CARGO_PKG_VERSION")))
             .compression(compression)
             .chunk_size(Some(options.chunk_size_bytes))
-            .create(Counting { inner: w, bytes: bytes.clone() })?;
-        Ok(TrialWriter { inner, channels: HashMap::new(), sequences: HashMap::new(), messages: 0, bytes })
+            .create(Counting {
+                inner: w,
+                bytes: bytes.clone(),
+            })?;
+        Ok(TrialWriter {
+            inner,
+            channels: HashMap::new(),
+            sequences: HashMap::new(),
+            messages: 0,
+            bytes,
+        })
     }
 
     /// Write the `fieldcal.trial` Metadata record.
@@ -88,17 +104,31 @@ impl<W: Write + Seek> TrialWriter<W> {
 
     /// Write any Metadata record.
     pub fn write_metadata(&mut self, name: &str, map: BTreeMap<String, String>) -> Result<()> {
-        self.inner.write_metadata(&mcap::records::Metadata { name: name.to_string(), metadata: map })?;
+        self.inner.write_metadata(&mcap::records::Metadata {
+            name: name.to_string(),
+            metadata: map,
+        })?;
         Ok(())
     }
 
     /// Attach `environment.json`.
     pub fn write_environment(&mut self, env: &Environment, log_time_ns: u64) -> Result<()> {
-        self.attach(ENVIRONMENT_ATTACHMENT, "application/json", &env.to_json(), log_time_ns)
+        self.attach(
+            ENVIRONMENT_ATTACHMENT,
+            "application/json",
+            &env.to_json(),
+            log_time_ns,
+        )
     }
 
     /// Write any Attachment record.
-    pub fn attach(&mut self, name: &str, media_type: &str, data: &[u8], log_time_ns: u64) -> Result<()> {
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        data: &[u8],
+        log_time_ns: u64,
+    ) -> Result<()> {
         // create_time = log_time keeps simulated recordings byte-for-byte reproducible.
         self.inner.attach(&mcap::Attachment {
             log_time: log_time_ns,
@@ -121,19 +151,37 @@ impl<W: Write + Seek> TrialWriter<W> {
             }
             return Ok(*id);
         }
-        let text = schema::full_definition(type_name)
-            .ok_or_else(|| IngestError::UnknownType { topic: topic.to_string(), type_name: type_name.to_string() })?;
-        let schema_id = self.inner.add_schema(type_name, "ros2msg", text.as_bytes())?;
-        let id = self.inner.add_channel(schema_id, topic, "cdr", &BTreeMap::new())?;
-        self.channels.insert(topic.to_string(), (id, type_name.to_string()));
+        let text = schema::full_definition(type_name).ok_or_else(|| IngestError::UnknownType {
+            topic: topic.to_string(),
+            type_name: type_name.to_string(),
+        })?;
+        let schema_id = self
+            .inner
+            .add_schema(type_name, "ros2msg", text.as_bytes())?;
+        let id = self
+            .inner
+            .add_channel(schema_id, topic, "cdr", &BTreeMap::new())?;
+        self.channels
+            .insert(topic.to_string(), (id, type_name.to_string()));
         Ok(id)
     }
 
     /// Write already-serialised CDR bytes.
-    pub fn write_raw(&mut self, channel_id: u16, log_time_ns: u64, publish_time_ns: u64, data: &[u8]) -> Result<()> {
+    pub fn write_raw(
+        &mut self,
+        channel_id: u16,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        data: &[u8],
+    ) -> Result<()> {
         let seq = self.sequences.entry(channel_id).or_insert(0);
         *seq = seq.wrapping_add(1);
-        let header = mcap::records::MessageHeader { channel_id, sequence: *seq, log_time: log_time_ns, publish_time: publish_time_ns };
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: *seq,
+            log_time: log_time_ns,
+            publish_time: publish_time_ns,
+        };
         self.inner.write_to_known_channel(&header, data)?;
         self.messages += 1;
         Ok(())
@@ -185,14 +233,22 @@ pub struct WriteSummary {
 
 /// Write recorder items to a finished recording with log time = stamp (simulations and
 /// replays). Items keep their order; unknown types are an error naming the topic.
-pub fn write_items(path: &Path, items: impl IntoIterator<Item = crate::record::Item>, options: &WriterOptions) -> Result<WriteSummary> {
+pub fn write_items(
+    path: &Path,
+    items: impl IntoIterator<Item = crate::record::Item>,
+    options: &WriterOptions,
+) -> Result<WriteSummary> {
     use crate::record::Item;
     let mut w = TrialWriter::create(path, options)?;
     let mut last_stamp = 0;
     for item in items {
         match item {
             Item::Metadata { name, map } => w.write_metadata(&name, map)?,
-            Item::Attachment { name, media_type, data } => w.attach(&name, &media_type, &data, last_stamp)?,
+            Item::Attachment {
+                name,
+                media_type,
+                data,
+            } => w.attach(&name, &media_type, &data, last_stamp)?,
             Item::Message(e) => {
                 let id = w.channel(&e.topic, &e.type_name)?;
                 w.write_raw(id, e.stamp_ns, e.stamp_ns, &e.data)?;
@@ -203,5 +259,8 @@ pub fn write_items(path: &Path, items: impl IntoIterator<Item = crate::record::I
     let messages = w.messages_written();
     let bytes_counter = w.bytes_counter();
     w.finish()?;
-    Ok(WriteSummary { messages, bytes: bytes_counter.load(Ordering::Relaxed) })
+    Ok(WriteSummary {
+        messages,
+        bytes: bytes_counter.load(Ordering::Relaxed),
+    })
 }

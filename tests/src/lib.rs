@@ -9,13 +9,20 @@ use fieldcal_ingest::msgs::*;
 
 /// The workspace root (this crate lives in `tests/`).
 pub fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ has a parent").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("tests/ has a parent")
+        .to_path_buf()
 }
 
 /// `../shared` beside the checkout, as the brief and CI lay it out.
 pub fn shared_dir() -> PathBuf {
     let p = workspace_root().join("..").join("shared");
-    assert!(p.join("interop").is_dir(), "{} is missing: the tests need ../shared beside the checkout", p.display());
+    assert!(
+        p.join("interop").is_dir(),
+        "{} is missing: the tests need ../shared beside the checkout",
+        p.display()
+    );
     p
 }
 
@@ -29,15 +36,21 @@ pub fn fieldcal_bin() -> &'static Path {
         // Integration tests of another package cannot depend on a binary, so build it here
         // with the same profile as this test binary.
         let exe = std::env::current_exe().expect("test binary path");
-        let profile_dir = exe.parent().and_then(|d| d.parent()).expect("target/<profile>/deps");
+        let profile_dir = exe
+            .parent()
+            .and_then(|d| d.parent())
+            .expect("target/<profile>/deps");
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "-p", "fieldcal", "--bin", "fieldcal"]).current_dir(workspace_root());
+        cmd.args(["build", "--quiet", "-p", "fieldcal", "--bin", "fieldcal"])
+            .current_dir(workspace_root());
         if release {
             cmd.arg("--release");
         }
-        let status = cmd.status().expect("running cargo build for the fieldcal binary");
+        let status = cmd
+            .status()
+            .expect("running cargo build for the fieldcal binary");
         assert!(status.success(), "building the fieldcal binary failed");
         profile_dir.join("fieldcal")
     })
@@ -45,7 +58,9 @@ pub fn fieldcal_bin() -> &'static Path {
 
 /// The Python with `mcap-ros2-support` that `make test` installs into `.venv`.
 pub fn python() -> PathBuf {
-    let p = std::env::var("FIELDCAL_PYTHON").map(PathBuf::from).unwrap_or_else(|_| workspace_root().join(".venv/bin/python"));
+    let p = std::env::var("FIELDCAL_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| workspace_root().join(".venv/bin/python"));
     assert!(
         p.exists(),
         "{} not found: the interop tests need Python with mcap-ros2-support; `make test` installs it (or set FIELDCAL_PYTHON)",
@@ -57,12 +72,18 @@ pub fn python() -> PathBuf {
 /// Run the independent decoder on `file`; `counts_only` skips the message values.
 pub fn python_decode(file: &Path, counts_only: bool) -> serde_json::Value {
     let mut cmd = Command::new(python());
-    cmd.arg(workspace_root().join("tests/interop/decode.py")).arg(file);
+    cmd.arg(workspace_root().join("tests/interop/decode.py"))
+        .arg(file);
     if counts_only {
         cmd.arg("--counts");
     }
     let out = cmd.output().expect("running the Python decoder");
-    assert!(out.status.success(), "Python decoder failed on {}: {}", file.display(), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "Python decoder failed on {}: {}",
+        file.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).expect("decoder prints JSON")
 }
 
@@ -87,13 +108,23 @@ pub fn decode_to_json(type_name: &str, data: &[u8]) -> serde_json::Value {
 
 /// A fresh temporary directory.
 pub fn tempdir() -> tempfile::TempDir {
-    tempfile::Builder::new().prefix("fieldcal-test-").tempdir().expect("temp dir")
+    tempfile::Builder::new()
+        .prefix("fieldcal-test-")
+        .tempdir()
+        .expect("temp dir")
 }
 
 /// Run `fieldcal ARGS...`, returning (exit code, stdout, stderr).
 pub fn run_fieldcal(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(fieldcal_bin()).args(args).output().expect("running fieldcal");
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let out = Command::new(fieldcal_bin())
+        .args(args)
+        .output()
+        .expect("running fieldcal");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 /// A running `fieldcal serve` on a free loopback port, killed when dropped.
@@ -115,19 +146,33 @@ impl Server {
     pub fn start_with(data: &Path, database_url: Option<&str>, extra: &[&str]) -> Server {
         use std::io::BufRead;
         let mut cmd = Command::new(fieldcal_bin());
-        cmd.args(["serve", "--listen", "127.0.0.1:0", "--schedule", "off", "--data"]).arg(data).args(extra);
-        cmd.env("FIELDCAL_TOKEN", TEST_TOKEN).env_remove("DATABASE_URL");
+        cmd.args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--schedule",
+            "off",
+            "--data",
+        ])
+        .arg(data)
+        .args(extra);
+        cmd.env("FIELDCAL_TOKEN", TEST_TOKEN)
+            .env_remove("DATABASE_URL");
         if let Some(u) = database_url {
             cmd.env("DATABASE_URL", u);
         }
-        cmd.stderr(std::process::Stdio::piped()).stdout(std::process::Stdio::null());
+        cmd.stderr(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::null());
         let mut child = cmd.spawn().expect("starting fieldcal serve");
         let stderr = child.stderr.take().expect("piped");
         let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
         let (tx, rx) = std::sync::mpsc::channel();
         let l = log.clone();
         std::thread::spawn(move || {
-            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
                 if let Some(rest) = line.strip_prefix("fieldcal service on ") {
                     let _ = tx.send(rest.split_whitespace().next().unwrap_or("").to_string());
                 }
@@ -135,7 +180,9 @@ impl Server {
                 l.lock().unwrap().push('\n');
             }
         });
-        let base = rx.recv_timeout(std::time::Duration::from_secs(60)).unwrap_or_else(|_| panic!("the service did not start: {}", log.lock().unwrap()));
+        let base = rx
+            .recv_timeout(std::time::Duration::from_secs(60))
+            .unwrap_or_else(|_| panic!("the service did not start: {}", log.lock().unwrap()));
         Server { child, base, log }
     }
 
@@ -144,7 +191,14 @@ impl Server {
     }
 
     /// (status, headers lookup, body) of a request; never panics on 4xx/5xx.
-    pub fn request(&self, method: &str, path: &str, token: Option<&str>, body: Option<&[u8]>, headers: &[(&str, &str)]) -> Reply {
+    pub fn request(
+        &self,
+        method: &str,
+        path: &str,
+        token: Option<&str>,
+        body: Option<&[u8]>,
+        headers: &[(&str, &str)],
+    ) -> Reply {
         let mut req = ureq::request(method, &self.url(path));
         if let Some(t) = token {
             req = req.set("Authorization", &format!("Bearer {t}"));
@@ -159,14 +213,22 @@ impl Server {
         let resp = match res {
             Ok(r) => r,
             Err(ureq::Error::Status(_, r)) => r,
-            Err(e) => panic!("{method} {path}: {e}\nservice log:\n{}", self.log.lock().unwrap()),
+            Err(e) => panic!(
+                "{method} {path}: {e}\nservice log:\n{}",
+                self.log.lock().unwrap()
+            ),
         };
         let status = resp.status();
         let etag = resp.header("ETag").map(str::to_string);
         let content_type = resp.header("Content-Type").map(str::to_string);
         let mut bytes = Vec::new();
         std::io::Read::read_to_end(&mut resp.into_reader(), &mut bytes).expect("reading body");
-        Reply { status, etag, content_type, bytes }
+        Reply {
+            status,
+            etag,
+            content_type,
+            bytes,
+        }
     }
 
     pub fn get(&self, path: &str) -> Reply {
@@ -195,7 +257,8 @@ pub struct Reply {
 
 impl Reply {
     pub fn json(&self) -> serde_json::Value {
-        serde_json::from_slice(&self.bytes).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.bytes)))
+        serde_json::from_slice(&self.bytes)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.bytes)))
     }
 }
 

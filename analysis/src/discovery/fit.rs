@@ -54,13 +54,24 @@ struct Lm<'a> {
 
 impl Lm<'_> {
     fn external(&self, u: &DVector<f64>) -> Vec<f64> {
-        self.specs.iter().zip(u.iter()).map(|(s, &v)| to_external(s, v)).collect()
+        self.specs
+            .iter()
+            .zip(u.iter())
+            .map(|(s, &v)| to_external(s, v))
+            .collect()
     }
     fn residuals_at(&self, u: &DVector<f64>) -> DVector<f64> {
         let mut pred = vec![0.0; self.problem.observed().len()];
-        self.problem.predict(self.effects, &self.external(u), &mut pred);
+        self.problem
+            .predict(self.effects, &self.external(u), &mut pred);
         let y = self.problem.observed();
-        DVector::from_iterator(self.rows.len(), self.rows.iter().zip(&self.sqrt_w).map(|(&i, &sw)| sw * (pred[i] - y[i])))
+        DVector::from_iterator(
+            self.rows.len(),
+            self.rows
+                .iter()
+                .zip(&self.sqrt_w)
+                .map(|(&i, &sw)| sw * (pred[i] - y[i])),
+        )
     }
 }
 
@@ -98,12 +109,24 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Lm<'_> {
 /// Fit the model `effects` on the rows where `train` is true (all rows when `None`).
 pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]>) -> Fit {
     let cands = problem.candidates();
-    let specs: Vec<&ParamSpec> = effects.iter().flat_map(|&e| cands[e].params.iter()).collect();
+    let specs: Vec<&ParamSpec> = effects
+        .iter()
+        .flat_map(|&e| cands[e].params.iter())
+        .collect();
     let w = problem.weights();
-    let rows: Vec<usize> = (0..problem.observed().len()).filter(|&i| train.is_none_or(|t| t[i]) && w[i] > 0.0).collect();
+    let rows: Vec<usize> = (0..problem.observed().len())
+        .filter(|&i| train.is_none_or(|t| t[i]) && w[i] > 0.0)
+        .collect();
     let sqrt_w: Vec<f64> = rows.iter().map(|&i| w[i].sqrt()).collect();
     let u0 = DVector::from_iterator(specs.len(), specs.iter().map(|s| to_internal(s, s.initial)));
-    let lm = Lm { problem, effects, specs, rows, sqrt_w, u: u0 };
+    let lm = Lm {
+        problem,
+        effects,
+        specs,
+        rows,
+        sqrt_w,
+        u: u0,
+    };
     let (lm, _report) = if lm.u.is_empty() {
         (lm, None)
     } else {
@@ -113,9 +136,18 @@ pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]
     let params = lm.external(&lm.u);
     let r = lm.residuals_at(&lm.u);
     let wrss = r.norm_squared();
-    let at_bound = lm.specs.iter().zip(&params).any(|(s, &p)| s.bounds.is_some_and(|(lo, hi)| (p - lo) < 0.01 * (hi - lo) || (hi - p) < 0.01 * (hi - lo)));
+    let at_bound = lm.specs.iter().zip(&params).any(|(s, &p)| {
+        s.bounds
+            .is_some_and(|(lo, hi)| (p - lo) < 0.01 * (hi - lo) || (hi - p) < 0.01 * (hi - lo))
+    });
     let (se, cov) = robust_covariance(&lm, &params, &r);
-    Fit { params, se, cov, wrss, at_bound }
+    Fit {
+        params,
+        se,
+        cov,
+        wrss,
+        at_bound,
+    }
 }
 
 /// Cluster-robust sandwich covariance in external units:
@@ -147,7 +179,9 @@ fn robust_covariance(lm: &Lm<'_>, params: &[f64], r: &DVector<f64>) -> (Vec<f64>
             scores[(g, c)] += j[(row, c)] * r[row];
         }
     }
-    let used = (0..n_groups).filter(|&g| scores.row(g).iter().any(|v| *v != 0.0)).count() as f64;
+    let used = (0..n_groups)
+        .filter(|&g| scores.row(g).iter().any(|v| *v != 0.0))
+        .count() as f64;
     let meat = scores.transpose() * &scores * (used / (used - 1.0).max(1.0));
     let jtj = j.transpose() * &j;
     let Some(bread) = jtj.try_inverse() else {
@@ -173,13 +207,23 @@ mod tests {
 
     impl Problem for Line {
         fn data(&self) -> ProblemData<'_> {
-            ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: 20, candidates: &self.cands }
+            ProblemData {
+                observed: &self.y,
+                weights: &self.w,
+                groups: &self.g,
+                n_groups: 20,
+                candidates: &self.cands,
+            }
         }
         fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
             out.fill(0.0);
             for (k, &e) in effects.iter().enumerate() {
                 for (i, o) in out.iter_mut().enumerate() {
-                    *o += if e == 0 { params[k] } else { params[k] * self.x[i] };
+                    *o += if e == 0 {
+                        params[k]
+                    } else {
+                        params[k] * self.x[i]
+                    };
                 }
             }
         }
@@ -193,7 +237,22 @@ mod tests {
         let n01 = Normal::new(0.0, 1.0).unwrap();
         let mut covered = 0;
         for _trial in 0..40 {
-            let mut p = Line { x: vec![], y: vec![], w: vec![], g: vec![], cands: vec![Candidate { name: "a".into(), params: vec![ParamSpec::free("a", 1.0)] }, Candidate { name: "b".into(), params: vec![ParamSpec::free("b", 1.0)] }] };
+            let mut p = Line {
+                x: vec![],
+                y: vec![],
+                w: vec![],
+                g: vec![],
+                cands: vec![
+                    Candidate {
+                        name: "a".into(),
+                        params: vec![ParamSpec::free("a", 1.0)],
+                    },
+                    Candidate {
+                        name: "b".into(),
+                        params: vec![ParamSpec::free("b", 1.0)],
+                    },
+                ],
+            };
             for g in 0..20u32 {
                 let shift = 0.3 * n01.sample(&mut rng);
                 for i in 0..30 {
@@ -212,7 +271,10 @@ mod tests {
                 covered += 1;
             }
         }
-        assert!(covered >= 32, "95 % intervals covered the truth {covered}/40 times");
+        assert!(
+            covered >= 32,
+            "95 % intervals covered the truth {covered}/40 times"
+        );
     }
 
     #[test]

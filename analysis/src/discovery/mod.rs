@@ -40,10 +40,20 @@ pub struct ParamSpec {
 
 impl ParamSpec {
     pub fn free(key: &str, scale: f64) -> Self {
-        ParamSpec { key: key.into(), initial: 0.0, scale, bounds: None }
+        ParamSpec {
+            key: key.into(),
+            initial: 0.0,
+            scale,
+            bounds: None,
+        }
     }
     pub fn bounded(key: &str, initial: f64, lo: f64, hi: f64) -> Self {
-        ParamSpec { key: key.into(), initial, scale: (hi - lo) / 4.0, bounds: Some((lo, hi)) }
+        ParamSpec {
+            key: key.into(),
+            initial,
+            scale: (hi - lo) / 4.0,
+            bounds: Some((lo, hi)),
+        }
     }
 }
 
@@ -102,7 +112,10 @@ pub trait Problem: Sync {
     /// Which extra measurements would separate two candidates the design cannot tell apart.
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let c = self.candidates();
-        format!("add poses or runs along which {} and {} predict different errors", c[a].name, c[b].name)
+        format!(
+            "add poses or runs along which {} and {} predict different errors",
+            c[a].name, c[b].name
+        )
     }
 }
 
@@ -118,7 +131,13 @@ pub struct Criteria {
 
 impl Default for Criteria {
     fn default() -> Self {
-        Criteria { folds: 6, min_gain_pct: 1.0, min_z: 3.0, max_delta_bic: -10.0, max_effects: 4 }
+        Criteria {
+            folds: 6,
+            min_gain_pct: 1.0,
+            min_z: 3.0,
+            max_delta_bic: -10.0,
+            max_effects: 4,
+        }
     }
 }
 
@@ -155,9 +174,18 @@ pub enum PairedStatistic {
 pub fn paired_by(a: &CvScore, b: &CvScore, stat: PairedStatistic) -> (f64, f64) {
     let eps = 1e-24;
     let touched = |x: f64, y: f64| ((x + eps).ln() - (y + eps).ln()).abs() > 0.01;
-    let pairs = a.group_mse.iter().zip(&b.group_mse).filter(|(x, y)| x.is_finite() && y.is_finite() && touched(**x, **y));
+    let pairs = a
+        .group_mse
+        .iter()
+        .zip(&b.group_mse)
+        .filter(|(x, y)| x.is_finite() && y.is_finite() && touched(**x, **y));
     let scale = {
-        let v: Vec<f64> = a.group_mse.iter().copied().filter(|x| x.is_finite()).collect();
+        let v: Vec<f64> = a
+            .group_mse
+            .iter()
+            .copied()
+            .filter(|x| x.is_finite())
+            .collect();
         (v.iter().sum::<f64>() / v.len().max(1) as f64).max(eps)
     };
     let d: Vec<f64> = pairs
@@ -178,8 +206,12 @@ pub fn paired_by(a: &CvScore, b: &CvScore, stat: PairedStatistic) -> (f64, f64) 
 /// Every parameter of a fit is identifiable with the design: a finite, positive standard error
 /// below a tenth of its physical range (bounded parameters).
 pub fn identifiable(problem: &dyn Problem, effects: &[usize], fit: &Fit) -> bool {
-    let specs = effects.iter().flat_map(|&e| problem.candidates()[e].params.iter());
-    specs.zip(&fit.se).all(|(p, &se)| se.is_finite() && se > 0.0 && p.bounds.is_none_or(|(lo, hi)| se < 0.1 * (hi - lo)))
+    let specs = effects
+        .iter()
+        .flat_map(|&e| problem.candidates()[e].params.iter());
+    specs.zip(&fit.se).all(|(p, &se)| {
+        se.is_finite() && se > 0.0 && p.bounds.is_none_or(|(lo, hi)| se < 0.1 * (hi - lo))
+    })
 }
 
 /// Deterministic assignment of groups to folds (round robin over group ids).
@@ -232,7 +264,12 @@ pub fn cross_validate(problem: &dyn Problem, effects: &[usize], folds: usize) ->
             }
         }
     }
-    CvScore { effects: effects.to_vec(), rms: (tot / wt.max(1e-300)).sqrt(), group_mse, at_bound: per_fold.iter().any(|(_, b)| *b) }
+    CvScore {
+        effects: effects.to_vec(),
+        rms: (tot / wt.max(1e-300)).sqrt(),
+        group_mse,
+        at_bound: per_fold.iter().any(|(_, b)| *b),
+    }
 }
 
 /// One effect the engine kept.
@@ -283,7 +320,10 @@ pub struct Discovery {
 }
 
 fn names(problem: &dyn Problem, effects: &[usize]) -> Vec<String> {
-    effects.iter().map(|&e| problem.candidates()[e].name.clone()).collect()
+    effects
+        .iter()
+        .map(|&e| problem.candidates()[e].name.clone())
+        .collect()
 }
 
 fn bic(problem: &dyn Problem, effects: &[usize]) -> (f64, Fit) {
@@ -298,7 +338,11 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
     let cands = problem.candidates();
     let cv = |effects: &[usize]| cross_validate(problem, effects, criteria.folds);
     let base = cv(&[]);
-    let mut steps = vec![Step { action: "baseline".into(), effects: vec![], heldout_rms: base.rms }];
+    let mut steps = vec![Step {
+        action: "baseline".into(),
+        effects: vec![],
+        heldout_rms: base.rms,
+    }];
     let mut current = base.clone();
     let mut current_bic = bic(problem, &[]).0;
     // Forward selection.
@@ -324,7 +368,13 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 break;
             }
             if t.rms < current.rms {
-                steps.push(Step { action: format!("skip {name} (a parameter is not identifiable with this design)"), effects: names(problem, &t.effects), heldout_rms: t.rms });
+                steps.push(Step {
+                    action: format!(
+                        "skip {name} (a parameter is not identifiable with this design)"
+                    ),
+                    effects: names(problem, &t.effects),
+                    heldout_rms: t.rms,
+                });
             }
         }
         let Some((best, new_bic)) = chosen else { break };
@@ -333,9 +383,13 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         let z = d / se;
         let dbic = new_bic - current_bic;
         let added = cands[*best.effects.last().expect("one added")].name.clone();
-        let accept = gain >= criteria.min_gain_pct && z >= criteria.min_z && dbic <= criteria.max_delta_bic;
+        let accept =
+            gain >= criteria.min_gain_pct && z >= criteria.min_z && dbic <= criteria.max_delta_bic;
         steps.push(Step {
-            action: format!("{} {added} (gain {gain:.2} %, z {z:.1}, ΔBIC {dbic:.1})", if accept { "add" } else { "reject" }),
+            action: format!(
+                "{} {added} (gain {gain:.2} %, z {z:.1}, ΔBIC {dbic:.1})",
+                if accept { "add" } else { "reject" }
+            ),
             effects: names(problem, &best.effects),
             heldout_rms: best.rms,
         });
@@ -353,11 +407,24 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         changed = false;
         rounds += 1;
         for i in 0..current.effects.len() {
-            let without: Vec<usize> = current.effects.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, e)| *e).collect();
+            let without: Vec<usize> = current
+                .effects
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, e)| *e)
+                .collect();
             let s = cv(&without);
             let (d, se) = paired_by(&s, &current, problem.paired_statistic()); // positive: current (with the effect) better
             if d < se || current.rms >= s.rms {
-                steps.push(Step { action: format!("drop {} (within one standard error without it)", cands[current.effects[i]].name), effects: names(problem, &without), heldout_rms: s.rms });
+                steps.push(Step {
+                    action: format!(
+                        "drop {} (within one standard error without it)",
+                        cands[current.effects[i]].name
+                    ),
+                    effects: names(problem, &without),
+                    heldout_rms: s.rms,
+                });
                 current = s;
                 current_bic = bic(problem, &current.effects).0;
                 changed = true;
@@ -381,8 +448,14 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 }
                 let (d, se) = paired(&current, &s); // positive: swapped better
                 let simpler_or_equal = cands[c].params.len() <= cands[e].params.len();
-                if simpler_or_equal && (d > se || (d.abs() <= se && cands[c].params.len() < cands[e].params.len())) {
-                    steps.push(Step { action: format!("swap {} for {}", cands[e].name, cands[c].name), effects: names(problem, &swapped), heldout_rms: s.rms });
+                if simpler_or_equal
+                    && (d > se || (d.abs() <= se && cands[c].params.len() < cands[e].params.len()))
+                {
+                    steps.push(Step {
+                        action: format!("swap {} for {}", cands[e].name, cands[c].name),
+                        effects: names(problem, &swapped),
+                        heldout_rms: s.rms,
+                    });
                     current = s;
                     current_bic = bic(problem, &current.effects).0;
                     changed = true;
@@ -390,9 +463,15 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 }
                 // An alternative the design cannot exclude (with any number of parameters):
                 // within one standard error, or a held-out RMS within 0.5 %.
-                let indistinguishable = d.abs() <= se || (current.rms - s.rms).abs() < 0.005 * current.rms;
+                let indistinguishable =
+                    d.abs() <= se || (current.rms - s.rms).abs() < 0.005 * current.rms;
                 let nested = problem.nests(c, e) || problem.nests(e, c);
-                if indistinguishable && !nested && !confounded.iter().any(|k| k.effects.contains(&cands[e].name) && k.effects.contains(&cands[c].name)) {
+                if indistinguishable
+                    && !nested
+                    && !confounded.iter().any(|k| {
+                        k.effects.contains(&cands[e].name) && k.effects.contains(&cands[c].name)
+                    })
+                {
                     confounded.push(Confounded {
                         effects: vec![cands[e].name.clone(), cands[c].name.clone()],
                         reason: format!("swapping one for the other changes the held-out RMS by {:.3} mm (within one standard error or 0.5 %): this design cannot tell them apart", (current.rms - s.rms).abs() * 1e3),
@@ -410,18 +489,41 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
     for (i, &e) in current.effects.iter().enumerate() {
         let cand = &cands[e];
         let np = cand.params.len();
-        let others: Vec<usize> = current.effects.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, e)| *e).collect();
+        let others: Vec<usize> = current
+            .effects
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != i)
+            .map(|(_, e)| *e)
+            .collect();
         let s = cv(&others);
         let (d, se) = paired_by(&s, &current, problem.paired_statistic());
         let gain = (s.rms - current.rms) / s.rms * 100.0;
         let dbic = full_bic - bic(problem, &others).0;
-        let parameters = cand.params.iter().zip(&fit.params[offset..offset + np]).map(|(p, v)| (p.key.clone(), *v)).collect();
-        let ci95 = cand.params.iter().enumerate().map(|(k, p)| {
-            let v = fit.params[offset + k];
-            let h = 1.96 * fit.se[offset + k];
-            (p.key.clone(), v - h, v + h)
-        }).collect();
-        findings.push(Finding { effect: cand.name.clone(), parameters, ci95, gain_pct: gain, z: d / se, delta_bic: dbic });
+        let parameters = cand
+            .params
+            .iter()
+            .zip(&fit.params[offset..offset + np])
+            .map(|(p, v)| (p.key.clone(), *v))
+            .collect();
+        let ci95 = cand
+            .params
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let v = fit.params[offset + k];
+                let h = 1.96 * fit.se[offset + k];
+                (p.key.clone(), v - h, v + h)
+            })
+            .collect();
+        findings.push(Finding {
+            effect: cand.name.clone(),
+            parameters,
+            ci95,
+            gain_pct: gain,
+            z: d / se,
+            delta_bic: dbic,
+        });
         offset += np;
     }
     // Confounded effects are reported as such, not as findings.
@@ -446,13 +548,18 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                             reason: format!("their fitted parameters are correlated at {rho:.3}"),
                             separate_by: problem.separation_hint(ea, eb),
                         });
-                        findings.retain(|f| f.effect != cands[ea].name && f.effect != cands[eb].name);
+                        findings
+                            .retain(|f| f.effect != cands[ea].name && f.effect != cands[eb].name);
                     }
                 }
             }
         }
     }
-    steps.push(Step { action: "final".into(), effects: names(problem, &current.effects), heldout_rms: current.rms });
+    steps.push(Step {
+        action: "final".into(),
+        effects: names(problem, &current.effects),
+        heldout_rms: current.rms,
+    });
     Discovery {
         baseline_heldout_rms: base.rms,
         final_heldout_rms: current.rms,
@@ -479,7 +586,11 @@ pub fn heldout_predictions(problem: &dyn Problem, effects: &[usize], folds: usiz
         .map(|f| {
             let train: Vec<bool> = groups.iter().map(|&g| fold_of[g as usize] != f).collect();
             let mut pred = vec![0.0; n];
-            let params = if effects.is_empty() { vec![] } else { fit_model(problem, effects, Some(&train)).params };
+            let params = if effects.is_empty() {
+                vec![]
+            } else {
+                fit_model(problem, effects, Some(&train)).params
+            };
             problem.predict(effects, &params, &mut pred);
             (f, pred)
         })

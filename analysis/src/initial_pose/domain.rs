@@ -27,7 +27,12 @@ impl Domain for InitialPoseDomain {
             about: "the DTU initial-pose tables (final_offset_y_cm with est_theta_deg, or laser_theta_deg and vision_theta_deg)",
         }]
     }
-    fn check_table(&self, _kind: &str, name: &std::path::Path, t: &crate::measured::Table) -> Result<()> {
+    fn check_table(
+        &self,
+        _kind: &str,
+        name: &std::path::Path,
+        t: &crate::measured::Table,
+    ) -> Result<()> {
         read_drives(t, name).map(|_| ())
     }
     fn analyze(&self, kind: &str, _robot: &str, input: &Input<'_>) -> Result<DomainResult> {
@@ -36,11 +41,23 @@ impl Domain for InitialPoseDomain {
         for (path, t) in tables {
             drives.extend(read_drives(t, path)?);
         }
-        let a = analyze(drives, tables.iter().map(|(p, _)| p.display().to_string()).collect(), Geometry::default(), &Criteria::default())?;
+        let a = analyze(
+            drives,
+            tables
+                .iter()
+                .map(|(p, _)| p.display().to_string())
+                .collect(),
+            Geometry::default(),
+            &Criteria::default(),
+        )?;
         let mut r = DomainResult::new(a.header.clone(), &a)?;
         r.summary = format!("{} drives", a.drives.len());
         r.text = render(&a);
-        r.section = ReportSection { title: "Initial pose — published tables".into(), paragraphs: vec![a.verdict.clone(), a.x_offsets.to_string()], plots: Vec::new() };
+        r.section = ReportSection {
+            title: "Initial pose — published tables".into(),
+            paragraphs: vec![a.verdict.clone(), a.x_offsets.to_string()],
+            plots: Vec::new(),
+        };
         Ok(r)
     }
 }
@@ -48,11 +65,30 @@ impl Domain for InitialPoseDomain {
 pub fn render(a: &InitialPoseAnalysis) -> String {
     use std::fmt::Write;
     let mut s = String::new();
-    let _ = writeln!(s, "initial-pose tables ({} drives of {:.1} m, {:.1} cm lateral per degree, engine {})", a.drives.len(), a.geometry.goal_m[0] - a.geometry.start_m[0], a.offset_per_deg_m * 100.0, a.header.engine_version);
-    s.push_str(&render_findings(&a.header.findings, &a.header.confounded, &a.header.criteria));
+    let _ = writeln!(
+        s,
+        "initial-pose tables ({} drives of {:.1} m, {:.1} cm lateral per degree, engine {})",
+        a.drives.len(),
+        a.geometry.goal_m[0] - a.geometry.start_m[0],
+        a.offset_per_deg_m * 100.0,
+        a.header.engine_version
+    );
+    s.push_str(&render_findings(
+        &a.header.findings,
+        &a.header.confounded,
+        &a.header.criteria,
+    ));
     if let Some(f) = &a.fusion {
-        let p: Vec<String> = f.predicted_rms_m.iter().map(|(k, v)| format!("{k} {:.1} cm", v * 100.0)).collect();
-        let r: Vec<String> = f.replayed_rms_m.iter().map(|(k, v)| format!("{k} {:.1} cm", v * 100.0)).collect();
+        let p: Vec<String> = f
+            .predicted_rms_m
+            .iter()
+            .map(|(k, v)| format!("{k} {:.1} cm", v * 100.0))
+            .collect();
+        let r: Vec<String> = f
+            .replayed_rms_m
+            .iter()
+            .map(|(k, v)| format!("{k} {:.1} cm", v * 100.0))
+            .collect();
         let _ = writeln!(s, "  predicted lateral RMS: {}", p.join(", "));
         let _ = writeln!(s, "  replayed on the mean-table drives: {}", r.join(", "));
     }

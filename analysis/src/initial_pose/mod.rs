@@ -28,9 +28,9 @@ pub mod domain;
 use serde::Serialize;
 
 use crate::discovery::{self, Candidate, Criteria, ParamSpec, Problem, ProblemData};
-use crate::stats::{summary, t95, Summary};
 use crate::measured::{Table, TableKind};
 use crate::report::{AnalysisHeader, RecordingUsed};
+use crate::stats::{summary, t95, Summary};
 use crate::{AnalysisError, Result};
 pub use domain::{InitialPoseDomain, KIND};
 
@@ -43,7 +43,10 @@ pub struct Geometry {
 
 impl Default for Geometry {
     fn default() -> Self {
-        Geometry { start_m: [0.9, 0.9], goal_m: [9.9, 0.9] }
+        Geometry {
+            start_m: [0.9, 0.9],
+            goal_m: [9.9, 0.9],
+        }
     }
 }
 
@@ -92,7 +95,11 @@ impl Drive {
         match (self.drove_on, self.laser, self.vision) {
             (Drove::Laser, Some(l), _) => l,
             (Drove::Vision, _, Some(v)) => v,
-            (Drove::Mean, Some(l), Some(v)) => PoseEstimate { x_m: (l.x_m + v.x_m) / 2.0, y_m: (l.y_m + v.y_m) / 2.0, theta_deg: (l.theta_deg + v.theta_deg) / 2.0 },
+            (Drove::Mean, Some(l), Some(v)) => PoseEstimate {
+                x_m: (l.x_m + v.x_m) / 2.0,
+                y_m: (l.y_m + v.y_m) / 2.0,
+                theta_deg: (l.theta_deg + v.theta_deg) / 2.0,
+            },
             _ => unreachable!("drives are built with the estimates they drove on"),
         }
     }
@@ -120,10 +127,23 @@ pub fn read_drives(t: &Table, path: &std::path::Path) -> Result<Vec<Drive>> {
     let ox = t.f64s_required("final_offset_x_cm")?;
     let oy = t.f64s_required("final_offset_y_cm")?;
     let est = |p: &str| -> Result<Vec<PoseEstimate>> {
-        let (x, y, th) = (t.f64s_required(&format!("{p}x_m"))?, t.f64s_required(&format!("{p}y_m"))?, t.f64s_required(&format!("{p}theta_deg"))?);
-        Ok((0..x.len()).map(|i| PoseEstimate { x_m: x[i], y_m: y[i], theta_deg: th[i] }).collect())
+        let (x, y, th) = (
+            t.f64s_required(&format!("{p}x_m"))?,
+            t.f64s_required(&format!("{p}y_m"))?,
+            t.f64s_required(&format!("{p}theta_deg"))?,
+        );
+        Ok((0..x.len())
+            .map(|i| PoseEstimate {
+                x_m: x[i],
+                y_m: y[i],
+                theta_deg: th[i],
+            })
+            .collect())
     };
-    let stem = path.file_stem().map(|s| s.to_string_lossy().to_lowercase()).unwrap_or_default();
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_lowercase())
+        .unwrap_or_default();
     let (drove_on, laser, vision) = match t.kind() {
         Some(TableKind::InitialPoseCombined) => (Drove::Mean, Some(est("laser_")?), Some(est("vision_")?)),
         Some(TableKind::InitialPoseSingle) if stem.contains("laser") && !stem.contains("vision") => (Drove::Laser, Some(est("est_")?), None),
@@ -171,16 +191,40 @@ pub struct PoseProblem {
 impl PoseProblem {
     pub fn new(drives: Vec<Drive>, geo: Geometry) -> Self {
         let cands = vec![
-            Candidate { name: "heading_bias_difference".into(), params: vec![ParamSpec::bounded("laser_minus_vision_deg", 0.0, -20.0, 20.0)] },
-            Candidate { name: "common_heading_bias".into(), params: vec![ParamSpec::bounded("bias_deg", 0.0, -10.0, 10.0)] },
+            Candidate {
+                name: "heading_bias_difference".into(),
+                params: vec![ParamSpec::bounded(
+                    "laser_minus_vision_deg",
+                    0.0,
+                    -20.0,
+                    20.0,
+                )],
+            },
+            Candidate {
+                name: "common_heading_bias".into(),
+                params: vec![ParamSpec::bounded("bias_deg", 0.0, -10.0, 10.0)],
+            },
         ];
-        PoseProblem { y: drives.iter().map(|d| d.final_offset_y_m).collect(), w: vec![1.0; drives.len()], g: (0..drives.len() as u32).collect(), drives, geo, cands }
+        PoseProblem {
+            y: drives.iter().map(|d| d.final_offset_y_m).collect(),
+            w: vec![1.0; drives.len()],
+            g: (0..drives.len() as u32).collect(),
+            drives,
+            geo,
+            cands,
+        }
     }
 }
 
 impl Problem for PoseProblem {
     fn data(&self) -> ProblemData<'_> {
-        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.drives.len(), candidates: &self.cands }
+        ProblemData {
+            observed: &self.y,
+            weights: &self.w,
+            groups: &self.g,
+            n_groups: self.drives.len(),
+            candidates: &self.cands,
+        }
     }
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let (mut diff, mut common) = (0.0, 0.0);
@@ -280,35 +324,70 @@ fn rms(v: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// Analyse the drives of any of the three tables together.
-pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria: &Criteria) -> Result<InitialPoseAnalysis> {
+pub fn analyze(
+    drives: Vec<Drive>,
+    origins: Vec<String>,
+    geo: Geometry,
+    criteria: &Criteria,
+) -> Result<InitialPoseAnalysis> {
     if drives.is_empty() {
-        return Err(AnalysisError::Data { origin: origins.join(", "), reason: "no drives".into() });
+        return Err(AnalysisError::Data {
+            origin: origins.join(", "),
+            reason: "no drives".into(),
+        });
     }
-    let errors: Vec<f64> = drives.iter().map(|d| implied_heading_error_deg(&geo, &d.used(), d.final_offset_x_m, d.final_offset_y_m)).collect();
+    let errors: Vec<f64> = drives
+        .iter()
+        .map(|d| implied_heading_error_deg(&geo, &d.used(), d.final_offset_x_m, d.final_offset_y_m))
+        .collect();
     let per_table = |which: Drove, name: &str| -> Option<EstimatorError> {
-        let idx: Vec<usize> = (0..drives.len()).filter(|&i| drives[i].drove_on == which).collect();
+        let idx: Vec<usize> = (0..drives.len())
+            .filter(|&i| drives[i].drove_on == which)
+            .collect();
         (idx.len() >= 2).then(|| {
             let oy: Vec<f64> = idx.iter().map(|&i| drives[i].final_offset_y_m).collect();
             let s = summary(&oy);
-            EstimatorError { estimator: name.into(), heading_error_deg: summary(&idx.iter().map(|&i| errors[i]).collect::<Vec<_>>()), mean_offset_y_m: s.mean, naive_t: s.mean / (s.sd / (s.n as f64).sqrt()) }
+            EstimatorError {
+                estimator: name.into(),
+                heading_error_deg: summary(&idx.iter().map(|&i| errors[i]).collect::<Vec<_>>()),
+                mean_offset_y_m: s.mean,
+                naive_t: s.mean / (s.sd / (s.n as f64).sqrt()),
+            }
         })
     };
-    let estimators: Vec<EstimatorError> = [(Drove::Laser, "laser"), (Drove::Vision, "vision")].iter().filter_map(|(w, n)| per_table(*w, n)).collect();
+    let estimators: Vec<EstimatorError> = [(Drove::Laser, "laser"), (Drove::Vision, "vision")]
+        .iter()
+        .filter_map(|(w, n)| per_table(*w, n))
+        .collect();
     let mean_table = per_table(Drove::Mean, "mean of laser and vision");
     let find = |n: &str| estimators.iter().find(|e| e.estimator == n);
 
     // The independent check: the heading difference at the same start, no drive involved.
-    let both: Vec<&Drive> = drives.iter().filter(|d| d.laser.is_some() && d.vision.is_some()).collect();
+    let both: Vec<&Drive> = drives
+        .iter()
+        .filter(|d| d.laser.is_some() && d.vision.is_some())
+        .collect();
     let difference_check = match (find("laser"), find("vision"), both.len() >= 2) {
         (Some(l), Some(v), true) => {
-            let direct = summary(&both.iter().map(|d| d.laser.unwrap().theta_deg - d.vision.unwrap().theta_deg).collect::<Vec<_>>());
+            let direct = summary(
+                &both
+                    .iter()
+                    .map(|d| d.laser.unwrap().theta_deg - d.vision.unwrap().theta_deg)
+                    .collect::<Vec<_>>(),
+            );
             let (hl, hv) = (&l.heading_error_deg, &v.heading_error_deg);
             let diff = hl.mean - hv.mean;
             let se_diff = (hl.sd.powi(2) / hl.n as f64 + hv.sd.powi(2) / hv.n as f64).sqrt();
             let se_direct = direct.sd / (direct.n as f64).sqrt();
             let dof = (hl.n + hv.n - 2) as f64;
             let z = (diff - direct.mean) / (se_diff.powi(2) + se_direct.powi(2)).sqrt();
-            Some(DifferenceCheck { from_offsets_deg: diff, from_offsets_ci95_deg: [diff - t95(dof) * se_diff, diff + t95(dof) * se_diff], direct_deg: direct, z, consistent: z.abs() < 2.0 })
+            Some(DifferenceCheck {
+                from_offsets_deg: diff,
+                from_offsets_ci95_deg: [diff - t95(dof) * se_diff, diff + t95(dof) * se_diff],
+                direct_deg: direct,
+                z,
+                consistent: z.abs() < 2.0,
+            })
         }
         _ => None,
     };
@@ -325,14 +404,45 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
             format!("Every drive, whichever estimate it used, turns {:.2}° to the {} of the plan ({:.1} cm at the goal): a bias both estimators share, or a heading error of the drive itself (odometry); these tables cannot tell the two apart.", b.abs(), if b >= 0.0 { "right" } else { "left" }, (b * k).abs() * 100.0)
         }
     };
-    let recordings = origins.iter().map(|o| RecordingUsed { path: o.clone(), trial_id: "dtu_initial_pose (published table)".into(), segments: 0, scans: 0, skipped: vec![] }).collect();
-    let mut header = AnalysisHeader::new(KIND, crate::domain::TABLE_ROBOT.into(), recordings, "unbiased pose estimators: the drive ends on the goal line up to noise", &d, cause, "drives");
+    let recordings = origins
+        .iter()
+        .map(|o| RecordingUsed {
+            path: o.clone(),
+            trial_id: "dtu_initial_pose (published table)".into(),
+            segments: 0,
+            scans: 0,
+            skipped: vec![],
+        })
+        .collect();
+    let mut header = AnalysisHeader::new(
+        KIND,
+        crate::domain::TABLE_ROBOT.into(),
+        recordings,
+        "unbiased pose estimators: the drive ends on the goal line up to noise",
+        &d,
+        cause,
+        "drives",
+    );
     // Each estimator's bias: the mean heading error of the drives on it alone (t interval);
     // relative to the drive, since a drive heading error adds to both alike.
-    let estimator_biases: std::collections::BTreeMap<String, ParamCi> = estimators.iter().map(|e| (e.estimator.clone(), ParamCi { value: e.heading_error_deg.mean, ci95: e.heading_error_deg.ci95 })).collect();
+    let estimator_biases: std::collections::BTreeMap<String, ParamCi> = estimators
+        .iter()
+        .map(|e| {
+            (
+                e.estimator.clone(),
+                ParamCi {
+                    value: e.heading_error_deg.mean,
+                    ci95: e.heading_error_deg.ci95,
+                },
+            )
+        })
+        .collect();
     // Served as constants when two independent sources agree: the offsets (engine finding, or
     // the laser − vision difference they imply matching the direct measurement).
-    let supported = !d.findings.is_empty() || difference_check.as_ref().is_some_and(|c| c.consistent && (c.direct_deg.ci95[0] > 0.0 || c.direct_deg.ci95[1] < 0.0));
+    let supported = !d.findings.is_empty()
+        || difference_check.as_ref().is_some_and(|c| {
+            c.consistent && (c.direct_deg.ci95[0] > 0.0 || c.direct_deg.ci95[1] < 0.0)
+        });
     if supported {
         for (n, b) in &estimator_biases {
             header.constants.insert(
@@ -341,7 +451,10 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
             );
         }
     }
-    let (bl, bv) = (estimator_biases.get("laser").map_or(0.0, |b| b.value), estimator_biases.get("vision").map_or(0.0, |b| b.value));
+    let (bl, bv) = (
+        estimator_biases.get("laser").map_or(0.0, |b| b.value),
+        estimator_biases.get("vision").map_or(0.0, |b| b.value),
+    );
 
     // Leave-one-drive-out: unbiased vs the chosen biases.
     // The bias model: both candidates (= one bias per estimator), whatever the engine kept.
@@ -361,7 +474,12 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
         }))
     };
     let (naive, biased) = (lodo(&[]), lodo(&chosen));
-    let heldout_rms_m = [("unbiased".to_string(), naive), ("biases".to_string(), biased)].into_iter().collect();
+    let heldout_rms_m = [
+        ("unbiased".to_string(), naive),
+        ("biases".to_string(), biased),
+    ]
+    .into_iter()
+    .collect();
     let gain_pct = (1.0 - biased / naive) * 100.0;
 
     // Fusion of the bias-corrected estimators, against the report's plain mean.
@@ -370,15 +488,35 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
             let (sl, sv) = (l.heading_error_deg.sd, v.heading_error_deg.sd);
             let wl = sv.powi(2) / (sl.powi(2) + sv.powi(2));
             let mut predicted = std::collections::BTreeMap::new();
-            predicted.insert("laser".into(), k * (l.heading_error_deg.mean.powi(2) + sl.powi(2)).sqrt());
-            predicted.insert("vision".into(), k * (v.heading_error_deg.mean.powi(2) + sv.powi(2)).sqrt());
+            predicted.insert(
+                "laser".into(),
+                k * (l.heading_error_deg.mean.powi(2) + sl.powi(2)).sqrt(),
+            );
+            predicted.insert(
+                "vision".into(),
+                k * (v.heading_error_deg.mean.powi(2) + sv.powi(2)).sqrt(),
+            );
             let bm = (l.heading_error_deg.mean + v.heading_error_deg.mean) / 2.0;
-            predicted.insert("plain_mean".into(), k * (bm.powi(2) + (sl.powi(2) + sv.powi(2)) / 4.0).sqrt());
-            predicted.insert("bias_corrected_mean".into(), k * ((sl.powi(2) + sv.powi(2)) / 4.0).sqrt());
-            predicted.insert("fused".into(), k * (sl.powi(2) * sv.powi(2) / (sl.powi(2) + sv.powi(2))).sqrt());
+            predicted.insert(
+                "plain_mean".into(),
+                k * (bm.powi(2) + (sl.powi(2) + sv.powi(2)) / 4.0).sqrt(),
+            );
+            predicted.insert(
+                "bias_corrected_mean".into(),
+                k * ((sl.powi(2) + sv.powi(2)) / 4.0).sqrt(),
+            );
+            predicted.insert(
+                "fused".into(),
+                k * (sl.powi(2) * sv.powi(2) / (sl.powi(2) + sv.powi(2))).sqrt(),
+            );
             // Replay on the mean-table drives: true heading from each drive's own offset.
             let mut replayed = std::collections::BTreeMap::new();
-            let mean_drives: Vec<(usize, &Drive)> = problem.drives.iter().enumerate().filter(|(_, d)| d.drove_on == Drove::Mean).collect();
+            let mean_drives: Vec<(usize, &Drive)> = problem
+                .drives
+                .iter()
+                .enumerate()
+                .filter(|(_, d)| d.drove_on == Drove::Mean)
+                .collect();
             if !mean_drives.is_empty() {
                 let replay = |theta: &dyn Fn(&PoseEstimate, &PoseEstimate) -> f64| {
                     rms(mean_drives.iter().map(|(i, d)| {
@@ -388,11 +526,23 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
                         offset_y_for(&geo, &used, theta(&lz, &vz) - truth)
                     }))
                 };
-                replayed.insert("plain_mean (as driven)".into(), rms(mean_drives.iter().map(|(_, d)| d.final_offset_y_m)));
-                replayed.insert("bias_corrected_mean".into(), replay(&|l, v| ((l.theta_deg - bl) + (v.theta_deg - bv)) / 2.0));
-                replayed.insert("fused".into(), replay(&|l, v| wl * (l.theta_deg - bl) + (1.0 - wl) * (v.theta_deg - bv)));
+                replayed.insert(
+                    "plain_mean (as driven)".into(),
+                    rms(mean_drives.iter().map(|(_, d)| d.final_offset_y_m)),
+                );
+                replayed.insert(
+                    "bias_corrected_mean".into(),
+                    replay(&|l, v| ((l.theta_deg - bl) + (v.theta_deg - bv)) / 2.0),
+                );
+                replayed.insert(
+                    "fused".into(),
+                    replay(&|l, v| wl * (l.theta_deg - bl) + (1.0 - wl) * (v.theta_deg - bv)),
+                );
                 let half = (bl - bv) / 2.0;
-                replayed.insert("fused_difference_only".into(), replay(&|l, v| wl * (l.theta_deg - half) + (1.0 - wl) * (v.theta_deg + half)));
+                replayed.insert(
+                    "fused_difference_only".into(),
+                    replay(&|l, v| wl * (l.theta_deg - half) + (1.0 - wl) * (v.theta_deg + half)),
+                );
                 replayed.insert("laser_corrected".into(), replay(&|l, _| l.theta_deg - bl));
                 replayed.insert("vision_corrected".into(), replay(&|_, v| v.theta_deg - bv));
             }
@@ -434,10 +584,29 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
         ));
     }
     let engine = if d.findings.is_empty() {
-        let why: Vec<String> = d.steps.iter().filter(|s| s.action.starts_with("reject")).map(|s| s.action.clone()).collect();
-        format!("The discovery engine, from the offsets alone, keeps no effect at its bar ({})", why.join("; "))
+        let why: Vec<String> = d
+            .steps
+            .iter()
+            .filter(|s| s.action.starts_with("reject"))
+            .map(|s| s.action.clone())
+            .collect();
+        format!(
+            "The discovery engine, from the offsets alone, keeps no effect at its bar ({})",
+            why.join("; ")
+        )
     } else {
-        format!("The discovery engine keeps {}", d.findings.iter().map(|f| format!("{} {:+.2}°", f.effect, f.parameters.first().map_or(f64::NAN, |p| p.1))).collect::<Vec<_>>().join(" + "))
+        format!(
+            "The discovery engine keeps {}",
+            d.findings
+                .iter()
+                .map(|f| format!(
+                    "{} {:+.2}°",
+                    f.effect,
+                    f.parameters.first().map_or(f64::NAN, |p| p.1)
+                ))
+                .collect::<Vec<_>>()
+                .join(" + ")
+        )
     };
     verdict.push_str(&format!(
         "{engine}; {}. ",
@@ -451,7 +620,11 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
             f.predicted_rms_m["fused"] * 100.0,
             f.laser_weight
         ));
-        if let (Some(asis), Some(fused), Some(diff)) = (f.replayed_rms_m.get("plain_mean (as driven)"), f.replayed_rms_m.get("fused"), f.replayed_rms_m.get("fused_difference_only")) {
+        if let (Some(asis), Some(fused), Some(diff)) = (
+            f.replayed_rms_m.get("plain_mean (as driven)"),
+            f.replayed_rms_m.get("fused"),
+            f.replayed_rms_m.get("fused_difference_only"),
+        ) {
             verdict.push_str(&format!(
                 " Replayed on the table 5.3 drives: as driven {:.1} cm, corrected fusion {:.1} cm, fusion correcting only the laser − vision difference {:.1} cm{}",
                 asis * 100.0,
@@ -461,5 +634,19 @@ pub fn analyze(drives: Vec<Drive>, origins: Vec<String>, geo: Geometry, criteria
             ));
         }
     }
-    Ok(InitialPoseAnalysis { header, geometry: geo, offset_per_deg_m: k, estimators, estimator_biases_deg: estimator_biases, mean_table, difference_check, heldout_rms_m, gain_pct, fusion, x_offsets, drives: problem.drives, verdict })
+    Ok(InitialPoseAnalysis {
+        header,
+        geometry: geo,
+        offset_per_deg_m: k,
+        estimators,
+        estimator_biases_deg: estimator_biases,
+        mean_table,
+        difference_check,
+        heldout_rms_m,
+        gain_pct,
+        fusion,
+        x_offsets,
+        drives: problem.drives,
+        verdict,
+    })
 }

@@ -45,21 +45,40 @@ pub fn simulate(cfg: &PoseSimConfig, seed: u64) -> Vec<Drive> {
     let n01 = Normal::new(0.0, 1.0).expect("unit normal");
     let geo = cfg.geometry;
     let mut drives = Vec::new();
-    for (table, drove_on) in [("laser", Drove::Laser), ("vision", Drove::Vision), ("mean", Drove::Mean)] {
+    for (table, drove_on) in [
+        ("laser", Drove::Laser),
+        ("vision", Drove::Vision),
+        ("mean", Drove::Mean),
+    ] {
         for run in 1..=cfg.drives_per_table {
             let theta_true = -135.0 + rng.gen_range(-3.0..3.0);
             let mut g = |sd: f64| sd * n01.sample(&mut rng);
-            let est = |bias: f64, sd: f64, g: &mut dyn FnMut(f64) -> f64| PoseEstimate { x_m: geo.start_m[0] + g(cfg.position_sd_m), y_m: geo.start_m[1] + g(cfg.position_sd_m), theta_deg: theta_true + bias + g(sd) };
+            let est = |bias: f64, sd: f64, g: &mut dyn FnMut(f64) -> f64| PoseEstimate {
+                x_m: geo.start_m[0] + g(cfg.position_sd_m),
+                y_m: geo.start_m[1] + g(cfg.position_sd_m),
+                theta_deg: theta_true + bias + g(sd),
+            };
             let laser = est(cfg.laser_bias_deg, cfg.laser_sd_deg, &mut g);
             let vision = est(cfg.vision_bias_deg, cfg.vision_sd_deg, &mut g);
-            let d = Drive { table: table.into(), run: run as u32, drove_on, laser: Some(laser), vision: Some(vision), final_offset_x_m: 0.0, final_offset_y_m: 0.0 };
+            let d = Drive {
+                table: table.into(),
+                run: run as u32,
+                drove_on,
+                laser: Some(laser),
+                vision: Some(vision),
+                final_offset_x_m: 0.0,
+                final_offset_y_m: 0.0,
+            };
             let used = d.used();
             // Plan from the estimate, drive from the truth.
             let (dx, dy) = (geo.goal_m[0] - used.x_m, geo.goal_m[1] - used.y_m);
             let turn = dy.atan2(dx).to_degrees() - used.theta_deg;
             let heading = (theta_true + turn + g(cfg.drive_heading_sd_deg)).to_radians();
             let l = dx.hypot(dy) * (1.0 + g(cfg.drive_distance_sd));
-            let end = [geo.start_m[0] + l * heading.cos(), geo.start_m[1] + l * heading.sin()];
+            let end = [
+                geo.start_m[0] + l * heading.cos(),
+                geo.start_m[1] + l * heading.sin(),
+            ];
             drives.push(Drive {
                 laser: matches!(drove_on, Drove::Laser | Drove::Mean).then_some(laser),
                 vision: matches!(drove_on, Drove::Vision | Drove::Mean).then_some(vision),

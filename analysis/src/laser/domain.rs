@@ -25,7 +25,11 @@ impl Domain for LaserDomain {
     fn recording_kinds(&self) -> Vec<KindRules> {
         vec![KindRules {
             kind: KIND.into(),
-            topics: vec![(topics::SCAN, Severity::Error), (topics::GROUND_TRUTH, Severity::Error), (topics::EVENTS, Severity::Error)],
+            topics: vec![
+                (topics::SCAN, Severity::Error),
+                (topics::GROUND_TRUTH, Severity::Error),
+                (topics::EVENTS, Severity::Error),
+            ],
             attachments: vec![(ENVIRONMENT_ATTACHMENT, "walls")],
             ground_truth_per_segment: Some(1),
             segment_fields: Vec::new(),
@@ -58,18 +62,41 @@ fn mm(m: f64) -> String {
 /// The per-beam offsets with their band, and the held-out comparison in words.
 fn section(a: &LaserAnalysis, t: &LaserTables) -> ReportSection {
     let o = &t.beam_offsets;
-    let band = o.iter().filter(|b| b.ci95_low_m.is_finite() && b.ci95_high_m.is_finite()).map(|b| (b.angle_deg, b.ci95_low_m * 1e3, b.ci95_high_m * 1e3)).collect();
+    let band = o
+        .iter()
+        .filter(|b| b.ci95_low_m.is_finite() && b.ci95_high_m.is_finite())
+        .map(|b| (b.angle_deg, b.ci95_low_m * 1e3, b.ci95_high_m * 1e3))
+        .collect();
     let line = o.iter().map(|b| (b.angle_deg, b.offset_m * 1e3)).collect();
-    let parts: Vec<String> = a.compensation.heldout_rms_m.iter().map(|(k, v)| format!("{k} {:.2} mm", v * 1e3)).collect();
+    let parts: Vec<String> = a
+        .compensation
+        .heldout_rms_m
+        .iter()
+        .map(|(k, v)| format!("{k} {:.2} mm", v * 1e3))
+        .collect();
     ReportSection {
         title: "Laser".into(),
-        paragraphs: vec![format!("Held-out RMS by compensation: {}.", parts.join(", "))],
+        paragraphs: vec![format!(
+            "Held-out RMS by compensation: {}.",
+            parts.join(", ")
+        )],
         plots: vec![Plot {
             id: "plot-laser-offsets".into(),
             title: "Per-beam range offset (measured − expected) with 95 % interval".into(),
             x_label: "beam angle (deg)".into(),
             y_label: "offset (mm)".into(),
-            series: vec![Series::Band { name: "95 % interval".into(), color: "#6aa0d8".into(), pts: band }, Series::Line { name: "mean offset".into(), color: "#1d4f91".into(), pts: line }],
+            series: vec![
+                Series::Band {
+                    name: "95 % interval".into(),
+                    color: "#6aa0d8".into(),
+                    pts: band,
+                },
+                Series::Line {
+                    name: "mean offset".into(),
+                    color: "#1d4f91".into(),
+                    pts: line,
+                },
+            ],
         }],
     }
 }
@@ -78,13 +105,45 @@ fn section(a: &LaserAnalysis, t: &LaserTables) -> ReportSection {
 pub fn render(a: &LaserAnalysis) -> String {
     use std::fmt::Write;
     let mut s = String::new();
-    let _ = writeln!(s, "{KIND} analysis of {} ({} recording(s), {} poses, engine {})", a.header.robot, a.header.recordings.len(), a.header.baseline.groups, a.header.engine_version);
-    let _ = writeln!(s, "  baseline: {} — held-out RMS {}", a.header.baseline.model, mm(a.header.baseline.heldout_rms_m));
-    s.push_str(&render_findings(&a.header.findings, &a.header.confounded, &a.header.criteria));
+    let _ = writeln!(
+        s,
+        "{KIND} analysis of {} ({} recording(s), {} poses, engine {})",
+        a.header.robot,
+        a.header.recordings.len(),
+        a.header.baseline.groups,
+        a.header.engine_version
+    );
+    let _ = writeln!(
+        s,
+        "  baseline: {} — held-out RMS {}",
+        a.header.baseline.model,
+        mm(a.header.baseline.heldout_rms_m)
+    );
+    s.push_str(&render_findings(
+        &a.header.findings,
+        &a.header.confounded,
+        &a.header.criteria,
+    ));
     let h = &a.compensation.heldout_rms_m;
-    let _ = writeln!(s, "  compensation, held-out RMS ({}): none {}, fixed {}, flexible {}, physical model {}", a.compensation.validation, mm(h["none"]), mm(h["fixed"]), mm(h["flexible"]), mm(h["model"]));
+    let _ = writeln!(
+        s,
+        "  compensation, held-out RMS ({}): none {}, fixed {}, flexible {}, physical model {}",
+        a.compensation.validation,
+        mm(h["none"]),
+        mm(h["fixed"]),
+        mm(h["flexible"]),
+        mm(h["model"])
+    );
     for r in &a.ransac {
-        let _ = writeln!(s, "  RANSAC wall fits, {:<9} {} fits: |angle error| {:.3}° (RMS {:.3}°), offset {}", r.compensation, r.fits, r.mean_abs_angle_error_deg, r.rms_angle_error_deg, mm(r.mean_offset_error_m));
+        let _ = writeln!(
+            s,
+            "  RANSAC wall fits, {:<9} {} fits: |angle error| {:.3}° (RMS {:.3}°), offset {}",
+            r.compensation,
+            r.fits,
+            r.mean_abs_angle_error_deg,
+            r.rms_angle_error_deg,
+            mm(r.mean_offset_error_m)
+        );
     }
     let g = &a.signatures;
     let _ = writeln!(s, "  DTU signatures: mean offset right half (θ<0) {}, left half {}, near 0° {}, bend (30–60° minus 0°) {}, averaging gain {:.2} %", mm(g.right_half_offset_m), mm(g.left_half_offset_m), mm(g.offset_near_0deg_m), mm(g.bend_m), g.averaging_gain_pct);

@@ -34,7 +34,13 @@ pub struct BeamOffset {
 /// reflects pose-to-pose variation, not just scan noise.
 pub fn beam_offsets(p: &LaserProblem) -> Vec<BeamOffset> {
     let res = residuals(p);
-    let n_beams = p.beam.iter().copied().max().map(|b| b as usize + 1).unwrap_or(0);
+    let n_beams = p
+        .beam
+        .iter()
+        .copied()
+        .max()
+        .map(|b| b as usize + 1)
+        .unwrap_or(0);
     let mut acc = vec![(0.0f64, 0.0f64, 0usize, 0.0f64, 0.0f64); n_beams];
     for i in 0..res.len() {
         let a = &mut acc[p.beam[i] as usize];
@@ -50,9 +56,22 @@ pub fn beam_offsets(p: &LaserProblem) -> Vec<BeamOffset> {
         .map(|(b, &(s, s2, n, scans, theta))| {
             let nf = n as f64;
             let mean = s / nf;
-            let sd = if n > 1 { ((s2 - nf * mean * mean) / (nf - 1.0)).max(0.0).sqrt() } else { f64::NAN };
+            let sd = if n > 1 {
+                ((s2 - nf * mean * mean) / (nf - 1.0)).max(0.0).sqrt()
+            } else {
+                f64::NAN
+            };
             let h = t95(nf - 1.0) * sd / nf.sqrt();
-            BeamOffset { beam: b as u32, angle_deg: theta.to_degrees(), offset_m: mean, sd_m: sd, n_poses: n, n_scans: scans, ci95_low_m: mean - h, ci95_high_m: mean + h }
+            BeamOffset {
+                beam: b as u32,
+                angle_deg: theta.to_degrees(),
+                offset_m: mean,
+                sd_m: sd,
+                n_poses: n,
+                n_scans: scans,
+                ci95_low_m: mean - h,
+                ci95_high_m: mean + h,
+            }
         })
         .collect()
 }
@@ -62,7 +81,13 @@ pub fn beam_offsets(p: &LaserProblem) -> Vec<BeamOffset> {
 pub const FLEX_TERMS: usize = 11;
 pub fn flex_features(theta: f64, expected_m: f64, incidence_rad: f64) -> [f64; FLEX_TERMS] {
     let u = theta / std::f64::consts::FRAC_PI_2;
-    let p = [1.0, u, 0.5 * (3.0 * u * u - 1.0), 0.5 * (5.0 * u.powi(3) - 3.0 * u), (35.0 * u.powi(4) - 30.0 * u * u + 3.0) / 8.0];
+    let p = [
+        1.0,
+        u,
+        0.5 * (3.0 * u * u - 1.0),
+        0.5 * (5.0 * u.powi(3) - 3.0 * u),
+        (35.0 * u.powi(4) - 30.0 * u * u + 3.0) / 8.0,
+    ];
     let mut f = [0.0; FLEX_TERMS];
     for k in 0..5 {
         f[k] = p[k];
@@ -77,7 +102,13 @@ pub fn flex_features(theta: f64, expected_m: f64, incidence_rad: f64) -> [f64; F
 pub fn lopo_compensations(p: &LaserProblem) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let res = residuals(p);
     let n = res.len();
-    let n_beams = p.beam.iter().copied().max().map(|b| b as usize + 1).unwrap_or(0);
+    let n_beams = p
+        .beam
+        .iter()
+        .copied()
+        .max()
+        .map(|b| b as usize + 1)
+        .unwrap_or(0);
     // Fixed: per-beam sums over poses, minus the held-out pose.
     let mut sum = vec![0.0; n_beams];
     let mut cnt = vec![0.0; n_beams];
@@ -96,7 +127,9 @@ pub fn lopo_compensations(p: &LaserProblem) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
         })
         .collect();
     // Flexible: weighted normal equations, minus each pose's contribution.
-    let feats: Vec<[f64; FLEX_TERMS]> = (0..n).map(|i| flex_features(p.theta[i], p.expected[i], p.incidence[i])).collect();
+    let feats: Vec<[f64; FLEX_TERMS]> = (0..n)
+        .map(|i| flex_features(p.theta[i], p.expected[i], p.incidence[i]))
+        .collect();
     let mut xtx_g = vec![DMatrix::<f64>::zeros(FLEX_TERMS, FLEX_TERMS); p.n_groups];
     let mut xty_g = vec![DVector::<f64>::zeros(FLEX_TERMS); p.n_groups];
     for i in 0..n {
@@ -105,15 +138,25 @@ pub fn lopo_compensations(p: &LaserProblem) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
         xtx_g[g] += p.w[i] * &f * f.transpose();
         xty_g[g] += p.w[i] * res[i] * &f;
     }
-    let xtx: DMatrix<f64> = xtx_g.iter().fold(DMatrix::zeros(FLEX_TERMS, FLEX_TERMS), |a, b| a + b);
+    let xtx: DMatrix<f64> = xtx_g
+        .iter()
+        .fold(DMatrix::zeros(FLEX_TERMS, FLEX_TERMS), |a, b| a + b);
     let xty: DVector<f64> = xty_g.iter().fold(DVector::zeros(FLEX_TERMS), |a, b| a + b);
     let solve = |a: DMatrix<f64>, b: DVector<f64>| -> DVector<f64> {
         let ridge = DMatrix::identity(FLEX_TERMS, FLEX_TERMS) * 1e-9 * a.trace().max(1e-12);
-        (a + ridge).lu().solve(&b).unwrap_or_else(|| DVector::zeros(FLEX_TERMS))
+        (a + ridge)
+            .lu()
+            .solve(&b)
+            .unwrap_or_else(|| DVector::zeros(FLEX_TERMS))
     };
     let coef_all = solve(xtx.clone(), xty.clone());
-    let coef_g: Vec<DVector<f64>> = (0..p.n_groups).into_par_iter().map(|g| solve(&xtx - &xtx_g[g], &xty - &xty_g[g])).collect();
-    let flexible = (0..n).map(|i| DVector::from_row_slice(&feats[i]).dot(&coef_g[p.g[i] as usize])).collect();
+    let coef_g: Vec<DVector<f64>> = (0..p.n_groups)
+        .into_par_iter()
+        .map(|g| solve(&xtx - &xtx_g[g], &xty - &xty_g[g]))
+        .collect();
+    let flexible = (0..n)
+        .map(|i| DVector::from_row_slice(&feats[i]).dot(&coef_g[p.g[i] as usize]))
+        .collect();
     (fixed, flexible, coef_all.iter().copied().collect())
 }
 
@@ -128,7 +171,14 @@ pub fn heldout(p: &LaserProblem, predicted_residual: &[f64]) -> (f64, Vec<f64>) 
         g_w[g] += p.w[i];
     }
     let rms = (g_sse.iter().sum::<f64>() / g_w.iter().sum::<f64>().max(1e-300)).sqrt();
-    (rms, g_sse.iter().zip(&g_w).map(|(s, w)| if *w > 0.0 { s / w } else { f64::NAN }).collect())
+    (
+        rms,
+        g_sse
+            .iter()
+            .zip(&g_w)
+            .map(|(s, w)| if *w > 0.0 { s / w } else { f64::NAN })
+            .collect(),
+    )
 }
 
 /// The averaging study of one pose (DTU section 3.2): point-to-wall distance errors of single
@@ -151,10 +201,22 @@ pub fn averaging_study(table: &BeamTable, min_scans: usize) -> Vec<Averaging> {
     let mut start = 0;
     while start < table.len() {
         let g = table.group[start];
-        let end = (start..table.len()).find(|&i| table.group[i] != g).unwrap_or(table.len());
-        let scans = table.scan[start..end].iter().copied().max().map(|s| s as usize + 1).unwrap_or(0);
+        let end = (start..table.len())
+            .find(|&i| table.group[i] != g)
+            .unwrap_or(table.len());
+        let scans = table.scan[start..end]
+            .iter()
+            .copied()
+            .max()
+            .map(|s| s as usize + 1)
+            .unwrap_or(0);
         if scans >= min_scans {
-            let n_beams = table.beam[start..end].iter().copied().max().map(|b| b as usize + 1).unwrap_or(0);
+            let n_beams = table.beam[start..end]
+                .iter()
+                .copied()
+                .max()
+                .map(|b| b as usize + 1)
+                .unwrap_or(0);
             let mut s = vec![0.0; n_beams];
             let mut s2 = vec![0.0; n_beams];
             let mut c = vec![0.0; n_beams];
@@ -182,7 +244,8 @@ pub fn averaging_study(table: &BeamTable, min_scans: usize) -> Vec<Averaging> {
             let noise_var = within / nb;
             let nscan = scans as f64;
             let sys2 = (averaged_rms.powi(2) - noise_var / nscan).max(0.0);
-            let predicted = (1.0 - ((sys2 + noise_var / nscan) / (sys2 + noise_var)).sqrt()) * 100.0;
+            let predicted =
+                (1.0 - ((sys2 + noise_var / nscan) / (sys2 + noise_var)).sqrt()) * 100.0;
             let (_, label, _) = &table.groups[g as usize];
             out.push(Averaging {
                 pose: label.clone(),
@@ -218,7 +281,11 @@ pub struct WallFit {
 /// RANSAC with a documented seed: 200 hypotheses from point pairs drawn by ChaCha8 seeded
 /// with `seed`; inlier threshold `threshold_m`; the consensus set is refined by total least
 /// squares. Returns (point on line, unit direction, inliers).
-pub fn ransac_line(pts: &[[f64; 2]], threshold_m: f64, seed: u64) -> Option<([f64; 2], [f64; 2], usize)> {
+pub fn ransac_line(
+    pts: &[[f64; 2]],
+    threshold_m: f64,
+    seed: u64,
+) -> Option<([f64; 2], [f64; 2], usize)> {
     if pts.len() < 10 {
         return None;
     }
@@ -233,13 +300,19 @@ pub fn ransac_line(pts: &[[f64; 2]], threshold_m: f64, seed: u64) -> Option<([f6
             continue;
         }
         let (ux, uy) = (dx / len, dy / len);
-        let inl = pts.iter().filter(|p| ((p[0] - a[0]) * uy - (p[1] - a[1]) * ux).abs() < threshold_m).count();
+        let inl = pts
+            .iter()
+            .filter(|p| ((p[0] - a[0]) * uy - (p[1] - a[1]) * ux).abs() < threshold_m)
+            .count();
         if best.is_none_or(|(n, _, _)| inl > n) {
             best = Some((inl, a, [ux, uy]));
         }
     }
     let (_, a, u) = best?;
-    let inliers: Vec<&[f64; 2]> = pts.iter().filter(|p| ((p[0] - a[0]) * u[1] - (p[1] - a[1]) * u[0]).abs() < threshold_m).collect();
+    let inliers: Vec<&[f64; 2]> = pts
+        .iter()
+        .filter(|p| ((p[0] - a[0]) * u[1] - (p[1] - a[1]) * u[0]).abs() < threshold_m)
+        .collect();
     let n = inliers.len() as f64;
     let cx = inliers.iter().map(|p| p[0]).sum::<f64>() / n;
     let cy = inliers.iter().map(|p| p[1]).sum::<f64>() / n;
@@ -256,7 +329,12 @@ pub fn ransac_line(pts: &[[f64; 2]], threshold_m: f64, seed: u64) -> Option<([f6
 
 /// RANSAC fits of every wall seen with at least 30 beams in every scan, with the ranges
 /// corrected by `offset_of_row` (a per (pose, beam) offset to subtract; `None` = raw).
-pub fn wall_fits(trials: &[LaserTrial], table: &BeamTable, name: &str, offset_of: &(dyn Fn(u32, u32) -> f64 + Sync)) -> Vec<WallFit> {
+pub fn wall_fits(
+    trials: &[LaserTrial],
+    table: &BeamTable,
+    name: &str,
+    offset_of: &(dyn Fn(u32, u32) -> f64 + Sync),
+) -> Vec<WallFit> {
     // Scan boundaries: (start, end) of each (group, scan).
     let mut bounds = Vec::new();
     let mut s = 0;
@@ -276,7 +354,10 @@ pub fn wall_fits(trials: &[LaserTrial], table: &BeamTable, name: &str, offset_of
             for i in a..b {
                 let r = table.range_m[i] - offset_of(g, table.beam[i]);
                 let h = table.laser_yaw_rad[i] + table.angle_rad[i];
-                by_wall.entry(table.wall[i]).or_default().push([table.laser_x_m[i] + r * h.cos(), table.laser_y_m[i] + r * h.sin()]);
+                by_wall.entry(table.wall[i]).or_default().push([
+                    table.laser_x_m[i] + r * h.cos(),
+                    table.laser_y_m[i] + r * h.sin(),
+                ]);
             }
             let origin = [table.laser_x_m[a], table.laser_y_m[a]];
             let seed = (g as u64) << 32 | (table.scan[a] as u64) << 8;
@@ -289,7 +370,9 @@ pub fn wall_fits(trials: &[LaserTrial], table: &BeamTable, name: &str, offset_of
                     let (wx, wy) = (wall.b[0] - wall.a[0], wall.b[1] - wall.a[1]);
                     let wl = (wx * wx + wy * wy).sqrt();
                     let (wx, wy) = (wx / wl, wy / wl);
-                    let mut ang = (u[0] * wy - u[1] * wx).atan2(u[0] * wx + u[1] * wy).to_degrees();
+                    let mut ang = (u[0] * wy - u[1] * wx)
+                        .atan2(u[0] * wx + u[1] * wy)
+                        .to_degrees();
                     if ang > 90.0 {
                         ang -= 180.0;
                     } else if ang < -90.0 {
@@ -299,7 +382,16 @@ pub fn wall_fits(trials: &[LaserTrial], table: &BeamTable, name: &str, offset_of
                     let t = (origin[0] - wall.a[0]) * wx + (origin[1] - wall.a[1]) * wy;
                     let foot = [wall.a[0] + t * wx, wall.a[1] + t * wy];
                     let off = (foot[0] - c[0]) * u[1] - (foot[1] - c[1]) * u[0];
-                    Some(WallFit { pose: label.clone(), scan: table.scan[a], wall: wall.id.clone(), compensation: name.to_string(), points: pts.len(), inliers, angle_error_deg: -ang, offset_error_m: off.abs() })
+                    Some(WallFit {
+                        pose: label.clone(),
+                        scan: table.scan[a],
+                        wall: wall.id.clone(),
+                        compensation: name.to_string(),
+                        points: pts.len(),
+                        inliers,
+                        angle_error_deg: -ang,
+                        offset_error_m: off.abs(),
+                    })
                 })
                 .collect::<Vec<_>>()
         })
@@ -314,7 +406,12 @@ mod tests {
     fn ransac_finds_a_rotated_line_through_outliers() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let phi: f64 = 0.3;
-        let mut pts: Vec<[f64; 2]> = (0..100).map(|i| { let s = i as f64 * 0.01; [1.0 + s * phi.cos(), 2.0 + s * phi.sin()] }).collect();
+        let mut pts: Vec<[f64; 2]> = (0..100)
+            .map(|i| {
+                let s = i as f64 * 0.01;
+                [1.0 + s * phi.cos(), 2.0 + s * phi.sin()]
+            })
+            .collect();
         pts.extend((0..30).map(|_| [rng.gen_range(0.0..2.0), rng.gen_range(1.0..3.0)]));
         let (_, u, inl) = ransac_line(&pts, 0.005, 1).unwrap();
         assert!(inl >= 100);

@@ -5,7 +5,9 @@ use std::path::Path;
 
 use fieldcal_ingest::msgs::{LaserScan, PoseStamped, RosMessage, StringMsg, TfMessage};
 use fieldcal_ingest::read::read_file;
-use fieldcal_ingest::trial::{topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
+use fieldcal_ingest::trial::{
+    topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME,
+};
 use nalgebra::{Isometry2, Point2, Vector2};
 use rayon::prelude::*;
 
@@ -51,7 +53,10 @@ pub struct LaserTrial {
 }
 
 fn bad(path: &Path, reason: impl Into<String>) -> AnalysisError {
-    AnalysisError::Data { origin: path.display().to_string(), reason: reason.into() }
+    AnalysisError::Data {
+        origin: path.display().to_string(),
+        reason: reason.into(),
+    }
 }
 
 /// Decode a `laser_box` recording.
@@ -63,7 +68,11 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
     let mut skipped = Vec::new();
     let mut decoded = 0u64;
     let contents = read_file(path, |m| {
-        let t = if m.publish_time_ns != 0 { m.publish_time_ns } else { m.log_time_ns };
+        let t = if m.publish_time_ns != 0 {
+            m.publish_time_ns
+        } else {
+            m.log_time_ns
+        };
         let topic = m.channel.topic.as_str();
         let r = match topic {
             topics::SCAN => LaserScan::from_cdr(m.data, topic).map(|s| {
@@ -76,9 +85,11 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
                     ranges_m: s.ranges,
                 })
             }),
-            topics::GROUND_TRUTH => PoseStamped::from_cdr(m.data, topic).map(|p| poses.push((p.header.stamp.to_ns(), p))),
+            topics::GROUND_TRUTH => PoseStamped::from_cdr(m.data, topic)
+                .map(|p| poses.push((p.header.stamp.to_ns(), p))),
             topics::TF_STATIC => TfMessage::from_cdr(m.data, topic).map(|x| tf = Some(x)),
-            topics::EVENTS => StringMsg::from_cdr(m.data, topic).and_then(|s| TrialEvent::from_json(&s.data).map(|e| events.push((t, e)))),
+            topics::EVENTS => StringMsg::from_cdr(m.data, topic)
+                .and_then(|s| TrialEvent::from_json(&s.data).map(|e| events.push((t, e)))),
             _ => Ok(()),
         };
         match r {
@@ -86,23 +97,43 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
             Err(e) => skipped.push(e.to_string()),
         }
     })?;
-    let md = contents.metadata_named(METADATA_NAME).ok_or_else(|| bad(path, "no fieldcal.trial metadata"))?;
+    let md = contents
+        .metadata_named(METADATA_NAME)
+        .ok_or_else(|| bad(path, "no fieldcal.trial metadata"))?;
     let md = TrialMetadata::from_map(md)?;
     if md.kind.as_str() != super::KIND {
-        return Err(bad(path, format!("is a {} trial, not {}", md.kind, super::KIND)));
+        return Err(bad(
+            path,
+            format!("is a {} trial, not {}", md.kind, super::KIND),
+        ));
     }
-    let env = contents.attachment_named(ENVIRONMENT_ATTACHMENT).ok_or_else(|| bad(path, "no environment.json attachment"))?;
+    let env = contents
+        .attachment_named(ENVIRONMENT_ATTACHMENT)
+        .ok_or_else(|| bad(path, "no environment.json attachment"))?;
     let env = Environment::from_json(&env.data)?;
     let base_from_laser = tf
-        .and_then(|t| t.transforms.into_iter().find(|x| x.header.frame_id == "base_link" && x.child_frame_id == "laser"))
-        .map(|x| Isometry2::new(Vector2::new(x.transform.translation.x, x.transform.translation.y), x.transform.rotation.yaw_rad()))
+        .and_then(|t| {
+            t.transforms
+                .into_iter()
+                .find(|x| x.header.frame_id == "base_link" && x.child_frame_id == "laser")
+        })
+        .map(|x| {
+            Isometry2::new(
+                Vector2::new(x.transform.translation.x, x.transform.translation.y),
+                x.transform.rotation.yaw_rad(),
+            )
+        })
         .unwrap_or_else(Isometry2::identity);
     scans.sort_by_key(|s| s.stamp_ns);
     poses.sort_by_key(|p| p.0);
     events.sort_by_key(|e| e.0);
     let powered_at_ns = md
         .laser_powered_at
-        .map(|t| t.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0))
+        .map(|t| {
+            t.duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(0)
+        })
         .or(scans.first().map(|s| s.stamp_ns))
         .unwrap_or(0);
     let mut segments = Vec::new();
@@ -110,8 +141,16 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
     for (t, e) in &events {
         match e {
             TrialEvent::SegmentStart { segment, extra, .. } => {
-                let label = extra.get("pose").and_then(|v| v.as_str()).map(str::to_string).unwrap_or_else(|| format!("segment{segment}"));
-                let protocol = extra.get("protocol").and_then(|v| v.as_str()).unwrap_or("").to_string();
+                let label = extra
+                    .get("pose")
+                    .and_then(|v| v.as_str())
+                    .map(str::to_string)
+                    .unwrap_or_else(|| format!("segment{segment}"));
+                let protocol = extra
+                    .get("protocol")
+                    .and_then(|v| v.as_str())
+                    .unwrap_or("")
+                    .to_string();
                 open = Some((*t, *segment, label, protocol));
             }
             TrialEvent::SegmentEnd { segment } => {
@@ -119,24 +158,46 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
                     skipped.push(format!("segment_end {segment} without its start"));
                     continue;
                 };
-                let in_seg: Vec<&(u64, PoseStamped)> = poses.iter().filter(|(ps, _)| *ps >= t0 && *ps <= *t).collect();
+                let in_seg: Vec<&(u64, PoseStamped)> = poses
+                    .iter()
+                    .filter(|(ps, _)| *ps >= t0 && *ps <= *t)
+                    .collect();
                 if in_seg.len() != 1 {
-                    skipped.push(format!("segment {s} ({label}): {} reference poses, need 1", in_seg.len()));
+                    skipped.push(format!(
+                        "segment {s} ({label}): {} reference poses, need 1",
+                        in_seg.len()
+                    ));
                     continue;
                 }
                 let p = &in_seg[0].1.pose;
-                let map_from_base = Isometry2::new(Vector2::new(p.position.x, p.position.y), p.orientation.yaw_rad());
-                let seg_scans: Vec<ScanRec> = scans.iter().filter(|x| x.stamp_ns >= t0 && x.stamp_ns <= *t).cloned().collect();
+                let map_from_base = Isometry2::new(
+                    Vector2::new(p.position.x, p.position.y),
+                    p.orientation.yaw_rad(),
+                );
+                let seg_scans: Vec<ScanRec> = scans
+                    .iter()
+                    .filter(|x| x.stamp_ns >= t0 && x.stamp_ns <= *t)
+                    .cloned()
+                    .collect();
                 if seg_scans.is_empty() {
                     skipped.push(format!("segment {s} ({label}): no scans"));
                     continue;
                 }
-                segments.push(SegmentRec { segment: s, label, protocol, map_from_base, scans: seg_scans });
+                segments.push(SegmentRec {
+                    segment: s,
+                    label,
+                    protocol,
+                    map_from_base,
+                    scans: seg_scans,
+                });
             }
         }
     }
     if segments.is_empty() {
-        return Err(bad(path, "no usable segment (each needs one reference pose and scans)"));
+        return Err(bad(
+            path,
+            "no usable segment (each needs one reference pose and scans)",
+        ));
     }
     Ok(LaserTrial {
         source: path.display().to_string(),
@@ -183,7 +244,22 @@ impl BeamTable {
     }
     fn extend(&mut self, o: BeamTable) {
         macro_rules! ext { ($($f:ident),*) => { $( self.$f.extend(o.$f); )* } }
-        ext!(trial, group, segment, scan, beam, angle_rad, range_m, expected_m, wall, incidence_rad, t_powered_s, laser_x_m, laser_y_m, laser_yaw_rad);
+        ext!(
+            trial,
+            group,
+            segment,
+            scan,
+            beam,
+            angle_rad,
+            range_m,
+            expected_m,
+            wall,
+            incidence_rad,
+            t_powered_s,
+            laser_x_m,
+            laser_y_m,
+            laser_yaw_rad
+        );
     }
 }
 
@@ -213,7 +289,9 @@ pub fn beam_table(trials: &[LaserTrial]) -> BeamTable {
                         continue;
                     }
                     let theta = scan.angle_min_rad + i as f64 * scan.angle_increment_rad;
-                    let Some(hit) = worlds[ti].cast(origin, yaw + theta) else { continue };
+                    let Some(hit) = worlds[ti].cast(origin, yaw + theta) else {
+                        continue;
+                    };
                     out.trial.push(ti as u32);
                     out.group.push(g);
                     out.segment.push(seg.segment);
@@ -233,7 +311,10 @@ pub fn beam_table(trials: &[LaserTrial]) -> BeamTable {
             out
         })
         .collect();
-    let mut table = BeamTable { groups, ..Default::default() };
+    let mut table = BeamTable {
+        groups,
+        ..Default::default()
+    };
     for p in parts {
         table.extend(p);
     }

@@ -40,7 +40,12 @@ pub struct LaserOptions {
 
 impl Default for LaserOptions {
     fn default() -> Self {
-        LaserOptions { beam_stride: 2, criteria: Criteria::default(), averaging_min_scans: 20, ransac: true }
+        LaserOptions {
+            beam_stride: 2,
+            criteria: Criteria::default(),
+            averaging_min_scans: 20,
+            ransac: true,
+        }
     }
 }
 
@@ -109,7 +114,10 @@ pub struct LaserTables {
 
 /// Analyse `laser_box` recordings together.
 pub fn analyze(paths: &[PathBuf], opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
-    let trials: Vec<LaserTrial> = paths.iter().map(|p| extract::load(p)).collect::<Result<_>>()?;
+    let trials: Vec<LaserTrial> = paths
+        .iter()
+        .map(|p| extract::load(p))
+        .collect::<Result<_>>()?;
     let trial_refs = &trials;
     let table = extract::beam_table(trial_refs);
     let disc_problem = LaserProblem::new(trial_refs, &table, opts.beam_stride);

@@ -15,9 +15,17 @@ use crate::sim::world::World;
 /// bound too (e.g. 20 cm of offset, 10 % of scale, 10° of yaw).
 pub fn candidates(t_max_s: f64) -> Vec<Candidate> {
     let t = t_max_s.max(60.0);
-    let c = |name: &str, params: Vec<ParamSpec>| Candidate { name: name.into(), params };
+    let c = |name: &str, params: Vec<ParamSpec>| Candidate {
+        name: name.into(),
+        params,
+    };
     // Physical bounds: a fit that needs more than these is not that effect.
-    let b = |key: &str, limit: f64| ParamSpec { key: key.into(), initial: 0.0, scale: limit / 2.0, bounds: Some((-limit, limit)) };
+    let b = |key: &str, limit: f64| ParamSpec {
+        key: key.into(),
+        initial: 0.0,
+        scale: limit / 2.0,
+        bounds: Some((-limit, limit)),
+    };
     vec![
         c("range_offset", vec![b("offset_m", 0.2)]),
         c("range_scale", vec![b("scale_pct", 10.0)]),
@@ -25,15 +33,35 @@ pub fn candidates(t_max_s: f64) -> Vec<Candidate> {
         c("angular_scale", vec![b("scale_pct", 5.0)]),
         c("incidence_bias", vec![b("bias_at_60deg_m", 0.1)]),
         c("side_asymmetry", vec![b("left_minus_right_m", 0.1)]),
-        c("warmup_drift", vec![ParamSpec { key: "amplitude_m".into(), initial: 0.005, scale: 0.05, bounds: Some((-0.1, 0.1)) }, ParamSpec::bounded("time_constant_s", t / 3.0, t / 20.0, 3.0 * t)]),
-        c("reference_pose_offset", vec![b("dx_m", 0.5), b("dy_m", 0.5)]),
+        c(
+            "warmup_drift",
+            vec![
+                ParamSpec {
+                    key: "amplitude_m".into(),
+                    initial: 0.005,
+                    scale: 0.05,
+                    bounds: Some((-0.1, 0.1)),
+                },
+                ParamSpec::bounded("time_constant_s", t / 3.0, t / 20.0, 3.0 * t),
+            ],
+        ),
+        c(
+            "reference_pose_offset",
+            vec![b("dx_m", 0.5), b("dy_m", 0.5)],
+        ),
     ]
 }
 
-
 /// Effects built from a model (candidate indices) and its parameter vector.
-pub fn effects_from(cands: &[Candidate], effects: &[usize], params: &[f64]) -> (LaserEffects, bool) {
-    let mut fx = LaserEffects { warmup_time_constant_s: 1.0, ..Default::default() };
+pub fn effects_from(
+    cands: &[Candidate],
+    effects: &[usize],
+    params: &[f64],
+) -> (LaserEffects, bool) {
+    let mut fx = LaserEffects {
+        warmup_time_constant_s: 1.0,
+        ..Default::default()
+    };
     let mut geometric = false;
     let mut k = 0;
     for &e in effects {
@@ -143,24 +171,38 @@ impl LaserProblem {
 
 impl Problem for LaserProblem {
     fn data(&self) -> ProblemData<'_> {
-        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.n_groups, candidates: &self.cands }
+        ProblemData {
+            observed: &self.y,
+            weights: &self.w,
+            groups: &self.g,
+            n_groups: self.n_groups,
+            candidates: &self.cands,
+        }
     }
 
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let (fx, geometric) = effects_from(&self.cands, effects, params);
-        out.par_iter_mut().enumerate().with_min_len(1024).for_each(|(i, o)| {
-            let theta = self.theta[i];
-            let (r_true, alpha) = if geometric {
-                let origin = Point2::new(self.x[i] + fx.reference_dx_m, self.y0[i] + fx.reference_dy_m);
-                match self.worlds[self.trial[i] as usize].cast(origin, self.yaw[i] + fx.true_beam_angle_rad(theta)) {
-                    Some(h) => (h.range_m, h.incidence_rad),
-                    None => (self.expected[i], self.incidence[i]),
-                }
-            } else {
-                (self.expected[i], self.incidence[i])
-            };
-            *o = fx.range_m(r_true, theta, alpha.min(85f64.to_radians()), self.t_s[i]);
-        });
+        out.par_iter_mut()
+            .enumerate()
+            .with_min_len(1024)
+            .for_each(|(i, o)| {
+                let theta = self.theta[i];
+                let (r_true, alpha) = if geometric {
+                    let origin = Point2::new(
+                        self.x[i] + fx.reference_dx_m,
+                        self.y0[i] + fx.reference_dy_m,
+                    );
+                    match self.worlds[self.trial[i] as usize]
+                        .cast(origin, self.yaw[i] + fx.true_beam_angle_rad(theta))
+                    {
+                        Some(h) => (h.range_m, h.incidence_rad),
+                        None => (self.expected[i], self.incidence[i]),
+                    }
+                } else {
+                    (self.expected[i], self.incidence[i])
+                };
+                *o = fx.range_m(r_true, theta, alpha.min(85f64.to_radians()), self.t_s[i]);
+            });
     }
 
     fn separation_hint(&self, a: usize, b: usize) -> String {
@@ -171,12 +213,14 @@ impl Problem for LaserProblem {
         } else if pair("range_scale", "reference_pose_offset") {
             "poses at clearly different distances from the same wall, or facing other walls: a range scale grows with distance, a misplaced pose shifts each wall by a constant".into()
         } else if pair("range_offset", "range_scale") {
-            "poses at clearly different distances: close to one wall and across the box from it".into()
+            "poses at clearly different distances: close to one wall and across the box from it"
+                .into()
         } else if pair("range_scale", "incidence_bias") || pair("range_offset", "incidence_bias") {
             "poses where long beams hit a wall head-on and short beams hit it at grazing angles (face a far wall from near a side wall)".into()
         } else if pair("mount_yaw", "angular_scale") {
             "poses close to a side wall, so beams near ±90° hit it steeply: angular scale grows with |θ|, mount yaw does not".into()
-        } else if pair("mount_yaw", "reference_pose_offset") || pair("mount_yaw", "side_asymmetry") {
+        } else if pair("mount_yaw", "reference_pose_offset") || pair("mount_yaw", "side_asymmetry")
+        {
             "the same position at several headings (±20° and facing a wall head-on)".into()
         } else if na == "warmup_drift" || nb == "warmup_drift" {
             "a trial that starts scanning right at power-on and lasts several time constants".into()
@@ -188,7 +232,12 @@ impl Problem for LaserProblem {
 
 /// A sentence a field engineer understands, for a kept laser effect.
 pub fn cause(effect: &str, p: &[(String, f64)]) -> String {
-    let v = |k: &str| p.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap_or(f64::NAN);
+    let v = |k: &str| {
+        p.iter()
+            .find(|(n, _)| n == k)
+            .map(|(_, v)| *v)
+            .unwrap_or(f64::NAN)
+    };
     match effect {
         "range_offset" => format!("Every beam reads {:.1} mm {}: a constant range offset (zero-point calibration of the time of flight).", v("offset_m").abs() * 1e3, if v("offset_m") >= 0.0 { "long" } else { "short" }),
         "range_scale" => format!("Ranges are {:.2} % {} than true: the range scale (clock) calibration is off; the error grows with distance.", v("scale_pct").abs(), if v("scale_pct") >= 0.0 { "longer" } else { "shorter" }),

@@ -13,20 +13,44 @@ use crate::discovery::{self, Discovery};
 use crate::domain::NamedTable;
 use crate::{AnalysisError, Result};
 
-pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &LaserProblem, d: &Discovery, opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
+pub(super) fn assemble(
+    trials: &[LaserTrial],
+    table: BeamTable,
+    disc_problem: &LaserProblem,
+    d: &Discovery,
+    opts: &LaserOptions,
+) -> Result<(LaserAnalysis, LaserTables)> {
     let full = LaserProblem::new(trials, &table, 1);
     let cands = &disc_problem.cands;
     // Findings in the JSON shape, with a cause sentence.
     let robot = trials.first().map(|t| t.robot.clone()).unwrap_or_default();
     let recordings = trials
         .iter()
-        .map(|t| RecordingUsed { path: t.source.clone(), trial_id: t.trial_id.clone(), segments: t.segments.len(), scans: t.segments.iter().map(|s| s.scans.len()).sum(), skipped: t.skipped.clone() })
+        .map(|t| RecordingUsed {
+            path: t.source.clone(),
+            trial_id: t.trial_id.clone(),
+            segments: t.segments.len(),
+            scans: t.segments.iter().map(|s| s.scans.len()).sum(),
+            skipped: t.skipped.clone(),
+        })
         .collect();
-    let mut header = AnalysisHeader::new(KIND, robot, recordings, "nominal scanner: ranges ray-cast from the recorded reference pose and nominal mounting", d, model::cause, "poses");
+    let mut header = AnalysisHeader::new(
+        KIND,
+        robot,
+        recordings,
+        "nominal scanner: ranges ray-cast from the recorded reference pose and nominal mounting",
+        d,
+        model::cause,
+        "poses",
+    );
     // Compensations, all judged on held-out poses.
     let (fixed, flexible, flex_coef) = estimate::lopo_compensations(&full);
     let model_pred = discovery::heldout_predictions(&full, &d.chosen, opts.criteria.folds);
-    let model_offset: Vec<f64> = model_pred.iter().zip(&full.expected).map(|(p, e)| p - e).collect();
+    let model_offset: Vec<f64> = model_pred
+        .iter()
+        .zip(&full.expected)
+        .map(|(p, e)| p - e)
+        .collect();
     let zero = vec![0.0; full.y.len()];
     let (rms_none, g_none) = estimate::heldout(&full, &zero);
     let (rms_fixed, g_fixed) = estimate::heldout(&full, &fixed);
@@ -34,18 +58,38 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
     let (rms_model, _) = estimate::heldout(&full, &model_offset);
     let _ = g_none;
     let z = {
-        let a = discovery::CvScore { effects: vec![], rms: rms_fixed, group_mse: g_fixed, at_bound: false };
-        let b = discovery::CvScore { effects: vec![], rms: rms_flex, group_mse: g_flex, at_bound: false };
+        let a = discovery::CvScore {
+            effects: vec![],
+            rms: rms_fixed,
+            group_mse: g_fixed,
+            at_bound: false,
+        };
+        let b = discovery::CvScore {
+            effects: vec![],
+            rms: rms_flex,
+            group_mse: g_flex,
+            at_bound: false,
+        };
         let (m, se) = discovery::paired(&a, &b);
         m / se
     };
     let compensation = CompensationComparison {
         validation: "fixed and flexible: leave-one-pose-out; model: grouped K-fold by pose".into(),
-        heldout_rms_m: [("none", rms_none), ("fixed", rms_fixed), ("flexible", rms_flex), ("model", rms_model)].into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
+        heldout_rms_m: [
+            ("none", rms_none),
+            ("fixed", rms_fixed),
+            ("flexible", rms_flex),
+            ("model", rms_model),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect(),
         flexible_vs_fixed_z: z,
     };
     // Per (group, beam) held-out offsets for RANSAC.
-    let idx: HashMap<(u32, u32), usize> = (0..full.y.len()).map(|i| ((full.g[i], full.beam[i]), i)).collect();
+    let idx: HashMap<(u32, u32), usize> = (0..full.y.len())
+        .map(|i| ((full.g[i], full.beam[i]), i))
+        .collect();
     let lookup = |v: &Vec<f64>| {
         let v = v.clone();
         let idx = idx.clone();
@@ -59,15 +103,23 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
         let flex_l = lookup(&flexible);
         let model_l = lookup(&model_offset);
         type Offset<'a> = &'a (dyn Fn(u32, u32) -> f64 + Sync);
-        let methods: [(&str, Offset); 4] = [("none", &none), ("fixed", &fixed_l), ("flexible", &flex_l), ("model", &model_l)];
+        let methods: [(&str, Offset); 4] = [
+            ("none", &none),
+            ("fixed", &fixed_l),
+            ("flexible", &flex_l),
+            ("model", &model_l),
+        ];
         for (name, f) in methods {
             let fits = estimate::wall_fits(trials, &table, name, f);
             let n = fits.len() as f64;
             ransac.push(RansacSummary {
                 compensation: name.into(),
                 fits: fits.len(),
-                mean_abs_angle_error_deg: fits.iter().map(|w| w.angle_error_deg.abs()).sum::<f64>() / n,
-                rms_angle_error_deg: (fits.iter().map(|w| w.angle_error_deg.powi(2)).sum::<f64>() / n).sqrt(),
+                mean_abs_angle_error_deg: fits.iter().map(|w| w.angle_error_deg.abs()).sum::<f64>()
+                    / n,
+                rms_angle_error_deg: (fits.iter().map(|w| w.angle_error_deg.powi(2)).sum::<f64>()
+                    / n)
+                    .sqrt(),
                 mean_offset_error_m: fits.iter().map(|w| w.offset_error_m).sum::<f64>() / n,
             });
             wall_fits.extend(fits);
@@ -77,15 +129,27 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
     let averaging = estimate::averaging_study(&table, opts.averaging_min_scans);
     // DTU signatures from the per-beam offsets.
     let mean_where = |f: &dyn Fn(f64) -> bool| {
-        let v: Vec<f64> = beam_offsets.iter().filter(|b| f(b.angle_deg)).map(|b| b.offset_m).collect();
+        let v: Vec<f64> = beam_offsets
+            .iter()
+            .filter(|b| f(b.angle_deg))
+            .map(|b| b.offset_m)
+            .collect();
         v.iter().sum::<f64>() / v.len().max(1) as f64
     };
     let near0 = mean_where(&|a| a.abs() < 3.0);
     let pooled_gain = if averaging.is_empty() {
         f64::NAN
     } else {
-        let s: f64 = averaging.iter().map(|a| a.single_rms_m.powi(2)).sum::<f64>() / averaging.len() as f64;
-        let m: f64 = averaging.iter().map(|a| a.averaged_rms_m.powi(2)).sum::<f64>() / averaging.len() as f64;
+        let s: f64 = averaging
+            .iter()
+            .map(|a| a.single_rms_m.powi(2))
+            .sum::<f64>()
+            / averaging.len() as f64;
+        let m: f64 = averaging
+            .iter()
+            .map(|a| a.averaged_rms_m.powi(2))
+            .sum::<f64>()
+            / averaging.len() as f64;
         (s.sqrt() - m.sqrt()) / s.sqrt() * 100.0
     };
     let signatures = Signatures {
@@ -99,9 +163,15 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
     let mut constants = BTreeMap::new();
     let mut model_params = serde_json::Map::new();
     for f in &header.findings {
-        model_params.insert(f.effect.clone(), serde_json::json!({ "parameters": f.parameters, "ci95": f.ci95 }));
+        model_params.insert(
+            f.effect.clone(),
+            serde_json::json!({ "parameters": f.parameters, "ci95": f.ci95 }),
+        );
     }
-    constants.insert("laser.model".into(), serde_json::Value::Object(model_params));
+    constants.insert(
+        "laser.model".into(),
+        serde_json::Value::Object(model_params),
+    );
     constants.insert(
         "laser.fixed_compensation".into(),
         serde_json::json!({ "table": "laser_beam_offsets", "beams": beam_offsets.len(), "apply": "range_m - offset_m of the beam", "heldout_rms_m": rms_fixed }),
@@ -136,20 +206,43 @@ pub(super) fn assemble(trials: &[LaserTrial], table: BeamTable, disc_problem: &L
         });
     }
     header.constants = constants;
-    let analysis = LaserAnalysis { header, compensation, averaging: averaging.clone(), ransac, signatures, hypotheses };
+    let analysis = LaserAnalysis {
+        header,
+        compensation,
+        averaging: averaging.clone(),
+        ransac,
+        signatures,
+        hypotheses,
+    };
     let group_labels = table.groups.clone();
-    Ok((analysis, LaserTables { beams: table, beam_offsets, averaging, wall_fits, group_labels }))
+    Ok((
+        analysis,
+        LaserTables {
+            beams: table,
+            beam_offsets,
+            averaging,
+            wall_fits,
+            group_labels,
+        },
+    ))
 }
 
 fn table_err(path: &Path, e: impl std::fmt::Display) -> AnalysisError {
-    AnalysisError::Table { path: path.display().to_string(), reason: e.to_string() }
+    AnalysisError::Table {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
 }
 
 /// The tidy tables of a laser analysis, named as they are written and served.
 pub fn named_tables(t: &LaserTables) -> Result<Vec<NamedTable>> {
     let dir = Path::new("laser tables");
     let b = &t.beams;
-    let pose: Vec<&str> = b.group.iter().map(|&g| t.group_labels[g as usize].1.as_str()).collect();
+    let pose: Vec<&str> = b
+        .group
+        .iter()
+        .map(|&g| t.group_labels[g as usize].1.as_str())
+        .collect();
     let beams = df!(
         "trial" => &b.trial, "segment" => &b.segment, "pose" => pose, "scan" => &b.scan, "beam" => &b.beam,
         "angle_deg" => b.angle_rad.iter().map(|a| a.to_degrees()).collect::<Vec<_>>(),
@@ -183,6 +276,14 @@ pub fn named_tables(t: &LaserTables) -> Result<Vec<NamedTable>> {
         "angle_error_deg" => w.iter().map(|x| x.angle_error_deg).collect::<Vec<_>>(), "offset_error_m" => w.iter().map(|x| x.offset_error_m).collect::<Vec<_>>()
     )
     .map_err(|e| table_err(dir, e))?;
-    let n = |name: &str, df: DataFrame| NamedTable { name: name.into(), df };
-    Ok(vec![n("laser_beams", beams), n("laser_beam_offsets", offsets), n("laser_averaging", avg), n("laser_wall_fits", walls)])
+    let n = |name: &str, df: DataFrame| NamedTable {
+        name: name.into(),
+        df,
+    };
+    Ok(vec![
+        n("laser_beams", beams),
+        n("laser_beam_offsets", offsets),
+        n("laser_averaging", avg),
+        n("laser_wall_fits", walls),
+    ])
 }

@@ -21,10 +21,29 @@ const RANGES: &[Range] = &[
     ("range_scale", &[("scale_pct", 0.3, 1.0)], true),
     ("mount_yaw", &[("yaw_deg", 0.2, 1.0)], true),
     ("angular_scale", &[("scale_pct", 0.1, 0.5)], true),
-    ("incidence_bias", &[("bias_at_60deg_m", 0.005, 0.015)], false),
-    ("side_asymmetry", &[("left_minus_right_m", 0.005, 0.015)], true),
-    ("warmup_drift", &[("amplitude_m", 0.008, 0.015), ("time_constant_s", 900.0, 1800.0)], false),
-    ("reference_pose_offset", &[("dx_m", 0.01, 0.03), ("dy_m", 0.01, 0.03)], true),
+    (
+        "incidence_bias",
+        &[("bias_at_60deg_m", 0.005, 0.015)],
+        false,
+    ),
+    (
+        "side_asymmetry",
+        &[("left_minus_right_m", 0.005, 0.015)],
+        true,
+    ),
+    (
+        "warmup_drift",
+        &[
+            ("amplitude_m", 0.008, 0.015),
+            ("time_constant_s", 900.0, 1800.0),
+        ],
+        false,
+    ),
+    (
+        "reference_pose_offset",
+        &[("dx_m", 0.01, 0.03), ("dy_m", 0.01, 0.03)],
+        true,
+    ),
 ];
 
 fn draw(rng: &mut ChaCha8Rng, name: &str) -> (String, Vec<(String, f64)>) {
@@ -37,7 +56,13 @@ fn draw(rng: &mut ChaCha8Rng, name: &str) -> (String, Vec<(String, f64)>) {
             (k.to_string(), if flip { -v } else { v })
         })
         .collect();
-    let spec = format!("{name}:{}", vals.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(","));
+    let spec = format!(
+        "{name}:{}",
+        vals.iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(",")
+    );
     (spec, vals)
 }
 
@@ -55,22 +80,43 @@ fn run(sc: &Scenario) -> LaserAnalysis {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("trial.mcap");
     write_items(&path, simulate(sc).unwrap(), &WriterOptions::default()).unwrap();
-    let opts = LaserOptions { ransac: false, beam_stride: 4, ..Default::default() };
+    let opts = LaserOptions {
+        ransac: false,
+        beam_stride: 4,
+        ..Default::default()
+    };
     analyze(&[path], &opts).unwrap().0
 }
 
 /// Checks one analysis against the hidden truth; returns (covered, total) parameter counts.
 fn check(a: &LaserAnalysis, truth: &[(String, Vec<(String, f64)>)], what: &str) -> (usize, usize) {
-    let found: Vec<&str> = a.header.findings.iter().map(|f| f.effect.as_str()).collect();
-    let want: Vec<&str> = truth.iter().map(|(s, _)| s.split(':').next().unwrap()).collect();
+    let found: Vec<&str> = a
+        .header
+        .findings
+        .iter()
+        .map(|f| f.effect.as_str())
+        .collect();
+    let want: Vec<&str> = truth
+        .iter()
+        .map(|(s, _)| s.split(':').next().unwrap())
+        .collect();
     let mut sorted_found = found.clone();
     sorted_found.sort();
     let mut sorted_want = want.clone();
     sorted_want.sort();
-    assert_eq!(sorted_found, sorted_want, "{what}: engine found {found:?}, hidden {want:?}; search: {:#?}", a.header.search);
+    assert_eq!(
+        sorted_found, sorted_want,
+        "{what}: engine found {found:?}, hidden {want:?}; search: {:#?}",
+        a.header.search
+    );
     let (mut covered, mut total) = (0, 0);
     for ((spec, vals), name) in truth.iter().zip(&want) {
-        let f = a.header.findings.iter().find(|f| f.effect == *name).unwrap();
+        let f = a
+            .header
+            .findings
+            .iter()
+            .find(|f| f.effect == *name)
+            .unwrap();
         for (k, v) in vals {
             let est = f.parameters[k];
             let [lo, hi] = f.ci95[k];
@@ -80,7 +126,10 @@ fn check(a: &LaserAnalysis, truth: &[(String, Vec<(String, f64)>)], what: &str) 
             }
             // Never far off: within three half-widths of the 95 % interval.
             let half = (hi - lo) / 2.0;
-            assert!((est - v).abs() <= 3.0 * half || (est - v).abs() < 0.1 * v.abs(), "{what} {spec}: {k} = {est} [{lo}, {hi}], truth {v}");
+            assert!(
+                (est - v).abs() <= 3.0 * half || (est - v).abs() < 0.1 * v.abs(),
+                "{what} {spec}: {k} = {est} [{lo}, {hi}], truth {v}"
+            );
         }
     }
     (covered, total)
@@ -101,13 +150,21 @@ fn every_laser_effect_is_found_and_measured_blind() {
     }
     eprintln!("95 % intervals covered the hidden truth for {covered} of {total} parameters");
     // 95 % intervals: allow the expected few misses, not a systematic under-coverage.
-    assert!(covered as f64 >= 0.85 * total as f64, "intervals covered the truth {covered}/{total} times");
+    assert!(
+        covered as f64 >= 0.85 * total as f64,
+        "intervals covered the truth {covered}/{total} times"
+    );
 }
 
 #[test]
 fn pairs_of_effects_are_both_found() {
     let mut rng = ChaCha8Rng::seed_from_u64(0x9a1);
-    let pairs = [("incidence_bias", "side_asymmetry"), ("range_offset", "mount_yaw"), ("warmup_drift", "reference_pose_offset"), ("range_scale", "angular_scale")];
+    let pairs = [
+        ("incidence_bias", "side_asymmetry"),
+        ("range_offset", "mount_yaw"),
+        ("warmup_drift", "reference_pose_offset"),
+        ("range_scale", "angular_scale"),
+    ];
     for (k, (a, b)) in pairs.iter().enumerate() {
         let ta = draw(&mut rng, a);
         let tb = draw(&mut rng, b);
@@ -122,10 +179,21 @@ fn clean_trials_claim_nothing() {
     for seed in 0..20 {
         let a = run(&scenario(300 + seed, vec![]));
         if !a.header.findings.is_empty() || !a.header.confounded.is_empty() {
-            claims.push((seed, a.header.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>(), a.header.confounded.len()));
+            claims.push((
+                seed,
+                a.header
+                    .findings
+                    .iter()
+                    .map(|f| f.effect.clone())
+                    .collect::<Vec<_>>(),
+                a.header.confounded.len(),
+            ));
         }
     }
-    assert!(claims.len() <= 1, "effects claimed on clean data: {claims:?}");
+    assert!(
+        claims.len() <= 1,
+        "effects claimed on clean data: {claims:?}"
+    );
 }
 
 #[test]
@@ -136,13 +204,29 @@ fn a_design_that_cannot_separate_two_effects_says_so() {
     let scale: f64 = rng.gen_range(0.5..1.0);
     let mut sc = scenario(400, vec![format!("range_scale:scale_pct={scale}")]);
     sc.laser.protocol = LaserProtocol::NinePoint;
-    sc.laser.walls = Some(vec![fieldcal_ingest::trial::Wall { id: "front".into(), a: [2.0, -20.0], b: [2.0, 20.0] }]);
+    sc.laser.walls = Some(vec![fieldcal_ingest::trial::Wall {
+        id: "front".into(),
+        a: [2.0, -20.0],
+        b: [2.0, 20.0],
+    }]);
     sc.laser.nine_point_positions_m = vec![[0.9, 0.9]; 6];
     sc.laser.nine_point_headings_deg = vec![0.0];
     sc.laser.scans_per_pose = 10;
     let a = run(&sc);
-    assert!(a.header.findings.iter().all(|f| f.effect != "range_scale"), "picked range_scale although the design cannot tell: {:?}", a.header.findings);
-    let c = a.header.confounded.iter().find(|c| c.effects.contains(&"range_scale".to_string())).unwrap_or_else(|| panic!("no confounding reported: {:#?}", a.header.search));
-    assert!(c.effects.contains(&"reference_pose_offset".to_string()), "{c:?}");
+    assert!(
+        a.header.findings.iter().all(|f| f.effect != "range_scale"),
+        "picked range_scale although the design cannot tell: {:?}",
+        a.header.findings
+    );
+    let c = a
+        .header
+        .confounded
+        .iter()
+        .find(|c| c.effects.contains(&"range_scale".to_string()))
+        .unwrap_or_else(|| panic!("no confounding reported: {:#?}", a.header.search));
+    assert!(
+        c.effects.contains(&"reference_pose_offset".to_string()),
+        "{c:?}"
+    );
     assert!(!c.separate_by.is_empty());
 }

@@ -7,7 +7,9 @@ use std::path::Path;
 
 use fieldcal_ingest::msgs::{Imu, Odometry, PoseStamped, RosMessage, StringMsg};
 use fieldcal_ingest::read::read_file;
-use fieldcal_ingest::trial::{topics, Direction, PathType, TrialEvent, TrialMetadata, METADATA_NAME};
+use fieldcal_ingest::trial::{
+    topics, Direction, PathType, TrialEvent, TrialMetadata, METADATA_NAME,
+};
 
 use crate::{AnalysisError, Result};
 
@@ -64,27 +66,43 @@ fn wrap(a: f64) -> f64 {
 
 /// Decode an `odometry_runs` recording. Returns (robot, trial id, runs, problems skipped).
 pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<String>)> {
-    let bad = |reason: String| AnalysisError::Data { origin: path.display().to_string(), reason };
+    let bad = |reason: String| AnalysisError::Data {
+        origin: path.display().to_string(),
+        reason,
+    };
     let mut events: Vec<(u64, TrialEvent)> = Vec::new();
     let mut gt: Vec<(u64, PoseStamped)> = Vec::new();
     let mut odom: Vec<(u64, Odometry)> = Vec::new();
     let mut imu: Vec<(u64, f64)> = Vec::new();
     let mut skipped = Vec::new();
     let contents = read_file(path, |m| {
-        let t = if m.publish_time_ns != 0 { m.publish_time_ns } else { m.log_time_ns };
-        let topic = m.channel.topic.as_str();
-        let r = match topic {
-            topics::ODOM => Odometry::from_cdr(m.data, topic).map(|o| odom.push((o.header.stamp.to_ns(), o))),
-            topics::IMU => Imu::from_cdr(m.data, topic).map(|i| imu.push((i.header.stamp.to_ns(), i.angular_velocity.z))),
-            topics::GROUND_TRUTH => PoseStamped::from_cdr(m.data, topic).map(|p| gt.push((p.header.stamp.to_ns(), p))),
-            topics::EVENTS => StringMsg::from_cdr(m.data, topic).and_then(|s| TrialEvent::from_json(&s.data).map(|e| events.push((t, e)))),
-            _ => Ok(()),
+        let t = if m.publish_time_ns != 0 {
+            m.publish_time_ns
+        } else {
+            m.log_time_ns
         };
+        let topic = m.channel.topic.as_str();
+        let r =
+            match topic {
+                topics::ODOM => Odometry::from_cdr(m.data, topic)
+                    .map(|o| odom.push((o.header.stamp.to_ns(), o))),
+                topics::IMU => Imu::from_cdr(m.data, topic)
+                    .map(|i| imu.push((i.header.stamp.to_ns(), i.angular_velocity.z))),
+                topics::GROUND_TRUTH => PoseStamped::from_cdr(m.data, topic)
+                    .map(|p| gt.push((p.header.stamp.to_ns(), p))),
+                topics::EVENTS => StringMsg::from_cdr(m.data, topic)
+                    .and_then(|s| TrialEvent::from_json(&s.data).map(|e| events.push((t, e)))),
+                _ => Ok(()),
+            };
         if let Err(e) = r {
             skipped.push(e.to_string());
         }
     })?;
-    let md = TrialMetadata::from_map(contents.metadata_named(METADATA_NAME).ok_or_else(|| bad("no fieldcal.trial metadata".into()))?)?;
+    let md = TrialMetadata::from_map(
+        contents
+            .metadata_named(METADATA_NAME)
+            .ok_or_else(|| bad("no fieldcal.trial metadata".into()))?,
+    )?;
     if md.kind.as_str() != super::KIND {
         return Err(bad(format!("is a {} trial, not {}", md.kind, super::KIND)));
     }
@@ -98,7 +116,18 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
         match &e {
             TrialEvent::SegmentStart { .. } => open = Some((t, e)),
             TrialEvent::SegmentEnd { segment } => {
-                let Some((t0, TrialEvent::SegmentStart { segment: s, direction, commanded_m, compensation_pct, path: p, .. })) = open.take() else {
+                let Some((
+                    t0,
+                    TrialEvent::SegmentStart {
+                        segment: s,
+                        direction,
+                        commanded_m,
+                        compensation_pct,
+                        path: p,
+                        ..
+                    },
+                )) = open.take()
+                else {
                     skipped.push(format!("segment_end {segment} without its start"));
                     continue;
                 };
@@ -110,12 +139,23 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
                     skipped.push(format!("segment {s}: no direction or commanded_m"));
                     continue;
                 };
-                let poses: Vec<&PoseStamped> = gt.iter().filter(|(ts, _)| *ts >= t0 && *ts <= t).map(|(_, p)| p).collect();
+                let poses: Vec<&PoseStamped> = gt
+                    .iter()
+                    .filter(|(ts, _)| *ts >= t0 && *ts <= t)
+                    .map(|(_, p)| p)
+                    .collect();
                 if poses.len() != 2 {
-                    skipped.push(format!("segment {s}: {} reference poses, need 2", poses.len()));
+                    skipped.push(format!(
+                        "segment {s}: {} reference poses, need 2",
+                        poses.len()
+                    ));
                     continue;
                 }
-                let pose2 = |p: &PoseStamped| Pose2 { x_m: p.pose.position.x, y_m: p.pose.position.y, yaw_rad: p.pose.orientation.yaw_rad() };
+                let pose2 = |p: &PoseStamped| Pose2 {
+                    x_m: p.pose.position.x,
+                    y_m: p.pose.position.y,
+                    yaw_rad: p.pose.orientation.yaw_rad(),
+                };
                 let (a, b) = (pose2(poses[0]), pose2(poses[1]));
                 let lo = odom.partition_point(|(ts, _)| *ts < t0);
                 let hi = odom.partition_point(|(ts, _)| *ts <= t);
@@ -133,7 +173,10 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
                     let (ta, oa) = (&w[0].0, &w[0].1);
                     let (tb, ob) = (&w[1].0, &w[1].1);
                     let dt = (*tb - *ta) as f64 * 1e-9;
-                    let (dx, dy) = (ob.pose.pose.position.x - oa.pose.pose.position.x, ob.pose.pose.position.y - oa.pose.pose.position.y);
+                    let (dx, dy) = (
+                        ob.pose.pose.position.x - oa.pose.pose.position.x,
+                        ob.pose.pose.position.y - oa.pose.pose.position.y,
+                    );
                     let ds = (dx * dx + dy * dy).sqrt();
                     let (mut sum, mut n) = (0.0, 0);
                     while ii < imu.len() && imu[ii].0 <= *tb {
@@ -141,7 +184,11 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
                         n += 1;
                         ii += 1;
                     }
-                    let g = if n > 0 { sum / n as f64 } else { ob.twist.twist.angular.z };
+                    let g = if n > 0 {
+                        sum / n as f64
+                    } else {
+                        ob.twist.twist.angular.z
+                    };
                     if ds < 1e-9 && ob.twist.twist.linear.x.abs() < 1e-9 {
                         rest_sum += g;
                         rest_n += 1;
@@ -149,17 +196,39 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
                         moving_s += dt;
                     }
                     odo_m += ds;
-                    steps.push(OdoStep { ds_m: ds, gyro_rad_per_s: g, dt_s: dt });
+                    steps.push(OdoStep {
+                        ds_m: ds,
+                        gyro_rad_per_s: g,
+                        dt_s: dt,
+                    });
                 }
                 let gyro_change: f64 = steps.iter().map(|s| s.gyro_rad_per_s * s.dt_s).sum();
-                let odo_change = wrap(seg_odom.last().expect("≥ 3").1.pose.pose.orientation.yaw_rad() - seg_odom[0].1.pose.pose.orientation.yaw_rad());
-                let sign = if direction == Direction::Forward { 1.0 } else { -1.0 };
+                let odo_change = wrap(
+                    seg_odom
+                        .last()
+                        .expect("≥ 3")
+                        .1
+                        .pose
+                        .pose
+                        .orientation
+                        .yaw_rad()
+                        - seg_odom[0].1.pose.pose.orientation.yaw_rad(),
+                );
+                let sign = if direction == Direction::Forward {
+                    1.0
+                } else {
+                    -1.0
+                };
                 let (c, sn) = (a.yaw_rad.cos(), a.yaw_rad.sin());
                 let (dx, dy) = (b.x_m - a.x_m, b.y_m - a.y_m);
                 let along = c * dx + sn * dy;
                 let lateral = -sn * dx + c * dy;
                 let path = p.unwrap_or(PathType::Straight);
-                let along_error = if path == PathType::Straight { sign * along - commanded_m } else { along };
+                let along_error = if path == PathType::Straight {
+                    sign * along - commanded_m
+                } else {
+                    along
+                };
                 runs.push(Run {
                     trial,
                     segment: s,
@@ -178,8 +247,16 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
                     gyro_heading_change_deg: gyro_change.to_degrees(),
                     odometry_heading_change_deg: odo_change.to_degrees(),
                     moving_s,
-                    mean_speed_mps: if moving_s > 0.0 { odo_m / moving_s } else { 0.0 },
-                    rest_gyro_deg_per_s: if rest_n > 0 { (rest_sum / rest_n as f64).to_degrees() } else { f64::NAN },
+                    mean_speed_mps: if moving_s > 0.0 {
+                        odo_m / moving_s
+                    } else {
+                        0.0
+                    },
+                    rest_gyro_deg_per_s: if rest_n > 0 {
+                        (rest_sum / rest_n as f64).to_degrees()
+                    } else {
+                        f64::NAN
+                    },
                     rest_samples: rest_n,
                     steps,
                 });
@@ -187,7 +264,10 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
         }
     }
     if runs.is_empty() {
-        return Err(bad("no usable run (each needs direction, commanded_m, two reference poses and odometry)".into()));
+        return Err(bad(
+            "no usable run (each needs direction, commanded_m, two reference poses and odometry)"
+                .into(),
+        ));
     }
     Ok((md.robot, md.trial_id, runs, skipped))
 }

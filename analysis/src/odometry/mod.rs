@@ -22,12 +22,12 @@ use serde::Serialize;
 
 use crate::discovery::{self, fit_model, Criteria, Problem};
 use crate::domain::NamedTable;
-use crate::stats::summary;
 use crate::report::{AnalysisHeader, RecordingUsed};
+use crate::stats::summary;
 use crate::{AnalysisError, Result};
+pub use domain::{OdometryDomain, KIND};
 use extract::Run;
 use model::OdometryProblem;
-pub use domain::{OdometryDomain, KIND};
 
 /// The DTU method (section 4.2): compensation % = −mean along-track error / commanded, per
 /// direction and commanded length, over uncompensated straight runs.
@@ -59,7 +59,11 @@ pub struct OdometryAnalysis {
 }
 
 fn design(runs: &[Run]) -> serde_json::Value {
-    let mut lengths: Vec<f64> = runs.iter().filter(|r| r.path == PathType::Straight).map(|r| r.commanded_m).collect();
+    let mut lengths: Vec<f64> = runs
+        .iter()
+        .filter(|r| r.path == PathType::Straight)
+        .map(|r| r.commanded_m)
+        .collect();
     lengths.sort_by(f64::total_cmp);
     lengths.dedup();
     let count = |f: &dyn Fn(&Run) -> bool| runs.iter().filter(|r| f(r)).count();
@@ -75,8 +79,14 @@ fn design(runs: &[Run]) -> serde_json::Value {
 
 pub fn percentage_method(runs: &[Run]) -> Vec<PercentageFactor> {
     let mut groups: BTreeMap<(u8, i64), Vec<f64>> = BTreeMap::new();
-    for r in runs.iter().filter(|r| r.path == PathType::Straight && r.compensation_pct == 0.0) {
-        groups.entry((r.direction as u8, (r.commanded_m * 1000.0).round() as i64)).or_default().push(r.along_error_m);
+    for r in runs
+        .iter()
+        .filter(|r| r.path == PathType::Straight && r.compensation_pct == 0.0)
+    {
+        groups
+            .entry((r.direction as u8, (r.commanded_m * 1000.0).round() as i64))
+            .or_default()
+            .push(r.along_error_m);
     }
     groups
         .into_iter()
@@ -84,7 +94,18 @@ pub fn percentage_method(runs: &[Run]) -> Vec<PercentageFactor> {
             let s = summary(&errs);
             let commanded = mm as f64 / 1000.0;
             let pct = |e: f64| -e / commanded * 100.0;
-            PercentageFactor { direction: if dir == 0 { Direction::Forward } else { Direction::Backward }, commanded_m: commanded, runs: s.n, mean_along_error_m: s.mean, compensation_pct: pct(s.mean), ci95_pct: [pct(s.ci95[1]), pct(s.ci95[0])] }
+            PercentageFactor {
+                direction: if dir == 0 {
+                    Direction::Forward
+                } else {
+                    Direction::Backward
+                },
+                commanded_m: commanded,
+                runs: s.n,
+                mean_along_error_m: s.mean,
+                compensation_pct: pct(s.mean),
+                ci95_pct: [pct(s.ci95[1]), pct(s.ci95[0])],
+            }
         })
         .collect()
 }
@@ -97,7 +118,13 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
     for (i, p) in paths.iter().enumerate() {
         let (r, trial_id, mut rs, skipped) = extract::load(p, i as u32)?;
         robot = r;
-        recordings.push(RecordingUsed { path: p.display().to_string(), trial_id, segments: rs.len(), scans: 0, skipped });
+        recordings.push(RecordingUsed {
+            path: p.display().to_string(),
+            trial_id,
+            segments: rs.len(),
+            scans: 0,
+            skipped,
+        });
         runs.append(&mut rs);
     }
     let problem = OdometryProblem::new(runs);
@@ -124,21 +151,40 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
             })
         })
         .collect();
-    let mut header = AnalysisHeader::new(KIND, robot, recordings, "odometry as reported: true motion = wheel distance along the gyro-integrated heading", &d, model::cause, "runs");
+    let mut header = AnalysisHeader::new(
+        KIND,
+        robot,
+        recordings,
+        "odometry as reported: true motion = wheel distance along the gyro-integrated heading",
+        &d,
+        model::cause,
+        "runs",
+    );
     let validity = design(&problem.runs);
     let mut constants = BTreeMap::new();
     for f in &header.findings {
         for (k, v) in &f.parameters {
-            constants.insert(format!("{}.{}.{k}", crate::sim::effects::ODOMETRY, f.effect), serde_json::json!({ "value": v, "ci95": f.ci95[k], "valid_for": validity }));
+            constants.insert(
+                format!("{}.{}.{k}", crate::sim::effects::ODOMETRY, f.effect),
+                serde_json::json!({ "value": v, "ci95": f.ci95[k], "valid_for": validity }),
+            );
         }
     }
     header.constants = constants;
-    Ok(OdometryAnalysis { header, unobservable, percentage_method: percentage_method(&problem.runs), runs: problem.runs })
+    Ok(OdometryAnalysis {
+        header,
+        unobservable,
+        percentage_method: percentage_method(&problem.runs),
+        runs: problem.runs,
+    })
 }
 
 /// The runs table, one row per run.
 pub fn named_tables(a: &OdometryAnalysis) -> Result<Vec<NamedTable>> {
-    let err = |e: &dyn std::fmt::Display| AnalysisError::Table { path: "odometry_runs".into(), reason: e.to_string() };
+    let err = |e: &dyn std::fmt::Display| AnalysisError::Table {
+        path: "odometry_runs".into(),
+        reason: e.to_string(),
+    };
     let r = &a.runs;
     let col = |f: &dyn Fn(&Run) -> f64| r.iter().map(f).collect::<Vec<f64>>();
     let df = df!(
@@ -154,6 +200,8 @@ pub fn named_tables(a: &OdometryAnalysis) -> Result<Vec<NamedTable>> {
         "mean_speed_mps" => col(&|x| x.mean_speed_mps), "rest_gyro_deg_per_s" => col(&|x| x.rest_gyro_deg_per_s)
     )
     .map_err(|e| err(&e))?;
-    Ok(vec![NamedTable { name: "odometry_runs".into(), df }])
+    Ok(vec![NamedTable {
+        name: "odometry_runs".into(),
+        df,
+    }])
 }
-

@@ -16,11 +16,22 @@ use crate::discovery::{Candidate, ParamSpec, Problem, ProblemData};
 pub const REST_ROW_S: f64 = 60.0;
 
 pub fn candidates() -> Vec<Candidate> {
-    let b = |key: &str, limit: f64| ParamSpec { key: key.into(), initial: 0.0, scale: limit / 4.0, bounds: Some((-limit, limit)) };
-    let c = |name: &str, params: Vec<ParamSpec>| Candidate { name: name.into(), params };
+    let b = |key: &str, limit: f64| ParamSpec {
+        key: key.into(),
+        initial: 0.0,
+        scale: limit / 4.0,
+        bounds: Some((-limit, limit)),
+    };
+    let c = |name: &str, params: Vec<ParamSpec>| Candidate {
+        name: name.into(),
+        params,
+    };
     vec![
         c("distance_scale", vec![b("scale_pct", 20.0)]),
-        c("direction_asymmetry", vec![b("forward_scale_pct", 20.0), b("backward_scale_pct", 20.0)]),
+        c(
+            "direction_asymmetry",
+            vec![b("forward_scale_pct", 20.0), b("backward_scale_pct", 20.0)],
+        ),
         c("start_stop_offset", vec![b("offset_m", 1.0)]),
         c("heading_drift", vec![b("curvature_deg_per_m", 5.0)]),
         c("gyro_bias", vec![b("bias_deg_per_s", 1.0)]),
@@ -66,13 +77,25 @@ pub fn effects_from(cands: &[Candidate], effects: &[usize], params: &[f64]) -> O
 pub fn integrate(run: &Run, fx: &OdoFx) -> (f64, f64, f64) {
     let forward = run.direction == Direction::Forward;
     let sign = if forward { 1.0 } else { -1.0 };
-    let scale = (1.0 + fx.scale_pct / 100.0) * (1.0 + if forward { fx.forward_pct } else { fx.backward_pct } / 100.0);
+    let scale = (1.0 + fx.scale_pct / 100.0)
+        * (1.0
+            + if forward {
+                fx.forward_pct
+            } else {
+                fx.backward_pct
+            } / 100.0);
     let d_odo: f64 = run.steps.iter().map(|s| s.ds_m).sum();
-    let f = if d_odo > 0.0 { ((d_odo - fx.offset_m) / scale).max(0.0) / d_odo } else { 0.0 };
+    let f = if d_odo > 0.0 {
+        ((d_odo - fx.offset_m) / scale).max(0.0) / d_odo
+    } else {
+        0.0
+    };
     let (mut x, mut y, mut yaw) = (0.0, 0.0, 0.0);
     for s in &run.steps {
         let ds = s.ds_m * f;
-        let dth = (s.gyro_rad_per_s - fx.bias_rad_per_s) * s.dt_s / (1.0 + fx.gyro_scale_pct / 100.0) + fx.curvature_rad_per_m * ds;
+        let dth = (s.gyro_rad_per_s - fx.bias_rad_per_s) * s.dt_s
+            / (1.0 + fx.gyro_scale_pct / 100.0)
+            + fx.curvature_rad_per_m * ds;
         let mid = yaw + 0.5 * dth;
         x += sign * ds * mid.cos();
         y += sign * ds * mid.sin();
@@ -101,7 +124,14 @@ pub struct OdometryProblem {
 
 impl OdometryProblem {
     pub fn new(runs: Vec<Run>) -> Self {
-        let mut p = OdometryProblem { y: vec![], w: vec![], g: vec![], rows: vec![], cands: candidates(), runs: vec![] };
+        let mut p = OdometryProblem {
+            y: vec![],
+            w: vec![],
+            g: vec![],
+            rows: vec![],
+            cands: candidates(),
+            runs: vec![],
+        };
         for (i, r) in runs.iter().enumerate() {
             let mut push = |kind: RowKind, v: f64| {
                 p.y.push(v);
@@ -113,7 +143,10 @@ impl OdometryProblem {
             push(RowKind::EndY, r.true_lateral_m);
             push(RowKind::Heading, r.true_heading_change_deg.to_radians());
             if r.rest_samples > 0 {
-                push(RowKind::RestGyro, r.rest_gyro_deg_per_s.to_radians() * REST_ROW_S);
+                push(
+                    RowKind::RestGyro,
+                    r.rest_gyro_deg_per_s.to_radians() * REST_ROW_S,
+                );
             }
         }
         p.runs = runs;
@@ -123,7 +156,13 @@ impl OdometryProblem {
 
 impl Problem for OdometryProblem {
     fn data(&self) -> ProblemData<'_> {
-        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.runs.len(), candidates: &self.cands }
+        ProblemData {
+            observed: &self.y,
+            weights: &self.w,
+            groups: &self.g,
+            n_groups: self.runs.len(),
+            candidates: &self.cands,
+        }
     }
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let fx = effects_from(&self.cands, effects, params);
@@ -134,18 +173,24 @@ impl Problem for OdometryProblem {
                 RowKind::EndX => x,
                 RowKind::EndY => y,
                 // Observed heading changes are wrapped to (−π, π]; a square's 2π must be too.
-                RowKind::Heading => (yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
+                RowKind::Heading => {
+                    (yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                        - std::f64::consts::PI
+                }
                 RowKind::RestGyro => fx.bias_rad_per_s * REST_ROW_S,
             };
         }
     }
     fn nests(&self, general: usize, special: usize) -> bool {
-        self.cands[general].name == "direction_asymmetry" && self.cands[special].name == "distance_scale"
+        self.cands[general].name == "direction_asymmetry"
+            && self.cands[special].name == "distance_scale"
     }
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let (na, nb) = (self.cands[a].name.as_str(), self.cands[b].name.as_str());
         let pair = |x: &str, y: &str| (na == x && nb == y) || (na == y && nb == x);
-        if pair("distance_scale", "start_stop_offset") || pair("direction_asymmetry", "start_stop_offset") {
+        if pair("distance_scale", "start_stop_offset")
+            || pair("direction_asymmetry", "start_stop_offset")
+        {
             "runs of clearly different lengths (e.g. 3, 7 and 15 m): a scale error grows with distance, a start/stop offset does not".into()
         } else if pair("distance_scale", "direction_asymmetry") {
             "runs in both directions".into()
@@ -161,7 +206,12 @@ impl Problem for OdometryProblem {
 
 /// A sentence a field engineer understands, for a kept odometry effect.
 pub fn cause(effect: &str, p: &[(String, f64)]) -> String {
-    let v = |k: &str| p.iter().find(|(n, _)| n == k).map(|(_, v)| *v).unwrap_or(f64::NAN);
+    let v = |k: &str| {
+        p.iter()
+            .find(|(n, _)| n == k)
+            .map(|(_, v)| *v)
+            .unwrap_or(f64::NAN)
+    };
     match effect {
         "distance_scale" => format!("The odometry over-reports distance by {:.2} % (wheel radius or encoder scale): the robot falls {:.1} cm short per 7 m commanded.", v("scale_pct"), 7.0 * v("scale_pct") / (100.0 + v("scale_pct")) * 100.0),
         "direction_asymmetry" => format!("Odometric distance is off by {:.2} % driving forward and {:.2} % backward: a direction-dependent error (wheel slip or steering geometry), so one compensation per direction is needed.", v("forward_scale_pct"), v("backward_scale_pct")),

@@ -20,9 +20,9 @@ use serde::Serialize;
 use super::extract::{OdoStep, Pose2, Run};
 use super::model::{self, integrate};
 use crate::discovery::{self, fit_model, Candidate, Criteria, ParamSpec, Problem, ProblemData};
-use crate::stats::t95;
 use crate::measured::Table;
 use crate::report::{AnalysisHeader, RecordingUsed};
+use crate::stats::t95;
 use crate::{AnalysisError, Result};
 
 /// The analysis kind of the published straight-run table.
@@ -124,8 +124,16 @@ const ASSUMED_SPEED_MPS: f64 = 0.5;
 fn synthetic_run(i: usize, r: &TableRow) -> Run {
     let odo = r.commanded_m * (1.0 + r.compensation_pct / 100.0);
     let ds = odo / STEPS as f64;
-    let sign = if r.direction == Direction::Forward { 1.0 } else { -1.0 };
-    let start = Pose2 { x_m: 0.0, y_m: 0.0, yaw_rad: 0.0 };
+    let sign = if r.direction == Direction::Forward {
+        1.0
+    } else {
+        -1.0
+    };
+    let start = Pose2 {
+        x_m: 0.0,
+        y_m: 0.0,
+        yaw_rad: 0.0,
+    };
     let along = sign * (r.commanded_m + r.along_error_m);
     Run {
         trial: 0,
@@ -135,7 +143,10 @@ fn synthetic_run(i: usize, r: &TableRow) -> Run {
         commanded_m: r.commanded_m,
         compensation_pct: r.compensation_pct,
         true_start: start,
-        true_end: Pose2 { x_m: along, ..start },
+        true_end: Pose2 {
+            x_m: along,
+            ..start
+        },
         odometric_m: odo,
         true_along_m: along,
         true_lateral_m: f64::NAN,
@@ -148,7 +159,14 @@ fn synthetic_run(i: usize, r: &TableRow) -> Run {
         mean_speed_mps: ASSUMED_SPEED_MPS,
         rest_gyro_deg_per_s: f64::NAN,
         rest_samples: 0,
-        steps: vec![OdoStep { ds_m: ds, gyro_rad_per_s: 0.0, dt_s: ds / ASSUMED_SPEED_MPS }; STEPS],
+        steps: vec![
+            OdoStep {
+                ds_m: ds,
+                gyro_rad_per_s: 0.0,
+                dt_s: ds / ASSUMED_SPEED_MPS
+            };
+            STEPS
+        ],
     }
 }
 
@@ -159,15 +177,32 @@ impl TableProblem {
         // curvature, so its gradient vanishes at zero.
         let cands = model::candidates()
             .into_iter()
-            .filter(|c| matches!(c.name.as_str(), "distance_scale" | "direction_asymmetry" | "start_stop_offset" | "heading_drift"))
+            .filter(|c| {
+                matches!(
+                    c.name.as_str(),
+                    "distance_scale"
+                        | "direction_asymmetry"
+                        | "start_stop_offset"
+                        | "heading_drift"
+                )
+            })
             .map(|mut c| {
                 if c.name == "heading_drift" {
-                    c.params[0] = ParamSpec { key: c.params[0].key.clone(), initial: 0.5, scale: 0.5, bounds: Some((0.0, 5.0)) };
+                    c.params[0] = ParamSpec {
+                        key: c.params[0].key.clone(),
+                        initial: 0.5,
+                        scale: 0.5,
+                        bounds: Some((0.0, 5.0)),
+                    };
                 }
                 c
             })
             .collect();
-        let runs: Vec<Run> = rows.iter().enumerate().map(|(i, r)| synthetic_run(i, r)).collect();
+        let runs: Vec<Run> = rows
+            .iter()
+            .enumerate()
+            .map(|(i, r)| synthetic_run(i, r))
+            .collect();
         TableProblem {
             y: runs.iter().map(|r| r.true_along_m).collect(),
             w: rows.iter().map(|r| 1.0 / r.mean_sd_m.powi(2)).collect(),
@@ -177,13 +212,22 @@ impl TableProblem {
         }
     }
     fn index(&self, name: &str) -> usize {
-        self.cands.iter().position(|c| c.name == name).expect("table candidate")
+        self.cands
+            .iter()
+            .position(|c| c.name == name)
+            .expect("table candidate")
     }
 }
 
 impl Problem for TableProblem {
     fn data(&self) -> ProblemData<'_> {
-        ProblemData { observed: &self.y, weights: &self.w, groups: &self.g, n_groups: self.runs.len(), candidates: &self.cands }
+        ProblemData {
+            observed: &self.y,
+            weights: &self.w,
+            groups: &self.g,
+            n_groups: self.runs.len(),
+            candidates: &self.cands,
+        }
     }
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let fx = model::effects_from(&self.cands, effects, params);
@@ -192,7 +236,8 @@ impl Problem for TableProblem {
         }
     }
     fn nests(&self, general: usize, special: usize) -> bool {
-        self.cands[general].name == "direction_asymmetry" && self.cands[special].name == "distance_scale"
+        self.cands[general].name == "direction_asymmetry"
+            && self.cands[special].name == "distance_scale"
     }
 }
 
@@ -209,7 +254,10 @@ struct Wls {
 /// d prediction / d parameter for every row, by central differences (step 1e-4 of each
 /// parameter's typical scale).
 fn prediction_jacobian(p: &TableProblem, effects: &[usize], params: &[f64]) -> DMatrix<f64> {
-    let specs: Vec<&ParamSpec> = effects.iter().flat_map(|&e| p.cands[e].params.iter()).collect();
+    let specs: Vec<&ParamSpec> = effects
+        .iter()
+        .flat_map(|&e| p.cands[e].params.iter())
+        .collect();
     let n = p.y.len();
     let mut j = DMatrix::zeros(n, params.len());
     let (mut a, mut b) = (vec![0.0; n], vec![0.0; n]);
@@ -233,37 +281,76 @@ fn wls(p: &TableProblem, effects: &[usize], train: &[bool]) -> Wls {
     let rows: Vec<usize> = (0..p.y.len()).filter(|&i| train[i]).collect();
     let mut base = vec![0.0; p.y.len()];
     p.predict(effects, &fit.params, &mut base);
-    let chi2: f64 = rows.iter().map(|&i| p.w[i] * (p.y[i] - base[i]).powi(2)).sum();
+    let chi2: f64 = rows
+        .iter()
+        .map(|&i| p.w[i] * (p.y[i] - base[i]).powi(2))
+        .sum();
     let dof = rows.len().saturating_sub(k);
     let jp = prediction_jacobian(p, effects, &fit.params);
-    let j = DMatrix::from_fn(rows.len(), k, |ri, c| p.w[rows[ri]].sqrt() * jp[(rows[ri], c)]);
-    let inflate = if dof > 0 { (chi2 / dof as f64).max(1.0) } else { 1.0 };
-    let cov = (j.transpose() * &j).try_inverse().map(|m| m * inflate).unwrap_or_else(|| DMatrix::from_element(k, k, f64::NAN));
+    let j = DMatrix::from_fn(rows.len(), k, |ri, c| {
+        p.w[rows[ri]].sqrt() * jp[(rows[ri], c)]
+    });
+    let inflate = if dof > 0 {
+        (chi2 / dof as f64).max(1.0)
+    } else {
+        1.0
+    };
+    let cov = (j.transpose() * &j)
+        .try_inverse()
+        .map(|m| m * inflate)
+        .unwrap_or_else(|| DMatrix::from_element(k, k, f64::NAN));
     // dof 0 (exactly determined): the row uncertainties alone, with the normal quantile.
     let t = if dof > 0 { t95(dof as f64) } else { 1.96 };
-    Wls { params: fit.params, cov, chi2, dof, t }
+    Wls {
+        params: fit.params,
+        cov,
+        chi2,
+        dof,
+        t,
+    }
 }
 
 fn param_outs(p: &TableProblem, effects: &[usize], w: &Wls) -> Vec<ParamOut> {
-    let keys = effects.iter().flat_map(|&e| p.cands[e].params.iter().map(|s| s.key.clone()));
+    let keys = effects
+        .iter()
+        .flat_map(|&e| p.cands[e].params.iter().map(|s| s.key.clone()));
     keys.enumerate()
         .map(|(i, key)| {
             let h = w.t * w.cov[(i, i)].sqrt();
-            ParamOut { key, value: w.params[i], ci95: [w.params[i] - h, w.params[i] + h] }
+            ParamOut {
+                key,
+                value: w.params[i],
+                ci95: [w.params[i] - h, w.params[i] + h],
+            }
         })
         .collect()
 }
 
 /// Predict row `i` (its along-track error) from fit `w`, with a 95 % interval for the mean of
 /// that row's runs.
-fn predict_row(p: &TableProblem, rows: &[TableRow], effects: &[usize], w: &Wls, i: usize, held_out: bool) -> Prediction {
-    let sign = if rows[i].direction == Direction::Forward { 1.0 } else { -1.0 };
+fn predict_row(
+    p: &TableProblem,
+    rows: &[TableRow],
+    effects: &[usize],
+    w: &Wls,
+    i: usize,
+    held_out: bool,
+) -> Prediction {
+    let sign = if rows[i].direction == Direction::Forward {
+        1.0
+    } else {
+        -1.0
+    };
     let mut out = vec![0.0; p.y.len()];
     p.predict(effects, &w.params, &mut out);
     let e = sign * out[i] - rows[i].commanded_m;
     let jp = prediction_jacobian(p, effects, &w.params);
     let g = DVector::from_fn(w.params.len(), |c, _| sign * jp[(i, c)]);
-    let var_param = if g.is_empty() { 0.0 } else { (g.transpose() * &w.cov * &g)[(0, 0)] };
+    let var_param = if g.is_empty() {
+        0.0
+    } else {
+        (g.transpose() * &w.cov * &g)[(0, 0)]
+    };
     let se = (var_param + rows[i].mean_sd_m.powi(2)).sqrt();
     let h = w.t * se;
     Prediction {
@@ -286,7 +373,11 @@ pub fn read_rows(t: &Table, assumptions: &mut Vec<String>) -> Result<Vec<TableRo
     let n = t.f64s("n_runs")?;
     let offset = t.f64s_required("mean_offset_x_cm")?;
     let spread = t.f64s("spread_cm")?;
-    let notes = if t.has("note") { t.strs("note")? } else { vec![String::new(); dirs.len()] };
+    let notes = if t.has("note") {
+        t.strs("note")?
+    } else {
+        vec![String::new(); dirs.len()]
+    };
     // The reference spread: the uncompensated runs of the same direction (the report says the
     // compensated ones kept "the same spread").
     let mut rows = Vec::new();
@@ -294,10 +385,24 @@ pub fn read_rows(t: &Table, assumptions: &mut Vec<String>) -> Result<Vec<TableRo
         let direction = match dirs[i].trim() {
             "forward" => Direction::Forward,
             "backward" => Direction::Backward,
-            other => return Err(AnalysisError::Data { origin: t.origin.clone(), reason: format!("column `direction`, data row {}: `{other}` (forward or backward)", i + 1) }),
+            other => {
+                return Err(AnalysisError::Data {
+                    origin: t.origin.clone(),
+                    reason: format!(
+                        "column `direction`, data row {}: `{other}` (forward or backward)",
+                        i + 1
+                    ),
+                })
+            }
         };
-        let sign = if direction == Direction::Forward { 1.0 } else { -1.0 };
-        let ref_spread = (0..dirs.len()).find(|&k| dirs[k].trim() == dirs[i].trim() && spread[k].is_some()).and_then(|k| spread[k].map(|s| (s, commanded[k])));
+        let sign = if direction == Direction::Forward {
+            1.0
+        } else {
+            -1.0
+        };
+        let ref_spread = (0..dirs.len())
+            .find(|&k| dirs[k].trim() == dirs[i].trim() && spread[k].is_some())
+            .and_then(|k| spread[k].map(|s| (s, commanded[k])));
         let (runs, sd_run_m, source) = match (n[i], spread[i], ref_spread) {
             (Some(n), Some(s), _) => (n as usize, s / 100.0, format!("spread ±{s} cm over {n} runs, taken as the run standard deviation (conservative: a ±range is wider than one sd)")),
             (n, None, Some((s, len))) => {
@@ -346,14 +451,22 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
 
     // The report's method.
     let uncomp: Vec<bool> = rows.iter().map(|r| r.compensation_pct == 0.0).collect();
-    let pct_of = |d: Direction| rows.iter().find(|r| r.direction == d && r.compensation_pct == 0.0).map(|r| -r.along_error_m / r.commanded_m * 100.0).unwrap_or(f64::NAN);
+    let pct_of = |d: Direction| {
+        rows.iter()
+            .find(|r| r.direction == d && r.compensation_pct == 0.0)
+            .map(|r| -r.along_error_m / r.commanded_m * 100.0)
+            .unwrap_or(f64::NAN)
+    };
     let asym = [ix("direction_asymmetry")];
     let w_pct = wls(&p, &asym, &uncomp);
     let percentage_model = PercentageModel {
         report_forward_pct: pct_of(Direction::Forward),
         report_backward_pct: pct_of(Direction::Backward),
         exact: param_outs(&p, &asym, &w_pct),
-        predictions: (0..n).filter(|&i| !uncomp[i]).map(|i| predict_row(&p, &rows, &asym, &w_pct, i, true)).collect(),
+        predictions: (0..n)
+            .filter(|&i| !uncomp[i])
+            .map(|i| predict_row(&p, &rows, &asym, &w_pct, i, true))
+            .collect(),
     };
 
     // Candidate models on all rows.
@@ -396,13 +509,34 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
         })
         .collect();
     // The extended model: the best fit per degree of freedom among those with any left.
-    let extended_model = models.iter().filter(|m| m.dof > 0).min_by(|a, b| (a.chi2 / a.dof as f64).total_cmp(&(b.chi2 / b.dof as f64))).cloned();
+    let extended_model = models
+        .iter()
+        .filter(|m| m.dof > 0)
+        .min_by(|a, b| (a.chi2 / a.dof as f64).total_cmp(&(b.chi2 / b.dof as f64)))
+        .cloned();
 
     // The engine's own verdict, leave-one-row-out.
-    let criteria = Criteria { folds: n, ..Criteria::default() };
+    let criteria = Criteria {
+        folds: n,
+        ..Criteria::default()
+    };
     let d = discovery::discover(&p, &criteria);
-    let recordings = vec![RecordingUsed { path: t.origin.clone(), trial_id: "dtu_odometry_straight (published table)".into(), segments: n, scans: 0, skipped: vec![] }];
-    let header = AnalysisHeader::new(KIND, crate::domain::TABLE_ROBOT.into(), recordings, "odometry as reported (no effect): true distance = odometric distance", &d, model::cause, "table rows");
+    let recordings = vec![RecordingUsed {
+        path: t.origin.clone(),
+        trial_id: "dtu_odometry_straight (published table)".into(),
+        segments: n,
+        scans: 0,
+        skipped: vec![],
+    }];
+    let header = AnalysisHeader::new(
+        KIND,
+        crate::domain::TABLE_ROBOT.into(),
+        recordings,
+        "odometry as reported (no effect): true distance = odometric distance",
+        &d,
+        model::cause,
+        "table rows",
+    );
 
     let unobservable = vec![
         super::Unobservable { effect: "gyro_scale".into(), reason: "straight runs only: a gyro scale error needs turns".into() },
@@ -411,26 +545,102 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
     assumptions.push("heading_drift enters only through the along-track shortfall (no lateral offsets are tabulated), so only its magnitude is fitted, not its side".into());
 
     let fits: Vec<&ModelFit> = models.iter().filter(|m| m.fits_all_rows).collect();
-    let worst_long = |m: &ModelFit| long.iter().map(|&i| m.residuals_m[i]).fold(0.0f64, |a, r| if r.abs() > a.abs() { r } else { a });
-    let implied: Vec<String> = rows.iter().map(|r| format!("{:?} {} m: {:.2} %", r.direction, r.commanded_m, r.implied_scale_pct).to_lowercase()).collect();
-    let pm_long: Vec<String> = percentage_model.predictions.iter().filter(|q| q.commanded_m > 7.5).map(|q| format!("{} m: predicted {:+.1} cm [{:+.1}, {:+.1}], measured {:+.1} cm (z {:.1})", q.commanded_m, q.predicted_along_error_m * 100.0, q.pi95_m[0] * 100.0, q.pi95_m[1] * 100.0, q.measured_along_error_m * 100.0, q.z)).collect();
+    let worst_long = |m: &ModelFit| {
+        long.iter()
+            .map(|&i| m.residuals_m[i])
+            .fold(0.0f64, |a, r| if r.abs() > a.abs() { r } else { a })
+    };
+    let implied: Vec<String> = rows
+        .iter()
+        .map(|r| {
+            format!(
+                "{:?} {} m: {:.2} %",
+                r.direction, r.commanded_m, r.implied_scale_pct
+            )
+            .to_lowercase()
+        })
+        .collect();
+    let pm_long: Vec<String> = percentage_model
+        .predictions
+        .iter()
+        .filter(|q| q.commanded_m > 7.5)
+        .map(|q| {
+            format!(
+                "{} m: predicted {:+.1} cm [{:+.1}, {:+.1}], measured {:+.1} cm (z {:.1})",
+                q.commanded_m,
+                q.predicted_along_error_m * 100.0,
+                q.pi95_m[0] * 100.0,
+                q.pi95_m[1] * 100.0,
+                q.measured_along_error_m * 100.0,
+                q.z
+            )
+        })
+        .collect();
     let verdict = if fits.is_empty() {
-        let ext = extended_model.as_ref().map(|m| format!("; the closest, {} (χ²/dof {:.1}), still leaves {:+.1} cm on a long row", m.effects.join(" + "), m.chi2 / m.dof as f64, worst_long(m) * 100.0)).unwrap_or_default();
+        let ext = extended_model
+            .as_ref()
+            .map(|m| {
+                format!(
+                    "; the closest, {} (χ²/dof {:.1}), still leaves {:+.1} cm on a long row",
+                    m.effects.join(" + "),
+                    m.chi2 / m.dof as f64,
+                    worst_long(m) * 100.0
+                )
+            })
+            .unwrap_or_default();
         format!(
             "The percentage model fails: {}. No catalogue model fits every row{ext}. Each row alone implies an odometry over-report of {}: the long runs need about 1 % more than the 7 m runs, a scale that changed between the sessions (floor, tyre pressure, load) rather than any length-dependent term in the catalogue. Re-measure the scale on the day and surface of use, with runs of several lengths in one session.",
             pm_long.join("; "),
             implied.join(", ")
         )
     } else {
-        let best = extended_model.as_ref().filter(|m| m.fits_all_rows).or(fits.first().copied()).expect("a fitting model");
-        let params: Vec<String> = best.params.iter().map(|q| format!("{} {:.3} [{:.3}, {:.3}]", q.key, q.value, q.ci95[0], q.ci95[1])).collect();
-        let held: Vec<String> = best.heldout.iter().map(|q| format!("{} m {:+.1} cm [{:+.1}, {:+.1}] (measured {:+.1})", q.commanded_m, q.predicted_along_error_m * 100.0, q.pi95_m[0] * 100.0, q.pi95_m[1] * 100.0, q.measured_along_error_m * 100.0)).collect();
+        let best = extended_model
+            .as_ref()
+            .filter(|m| m.fits_all_rows)
+            .or(fits.first().copied())
+            .expect("a fitting model");
+        let params: Vec<String> = best
+            .params
+            .iter()
+            .map(|q| {
+                format!(
+                    "{} {:.3} [{:.3}, {:.3}]",
+                    q.key, q.value, q.ci95[0], q.ci95[1]
+                )
+            })
+            .collect();
+        let held: Vec<String> = best
+            .heldout
+            .iter()
+            .map(|q| {
+                format!(
+                    "{} m {:+.1} cm [{:+.1}, {:+.1}] (measured {:+.1})",
+                    q.commanded_m,
+                    q.predicted_along_error_m * 100.0,
+                    q.pi95_m[0] * 100.0,
+                    q.pi95_m[1] * 100.0,
+                    q.measured_along_error_m * 100.0
+                )
+            })
+            .collect();
         let kept: Vec<&str> = d.findings.iter().map(|f| f.effect.as_str()).collect();
-        let missing: Vec<&String> = best.effects.iter().filter(|e| !(kept.contains(&e.as_str()) || e.as_str() == "distance_scale" && kept.contains(&"direction_asymmetry"))).collect();
+        let missing: Vec<&String> = best
+            .effects
+            .iter()
+            .filter(|e| {
+                !(kept.contains(&e.as_str())
+                    || e.as_str() == "distance_scale" && kept.contains(&"direction_asymmetry"))
+            })
+            .collect();
         let engine = if missing.is_empty() {
             "The discovery engine keeps the same effects.".to_string()
         } else {
-            let why: Vec<String> = d.steps.iter().filter(|s| s.action.starts_with("reject")).map(|s| s.action.clone()).collect();
+            let why: Vec<String> = d
+                .steps
+                .iter()
+                .filter(|s| s.action.starts_with("reject"))
+                .map(|s| s.action.clone())
+                .collect();
             format!(
                 "The discovery engine does not accept {} at its criteria ({}): only the long rows, two runs each, carry it, so it is a hypothesis, not a constant; runs of 3, 7 and 15 m in both directions in one session would settle it.",
                 missing.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
@@ -447,5 +657,14 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
             held.join("; ")
         )
     };
-    Ok(StraightTableAnalysis { header, rows, percentage_model, models, extended_model, unobservable, assumptions, verdict })
+    Ok(StraightTableAnalysis {
+        header,
+        rows,
+        percentage_model,
+        models,
+        extended_model,
+        unobservable,
+        assumptions,
+        verdict,
+    })
 }

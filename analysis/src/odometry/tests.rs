@@ -17,7 +17,14 @@ type Range = (&'static str, &'static [(&'static str, f64, f64)], bool);
 
 const RANGES: &[Range] = &[
     ("distance_scale", &[("scale_pct", 1.0, 3.0)], true),
-    ("direction_asymmetry", &[("forward_scale_pct", 1.5, 3.0), ("backward_scale_pct", -1.0, 1.0)], false),
+    (
+        "direction_asymmetry",
+        &[
+            ("forward_scale_pct", 1.5, 3.0),
+            ("backward_scale_pct", -1.0, 1.0),
+        ],
+        false,
+    ),
     ("start_stop_offset", &[("offset_m", 0.02, 0.08)], true),
     ("heading_drift", &[("curvature_deg_per_m", 0.05, 0.3)], true),
     ("gyro_bias", &[("bias_deg_per_s", 0.005, 0.03)], true),
@@ -26,8 +33,30 @@ const RANGES: &[Range] = &[
 
 fn draw(rng: &mut ChaCha8Rng, name: &str) -> (String, Vec<(String, f64)>) {
     let (_, keys, signed) = RANGES.iter().find(|r| r.0 == name).expect("known");
-    let vals: Vec<(String, f64)> = keys.iter().map(|(k, lo, hi)| (k.to_string(), rng.gen_range(*lo..*hi) * if *signed && rng.gen_bool(0.5) { -1.0 } else { 1.0 })).collect();
-    (format!("{name}:{}", vals.iter().map(|(k, v)| format!("{k}={v}")).collect::<Vec<_>>().join(",")), vals)
+    let vals: Vec<(String, f64)> = keys
+        .iter()
+        .map(|(k, lo, hi)| {
+            (
+                k.to_string(),
+                rng.gen_range(*lo..*hi)
+                    * if *signed && rng.gen_bool(0.5) {
+                        -1.0
+                    } else {
+                        1.0
+                    },
+            )
+        })
+        .collect();
+    (
+        format!(
+            "{name}:{}",
+            vals.iter()
+                .map(|(k, v)| format!("{k}={v}"))
+                .collect::<Vec<_>>()
+                .join(",")
+        ),
+        vals,
+    )
 }
 
 fn plan() -> Vec<RunSpec> {
@@ -54,20 +83,46 @@ fn run(seed: u64, effects: Vec<String>, runs: Vec<RunSpec>) -> OdometryAnalysis 
     analyze(&[path], &Criteria::default()).unwrap()
 }
 
-fn check(a: &OdometryAnalysis, truth: &[(String, Vec<(String, f64)>)], what: &str) -> (usize, usize) {
-    let mut found: Vec<&str> = a.header.findings.iter().map(|f| f.effect.as_str()).collect();
-    let mut want: Vec<&str> = truth.iter().map(|(s, _)| s.split(':').next().unwrap()).collect();
+fn check(
+    a: &OdometryAnalysis,
+    truth: &[(String, Vec<(String, f64)>)],
+    what: &str,
+) -> (usize, usize) {
+    let mut found: Vec<&str> = a
+        .header
+        .findings
+        .iter()
+        .map(|f| f.effect.as_str())
+        .collect();
+    let mut want: Vec<&str> = truth
+        .iter()
+        .map(|(s, _)| s.split(':').next().unwrap())
+        .collect();
     found.sort();
     want.sort();
-    assert_eq!(found, want, "{what}: found {found:?}; search {:#?}; confounded {:?}", a.header.search, a.header.confounded);
+    assert_eq!(
+        found, want,
+        "{what}: found {found:?}; search {:#?}; confounded {:?}",
+        a.header.search, a.header.confounded
+    );
     let (mut covered, mut total) = (0, 0);
     for (spec, vals) in truth {
-        let f = a.header.findings.iter().find(|f| spec.starts_with(&f.effect)).unwrap();
+        let f = a
+            .header
+            .findings
+            .iter()
+            .find(|f| spec.starts_with(&f.effect))
+            .unwrap();
         for (k, v) in vals {
             let [lo, hi] = f.ci95[k];
             total += 1;
             covered += usize::from(lo <= *v && *v <= hi);
-            assert!((f.parameters[k] - v).abs() <= 1.5 * (hi - lo) || (f.parameters[k] - v).abs() < 0.1 * v.abs(), "{what} {spec}: {k} = {} [{lo}, {hi}]", f.parameters[k]);
+            assert!(
+                (f.parameters[k] - v).abs() <= 1.5 * (hi - lo)
+                    || (f.parameters[k] - v).abs() < 0.1 * v.abs(),
+                "{what} {spec}: {k} = {} [{lo}, {hi}]",
+                f.parameters[k]
+            );
         }
     }
     (covered, total)
@@ -87,13 +142,23 @@ fn every_odometry_effect_is_found_and_measured_blind() {
         }
     }
     eprintln!("95 % intervals covered the hidden truth for {covered} of {total} parameters");
-    assert!(covered as f64 >= 0.85 * total as f64, "coverage {covered}/{total}");
+    assert!(
+        covered as f64 >= 0.85 * total as f64,
+        "coverage {covered}/{total}"
+    );
 }
 
 #[test]
 fn pairs_of_odometry_effects_are_both_found() {
     let mut rng = ChaCha8Rng::seed_from_u64(0x0d1);
-    for (k, (a, b)) in [("direction_asymmetry", "start_stop_offset"), ("heading_drift", "gyro_bias"), ("distance_scale", "gyro_scale")].iter().enumerate() {
+    for (k, (a, b)) in [
+        ("direction_asymmetry", "start_stop_offset"),
+        ("heading_drift", "gyro_bias"),
+        ("distance_scale", "gyro_scale"),
+    ]
+    .iter()
+    .enumerate()
+    {
         let ta = draw(&mut rng, a);
         let tb = draw(&mut rng, b);
         let res = run(600 + k as u64, vec![ta.0.clone(), tb.0.clone()], plan());
@@ -107,7 +172,14 @@ fn clean_odometry_trials_claim_nothing() {
     for seed in 0..20 {
         let a = run(700 + seed, vec![], plan());
         if !a.header.findings.is_empty() {
-            claims.push((seed, a.header.findings.iter().map(|f| f.effect.clone()).collect::<Vec<_>>()));
+            claims.push((
+                seed,
+                a.header
+                    .findings
+                    .iter()
+                    .map(|f| f.effect.clone())
+                    .collect::<Vec<_>>(),
+            ));
         }
     }
     assert!(claims.len() <= 1, "claimed on clean data: {claims:?}");
@@ -115,21 +187,50 @@ fn clean_odometry_trials_claim_nothing() {
 
 #[test]
 fn straight_runs_only_cannot_observe_gyro_scale_and_say_so() {
-    let runs: Vec<RunSpec> = plan().into_iter().filter(|r| r.path == PathType::Straight).collect();
+    let runs: Vec<RunSpec> = plan()
+        .into_iter()
+        .filter(|r| r.path == PathType::Straight)
+        .collect();
     let a = run(800, vec!["distance_scale:scale_pct=2.5".into()], runs);
-    assert!(a.unobservable.iter().any(|u| u.effect == "gyro_scale"), "{:?}", a.unobservable);
-    assert!(a.header.findings.iter().any(|f| f.effect == "distance_scale"));
+    assert!(
+        a.unobservable.iter().any(|u| u.effect == "gyro_scale"),
+        "{:?}",
+        a.unobservable
+    );
+    assert!(a
+        .header
+        .findings
+        .iter()
+        .any(|f| f.effect == "distance_scale"));
 }
 
 #[test]
 fn the_percentage_method_reproduces_the_dtu_arithmetic() {
     // DTU: 7 m forward fell 18.1 cm short → 2.586 %; our simulated equivalent scale.
-    let a = run(801, vec!["direction_asymmetry:forward_scale_pct=2.655,backward_scale_pct=1.612".into()], vec![RunSpec::straight(Direction::Forward, 7.0, 10), RunSpec::straight(Direction::Backward, 7.0, 10)]);
-    let f = a.percentage_method.iter().find(|p| p.direction == Direction::Forward).unwrap();
+    let a = run(
+        801,
+        vec!["direction_asymmetry:forward_scale_pct=2.655,backward_scale_pct=1.612".into()],
+        vec![
+            RunSpec::straight(Direction::Forward, 7.0, 10),
+            RunSpec::straight(Direction::Backward, 7.0, 10),
+        ],
+    );
+    let f = a
+        .percentage_method
+        .iter()
+        .find(|p| p.direction == Direction::Forward)
+        .unwrap();
     assert!((f.mean_along_error_m - -0.181).abs() < 0.01, "{f:?}");
     assert!((f.compensation_pct - 2.586).abs() < 0.15, "{f:?}");
-    let b = a.percentage_method.iter().find(|p| p.direction == Direction::Backward).unwrap();
-    assert!((b.mean_along_error_m - -0.111).abs() < 0.01 && (b.compensation_pct - 1.587).abs() < 0.15, "{b:?}");
+    let b = a
+        .percentage_method
+        .iter()
+        .find(|p| p.direction == Direction::Backward)
+        .unwrap();
+    assert!(
+        (b.mean_along_error_m - -0.111).abs() < 0.01 && (b.compensation_pct - 1.587).abs() < 0.15,
+        "{b:?}"
+    );
 }
 
 /// A straight-run table made from a seeded truth (per-direction scale and a per-run offset):
@@ -143,7 +244,11 @@ fn straight_table_from_a_hidden_truth() {
     for case in 0..4 {
         let fwd = rng.gen_range(1.5..3.5);
         let bwd = rng.gen_range(0.5..2.0);
-        let offset = if case % 2 == 0 { 0.0 } else { rng.gen_range(0.06..0.12) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 } };
+        let offset = if case % 2 == 0 {
+            0.0
+        } else {
+            rng.gen_range(0.06..0.12) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 }
+        };
         // true = (odo − offset) / (1 + s); the report's layout: 7 m both ways uncompensated,
         // then compensated with its own percentages, then 24 and 30 m forward.
         let err = |odo: f64, cmd: f64, s: f64| (odo - offset) / (1.0 + s / 100.0) - cmd;
@@ -152,32 +257,90 @@ fn straight_table_from_a_hidden_truth() {
         let rows = [
             ("forward", 7.0, 0.0, "10", e_f, "1.2"),
             ("backward", 7.0, 0.0, "10", e_b, "1.1"),
-            ("forward", 7.0, cf, "10", err(7.0 * (1.0 + cf / 100.0), 7.0, fwd), "1.2"),
-            ("backward", 7.0, cb, "10", err(7.0 * (1.0 + cb / 100.0), 7.0, bwd), "1.1"),
-            ("forward", 30.0, cf, "2", err(30.0 * (1.0 + cf / 100.0), 30.0, fwd), ""),
-            ("forward", 24.0, cf, "2", err(24.0 * (1.0 + cf / 100.0), 24.0, fwd), ""),
+            (
+                "forward",
+                7.0,
+                cf,
+                "10",
+                err(7.0 * (1.0 + cf / 100.0), 7.0, fwd),
+                "1.2",
+            ),
+            (
+                "backward",
+                7.0,
+                cb,
+                "10",
+                err(7.0 * (1.0 + cb / 100.0), 7.0, bwd),
+                "1.1",
+            ),
+            (
+                "forward",
+                30.0,
+                cf,
+                "2",
+                err(30.0 * (1.0 + cf / 100.0), 30.0, fwd),
+                "",
+            ),
+            (
+                "forward",
+                24.0,
+                cf,
+                "2",
+                err(24.0 * (1.0 + cf / 100.0), 24.0, fwd),
+                "",
+            ),
         ];
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("straight.csv");
-        let mut csv = String::from("direction,commanded_m,compensation_pct,n_runs,mean_offset_x_cm,spread_cm,note\n");
+        let mut csv = String::from(
+            "direction,commanded_m,compensation_pct,n_runs,mean_offset_x_cm,spread_cm,note\n",
+        );
         for (d, c, comp, n, e, sp) in rows {
-            let offset_x_cm = if d == "forward" { e * 100.0 } else { -e * 100.0 };
+            let offset_x_cm = if d == "forward" {
+                e * 100.0
+            } else {
+                -e * 100.0
+            };
             csv.push_str(&format!("{d},{c},{comp},{n},{offset_x_cm:.2},{sp},\n"));
         }
         std::fs::write(&path, csv).unwrap();
         let t = crate::measured::Table::read(&path).unwrap();
         let a = analyze_table(&t).unwrap();
-        let long_z: Vec<f64> = a.percentage_model.predictions.iter().filter(|p| p.commanded_m > 7.5).map(|p| p.z).collect();
-        let ext = a.models.iter().find(|m| m.effects == ["direction_asymmetry", "start_stop_offset"]).unwrap();
-        let pct = a.models.iter().find(|m| m.effects == ["direction_asymmetry"]).unwrap();
+        let long_z: Vec<f64> = a
+            .percentage_model
+            .predictions
+            .iter()
+            .filter(|p| p.commanded_m > 7.5)
+            .map(|p| p.z)
+            .collect();
+        let ext = a
+            .models
+            .iter()
+            .find(|m| m.effects == ["direction_asymmetry", "start_stop_offset"])
+            .unwrap();
+        let pct = a
+            .models
+            .iter()
+            .find(|m| m.effects == ["direction_asymmetry"])
+            .unwrap();
         if offset == 0.0 {
-            assert!(long_z.iter().all(|z| z.abs() < 3.0), "case {case}: scale only, percentage model should hold: {long_z:?}");
+            assert!(
+                long_z.iter().all(|z| z.abs() < 3.0),
+                "case {case}: scale only, percentage model should hold: {long_z:?}"
+            );
             assert!(pct.fits_all_rows, "case {case}: {pct:?}");
         } else {
-            assert!(long_z.iter().all(|z| z.abs() > 3.0), "case {case}: offset {offset}, percentage model should fail: {long_z:?}");
+            assert!(
+                long_z.iter().all(|z| z.abs() > 3.0),
+                "case {case}: offset {offset}, percentage model should fail: {long_z:?}"
+            );
             assert!(!pct.fits_all_rows && ext.fits_all_rows, "case {case}");
             let o = ext.params.iter().find(|p| p.key == "offset_m").unwrap();
-            assert!(o.ci95[0] <= offset && offset <= o.ci95[1], "case {case}: offset {offset} outside {:?}", o.ci95);
+            assert!(
+                o.ci95[0] <= offset && offset <= o.ci95[1],
+                "case {case}: offset {offset} outside {:?}",
+                o.ci95
+            );
             assert!(a.verdict.contains("start_stop_offset"), "{}", a.verdict);
         }
     }

@@ -26,20 +26,90 @@ pub struct EffectSpec {
 
 /// The catalogue, in the order of `docs/effects.md`.
 pub const CATALOGUE: &[EffectSpec] = &[
-    EffectSpec { name: "range_offset", domain: LASER, params: &["offset_m"], summary: "r = r_true + offset_m" },
-    EffectSpec { name: "range_scale", domain: LASER, params: &["scale_pct"], summary: "r = r_true * (1 + scale_pct/100)" },
-    EffectSpec { name: "mount_yaw", domain: LASER, params: &["yaw_deg"], summary: "beam reported at theta travels at theta + yaw_deg" },
-    EffectSpec { name: "angular_scale", domain: LASER, params: &["scale_pct"], summary: "beam reported at theta travels at theta * (1 + scale_pct/100)" },
-    EffectSpec { name: "incidence_bias", domain: LASER, params: &["bias_at_60deg_m"], summary: "r = r_true + bias_at_60deg_m * (1/cos(alpha) - 1)" },
-    EffectSpec { name: "side_asymmetry", domain: LASER, params: &["left_minus_right_m"], summary: "r = r_true +/- left_minus_right_m/2 for theta >/< 0" },
-    EffectSpec { name: "warmup_drift", domain: LASER, params: &["amplitude_m", "time_constant_s"], summary: "r = r_true + amplitude_m * exp(-t/time_constant_s)" },
-    EffectSpec { name: "reference_pose_offset", domain: LASER, params: &["dx_m", "dy_m"], summary: "true position = recorded reference position + (dx_m, dy_m)" },
-    EffectSpec { name: "distance_scale", domain: ODOMETRY, params: &["scale_pct"], summary: "odometric distance = d * (1 + scale_pct/100)" },
-    EffectSpec { name: "direction_asymmetry", domain: ODOMETRY, params: &["forward_scale_pct", "backward_scale_pct"], summary: "distance_scale with one value per direction" },
-    EffectSpec { name: "start_stop_offset", domain: ODOMETRY, params: &["offset_m"], summary: "odometric distance = d + offset_m, once per run" },
-    EffectSpec { name: "heading_drift", domain: ODOMETRY, params: &["curvature_deg_per_m"], summary: "true heading turns left by curvature_deg_per_m per metre relative to odometry" },
-    EffectSpec { name: "gyro_bias", domain: ODOMETRY, params: &["bias_deg_per_s"], summary: "gyro rate = true rate + bias_deg_per_s" },
-    EffectSpec { name: "gyro_scale", domain: ODOMETRY, params: &["scale_pct"], summary: "gyro rate = true rate * (1 + scale_pct/100)" },
+    EffectSpec {
+        name: "range_offset",
+        domain: LASER,
+        params: &["offset_m"],
+        summary: "r = r_true + offset_m",
+    },
+    EffectSpec {
+        name: "range_scale",
+        domain: LASER,
+        params: &["scale_pct"],
+        summary: "r = r_true * (1 + scale_pct/100)",
+    },
+    EffectSpec {
+        name: "mount_yaw",
+        domain: LASER,
+        params: &["yaw_deg"],
+        summary: "beam reported at theta travels at theta + yaw_deg",
+    },
+    EffectSpec {
+        name: "angular_scale",
+        domain: LASER,
+        params: &["scale_pct"],
+        summary: "beam reported at theta travels at theta * (1 + scale_pct/100)",
+    },
+    EffectSpec {
+        name: "incidence_bias",
+        domain: LASER,
+        params: &["bias_at_60deg_m"],
+        summary: "r = r_true + bias_at_60deg_m * (1/cos(alpha) - 1)",
+    },
+    EffectSpec {
+        name: "side_asymmetry",
+        domain: LASER,
+        params: &["left_minus_right_m"],
+        summary: "r = r_true +/- left_minus_right_m/2 for theta >/< 0",
+    },
+    EffectSpec {
+        name: "warmup_drift",
+        domain: LASER,
+        params: &["amplitude_m", "time_constant_s"],
+        summary: "r = r_true + amplitude_m * exp(-t/time_constant_s)",
+    },
+    EffectSpec {
+        name: "reference_pose_offset",
+        domain: LASER,
+        params: &["dx_m", "dy_m"],
+        summary: "true position = recorded reference position + (dx_m, dy_m)",
+    },
+    EffectSpec {
+        name: "distance_scale",
+        domain: ODOMETRY,
+        params: &["scale_pct"],
+        summary: "odometric distance = d * (1 + scale_pct/100)",
+    },
+    EffectSpec {
+        name: "direction_asymmetry",
+        domain: ODOMETRY,
+        params: &["forward_scale_pct", "backward_scale_pct"],
+        summary: "distance_scale with one value per direction",
+    },
+    EffectSpec {
+        name: "start_stop_offset",
+        domain: ODOMETRY,
+        params: &["offset_m"],
+        summary: "odometric distance = d + offset_m, once per run",
+    },
+    EffectSpec {
+        name: "heading_drift",
+        domain: ODOMETRY,
+        params: &["curvature_deg_per_m"],
+        summary: "true heading turns left by curvature_deg_per_m per metre relative to odometry",
+    },
+    EffectSpec {
+        name: "gyro_bias",
+        domain: ODOMETRY,
+        params: &["bias_deg_per_s"],
+        summary: "gyro rate = true rate + bias_deg_per_s",
+    },
+    EffectSpec {
+        name: "gyro_scale",
+        domain: ODOMETRY,
+        params: &["scale_pct"],
+        summary: "gyro rate = true rate * (1 + scale_pct/100)",
+    },
 ];
 
 /// Look an effect up by name in the built-in catalogue.
@@ -69,27 +139,61 @@ impl Effect {
     }
 
     /// Build from a name and key/value pairs, looked up in `catalogue`.
-    pub fn new_in(name: &str, values: &[(&str, f64)], catalogue: &[&'static EffectSpec]) -> Result<Self> {
-        let spec = catalogue.iter().copied().find(|s| s.name == name).ok_or_else(|| AnalysisError::Effect {
-            effect: name.to_string(),
-            reason: format!("unknown effect; known: {}", catalogue.iter().map(|s| s.name).collect::<Vec<_>>().join(", ")),
-        })?;
+    pub fn new_in(
+        name: &str,
+        values: &[(&str, f64)],
+        catalogue: &[&'static EffectSpec],
+    ) -> Result<Self> {
+        let spec = catalogue
+            .iter()
+            .copied()
+            .find(|s| s.name == name)
+            .ok_or_else(|| AnalysisError::Effect {
+                effect: name.to_string(),
+                reason: format!(
+                    "unknown effect; known: {}",
+                    catalogue
+                        .iter()
+                        .map(|s| s.name)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            })?;
         let mut params = BTreeMap::new();
         for (k, v) in values {
-            let key = spec.params.iter().find(|p| *p == k).ok_or_else(|| AnalysisError::Effect {
-                effect: name.to_string(),
-                reason: format!("unknown parameter `{k}`; {name} takes {}", spec.params.join(", ")),
-            })?;
+            let key =
+                spec.params
+                    .iter()
+                    .find(|p| *p == k)
+                    .ok_or_else(|| AnalysisError::Effect {
+                        effect: name.to_string(),
+                        reason: format!(
+                            "unknown parameter `{k}`; {name} takes {}",
+                            spec.params.join(", ")
+                        ),
+                    })?;
             if !v.is_finite() {
-                return Err(AnalysisError::Effect { effect: name.to_string(), reason: format!("parameter `{k}` must be finite, is {v}") });
+                return Err(AnalysisError::Effect {
+                    effect: name.to_string(),
+                    reason: format!("parameter `{k}` must be finite, is {v}"),
+                });
             }
             params.insert(*key, *v);
         }
         if let Some(missing) = spec.params.iter().find(|p| !params.contains_key(*p)) {
-            return Err(AnalysisError::Effect { effect: name.to_string(), reason: format!("missing parameter `{missing}`; {name} takes {}", spec.params.join(", ")) });
+            return Err(AnalysisError::Effect {
+                effect: name.to_string(),
+                reason: format!(
+                    "missing parameter `{missing}`; {name} takes {}",
+                    spec.params.join(", ")
+                ),
+            });
         }
         if name == "warmup_drift" && params["time_constant_s"] <= 0.0 {
-            return Err(AnalysisError::Effect { effect: name.to_string(), reason: "time_constant_s must be positive".into() });
+            return Err(AnalysisError::Effect {
+                effect: name.to_string(),
+                reason: "time_constant_s must be positive".into(),
+            });
         }
         Ok(Effect { spec, params })
     }
@@ -110,7 +214,11 @@ impl Effect {
 
 impl fmt::Display for Effect {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let kv: Vec<String> = self.params.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        let kv: Vec<String> = self
+            .params
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect();
         write!(f, "{}:{}", self.spec.name, kv.join(","))
     }
 }
@@ -130,8 +238,14 @@ impl Effect {
         let (name, rest) = s.split_once(':').unwrap_or((s, ""));
         let mut values = Vec::new();
         for kv in rest.split(',').filter(|kv| !kv.trim().is_empty()) {
-            let (k, v) = kv.split_once('=').ok_or_else(|| AnalysisError::Effect { effect: name.to_string(), reason: format!("`{kv}` is not key=value") })?;
-            let v: f64 = v.trim().parse().map_err(|_| AnalysisError::Effect { effect: name.to_string(), reason: format!("`{v}` for `{k}` is not a number") })?;
+            let (k, v) = kv.split_once('=').ok_or_else(|| AnalysisError::Effect {
+                effect: name.to_string(),
+                reason: format!("`{kv}` is not key=value"),
+            })?;
+            let v: f64 = v.trim().parse().map_err(|_| AnalysisError::Effect {
+                effect: name.to_string(),
+                reason: format!("`{v}` for `{k}` is not a number"),
+            })?;
             values.push((k.trim(), v));
         }
         Effect::new_in(name.trim(), &values, catalogue)
@@ -156,7 +270,13 @@ pub struct LaserEffects {
 impl LaserEffects {
     /// Measured range for a beam reported at `theta_reported_rad`, true range `r_true_m`,
     /// incidence `alpha_rad` on the wall, `t_powered_s` after power-on.
-    pub fn range_m(&self, r_true_m: f64, theta_reported_rad: f64, alpha_rad: f64, t_powered_s: f64) -> f64 {
+    pub fn range_m(
+        &self,
+        r_true_m: f64,
+        theta_reported_rad: f64,
+        alpha_rad: f64,
+        t_powered_s: f64,
+    ) -> f64 {
         let mut r = r_true_m * (1.0 + self.range_scale_pct / 100.0) + self.range_offset_m;
         r += self.incidence_bias_at_60deg_m * (1.0 / alpha_rad.cos() - 1.0);
         if theta_reported_rad > 0.0 {
@@ -191,7 +311,11 @@ pub struct OdometryEffects {
 impl OdometryEffects {
     /// Total fractional scale of odometric over true distance for a run in this direction.
     pub fn scale(&self, forward: bool) -> f64 {
-        let dir = if forward { self.forward_scale_pct } else { self.backward_scale_pct };
+        let dir = if forward {
+            self.forward_scale_pct
+        } else {
+            self.backward_scale_pct
+        };
         (1.0 + self.distance_scale_pct / 100.0) * (1.0 + dir / 100.0)
     }
 }
@@ -206,11 +330,17 @@ pub struct EffectSet {
 
 impl EffectSet {
     pub fn new(effects: Vec<Effect>) -> Result<Self> {
-        let mut laser = LaserEffects { warmup_time_constant_s: 1.0, ..Default::default() };
+        let mut laser = LaserEffects {
+            warmup_time_constant_s: 1.0,
+            ..Default::default()
+        };
         let mut odo = OdometryEffects::default();
         for (i, e) in effects.iter().enumerate() {
             if effects[..i].iter().any(|o| o.name() == e.name()) {
-                return Err(AnalysisError::Effect { effect: e.name().into(), reason: "given twice".into() });
+                return Err(AnalysisError::Effect {
+                    effect: e.name().into(),
+                    reason: "given twice".into(),
+                });
             }
             let p = |k: &str| e.get(k);
             match e.name() {
@@ -234,14 +364,20 @@ impl EffectSet {
                     odo.backward_scale_pct = p("backward_scale_pct");
                 }
                 "start_stop_offset" => odo.start_stop_offset_m = p("offset_m"),
-                "heading_drift" => odo.heading_drift_rad_per_m = p("curvature_deg_per_m").to_radians(),
+                "heading_drift" => {
+                    odo.heading_drift_rad_per_m = p("curvature_deg_per_m").to_radians()
+                }
                 "gyro_bias" => odo.gyro_bias_rad_per_s = p("bias_deg_per_s").to_radians(),
                 "gyro_scale" => odo.gyro_scale_pct = p("scale_pct"),
                 // Another domain's effect: its simulator reads it from `effects`.
                 _ => {}
             }
         }
-        Ok(EffectSet { effects, laser, odometry: odo })
+        Ok(EffectSet {
+            effects,
+            laser,
+            odometry: odo,
+        })
     }
 }
 
@@ -251,8 +387,13 @@ mod tests {
 
     #[test]
     fn parses_command_line_form_and_names_mistakes() {
-        let e: Effect = "warmup_drift:amplitude_m=0.01,time_constant_s=900".parse().unwrap();
-        assert_eq!((e.name(), e.get("amplitude_m"), e.get("time_constant_s")), ("warmup_drift", 0.01, 900.0));
+        let e: Effect = "warmup_drift:amplitude_m=0.01,time_constant_s=900"
+            .parse()
+            .unwrap();
+        assert_eq!(
+            (e.name(), e.get("amplitude_m"), e.get("time_constant_s")),
+            ("warmup_drift", 0.01, 900.0)
+        );
         assert_eq!(e.to_string().parse::<Effect>().unwrap(), e);
         let err = |s: &str| s.parse::<Effect>().unwrap_err().to_string();
         assert!(err("mount_pitch:deg=1").contains("unknown effect"));
@@ -260,7 +401,10 @@ mod tests {
         assert!(err("mount_yaw").contains("missing parameter `yaw_deg`"));
         assert!(err("mount_yaw:yaw_deg=abc").contains("not a number"));
         assert!(err("warmup_drift:amplitude_m=0.01,time_constant_s=0").contains("positive"));
-        let twice = EffectSet::new(vec!["mount_yaw:yaw_deg=1".parse().unwrap(), "mount_yaw:yaw_deg=2".parse().unwrap()]);
+        let twice = EffectSet::new(vec![
+            "mount_yaw:yaw_deg=1".parse().unwrap(),
+            "mount_yaw:yaw_deg=2".parse().unwrap(),
+        ]);
         assert!(twice.is_err());
     }
 
@@ -269,7 +413,16 @@ mod tests {
         for s in CATALOGUE {
             let values: Vec<(&str, f64)> = s.params.iter().map(|p| (*p, 1.0)).collect();
             let set = EffectSet::new(vec![Effect::new(s.name, &values).unwrap()]).unwrap();
-            assert!(set.laser != LaserEffects { warmup_time_constant_s: 1.0, ..Default::default() } || set.odometry != OdometryEffects::default(), "{}", s.name);
+            assert!(
+                set.laser
+                    != LaserEffects {
+                        warmup_time_constant_s: 1.0,
+                        ..Default::default()
+                    }
+                    || set.odometry != OdometryEffects::default(),
+                "{}",
+                s.name
+            );
         }
     }
 }

@@ -1,7 +1,10 @@
 //! The `laser_box` trial: the DTU protocols of section 3.2 (19 headings x 50 scans from the
 //! box centre) and section 3.4 (9 positions x 3 headings), in a 1.80 m box.
 
-use fieldcal_ingest::msgs::{Header, LaserScan, Pose, PoseStamped, Quaternion, TfMessage, Transform, TransformStamped, Vector3};
+use fieldcal_ingest::msgs::{
+    Header, LaserScan, Pose, PoseStamped, Quaternion, TfMessage, Transform, TransformStamped,
+    Vector3,
+};
 use fieldcal_ingest::record::Item;
 use fieldcal_ingest::trial::{topics, Environment, TrialEvent};
 use nalgebra::{Isometry2, Point2, Vector2};
@@ -82,7 +85,10 @@ impl Default for LaserConfig {
             sweep_scans_per_heading: 50,
             scan_rate_hz: 10.0,
             move_time_s: 45.0,
-            nine_point_positions_m: grid.iter().flat_map(|&x| grid.iter().map(move |&y| [x, y])).collect(),
+            nine_point_positions_m: grid
+                .iter()
+                .flat_map(|&x| grid.iter().map(move |&y| [x, y]))
+                .collect(),
             nine_point_headings_deg: vec![-20.0, 0.0, 20.0],
             sweep_headings_deg: (0..19).map(|i| i as f64 * 5.0).collect(),
             reference_noise_m: 0.001,
@@ -106,24 +112,47 @@ struct PoseSpec {
 impl LaserConfig {
     fn poses(&self) -> Vec<PoseSpec> {
         let mut out = Vec::new();
-        if matches!(self.protocol, LaserProtocol::NinePoint | LaserProtocol::Both) {
+        if matches!(
+            self.protocol,
+            LaserProtocol::NinePoint | LaserProtocol::Both
+        ) {
             for (i, p) in self.nine_point_positions_m.iter().enumerate() {
                 for h in &self.nine_point_headings_deg {
-                    out.push(PoseSpec { label: format!("p{}_h{h:+.0}", i + 1), protocol: "nine_point", laser_x_m: p[0], laser_y_m: p[1], heading_deg: *h, scans: self.scans_per_pose });
+                    out.push(PoseSpec {
+                        label: format!("p{}_h{h:+.0}", i + 1),
+                        protocol: "nine_point",
+                        laser_x_m: p[0],
+                        laser_y_m: p[1],
+                        heading_deg: *h,
+                        scans: self.scans_per_pose,
+                    });
                 }
             }
         }
-        if matches!(self.protocol, LaserProtocol::HeadingSweep | LaserProtocol::Both) {
+        if matches!(
+            self.protocol,
+            LaserProtocol::HeadingSweep | LaserProtocol::Both
+        ) {
             let c = self.box_edge_m / 2.0;
             for h in &self.sweep_headings_deg {
-                out.push(PoseSpec { label: format!("sweep_h{h:.0}"), protocol: "heading_sweep", laser_x_m: c, laser_y_m: c, heading_deg: *h, scans: self.sweep_scans_per_heading });
+                out.push(PoseSpec {
+                    label: format!("sweep_h{h:.0}"),
+                    protocol: "heading_sweep",
+                    laser_x_m: c,
+                    laser_y_m: c,
+                    heading_deg: *h,
+                    scans: self.sweep_scans_per_heading,
+                });
             }
         }
         out
     }
 
     pub fn base_from_laser(&self) -> Isometry2<f64> {
-        Isometry2::new(Vector2::new(self.mount_x_m, self.mount_y_m), self.mount_yaw_deg.to_radians())
+        Isometry2::new(
+            Vector2::new(self.mount_x_m, self.mount_y_m),
+            self.mount_yaw_deg.to_radians(),
+        )
     }
 
     pub fn environment(&self) -> Environment {
@@ -137,7 +166,13 @@ impl LaserConfig {
 
 /// Simulate a whole laser-box trial into `out`, in stamp order (nothing is held in memory but
 /// one scan). `t0_ns` is the trial start (= laser power-on).
-pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_ns: u64, out: &mut dyn FnMut(Item)) {
+pub fn simulate(
+    cfg: &LaserConfig,
+    fx: &LaserEffects,
+    rng: &mut ChaCha8Rng,
+    t0_ns: u64,
+    out: &mut dyn FnMut(Item),
+) {
     let env = cfg.environment();
     let world = World::new(&env);
     let base_from_laser = cfg.base_from_laser();
@@ -149,13 +184,21 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
             transforms: vec![TransformStamped {
                 header: Header::new(t0_ns, "base_link"),
                 child_frame_id: "laser".into(),
-                transform: Transform { translation: Vector3 { x: m.x, y: m.y, z: 0.25 }, rotation: Quaternion::from_yaw(base_from_laser.rotation.angle()) },
+                transform: Transform {
+                    translation: Vector3 {
+                        x: m.x,
+                        y: m.y,
+                        z: 0.25,
+                    },
+                    rotation: Quaternion::from_yaw(base_from_laser.rotation.angle()),
+                },
             }],
         },
     ));
     let range_noise = Normal::new(0.0, cfg.range_noise_m.max(0.0)).expect("finite sigma");
     let ref_noise = Normal::new(0.0, cfg.reference_noise_m.max(0.0)).expect("finite sigma");
-    let ref_noise_yaw = Normal::new(0.0, cfg.reference_noise_deg.max(0.0).to_radians()).expect("finite sigma");
+    let ref_noise_yaw =
+        Normal::new(0.0, cfg.reference_noise_deg.max(0.0).to_radians()).expect("finite sigma");
     let increment = cfg.angle_increment_deg.to_radians();
     let angle_min = cfg.angle_min_deg.to_radians();
     let scan_dt_ns = (NS as f64 / cfg.scan_rate_hz) as u64;
@@ -164,7 +207,10 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
     for (k, pose) in cfg.poses().iter().enumerate() {
         let segment = k as u32 + 1;
         // True laser pose; base pose follows from the mounting.
-        let map_from_laser = Isometry2::new(Vector2::new(pose.laser_x_m, pose.laser_y_m), pose.heading_deg.to_radians());
+        let map_from_laser = Isometry2::new(
+            Vector2::new(pose.laser_x_m, pose.laser_y_m),
+            pose.heading_deg.to_radians(),
+        );
         let map_from_base = map_from_laser * base_from_laser.inverse();
         let mut start = TrialEvent::start(segment);
         if let TrialEvent::SegmentStart { extra, .. } = &mut start {
@@ -175,10 +221,22 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
         // The recorded reference is the designed pose (plus tape noise); with
         // `reference_pose_offset` the robot truly stands at recorded + (dx, dy).
         let rec = map_from_base.translation.vector;
-        let recorded = Pose::planar(rec.x + ref_noise.sample(rng), rec.y + ref_noise.sample(rng), map_from_base.rotation.angle() + ref_noise_yaw.sample(rng));
-        out(message(topics::GROUND_TRUTH, t + NS / 5, &PoseStamped { header: Header::new(t + NS / 5, "map"), pose: recorded }));
+        let recorded = Pose::planar(
+            rec.x + ref_noise.sample(rng),
+            rec.y + ref_noise.sample(rng),
+            map_from_base.rotation.angle() + ref_noise_yaw.sample(rng),
+        );
+        out(message(
+            topics::GROUND_TRUTH,
+            t + NS / 5,
+            &PoseStamped {
+                header: Header::new(t + NS / 5, "map"),
+                pose: recorded,
+            },
+        ));
         // Where the laser really is when the box is offset.
-        let true_laser = Isometry2::new(Vector2::new(fx.reference_dx_m, fx.reference_dy_m), 0.0) * map_from_laser;
+        let true_laser = Isometry2::new(Vector2::new(fx.reference_dx_m, fx.reference_dy_m), 0.0)
+            * map_from_laser;
         let origin = Point2::from(true_laser.translation.vector);
         let yaw = true_laser.rotation.angle();
         let mut ts = t + NS / 2;
@@ -189,10 +247,20 @@ pub fn simulate(cfg: &LaserConfig, fx: &LaserEffects, rng: &mut ChaCha8Rng, t0_n
                 let heading = yaw + fx.true_beam_angle_rad(theta_reported);
                 *r = match world.cast(origin, heading) {
                     Some(hit) if hit.incidence_rad < 85f64.to_radians() => {
-                        let range = fx.range_m(hit.range_m, theta_reported, hit.incidence_rad, t_powered_s) + range_noise.sample(rng);
+                        let range =
+                            fx.range_m(hit.range_m, theta_reported, hit.incidence_rad, t_powered_s)
+                                + range_noise.sample(rng);
                         let q = cfg.range_quantum_m;
-                        let range = if q > 0.0 { (range / q).round() * q } else { range };
-                        if range < cfg.range_min_m || range > cfg.range_max_m { f32::INFINITY } else { range as f32 }
+                        let range = if q > 0.0 {
+                            (range / q).round() * q
+                        } else {
+                            range
+                        };
+                        if range < cfg.range_min_m || range > cfg.range_max_m {
+                            f32::INFINITY
+                        } else {
+                            range as f32
+                        }
                     }
                     _ => f32::INFINITY,
                 };

@@ -74,14 +74,20 @@ impl Scenario {
 
     /// Parse a scenario TOML; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let sc: Scenario = toml::from_str(text).map_err(|e| AnalysisError::Scenario { origin: origin.into(), reason: e.to_string() })?;
+        let sc: Scenario = toml::from_str(text).map_err(|e| AnalysisError::Scenario {
+            origin: origin.into(),
+            reason: e.to_string(),
+        })?;
         sc.effect_set()?;
         sc.started_at()?;
         Ok(sc)
     }
 
     pub fn from_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| AnalysisError::Scenario { origin: path.display().to_string(), reason: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| AnalysisError::Scenario {
+            origin: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
         Scenario::from_toml(&text, &path.display().to_string())
     }
 
@@ -93,19 +99,32 @@ impl Scenario {
     pub fn started_at(&self) -> Result<SystemTime> {
         match self.started_at.as_deref() {
             Some("now") => Ok(SystemTime::now()),
-            other => humantime::parse_rfc3339_weak(other.unwrap_or(DEFAULT_STARTED_AT))
-                .map_err(|e| AnalysisError::Scenario { origin: "started_at".into(), reason: e.to_string() }),
+            other => {
+                humantime::parse_rfc3339_weak(other.unwrap_or(DEFAULT_STARTED_AT)).map_err(|e| {
+                    AnalysisError::Scenario {
+                        origin: "started_at".into(),
+                        reason: e.to_string(),
+                    }
+                })
+            }
         }
     }
 
     pub fn trial_id(&self) -> String {
-        self.trial_id.clone().unwrap_or_else(|| format!("sim-{}-seed{}", self.kind, self.seed))
+        self.trial_id
+            .clone()
+            .unwrap_or_else(|| format!("sim-{}-seed{}", self.kind, self.seed))
     }
 }
 
 /// Encode a typed message as a recorder item.
 pub fn message<M: RosMessage>(topic: &str, stamp_ns: u64, m: &M) -> Item {
-    Item::Message(Envelope { topic: topic.into(), type_name: M::TYPE_NAME.into(), stamp_ns, data: m.to_cdr() })
+    Item::Message(Envelope {
+        topic: topic.into(),
+        type_name: M::TYPE_NAME.into(),
+        stamp_ns,
+        data: m.to_cdr(),
+    })
 }
 
 pub fn event(stamp_ns: u64, e: &TrialEvent) -> Item {
@@ -122,7 +141,11 @@ pub fn simulate(sc: &Scenario) -> Result<Vec<Item>> {
 pub(crate) fn simulate_laser(sim: &mut crate::domain::Simulation<'_>) {
     let sc = sim.scenario;
     sim.out.metadata.laser_powered_at = Some(sim.started);
-    sim.out.attach(Item::Attachment { name: ENVIRONMENT_ATTACHMENT.into(), media_type: "application/json".into(), data: sc.laser.environment().to_json() });
+    sim.out.attach(Item::Attachment {
+        name: ENVIRONMENT_ATTACHMENT.into(),
+        media_type: "application/json".into(),
+        data: sc.laser.environment().to_json(),
+    });
     let fx = &sim.effects.laser;
     let out = &mut sim.out;
     laser::simulate(&sc.laser, fx, &mut sim.rng, sim.t0_ns, &mut |i| out.emit(i));
@@ -132,5 +155,11 @@ pub(crate) fn simulate_laser(sim: &mut crate::domain::Simulation<'_>) {
 pub(crate) fn simulate_odometry(sim: &mut crate::domain::Simulation<'_>) {
     let fx = &sim.effects.odometry;
     let out = &mut sim.out;
-    odometry::simulate(&sim.scenario.odometry, fx, &mut sim.rng, sim.t0_ns, &mut |i| out.emit(i));
+    odometry::simulate(
+        &sim.scenario.odometry,
+        fx,
+        &mut sim.rng,
+        sim.t0_ns,
+        &mut |i| out.emit(i),
+    );
 }

@@ -45,10 +45,24 @@ fn one() -> usize {
 
 impl RunSpec {
     pub fn straight(direction: Direction, length_m: f64, repeats: usize) -> Self {
-        RunSpec { path: PathType::Straight, direction, length_m, side_m: 0.0, repeats, compensation_pct: None }
+        RunSpec {
+            path: PathType::Straight,
+            direction,
+            length_m,
+            side_m: 0.0,
+            repeats,
+            compensation_pct: None,
+        }
     }
     pub fn square(path: PathType, side_m: f64, repeats: usize) -> Self {
-        RunSpec { path, direction: Direction::Forward, length_m: 0.0, side_m, repeats, compensation_pct: None }
+        RunSpec {
+            path,
+            direction: Direction::Forward,
+            length_m: 0.0,
+            side_m,
+            repeats,
+            compensation_pct: None,
+        }
     }
 }
 
@@ -114,7 +128,10 @@ struct PathShape {
 
 impl PathShape {
     fn straight(length_m: f64) -> Self {
-        PathShape { pieces: vec![(length_m, 0.0)], total_m: length_m }
+        PathShape {
+            pieces: vec![(length_m, 0.0)],
+            total_m: length_m,
+        }
     }
     /// A square of `side_m` with rounded corners of radius `r`, turning left (ccw) or right.
     fn square(side_m: f64, r: f64, ccw: bool) -> Self {
@@ -187,10 +204,17 @@ struct State {
 }
 
 /// Simulate the whole run plan into `out`, in stamp order, starting at `t0_ns`.
-pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng, t0_ns: u64, out: &mut dyn FnMut(Item)) {
+pub fn simulate(
+    cfg: &OdometryConfig,
+    fx: &OdometryEffects,
+    rng: &mut ChaCha8Rng,
+    t0_ns: u64,
+    out: &mut dyn FnMut(Item),
+) {
     let dt = 1.0 / cfg.rate_hz;
     let dt_ns = (NS as f64 * dt) as u64;
-    let gyro_noise = Normal::new(0.0, cfg.gyro_noise_deg_per_s.max(0.0).to_radians()).expect("finite");
+    let gyro_noise =
+        Normal::new(0.0, cfg.gyro_noise_deg_per_s.max(0.0).to_radians()).expect("finite");
     let unit = Normal::new(0.0, 1.0).expect("finite");
     let mut odo = State::default();
     let mut t = t0_ns + NS;
@@ -201,9 +225,18 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
             let forward = spec.direction == Direction::Forward;
             let sign = if forward { 1.0 } else { -1.0 };
             let (shape, commanded_m) = match spec.path {
-                PathType::Straight => (PathShape::straight(spec.length_m * (1.0 + spec.compensation_pct.unwrap_or(0.0) / 100.0)), spec.length_m),
+                PathType::Straight => (
+                    PathShape::straight(
+                        spec.length_m * (1.0 + spec.compensation_pct.unwrap_or(0.0) / 100.0),
+                    ),
+                    spec.length_m,
+                ),
                 PathType::SquareCw | PathType::SquareCcw => {
-                    let s = PathShape::square(spec.side_m, cfg.turn_radius_m, spec.path == PathType::SquareCcw);
+                    let s = PathShape::square(
+                        spec.side_m,
+                        cfg.turn_radius_m,
+                        spec.path == PathType::SquareCcw,
+                    );
                     let total = s.total_m;
                     (s, total)
                 }
@@ -211,8 +244,13 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
             let odo_total = shape.total_m;
             // True distance for this run: invert odometric = d * scale + offset, with slip.
             let run_noise = 1.0 + cfg.run_scale_sigma * unit.sample(rng);
-            let true_total = ((odo_total - fx.start_stop_offset_m) / fx.scale(forward) * run_noise).max(0.0);
-            let true_per_odo = if odo_total > 0.0 { true_total / odo_total } else { 0.0 };
+            let true_total =
+                ((odo_total - fx.start_stop_offset_m) / fx.scale(forward) * run_noise).max(0.0);
+            let true_per_odo = if odo_total > 0.0 {
+                true_total / odo_total
+            } else {
+                0.0
+            };
             // True start: nominal (0.9, 0.9) facing +x, placed by hand.
             let mut truth = State {
                 x: 0.9 + cfg.placement_sigma_m * unit.sample(rng),
@@ -220,7 +258,15 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
                 yaw: (cfg.placement_sigma_deg * unit.sample(rng)).to_radians(),
             };
             let mut start = TrialEvent::start(segment);
-            if let TrialEvent::SegmentStart { direction, commanded_m: c, compensation_pct, path, side_m, .. } = &mut start {
+            if let TrialEvent::SegmentStart {
+                direction,
+                commanded_m: c,
+                compensation_pct,
+                path,
+                side_m,
+                ..
+            } = &mut start
+            {
                 *direction = Some(spec.direction);
                 *c = Some(commanded_m);
                 *compensation_pct = spec.compensation_pct;
@@ -238,7 +284,17 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
             };
             // Rest before moving: gyro sees only bias and noise.
             let p = reference(&truth, rng);
-            let mut ts = rest(out, t + dt_ns, t + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
+            let mut ts = rest(
+                out,
+                t + dt_ns,
+                t + rest_ns,
+                dt_ns,
+                &mut odo,
+                p,
+                fx,
+                &gyro_noise,
+                rng,
+            );
             // Motion along the odometric path.
             let (duration_s, s_of_t) = trapezoid(odo_total, cfg.speed_mps, cfg.accel_mps2);
             let steps = (duration_s / dt).ceil() as usize;
@@ -252,7 +308,9 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
                 let g = dheading / dt;
                 let n = gyro_noise.sample(rng);
                 let ds_true = ds_odo * true_per_odo;
-                let true_rate = (g - fx.gyro_bias_rad_per_s - n) / (1.0 + fx.gyro_scale_pct / 100.0) + fx.heading_drift_rad_per_m * ds_true / dt;
+                let true_rate = (g - fx.gyro_bias_rad_per_s - n)
+                    / (1.0 + fx.gyro_scale_pct / 100.0)
+                    + fx.heading_drift_rad_per_m * ds_true / dt;
                 // Odometry integrates along its own heading.
                 let yaw_mid = odo.yaw + 0.5 * g * dt;
                 odo.x += sign * ds_odo * yaw_mid.cos();
@@ -267,7 +325,17 @@ pub fn simulate(cfg: &OdometryConfig, fx: &OdometryEffects, rng: &mut ChaCha8Rng
             }
             // Rest after stopping, reference pose in the middle of it.
             let p = reference(&truth, rng);
-            ts = rest(out, ts, ts + rest_ns, dt_ns, &mut odo, p, fx, &gyro_noise, rng);
+            ts = rest(
+                out,
+                ts,
+                ts + rest_ns,
+                dt_ns,
+                &mut odo,
+                p,
+                fx,
+                &gyro_noise,
+                rng,
+            );
             out(event(ts, &TrialEvent::SegmentEnd { segment }));
             // The robot is carried back to the start; odometry is not streamed meanwhile.
             t = ts + 10 * NS;
@@ -297,7 +365,14 @@ fn rest(
     while ts < until_ns {
         if ts >= half {
             if let Some(pose) = reference.take() {
-                out(message(topics::GROUND_TRUTH, ts, &PoseStamped { header: Header::new(ts, "map"), pose }));
+                out(message(
+                    topics::GROUND_TRUTH,
+                    ts,
+                    &PoseStamped {
+                        header: Header::new(ts, "map"),
+                        pose,
+                    },
+                ));
             }
         }
         let g = fx.gyro_bias_rad_per_s + gyro_noise.sample(rng);
@@ -309,12 +384,19 @@ fn rest(
 }
 
 fn push_sensors(out: &mut dyn FnMut(Item), ts: u64, odo: &State, v_mps: f64, gyro_rad_per_s: f64) {
-    let mut o = Odometry { header: Header::new(ts, "odom"), child_frame_id: "base_link".into(), ..Default::default() };
+    let mut o = Odometry {
+        header: Header::new(ts, "odom"),
+        child_frame_id: "base_link".into(),
+        ..Default::default()
+    };
     o.pose.pose = Pose::planar(odo.x, odo.y, odo.yaw);
     o.twist.twist.linear.x = v_mps;
     o.twist.twist.angular.z = gyro_rad_per_s;
     out(message(topics::ODOM, ts, &o));
-    let mut imu = Imu { header: Header::new(ts, "base_link"), ..Default::default() };
+    let mut imu = Imu {
+        header: Header::new(ts, "base_link"),
+        ..Default::default()
+    };
     imu.angular_velocity.z = gyro_rad_per_s;
     out(message(topics::IMU, ts, &imu));
 }

@@ -35,7 +35,10 @@ fn laser_centre(effects: &[String], scans: usize) -> (Vec<LaserScan>, Vec<PoseSt
     sc.laser.dropout_prob = 0.0;
     sc.effects = effects.to_vec();
     let items = simulate(&sc).unwrap();
-    (decode(&items, topics::SCAN), decode(&items, topics::GROUND_TRUTH))
+    (
+        decode(&items, topics::SCAN),
+        decode(&items, topics::GROUND_TRUTH),
+    )
 }
 
 /// Beam angle and range of the beams that hit the east wall (|theta| < 40 deg).
@@ -66,7 +69,13 @@ fn range_offset_and_scale_shift_every_beam() {
     for _ in 0..3 {
         let off = g.gen_range(0.005..0.015);
         let scale = g.gen_range(-1.0..1.0);
-        let (scans, _) = laser_centre(&[format!("range_offset:offset_m={off}"), format!("range_scale:scale_pct={scale}")], 1);
+        let (scans, _) = laser_centre(
+            &[
+                format!("range_offset:offset_m={off}"),
+                format!("range_scale:scale_pct={scale}"),
+            ],
+            1,
+        );
         for (theta, r) in east_beams(&scans[0]) {
             let want = HALF / theta.cos() * (1.0 + scale / 100.0) + off;
             assert!((r - want).abs() < 1e-5, "theta {theta}: {r} vs {want}");
@@ -80,7 +89,13 @@ fn mount_yaw_and_angular_scale_bend_the_beam_directions() {
     for _ in 0..3 {
         let yaw_deg: f64 = g.gen_range(0.2..1.0) * if g.gen_bool(0.5) { 1.0 } else { -1.0 };
         let s = g.gen_range(0.1..0.5);
-        let (scans, _) = laser_centre(&[format!("mount_yaw:yaw_deg={yaw_deg}"), format!("angular_scale:scale_pct={s}")], 1);
+        let (scans, _) = laser_centre(
+            &[
+                format!("mount_yaw:yaw_deg={yaw_deg}"),
+                format!("angular_scale:scale_pct={s}"),
+            ],
+            1,
+        );
         for (theta, r) in east_beams(&scans[0]) {
             let travel = theta * (1.0 + s / 100.0) + yaw_deg.to_radians();
             let want = HALF / travel.cos();
@@ -94,10 +109,22 @@ fn incidence_bias_grows_with_one_over_cos_and_side_asymmetry_splits_the_halves()
     let mut g = rng(3);
     let b = g.gen_range(0.005..0.02);
     let d = g.gen_range(0.005..0.02);
-    let (scans, _) = laser_centre(&[format!("incidence_bias:bias_at_60deg_m={b}"), format!("side_asymmetry:left_minus_right_m={d}")], 1);
+    let (scans, _) = laser_centre(
+        &[
+            format!("incidence_bias:bias_at_60deg_m={b}"),
+            format!("side_asymmetry:left_minus_right_m={d}"),
+        ],
+        1,
+    );
     for (theta, r) in east_beams(&scans[0]) {
         // On the east wall the incidence angle equals the beam angle.
-        let side = if theta > 0.0 { d / 2.0 } else if theta < 0.0 { -d / 2.0 } else { 0.0 };
+        let side = if theta > 0.0 {
+            d / 2.0
+        } else if theta < 0.0 {
+            -d / 2.0
+        } else {
+            0.0
+        };
         let want = HALF / theta.cos() + b * (1.0 / theta.cos() - 1.0) + side;
         assert!((r - want).abs() < 1e-5, "theta {theta}: {r} vs {want}");
     }
@@ -108,7 +135,12 @@ fn warmup_drift_decays_with_time_since_power_on() {
     let mut g = rng(4);
     let a = g.gen_range(0.005..0.015);
     let tau = g.gen_range(900.0..1800.0);
-    let (scans, _) = laser_centre(&[format!("warmup_drift:amplitude_m={a},time_constant_s={tau}")], 20);
+    let (scans, _) = laser_centre(
+        &[format!(
+            "warmup_drift:amplitude_m={a},time_constant_s={tau}"
+        )],
+        20,
+    );
     let t0 = scans[0].header.stamp.to_ns() - 1_500_000_000; // first scan is 1.5 s after start
     for s in [&scans[0], &scans[19]] {
         let t = (s.header.stamp.to_ns() - t0) as f64 * 1e-9;
@@ -126,7 +158,10 @@ fn reference_pose_offset_moves_the_robot_not_the_record() {
     let (scans, gt) = laser_centre(&[format!("reference_pose_offset:dx_m={dx},dy_m={dy}")], 1);
     let (_, gt0) = laser_centre(&[], 1);
     let (p, p0) = (gt[0].pose.position, gt0[0].pose.position);
-    assert!((p0.x - p.x).abs() < 1e-12 && (p0.y - p.y).abs() < 1e-12, "the record is the designed pose either way");
+    assert!(
+        (p0.x - p.x).abs() < 1e-12 && (p0.y - p.y).abs() < 1e-12,
+        "the record is the designed pose either way"
+    );
     // true = recorded + (dx, dy): the east wall, ahead at 0.9 m from the record, is dx closer.
     let centre = scans[0].ranges.len() / 2;
     let theta0 = scans[0].angle_min as f64 + centre as f64 * scans[0].angle_increment as f64;
@@ -156,7 +191,13 @@ fn truth(items: &[Item]) -> Vec<(Xyy, Xyy)> {
     let gt: Vec<PoseStamped> = decode(items, topics::GROUND_TRUTH);
     gt.chunks(2)
         .map(|p| {
-            let f = |q: &PoseStamped| (q.pose.position.x, q.pose.position.y, q.pose.orientation.yaw_rad());
+            let f = |q: &PoseStamped| {
+                (
+                    q.pose.position.x,
+                    q.pose.position.y,
+                    q.pose.orientation.yaw_rad(),
+                )
+            };
             (f(&p[0]), f(&p[1]))
         })
         .collect()
@@ -168,14 +209,31 @@ fn distance_scale_direction_asymmetry_and_start_stop_offset_follow_their_equatio
     let s = g.gen_range(1.0..3.0);
     let (fwd, bwd) = (g.gen_range(-1.0..1.0), g.gen_range(-1.0..1.0));
     let off = g.gen_range(0.01..0.05);
-    let runs = vec![RunSpec::straight(Direction::Forward, 7.0, 1), RunSpec::straight(Direction::Backward, 7.0, 1), RunSpec::straight(Direction::Forward, 3.0, 1)];
-    let items = odometry(&[format!("distance_scale:scale_pct={s}"), format!("direction_asymmetry:forward_scale_pct={fwd},backward_scale_pct={bwd}"), format!("start_stop_offset:offset_m={off}")], runs);
+    let runs = vec![
+        RunSpec::straight(Direction::Forward, 7.0, 1),
+        RunSpec::straight(Direction::Backward, 7.0, 1),
+        RunSpec::straight(Direction::Forward, 3.0, 1),
+    ];
+    let items = odometry(
+        &[
+            format!("distance_scale:scale_pct={s}"),
+            format!("direction_asymmetry:forward_scale_pct={fwd},backward_scale_pct={bwd}"),
+            format!("start_stop_offset:offset_m={off}"),
+        ],
+        runs,
+    );
     let t = truth(&items);
-    for (i, (len, dir_pct, sign)) in [(7.0, fwd, 1.0), (7.0, bwd, -1.0), (3.0, fwd, 1.0)].into_iter().enumerate() {
+    for (i, (len, dir_pct, sign)) in [(7.0, fwd, 1.0), (7.0, bwd, -1.0), (3.0, fwd, 1.0)]
+        .into_iter()
+        .enumerate()
+    {
         let moved = sign * (t[i].1 .0 - t[i].0 .0);
         // odometric distance = d * (1+s)(1+dir) + offset  →  d = (odo - offset) / scale
         let want = (len - off) / ((1.0 + s / 100.0) * (1.0 + dir_pct / 100.0));
-        assert!((moved - want).abs() < 1e-6, "run {i}: moved {moved}, want {want}");
+        assert!(
+            (moved - want).abs() < 1e-6,
+            "run {i}: moved {moved}, want {want}"
+        );
     }
 }
 
@@ -183,20 +241,32 @@ fn distance_scale_direction_asymmetry_and_start_stop_offset_follow_their_equatio
 fn heading_drift_turns_the_true_heading_left_per_metre() {
     let mut g = rng(7);
     let c_deg = g.gen_range(0.05..0.3);
-    let items = odometry(&[format!("heading_drift:curvature_deg_per_m={c_deg}")], vec![RunSpec::straight(Direction::Forward, 7.0, 1)]);
+    let items = odometry(
+        &[format!("heading_drift:curvature_deg_per_m={c_deg}")],
+        vec![RunSpec::straight(Direction::Forward, 7.0, 1)],
+    );
     let t = truth(&items);
     let turned = (t[0].1 .2 - t[0].0 .2).to_degrees();
-    assert!((turned - c_deg * 7.0).abs() < 1e-6, "turned {turned} deg, want {}", c_deg * 7.0);
+    assert!(
+        (turned - c_deg * 7.0).abs() < 1e-6,
+        "turned {turned} deg, want {}",
+        c_deg * 7.0
+    );
     // Odometry does not see it: its heading stays put.
     let odom: Vec<Odometry> = decode(&items, topics::ODOM);
-    assert!(odom.iter().all(|o| o.pose.pose.orientation.yaw_rad().abs() < 1e-12));
+    assert!(odom
+        .iter()
+        .all(|o| o.pose.pose.orientation.yaw_rad().abs() < 1e-12));
 }
 
 #[test]
 fn gyro_bias_shows_at_rest_and_turns_the_robot_the_other_way_when_moving() {
     let mut g = rng(8);
     let b_deg = g.gen_range(0.005..0.05);
-    let items = odometry(&[format!("gyro_bias:bias_deg_per_s={b_deg}")], vec![RunSpec::straight(Direction::Forward, 7.0, 1)]);
+    let items = odometry(
+        &[format!("gyro_bias:bias_deg_per_s={b_deg}")],
+        vec![RunSpec::straight(Direction::Forward, 7.0, 1)],
+    );
     let imu: Vec<Imu> = decode(&items, topics::IMU);
     let at_rest = imu.iter().find(|m| m.angular_velocity.z != 0.0).unwrap();
     assert!((at_rest.angular_velocity.z.to_degrees() - b_deg).abs() < 1e-9);
@@ -204,7 +274,11 @@ fn gyro_bias_shows_at_rest_and_turns_the_robot_the_other_way_when_moving() {
     let moving = imu.iter().filter(|m| m.angular_velocity.z == 0.0).count() as f64 * 0.01;
     let t = truth(&items);
     let turned = (t[0].1 .2 - t[0].0 .2).to_degrees();
-    assert!((turned + b_deg * moving).abs() < 1e-6, "turned {turned}, want {}", -b_deg * moving);
+    assert!(
+        (turned + b_deg * moving).abs() < 1e-6,
+        "turned {turned}, want {}",
+        -b_deg * moving
+    );
 }
 
 #[test]
@@ -212,13 +286,20 @@ fn gyro_scale_leaves_a_square_short_of_a_full_turn() {
     let mut g = rng(9);
     let s = g.gen_range(0.5..2.0);
     for (path, sign) in [(PathType::SquareCcw, 1.0), (PathType::SquareCw, -1.0)] {
-        let items = odometry(&[format!("gyro_scale:scale_pct={s}")], vec![RunSpec::square(path, 4.0, 1)]);
+        let items = odometry(
+            &[format!("gyro_scale:scale_pct={s}")],
+            vec![RunSpec::square(path, 4.0, 1)],
+        );
         let t = truth(&items);
         let d = t[0].1 .2 - t[0].0 .2;
         // The gyro reports 360 deg; the robot turned 360 / (1 + s).
         let want = sign * std::f64::consts::TAU / (1.0 + s / 100.0) - sign * std::f64::consts::TAU;
-        let wrapped = (d - want + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
-        assert!(wrapped.abs() < 1e-6, "{path:?}: residual heading {d}, want {want}");
+        let wrapped = (d - want + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        assert!(
+            wrapped.abs() < 1e-6,
+            "{path:?}: residual heading {d}, want {want}"
+        );
     }
 }
 
@@ -228,7 +309,11 @@ fn same_seed_same_items_other_seed_other_items() {
     let a = simulate(&sc).unwrap();
     let b = simulate(&sc).unwrap();
     assert_eq!(a, b);
-    let c = simulate(&Scenario::new(TrialKind::new(crate::laser::KIND).unwrap(), 12)).unwrap();
+    let c = simulate(&Scenario::new(
+        TrialKind::new(crate::laser::KIND).unwrap(),
+        12,
+    ))
+    .unwrap();
     assert_ne!(a, c);
 }
 
@@ -236,14 +321,22 @@ fn same_seed_same_items_other_seed_other_items() {
 fn effects_of_the_wrong_domain_are_refused() {
     let mut sc = Scenario::new(TrialKind::new(crate::odometry::KIND).unwrap(), 1);
     sc.effects = vec!["mount_yaw:yaw_deg=0.5".into()];
-    assert!(simulate(&sc).unwrap_err().to_string().contains("does not apply to odometry_runs"));
+    assert!(simulate(&sc)
+        .unwrap_err()
+        .to_string()
+        .contains("does not apply to odometry_runs"));
 }
 
 #[test]
 fn scenario_toml_parses_and_rejects_unknown_keys() {
     let sc = Scenario::from_toml("kind = \"odometry_runs\"\nseed = 4\neffects = [\"gyro_bias:bias_deg_per_s=0.01\"]\n[odometry]\nspeed_mps = 0.4\nruns = [{ path = \"straight\", direction = \"backward\", length_m = 7.0, repeats = 2 }]\n", "t").unwrap();
-    assert_eq!((sc.seed, sc.odometry.speed_mps, sc.odometry.runs.len()), (4, 0.4, 1));
-    let err = Scenario::from_toml("kind = \"laser_box\"\n[laser]\nbeamz = 3\n", "t.toml").unwrap_err().to_string();
+    assert_eq!(
+        (sc.seed, sc.odometry.speed_mps, sc.odometry.runs.len()),
+        (4, 0.4, 1)
+    );
+    let err = Scenario::from_toml("kind = \"laser_box\"\n[laser]\nbeamz = 3\n", "t.toml")
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("t.toml") && err.contains("beamz"), "{err}");
     assert!(Scenario::from_toml("kind = \"juggling\"\n", "t").is_err());
 }

@@ -48,7 +48,11 @@ impl World {
             let u = (ao.x * dir.y - ao.y * dir.x) / denom;
             if t > 1e-9 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b.range_m) {
                 let incidence_rad = dir.dot(n).abs().clamp(0.0, 1.0).acos();
-                best = Some(Hit { range_m: t, wall: i, incidence_rad });
+                best = Some(Hit {
+                    range_m: t,
+                    wall: i,
+                    incidence_rad,
+                });
             }
         }
         best
@@ -63,12 +67,23 @@ mod tests {
     fn box_centre_sees_walls_at_half_edge_and_diagonals_at_sqrt2() {
         let w = World::new(&Environment::square_box(1.8));
         let c = Point2::new(0.9, 0.9);
-        for (heading, wall) in [(0.0, 1), (std::f64::consts::FRAC_PI_2, 2), (std::f64::consts::PI, 3), (-std::f64::consts::FRAC_PI_2, 0)] {
+        for (heading, wall) in [
+            (0.0, 1),
+            (std::f64::consts::FRAC_PI_2, 2),
+            (std::f64::consts::PI, 3),
+            (-std::f64::consts::FRAC_PI_2, 0),
+        ] {
             let h = w.cast(c, heading).unwrap();
-            assert!((h.range_m - 0.9).abs() < 1e-12 && h.wall == wall && h.incidence_rad.abs() < 1e-9, "{heading}: {h:?}");
+            assert!(
+                (h.range_m - 0.9).abs() < 1e-12 && h.wall == wall && h.incidence_rad.abs() < 1e-9,
+                "{heading}: {h:?}"
+            );
         }
         let h = w.cast(c, std::f64::consts::FRAC_PI_4 * 0.999).unwrap();
-        assert!((h.range_m - 0.9 * 2f64.sqrt()).abs() < 1e-2 && (h.incidence_rad - std::f64::consts::FRAC_PI_4).abs() < 1e-2);
+        assert!(
+            (h.range_m - 0.9 * 2f64.sqrt()).abs() < 1e-2
+                && (h.incidence_rad - std::f64::consts::FRAC_PI_4).abs() < 1e-2
+        );
         assert!(w.cast(Point2::new(5.0, 5.0), 0.0).is_none());
     }
 }

@@ -39,7 +39,11 @@ pub struct ApiError {
 
 impl ApiError {
     pub fn new(status: StatusCode, message: impl Into<String>, field: Option<&str>) -> Self {
-        ApiError { status, message: message.into(), field: field.map(str::to_string) }
+        ApiError {
+            status,
+            message: message.into(),
+            field: field.map(str::to_string),
+        }
     }
 }
 
@@ -47,7 +51,11 @@ impl From<anyhow::Error> for ApiError {
     fn from(e: anyhow::Error) -> Self {
         let id = random_id();
         eprintln!("internal error {id}: {e:#}");
-        ApiError { status: StatusCode::INTERNAL_SERVER_ERROR, message: format!("internal error (id {id}; details are in the service log)"), field: None }
+        ApiError {
+            status: StatusCode::INTERNAL_SERVER_ERROR,
+            message: format!("internal error (id {id}; details are in the service log)"),
+            field: None,
+        }
     }
 }
 
@@ -65,7 +73,8 @@ impl IntoResponse for ApiError {
         }
         let mut r = (self.status, Json(body)).into_response();
         if self.status == StatusCode::UNAUTHORIZED {
-            r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            r.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         }
         r
     }
@@ -74,7 +83,10 @@ impl IntoResponse for ApiError {
 type ApiResult<T> = Result<T, ApiError>;
 
 fn authorize(s: &AppState, headers: &HeaderMap) -> ApiResult<()> {
-    let got = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+    let got = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
     match got {
         Some(t) if constant_time_eq(t.trim().as_bytes(), s.token.as_bytes()) => Ok(()),
         Some(_) => Err(ApiError::new(StatusCode::UNAUTHORIZED, "the bearer token is not valid", Some("Authorization"))),
@@ -89,19 +101,36 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 pub fn router(state: Arc<AppState>) -> Router {
     Router::new()
         .route("/v1/openapi.json", get(openapi))
-        .route("/v1/recordings", post(upload).get(list_recordings).layer(DefaultBodyLimit::disable()))
+        .route(
+            "/v1/recordings",
+            post(upload)
+                .get(list_recordings)
+                .layer(DefaultBodyLimit::disable()),
+        )
         .route("/v1/recordings/{id}", get(get_recording))
         .route("/v1/jobs", post(create_job).get(list_jobs))
         .route("/v1/jobs/{id}", get(get_job))
         .route("/v1/robots/{robot}/calibration", get(calibration))
         .route("/v1/robots/{robot}/calibration/{name}", get(calibration_at))
-        .route("/v1/robots/{robot}/calibration/{name}/history", get(calibration_history))
+        .route(
+            "/v1/robots/{robot}/calibration/{name}/history",
+            get(calibration_history),
+        )
         .route("/v1/tables", get(list_tables))
         .route("/v1/tables/{name}", get(get_table))
         .route("/v1/findings", get(findings))
         .route("/report", get(report))
-        .route("/", get(|| async { axum::response::Redirect::to("/report") }))
-        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such endpoint; see /v1/openapi.json", None) })
+        .route(
+            "/",
+            get(|| async { axum::response::Redirect::to("/report") }),
+        )
+        .fallback(|| async {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                "no such endpoint; see /v1/openapi.json",
+                None,
+            )
+        })
         .with_state(state)
 }
 
@@ -115,15 +144,38 @@ async fn openapi() -> Json<serde_json::Value> {
 /// `Content-Type: text/csv` uploads a published table instead (`?name=FILE.csv`, optional
 /// `&robot=`): checked against the registry's table specs, a bad cell is a 422 naming the
 /// column and row.
-async fn upload(State(s): S, headers: HeaderMap, Query(q): Query<UploadQuery>, body: Body) -> ApiResult<Response> {
+async fn upload(
+    State(s): S,
+    headers: HeaderMap,
+    Query(q): Query<UploadQuery>,
+    body: Body,
+) -> ApiResult<Response> {
     authorize(&s, &headers)?;
-    let is_csv = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).is_some_and(|v| v.trim().to_ascii_lowercase().starts_with("text/csv"));
+    let is_csv = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.trim().to_ascii_lowercase().starts_with("text/csv"));
     if is_csv && q.name.as_deref().is_none_or(str::is_empty) {
-        return Err(ApiError::new(StatusCode::BAD_REQUEST, "a CSV table upload needs ?name=FILE.csv (its file name)", Some("name")));
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "a CSV table upload needs ?name=FILE.csv (its file name)",
+            Some("name"),
+        ));
     }
-    if let Some(len) = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok()) {
+    if let Some(len) = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok())
+    {
         if len > s.max_upload_bytes {
-            return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("the upload is {len} bytes; the limit is {} bytes", s.max_upload_bytes), Some("Content-Length")));
+            return Err(ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!(
+                    "the upload is {len} bytes; the limit is {} bytes",
+                    s.max_upload_bytes
+                ),
+                Some("Content-Length"),
+            ));
         }
     }
     let incoming = s.data_dir.join("incoming");
@@ -135,10 +187,23 @@ async fn upload(State(s): S, headers: HeaderMap, Query(q): Query<UploadQuery>, b
     let mut stream = body.into_data_stream();
     let outcome: ApiResult<()> = async {
         while let Some(chunk) = stream.next().await {
-            let chunk = chunk.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, format!("the upload was interrupted: {e}"), Some("body")))?;
+            let chunk = chunk.map_err(|e| {
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    format!("the upload was interrupted: {e}"),
+                    Some("body"),
+                )
+            })?;
             size += chunk.len() as u64;
             if size > s.max_upload_bytes {
-                return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("the upload exceeds the limit of {} bytes", s.max_upload_bytes), Some("body")));
+                return Err(ApiError::new(
+                    StatusCode::PAYLOAD_TOO_LARGE,
+                    format!(
+                        "the upload exceeds the limit of {} bytes",
+                        s.max_upload_bytes
+                    ),
+                    Some("body"),
+                ));
             }
             hasher.update(&chunk);
             file.write_all(&chunk).await?;
@@ -155,21 +220,50 @@ async fn upload(State(s): S, headers: HeaderMap, Query(q): Query<UploadQuery>, b
     }
     if size == 0 {
         let _ = tokio::fs::remove_file(&tmp).await;
-        return Err(ApiError::new(StatusCode::BAD_REQUEST, "the body is empty; send the MCAP file as the request body", Some("body")));
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "the body is empty; send the MCAP file as the request body",
+            Some("body"),
+        ));
     }
     let hash = hex(&hasher.finalize());
     let admitted = if is_csv {
-        jobs::admit_table(&s.store, &s.registry, &s.data_dir, &tmp, &hash, size, q.name.as_deref().unwrap_or(""), q.robot.as_deref()).await?
+        jobs::admit_table(
+            &s.store,
+            &s.registry,
+            &s.data_dir,
+            &tmp,
+            &hash,
+            size,
+            q.name.as_deref().unwrap_or(""),
+            q.robot.as_deref(),
+        )
+        .await?
     } else {
         jobs::admit(&s.store, &s.registry, &s.data_dir, &tmp, &hash, size).await?
     };
     match admitted {
         Ok((row, new)) => {
-            let mut r = (if new { StatusCode::CREATED } else { StatusCode::OK }, Json(serde_json::json!({ "recording": row, "new": new }))).into_response();
-            r.headers_mut().insert(header::LOCATION, HeaderValue::from_str(&format!("/v1/recordings/{}", row.id)).expect("hex"));
+            let mut r = (
+                if new {
+                    StatusCode::CREATED
+                } else {
+                    StatusCode::OK
+                },
+                Json(serde_json::json!({ "recording": row, "new": new })),
+            )
+                .into_response();
+            r.headers_mut().insert(
+                header::LOCATION,
+                HeaderValue::from_str(&format!("/v1/recordings/{}", row.id)).expect("hex"),
+            );
             Ok(r)
         }
-        Err(rej) => Err(ApiError { status: StatusCode::from_u16(rej.status).unwrap_or(StatusCode::UNPROCESSABLE_ENTITY), message: rej.message, field: rej.field }),
+        Err(rej) => Err(ApiError {
+            status: StatusCode::from_u16(rej.status).unwrap_or(StatusCode::UNPROCESSABLE_ENTITY),
+            message: rej.message,
+            field: rej.field,
+        }),
     }
 }
 
@@ -184,48 +278,118 @@ struct RobotQuery {
     robot: Option<String>,
 }
 
-async fn list_recordings(State(s): S, Query(q): Query<RobotQuery>) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(serde_json::json!({ "recordings": s.store.recordings(q.robot.as_deref()).await? })))
+async fn list_recordings(
+    State(s): S,
+    Query(q): Query<RobotQuery>,
+) -> ApiResult<Json<serde_json::Value>> {
+    Ok(Json(
+        serde_json::json!({ "recordings": s.store.recordings(q.robot.as_deref()).await? }),
+    ))
 }
 
-async fn get_recording(State(s): S, UrlPath(id): UrlPath<String>) -> ApiResult<Json<serde_json::Value>> {
-    let r = s.store.recording(&id).await?.ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no recording {id}"), Some("id")))?;
-    Ok(Json(serde_json::json!({ "recording": r, "validation": s.store.validation(&id).await? })))
+async fn get_recording(
+    State(s): S,
+    UrlPath(id): UrlPath<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    let r = s.store.recording(&id).await?.ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no recording {id}"),
+            Some("id"),
+        )
+    })?;
+    Ok(Json(
+        serde_json::json!({ "recording": r, "validation": s.store.validation(&id).await? }),
+    ))
 }
 
-async fn create_job(State(s): S, headers: HeaderMap, body: axum::body::Bytes) -> ApiResult<Response> {
+async fn create_job(
+    State(s): S,
+    headers: HeaderMap,
+    body: axum::body::Bytes,
+) -> ApiResult<Response> {
     authorize(&s, &headers)?;
-    let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, format!("the body is not JSON: {e}"), Some("body")))?;
+    let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("the body is not JSON: {e}"),
+            Some("body"),
+        )
+    })?;
     let obj = v.as_object().ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "the body must be an object: {\"recordings\": [ids]}, {\"robot\": name} or {\"all\": true}", Some("body")))?;
-    if let Some(k) = obj.keys().find(|k| !["recordings", "robot", "all"].contains(&k.as_str())) {
-        return Err(ApiError::new(StatusCode::BAD_REQUEST, format!("unknown field `{k}`; known: recordings, robot, all"), Some(k)));
+    if let Some(k) = obj
+        .keys()
+        .find(|k| !["recordings", "robot", "all"].contains(&k.as_str()))
+    {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("unknown field `{k}`; known: recordings, robot, all"),
+            Some(k),
+        ));
     }
     let request = if let Some(ids) = obj.get("recordings") {
-        let ids = ids.as_array().filter(|a| !a.is_empty()).ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "`recordings` must be a non-empty array of recording ids", Some("recordings")))?;
+        let ids = ids.as_array().filter(|a| !a.is_empty()).ok_or_else(|| {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "`recordings` must be a non-empty array of recording ids",
+                Some("recordings"),
+            )
+        })?;
         for (i, id) in ids.iter().enumerate() {
-            let id = id.as_str().ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "recording ids are strings", Some(&format!("recordings[{i}]"))))?;
+            let id = id.as_str().ok_or_else(|| {
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "recording ids are strings",
+                    Some(&format!("recordings[{i}]")),
+                )
+            })?;
             if s.store.recording(id).await?.is_none() {
-                return Err(ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("no recording {id}"), Some(&format!("recordings[{i}]"))));
+                return Err(ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    format!("no recording {id}"),
+                    Some(&format!("recordings[{i}]")),
+                ));
             }
         }
         serde_json::json!({ "recordings": ids })
     } else if let Some(robot) = obj.get("robot") {
-        let robot = robot.as_str().ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "`robot` is a string", Some("robot")))?;
+        let robot = robot.as_str().ok_or_else(|| {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "`robot` is a string",
+                Some("robot"),
+            )
+        })?;
         if s.store.recordings(Some(robot)).await?.is_empty() {
-            return Err(ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, format!("no recordings of robot {robot}"), Some("robot")));
+            return Err(ApiError::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                format!("no recordings of robot {robot}"),
+                Some("robot"),
+            ));
         }
         serde_json::json!({ "robot": robot })
     } else if obj.get("all") == Some(&serde_json::Value::Bool(true)) {
         serde_json::json!({ "all": true })
     } else {
-        return Err(ApiError::new(StatusCode::BAD_REQUEST, "say what to analyse: {\"recordings\": [ids]}, {\"robot\": name} or {\"all\": true}", Some("body")));
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "say what to analyse: {\"recordings\": [ids]}, {\"robot\": name} or {\"all\": true}",
+            Some("body"),
+        ));
     };
     let id = new_job_id();
     s.store.create_job(&id, &request).await?;
     s.wake.notify_one();
     let job = s.store.job(&id).await?;
-    let mut r = (StatusCode::ACCEPTED, Json(serde_json::json!({ "job": job }))).into_response();
-    r.headers_mut().insert(header::LOCATION, HeaderValue::from_str(&format!("/v1/jobs/{id}")).expect("ascii"));
+    let mut r = (
+        StatusCode::ACCEPTED,
+        Json(serde_json::json!({ "job": job })),
+    )
+        .into_response();
+    r.headers_mut().insert(
+        header::LOCATION,
+        HeaderValue::from_str(&format!("/v1/jobs/{id}")).expect("ascii"),
+    );
     Ok(r)
 }
 
@@ -234,7 +398,10 @@ async fn list_jobs(State(s): S) -> ApiResult<Json<serde_json::Value>> {
 }
 
 async fn get_job(State(s): S, UrlPath(id): UrlPath<String>) -> ApiResult<Json<serde_json::Value>> {
-    let j = s.store.job(&id).await?.ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no job {id}"), Some("id")))?;
+    let j =
+        s.store.job(&id).await?.ok_or_else(|| {
+            ApiError::new(StatusCode::NOT_FOUND, format!("no job {id}"), Some("id"))
+        })?;
     Ok(Json(serde_json::json!({ "job": j })))
 }
 
@@ -242,19 +409,39 @@ async fn get_job(State(s): S, UrlPath(id): UrlPath<String>) -> ApiResult<Json<se
 fn with_etag(headers: &HeaderMap, value: serde_json::Value) -> Response {
     let body = serde_json::to_vec(&value).expect("serialisable");
     let tag = format!("\"{}\"", &hex(&Sha256::digest(&body))[..32]);
-    let hit = headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok()).is_some_and(|v| v.split(',').any(|t| t.trim() == tag || t.trim() == "*"));
-    let mut r = if hit { StatusCode::NOT_MODIFIED.into_response() } else { ([(header::CONTENT_TYPE, "application/json")], body).into_response() };
-    r.headers_mut().insert(header::ETAG, HeaderValue::from_str(&tag).expect("hex"));
-    r.headers_mut().insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    let hit = headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.split(',').any(|t| t.trim() == tag || t.trim() == "*"));
+    let mut r = if hit {
+        StatusCode::NOT_MODIFIED.into_response()
+    } else {
+        ([(header::CONTENT_TYPE, "application/json")], body).into_response()
+    };
+    r.headers_mut()
+        .insert(header::ETAG, HeaderValue::from_str(&tag).expect("hex"));
+    r.headers_mut()
+        .insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
     r
 }
 
-async fn calibration(State(s): S, headers: HeaderMap, UrlPath(robot): UrlPath<String>) -> ApiResult<Response> {
+async fn calibration(
+    State(s): S,
+    headers: HeaderMap,
+    UrlPath(robot): UrlPath<String>,
+) -> ApiResult<Response> {
     let c = s.store.constants_in_force(&robot).await?;
     if c.is_empty() && !s.store.robots().await?.contains(&robot) {
-        return Err(ApiError::new(StatusCode::NOT_FOUND, format!("no robot {robot}"), Some("robot")));
+        return Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no robot {robot}"),
+            Some("robot"),
+        ));
     }
-    Ok(with_etag(&headers, serde_json::json!({ "robot": robot, "constants": c })))
+    Ok(with_etag(
+        &headers,
+        serde_json::json!({ "robot": robot, "constants": c }),
+    ))
 }
 
 #[derive(Deserialize)]
@@ -262,23 +449,59 @@ struct AtQuery {
     at: Option<String>,
 }
 
-async fn calibration_at(State(s): S, headers: HeaderMap, UrlPath((robot, name)): UrlPath<(String, String)>, Query(q): Query<AtQuery>) -> ApiResult<Response> {
+async fn calibration_at(
+    State(s): S,
+    headers: HeaderMap,
+    UrlPath((robot, name)): UrlPath<(String, String)>,
+    Query(q): Query<AtQuery>,
+) -> ApiResult<Response> {
     let at = match &q.at {
-        Some(t) => Some(canonical_time(humantime::parse_rfc3339_weak(t).map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, format!("`{t}` is not an RFC 3339 time: {e}"), Some("at")))?)),
+        Some(t) => Some(canonical_time(humantime::parse_rfc3339_weak(t).map_err(
+            |e| {
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    format!("`{t}` is not an RFC 3339 time: {e}"),
+                    Some("at"),
+                )
+            },
+        )?)),
         None => None,
     };
-    let c = s.store.constant_at(&robot, &name, at.as_deref()).await?.ok_or_else(|| {
-        ApiError::new(StatusCode::NOT_FOUND, match &q.at { Some(t) => format!("no version of {name} for {robot} was in force at {t}"), None => format!("no constant {name} for {robot}") }, Some(if q.at.is_some() { "at" } else { "name" }))
-    })?;
-    Ok(with_etag(&headers, serde_json::to_value(c).map_err(anyhow::Error::from)?))
+    let c = s
+        .store
+        .constant_at(&robot, &name, at.as_deref())
+        .await?
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                match &q.at {
+                    Some(t) => format!("no version of {name} for {robot} was in force at {t}"),
+                    None => format!("no constant {name} for {robot}"),
+                },
+                Some(if q.at.is_some() { "at" } else { "name" }),
+            )
+        })?;
+    Ok(with_etag(
+        &headers,
+        serde_json::to_value(c).map_err(anyhow::Error::from)?,
+    ))
 }
 
-async fn calibration_history(State(s): S, UrlPath((robot, name)): UrlPath<(String, String)>) -> ApiResult<Json<serde_json::Value>> {
+async fn calibration_history(
+    State(s): S,
+    UrlPath((robot, name)): UrlPath<(String, String)>,
+) -> ApiResult<Json<serde_json::Value>> {
     let versions = s.store.constant_history(&robot, &name).await?;
     if versions.is_empty() {
-        return Err(ApiError::new(StatusCode::NOT_FOUND, format!("no constant {name} for {robot}"), Some("name")));
+        return Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no constant {name} for {robot}"),
+            Some("name"),
+        ));
     }
-    Ok(Json(serde_json::json!({ "robot": robot, "name": name, "versions": versions, "drift": s.store.drift(&robot, &name).await? })))
+    Ok(Json(
+        serde_json::json!({ "robot": robot, "name": name, "versions": versions, "drift": s.store.drift(&robot, &name).await? }),
+    ))
 }
 
 /// Tables of the newest analyses: name → (robot, kind, parquet path, csv path).
@@ -291,7 +514,13 @@ async fn tables(s: &AppState) -> ApiResult<Vec<(String, String, String, PathBuf,
                 continue;
             }
             let pq = s.data_dir.join(p);
-            out.push((name.clone(), robot.clone(), kind.clone(), pq.clone(), pq.with_extension("csv")));
+            out.push((
+                name.clone(),
+                robot.clone(),
+                kind.clone(),
+                pq.clone(),
+                pq.with_extension("csv"),
+            ));
         }
     }
     Ok(out)
@@ -308,29 +537,76 @@ struct TableQuery {
     robot: Option<String>,
 }
 
-async fn get_table(State(s): S, UrlPath(name): UrlPath<String>, Query(q): Query<TableQuery>) -> ApiResult<Response> {
+async fn get_table(
+    State(s): S,
+    UrlPath(name): UrlPath<String>,
+    Query(q): Query<TableQuery>,
+) -> ApiResult<Response> {
     let all = tables(&s).await?;
-    let matching: Vec<_> = all.iter().filter(|t| t.0 == name && q.robot.as_ref().is_none_or(|r| &t.1 == r)).collect();
+    let matching: Vec<_> = all
+        .iter()
+        .filter(|t| t.0 == name && q.robot.as_ref().is_none_or(|r| &t.1 == r))
+        .collect();
     let t = match matching.as_slice() {
-        [] => return Err(ApiError::new(StatusCode::NOT_FOUND, format!("no table {name}{}; GET /v1/tables lists them", q.robot.as_ref().map(|r| format!(" for robot {r}")).unwrap_or_default()), Some("name"))),
+        [] => {
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!(
+                    "no table {name}{}; GET /v1/tables lists them",
+                    q.robot
+                        .as_ref()
+                        .map(|r| format!(" for robot {r}"))
+                        .unwrap_or_default()
+                ),
+                Some("name"),
+            ))
+        }
         [one] => *one,
-        _ => return Err(ApiError::new(StatusCode::BAD_REQUEST, format!("table {name} exists for several robots; add ?robot=…"), Some("robot"))),
+        _ => {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                format!("table {name} exists for several robots; add ?robot=…"),
+                Some("robot"),
+            ))
+        }
     };
     let format = q.format.as_deref().unwrap_or("csv");
     match format {
-        "csv" => Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], tokio::fs::read(&t.4).await?).into_response()),
-        "parquet" => Ok(([(header::CONTENT_TYPE, "application/vnd.apache.parquet")], tokio::fs::read(&t.3).await?).into_response()),
+        "csv" => Ok((
+            [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
+            tokio::fs::read(&t.4).await?,
+        )
+            .into_response()),
+        "parquet" => Ok((
+            [(header::CONTENT_TYPE, "application/vnd.apache.parquet")],
+            tokio::fs::read(&t.3).await?,
+        )
+            .into_response()),
         "json" => {
             let csv = t.4.clone();
-            let rows = tokio::task::spawn_blocking(move || fieldcal_analysis::measured::Table::read(&csv).map(|t| t.to_json_rows())).await.map_err(anyhow::Error::from)?.map_err(anyhow::Error::from)?;
-            Ok(Json(serde_json::json!({ "name": name, "robot": t.1, "kind": t.2, "rows": rows })).into_response())
+            let rows = tokio::task::spawn_blocking(move || {
+                fieldcal_analysis::measured::Table::read(&csv).map(|t| t.to_json_rows())
+            })
+            .await
+            .map_err(anyhow::Error::from)?
+            .map_err(anyhow::Error::from)?;
+            Ok(
+                Json(serde_json::json!({ "name": name, "robot": t.1, "kind": t.2, "rows": rows }))
+                    .into_response(),
+            )
         }
-        other => Err(ApiError::new(StatusCode::BAD_REQUEST, format!("format `{other}`: csv, parquet or json"), Some("format"))),
+        other => Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("format `{other}`: csv, parquet or json"),
+            Some("format"),
+        )),
     }
 }
 
 async fn findings(State(s): S, Query(q): Query<RobotQuery>) -> ApiResult<Json<serde_json::Value>> {
-    Ok(Json(serde_json::json!({ "findings": s.store.findings(q.robot.as_deref()).await? })))
+    Ok(Json(
+        serde_json::json!({ "findings": s.store.findings(q.robot.as_deref()).await? }),
+    ))
 }
 
 async fn report(State(s): S) -> ApiResult<Html<String>> {
@@ -345,13 +621,19 @@ pub async fn build_report(s: &AppState) -> ApiResult<String> {
     let mut engine = env!("CARGO_PKG_VERSION").to_string();
     let mut analyses = s.store.latest_analyses().await?;
     // In registry order, then robot.
-    let order = |kind: &str| s.registry.domain_of(kind).map(|(i, _)| i).unwrap_or(usize::MAX);
+    let order = |kind: &str| {
+        s.registry
+            .domain_of(kind)
+            .map(|(i, _)| i)
+            .unwrap_or(usize::MAX)
+    };
     analyses.sort_by(|a, b| (order(&a.1), &a.0).cmp(&(order(&b.1), &b.0)));
     for (robot, _kind, doc, tables) in analyses {
         if let Some(e) = doc["engine_version"].as_str() {
             engine = e.to_string();
         }
-        let section: Option<ReportSection> = serde_json::from_value(doc["report_section"].clone()).ok();
+        let section: Option<ReportSection> =
+            serde_json::from_value(doc["report_section"].clone()).ok();
         let text = match tables["report"].as_str() {
             Some(p) => tokio::fs::read_to_string(s.data_dir.join(p)).await.ok(),
             None => None,

@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use fieldcal_analysis::domain::{recording_kind, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT};
+use fieldcal_analysis::domain::{
+    recording_kind, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT,
+};
 use fieldcal_analysis::measured::Table;
 use fieldcal_ingest::inspect::inspect_file;
 use serde::Serialize;
@@ -54,8 +56,21 @@ pub fn hex(b: &[u8]) -> String {
 /// Validate a file already written to `tmp` (under the data directory) and admit it as
 /// `recordings/HASH.mcap`. Returns the row and whether it was new. On any rejection the
 /// temporary file is removed and nothing is stored.
-pub async fn admit(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, hash: &str, size: u64) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
-    let reject = |status: u16, message: String, field: Option<String>| Ok(Err(Rejection { status, message, field }));
+pub async fn admit(
+    store: &Store,
+    reg: &Registry,
+    data_dir: &Path,
+    tmp: &Path,
+    hash: &str,
+    size: u64,
+) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+    let reject = |status: u16, message: String, field: Option<String>| {
+        Ok(Err(Rejection {
+            status,
+            message,
+            field,
+        }))
+    };
     if let Some(existing) = store.recording(hash).await? {
         let _ = std::fs::remove_file(tmp);
         return Ok(Ok((existing, false)));
@@ -69,10 +84,22 @@ pub async fn admit(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, h
     };
     let inspection = match inspection {
         Ok(i) => i,
-        Err(e) => return fail(reject(422, format!("not a readable MCAP recording: {e}"), Some("body".into()))),
+        Err(e) => {
+            return fail(reject(
+                422,
+                format!("not a readable MCAP recording: {e}"),
+                Some("body".into()),
+            ))
+        }
     };
     if !inspection.recovery.is_intact() {
-        let what: Vec<String> = inspection.recovery.damage.iter().take(3).map(|d| format!("{d:?}")).collect();
+        let what: Vec<String> = inspection
+            .recovery
+            .damage
+            .iter()
+            .take(3)
+            .map(|d| format!("{d:?}"))
+            .collect();
         return fail(reject(
             422,
             format!(
@@ -90,16 +117,31 @@ pub async fn admit(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, h
             (None, Some(f)) => Some(f.clone()),
             _ => None,
         };
-        return fail(reject(422, format!("not a valid trial: {} ({} error(s) in all)", e.message, inspection.errors.len()), field));
+        return fail(reject(
+            422,
+            format!(
+                "not a valid trial: {} ({} error(s) in all)",
+                e.message,
+                inspection.errors.len()
+            ),
+            field,
+        ));
     }
     let md = &inspection.metadata;
-    let (Some(kind), Some(robot), Some(trial_id)) = (md.get("kind"), md.get("robot"), md.get("trial_id")) else {
-        return fail(reject(422, "no fieldcal.trial metadata (kind, robot, trial_id)".into(), Some("metadata.fieldcal.trial".into())));
+    let (Some(kind), Some(robot), Some(trial_id)) =
+        (md.get("kind"), md.get("robot"), md.get("trial_id"))
+    else {
+        return fail(reject(
+            422,
+            "no fieldcal.trial metadata (kind, robot, trial_id)".into(),
+            Some("metadata.fieldcal.trial".into()),
+        ));
     };
     let rel = format!("recordings/{hash}.mcap");
     let dest = data_dir.join(&rel);
     std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
-    std::fs::rename(tmp, &dest).with_context(|| format!("moving the upload to {}", dest.display()))?;
+    std::fs::rename(tmp, &dest)
+        .with_context(|| format!("moving the upload to {}", dest.display()))?;
     let row = RecordingRow {
         id: hash.to_string(),
         robot: robot.clone(),
@@ -108,13 +150,24 @@ pub async fn admit(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, h
         start_ns: inspection.start_ns.map(|v| v as i64),
         end_ns: inspection.end_ns.map(|v| v as i64),
         size_bytes: size as i64,
-        status: if inspection.warnings.is_empty() { "valid".into() } else { "valid_with_warnings".into() },
+        status: if inspection.warnings.is_empty() {
+            "valid".into()
+        } else {
+            "valid_with_warnings".into()
+        },
         path: rel,
         uploaded_at: now(),
     };
     let validation = serde_json::to_value(&inspection)?;
     match store.insert_recording(&row, &validation).await {
-        Ok(new) => Ok(Ok((if new { row } else { store.recording(hash).await?.expect("exists") }, new))),
+        Ok(new) => Ok(Ok((
+            if new {
+                row
+            } else {
+                store.recording(hash).await?.expect("exists")
+            },
+            new,
+        ))),
         Err(e) => {
             if store.recording(hash).await.ok().flatten().is_none() {
                 let _ = std::fs::remove_file(&dest);
@@ -126,15 +179,26 @@ pub async fn admit(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, h
 
 /// Admit a local file (the `fieldcal ingest` path): copied under the data directory first.
 /// A published CSV table is admitted as a table (see [`admit_table`]), under its file name.
-pub async fn admit_local(store: &Store, reg: &Registry, data_dir: &Path, file: &Path) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+pub async fn admit_local(
+    store: &Store,
+    reg: &Registry,
+    data_dir: &Path,
+    file: &Path,
+) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let incoming = data_dir.join("incoming");
     std::fs::create_dir_all(&incoming)?;
     let tmp = incoming.join(format!("{}.part", random_id()));
     std::fs::copy(file, &tmp).with_context(|| format!("copying {}", file.display()))?;
     let size = std::fs::metadata(&tmp)?.len();
     let hash = sha256_file(&tmp)?;
-    if file.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
-        let name = file.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    if file
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("csv"))
+    {
+        let name = file
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_default();
         return admit_table(store, reg, data_dir, &tmp, &hash, size, &name, None).await;
     }
     admit(store, reg, data_dir, &tmp, &hash, size).await
@@ -145,34 +209,74 @@ pub async fn admit_local(store: &Store, reg: &Registry, data_dir: &Path, file: &
 /// 422 naming the column and the row). `name` is the table's file name (a single-estimator
 /// initial-pose table says its estimator there); `robot` defaults to the published tables'.
 #[allow(clippy::too_many_arguments)]
-pub async fn admit_table(store: &Store, reg: &Registry, data_dir: &Path, tmp: &Path, hash: &str, size: u64, name: &str, robot: Option<&str>) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+pub async fn admit_table(
+    store: &Store,
+    reg: &Registry,
+    data_dir: &Path,
+    tmp: &Path,
+    hash: &str,
+    size: u64,
+    name: &str,
+    robot: Option<&str>,
+) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let reject = |message: String, field: &str| {
         let _ = std::fs::remove_file(tmp);
-        Ok(Err(Rejection { status: 422, message, field: Some(field.to_string()) }))
+        Ok(Err(Rejection {
+            status: 422,
+            message,
+            field: Some(field.to_string()),
+        }))
     };
     if let Some(existing) = store.recording(hash).await? {
         let _ = std::fs::remove_file(tmp);
         return Ok(Ok((existing, false)));
     }
-    if name.is_empty() || name.contains('/') || name.contains('\\') || name.starts_with('.') || !name.to_ascii_lowercase().ends_with(".csv") {
-        return reject(format!("`{name}` is not a table file name (NAME.csv, no directories)"), "name");
+    if name.is_empty()
+        || name.contains('/')
+        || name.contains('\\')
+        || name.starts_with('.')
+        || !name.to_ascii_lowercase().ends_with(".csv")
+    {
+        return reject(
+            format!("`{name}` is not a table file name (NAME.csv, no directories)"),
+            "name",
+        );
     }
     let table = match Table::read(tmp) {
         Ok(t) => t,
-        Err(e) => return reject(format!("{name}: {}", strip_origin(&e.to_string(), tmp)), "body"),
+        Err(e) => {
+            return reject(
+                format!("{name}: {}", strip_origin(&e.to_string(), tmp)),
+                "body",
+            )
+        }
     };
     let Some(spec) = reg.table_spec(&table) else {
-        let known: Vec<&str> = reg.domains().flat_map(|d| d.tables()).map(|s| s.about).collect();
-        return reject(format!("{name}: not a table fieldcal analyses (known: {})", known.join("; ")), "body");
+        let known: Vec<&str> = reg
+            .domains()
+            .flat_map(|d| d.tables())
+            .map(|s| s.about)
+            .collect();
+        return reject(
+            format!(
+                "{name}: not a table fieldcal analyses (known: {})",
+                known.join("; ")
+            ),
+            "body",
+        );
     };
     let (_, domain) = reg.domain_of(spec.kind)?;
     if let Err(e) = domain.check_table(spec.kind, Path::new(name), &table) {
-        return reject(format!("{name}: {}", strip_origin(&e.to_string(), tmp)), "body");
+        return reject(
+            format!("{name}: {}", strip_origin(&e.to_string(), tmp)),
+            "body",
+        );
     }
     let rel = format!("tables/{hash}.csv");
     let dest = data_dir.join(&rel);
     std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
-    std::fs::rename(tmp, &dest).with_context(|| format!("moving the upload to {}", dest.display()))?;
+    std::fs::rename(tmp, &dest)
+        .with_context(|| format!("moving the upload to {}", dest.display()))?;
     let row = RecordingRow {
         id: hash.to_string(),
         robot: robot.unwrap_or(TABLE_ROBOT).to_string(),
@@ -185,10 +289,22 @@ pub async fn admit_table(store: &Store, reg: &Registry, data_dir: &Path, tmp: &P
         path: rel,
         uploaded_at: now(),
     };
-    let columns: Vec<String> = table.df.get_column_names().iter().map(|c| c.to_string()).collect();
+    let columns: Vec<String> = table
+        .df
+        .get_column_names()
+        .iter()
+        .map(|c| c.to_string())
+        .collect();
     let validation = serde_json::json!({ "table": name, "kind": spec.kind, "rows": table.df.height(), "columns": columns });
     match store.insert_recording(&row, &validation).await {
-        Ok(new) => Ok(Ok((if new { row } else { store.recording(hash).await?.expect("exists") }, new))),
+        Ok(new) => Ok(Ok((
+            if new {
+                row
+            } else {
+                store.recording(hash).await?.expect("exists")
+            },
+            new,
+        ))),
         Err(e) => {
             if store.recording(hash).await.ok().flatten().is_none() {
                 let _ = std::fs::remove_file(&dest);
@@ -200,7 +316,9 @@ pub async fn admit_table(store: &Store, reg: &Registry, data_dir: &Path, tmp: &P
 
 /// An error about a temporary file, told about the table instead.
 fn strip_origin(message: &str, tmp: &Path) -> String {
-    message.replace(&format!("{}: ", tmp.display()), "").replace(&tmp.display().to_string(), "the table")
+    message
+        .replace(&format!("{}: ", tmp.display()), "")
+        .replace(&tmp.display().to_string(), "the table")
 }
 
 pub fn random_id() -> String {
@@ -212,8 +330,18 @@ pub fn random_id() -> String {
 
 pub fn new_job_id() -> String {
     // Sortable by creation: time then randomness.
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
     format!("job-{:013x}-{}", t.as_millis(), &random_id()[..6])
+}
+
+/// One input of a job: a stored recording, or a stored table (with its file name).
+#[derive(Clone)]
+struct JobInput {
+    path: PathBuf,
+    id: String,
+    table_name: Option<String>,
 }
 
 /// Largest number of times a job is started before it is marked failed.
@@ -224,7 +352,13 @@ pub type Progress = Arc<dyn Fn(f64, &str) + Send + Sync>;
 
 /// Run one claimed job to the end. Recordings that cannot be read, and groups whose
 /// analysis fails, are reported in the result; the others are analysed and stored.
-pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &super::store::JobRow, progress: Option<Progress>) -> Result<()> {
+pub async fn run_job(
+    store: &Store,
+    reg: &Arc<Registry>,
+    data_dir: &Path,
+    job: &super::store::JobRow,
+    progress: Option<Progress>,
+) -> Result<()> {
     let report = |p: f64, stage: String| {
         let store = store.clone();
         let id = job.id.clone();
@@ -237,7 +371,17 @@ pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &
         }
     };
     if job.attempts > MAX_ATTEMPTS {
-        store.finish_job(&job.id, "failed", &serde_json::json!({}), Some(&format!("gave up after {} attempts (the service stopped during each)", job.attempts - 1))).await?;
+        store
+            .finish_job(
+                &job.id,
+                "failed",
+                &serde_json::json!({}),
+                Some(&format!(
+                    "gave up after {} attempts (the service stopped during each)",
+                    job.attempts - 1
+                )),
+            )
+            .await?;
         return Ok(());
     }
     let req = &job.request;
@@ -256,44 +400,68 @@ pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &
     };
     report(0.02, format!("checking {} recording(s)", rows.len())).await;
     let mut failed_recordings = Vec::new();
-    let mut groups: BTreeMap<(String, String), Vec<(PathBuf, String)>> = BTreeMap::new();
-    let mut table_groups: BTreeMap<(String, String), Vec<(PathBuf, String, String)>> = BTreeMap::new();
+    // (kind, robot) → inputs; published tables first, then recordings (as `fieldcal analyze`).
+    let mut table_groups: BTreeMap<(String, String), Vec<JobInput>> = BTreeMap::new();
+    let mut groups: BTreeMap<(String, String), Vec<JobInput>> = BTreeMap::new();
     for r in &rows {
         let path = data_dir.join(&r.path);
         if r.path.ends_with(".csv") {
-            table_groups.entry((r.kind.clone(), r.robot.clone())).or_default().push((path, r.id.clone(), r.trial_id.clone()));
+            let input = JobInput {
+                path,
+                id: r.id.clone(),
+                table_name: Some(r.trial_id.clone()),
+            };
+            table_groups
+                .entry((r.kind.clone(), r.robot.clone()))
+                .or_default()
+                .push(input);
             continue;
         }
         let p = path.clone();
         match tokio::task::spawn_blocking(move || recording_kind(&p)).await? {
-            Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push((path, r.id.clone())),
-            Err(e) => failed_recordings.push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") })),
+            Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push(JobInput {
+                path,
+                id: r.id.clone(),
+                table_name: None,
+            }),
+            Err(e) => {
+                failed_recordings.push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") }))
+            }
         }
     }
-    let n = (groups.len() + table_groups.len()).max(1) as f64;
+    let work: Vec<((String, String), Vec<JobInput>)> =
+        table_groups.into_iter().chain(groups).collect();
+    let n = work.len().max(1) as f64;
     let out = data_dir.join("analyses").join(&job.id);
     let mut results = Vec::new();
     let mut analysed = 0;
-    // Published tables first, then recordings (the order `fieldcal analyze` uses).
-    let mut work: Vec<((String, String), Vec<(PathBuf, String, Option<String>)>)> =
-        table_groups.into_iter().map(|(k, v)| (k, v.into_iter().map(|(p, id, name)| (p, id, Some(name))).collect())).collect();
-    work.extend(groups.into_iter().map(|(k, v)| (k, v.into_iter().map(|(p, id)| (p, id, None)).collect())));
     for (i, ((kind, robot), recs)) in work.iter().enumerate() {
-        report(0.05 + 0.9 * i as f64 / n, format!("analysing {kind} of {robot} ({} input(s))", recs.len())).await;
+        report(
+            0.05 + 0.9 * i as f64 / n,
+            format!("analysing {kind} of {robot} ({} input(s))", recs.len()),
+        )
+        .await;
         let (k, r, o, reg) = (kind.clone(), robot.clone(), out.clone(), reg.clone());
-        let inputs: Vec<(PathBuf, Option<String>)> = recs.iter().map(|(p, _, name)| (p.clone(), name.clone())).collect();
-        let outcome = tokio::task::spawn_blocking(move || -> fieldcal_analysis::Result<GroupAnalysis> {
-            if inputs.iter().all(|(_, name)| name.is_some()) {
-                // Tables go in under their file names (an initial-pose table names its estimator).
-                let tables = inputs.iter().map(|(p, name)| Table::read(p).map(|t| (PathBuf::from(name.as_deref().unwrap_or("")), t))).collect::<fieldcal_analysis::Result<Vec<_>>>()?;
-                run_group(&reg, &k, &r, Input::Tables(&tables), &o)
-            } else {
-                let paths: Vec<PathBuf> = inputs.into_iter().map(|(p, _)| p).collect();
-                run_group(&reg, &k, &r, Input::Recordings(&paths), &o)
-            }
-        })
-        .await?;
-        let ids: Vec<&String> = recs.iter().map(|(_, id, _)| id).collect();
+        let inputs = recs.clone();
+        let outcome =
+            tokio::task::spawn_blocking(move || -> fieldcal_analysis::Result<GroupAnalysis> {
+                if inputs.iter().all(|i| i.table_name.is_some()) {
+                    // Tables go in under their file names (an initial-pose table names its estimator).
+                    let tables = inputs
+                        .iter()
+                        .map(|i| {
+                            Table::read(&i.path)
+                                .map(|t| (PathBuf::from(i.table_name.as_deref().unwrap_or("")), t))
+                        })
+                        .collect::<fieldcal_analysis::Result<Vec<_>>>()?;
+                    run_group(&reg, &k, &r, Input::Tables(&tables), &o)
+                } else {
+                    let paths: Vec<PathBuf> = inputs.into_iter().map(|i| i.path).collect();
+                    run_group(&reg, &k, &r, Input::Recordings(&paths), &o)
+                }
+            })
+            .await?;
+        let ids: Vec<&String> = recs.iter().map(|i| &i.id).collect();
         match outcome {
             Ok(g) => {
                 let tables: BTreeMap<String, String> =
@@ -308,7 +476,14 @@ pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &
     }
     let result = serde_json::json!({ "groups": results, "failed_recordings": failed_recordings });
     if analysed == 0 && !(work.is_empty() && failed_recordings.is_empty()) {
-        store.finish_job(&job.id, "failed", &result, Some("no group could be analysed")).await?;
+        store
+            .finish_job(
+                &job.id,
+                "failed",
+                &result,
+                Some("no group could be analysed"),
+            )
+            .await?;
     } else {
         store.finish_job(&job.id, "done", &result, None).await?;
     }
@@ -320,25 +495,44 @@ pub async fn run_job(store: &Store, reg: &Arc<Registry>, data_dir: &Path, job: &
 
 /// Offer the group's constants ([`fieldcal_analysis::domain::constants_of`], the one naming
 /// rule) to the store as versions with drift.
-async fn offer_constants(store: &Store, job: &super::store::JobRow, g: &GroupAnalysis, ids: &[&String]) -> Result<Vec<serde_json::Value>> {
+async fn offer_constants(
+    store: &Store,
+    job: &super::store::JobRow,
+    g: &GroupAnalysis,
+    ids: &[&String],
+) -> Result<Vec<serde_json::Value>> {
     let mut out = Vec::new();
     for c in &g.constants {
         let provenance = serde_json::json!({ "recordings": ids, "engine_version": g.document["engine_version"], "parameters": g.document["criteria"], "job_id": job.id, "kind": g.kind });
-        let version = store.offer_constant(&g.robot, c, &provenance, &job.id).await?;
+        let version = store
+            .offer_constant(&g.robot, c, &provenance, &job.id)
+            .await?;
         out.push(serde_json::json!({ "name": c.name, "value": c.value, "ci95": c.ci95, "unit": c.unit, "new_version": version }));
     }
     Ok(out)
 }
 
 /// The background worker: claims queued jobs one at a time until `stop` is set.
-pub async fn worker(store: Store, reg: Arc<Registry>, data_dir: PathBuf, wake: Arc<tokio::sync::Notify>) {
+pub async fn worker(
+    store: Store,
+    reg: Arc<Registry>,
+    data_dir: PathBuf,
+    wake: Arc<tokio::sync::Notify>,
+) {
     loop {
         match store.claim_job().await {
             Ok(Some(job)) => {
                 eprintln!("job {}: started (attempt {})", job.id, job.attempts);
                 if let Err(e) = run_job(&store, &reg, &data_dir, &job, None).await {
                     eprintln!("job {}: failed: {e:#}", job.id);
-                    let _ = store.finish_job(&job.id, "failed", &serde_json::json!({}), Some("internal error; see the service log")).await;
+                    let _ = store
+                        .finish_job(
+                            &job.id,
+                            "failed",
+                            &serde_json::json!({}),
+                            Some("internal error; see the service log"),
+                        )
+                        .await;
                 } else {
                     eprintln!("job {}: finished", job.id);
                 }

@@ -34,14 +34,24 @@ pub struct Config {
 
 impl Default for Config {
     fn default() -> Self {
-        Config { listen: "127.0.0.1:8080".into(), data_dir: "fieldcal-data".into(), database_url: None, schedule: "0 0 2 * * *".into(), max_upload_mb: 4096, token: None }
+        Config {
+            listen: "127.0.0.1:8080".into(),
+            data_dir: "fieldcal-data".into(),
+            database_url: None,
+            schedule: "0 0 2 * * *".into(),
+            max_upload_mb: 4096,
+            token: None,
+        }
     }
 }
 
 impl Config {
     pub fn load(path: Option<&Path>) -> Result<Config> {
         let mut c = match path {
-            Some(p) => toml::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?).with_context(|| format!("{}", p.display()))?,
+            Some(p) => toml::from_str(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("{}", p.display()))?,
             None => Config::default(),
         };
         if let Ok(url) = std::env::var("DATABASE_URL") {
@@ -74,20 +84,32 @@ impl Config {
             }
         }
         std::fs::create_dir_all(&self.data_dir)?;
-        let t = format!("{}{}{}{}", jobs::random_id(), jobs::random_id(), jobs::random_id(), jobs::random_id());
-        std::fs::write(&path, format!("{t}\n")).with_context(|| format!("writing {}", path.display()))?;
+        let t = format!(
+            "{}{}{}{}",
+            jobs::random_id(),
+            jobs::random_id(),
+            jobs::random_id(),
+            jobs::random_id()
+        );
+        std::fs::write(&path, format!("{t}\n"))
+            .with_context(|| format!("writing {}", path.display()))?;
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt;
             let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600));
         }
-        eprintln!("generated an API token for write endpoints (saved in {}):\n  {t}", path.display());
+        eprintln!(
+            "generated an API token for write endpoints (saved in {}):\n  {t}",
+            path.display()
+        );
         Ok(t)
     }
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().build()?)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
 }
 
 /// `fieldcal serve`.
@@ -97,18 +119,43 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
         let token = cfg.token()?;
         let requeued = store.requeue_interrupted().await?;
         if requeued > 0 {
-            eprintln!("{requeued} job(s) were running when the service stopped; they will be retried");
+            eprintln!(
+                "{requeued} job(s) were running when the service stopped; they will be retried"
+            );
         }
         let wake = Arc::new(tokio::sync::Notify::new());
-        tokio::spawn(jobs::worker(store.clone(), reg.clone(), cfg.data_dir.clone(), wake.clone()));
+        tokio::spawn(jobs::worker(
+            store.clone(),
+            reg.clone(),
+            cfg.data_dir.clone(),
+            wake.clone(),
+        ));
         if !cfg.schedule.trim().is_empty() {
-            let schedule = cron::Schedule::from_str(&cfg.schedule).with_context(|| format!("schedule `{}` (cron with seconds: sec min hour day month weekday)", cfg.schedule))?;
+            let schedule = cron::Schedule::from_str(&cfg.schedule).with_context(|| {
+                format!(
+                    "schedule `{}` (cron with seconds: sec min hour day month weekday)",
+                    cfg.schedule
+                )
+            })?;
             tokio::spawn(nightly(store.clone(), schedule, wake.clone()));
         }
-        let state = Arc::new(http::AppState { store: store.clone(), registry: reg, data_dir: cfg.data_dir.clone(), token, max_upload_bytes: cfg.max_upload_mb * 1024 * 1024, wake });
-        let listener = tokio::net::TcpListener::bind(&cfg.listen).await.with_context(|| format!("listening on {}", cfg.listen))?;
+        let state = Arc::new(http::AppState {
+            store: store.clone(),
+            registry: reg,
+            data_dir: cfg.data_dir.clone(),
+            token,
+            max_upload_bytes: cfg.max_upload_mb * 1024 * 1024,
+            wake,
+        });
+        let listener = tokio::net::TcpListener::bind(&cfg.listen)
+            .await
+            .with_context(|| format!("listening on {}", cfg.listen))?;
         let addr = listener.local_addr()?;
-        eprintln!("fieldcal service on http://{addr} ({} store, data in {})", store.backend, cfg.data_dir.display());
+        eprintln!(
+            "fieldcal service on http://{addr} ({} store, data in {})",
+            store.backend,
+            cfg.data_dir.display()
+        );
         eprintln!("  report:      http://{addr}/report");
         eprintln!("  API:         http://{addr}/v1/openapi.json");
         eprintln!("  calibration: http://{addr}/v1/robots/ROBOT/calibration");
@@ -127,11 +174,19 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
 
 async fn nightly(store: Store, schedule: cron::Schedule, wake: Arc<tokio::sync::Notify>) {
     loop {
-        let Some(next) = schedule.upcoming(chrono::Utc).next() else { return };
+        let Some(next) = schedule.upcoming(chrono::Utc).next() else {
+            return;
+        };
         let wait = (next - chrono::Utc::now()).to_std().unwrap_or_default();
         tokio::time::sleep(wait).await;
         let id = jobs::new_job_id();
-        match store.create_job(&id, &serde_json::json!({ "all": true, "reason": "scheduled reanalysis" })).await {
+        match store
+            .create_job(
+                &id,
+                &serde_json::json!({ "all": true, "reason": "scheduled reanalysis" }),
+            )
+            .await
+        {
             Ok(()) => {
                 eprintln!("scheduled reanalysis: job {id}");
                 wake.notify_one();
@@ -144,7 +199,13 @@ async fn nightly(store: Store, schedule: cron::Schedule, wake: Arc<tokio::sync::
 
 fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let b = indicatif::ProgressBar::new(len);
-    b.set_style(indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed})").expect("template").progress_chars("=> "));
+    b.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} {msg} ({elapsed})",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
     b.set_prefix(what.to_string());
     b
 }
@@ -158,7 +219,14 @@ pub fn ingest(cfg: Config, reg: &Registry, files: &[PathBuf]) -> Result<std::pro
         for f in files {
             pb.set_message(f.display().to_string());
             match jobs::admit_local(&store, reg, &cfg.data_dir, f).await? {
-                Ok((row, new)) => pb.println(format!("{} {} → {} ({} {})", if new { "stored" } else { "already stored" }, f.display(), &row.id[..12], row.kind, row.robot)),
+                Ok((row, new)) => pb.println(format!(
+                    "{} {} → {} ({} {})",
+                    if new { "stored" } else { "already stored" },
+                    f.display(),
+                    &row.id[..12],
+                    row.kind,
+                    row.robot
+                )),
                 Err(rej) => {
                     refused += 1;
                     pb.println(format!("REFUSED {}: {rej}", f.display()));
@@ -167,13 +235,21 @@ pub fn ingest(cfg: Config, reg: &Registry, files: &[PathBuf]) -> Result<std::pro
             pb.inc(1);
         }
         pb.finish_and_clear();
-        Ok(if refused > 0 { std::process::ExitCode::from(2) } else { std::process::ExitCode::SUCCESS })
+        Ok(if refused > 0 {
+            std::process::ExitCode::from(2)
+        } else {
+            std::process::ExitCode::SUCCESS
+        })
     })
 }
 
 /// `fieldcal reanalyze`: recompute everything (or one robot) now, as the schedule does,
 /// with a progress bar; for external schedulers (cron, systemd timers).
-pub fn reanalyze(cfg: Config, reg: Arc<Registry>, robot: Option<String>) -> Result<std::process::ExitCode> {
+pub fn reanalyze(
+    cfg: Config,
+    reg: Arc<Registry>,
+    robot: Option<String>,
+) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
         if store.recordings(robot.as_deref()).await?.is_empty() {

@@ -66,7 +66,11 @@ mod tests {
         for part in body.split(".route(\"").skip(1) {
             let (path, rest) = part.split_once('"').expect("quoted path");
             let rest = &rest[..rest.find(".route(").unwrap_or(rest.len())];
-            let methods = ["get", "post", "put", "delete", "patch"].iter().filter(|m| rest.contains(&format!("{m}(")) || rest.contains(&format!(".{m}("))).map(|m| m.to_string()).collect();
+            let methods = ["get", "post", "put", "delete", "patch"]
+                .iter()
+                .filter(|m| rest.contains(&format!("{m}(")) || rest.contains(&format!(".{m}(")))
+                .map(|m| m.to_string())
+                .collect();
             out.push((path.to_string(), methods));
         }
         out
@@ -75,22 +79,32 @@ mod tests {
     #[test]
     fn openapi_document_matches_the_router() {
         let routes = router_routes();
-        assert!(routes.len() >= 12, "read only {} routes from http.rs", routes.len());
+        assert!(
+            routes.len() >= 12,
+            "read only {} routes from http.rs",
+            routes.len()
+        );
         let doc = super::document();
         let paths = doc["paths"].as_object().expect("paths");
         for (path, methods) in &routes {
             if path == "/" {
                 continue; // the redirect to /report
             }
-            let p = paths.get(path).unwrap_or_else(|| panic!("route {path} is not in the OpenAPI document"));
-            let mut documented: Vec<String> = p.as_object().expect("path item").keys().cloned().collect();
+            let p = paths
+                .get(path)
+                .unwrap_or_else(|| panic!("route {path} is not in the OpenAPI document"));
+            let mut documented: Vec<String> =
+                p.as_object().expect("path item").keys().cloned().collect();
             documented.sort();
             let mut m = methods.clone();
             m.sort();
             assert_eq!(documented, m, "methods of {path}");
         }
         for path in paths.keys() {
-            assert!(routes.iter().any(|(r, _)| r == path), "the document has {path}, the router does not");
+            assert!(
+                routes.iter().any(|(r, _)| r == path),
+                "the document has {path}, the router does not"
+            );
         }
     }
 }

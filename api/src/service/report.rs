@@ -8,14 +8,21 @@ use std::fmt::Write;
 pub use fieldcal_analysis::domain::{ReportSection, Series};
 
 fn esc(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
 fn ticks(lo: f64, hi: f64) -> Vec<f64> {
     let span = (hi - lo).max(1e-12);
     let raw = span / 5.0;
     let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 2.5, 5.0, 10.0].iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(raw);
+    let step = [1.0, 2.0, 2.5, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|s| *s >= raw)
+        .unwrap_or(raw);
     let mut t = (lo / step).ceil() * step;
     let mut v = Vec::new();
     while t <= hi + 1e-9 * span {
@@ -28,7 +35,12 @@ fn ticks(lo: f64, hi: f64) -> Vec<f64> {
 /// An SVG plot with axes, ticks, a legend and a zero line.
 pub fn plot(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Series]) -> String {
     let (w, h, l, r, t, b) = (760.0, 340.0, 70.0, 20.0, 30.0, 50.0);
-    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
     let mut see = |x: f64, y: f64| {
         if x.is_finite() && y.is_finite() {
             x0 = x0.min(x);
@@ -39,7 +51,9 @@ pub fn plot(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Serie
     };
     for s in series {
         match s {
-            Series::Line { pts, .. } | Series::Points { pts, .. } => pts.iter().for_each(|&(x, y)| see(x, y)),
+            Series::Line { pts, .. } | Series::Points { pts, .. } => {
+                pts.iter().for_each(|&(x, y)| see(x, y))
+            }
             Series::Band { pts, .. } => pts.iter().for_each(|&(x, lo, hi)| {
                 see(x, lo);
                 see(x, hi)
@@ -53,7 +67,11 @@ pub fn plot(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Serie
     y1 = y1.max(0.0);
     let pad = (y1 - y0).max(1e-9) * 0.08;
     let (y0, y1) = (y0 - pad, y1 + pad);
-    let (x0, x1) = if x1 > x0 { (x0, x1) } else { (x0 - 1.0, x1 + 1.0) };
+    let (x0, x1) = if x1 > x0 {
+        (x0, x1)
+    } else {
+        (x0 - 1.0, x1 + 1.0)
+    };
     let has_points = series.iter().any(|s| matches!(s, Series::Points { .. }));
     let xpad = if has_points { (x1 - x0) * 0.05 } else { 0.0 };
     let (x0, x1) = (x0 - xpad, x1 + xpad);
@@ -69,8 +87,19 @@ pub fn plot(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Serie
         let _ = write!(s, "<line x1=\"{1:.1}\" y1=\"{0:.1}\" x2=\"{2:.1}\" y2=\"{0:.1}\" stroke=\"#ddd\"/><text x=\"{3:.1}\" y=\"{4:.1}\" text-anchor=\"end\" font-size=\"11\">{5}</text>", py(ty), l, w - r, l - 6.0, py(ty) + 4.0, fmt_tick(ty));
     }
     let _ = write!(s, "<line x1=\"{l}\" y1=\"{0:.1}\" x2=\"{1}\" y2=\"{0:.1}\" stroke=\"#444\" stroke-dasharray=\"4 3\"/>", py(0.0), w - r);
-    let _ = write!(s, "<rect x=\"{l}\" y=\"{t}\" width=\"{}\" height=\"{}\" fill=\"none\" stroke=\"#444\"/>", w - l - r, h - t - b);
-    let _ = write!(s, "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\" font-size=\"12\">{}</text>", (l + w - r) / 2.0, h - 12.0, esc(x_label));
+    let _ = write!(
+        s,
+        "<rect x=\"{l}\" y=\"{t}\" width=\"{}\" height=\"{}\" fill=\"none\" stroke=\"#444\"/>",
+        w - l - r,
+        h - t - b
+    );
+    let _ = write!(
+        s,
+        "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\" font-size=\"12\">{}</text>",
+        (l + w - r) / 2.0,
+        h - 12.0,
+        esc(x_label)
+    );
     let _ = write!(s, "<text transform=\"translate(16 {}) rotate(-90)\" text-anchor=\"middle\" font-size=\"12\">{}</text>", (t + h - b) / 2.0, esc(y_label));
     for (i, se) in series.iter().enumerate() {
         let ly = t + 14.0 + 16.0 * i as f64;
@@ -78,7 +107,13 @@ pub fn plot(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Serie
             Series::Band { name, color, pts } => {
                 let mut d = String::new();
                 for (k, &(x, _, hi)) in pts.iter().enumerate() {
-                    let _ = write!(d, "{}{:.1},{:.1} ", if k == 0 { "M" } else { "L" }, px(x), py(hi));
+                    let _ = write!(
+                        d,
+                        "{}{:.1},{:.1} ",
+                        if k == 0 { "M" } else { "L" },
+                        px(x),
+                        py(hi)
+                    );
                 }
                 for &(x, lo, _) in pts.iter().rev() {
                     let _ = write!(d, "L{:.1},{:.1} ", px(x), py(lo));
@@ -87,12 +122,21 @@ pub fn plot(id: &str, title: &str, x_label: &str, y_label: &str, series: &[Serie
                 (name, esc(color))
             }
             Series::Line { name, color, pts } => {
-                let p: Vec<String> = pts.iter().filter(|(x, y)| x.is_finite() && y.is_finite()).map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y))).collect();
+                let p: Vec<String> = pts
+                    .iter()
+                    .filter(|(x, y)| x.is_finite() && y.is_finite())
+                    .map(|&(x, y)| format!("{:.1},{:.1}", px(x), py(y)))
+                    .collect();
                 let _ = write!(s, "<polyline class=\"line\" data-series=\"{}\" data-points=\"{}\" points=\"{}\" fill=\"none\" stroke=\"{}\" stroke-width=\"1.5\"/>", esc(name), p.len(), p.join(" "), esc(color));
                 (name, esc(color))
             }
             Series::Points { name, color, pts } => {
-                let _ = write!(s, "<g class=\"points\" data-series=\"{}\" data-points=\"{}\">", esc(name), pts.len());
+                let _ = write!(
+                    s,
+                    "<g class=\"points\" data-series=\"{}\" data-points=\"{}\">",
+                    esc(name),
+                    pts.len()
+                );
                 for &(x, y) in pts.iter().filter(|(x, y)| x.is_finite() && y.is_finite()) {
                     let _ = write!(s, "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3.5\" fill=\"{}\" fill-opacity=\"0.8\"/>", px(x), py(y), esc(color));
                 }
@@ -117,12 +161,23 @@ pub fn domain_section(robot: &str, section: Option<&ReportSection>, text: Option
     let mut s = String::new();
     match section {
         Some(sec) => {
-            let _ = write!(s, "<section class=\"domain\"><h2>{} — {}</h2>", esc(&sec.title), esc(robot));
+            let _ = write!(
+                s,
+                "<section class=\"domain\"><h2>{} — {}</h2>",
+                esc(&sec.title),
+                esc(robot)
+            );
             for p in &sec.paragraphs {
                 let _ = write!(s, "<p>{}</p>", esc(p));
             }
             for p in &sec.plots {
-                s.push_str(&plot(&format!("{}-{}", p.id, slug(robot)), &p.title, &p.x_label, &p.y_label, &p.series));
+                s.push_str(&plot(
+                    &format!("{}-{}", p.id, slug(robot)),
+                    &p.title,
+                    &p.x_label,
+                    &p.y_label,
+                    &p.series,
+                ));
             }
         }
         None => {
@@ -135,13 +190,18 @@ pub fn domain_section(robot: &str, section: Option<&ReportSection>, text: Option
 }
 
 fn slug(s: &str) -> String {
-    s.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect()
+    s.chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+        .collect()
 }
 
 /// The analysis in plain words (the analysis's own report.txt), folded.
 pub fn plain_words(text: Option<&str>) -> String {
     match text {
-        Some(t) => format!("<details><summary>The analysis in plain words</summary><pre>{}</pre></details>", esc(t)),
+        Some(t) => format!(
+            "<details><summary>The analysis in plain words</summary><pre>{}</pre></details>",
+            esc(t)
+        ),
         None => String::new(),
     }
 }
@@ -150,7 +210,13 @@ pub fn plain_words(text: Option<&str>) -> String {
 pub fn constants_table(robot: &str, constants: &[super::store::ConstantRow]) -> String {
     let mut s = format!("<section><h2>Constants in force — {}</h2><table class=\"constants\"><thead><tr><th>name</th><th>version</th><th>value</th><th>95 % interval</th><th>unit</th><th>valid from</th><th>from recordings</th><th>engine</th></tr></thead><tbody>", esc(robot));
     for c in constants {
-        let recs: Vec<String> = c.provenance["recordings"].as_array().into_iter().flatten().filter_map(|r| r.as_str()).map(|r| r[..12.min(r.len())].to_string()).collect();
+        let recs: Vec<String> = c.provenance["recordings"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|r| r.as_str())
+            .map(|r| r[..12.min(r.len())].to_string())
+            .collect();
         let _ = write!(
             s,
             "<tr><td>{}</td><td>{}</td><td>{:.5}</td><td>[{:.5}, {:.5}]</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
@@ -178,7 +244,12 @@ pub fn findings_table(findings: &[serde_json::Value]) -> String {
             .flatten()
             .map(|(k, v)| {
                 let ci = &f["ci95"][k];
-                format!("{k} = {:.4} [{:.4}, {:.4}]", v.as_f64().unwrap_or(f64::NAN), ci[0].as_f64().unwrap_or(f64::NAN), ci[1].as_f64().unwrap_or(f64::NAN))
+                format!(
+                    "{k} = {:.4} [{:.4}, {:.4}]",
+                    v.as_f64().unwrap_or(f64::NAN),
+                    ci[0].as_f64().unwrap_or(f64::NAN),
+                    ci[1].as_f64().unwrap_or(f64::NAN)
+                )
             })
             .collect();
         let _ = write!(
@@ -193,7 +264,9 @@ pub fn findings_table(findings: &[serde_json::Value]) -> String {
         );
     }
     if findings.is_empty() {
-        s.push_str("<tr><td colspan=\"6\">No findings yet: upload recordings and run a job.</td></tr>");
+        s.push_str(
+            "<tr><td colspan=\"6\">No findings yet: upload recordings and run a job.</td></tr>",
+        );
     }
     s.push_str("</tbody></table></section>");
     s
@@ -213,8 +286,16 @@ td,th{{border:1px solid #ccc;padding:4px;vertical-align:top}}th{{background:#f2f
 /// One constant's history: every re-estimate with its interval, and the version in force,
 /// against hours since its first estimate. `drift` rows are the store's (`at`, `new_value`,
 /// `new_ci95`, `new_version`).
-pub fn constant_history(robot: &str, c: &super::store::ConstantRow, drift: &[serde_json::Value]) -> String {
-    let t = |v: &serde_json::Value| v["at"].as_str().and_then(|a| humantime::parse_rfc3339_weak(a).ok());
+pub fn constant_history(
+    robot: &str,
+    c: &super::store::ConstantRow,
+    drift: &[serde_json::Value],
+) -> String {
+    let t = |v: &serde_json::Value| {
+        v["at"]
+            .as_str()
+            .and_then(|a| humantime::parse_rfc3339_weak(a).ok())
+    };
     let t0 = drift.iter().filter_map(t).min();
     let hours = |v: &serde_json::Value| match (t(v), t0) {
         (Some(a), Some(b)) => a.duration_since(b).unwrap_or_default().as_secs_f64() / 3600.0,
@@ -237,25 +318,53 @@ pub fn constant_history(robot: &str, c: &super::store::ConstantRow, drift: &[ser
         }
         in_force.push((x, current));
     }
-    let unit = if c.unit.is_empty() { String::new() } else { format!(" ({})", c.unit) };
+    let unit = if c.unit.is_empty() {
+        String::new()
+    } else {
+        format!(" ({})", c.unit)
+    };
     let id = format!("plot-constant-{}-{}", slug(&c.name), slug(robot));
-    let title = format!("{} — version {} in force; {} re-estimate(s)", c.name, c.version, drift.len());
+    let title = format!(
+        "{} — version {} in force; {} re-estimate(s)",
+        c.name,
+        c.version,
+        drift.len()
+    );
     plot(
         &id,
         &title,
         "hours since the first estimate",
         &format!("value{unit}"),
         &[
-            Series::Band { name: "95 % interval of each estimate".into(), color: "#9ecae1".into(), pts: band },
-            Series::Points { name: "re-estimates".into(), color: "#3182bd".into(), pts: est },
-            Series::Line { name: "version in force".into(), color: "#e6550d".into(), pts: in_force },
+            Series::Band {
+                name: "95 % interval of each estimate".into(),
+                color: "#9ecae1".into(),
+                pts: band,
+            },
+            Series::Points {
+                name: "re-estimates".into(),
+                color: "#3182bd".into(),
+                pts: est,
+            },
+            Series::Line {
+                name: "version in force".into(),
+                color: "#e6550d".into(),
+                pts: in_force,
+            },
         ],
     )
 }
 
 /// Every constant of a robot over time (one plot each).
-pub fn history_section(robot: &str, constants: &[super::store::ConstantRow], drifts: &[Vec<serde_json::Value>]) -> String {
-    let mut s = format!("<section class=\"history\"><h2>Constants over time — {}</h2>", esc(robot));
+pub fn history_section(
+    robot: &str,
+    constants: &[super::store::ConstantRow],
+    drifts: &[Vec<serde_json::Value>],
+) -> String {
+    let mut s = format!(
+        "<section class=\"history\"><h2>Constants over time — {}</h2>",
+        esc(robot)
+    );
     for (c, d) in constants.iter().zip(drifts) {
         s.push_str(&constant_history(robot, c, d));
     }

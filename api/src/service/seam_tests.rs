@@ -7,7 +7,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use fieldcal_analysis::discovery::Criteria;
-use fieldcal_analysis::domain::{run_group, Domain, DomainResult, Input, Plot, Registry, ReportSection, Series, Simulation};
+use fieldcal_analysis::domain::{
+    run_group, Domain, DomainResult, Input, Plot, Registry, ReportSection, Series, Simulation,
+};
 use fieldcal_analysis::report::{AnalysisHeader, Baseline, FindingOut, RecordingUsed};
 use fieldcal_analysis::sim::effects::EffectSpec;
 use fieldcal_analysis::sim::{self, Scenario, NS};
@@ -21,7 +23,12 @@ use fieldcal_ingest::write::{write_items, WriterOptions};
 use rand::Rng;
 
 const TOY_KIND: &str = "toy_bias";
-static TOY_EFFECTS: [EffectSpec; 1] = [EffectSpec { name: "constant_bias", domain: "toy", params: &["bias_rad_per_s"], summary: "rate = true rate + bias_rad_per_s" }];
+static TOY_EFFECTS: [EffectSpec; 1] = [EffectSpec {
+    name: "constant_bias",
+    domain: "toy",
+    params: &["bias_rad_per_s"],
+    summary: "rate = true rate + bias_rad_per_s",
+}];
 
 /// A gyro at rest that may read a constant bias; 5 segments of 200 samples.
 struct ToyDomain;
@@ -34,27 +41,50 @@ impl Domain for ToyDomain {
         "a gyro at rest with a constant bias (test domain)"
     }
     fn recording_kinds(&self) -> Vec<KindRules> {
-        vec![KindRules { kind: TOY_KIND.into(), topics: vec![(topics::IMU, Severity::Error), (topics::EVENTS, Severity::Error)], ..Default::default() }]
+        vec![KindRules {
+            kind: TOY_KIND.into(),
+            topics: vec![
+                (topics::IMU, Severity::Error),
+                (topics::EVENTS, Severity::Error),
+            ],
+            ..Default::default()
+        }]
     }
     fn effects(&self) -> Vec<&'static EffectSpec> {
         TOY_EFFECTS.iter().collect()
     }
     fn simulate(&self, sim: &mut Simulation<'_>) -> fieldcal_analysis::Result<()> {
-        let bias = sim.effects.effects.iter().find(|e| e.name() == "constant_bias").map_or(0.0, |e| e.get("bias_rad_per_s"));
+        let bias = sim
+            .effects
+            .effects
+            .iter()
+            .find(|e| e.name() == "constant_bias")
+            .map_or(0.0, |e| e.get("bias_rad_per_s"));
         for seg in 0..5u32 {
             let t0 = sim.t0_ns + u64::from(seg) * 30 * NS;
             sim.out.emit(sim::event(t0, &TrialEvent::start(seg)));
             for i in 0..200u64 {
                 let t = t0 + NS + i * NS / 10;
-                let mut imu = Imu { header: Header::new(t, "base_link"), ..Default::default() };
+                let mut imu = Imu {
+                    header: Header::new(t, "base_link"),
+                    ..Default::default()
+                };
                 imu.angular_velocity.z = bias + sim.rng.gen_range(-0.01..0.01);
                 sim.out.emit(sim::message(topics::IMU, t, &imu));
             }
-            sim.out.emit(sim::event(t0 + 25 * NS, &TrialEvent::SegmentEnd { segment: seg }));
+            sim.out.emit(sim::event(
+                t0 + 25 * NS,
+                &TrialEvent::SegmentEnd { segment: seg },
+            ));
         }
         Ok(())
     }
-    fn analyze(&self, kind: &str, robot: &str, input: &Input<'_>) -> fieldcal_analysis::Result<DomainResult> {
+    fn analyze(
+        &self,
+        kind: &str,
+        robot: &str,
+        input: &Input<'_>,
+    ) -> fieldcal_analysis::Result<DomainResult> {
         let mut rates = Vec::new();
         let mut recordings = Vec::new();
         for p in input.recordings(kind)? {
@@ -65,18 +95,31 @@ impl Domain for ToyDomain {
                     }
                 }
             })?;
-            recordings.push(RecordingUsed { path: p.display().to_string(), trial_id: contents.report.library.clone(), segments: 5, scans: 0, skipped: vec![] });
+            recordings.push(RecordingUsed {
+                path: p.display().to_string(),
+                trial_id: contents.report.library.clone(),
+                segments: 5,
+                scans: 0,
+                skipped: vec![],
+            });
         }
         if rates.is_empty() {
-            return Err(AnalysisError::Data { origin: kind.into(), reason: "no /imu messages".into() });
+            return Err(AnalysisError::Data {
+                origin: kind.into(),
+                reason: "no /imu messages".into(),
+            });
         }
         let s = summary(&rates);
         let found = s.ci95[0] > 0.0 || s.ci95[1] < 0.0;
         let findings = if found {
             vec![FindingOut {
                 effect: "constant_bias".into(),
-                parameters: [("bias_rad_per_s".to_string(), s.mean)].into_iter().collect(),
-                ci95: [("bias_rad_per_s".to_string(), s.ci95)].into_iter().collect(),
+                parameters: [("bias_rad_per_s".to_string(), s.mean)]
+                    .into_iter()
+                    .collect(),
+                ci95: [("bias_rad_per_s".to_string(), s.ci95)]
+                    .into_iter()
+                    .collect(),
                 gain_pct: 50.0,
                 evidence: "t interval excludes zero".into(),
                 cause: "the gyro reads a constant rate at rest".into(),
@@ -89,7 +132,12 @@ impl Domain for ToyDomain {
             robot: robot.into(),
             recordings,
             engine_version: "test".into(),
-            baseline: Baseline { model: "no bias".into(), heldout_rms_m: s.sd, n: s.n, groups: 5 },
+            baseline: Baseline {
+                model: "no bias".into(),
+                heldout_rms_m: s.sd,
+                n: s.n,
+                groups: 5,
+            },
             findings,
             confounded: vec![],
             constants: Default::default(),
@@ -102,15 +150,39 @@ impl Domain for ToyDomain {
         r.section = ReportSection {
             title: "Toy bias".into(),
             paragraphs: vec![format!("mean rate {:.5} rad/s", s.mean)],
-            plots: vec![Plot { id: "plot-toy-rates".into(), title: "rates".into(), x_label: "sample".into(), y_label: "rad/s".into(), series: vec![Series::Line { name: "rate".into(), color: "#000".into(), pts: rates.iter().enumerate().map(|(i, r)| (i as f64, *r)).collect() }] }],
+            plots: vec![Plot {
+                id: "plot-toy-rates".into(),
+                title: "rates".into(),
+                x_label: "sample".into(),
+                y_label: "rad/s".into(),
+                series: vec![Series::Line {
+                    name: "rate".into(),
+                    color: "#000".into(),
+                    pts: rates
+                        .iter()
+                        .enumerate()
+                        .map(|(i, r)| (i as f64, *r))
+                        .collect(),
+                }],
+            }],
         };
-        r.tables = vec![fieldcal_analysis::domain::NamedTable { name: "toy_rates".into(), df: polars_frame(&rates) }];
+        r.tables = vec![fieldcal_analysis::domain::NamedTable {
+            name: "toy_rates".into(),
+            df: polars_frame(&rates),
+        }];
         Ok(r)
     }
 }
 
 fn polars_frame(rates: &[f64]) -> fieldcal_analysis::domain::DataFrame {
-    fieldcal_analysis::domain::DataFrame::new(rates.len(), vec![fieldcal_analysis::domain::Column::new("rate_rad_per_s".into(), rates.to_vec())]).expect("one column")
+    fieldcal_analysis::domain::DataFrame::new(
+        rates.len(),
+        vec![fieldcal_analysis::domain::Column::new(
+            "rate_rad_per_s".into(),
+            rates.to_vec(),
+        )],
+    )
+    .expect("one column")
 }
 
 fn simulate_toy(reg: &Registry, seed: u64, bias: Option<f64>, path: &Path) {
@@ -133,53 +205,119 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
     simulate_toy(&reg, 3, Some(bias), &rec);
     // The built-in registry does not know the kind (and says which it knows).
     let builtin = Registry::builtin();
-    let err = builtin.simulate(&Scenario::new(TrialKind::new(TOY_KIND).unwrap(), 1)).unwrap_err().to_string();
+    let err = builtin
+        .simulate(&Scenario::new(TrialKind::new(TOY_KIND).unwrap(), 1))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("toy_bias") && err.contains("known"), "{err}");
     // inspect: valid with the toy rules; unknown kind to the built-in rules.
     let ins = inspect_file(&rec, &reg.inspect_rules()).unwrap();
     assert!(ins.is_valid(), "{:?}", ins.errors);
     assert_eq!(ins.segments.len(), 5);
     let ins = inspect_file(&rec, &builtin.inspect_rules()).unwrap();
-    assert!(ins.errors.iter().any(|e| e.message.contains("unknown trial kind `toy_bias`")), "{:?}", ins.errors);
+    assert!(
+        ins.errors
+            .iter()
+            .any(|e| e.message.contains("unknown trial kind `toy_bias`")),
+        "{:?}",
+        ins.errors
+    );
     // run_group, as `fieldcal analyze` calls it.
     let out = dir.path().join("analysis");
-    let g = run_group(&reg, TOY_KIND, "toy-1", Input::Recordings(std::slice::from_ref(&rec)), &out).unwrap();
+    let g = run_group(
+        &reg,
+        TOY_KIND,
+        "toy-1",
+        Input::Recordings(std::slice::from_ref(&rec)),
+        &out,
+    )
+    .unwrap();
     assert_eq!(g.domain, "toy");
     assert_eq!(g.document["kind"], TOY_KIND);
     assert_eq!(g.constants.len(), 1, "{:?}", g.constants);
     let c = &g.constants[0];
-    assert_eq!((c.name.as_str(), c.unit.as_str()), ("toy.constant_bias.bias_rad_per_s", "rad/s"));
-    assert!(c.ci95[0] <= bias && bias <= c.ci95[1], "{bias} outside {:?}", c.ci95);
-    assert!(out.join("toy-1-toy_bias/toy_rates.parquet").exists() && out.join("toy-1-toy_bias/findings.json").exists());
+    assert_eq!(
+        (c.name.as_str(), c.unit.as_str()),
+        ("toy.constant_bias.bias_rad_per_s", "rad/s")
+    );
+    assert!(
+        c.ci95[0] <= bias && bias <= c.ci95[1],
+        "{bias} outside {:?}",
+        c.ci95
+    );
+    assert!(
+        out.join("toy-1-toy_bias/toy_rates.parquet").exists()
+            && out.join("toy-1-toy_bias/findings.json").exists()
+    );
     // The null case: no bias hidden, no constant offered.
     let null = dir.path().join("null.mcap");
     simulate_toy(&reg, 4, None, &null);
-    let g0 = run_group(&reg, TOY_KIND, "toy-1", Input::Recordings(std::slice::from_ref(&null)), &dir.path().join("null")).unwrap();
+    let g0 = run_group(
+        &reg,
+        TOY_KIND,
+        "toy-1",
+        Input::Recordings(std::slice::from_ref(&null)),
+        &dir.path().join("null"),
+    )
+    .unwrap();
     assert!(g0.constants.is_empty(), "{:?}", g0.constants);
     // The service: admission, a job, the constants store, the report.
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     rt.block_on(async {
         let data = dir.path().join("data");
         std::fs::create_dir_all(&data).unwrap();
         let store = super::store::Store::open(None, &data).await.unwrap();
-        let refused = super::jobs::admit_local(&store, &builtin, &data, &rec).await.unwrap();
-        assert!(refused.is_err(), "the built-in registry admitted an unknown kind");
-        let (row, new) = super::jobs::admit_local(&store, &reg, &data, &rec).await.unwrap().expect("admitted");
+        let refused = super::jobs::admit_local(&store, &builtin, &data, &rec)
+            .await
+            .unwrap();
+        assert!(
+            refused.is_err(),
+            "the built-in registry admitted an unknown kind"
+        );
+        let (row, new) = super::jobs::admit_local(&store, &reg, &data, &rec)
+            .await
+            .unwrap()
+            .expect("admitted");
         assert!(new && row.kind == TOY_KIND);
         let id = super::jobs::new_job_id();
-        store.create_job(&id, &serde_json::json!({ "all": true })).await.unwrap();
+        store
+            .create_job(&id, &serde_json::json!({ "all": true }))
+            .await
+            .unwrap();
         let job = store.claim_job().await.unwrap().expect("queued");
-        super::jobs::run_job(&store, &reg, &data, &job, None).await.unwrap();
+        super::jobs::run_job(&store, &reg, &data, &job, None)
+            .await
+            .unwrap();
         let job = store.job(&id).await.unwrap().unwrap();
         assert_eq!(job.status, "done", "{:?}", job.result);
         let constants = store.constants_in_force("toy-1").await.unwrap();
         assert_eq!(constants.len(), 1);
-        assert_eq!((constants[0].name.as_str(), constants[0].unit.as_str(), constants[0].version), ("toy.constant_bias.bias_rad_per_s", "rad/s", 1));
-        let state = super::http::AppState { store: store.clone(), registry: reg.clone(), data_dir: data.clone(), token: "t".into(), max_upload_bytes: 1 << 20, wake: Arc::new(tokio::sync::Notify::new()) };
+        assert_eq!(
+            (
+                constants[0].name.as_str(),
+                constants[0].unit.as_str(),
+                constants[0].version
+            ),
+            ("toy.constant_bias.bias_rad_per_s", "rad/s", 1)
+        );
+        let state = super::http::AppState {
+            store: store.clone(),
+            registry: reg.clone(),
+            data_dir: data.clone(),
+            token: "t".into(),
+            max_upload_bytes: 1 << 20,
+            wake: Arc::new(tokio::sync::Notify::new()),
+        };
         let html = super::http::build_report(&state).await.unwrap();
         assert!(html.contains("Toy bias — toy-1"), "no toy section");
         assert!(html.contains("id=\"plot-toy-rates-toy-1\""), "no toy plot");
-        assert!(html.contains("toy.constant_bias.bias_rad_per_s"), "no toy constant");
+        assert!(
+            html.contains("toy.constant_bias.bias_rad_per_s"),
+            "no toy constant"
+        );
     });
 }
 
@@ -197,42 +335,119 @@ fn published_tables_are_admitted_analysed_and_served() {
     let text = std::fs::read_to_string(measured.join("dtu_initial_pose_laser.csv")).unwrap();
     let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
     let header: Vec<&str> = lines[0].split(',').collect();
-    let col = header.iter().position(|c| *c == "final_offset_y_cm").expect("column");
+    let col = header
+        .iter()
+        .position(|c| *c == "final_offset_y_cm")
+        .expect("column");
     let mut cells: Vec<String> = lines[3].split(',').map(str::to_string).collect();
     cells[col] = "n/a".into();
     lines[3] = cells.join(",");
     let bad = dir.path().join("dtu_initial_pose_laser.csv");
     std::fs::write(&bad, lines.join("\n") + "\n").unwrap();
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
     rt.block_on(async {
         let store = super::store::Store::open(None, &data).await.unwrap();
-        let rej = super::jobs::admit_local(&store, &reg, &data, &bad).await.unwrap().expect_err("a bad cell is refused");
+        let rej = super::jobs::admit_local(&store, &reg, &data, &bad)
+            .await
+            .unwrap()
+            .expect_err("a bad cell is refused");
         assert_eq!(rej.status, 422);
-        assert!(rej.message.contains("final_offset_y_cm") && rej.message.contains("data row 3"), "{}", rej.message);
-        let rej = super::jobs::admit_local(&store, &reg, &data, &measured.join("dtu_camera_alignment.csv")).await.unwrap().expect_err("unknown table");
-        assert!(rej.message.contains("not a table fieldcal analyses"), "{}", rej.message);
-        assert!(store.recordings(None).await.unwrap().is_empty(), "a refused table left a row");
-        assert_eq!(std::fs::read_dir(data.join("incoming")).unwrap().count(), 0, "a refused table left its upload");
-        for f in ["dtu_odometry_straight.csv", "dtu_initial_pose_laser.csv", "dtu_initial_pose_vision.csv", "dtu_initial_pose_combined.csv"] {
-            let (row, new) = super::jobs::admit_local(&store, &reg, &data, &measured.join(f)).await.unwrap().expect("admitted");
-            assert!(new && row.path.ends_with(".csv") && row.trial_id == f, "{row:?}");
+        assert!(
+            rej.message.contains("final_offset_y_cm") && rej.message.contains("data row 3"),
+            "{}",
+            rej.message
+        );
+        let rej = super::jobs::admit_local(
+            &store,
+            &reg,
+            &data,
+            &measured.join("dtu_camera_alignment.csv"),
+        )
+        .await
+        .unwrap()
+        .expect_err("unknown table");
+        assert!(
+            rej.message.contains("not a table fieldcal analyses"),
+            "{}",
+            rej.message
+        );
+        assert!(
+            store.recordings(None).await.unwrap().is_empty(),
+            "a refused table left a row"
+        );
+        assert_eq!(
+            std::fs::read_dir(data.join("incoming")).unwrap().count(),
+            0,
+            "a refused table left its upload"
+        );
+        for f in [
+            "dtu_odometry_straight.csv",
+            "dtu_initial_pose_laser.csv",
+            "dtu_initial_pose_vision.csv",
+            "dtu_initial_pose_combined.csv",
+        ] {
+            let (row, new) = super::jobs::admit_local(&store, &reg, &data, &measured.join(f))
+                .await
+                .unwrap()
+                .expect("admitted");
+            assert!(
+                new && row.path.ends_with(".csv") && row.trial_id == f,
+                "{row:?}"
+            );
         }
         let id = super::jobs::new_job_id();
-        store.create_job(&id, &serde_json::json!({ "all": true })).await.unwrap();
+        store
+            .create_job(&id, &serde_json::json!({ "all": true }))
+            .await
+            .unwrap();
         let job = store.claim_job().await.unwrap().expect("queued");
-        super::jobs::run_job(&store, &reg, &data, &job, None).await.unwrap();
+        super::jobs::run_job(&store, &reg, &data, &job, None)
+            .await
+            .unwrap();
         let job = store.job(&id).await.unwrap().unwrap();
         assert_eq!(job.status, "done", "{:?}", job.result);
-        let groups = job.result.as_ref().unwrap()["groups"].as_array().unwrap().clone();
+        let groups = job.result.as_ref().unwrap()["groups"]
+            .as_array()
+            .unwrap()
+            .clone();
         assert_eq!(groups.len(), 2, "{groups:?}");
-        assert!(groups.iter().all(|g| g["status"] == "analysed"), "{groups:?}");
-        let names: Vec<String> = store.constants_in_force(fieldcal_analysis::domain::TABLE_ROBOT).await.unwrap().into_iter().map(|c| c.name).collect();
-        for n in ["initial_pose.laser.heading_bias_deg", "initial_pose.vision.heading_bias_deg", "odometry.direction_asymmetry.forward_scale_pct"] {
-            assert!(names.iter().any(|x| x == n), "{n} not served; have {names:?}");
+        assert!(
+            groups.iter().all(|g| g["status"] == "analysed"),
+            "{groups:?}"
+        );
+        let names: Vec<String> = store
+            .constants_in_force(fieldcal_analysis::domain::TABLE_ROBOT)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|c| c.name)
+            .collect();
+        for n in [
+            "initial_pose.laser.heading_bias_deg",
+            "initial_pose.vision.heading_bias_deg",
+            "odometry.direction_asymmetry.forward_scale_pct",
+        ] {
+            assert!(
+                names.iter().any(|x| x == n),
+                "{n} not served; have {names:?}"
+            );
         }
-        let state = super::http::AppState { store: store.clone(), registry: reg.clone(), data_dir: data.clone(), token: "t".into(), max_upload_bytes: 1 << 20, wake: Arc::new(tokio::sync::Notify::new()) };
+        let state = super::http::AppState {
+            store: store.clone(),
+            registry: reg.clone(),
+            data_dir: data.clone(),
+            token: "t".into(),
+            max_upload_bytes: 1 << 20,
+            wake: Arc::new(tokio::sync::Notify::new()),
+        };
         let html = super::http::build_report(&state).await.unwrap();
-        for title in ["Odometry — published straight-run table", "Initial pose — published tables"] {
+        for title in [
+            "Odometry — published straight-run table",
+            "Initial pose — published tables",
+        ] {
             assert!(html.contains(title), "no section {title}");
         }
     });

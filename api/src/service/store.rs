@@ -118,9 +118,12 @@ fn constant(r: &AnyRow) -> Result<ConstantRow> {
     })
 }
 
-const RECORDING_COLS: &str = "id, robot, kind, trial_id, start_ns, end_ns, size_bytes, status, path, uploaded_at";
-const JOB_COLS: &str = "id, request, status, progress, stage, attempts, result, error, created_at, updated_at";
-const CONSTANT_COLS: &str = "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit";
+const RECORDING_COLS: &str =
+    "id, robot, kind, trial_id, start_ns, end_ns, size_bytes, status, path, uploaded_at";
+const JOB_COLS: &str =
+    "id, request, status, progress, stage, attempts, result, error, created_at, updated_at";
+const CONSTANT_COLS: &str =
+    "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit";
 
 impl Store {
     /// Open (creating if needed) and migrate. `url` None: SQLite `fieldcal.sqlite` in `data_dir`.
@@ -129,15 +132,29 @@ impl Store {
         let url = match url {
             Some(u) => u.to_string(),
             None => {
-                std::fs::create_dir_all(data_dir).with_context(|| format!("creating {}", data_dir.display()))?;
-                format!("sqlite://{}?mode=rwc", data_dir.join("fieldcal.sqlite").display())
+                std::fs::create_dir_all(data_dir)
+                    .with_context(|| format!("creating {}", data_dir.display()))?;
+                format!(
+                    "sqlite://{}?mode=rwc",
+                    data_dir.join("fieldcal.sqlite").display()
+                )
             }
         };
-        let backend = if url.starts_with("postgres") { "postgres" } else if url.starts_with("sqlite") { "sqlite" } else { anyhow::bail!("DATABASE_URL `{url}`: only sqlite:// and postgres:// are supported") };
+        let backend = if url.starts_with("postgres") {
+            "postgres"
+        } else if url.starts_with("sqlite") {
+            "sqlite"
+        } else {
+            anyhow::bail!("DATABASE_URL `{url}`: only sqlite:// and postgres:// are supported")
+        };
         let sqlite = backend == "sqlite";
         if sqlite {
             // WAL mode is a property of the file: set it once, before the pool exists.
-            let pool = AnyPoolOptions::new().max_connections(1).connect(&url).await.with_context(|| format!("opening {url}"))?;
+            let pool = AnyPoolOptions::new()
+                .max_connections(1)
+                .connect(&url)
+                .await
+                .with_context(|| format!("opening {url}"))?;
             pool.execute("PRAGMA journal_mode=WAL").await?;
             pool.close().await;
         }
@@ -155,30 +172,58 @@ impl Store {
             .connect(&url)
             .await
             .with_context(|| format!("connecting to {}", redact(&url)))?;
-        sqlx::migrate!("../migrations").run(&pool).await.context("applying migrations")?;
+        sqlx::migrate!("../migrations")
+            .run(&pool)
+            .await
+            .context("applying migrations")?;
         Ok(Store { pool, backend })
     }
 
     pub async fn recording(&self, id: &str) -> Result<Option<RecordingRow>> {
-        let r = sqlx::query(&format!("SELECT {RECORDING_COLS} FROM recordings WHERE id = $1")).bind(id).fetch_optional(&self.pool).await?;
+        let r = sqlx::query(&format!(
+            "SELECT {RECORDING_COLS} FROM recordings WHERE id = $1"
+        ))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?;
         r.as_ref().map(recording).transpose()
     }
 
     pub async fn recordings(&self, robot: Option<&str>) -> Result<Vec<RecordingRow>> {
         let rows = match robot {
-            Some(robot) => sqlx::query(&format!("SELECT {RECORDING_COLS} FROM recordings WHERE robot = $1 ORDER BY uploaded_at, id")).bind(robot).fetch_all(&self.pool).await?,
-            None => sqlx::query(&format!("SELECT {RECORDING_COLS} FROM recordings ORDER BY uploaded_at, id")).fetch_all(&self.pool).await?,
+            Some(robot) => {
+                sqlx::query(&format!(
+                "SELECT {RECORDING_COLS} FROM recordings WHERE robot = $1 ORDER BY uploaded_at, id"
+            ))
+                .bind(robot)
+                .fetch_all(&self.pool)
+                .await?
+            }
+            None => {
+                sqlx::query(&format!(
+                    "SELECT {RECORDING_COLS} FROM recordings ORDER BY uploaded_at, id"
+                ))
+                .fetch_all(&self.pool)
+                .await?
+            }
         };
         rows.iter().map(recording).collect()
     }
 
     pub async fn validation(&self, id: &str) -> Result<Option<serde_json::Value>> {
-        let r = sqlx::query("SELECT validation FROM recordings WHERE id = $1").bind(id).fetch_optional(&self.pool).await?;
+        let r = sqlx::query("SELECT validation FROM recordings WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
         Ok(r.map(|r| json(&r.get::<String, _>("validation"))))
     }
 
     /// Insert a recording; false when that content hash is already stored.
-    pub async fn insert_recording(&self, r: &RecordingRow, validation: &serde_json::Value) -> Result<bool> {
+    pub async fn insert_recording(
+        &self,
+        r: &RecordingRow,
+        validation: &serde_json::Value,
+    ) -> Result<bool> {
         if self.recording(&r.id).await?.is_some() {
             return Ok(false);
         }
@@ -217,12 +262,19 @@ impl Store {
     }
 
     pub async fn job(&self, id: &str) -> Result<Option<JobRow>> {
-        let r = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1")).bind(id).fetch_optional(&self.pool).await?;
+        let r = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1"))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
         r.as_ref().map(job).transpose()
     }
 
     pub async fn jobs(&self) -> Result<Vec<JobRow>> {
-        let rows = sqlx::query(&format!("SELECT {JOB_COLS} FROM jobs ORDER BY created_at DESC, id LIMIT 200")).fetch_all(&self.pool).await?;
+        let rows = sqlx::query(&format!(
+            "SELECT {JOB_COLS} FROM jobs ORDER BY created_at DESC, id LIMIT 200"
+        ))
+        .fetch_all(&self.pool)
+        .await?;
         rows.iter().map(job).collect()
     }
 
@@ -235,7 +287,12 @@ impl Store {
     /// Claim the oldest queued job (atomically: only one worker wins it).
     pub async fn claim_job(&self) -> Result<Option<JobRow>> {
         loop {
-            let Some(r) = sqlx::query("SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id LIMIT 1").fetch_optional(&self.pool).await? else {
+            let Some(r) = sqlx::query(
+                "SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id LIMIT 1",
+            )
+            .fetch_optional(&self.pool)
+            .await?
+            else {
                 return Ok(None);
             };
             let id: String = r.try_get("id")?;
@@ -247,11 +304,23 @@ impl Store {
     }
 
     pub async fn job_progress(&self, id: &str, progress: f64, stage: &str) -> Result<()> {
-        sqlx::query("UPDATE jobs SET progress = $1, stage = $2, updated_at = $3 WHERE id = $4").bind(progress).bind(stage).bind(now()).bind(id).execute(&self.pool).await?;
+        sqlx::query("UPDATE jobs SET progress = $1, stage = $2, updated_at = $3 WHERE id = $4")
+            .bind(progress)
+            .bind(stage)
+            .bind(now())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
-    pub async fn finish_job(&self, id: &str, status: &str, result: &serde_json::Value, error: Option<&str>) -> Result<()> {
+    pub async fn finish_job(
+        &self,
+        id: &str,
+        status: &str,
+        result: &serde_json::Value,
+        error: Option<&str>,
+    ) -> Result<()> {
         sqlx::query("UPDATE jobs SET status = $1, progress = 1, stage = $2, result = $3, error = $4, updated_at = $5 WHERE id = $6")
             .bind(status)
             .bind(status)
@@ -266,12 +335,25 @@ impl Store {
     }
 
     /// Store one analysis document with its findings; returns its id.
-    pub async fn insert_analysis(&self, job_id: &str, robot: &str, kind: &str, doc: &serde_json::Value, tables: &serde_json::Value) -> Result<String> {
+    pub async fn insert_analysis(
+        &self,
+        job_id: &str,
+        robot: &str,
+        kind: &str,
+        doc: &serde_json::Value,
+        tables: &serde_json::Value,
+    ) -> Result<String> {
         let id = format!("{job_id}-{robot}-{kind}");
         let t = now();
         let mut tx = self.pool.begin().await?;
-        sqlx::query("DELETE FROM findings WHERE analysis_id = $1").bind(&id).execute(&mut *tx).await?;
-        sqlx::query("DELETE FROM analyses WHERE id = $1").bind(&id).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM findings WHERE analysis_id = $1")
+            .bind(&id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM analyses WHERE id = $1")
+            .bind(&id)
+            .execute(&mut *tx)
+            .await?;
         sqlx::query("INSERT INTO analyses (id, job_id, robot, kind, document, tables, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7)")
             .bind(&id)
             .bind(job_id)
@@ -303,11 +385,22 @@ impl Store {
     }
 
     /// The newest analysis document of each (robot, kind), with its tables.
-    pub async fn latest_analyses(&self) -> Result<Vec<(String, String, serde_json::Value, serde_json::Value)>> {
+    pub async fn latest_analyses(
+        &self,
+    ) -> Result<Vec<(String, String, serde_json::Value, serde_json::Value)>> {
         let rows = sqlx::query("SELECT a.robot, a.kind, a.document, a.tables FROM analyses a WHERE a.created_at = (SELECT MAX(b.created_at) FROM analyses b WHERE b.robot = a.robot AND b.kind = a.kind) ORDER BY a.robot, a.kind")
             .fetch_all(&self.pool)
             .await?;
-        rows.iter().map(|r| Ok((r.try_get("robot")?, r.try_get("kind")?, json(&r.try_get::<String, _>("document")?), json(&r.try_get::<String, _>("tables")?)))).collect()
+        rows.iter()
+            .map(|r| {
+                Ok((
+                    r.try_get("robot")?,
+                    r.try_get("kind")?,
+                    json(&r.try_get::<String, _>("document")?),
+                    json(&r.try_get::<String, _>("tables")?),
+                ))
+            })
+            .collect()
     }
 
     /// Findings of the newest analysis of each (robot, kind), optionally one robot's.
@@ -315,8 +408,19 @@ impl Store {
         let sql = "SELECT f.robot, f.kind, f.effect, f.parameters, f.ci95, f.gain_pct, f.cause, f.evidence, f.job_id, f.created_at FROM findings f JOIN analyses a ON a.id = f.analysis_id \
                    WHERE a.created_at = (SELECT MAX(b.created_at) FROM analyses b WHERE b.robot = a.robot AND b.kind = a.kind)";
         let rows = match robot {
-            Some(r) => sqlx::query(&format!("{sql} AND f.robot = $1 ORDER BY f.robot, f.kind, f.effect")).bind(r).fetch_all(&self.pool).await?,
-            None => sqlx::query(&format!("{sql} ORDER BY f.robot, f.kind, f.effect")).fetch_all(&self.pool).await?,
+            Some(r) => {
+                sqlx::query(&format!(
+                    "{sql} AND f.robot = $1 ORDER BY f.robot, f.kind, f.effect"
+                ))
+                .bind(r)
+                .fetch_all(&self.pool)
+                .await?
+            }
+            None => {
+                sqlx::query(&format!("{sql} ORDER BY f.robot, f.kind, f.effect"))
+                    .fetch_all(&self.pool)
+                    .await?
+            }
         };
         rows.iter()
             .map(|r| {
@@ -331,7 +435,12 @@ impl Store {
     }
 
     /// The version of `name` in force at `at` (canonical time text), or the newest.
-    pub async fn constant_at(&self, robot: &str, name: &str, at: Option<&str>) -> Result<Option<ConstantRow>> {
+    pub async fn constant_at(
+        &self,
+        robot: &str,
+        name: &str,
+        at: Option<&str>,
+    ) -> Result<Option<ConstantRow>> {
         let r = match at {
             Some(at) => sqlx::query(&format!("SELECT {CONSTANT_COLS} FROM constant_versions WHERE robot = $1 AND name = $2 AND valid_from <= $3 ORDER BY version DESC LIMIT 1")).bind(robot).bind(name).bind(at).fetch_optional(&self.pool).await?,
             None => sqlx::query(&format!("SELECT {CONSTANT_COLS} FROM constant_versions WHERE robot = $1 AND name = $2 ORDER BY version DESC LIMIT 1")).bind(robot).bind(name).fetch_optional(&self.pool).await?,
@@ -369,11 +478,19 @@ impl Store {
 
     /// Record a re-estimate; write a new version only when it moved beyond the interval of
     /// the version in force (or there is none). Returns the new version, if any.
-    pub async fn offer_constant(&self, robot: &str, c: &Constant, provenance: &serde_json::Value, job_id: &str) -> Result<Option<i64>> {
+    pub async fn offer_constant(
+        &self,
+        robot: &str,
+        c: &Constant,
+        provenance: &serde_json::Value,
+        job_id: &str,
+    ) -> Result<Option<i64>> {
         let (name, value, ci95, valid_for) = (c.name.as_str(), c.value, c.ci95, &c.valid_for);
         let t = now();
         let current = self.constant_at(robot, name, None).await?;
-        let moved = current.as_ref().is_none_or(|c| value < c.ci95[0] || value > c.ci95[1]);
+        let moved = current
+            .as_ref()
+            .is_none_or(|c| value < c.ci95[0] || value > c.ci95[1]);
         let new_version = moved.then(|| current.as_ref().map_or(1, |c| c.version + 1));
         let mut tx = self.pool.begin().await?;
         if let Some(v) = new_version {
@@ -391,7 +508,12 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
-        sqlx::query("DELETE FROM drift WHERE robot = $1 AND name = $2 AND job_id = $3").bind(robot).bind(name).bind(job_id).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM drift WHERE robot = $1 AND name = $2 AND job_id = $3")
+            .bind(robot)
+            .bind(name)
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
         sqlx::query("INSERT INTO drift (robot, name, job_id, previous_version, previous_value, new_value, new_ci95_low, new_ci95_high, moved, new_version, at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)")
             .bind(robot)
             .bind(name)
@@ -412,7 +534,9 @@ impl Store {
     }
 
     pub async fn robots(&self) -> Result<Vec<String>> {
-        let rows = sqlx::query("SELECT DISTINCT robot FROM recordings ORDER BY robot").fetch_all(&self.pool).await?;
+        let rows = sqlx::query("SELECT DISTINCT robot FROM recordings ORDER BY robot")
+            .fetch_all(&self.pool)
+            .await?;
         rows.iter().map(|r| Ok(r.try_get("robot")?)).collect()
     }
 }
