@@ -62,6 +62,8 @@ mod tests {
         let src = include_str!("http.rs");
         let start = src.find("pub fn router(").expect("router()");
         let body = &src[start..start + src[start..].find("\n}\n").expect("end of router()")];
+        // Whatever rustfmt does to the layout.
+        let body: String = body.chars().filter(|c| !c.is_whitespace()).collect();
         let mut out = Vec::new();
         for part in body.split(".route(\"").skip(1) {
             let (path, rest) = part.split_once('"').expect("quoted path");
