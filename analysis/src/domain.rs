@@ -904,7 +904,7 @@ mod tests {
             .map(|e| {
                 (
                     e.name.to_string(),
-                    e.params.iter().map(|k| k.to_string()).collect(),
+                    e.params.iter().map(|k| k.key.to_string()).collect(),
                 )
             })
             .collect();

@@ -225,11 +225,7 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
     // Messages are replayed in log-time order; the whole recording is held in memory.
     let mut messages: Vec<(u64, Frame)> = Vec::new();
     let contents = read_file(&args.file, |m| {
-        let stamp = if m.publish_time_ns != 0 {
-            m.publish_time_ns
-        } else {
-            m.log_time_ns
-        };
+        let stamp = m.stamp_ns();
         messages.push((
             m.log_time_ns,
             Frame::Message {

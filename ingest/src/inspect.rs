@@ -9,7 +9,8 @@ use serde::Serialize;
 use crate::msgs::{self, Imu, LaserScan, Odometry, PoseStamped, RosMessage, StringMsg};
 use crate::read::{self, Contents, RawMessage, ReadReport};
 use crate::trial::{
-    topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME,
+    pair_segments, topics, within, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT,
+    METADATA_NAME,
 };
 use crate::Result;
 
@@ -147,11 +148,7 @@ impl Validator {
             });
         s.count += 1;
         s.bytes += m.data.len() as u64;
-        let time_ns = if m.publish_time_ns != 0 {
-            m.publish_time_ns
-        } else {
-            m.log_time_ns
-        };
+        let time_ns = m.stamp_ns();
         s.first_stamp_ns = s.first_stamp_ns.min(time_ns);
         s.last_stamp_ns = s.last_stamp_ns.max(time_ns);
         match m.channel.type_name.as_str() {
@@ -517,123 +514,68 @@ fn finish(
             ));
         }
     }
-    // Segments.
-    v.events.sort_by_key(|(t, _)| *t);
+    // Segments: paired once (`trial::pair_segments`), as every extractor pairs them.
     v.ground_truth_ns.sort_unstable();
     v.scan_ns.sort_unstable();
-    let mut segments: Vec<SegmentSummary> = Vec::new();
-    let mut open: Option<usize> = None;
-    for (t, e) in &v.events {
-        match e {
-            TrialEvent::SegmentStart {
-                segment,
-                direction,
-                commanded_m,
-                compensation_pct,
-                path,
-                side_m,
-                extra,
-            } => {
-                if let Some(i) = open {
-                    out.push(finding(
-                        Severity::Error,
-                        Some(topics::EVENTS),
-                        Some("event"),
-                        format!(
-                            "segment {} starts before segment {} ended",
-                            segment, segments[i].segment
-                        ),
-                    ));
-                }
-                let mut fields = extra.clone();
-                let mut put = |k: &str, val: Option<serde_json::Value>| {
-                    if let Some(val) = val {
-                        fields.insert(k.to_string(), val);
-                    }
-                };
-                put("direction", direction.map(|d| serde_json::json!(d)));
-                put("commanded_m", commanded_m.map(|d| serde_json::json!(d)));
-                put(
-                    "compensation_pct",
-                    compensation_pct.map(|d| serde_json::json!(d)),
-                );
-                put("path", path.map(|d| serde_json::json!(d)));
-                put("side_m", side_m.map(|d| serde_json::json!(d)));
-                for key in rules
-                    .map(|r| r.segment_fields.as_slice())
-                    .unwrap_or_default()
-                {
-                    if !fields.contains_key(*key) {
-                        out.push(finding(
-                            Severity::Error,
-                            Some(topics::EVENTS),
-                            Some(key),
-                            format!("segment {segment}: {kind_name} trials need `{key}`"),
-                        ));
-                    }
-                }
-                segments.push(SegmentSummary {
-                    segment: *segment,
-                    start_ns: *t,
-                    end_ns: None,
-                    ground_truth_poses: 0,
-                    scans: 0,
-                    fields,
-                });
-                open = Some(segments.len() - 1);
-            }
-            TrialEvent::SegmentEnd { segment } => match open {
-                Some(i) if segments[i].segment == *segment => {
-                    segments[i].end_ns = Some(*t);
-                    open = None;
-                }
-                _ => out.push(finding(
-                    Severity::Error,
-                    Some(topics::EVENTS),
-                    Some("segment"),
-                    format!("segment_end for segment {segment}, which is not open"),
-                )),
-            },
-        }
+    let (paired, problems) = pair_segments(&mut v.events);
+    for p in problems {
+        out.push(finding(
+            Severity::Error,
+            Some(topics::EVENTS),
+            Some(p.field),
+            p.message,
+        ));
     }
-    let in_range = |stamps: &[u64], a: u64, b: u64| {
-        let lo = stamps.partition_point(|&s| s < a);
-        let hi = stamps.partition_point(|&s| s <= b);
-        hi - lo
-    };
-    for s in &mut segments {
-        let Some(end) = s.end_ns else {
-            out.push(finding(
-                Severity::Error,
-                Some(topics::EVENTS),
-                Some("segment"),
-                format!("segment {} never ends", s.segment),
-            ));
-            continue;
-        };
-        s.ground_truth_poses = in_range(&v.ground_truth_ns, s.start_ns, end);
-        s.scans = in_range(&v.scan_ns, s.start_ns, end);
-        if let Some(want) = rules.and_then(|r| r.ground_truth_per_segment) {
-            if s.ground_truth_poses != want {
+    let mut segments: Vec<SegmentSummary> = Vec::new();
+    for seg in &paired {
+        let fields = seg.start.fields();
+        for key in rules
+            .map(|r| r.segment_fields.as_slice())
+            .unwrap_or_default()
+        {
+            if !fields.contains_key(*key) {
                 out.push(finding(
                     Severity::Error,
-                    Some(topics::GROUND_TRUTH),
-                    None,
-                    format!(
-                        "segment {}: {} ground-truth poses, {kind_name} trials need {want}",
-                        s.segment, s.ground_truth_poses
-                    ),
+                    Some(topics::EVENTS),
+                    Some(key),
+                    format!("segment {}: {kind_name} trials need `{key}`", seg.segment),
                 ));
             }
         }
-        if rules.is_some_and(|r| r.warn_segments_without_scans) && s.scans == 0 {
-            out.push(finding(
-                Severity::Warning,
-                Some(topics::SCAN),
-                None,
-                format!("segment {}: no scans inside the segment", s.segment),
-            ));
+        let mut s = SegmentSummary {
+            segment: seg.segment,
+            start_ns: seg.start_ns,
+            end_ns: seg.end_ns,
+            ground_truth_poses: 0,
+            scans: 0,
+            fields,
+        };
+        if let Some((a, b)) = seg.range_ns() {
+            s.ground_truth_poses = within(&v.ground_truth_ns, |t| *t, a, b).len();
+            s.scans = within(&v.scan_ns, |t| *t, a, b).len();
+            if let Some(want) = rules.and_then(|r| r.ground_truth_per_segment) {
+                if s.ground_truth_poses != want {
+                    out.push(finding(
+                        Severity::Error,
+                        Some(topics::GROUND_TRUTH),
+                        None,
+                        format!(
+                            "segment {}: {} ground-truth poses, {kind_name} trials need {want}",
+                            s.segment, s.ground_truth_poses
+                        ),
+                    ));
+                }
+            }
+            if rules.is_some_and(|r| r.warn_segments_without_scans) && s.scans == 0 {
+                out.push(finding(
+                    Severity::Warning,
+                    Some(topics::SCAN),
+                    None,
+                    format!("segment {}: no scans inside the segment", s.segment),
+                ));
+            }
         }
+        segments.push(s);
     }
     for ((sev, topic, field), t) in &v.problems {
         let severity = if *sev == Severity2::Error {

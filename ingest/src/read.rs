@@ -46,6 +46,18 @@ pub struct RawMessage<'a> {
     pub data: &'a [u8],
 }
 
+impl RawMessage<'_> {
+    /// The one "stamp of a message" rule for raw messages: acquisition time = MCAP publish
+    /// time, or log time when a writer left publish time at 0.
+    pub fn stamp_ns(&self) -> u64 {
+        if self.publish_time_ns != 0 {
+            self.publish_time_ns
+        } else {
+            self.log_time_ns
+        }
+    }
+}
+
 /// An attachment, copied out of the file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AttachmentData {

@@ -312,12 +312,123 @@ impl TrialEvent {
             }
         }
     }
+    /// The fields of a `segment_start` (typed ones and extras alike) by key; empty for an end.
+    pub fn fields(&self) -> BTreeMap<String, serde_json::Value> {
+        let TrialEvent::SegmentStart {
+            direction,
+            commanded_m,
+            compensation_pct,
+            path,
+            side_m,
+            extra,
+            ..
+        } = self
+        else {
+            return BTreeMap::new();
+        };
+        let mut fields = extra.clone();
+        let mut put = |k: &str, v: Option<serde_json::Value>| {
+            if let Some(v) = v {
+                fields.insert(k.to_string(), v);
+            }
+        };
+        put("direction", direction.map(|d| serde_json::json!(d)));
+        put("commanded_m", commanded_m.map(|d| serde_json::json!(d)));
+        put(
+            "compensation_pct",
+            compensation_pct.map(|d| serde_json::json!(d)),
+        );
+        put("path", path.map(|d| serde_json::json!(d)));
+        put("side_m", side_m.map(|d| serde_json::json!(d)));
+        fields
+    }
+
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("event serialises")
     }
     pub fn from_json(s: &str) -> Result<Self> {
         serde_json::from_str(s).map_err(|e| IngestError::Event(format!("`{s}`: {e}")))
     }
+}
+
+/// A segment as `/trial/events` declares it: where it starts and ends (message stamps) and the
+/// `segment_start` event with its fields. `end_ns` is `None` for a segment that never ends.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    pub segment: u32,
+    pub start_ns: u64,
+    pub end_ns: Option<u64>,
+    pub start: TrialEvent,
+}
+
+impl Segment {
+    /// The closed range `[start_ns, end_ns]`, for a segment that ended.
+    pub fn range_ns(&self) -> Option<(u64, u64)> {
+        self.end_ns.map(|e| (self.start_ns, e))
+    }
+}
+
+/// A problem with the events, with the field of the event it is about (`segment`, `event`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentProblem {
+    pub field: &'static str,
+    pub message: String,
+}
+
+/// Pair `segment_start` and `segment_end` events (sorted here by stamp) into segments, with one
+/// set of checks for every reader: a start while another segment is open, an end that matches
+/// no open segment, a segment that never ends. Every start gives a segment, in order.
+pub fn pair_segments(events: &mut [(u64, TrialEvent)]) -> (Vec<Segment>, Vec<SegmentProblem>) {
+    events.sort_by_key(|(t, _)| *t);
+    let mut segments: Vec<Segment> = Vec::new();
+    let mut problems = Vec::new();
+    let mut open: Option<usize> = None;
+    for (t, e) in events.iter() {
+        match e {
+            TrialEvent::SegmentStart { segment, .. } => {
+                if let Some(i) = open {
+                    problems.push(SegmentProblem {
+                        field: "event",
+                        message: format!(
+                            "segment {} starts before segment {} ended",
+                            segment, segments[i].segment
+                        ),
+                    });
+                }
+                segments.push(Segment {
+                    segment: *segment,
+                    start_ns: *t,
+                    end_ns: None,
+                    start: e.clone(),
+                });
+                open = Some(segments.len() - 1);
+            }
+            TrialEvent::SegmentEnd { segment } => match open {
+                Some(i) if segments[i].segment == *segment => {
+                    segments[i].end_ns = Some(*t);
+                    open = None;
+                }
+                _ => problems.push(SegmentProblem {
+                    field: "segment",
+                    message: format!("segment_end for segment {segment}, which is not open"),
+                }),
+            },
+        }
+    }
+    for s in segments.iter().filter(|s| s.end_ns.is_none()) {
+        problems.push(SegmentProblem {
+            field: "segment",
+            message: format!("segment {} never ends", s.segment),
+        });
+    }
+    (segments, problems)
+}
+
+/// The items of `sorted` (ascending by `stamp_ns`) stamped inside `[a, b]`.
+pub fn within<T>(sorted: &[T], stamp_ns: impl Fn(&T) -> u64, a: u64, b: u64) -> &[T] {
+    let lo = sorted.partition_point(|x| stamp_ns(x) < a);
+    let hi = sorted.partition_point(|x| stamp_ns(x) <= b);
+    &sorted[lo..hi.max(lo)]
 }
 
 #[cfg(test)]
@@ -397,5 +508,41 @@ mod tests {
             br#"{"frame": "map", "walls": [{"id": "w", "a": [1, 1], "b": [1, 1]}]}"#
         )
         .is_err());
+    }
+
+    #[test]
+    fn segments_pair_once_with_every_problem_named() {
+        let start = |n| TrialEvent::start(n);
+        let end = |n| TrialEvent::SegmentEnd { segment: n };
+        let mut ev = vec![
+            (50, end(2)),
+            (10, start(1)),
+            (20, end(1)),
+            (30, start(2)),
+            (40, start(3)),
+            (60, end(9)),
+        ];
+        let (segs, problems) = pair_segments(&mut ev);
+        let got: Vec<(u32, u64, Option<u64>)> = segs
+            .iter()
+            .map(|s| (s.segment, s.start_ns, s.end_ns))
+            .collect();
+        assert_eq!(got, [(1, 10, Some(20)), (2, 30, None), (3, 40, None)]);
+        let msgs: Vec<&str> = problems.iter().map(|p| p.message.as_str()).collect();
+        assert_eq!(
+            msgs,
+            [
+                "segment 3 starts before segment 2 ended",
+                "segment_end for segment 2, which is not open",
+                "segment_end for segment 9, which is not open",
+                "segment 2 never ends",
+                "segment 3 never ends"
+            ]
+        );
+        assert_eq!(problems[0].field, "event");
+        let stamps = [5u64, 10, 15, 20, 25];
+        assert_eq!(within(&stamps, |s| *s, 10, 20), &[10, 15, 20]);
+        assert!(within(&stamps, |s| *s, 21, 22).is_empty());
+        assert!(within(&stamps, |s| *s, 30, 10).is_empty());
     }
 }

@@ -6,7 +6,8 @@ use std::path::Path;
 use fieldcal_ingest::msgs::{LaserScan, PoseStamped, RosMessage, StringMsg, TfMessage};
 use fieldcal_ingest::read::read_file;
 use fieldcal_ingest::trial::{
-    topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME,
+    pair_segments, topics, within, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT,
+    METADATA_NAME,
 };
 use nalgebra::{Isometry2, Point2, Vector2};
 use rayon::prelude::*;
@@ -68,11 +69,7 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
     let mut skipped = Vec::new();
     let mut decoded = 0u64;
     let contents = read_file(path, |m| {
-        let t = if m.publish_time_ns != 0 {
-            m.publish_time_ns
-        } else {
-            m.log_time_ns
-        };
+        let t = m.stamp_ns();
         let topic = m.channel.topic.as_str();
         let r = match topic {
             topics::SCAN => LaserScan::from_cdr(m.data, topic).map(|s| {
@@ -126,7 +123,6 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
         .unwrap_or_else(Isometry2::identity);
     scans.sort_by_key(|s| s.stamp_ns);
     poses.sort_by_key(|p| p.0);
-    events.sort_by_key(|e| e.0);
     let powered_at_ns = md
         .laser_powered_at
         .map(|t| {
@@ -136,62 +132,42 @@ pub fn load(path: &Path) -> Result<LaserTrial> {
         })
         .or(scans.first().map(|s| s.stamp_ns))
         .unwrap_or(0);
+    let (paired, problems) = pair_segments(&mut events);
+    skipped.extend(problems.into_iter().map(|p| p.message));
     let mut segments = Vec::new();
-    let mut open: Option<(u64, u32, String, String)> = None;
-    for (t, e) in &events {
-        match e {
-            TrialEvent::SegmentStart { segment, extra, .. } => {
-                let label = extra
-                    .get("pose")
-                    .and_then(|v| v.as_str())
-                    .map(str::to_string)
-                    .unwrap_or_else(|| format!("segment{segment}"));
-                let protocol = extra
-                    .get("protocol")
-                    .and_then(|v| v.as_str())
-                    .unwrap_or("")
-                    .to_string();
-                open = Some((*t, *segment, label, protocol));
-            }
-            TrialEvent::SegmentEnd { segment } => {
-                let Some((t0, s, label, protocol)) = open.take().filter(|o| o.1 == *segment) else {
-                    skipped.push(format!("segment_end {segment} without its start"));
-                    continue;
-                };
-                let in_seg: Vec<&(u64, PoseStamped)> = poses
-                    .iter()
-                    .filter(|(ps, _)| *ps >= t0 && *ps <= *t)
-                    .collect();
-                if in_seg.len() != 1 {
-                    skipped.push(format!(
-                        "segment {s} ({label}): {} reference poses, need 1",
-                        in_seg.len()
-                    ));
-                    continue;
-                }
-                let p = &in_seg[0].1.pose;
-                let map_from_base = Isometry2::new(
-                    Vector2::new(p.position.x, p.position.y),
-                    p.orientation.yaw_rad(),
-                );
-                let seg_scans: Vec<ScanRec> = scans
-                    .iter()
-                    .filter(|x| x.stamp_ns >= t0 && x.stamp_ns <= *t)
-                    .cloned()
-                    .collect();
-                if seg_scans.is_empty() {
-                    skipped.push(format!("segment {s} ({label}): no scans"));
-                    continue;
-                }
-                segments.push(SegmentRec {
-                    segment: s,
-                    label,
-                    protocol,
-                    map_from_base,
-                    scans: seg_scans,
-                });
-            }
+    for seg in &paired {
+        let Some((t0, t1)) = seg.range_ns() else {
+            continue;
+        };
+        let (s, fields) = (seg.segment, seg.start.fields());
+        let text = |k: &str| fields.get(k).and_then(|v| v.as_str()).map(str::to_string);
+        let label = text("pose").unwrap_or_else(|| format!("segment{s}"));
+        let protocol = text("protocol").unwrap_or_default();
+        let in_seg = within(&poses, |p| p.0, t0, t1);
+        if in_seg.len() != 1 {
+            skipped.push(format!(
+                "segment {s} ({label}): {} reference poses, need 1",
+                in_seg.len()
+            ));
+            continue;
         }
+        let p = &in_seg[0].1.pose;
+        let map_from_base = Isometry2::new(
+            Vector2::new(p.position.x, p.position.y),
+            p.orientation.yaw_rad(),
+        );
+        let seg_scans: Vec<ScanRec> = within(&scans, |x| x.stamp_ns, t0, t1).to_vec();
+        if seg_scans.is_empty() {
+            skipped.push(format!("segment {s} ({label}): no scans"));
+            continue;
+        }
+        segments.push(SegmentRec {
+            segment: s,
+            label,
+            protocol,
+            map_from_base,
+            scans: seg_scans,
+        });
     }
     if segments.is_empty() {
         return Err(bad(

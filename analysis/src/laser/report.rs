@@ -7,7 +7,7 @@ use polars::prelude::*;
 
 use super::estimate::{self, WallFit};
 use super::extract::{BeamTable, LaserTrial};
-use super::model::{self, LaserProblem};
+use super::model::LaserProblem;
 use super::*;
 use crate::discovery::{self, Discovery};
 use crate::domain::NamedTable;
@@ -40,7 +40,7 @@ pub(super) fn assemble(
         recordings,
         "nominal scanner: ranges ray-cast from the recorded reference pose and nominal mounting",
         d,
-        model::cause,
+        crate::sim::effects::cause,
         "poses",
     );
     // Compensations, all judged on held-out poses.

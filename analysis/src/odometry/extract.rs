@@ -8,7 +8,7 @@ use std::path::Path;
 use fieldcal_ingest::msgs::{Imu, Odometry, PoseStamped, RosMessage, StringMsg};
 use fieldcal_ingest::read::read_file;
 use fieldcal_ingest::trial::{
-    topics, Direction, PathType, TrialEvent, TrialMetadata, METADATA_NAME,
+    pair_segments, topics, within, Direction, PathType, TrialEvent, TrialMetadata, METADATA_NAME,
 };
 
 use crate::{AnalysisError, Result};
@@ -76,11 +76,7 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
     let mut imu: Vec<(u64, f64)> = Vec::new();
     let mut skipped = Vec::new();
     let contents = read_file(path, |m| {
-        let t = if m.publish_time_ns != 0 {
-            m.publish_time_ns
-        } else {
-            m.log_time_ns
-        };
+        let t = m.stamp_ns();
         let topic = m.channel.topic.as_str();
         let r =
             match topic {
@@ -106,162 +102,146 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
     if md.kind.as_str() != super::KIND {
         return Err(bad(format!("is a {} trial, not {}", md.kind, super::KIND)));
     }
-    events.sort_by_key(|e| e.0);
     gt.sort_by_key(|g| g.0);
     odom.sort_by_key(|o| o.0);
     imu.sort_by_key(|i| i.0);
     let mut runs = Vec::new();
-    let mut open: Option<(u64, TrialEvent)> = None;
-    for (t, e) in events {
-        match &e {
-            TrialEvent::SegmentStart { .. } => open = Some((t, e)),
-            TrialEvent::SegmentEnd { segment } => {
-                let Some((
-                    t0,
-                    TrialEvent::SegmentStart {
-                        segment: s,
-                        direction,
-                        commanded_m,
-                        compensation_pct,
-                        path: p,
-                        ..
-                    },
-                )) = open.take()
-                else {
-                    skipped.push(format!("segment_end {segment} without its start"));
-                    continue;
-                };
-                if s != *segment {
-                    skipped.push(format!("segment {s} ends as {segment}"));
-                    continue;
-                }
-                let (Some(direction), Some(commanded_m)) = (direction, commanded_m) else {
-                    skipped.push(format!("segment {s}: no direction or commanded_m"));
-                    continue;
-                };
-                let poses: Vec<&PoseStamped> = gt
-                    .iter()
-                    .filter(|(ts, _)| *ts >= t0 && *ts <= t)
-                    .map(|(_, p)| p)
-                    .collect();
-                if poses.len() != 2 {
-                    skipped.push(format!(
-                        "segment {s}: {} reference poses, need 2",
-                        poses.len()
-                    ));
-                    continue;
-                }
-                let pose2 = |p: &PoseStamped| Pose2 {
-                    x_m: p.pose.position.x,
-                    y_m: p.pose.position.y,
-                    yaw_rad: p.pose.orientation.yaw_rad(),
-                };
-                let (a, b) = (pose2(poses[0]), pose2(poses[1]));
-                let lo = odom.partition_point(|(ts, _)| *ts < t0);
-                let hi = odom.partition_point(|(ts, _)| *ts <= t);
-                let seg_odom = &odom[lo..hi];
-                if seg_odom.len() < 3 {
-                    skipped.push(format!("segment {s}: {} odometry messages", seg_odom.len()));
-                    continue;
-                }
-                // Steps between consecutive odometry samples; gyro = mean imu rate in the step
-                // (odometry's own angular rate when there is no /imu).
-                let mut steps = Vec::with_capacity(seg_odom.len());
-                let (mut rest_sum, mut rest_n, mut moving_s, mut odo_m) = (0.0, 0usize, 0.0, 0.0);
-                let mut ii = imu.partition_point(|(ts, _)| *ts <= seg_odom[0].0);
-                for w in seg_odom.windows(2) {
-                    let (ta, oa) = (&w[0].0, &w[0].1);
-                    let (tb, ob) = (&w[1].0, &w[1].1);
-                    let dt = (*tb - *ta) as f64 * 1e-9;
-                    let (dx, dy) = (
-                        ob.pose.pose.position.x - oa.pose.pose.position.x,
-                        ob.pose.pose.position.y - oa.pose.pose.position.y,
-                    );
-                    let ds = (dx * dx + dy * dy).sqrt();
-                    let (mut sum, mut n) = (0.0, 0);
-                    while ii < imu.len() && imu[ii].0 <= *tb {
-                        sum += imu[ii].1;
-                        n += 1;
-                        ii += 1;
-                    }
-                    let g = if n > 0 {
-                        sum / n as f64
-                    } else {
-                        ob.twist.twist.angular.z
-                    };
-                    if ds < 1e-9 && ob.twist.twist.linear.x.abs() < 1e-9 {
-                        rest_sum += g;
-                        rest_n += 1;
-                    } else {
-                        moving_s += dt;
-                    }
-                    odo_m += ds;
-                    steps.push(OdoStep {
-                        ds_m: ds,
-                        gyro_rad_per_s: g,
-                        dt_s: dt,
-                    });
-                }
-                let gyro_change: f64 = steps.iter().map(|s| s.gyro_rad_per_s * s.dt_s).sum();
-                let odo_change = wrap(
-                    seg_odom
-                        .last()
-                        .expect("≥ 3")
-                        .1
-                        .pose
-                        .pose
-                        .orientation
-                        .yaw_rad()
-                        - seg_odom[0].1.pose.pose.orientation.yaw_rad(),
-                );
-                let sign = if direction == Direction::Forward {
-                    1.0
-                } else {
-                    -1.0
-                };
-                let (c, sn) = (a.yaw_rad.cos(), a.yaw_rad.sin());
-                let (dx, dy) = (b.x_m - a.x_m, b.y_m - a.y_m);
-                let along = c * dx + sn * dy;
-                let lateral = -sn * dx + c * dy;
-                let path = p.unwrap_or(PathType::Straight);
-                let along_error = if path == PathType::Straight {
-                    sign * along - commanded_m
-                } else {
-                    along
-                };
-                runs.push(Run {
-                    trial,
-                    segment: s,
-                    direction,
-                    path,
-                    commanded_m,
-                    compensation_pct: compensation_pct.unwrap_or(0.0),
-                    true_start: a,
-                    true_end: b,
-                    odometric_m: odo_m,
-                    true_along_m: along,
-                    true_lateral_m: lateral,
-                    along_error_m: along_error,
-                    lateral_error_m: lateral,
-                    true_heading_change_deg: wrap(b.yaw_rad - a.yaw_rad).to_degrees(),
-                    gyro_heading_change_deg: gyro_change.to_degrees(),
-                    odometry_heading_change_deg: odo_change.to_degrees(),
-                    moving_s,
-                    mean_speed_mps: if moving_s > 0.0 {
-                        odo_m / moving_s
-                    } else {
-                        0.0
-                    },
-                    rest_gyro_deg_per_s: if rest_n > 0 {
-                        (rest_sum / rest_n as f64).to_degrees()
-                    } else {
-                        f64::NAN
-                    },
-                    rest_samples: rest_n,
-                    steps,
-                });
-            }
+    let (paired, problems) = pair_segments(&mut events);
+    skipped.extend(problems.into_iter().map(|p| p.message));
+    for seg in paired {
+        let Some((t0, t)) = seg.range_ns() else {
+            continue;
+        };
+        let s = seg.segment;
+        let TrialEvent::SegmentStart {
+            direction,
+            commanded_m,
+            compensation_pct,
+            path: p,
+            ..
+        } = seg.start
+        else {
+            continue;
+        };
+        let (Some(direction), Some(commanded_m)) = (direction, commanded_m) else {
+            skipped.push(format!("segment {s}: no direction or commanded_m"));
+            continue;
+        };
+        let poses: Vec<&PoseStamped> = within(&gt, |g| g.0, t0, t).iter().map(|(_, p)| p).collect();
+        if poses.len() != 2 {
+            skipped.push(format!(
+                "segment {s}: {} reference poses, need 2",
+                poses.len()
+            ));
+            continue;
         }
+        let pose2 = |p: &PoseStamped| Pose2 {
+            x_m: p.pose.position.x,
+            y_m: p.pose.position.y,
+            yaw_rad: p.pose.orientation.yaw_rad(),
+        };
+        let (a, b) = (pose2(poses[0]), pose2(poses[1]));
+        let seg_odom = within(&odom, |o| o.0, t0, t);
+        if seg_odom.len() < 3 {
+            skipped.push(format!("segment {s}: {} odometry messages", seg_odom.len()));
+            continue;
+        }
+        // Steps between consecutive odometry samples; gyro = mean imu rate in the step
+        // (odometry's own angular rate when there is no /imu).
+        let mut steps = Vec::with_capacity(seg_odom.len());
+        let (mut rest_sum, mut rest_n, mut moving_s, mut odo_m) = (0.0, 0usize, 0.0, 0.0);
+        let mut ii = imu.partition_point(|(ts, _)| *ts <= seg_odom[0].0);
+        for w in seg_odom.windows(2) {
+            let (ta, oa) = (&w[0].0, &w[0].1);
+            let (tb, ob) = (&w[1].0, &w[1].1);
+            let dt = (*tb - *ta) as f64 * 1e-9;
+            let (dx, dy) = (
+                ob.pose.pose.position.x - oa.pose.pose.position.x,
+                ob.pose.pose.position.y - oa.pose.pose.position.y,
+            );
+            let ds = (dx * dx + dy * dy).sqrt();
+            let (mut sum, mut n) = (0.0, 0);
+            while ii < imu.len() && imu[ii].0 <= *tb {
+                sum += imu[ii].1;
+                n += 1;
+                ii += 1;
+            }
+            let g = if n > 0 {
+                sum / n as f64
+            } else {
+                ob.twist.twist.angular.z
+            };
+            if ds < 1e-9 && ob.twist.twist.linear.x.abs() < 1e-9 {
+                rest_sum += g;
+                rest_n += 1;
+            } else {
+                moving_s += dt;
+            }
+            odo_m += ds;
+            steps.push(OdoStep {
+                ds_m: ds,
+                gyro_rad_per_s: g,
+                dt_s: dt,
+            });
+        }
+        let gyro_change: f64 = steps.iter().map(|s| s.gyro_rad_per_s * s.dt_s).sum();
+        let odo_change = wrap(
+            seg_odom
+                .last()
+                .expect("≥ 3")
+                .1
+                .pose
+                .pose
+                .orientation
+                .yaw_rad()
+                - seg_odom[0].1.pose.pose.orientation.yaw_rad(),
+        );
+        let sign = if direction == Direction::Forward {
+            1.0
+        } else {
+            -1.0
+        };
+        let (c, sn) = (a.yaw_rad.cos(), a.yaw_rad.sin());
+        let (dx, dy) = (b.x_m - a.x_m, b.y_m - a.y_m);
+        let along = c * dx + sn * dy;
+        let lateral = -sn * dx + c * dy;
+        let path = p.unwrap_or(PathType::Straight);
+        let along_error = if path == PathType::Straight {
+            sign * along - commanded_m
+        } else {
+            along
+        };
+        runs.push(Run {
+            trial,
+            segment: s,
+            direction,
+            path,
+            commanded_m,
+            compensation_pct: compensation_pct.unwrap_or(0.0),
+            true_start: a,
+            true_end: b,
+            odometric_m: odo_m,
+            true_along_m: along,
+            true_lateral_m: lateral,
+            along_error_m: along_error,
+            lateral_error_m: lateral,
+            true_heading_change_deg: wrap(b.yaw_rad - a.yaw_rad).to_degrees(),
+            gyro_heading_change_deg: gyro_change.to_degrees(),
+            odometry_heading_change_deg: odo_change.to_degrees(),
+            moving_s,
+            mean_speed_mps: if moving_s > 0.0 {
+                odo_m / moving_s
+            } else {
+                0.0
+            },
+            rest_gyro_deg_per_s: if rest_n > 0 {
+                (rest_sum / rest_n as f64).to_degrees()
+            } else {
+                f64::NAN
+            },
+            rest_samples: rest_n,
+            steps,
+        });
     }
     if runs.is_empty() {
         return Err(bad(

@@ -138,16 +138,21 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
                 .params
                 .iter()
                 .zip(&fit.se)
-                .filter(|(p, s)| !(s.is_finite() && **s > 0.0 && p.bounds.is_none_or(|(lo, hi)| **s < 0.1 * (hi - lo))))
+                .filter(|(p, s)| {
+                    !(s.is_finite()
+                        && **s > 0.0
+                        && p.bounds.is_none_or(|(lo, hi)| **s < 0.1 * (hi - lo)))
+                })
                 .map(|(p, _)| p.key.as_str())
                 .collect();
             (!bad.is_empty()).then(|| Unobservable {
                 effect: cands[c].name.clone(),
-                reason: match cands[c].name.as_str() {
-                    "gyro_scale" => "no run turns (straight runs only): a gyro scale error needs turns, e.g. UMBmark squares".into(),
-                    "direction_asymmetry" => "runs in one direction only".into(),
-                    _ => format!("{} not identifiable with these runs", bad.join(", ")),
-                },
+                reason: crate::sim::effects::spec(&cands[c].name)
+                    .and_then(|s| s.unobservable)
+                    .map_or_else(
+                        || format!("{} not identifiable with these runs", bad.join(", ")),
+                        str::to_string,
+                    ),
             })
         })
         .collect();
@@ -157,7 +162,7 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
         recordings,
         "odometry as reported: true motion = wheel distance along the gyro-integrated heading",
         &d,
-        model::cause,
+        crate::sim::effects::cause,
         "runs",
     );
     let validity = design(&problem.runs);

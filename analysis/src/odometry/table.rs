@@ -236,8 +236,7 @@ impl Problem for TableProblem {
         }
     }
     fn nests(&self, general: usize, special: usize) -> bool {
-        self.cands[general].name == "direction_asymmetry"
-            && self.cands[special].name == "distance_scale"
+        crate::sim::effects::nests(&self.cands[general].name, &self.cands[special].name)
     }
 }
 
@@ -534,7 +533,7 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
         recordings,
         "odometry as reported (no effect): true distance = odometric distance",
         &d,
-        model::cause,
+        crate::sim::effects::cause,
         "table rows",
     );
 

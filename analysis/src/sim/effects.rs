@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
 
+use crate::discovery::{Candidate, ParamSpec};
 use crate::{AnalysisError, Result};
 
 /// The domain names of the built-in catalogue (`Domain::name` of the laser and odometry
@@ -13,15 +14,187 @@ use crate::{AnalysisError, Result};
 pub const LASER: &str = "laser";
 pub const ODOMETRY: &str = "odometry";
 
-/// One catalogue entry.
+/// How the engine fits one parameter: where it starts, its step scale, and its physical
+/// bounds (a fit that needs more is not that effect).
 #[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Fit {
+    /// Bounded to `[lo, hi]`.
+    Bounded {
+        initial: f64,
+        scale: f64,
+        lo: f64,
+        hi: f64,
+    },
+    /// A time constant only observable inside the trial: bounded to `[lo, hi]` × the longest
+    /// time in the data (at least 60 s), starting at `initial` × it; each factor a fraction
+    /// (numerator, denominator).
+    TrialTime {
+        initial: (f64, f64),
+        lo: (f64, f64),
+        hi: (f64, f64),
+    },
+}
+
+/// One parameter of an effect. Invariant: the key names its unit (`_m`, `_pct`, `_deg`, …).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Param {
+    pub key: &'static str,
+    pub unit: &'static str,
+    pub fit: Fit,
+    /// Must be positive when given (a simulator input).
+    pub positive: bool,
+}
+
+const fn sym(key: &'static str, unit: &'static str, limit: f64, scale: f64) -> Param {
+    Param {
+        key,
+        unit,
+        fit: Fit::Bounded {
+            initial: 0.0,
+            scale,
+            lo: -limit,
+            hi: limit,
+        },
+        positive: false,
+    }
+}
+
+/// The terms every built-in effect writes into (zero = off): what the simulator injects and
+/// what the estimators fit are these same fields.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Terms {
+    pub laser: LaserEffects,
+    pub odometry: OdometryEffects,
+}
+
+impl Default for Terms {
+    fn default() -> Self {
+        Terms {
+            laser: LaserEffects {
+                warmup_time_constant_s: 1.0,
+                ..Default::default()
+            },
+            odometry: OdometryEffects::default(),
+        }
+    }
+}
+
+/// The values of one effect's parameters, by key, for a cause sentence.
+pub type Values<'a> = &'a dyn Fn(&str) -> f64;
+
+/// One catalogue entry: everything about an effect, in one place. The simulator and the
+/// estimators both apply it through `apply`; the report explains it through `cause`; the
+/// engine separates and nests it through `separate` and `nests_in`.
+#[derive(Clone, Copy)]
 pub struct EffectSpec {
     pub name: &'static str,
     /// The name of the domain whose model has this term.
     pub domain: &'static str,
-    pub params: &'static [&'static str],
+    pub params: &'static [Param],
     /// What the sensor reports, in words (the equation is in `docs/effects.md`).
     pub summary: &'static str,
+    /// Write the parameter values (in `params` order, catalogue units) into the terms.
+    pub apply: fn(&mut Terms, &[f64]),
+    /// A sentence a field engineer understands, from the fitted values.
+    pub cause: fn(Values<'_>) -> String,
+    /// The effect changes where beams go (the laser model must re-cast them).
+    pub geometric: bool,
+    /// More general effects this one is a special case of.
+    pub nests_in: &'static [&'static str],
+    /// What tells it apart from another effect: (other effect, design that separates them).
+    pub separate: &'static [(&'static str, &'static str)],
+    /// What tells it apart from any other effect (when no pair hint applies).
+    pub separate_any: Option<&'static str>,
+    /// Why a design cannot observe it, when its parameters are not identifiable.
+    pub unobservable: Option<&'static str>,
+}
+
+impl fmt::Debug for EffectSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("EffectSpec")
+            .field("name", &self.name)
+            .field("domain", &self.domain)
+            .field("params", &self.params)
+            .finish()
+    }
+}
+
+impl PartialEq for EffectSpec {
+    fn eq(&self, other: &Self) -> bool {
+        self.name == other.name && self.domain == other.domain
+    }
+}
+
+fn no_terms(_: &mut Terms, _: &[f64]) {}
+
+fn plain_cause(_: Values<'_>) -> String {
+    String::new()
+}
+
+impl EffectSpec {
+    /// An entry for a domain outside the built-in terms (its simulator reads the effect's
+    /// values itself): no terms, no sentence, no hints.
+    pub const fn basic(
+        name: &'static str,
+        domain: &'static str,
+        params: &'static [Param],
+        summary: &'static str,
+    ) -> Self {
+        EffectSpec {
+            name,
+            domain,
+            params,
+            summary,
+            apply: no_terms,
+            cause: plain_cause,
+            geometric: false,
+            nests_in: &[],
+            separate: &[],
+            separate_any: None,
+            unobservable: None,
+        }
+    }
+
+    /// The parameter keys, in order.
+    pub fn keys(&self) -> Vec<&'static str> {
+        self.params.iter().map(|p| p.key).collect()
+    }
+
+    /// The engine's candidate for this effect; `t_max_s` is the longest time in the data.
+    pub fn candidate(&self, t_max_s: f64) -> Candidate {
+        let t = t_max_s.max(60.0);
+        let params = self
+            .params
+            .iter()
+            .map(|p| match p.fit {
+                Fit::Bounded {
+                    initial,
+                    scale,
+                    lo,
+                    hi,
+                } => ParamSpec {
+                    key: p.key.into(),
+                    initial,
+                    scale,
+                    bounds: Some((lo, hi)),
+                },
+                Fit::TrialTime { initial, lo, hi } => {
+                    let f = |(num, den): (f64, f64)| num * t / den;
+                    ParamSpec::bounded(p.key, f(initial), f(lo), f(hi))
+                }
+            })
+            .collect();
+        Candidate {
+            name: self.name.into(),
+            params,
+        }
+    }
+}
+
+/// A parameter key as a `Param` with the unit its suffix names, bounded to ±1000 (for domains
+/// whose fits do not go through the engine's candidates).
+pub const fn param(key: &'static str, unit: &'static str) -> Param {
+    sym(key, unit, 1000.0, 1.0)
 }
 
 /// The catalogue, in the order of `docs/effects.md`.
@@ -29,88 +202,266 @@ pub const CATALOGUE: &[EffectSpec] = &[
     EffectSpec {
         name: "range_offset",
         domain: LASER,
-        params: &["offset_m"],
+        params: &[sym("offset_m", "m", 0.2, 0.1)],
         summary: "r = r_true + offset_m",
+        apply: |t, p| t.laser.range_offset_m = p[0],
+        cause: |v| format!("Every beam reads {:.1} mm {}: a constant range offset (zero-point calibration of the time of flight).", v("offset_m").abs() * 1e3, if v("offset_m") >= 0.0 { "long" } else { "short" }),
+        geometric: false,
+        nests_in: &[],
+        separate: &[
+            ("reference_pose_offset", "poses facing each wall of the box in turn (the 19-heading sweep): an offset box moves opposite walls in opposite directions, a range offset lengthens every beam"),
+            ("range_scale", "poses at clearly different distances: close to one wall and across the box from it"),
+            ("incidence_bias", "poses where long beams hit a wall head-on and short beams hit it at grazing angles (face a far wall from near a side wall)"),
+        ],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "range_scale",
         domain: LASER,
-        params: &["scale_pct"],
+        params: &[sym("scale_pct", "%", 10.0, 5.0)],
         summary: "r = r_true * (1 + scale_pct/100)",
+        apply: |t, p| t.laser.range_scale_pct = p[0],
+        cause: |v| format!("Ranges are {:.2} % {} than true: the range scale (clock) calibration is off; the error grows with distance.", v("scale_pct").abs(), if v("scale_pct") >= 0.0 { "longer" } else { "shorter" }),
+        geometric: false,
+        nests_in: &[],
+        separate: &[
+            ("reference_pose_offset", "poses at clearly different distances from the same wall, or facing other walls: a range scale grows with distance, a misplaced pose shifts each wall by a constant"),
+            ("incidence_bias", "poses where long beams hit a wall head-on and short beams hit it at grazing angles (face a far wall from near a side wall)"),
+        ],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "mount_yaw",
         domain: LASER,
-        params: &["yaw_deg"],
+        params: &[sym("yaw_deg", "deg", 10.0, 5.0)],
         summary: "beam reported at theta travels at theta + yaw_deg",
+        apply: |t, p| t.laser.mount_yaw_rad = p[0].to_radians(),
+        cause: |v| format!("The scanner is turned {:.2}° to the {} of its nominal mounting: beams travel that much off the reported angle (a constant heading error of every reference pose would look the same).", v("yaw_deg").abs(), if v("yaw_deg") >= 0.0 { "left" } else { "right" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[
+            ("angular_scale", "poses close to a side wall, so beams near ±90° hit it steeply: angular scale grows with |θ|, mount yaw does not"),
+            ("reference_pose_offset", "the same position at several headings (±20° and facing a wall head-on)"),
+            ("side_asymmetry", "the same position at several headings (±20° and facing a wall head-on)"),
+        ],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "angular_scale",
         domain: LASER,
-        params: &["scale_pct"],
+        params: &[sym("scale_pct", "%", 5.0, 2.5)],
         summary: "beam reported at theta travels at theta * (1 + scale_pct/100)",
+        apply: |t, p| t.laser.angular_scale_pct = p[0],
+        cause: |v| format!("Beam angles are stretched by {:.2} %: the angular encoder scale is off, so beams near ±90° point furthest from where they are reported.", v("scale_pct")),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "incidence_bias",
         domain: LASER,
-        params: &["bias_at_60deg_m"],
+        params: &[sym("bias_at_60deg_m", "m", 0.1, 0.05)],
         summary: "r = r_true + bias_at_60deg_m * (1/cos(alpha) - 1)",
+        apply: |t, p| t.laser.incidence_bias_at_60deg_m = p[0],
+        cause: |v| format!("Beams that strike a wall obliquely read long ({:.1} mm at 60° incidence): an incidence-angle bias of the spot on the wall, which bends straight walls in the scan and rotates RANSAC lines.", v("bias_at_60deg_m") * 1e3),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "side_asymmetry",
         domain: LASER,
-        params: &["left_minus_right_m"],
+        params: &[sym("left_minus_right_m", "m", 0.1, 0.05)],
         summary: "r = r_true +/- left_minus_right_m/2 for theta >/< 0",
+        apply: |t, p| t.laser.side_left_minus_right_m = p[0],
+        cause: |v| format!("The {} half of the scan reads {:.1} mm longer than the other: a left/right asymmetry of the scanner itself, not a misplaced box midpoint.", if v("left_minus_right_m") >= 0.0 { "left (θ > 0)" } else { "right (θ < 0)" }, v("left_minus_right_m").abs() * 1e3),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "warmup_drift",
         domain: LASER,
-        params: &["amplitude_m", "time_constant_s"],
+        params: &[
+            Param { key: "amplitude_m", unit: "m", fit: Fit::Bounded { initial: 0.005, scale: 0.05, lo: -0.1, hi: 0.1 }, positive: false },
+            Param { key: "time_constant_s", unit: "s", fit: Fit::TrialTime { initial: (1.0, 3.0), lo: (1.0, 20.0), hi: (3.0, 1.0) }, positive: true },
+        ],
         summary: "r = r_true + amplitude_m * exp(-t/time_constant_s)",
+        apply: |t, p| {
+            t.laser.warmup_amplitude_m = p[0];
+            t.laser.warmup_time_constant_s = p[1];
+        },
+        cause: |v| format!("Ranges drift by {:.1} mm after power-on, decaying with a {:.0} min time constant: warm the scanner up for about {:.0} min before calibrating.", v("amplitude_m") * 1e3, v("time_constant_s") / 60.0, 3.0 * v("time_constant_s") / 60.0),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("a trial that starts scanning right at power-on and lasts several time constants"),
+        unobservable: None,
     },
     EffectSpec {
         name: "reference_pose_offset",
         domain: LASER,
-        params: &["dx_m", "dy_m"],
+        params: &[sym("dx_m", "m", 0.5, 0.25), sym("dy_m", "m", 0.5, 0.25)],
         summary: "true position = recorded reference position + (dx_m, dy_m)",
+        apply: |t, p| {
+            t.laser.reference_dx_m = p[0];
+            t.laser.reference_dy_m = p[1];
+        },
+        cause: |v| format!("The robot stood ({:.1}, {:.1}) mm from where the trial records it: the reference positions (box or midpoint) are offset, not the scanner.", v("dx_m") * 1e3, v("dy_m") * 1e3),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "distance_scale",
         domain: ODOMETRY,
-        params: &["scale_pct"],
+        params: &[sym("scale_pct", "%", 20.0, 5.0)],
         summary: "odometric distance = d * (1 + scale_pct/100)",
+        apply: |t, p| t.odometry.distance_scale_pct = p[0],
+        cause: |v| format!("The odometry over-reports distance by {:.2} % (wheel radius or encoder scale): the robot falls {:.1} cm short per 7 m commanded.", v("scale_pct"), 7.0 * v("scale_pct") / (100.0 + v("scale_pct")) * 100.0),
+        geometric: false,
+        nests_in: &["direction_asymmetry"],
+        separate: &[
+            ("start_stop_offset", "runs of clearly different lengths (e.g. 3, 7 and 15 m): a scale error grows with distance, a start/stop offset does not"),
+            ("direction_asymmetry", "runs in both directions"),
+        ],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "direction_asymmetry",
         domain: ODOMETRY,
-        params: &["forward_scale_pct", "backward_scale_pct"],
+        params: &[sym("forward_scale_pct", "%", 20.0, 5.0), sym("backward_scale_pct", "%", 20.0, 5.0)],
         summary: "distance_scale with one value per direction",
+        apply: |t, p| {
+            t.odometry.forward_scale_pct = p[0];
+            t.odometry.backward_scale_pct = p[1];
+        },
+        cause: |v| format!("Odometric distance is off by {:.2} % driving forward and {:.2} % backward: a direction-dependent error (wheel slip or steering geometry), so one compensation per direction is needed.", v("forward_scale_pct"), v("backward_scale_pct")),
+        geometric: false,
+        nests_in: &[],
+        separate: &[("start_stop_offset", "runs of clearly different lengths (e.g. 3, 7 and 15 m): a scale error grows with distance, a start/stop offset does not")],
+        separate_any: None,
+        unobservable: Some("runs in one direction only"),
     },
     EffectSpec {
         name: "start_stop_offset",
         domain: ODOMETRY,
-        params: &["offset_m"],
+        params: &[sym("offset_m", "m", 1.0, 0.25)],
         summary: "odometric distance = d + offset_m, once per run",
+        apply: |t, p| t.odometry.start_stop_offset_m = p[0],
+        cause: |v| {
+            if v("offset_m") >= 0.0 {
+                format!("Each run's odometry counts {:.1} cm that the robot does not travel, whatever the run length (wheel slip when starting and braking): a percentage compensation fixed at one length fails at others.", v("offset_m") * 100.0)
+            } else {
+                format!("Each run the robot travels {:.1} cm that its odometry does not count, whatever the run length (coasting after the stop command, or counting that starts late): a percentage compensation fixed at one length fails at others.", -v("offset_m") * 100.0)
+            }
+        },
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "heading_drift",
         domain: ODOMETRY,
-        params: &["curvature_deg_per_m"],
+        params: &[sym("curvature_deg_per_m", "deg/m", 5.0, 1.25)],
         summary: "true heading turns left by curvature_deg_per_m per metre relative to odometry",
+        apply: |t, p| t.odometry.heading_drift_rad_per_m = p[0].to_radians(),
+        cause: |v| format!("The robot curves {:.3}°/m to the {} while the odometry believes it drives straight (toe-in or unequal tyres).", v("curvature_deg_per_m").abs(), if v("curvature_deg_per_m") >= 0.0 { "left" } else { "right" }),
+        geometric: false,
+        nests_in: &[],
+        separate: &[("gyro_bias", "rest periods inside each run's segment (the gyro shows its bias at rest) and runs at different speeds")],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "gyro_bias",
         domain: ODOMETRY,
-        params: &["bias_deg_per_s"],
+        params: &[sym("bias_deg_per_s", "deg/s", 1.0, 0.25)],
         summary: "gyro rate = true rate + bias_deg_per_s",
+        apply: |t, p| t.odometry.gyro_bias_rad_per_s = p[0].to_radians(),
+        cause: |v| format!("The gyro reads {:.4}°/s when the robot stands still: a rate bias that turns the robot by that much per second of driving; subtract it (estimate at rest before each run).", v("bias_deg_per_s")),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
     },
     EffectSpec {
         name: "gyro_scale",
         domain: ODOMETRY,
-        params: &["scale_pct"],
+        params: &[sym("scale_pct", "%", 20.0, 5.0)],
         summary: "gyro rate = true rate * (1 + scale_pct/100)",
+        apply: |t, p| t.odometry.gyro_scale_pct = p[0],
+        cause: |v| format!("The gyro scale is off by {:.2} %: every turn is {} than the gyro reports (visible only in turning runs such as UMBmark squares).", v("scale_pct"), if v("scale_pct") >= 0.0 { "smaller" } else { "larger" }),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("UMBmark squares driven both clockwise and counter-clockwise"),
+        unobservable: Some("no run turns (straight runs only): a gyro scale error needs turns, e.g. UMBmark squares"),
     },
 ];
+
+/// The cause sentence of a kept effect (built-in catalogue; the name when unknown).
+pub fn cause(effect: &str, p: &[(String, f64)]) -> String {
+    let v = |k: &str| {
+        p.iter()
+            .find(|(n, _)| n == k)
+            .map(|(_, v)| *v)
+            .unwrap_or(f64::NAN)
+    };
+    match spec(effect) {
+        Some(s) => (s.cause)(&v),
+        None => effect.to_string(),
+    }
+}
+
+/// What separates two effects, from the catalogue: a pair hint of either, else a hint of
+/// either for any other effect.
+pub fn separation_hint(a: &str, b: &str) -> Option<&'static str> {
+    let pair = |x: &str, y: &str| {
+        spec(x).and_then(|s| s.separate.iter().find(|(o, _)| *o == y).map(|(_, h)| *h))
+    };
+    pair(a, b)
+        .or_else(|| pair(b, a))
+        .or_else(|| spec(a).and_then(|s| s.separate_any))
+        .or_else(|| spec(b).and_then(|s| s.separate_any))
+}
+
+/// Is `special` a special case of `general` (catalogue `nests_in`)?
+pub fn nests(general: &str, special: &str) -> bool {
+    spec(special).is_some_and(|s| s.nests_in.contains(&general))
+}
+
+/// Terms of a model: candidate indices into `cands` and their concatenated parameters, each
+/// applied through its catalogue entry. Also says whether any term is geometric.
+pub fn terms_of(cands: &[Candidate], effects: &[usize], params: &[f64]) -> (Terms, bool) {
+    let mut t = Terms::default();
+    let mut geometric = false;
+    let mut k = 0;
+    for &e in effects {
+        let n = cands[e].params.len();
+        if let Some(s) = spec(&cands[e].name) {
+            (s.apply)(&mut t, &params[k..k + n]);
+            geometric |= s.geometric;
+        }
+        k += n;
+    }
+    (t, geometric)
+}
 
 /// Look an effect up by name in the built-in catalogue.
 pub fn spec(name: &str) -> Option<&'static EffectSpec> {
@@ -161,38 +512,44 @@ impl Effect {
             })?;
         let mut params = BTreeMap::new();
         for (k, v) in values {
-            let key =
-                spec.params
-                    .iter()
-                    .find(|p| *p == k)
-                    .ok_or_else(|| AnalysisError::Effect {
-                        effect: name.to_string(),
-                        reason: format!(
-                            "unknown parameter `{k}`; {name} takes {}",
-                            spec.params.join(", ")
-                        ),
-                    })?;
+            let key = spec
+                .params
+                .iter()
+                .map(|p| p.key)
+                .find(|p| p == k)
+                .ok_or_else(|| AnalysisError::Effect {
+                    effect: name.to_string(),
+                    reason: format!(
+                        "unknown parameter `{k}`; {name} takes {}",
+                        spec.keys().join(", ")
+                    ),
+                })?;
             if !v.is_finite() {
                 return Err(AnalysisError::Effect {
                     effect: name.to_string(),
                     reason: format!("parameter `{k}` must be finite, is {v}"),
                 });
             }
-            params.insert(*key, *v);
+            params.insert(key, *v);
         }
-        if let Some(missing) = spec.params.iter().find(|p| !params.contains_key(*p)) {
+        if let Some(missing) = spec.params.iter().find(|p| !params.contains_key(p.key)) {
             return Err(AnalysisError::Effect {
                 effect: name.to_string(),
                 reason: format!(
-                    "missing parameter `{missing}`; {name} takes {}",
-                    spec.params.join(", ")
+                    "missing parameter `{}`; {name} takes {}",
+                    missing.key,
+                    spec.keys().join(", ")
                 ),
             });
         }
-        if name == "warmup_drift" && params["time_constant_s"] <= 0.0 {
+        if let Some(p) = spec
+            .params
+            .iter()
+            .find(|p| p.positive && params[p.key] <= 0.0)
+        {
             return Err(AnalysisError::Effect {
                 effect: name.to_string(),
-                reason: "time_constant_s must be positive".into(),
+                reason: format!("{} must be positive", p.key),
             });
         }
         Ok(Effect { spec, params })
@@ -318,6 +675,19 @@ impl OdometryEffects {
         };
         (1.0 + self.distance_scale_pct / 100.0) * (1.0 + dir / 100.0)
     }
+
+    /// True distance of a run whose odometry counted `odometric_m` (the inverse of the
+    /// odometric terms; the run noise aside, what the simulator drives).
+    pub fn true_distance_m(&self, odometric_m: f64, forward: bool) -> f64 {
+        ((odometric_m - self.start_stop_offset_m) / self.scale(forward)).max(0.0)
+    }
+
+    /// True heading change over a step of `dt_s` in which the gyro read `gyro_rad_per_s` and
+    /// the robot truly travelled `ds_true_m` (the inverse of the gyro terms plus the drift).
+    pub fn true_heading_change_rad(&self, gyro_rad_per_s: f64, dt_s: f64, ds_true_m: f64) -> f64 {
+        (gyro_rad_per_s - self.gyro_bias_rad_per_s) * dt_s / (1.0 + self.gyro_scale_pct / 100.0)
+            + self.heading_drift_rad_per_m * ds_true_m
+    }
 }
 
 /// All effects of a scenario, split by domain. Each name may appear once.
@@ -330,11 +700,7 @@ pub struct EffectSet {
 
 impl EffectSet {
     pub fn new(effects: Vec<Effect>) -> Result<Self> {
-        let mut laser = LaserEffects {
-            warmup_time_constant_s: 1.0,
-            ..Default::default()
-        };
-        let mut odo = OdometryEffects::default();
+        let mut t = Terms::default();
         for (i, e) in effects.iter().enumerate() {
             if effects[..i].iter().any(|o| o.name() == e.name()) {
                 return Err(AnalysisError::Effect {
@@ -342,37 +708,15 @@ impl EffectSet {
                     reason: "given twice".into(),
                 });
             }
-            let p = |k: &str| e.get(k);
-            match e.name() {
-                "range_offset" => laser.range_offset_m = p("offset_m"),
-                "range_scale" => laser.range_scale_pct = p("scale_pct"),
-                "mount_yaw" => laser.mount_yaw_rad = p("yaw_deg").to_radians(),
-                "angular_scale" => laser.angular_scale_pct = p("scale_pct"),
-                "incidence_bias" => laser.incidence_bias_at_60deg_m = p("bias_at_60deg_m"),
-                "side_asymmetry" => laser.side_left_minus_right_m = p("left_minus_right_m"),
-                "warmup_drift" => {
-                    laser.warmup_amplitude_m = p("amplitude_m");
-                    laser.warmup_time_constant_s = p("time_constant_s");
-                }
-                "reference_pose_offset" => {
-                    laser.reference_dx_m = p("dx_m");
-                    laser.reference_dy_m = p("dy_m");
-                }
-                "distance_scale" => odo.distance_scale_pct = p("scale_pct"),
-                "direction_asymmetry" => {
-                    odo.forward_scale_pct = p("forward_scale_pct");
-                    odo.backward_scale_pct = p("backward_scale_pct");
-                }
-                "start_stop_offset" => odo.start_stop_offset_m = p("offset_m"),
-                "heading_drift" => {
-                    odo.heading_drift_rad_per_m = p("curvature_deg_per_m").to_radians()
-                }
-                "gyro_bias" => odo.gyro_bias_rad_per_s = p("bias_deg_per_s").to_radians(),
-                "gyro_scale" => odo.gyro_scale_pct = p("scale_pct"),
-                // Another domain's effect: its simulator reads it from `effects`.
-                _ => {}
-            }
+            // The catalogue's term; another domain's effect has none (its simulator reads it
+            // from `effects`).
+            let values: Vec<f64> = e.spec.params.iter().map(|p| e.get(p.key)).collect();
+            (e.spec.apply)(&mut t, &values);
         }
+        let Terms {
+            laser,
+            odometry: odo,
+        } = t;
         Ok(EffectSet {
             effects,
             laser,
@@ -411,7 +755,7 @@ mod tests {
     #[test]
     fn every_catalogue_entry_has_a_simulator_term() {
         for s in CATALOGUE {
-            let values: Vec<(&str, f64)> = s.params.iter().map(|p| (*p, 1.0)).collect();
+            let values: Vec<(&str, f64)> = s.params.iter().map(|p| (p.key, 1.0)).collect();
             let set = EffectSet::new(vec![Effect::new(s.name, &values).unwrap()]).unwrap();
             assert!(
                 set.laser

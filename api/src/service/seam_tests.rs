@@ -11,7 +11,7 @@ use fieldcal_analysis::domain::{
     run_group, Domain, DomainResult, Input, Plot, Registry, ReportSection, Series, Simulation,
 };
 use fieldcal_analysis::report::{AnalysisHeader, Baseline, FindingOut, RecordingUsed};
-use fieldcal_analysis::sim::effects::EffectSpec;
+use fieldcal_analysis::sim::effects::{param, EffectSpec};
 use fieldcal_analysis::sim::{self, Scenario, NS};
 use fieldcal_analysis::stats::summary;
 use fieldcal_analysis::AnalysisError;
@@ -23,12 +23,12 @@ use fieldcal_ingest::write::{write_items, WriterOptions};
 use rand::Rng;
 
 const TOY_KIND: &str = "toy_bias";
-static TOY_EFFECTS: [EffectSpec; 1] = [EffectSpec {
-    name: "constant_bias",
-    domain: "toy",
-    params: &["bias_rad_per_s"],
-    summary: "rate = true rate + bias_rad_per_s",
-}];
+static TOY_EFFECTS: [EffectSpec; 1] = [EffectSpec::basic(
+    "constant_bias",
+    "toy",
+    &[param("bias_rad_per_s", "rad/s")],
+    "rate = true rate + bias_rad_per_s",
+)];
 
 /// A gyro at rest that may read a constant bias; 5 segments of 200 samples.
 struct ToyDomain;
