@@ -6,6 +6,7 @@ use crate::discovery::Criteria;
 use crate::domain::{Domain, DomainResult, Input, ReportSection, TableSpec};
 use crate::measured::TableKind;
 use crate::report::render_findings;
+use crate::sim::effects::{self, EffectSpec};
 use crate::Result;
 
 /// The analysis kind of the published initial-pose tables.
@@ -15,7 +16,10 @@ pub struct InitialPoseDomain;
 
 impl Domain for InitialPoseDomain {
     fn name(&self) -> &'static str {
-        "initial_pose"
+        effects::INITIAL_POSE
+    }
+    fn effects(&self) -> Vec<&'static EffectSpec> {
+        effects::of_domain(effects::INITIAL_POSE)
     }
     fn about(&self) -> &'static str {
         "laser and vision initial-pose estimators: heading bias of each, and their fusion"

@@ -27,9 +27,10 @@ pub mod domain;
 
 use serde::Serialize;
 
-use crate::discovery::{self, Candidate, Criteria, ParamSpec, Problem, ProblemData};
+use crate::discovery::{self, Candidate, Criteria, Problem, ProblemData};
 use crate::measured::{Table, TableKind};
 use crate::report::{AnalysisHeader, RecordingUsed};
+use crate::sim::effects;
 use crate::stats::{summary, t95, Summary};
 use crate::{AnalysisError, Result};
 pub use domain::{InitialPoseDomain, KIND};
@@ -190,21 +191,10 @@ pub struct PoseProblem {
 
 impl PoseProblem {
     pub fn new(drives: Vec<Drive>, geo: Geometry) -> Self {
-        let cands = vec![
-            Candidate {
-                name: "heading_bias_difference".into(),
-                params: vec![ParamSpec::bounded(
-                    "laser_minus_vision_deg",
-                    0.0,
-                    -20.0,
-                    20.0,
-                )],
-            },
-            Candidate {
-                name: "common_heading_bias".into(),
-                params: vec![ParamSpec::bounded("bias_deg", 0.0, -10.0, 10.0)],
-            },
-        ];
+        let cands = effects::of_domain(effects::INITIAL_POSE)
+            .iter()
+            .map(|s| s.candidate(0.0))
+            .collect();
         PoseProblem {
             y: drives.iter().map(|d| d.final_offset_y_m).collect(),
             w: vec![1.0; drives.len()],
@@ -227,15 +217,10 @@ impl Problem for PoseProblem {
         }
     }
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
-        let (mut diff, mut common) = (0.0, 0.0);
-        for (k, &e) in effects.iter().enumerate() {
-            if self.cands[e].name == "heading_bias_difference" {
-                diff = params[k];
-            } else {
-                common = params[k];
-            }
-        }
-        let (bl, bv) = (common + diff / 2.0, common - diff / 2.0);
+        let (bl, bv) = effects::terms_of(&self.cands, effects, params)
+            .0
+            .initial_pose
+            .per_estimator_deg();
         for (o, d) in out.iter_mut().zip(&self.drives) {
             let b = match d.drove_on {
                 Drove::Laser => bl,
@@ -249,8 +234,10 @@ impl Problem for PoseProblem {
     fn paired_statistic(&self) -> discovery::PairedStatistic {
         discovery::PairedStatistic::Difference
     }
-    fn separation_hint(&self, _a: usize, _b: usize) -> String {
-        "drives on each estimator alone (tables 5.1 and 5.2) as well as on their mean".into()
+    fn separation_hint(&self, a: usize, b: usize) -> String {
+        effects::separation_hint(&self.cands[a].name, &self.cands[b].name)
+            .unwrap_or("drives on each estimator alone and on their mean")
+            .to_string()
     }
 }
 
@@ -396,14 +383,8 @@ pub fn analyze(
     let problem = PoseProblem::new(drives, geo);
     let d = discovery::discover(&problem, criteria);
     let k = geo.offset_per_deg_m();
-    let cause = |effect: &str, p: &[(String, f64)]| {
-        let b = p.first().map(|x| x.1).unwrap_or(f64::NAN);
-        if effect == "heading_bias_difference" {
-            format!("The laser and the vision estimates disagree on the heading by {b:+.2}° (laser − vision) at the same start: at least one is biased, and drives planned on one alone end {:.1} cm apart after {:.1} m. Averaging the two cancels the difference only, not a common bias.", (b * k).abs() * 100.0, geo.drive_m())
-        } else {
-            format!("Every drive, whichever estimate it used, turns {:.2}° to the {} of the plan ({:.1} cm at the goal): a bias both estimators share, or a heading error of the drive itself (odometry); these tables cannot tell the two apart.", b.abs(), if b >= 0.0 { "right" } else { "left" }, (b * k).abs() * 100.0)
-        }
-    };
+    let context = [("offset_per_deg_m", k), ("drive_m", geo.drive_m())];
+    let cause = |effect: &str, p: &[(String, f64)]| effects::cause_with(effect, p, &context);
     let recordings = origins
         .iter()
         .map(|o| RecordingUsed {

@@ -323,6 +323,7 @@ fn straight_table_from_a_hidden_truth() {
             .iter()
             .find(|m| m.effects == ["direction_asymmetry"])
             .unwrap();
+        assert_eq!(long_z.len(), 2, "case {case}: the table's two long rows");
         if offset == 0.0 {
             assert!(
                 long_z.iter().all(|z| z.abs() < 3.0),

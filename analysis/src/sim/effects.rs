@@ -13,6 +13,8 @@ use crate::{AnalysisError, Result};
 /// domains).
 pub const LASER: &str = "laser";
 pub const ODOMETRY: &str = "odometry";
+/// The initial-pose domain (estimator heading biases in the published tables).
+pub const INITIAL_POSE: &str = "initial_pose";
 
 /// How the engine fits one parameter: where it starts, its step scale, and its physical
 /// bounds (a fit that needs more is not that effect).
@@ -65,6 +67,25 @@ const fn sym(key: &'static str, unit: &'static str, limit: f64, scale: f64) -> P
 pub struct Terms {
     pub laser: LaserEffects,
     pub odometry: OdometryEffects,
+    pub initial_pose: PoseBiases,
+}
+
+/// Heading biases of the two initial-pose estimators, as a difference and a common part
+/// (degrees; each estimator's bias is `common ± difference/2`).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PoseBiases {
+    pub laser_minus_vision_deg: f64,
+    pub common_deg: f64,
+}
+
+impl PoseBiases {
+    /// (laser bias, vision bias) in degrees.
+    pub fn per_estimator_deg(&self) -> (f64, f64) {
+        (
+            self.common_deg + self.laser_minus_vision_deg / 2.0,
+            self.common_deg - self.laser_minus_vision_deg / 2.0,
+        )
+    }
 }
 
 impl Default for Terms {
@@ -75,6 +96,7 @@ impl Default for Terms {
                 ..Default::default()
             },
             odometry: OdometryEffects::default(),
+            initial_pose: PoseBiases::default(),
         }
     }
 }
@@ -413,15 +435,54 @@ pub const CATALOGUE: &[EffectSpec] = &[
         separate_any: Some("UMBmark squares driven both clockwise and counter-clockwise"),
         unobservable: Some("no run turns (straight runs only): a gyro scale error needs turns, e.g. UMBmark squares"),
     },
+    // The initial-pose causes also read `offset_per_deg_m` and `drive_m` (the geometry).
+    EffectSpec {
+        name: "heading_bias_difference",
+        domain: INITIAL_POSE,
+        params: &[Param { key: "laser_minus_vision_deg", unit: "deg", fit: Fit::Bounded { initial: 0.0, scale: 10.0, lo: -20.0, hi: 20.0 }, positive: false }],
+        summary: "laser heading estimate = true + common + d/2, vision = true + common - d/2",
+        apply: |t, p| t.initial_pose.laser_minus_vision_deg = p[0],
+        cause: |v| {
+            let b = v("laser_minus_vision_deg");
+            format!("The laser and the vision estimates disagree on the heading by {b:+.2}° (laser − vision) at the same start: at least one is biased, and drives planned on one alone end {:.1} cm apart after {:.1} m. Averaging the two cancels the difference only, not a common bias.", (b * v("offset_per_deg_m")).abs() * 100.0, v("drive_m"))
+        },
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("drives on each estimator alone (tables 5.1 and 5.2) as well as on their mean"),
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "common_heading_bias",
+        domain: INITIAL_POSE,
+        params: &[Param { key: "bias_deg", unit: "deg", fit: Fit::Bounded { initial: 0.0, scale: 5.0, lo: -10.0, hi: 10.0 }, positive: false }],
+        summary: "both heading estimates (and every drive) = true + bias_deg",
+        apply: |t, p| t.initial_pose.common_deg = p[0],
+        cause: |v| {
+            let b = v("bias_deg");
+            format!("Every drive, whichever estimate it used, turns {:.2}° to the {} of the plan ({:.1} cm at the goal): a bias both estimators share, or a heading error of the drive itself (odometry); these tables cannot tell the two apart.", b.abs(), if b >= 0.0 { "right" } else { "left" }, (b * v("offset_per_deg_m")).abs() * 100.0)
+        },
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("drives on each estimator alone (tables 5.1 and 5.2) as well as on their mean"),
+        unobservable: None,
+    },
 ];
 
 /// The cause sentence of a kept effect (built-in catalogue; the name when unknown).
 pub fn cause(effect: &str, p: &[(String, f64)]) -> String {
+    cause_with(effect, p, &[])
+}
+
+/// [`cause`] with context values the sentence may read besides the parameters.
+pub fn cause_with(effect: &str, p: &[(String, f64)], context: &[(&str, f64)]) -> String {
     let v = |k: &str| {
         p.iter()
-            .find(|(n, _)| n == k)
-            .map(|(_, v)| *v)
-            .unwrap_or(f64::NAN)
+            .map(|(n, v)| (n.as_str(), *v))
+            .chain(context.iter().copied())
+            .find(|(n, _)| *n == k)
+            .map_or(f64::NAN, |(_, v)| v)
     };
     match spec(effect) {
         Some(s) => (s.cause)(&v),
@@ -716,6 +777,7 @@ impl EffectSet {
         let Terms {
             laser,
             odometry: odo,
+            ..
         } = t;
         Ok(EffectSet {
             effects,
@@ -753,20 +815,62 @@ mod tests {
     }
 
     #[test]
-    fn every_catalogue_entry_has_a_simulator_term() {
+    fn every_catalogue_entry_has_a_term_and_sane_parameters() {
+        assert!(CATALOGUE.len() >= 16, "{} entries", CATALOGUE.len());
         for s in CATALOGUE {
+            let ones = vec![1.0; s.params.len()];
+            let mut t = Terms::default();
+            (s.apply)(&mut t, &ones);
+            assert_ne!(t, Terms::default(), "{} has no term", s.name);
+            // Through an Effect and the EffectSet the simulator uses, the same terms.
             let values: Vec<(&str, f64)> = s.params.iter().map(|p| (p.key, 1.0)).collect();
             let set = EffectSet::new(vec![Effect::new(s.name, &values).unwrap()]).unwrap();
-            assert!(
-                set.laser
-                    != LaserEffects {
-                        warmup_time_constant_s: 1.0,
-                        ..Default::default()
-                    }
-                    || set.odometry != OdometryEffects::default(),
+            assert_eq!(
+                (set.laser, set.odometry),
+                (t.laser, t.odometry),
                 "{}",
                 s.name
             );
+            for p in s.params {
+                assert_eq!(
+                    crate::domain::unit_of(p.key),
+                    p.unit,
+                    "{}.{}: unit and key suffix differ",
+                    s.name,
+                    p.key
+                );
+                if let Fit::Bounded {
+                    initial,
+                    scale,
+                    lo,
+                    hi,
+                } = p.fit
+                {
+                    assert!(
+                        lo < hi && (lo..=hi).contains(&initial) && scale > 0.0,
+                        "{}.{}",
+                        s.name,
+                        p.key
+                    );
+                }
+            }
+            assert!(
+                !(s.cause)(&|_| 0.5).is_empty(),
+                "{} has no cause sentence",
+                s.name
+            );
+            for (other, _) in s
+                .separate
+                .iter()
+                .map(|(o, h)| (o, h))
+                .chain(s.nests_in.iter().map(|o| (o, &"")))
+            {
+                assert!(
+                    spec(other).is_some_and(|o| o.domain == s.domain),
+                    "{} names {other}, not of its domain",
+                    s.name
+                );
+            }
         }
     }
 }

@@ -254,6 +254,7 @@ fn heading_drift_turns_the_true_heading_left_per_metre() {
     );
     // Odometry does not see it: its heading stays put.
     let odom: Vec<Odometry> = decode(&items, topics::ODOM);
+    assert!(odom.len() > 100, "{} odometry messages", odom.len());
     assert!(odom
         .iter()
         .all(|o| o.pose.pose.orientation.yaw_rad().abs() < 1e-12));
