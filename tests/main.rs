@@ -3,5 +3,6 @@
 mod analyze;
 mod damaged;
 mod interop;
+mod plain_bag;
 mod recorder;
 mod service;

@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime};
 
 use fieldcal_ingest::inspect::KindRules;
-use fieldcal_ingest::read::read_file;
 use fieldcal_ingest::record::Item;
+use fieldcal_ingest::recording::{Given, Recording};
 use fieldcal_ingest::trial::{TrialMetadata, METADATA_NAME};
 use polars::prelude::*;
 use rand::SeedableRng;
@@ -43,7 +43,8 @@ pub struct TableSpec {
 
 /// What one analysis reads: recordings of one kind and robot, or published tables of one kind.
 pub enum Input<'a> {
-    Recordings(&'a [PathBuf]),
+    /// Recording files, each with the trial metadata given for it when it has none.
+    Recordings(&'a [Recording]),
     Tables(&'a [(PathBuf, Table)]),
 }
 
@@ -58,7 +59,7 @@ impl Input<'_> {
         self.len() == 0
     }
     /// The recordings; an error naming `kind` when the input is tables.
-    pub fn recordings(&self, kind: &str) -> Result<&[PathBuf]> {
+    pub fn recordings(&self, kind: &str) -> Result<&[Recording]> {
         match self {
             Input::Recordings(p) => Ok(p),
             Input::Tables(_) => Err(AnalysisError::Data {
@@ -620,17 +621,17 @@ impl Registry {
     }
 }
 
-/// Kind and robot of a recording, from its metadata (messages are not decoded).
-pub fn recording_kind(path: &Path) -> Result<(String, String)> {
-    let contents = read_file(path, |_| {})?;
-    let md = contents
-        .metadata_named(METADATA_NAME)
-        .ok_or_else(|| AnalysisError::Data {
-            origin: path.display().to_string(),
-            reason: "no fieldcal.trial metadata".into(),
-        })?;
+/// Kind and robot of a recording, from its metadata or what was given for it (messages are not
+/// decoded). A file with neither is an error saying what to give.
+pub fn recording_kind(rec: &Recording) -> Result<(String, String)> {
+    let contents = rec.read(|_| {})?;
+    let origin = rec.path.display().to_string();
+    let md = contents.metadata_named(METADATA_NAME).ok_or_else(|| AnalysisError::Data {
+        origin: origin.clone(),
+        reason: "no fieldcal.trial metadata (a plain rosbag2 recording?): give its --kind, --robot and --trial-id (and --environment for kinds that need walls), or record it with `fieldcal record`".into(),
+    })?;
     let md = TrialMetadata::from_map(md).map_err(|e| AnalysisError::Data {
-        origin: path.display().to_string(),
+        origin,
         reason: e.to_string(),
     })?;
     Ok((md.kind.as_str().to_string(), md.robot))
@@ -752,15 +753,16 @@ pub fn run_group(
 /// registry order, then by robot.
 pub struct Groups {
     pub tables: Vec<(String, Vec<(PathBuf, Table)>)>,
-    pub recordings: Vec<((String, String), Vec<PathBuf>)>,
+    pub recordings: Vec<((String, String), Vec<Recording>)>,
 }
 
 /// Sort files into groups: CSV files by the table spec their columns match, recordings by
-/// their metadata's kind and robot. An unknown table or kind is an error naming the file and
-/// what is known.
-pub fn group_inputs(reg: &Registry, files: &[PathBuf]) -> Result<Groups> {
+/// their metadata's kind and robot. `given` is the trial metadata for recordings that carry
+/// none (plain rosbag2 files); files with their own keep theirs. An unknown table or kind is an
+/// error naming the file and what is known.
+pub fn group_inputs(reg: &Registry, files: &[PathBuf], given: Option<&Given>) -> Result<Groups> {
     let mut tables: BTreeMap<(usize, String), Vec<(PathBuf, Table)>> = BTreeMap::new();
-    let mut recs: BTreeMap<(usize, String, String), Vec<PathBuf>> = BTreeMap::new();
+    let mut recs: BTreeMap<(usize, String, String), Vec<Recording>> = BTreeMap::new();
     for f in files {
         if f.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
             let t = Table::read(f)?;
@@ -786,12 +788,19 @@ pub fn group_inputs(reg: &Registry, files: &[PathBuf]) -> Result<Groups> {
                 .push((f.clone(), t));
             continue;
         }
-        let (kind, robot) = recording_kind(f)?;
+        let rec = match given {
+            Some(g) if !Recording::has_own_metadata(f)? => Recording {
+                path: f.clone(),
+                given: Some(g.clone()),
+            },
+            _ => Recording::file(f),
+        };
+        let (kind, robot) = recording_kind(&rec)?;
         let (i, _) = reg.domain_of(&kind).map_err(|e| AnalysisError::Data {
             origin: f.display().to_string(),
             reason: e.to_string(),
         })?;
-        recs.entry((i, kind, robot)).or_default().push(f.clone());
+        recs.entry((i, kind, robot)).or_default().push(rec);
     }
     Ok(Groups {
         tables: tables.into_iter().map(|((_, k), v)| (k, v)).collect(),

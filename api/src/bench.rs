@@ -60,13 +60,17 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             .build()?;
         let (decode_s, extract_s, full_s, scans, beams) = pool.install(|| -> Result<_> {
             let t = Instant::now();
-            let trial = extract::load(&path)?;
+            let trial = extract::load(&fieldcal_ingest::recording::Recording::file(&path))?;
             let decode_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
             let table = extract::beam_table(std::slice::from_ref(&trial));
             let extract_s = t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let (a, _) = laser::analyze(&paths, &LaserOptions::default())?;
+            let recs: Vec<_> = paths
+                .iter()
+                .map(fieldcal_ingest::recording::Recording::file)
+                .collect();
+            let (a, _) = laser::analyze(&recs, &LaserOptions::default())?;
             let full_s = t.elapsed().as_secs_f64();
             Ok((
                 decode_s,

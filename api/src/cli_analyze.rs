@@ -8,9 +8,16 @@ use anyhow::Result;
 use fieldcal_analysis::domain::{
     group_inputs, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT,
 };
+use fieldcal_ingest::recording::Given;
 
-pub fn analyze(reg: &Registry, files: &[PathBuf], out: &Path, json: bool) -> Result<ExitCode> {
-    let groups = group_inputs(reg, files)?;
+pub fn analyze(
+    reg: &Registry,
+    files: &[PathBuf],
+    given: Option<&Given>,
+    out: &Path,
+    json: bool,
+) -> Result<ExitCode> {
+    let groups = group_inputs(reg, files, given)?;
     let mut done: Vec<GroupAnalysis> = Vec::new();
     for (kind, tables) in &groups.tables {
         done.push(run_group(

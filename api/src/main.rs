@@ -41,6 +41,8 @@ enum Command {
         /// Recordings to inspect.
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        #[command(flatten)]
+        given: GivenArgs,
         /// Print one JSON document on standard output instead of text.
         #[arg(long)]
         json: bool,
@@ -64,6 +66,8 @@ enum Command {
     Analyze {
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        #[command(flatten)]
+        given: GivenArgs,
         /// Directory for the tables (Parquet and CSV) and findings.json.
         #[arg(long, default_value = "out/analysis")]
         out: PathBuf,
@@ -91,6 +95,8 @@ enum Command {
         svc: ServiceArgs,
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        #[command(flatten)]
+        given: GivenArgs,
     },
     /// Recompute everything now (or one robot), as the nightly schedule does.
     Reanalyze {
@@ -104,6 +110,44 @@ enum Command {
         #[command(subcommand)]
         what: bench::BenchWhat,
     },
+}
+
+/// Trial metadata for plain rosbag2 recordings (`ros2 bag record -s mcap`) that carry none;
+/// recordings with their own `fieldcal.trial` metadata keep it.
+#[derive(clap::Args)]
+struct GivenArgs {
+    /// Trial kind of recordings without fieldcal.trial metadata (see the domains in --help).
+    #[arg(long)]
+    kind: Option<String>,
+    /// Robot of recordings without fieldcal.trial metadata.
+    #[arg(long)]
+    robot: Option<String>,
+    /// Trial id of recordings without fieldcal.trial metadata.
+    #[arg(long)]
+    trial_id: Option<String>,
+    /// environment.json (walls in `map`) for recordings without that attachment.
+    #[arg(long)]
+    environment: Option<PathBuf>,
+}
+
+impl GivenArgs {
+    fn given(&self, reg: &Registry) -> Result<Option<fieldcal_ingest::recording::Given>> {
+        use fieldcal_ingest::recording::Given;
+        match (&self.kind, &self.robot, &self.trial_id) {
+            (None, None, None) => {
+                if self.environment.is_some() {
+                    bail!("--environment goes with --kind, --robot and --trial-id");
+                }
+                Ok(None)
+            }
+            (Some(k), Some(r), Some(t)) => {
+                reg.domain_of(k).context("--kind")?;
+                let env = self.environment.as_deref().map(Given::environment_file).transpose().context("--environment")?;
+                Ok(Some(Given::new(k, r, t, env)?))
+            }
+            _ => bail!("give all of --kind, --robot and --trial-id (for recordings without fieldcal.trial metadata), or none"),
+        }
+    }
 }
 
 /// Where the service keeps its data.
@@ -149,7 +193,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Record(args) => cli_record::record(args),
         Command::Publish(args) => cli_record::publish(args),
-        Command::Inspect { files, json } => inspect_files(&reg, &files, json),
+        Command::Inspect { files, given, json } => given
+            .given(&reg)
+            .and_then(|g| inspect_files(&reg, &files, g.as_ref(), json)),
         Command::Simulate {
             kind,
             seed,
@@ -157,7 +203,14 @@ fn main() -> ExitCode {
             effects,
             scenario,
         } => simulate(&reg, &kind, seed, &out, effects, scenario),
-        Command::Analyze { files, out, json } => cli_analyze::analyze(&reg, &files, &out, json),
+        Command::Analyze {
+            files,
+            given,
+            out,
+            json,
+        } => given
+            .given(&reg)
+            .and_then(|g| cli_analyze::analyze(&reg, &files, g.as_ref(), &out, json)),
         Command::Serve {
             svc,
             listen,
@@ -175,9 +228,10 @@ fn main() -> ExitCode {
             }
             service::serve(c, reg.clone())
         }),
-        Command::Ingest { svc, files } => {
-            svc.config().and_then(|c| service::ingest(c, &reg, &files))
-        }
+        Command::Ingest { svc, files, given } => given.given(&reg).and_then(|g| {
+            svc.config()
+                .and_then(|c| service::ingest(c, &reg, &files, g.as_ref()))
+        }),
         Command::Reanalyze { svc, robot } => svc
             .config()
             .and_then(|c| service::reanalyze(c, reg.clone(), robot)),
@@ -246,11 +300,30 @@ fn simulate(
     Ok(ExitCode::SUCCESS)
 }
 
-fn inspect_files(reg: &Registry, files: &[PathBuf], json: bool) -> Result<ExitCode> {
+fn inspect_files(
+    reg: &Registry,
+    files: &[PathBuf],
+    given: Option<&fieldcal_ingest::recording::Given>,
+    json: bool,
+) -> Result<ExitCode> {
     let mut all = Vec::new();
     let rules = reg.inspect_rules();
     for f in files {
-        let ins = inspect::inspect_file(f, &rules)
+        use fieldcal_ingest::recording::Recording;
+        // What was given applies to recordings without their own trial metadata.
+        let rec = match given {
+            Some(g)
+                if !Recording::has_own_metadata(f)
+                    .with_context(|| format!("inspecting {}", f.display()))? =>
+            {
+                Recording {
+                    path: f.clone(),
+                    given: Some(g.clone()),
+                }
+            }
+            _ => Recording::file(f),
+        };
+        let ins = inspect::inspect_recording(&rec, &rules)
             .with_context(|| format!("inspecting {}", f.display()))?;
         all.push(ins);
     }

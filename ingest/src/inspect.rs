@@ -341,9 +341,18 @@ fn finding(
 /// Read and validate one recording against the rules of its kind (`rules` lists every kind
 /// the caller knows; a kind not in it is an error naming the known ones).
 pub fn inspect_file(path: &Path, rules: &[KindRules]) -> Result<Inspection> {
+    inspect_recording(&crate::recording::Recording::file(path), rules)
+}
+
+/// [`inspect_file`] for a recording with the trial metadata given for it (a plain rosbag2
+/// file): the report then says what the kind still needs.
+pub fn inspect_recording(
+    rec: &crate::recording::Recording,
+    rules: &[KindRules],
+) -> Result<Inspection> {
     let mut v = Validator::default();
-    let contents = read::read_file(path, |m| v.visit(m))?;
-    Ok(finish(path.display().to_string(), v, contents, rules))
+    let contents = rec.read(|m| v.visit(m))?;
+    Ok(finish(rec.path.display().to_string(), v, contents, rules))
 }
 
 /// Read and validate a recording held in memory.

@@ -13,6 +13,7 @@ pub mod inspect;
 pub mod msgs;
 pub mod read;
 pub mod record;
+pub mod recording;
 pub mod schema;
 pub mod trial;
 pub mod write;

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use fieldcal_ingest::msgs::{LaserScan, PoseStamped, RosMessage, StringMsg, TfMessage};
-use fieldcal_ingest::read::read_file;
+use fieldcal_ingest::recording::Recording;
 use fieldcal_ingest::trial::{
     pair_segments, topics, within, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT,
     METADATA_NAME,
@@ -60,15 +60,16 @@ fn bad(path: &Path, reason: impl Into<String>) -> AnalysisError {
     }
 }
 
-/// Decode a `laser_box` recording.
-pub fn load(path: &Path) -> Result<LaserTrial> {
+/// Decode a `laser_box` recording (with the metadata given for it, if any).
+pub fn load(rec: &Recording) -> Result<LaserTrial> {
+    let path = rec.path.as_path();
     let mut events: Vec<(u64, TrialEvent)> = Vec::new();
     let mut poses: Vec<(u64, PoseStamped)> = Vec::new();
     let mut scans: Vec<ScanRec> = Vec::new();
     let mut tf: Option<TfMessage> = None;
     let mut skipped = Vec::new();
     let mut decoded = 0u64;
-    let contents = read_file(path, |m| {
+    let contents = rec.read(|m| {
         let t = m.stamp_ns();
         let topic = m.channel.topic.as_str();
         let r = match topic {

@@ -14,8 +14,8 @@ pub mod report;
 #[cfg(test)]
 mod tests;
 
+use fieldcal_ingest::recording::Recording;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 
 use serde::Serialize;
 
@@ -113,7 +113,7 @@ pub struct LaserTables {
 }
 
 /// Analyse `laser_box` recordings together.
-pub fn analyze(paths: &[PathBuf], opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
+pub fn analyze(paths: &[Recording], opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
     let trials: Vec<LaserTrial> = paths
         .iter()
         .map(|p| extract::load(p))

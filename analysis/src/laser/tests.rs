@@ -85,7 +85,9 @@ fn run(sc: &Scenario) -> LaserAnalysis {
         beam_stride: 4,
         ..Default::default()
     };
-    analyze(&[path], &opts).unwrap().0
+    analyze(&[fieldcal_ingest::recording::Recording::file(path)], &opts)
+        .unwrap()
+        .0
 }
 
 /// Checks one analysis against the hidden truth; returns (covered, total) parameter counts.

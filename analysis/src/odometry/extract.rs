@@ -3,10 +3,8 @@
 //! and by odometry, duration, mean speed, path type; plus the odometric increments of each
 //! run that the forward model integrates.
 
-use std::path::Path;
-
 use fieldcal_ingest::msgs::{Imu, Odometry, PoseStamped, RosMessage, StringMsg};
-use fieldcal_ingest::read::read_file;
+use fieldcal_ingest::recording::Recording;
 use fieldcal_ingest::trial::{
     pair_segments, topics, within, Direction, PathType, TrialEvent, TrialMetadata, METADATA_NAME,
 };
@@ -65,7 +63,8 @@ fn wrap(a: f64) -> f64 {
 }
 
 /// Decode an `odometry_runs` recording. Returns (robot, trial id, runs, problems skipped).
-pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<String>)> {
+pub fn load(rec: &Recording, trial: u32) -> Result<(String, String, Vec<Run>, Vec<String>)> {
+    let path = rec.path.as_path();
     let bad = |reason: String| AnalysisError::Data {
         origin: path.display().to_string(),
         reason,
@@ -75,7 +74,7 @@ pub fn load(path: &Path, trial: u32) -> Result<(String, String, Vec<Run>, Vec<St
     let mut odom: Vec<(u64, Odometry)> = Vec::new();
     let mut imu: Vec<(u64, f64)> = Vec::new();
     let mut skipped = Vec::new();
-    let contents = read_file(path, |m| {
+    let contents = rec.read(|m| {
         let t = m.stamp_ns();
         let topic = m.channel.topic.as_str();
         let r =

@@ -13,8 +13,8 @@ pub mod table;
 #[cfg(test)]
 mod tests;
 
+use fieldcal_ingest::recording::Recording;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 
 use fieldcal_ingest::trial::{Direction, PathType};
 use polars::prelude::*;
@@ -111,7 +111,7 @@ pub fn percentage_method(runs: &[Run]) -> Vec<PercentageFactor> {
 }
 
 /// Analyse `odometry_runs` recordings together.
-pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysis> {
+pub fn analyze(paths: &[Recording], criteria: &Criteria) -> Result<OdometryAnalysis> {
     let mut runs = Vec::new();
     let mut recordings = Vec::new();
     let mut robot = String::new();
@@ -119,7 +119,7 @@ pub fn analyze(paths: &[PathBuf], criteria: &Criteria) -> Result<OdometryAnalysi
         let (r, trial_id, mut rs, skipped) = extract::load(p, i as u32)?;
         robot = r;
         recordings.push(RecordingUsed {
-            path: p.display().to_string(),
+            path: p.path.display().to_string(),
             trial_id,
             segments: rs.len(),
             scans: 0,

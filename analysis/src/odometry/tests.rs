@@ -80,7 +80,11 @@ fn run(seed: u64, effects: Vec<String>, runs: Vec<RunSpec>) -> OdometryAnalysis 
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("odo.mcap");
     write_items(&path, simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
-    analyze(&[path], &Criteria::default()).unwrap()
+    analyze(
+        &[fieldcal_ingest::recording::Recording::file(path)],
+        &Criteria::default(),
+    )
+    .unwrap()
 }
 
 fn check(

@@ -162,6 +162,7 @@ async fn upload(
             Some("name"),
         ));
     }
+    let given = if is_csv { None } else { q.given(&s.registry)? };
     if let Some(len) = headers
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
@@ -240,7 +241,16 @@ async fn upload(
         )
         .await?
     } else {
-        jobs::admit(&s.store, &s.registry, &s.data_dir, &tmp, &hash, size).await?
+        jobs::admit(
+            &s.store,
+            &s.registry,
+            &s.data_dir,
+            &tmp,
+            &hash,
+            size,
+            given.as_ref(),
+        )
+        .await?
     };
     match admitted {
         Ok((row, new)) => {
@@ -271,6 +281,34 @@ async fn upload(
 struct UploadQuery {
     name: Option<String>,
     robot: Option<String>,
+    /// For a plain rosbag2 recording without fieldcal.trial metadata.
+    kind: Option<String>,
+    trial_id: Option<String>,
+    /// environment.json as JSON text (URL-encoded), for the same.
+    environment: Option<String>,
+}
+
+impl UploadQuery {
+    /// The trial metadata given for an MCAP upload, checked before the body is read.
+    fn given(
+        &self,
+        reg: &fieldcal_analysis::domain::Registry,
+    ) -> ApiResult<Option<fieldcal_ingest::recording::Given>> {
+        use fieldcal_ingest::recording::Given;
+        let bad = |m: String, f: &str| ApiError::new(StatusCode::BAD_REQUEST, m, Some(f));
+        match (&self.kind, &self.robot, &self.trial_id) {
+            (None, None, None) if self.environment.is_none() => Ok(None),
+            (Some(k), Some(r), Some(t)) => {
+                reg.domain_of(k).map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), Some("kind")))?;
+                let env = match &self.environment {
+                    Some(e) => Some(fieldcal_ingest::trial::Environment::from_json(e.as_bytes()).map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), Some("environment")))?),
+                    None => None,
+                };
+                Given::new(k, r, t, env).map(Some).map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string(), Some("kind")))
+            }
+            _ => Err(bad("a recording without fieldcal.trial metadata needs all of ?kind=, &robot= and &trial_id= (and &environment= for kinds with walls)".into(), "kind")),
+        }
+    }
 }
 
 #[derive(Deserialize)]

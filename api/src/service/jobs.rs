@@ -11,7 +11,8 @@ use fieldcal_analysis::domain::{
     recording_kind, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT,
 };
 use fieldcal_analysis::measured::Table;
-use fieldcal_ingest::inspect::inspect_file;
+use fieldcal_ingest::inspect::inspect_recording;
+use fieldcal_ingest::recording::{Given, Recording};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
@@ -63,6 +64,7 @@ pub async fn admit(
     tmp: &Path,
     hash: &str,
     size: u64,
+    given: Option<&Given>,
 ) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let reject = |status: u16, message: String, field: Option<String>| {
         Ok(Err(Rejection {
@@ -75,13 +77,19 @@ pub async fn admit(
         let _ = std::fs::remove_file(tmp);
         return Ok(Ok((existing, false)));
     }
-    let t = tmp.to_path_buf();
-    let rules = reg.inspect_rules();
-    let inspection = tokio::task::spawn_blocking(move || inspect_file(&t, &rules)).await?;
     let fail = |r: Result<std::result::Result<(RecordingRow, bool), Rejection>>| {
         let _ = std::fs::remove_file(tmp);
         r
     };
+    if given.is_some() && Recording::has_own_metadata(tmp).unwrap_or(false) {
+        return fail(reject(422, "the recording has its own fieldcal.trial metadata; send it without kind, robot and trial_id".into(), Some("kind".into())));
+    }
+    let rec = Recording {
+        path: tmp.to_path_buf(),
+        given: given.cloned(),
+    };
+    let rules = reg.inspect_rules();
+    let inspection = tokio::task::spawn_blocking(move || inspect_recording(&rec, &rules)).await?;
     let inspection = match inspection {
         Ok(i) => i,
         Err(e) => {
@@ -140,6 +148,12 @@ pub async fn admit(
     let rel = format!("recordings/{hash}.mcap");
     let dest = data_dir.join(&rel);
     std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
+    // What was given travels beside the file (its bytes stay as uploaded).
+    let sidecar = given_path(&dest);
+    if let Some(g) = given {
+        std::fs::write(&sidecar, serde_json::to_vec_pretty(g)?)
+            .with_context(|| format!("writing {}", sidecar.display()))?;
+    }
     std::fs::rename(tmp, &dest)
         .with_context(|| format!("moving the upload to {}", dest.display()))?;
     let row = RecordingRow {
@@ -171,10 +185,31 @@ pub async fn admit(
         Err(e) => {
             if store.recording(hash).await.ok().flatten().is_none() {
                 let _ = std::fs::remove_file(&dest);
+                let _ = std::fs::remove_file(&sidecar);
             }
             Err(e)
         }
     }
+}
+
+/// Where the metadata given for a stored recording is kept: `recordings/HASH.given.json`.
+pub fn given_path(stored: &Path) -> PathBuf {
+    stored.with_extension("given.json")
+}
+
+/// A stored recording as the analyses read it: with the metadata given at upload, if any.
+pub fn stored_recording(path: PathBuf) -> Result<Recording> {
+    let sidecar = given_path(&path);
+    let given = match std::fs::read(&sidecar) {
+        Ok(b) => Some(
+            serde_json::from_slice(&b).with_context(|| format!("reading {}", sidecar.display()))?,
+        ),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+        Err(e) => {
+            return Err(anyhow::Error::from(e).context(format!("reading {}", sidecar.display())))
+        }
+    };
+    Ok(Recording { path, given })
 }
 
 /// Admit a local file (the `fieldcal ingest` path): copied under the data directory first.
@@ -184,6 +219,7 @@ pub async fn admit_local(
     reg: &Registry,
     data_dir: &Path,
     file: &Path,
+    given: Option<&Given>,
 ) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let incoming = data_dir.join("incoming");
     std::fs::create_dir_all(&incoming)?;
@@ -201,7 +237,9 @@ pub async fn admit_local(
             .unwrap_or_default();
         return admit_table(store, reg, data_dir, &tmp, &hash, size, &name, None).await;
     }
-    admit(store, reg, data_dir, &tmp, &hash, size).await
+    // Given metadata applies to the files that have none of their own.
+    let given = given.filter(|_| Recording::has_own_metadata(file).is_ok_and(|own| !own));
+    admit(store, reg, data_dir, &tmp, &hash, size, given).await
 }
 
 /// Validate a CSV table already written to `tmp` and admit it as `tables/HASH.csv`: its
@@ -342,6 +380,8 @@ struct JobInput {
     path: PathBuf,
     id: String,
     table_name: Option<String>,
+    /// Metadata given at upload for a plain rosbag2 recording.
+    given: Option<Given>,
 }
 
 /// Largest number of times a job is started before it is marked failed.
@@ -410,6 +450,7 @@ pub async fn run_job(
                 path,
                 id: r.id.clone(),
                 table_name: Some(r.trial_id.clone()),
+                given: None,
             };
             table_groups
                 .entry((r.kind.clone(), r.robot.clone()))
@@ -417,12 +458,21 @@ pub async fn run_job(
                 .push(input);
             continue;
         }
-        let p = path.clone();
-        match tokio::task::spawn_blocking(move || recording_kind(&p)).await? {
+        let rec = match stored_recording(path.clone()) {
+            Ok(rec) => rec,
+            Err(e) => {
+                failed_recordings
+                    .push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") }));
+                continue;
+            }
+        };
+        let given = rec.given.clone();
+        match tokio::task::spawn_blocking(move || recording_kind(&rec)).await? {
             Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push(JobInput {
                 path,
                 id: r.id.clone(),
                 table_name: None,
+                given,
             }),
             Err(e) => {
                 failed_recordings.push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") }))
@@ -456,7 +506,13 @@ pub async fn run_job(
                         .collect::<fieldcal_analysis::Result<Vec<_>>>()?;
                     run_group(&reg, &k, &r, Input::Tables(&tables), &o)
                 } else {
-                    let paths: Vec<PathBuf> = inputs.into_iter().map(|i| i.path).collect();
+                    let paths: Vec<Recording> = inputs
+                        .into_iter()
+                        .map(|i| Recording {
+                            path: i.path,
+                            given: i.given,
+                        })
+                        .collect();
                     run_group(&reg, &k, &r, Input::Recordings(&paths), &o)
                 }
             })

@@ -211,14 +211,19 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
 }
 
 /// `fieldcal ingest`: admit local recordings into the store (as an upload would).
-pub fn ingest(cfg: Config, reg: &Registry, files: &[PathBuf]) -> Result<std::process::ExitCode> {
+pub fn ingest(
+    cfg: Config,
+    reg: &Registry,
+    files: &[PathBuf],
+    given: Option<&fieldcal_ingest::recording::Given>,
+) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
         let pb = bar(files.len() as u64, "ingesting");
         let mut refused = 0;
         for f in files {
             pb.set_message(f.display().to_string());
-            match jobs::admit_local(&store, reg, &cfg.data_dir, f).await? {
+            match jobs::admit_local(&store, reg, &cfg.data_dir, f, given).await? {
                 Ok((row, new)) => pb.println(format!(
                     "{} {} → {} ({} {})",
                     if new { "stored" } else { "already stored" },

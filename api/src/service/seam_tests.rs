@@ -17,7 +17,7 @@ use fieldcal_analysis::stats::summary;
 use fieldcal_analysis::AnalysisError;
 use fieldcal_ingest::inspect::{inspect_file, KindRules, Severity};
 use fieldcal_ingest::msgs::{Header, Imu, RosMessage};
-use fieldcal_ingest::read::read_file;
+use fieldcal_ingest::recording::Recording;
 use fieldcal_ingest::trial::{topics, TrialEvent, TrialKind};
 use fieldcal_ingest::write::{write_items, WriterOptions};
 use rand::Rng;
@@ -88,7 +88,7 @@ impl Domain for ToyDomain {
         let mut rates = Vec::new();
         let mut recordings = Vec::new();
         for p in input.recordings(kind)? {
-            let contents = read_file(p, |m| {
+            let contents = p.read(|m| {
                 if m.channel.topic == topics::IMU {
                     if let Ok(imu) = Imu::from_cdr(m.data, topics::IMU) {
                         rates.push(imu.angular_velocity.z);
@@ -96,7 +96,7 @@ impl Domain for ToyDomain {
                 }
             })?;
             recordings.push(RecordingUsed {
-                path: p.display().to_string(),
+                path: p.path.display().to_string(),
                 trial_id: contents.report.library.clone(),
                 segments: 5,
                 scans: 0,
@@ -228,7 +228,7 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         &reg,
         TOY_KIND,
         "toy-1",
-        Input::Recordings(std::slice::from_ref(&rec)),
+        Input::Recordings(&[Recording::file(&rec)]),
         &out,
     )
     .unwrap();
@@ -256,7 +256,7 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         &reg,
         TOY_KIND,
         "toy-1",
-        Input::Recordings(std::slice::from_ref(&null)),
+        Input::Recordings(&[Recording::file(&null)]),
         &dir.path().join("null"),
     )
     .unwrap();
@@ -270,14 +270,14 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         let data = dir.path().join("data");
         std::fs::create_dir_all(&data).unwrap();
         let store = super::store::Store::open(None, &data).await.unwrap();
-        let refused = super::jobs::admit_local(&store, &builtin, &data, &rec)
+        let refused = super::jobs::admit_local(&store, &builtin, &data, &rec, None)
             .await
             .unwrap();
         assert!(
             refused.is_err(),
             "the built-in registry admitted an unknown kind"
         );
-        let (row, new) = super::jobs::admit_local(&store, &reg, &data, &rec)
+        let (row, new) = super::jobs::admit_local(&store, &reg, &data, &rec, None)
             .await
             .unwrap()
             .expect("admitted");
@@ -350,7 +350,7 @@ fn published_tables_are_admitted_analysed_and_served() {
         .unwrap();
     rt.block_on(async {
         let store = super::store::Store::open(None, &data).await.unwrap();
-        let rej = super::jobs::admit_local(&store, &reg, &data, &bad)
+        let rej = super::jobs::admit_local(&store, &reg, &data, &bad, None)
             .await
             .unwrap()
             .expect_err("a bad cell is refused");
@@ -365,6 +365,7 @@ fn published_tables_are_admitted_analysed_and_served() {
             &reg,
             &data,
             &measured.join("dtu_camera_alignment.csv"),
+            None,
         )
         .await
         .unwrap()
@@ -389,7 +390,7 @@ fn published_tables_are_admitted_analysed_and_served() {
             "dtu_initial_pose_vision.csv",
             "dtu_initial_pose_combined.csv",
         ] {
-            let (row, new) = super::jobs::admit_local(&store, &reg, &data, &measured.join(f))
+            let (row, new) = super::jobs::admit_local(&store, &reg, &data, &measured.join(f), None)
                 .await
                 .unwrap()
                 .expect("admitted");
