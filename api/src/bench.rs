@@ -51,7 +51,7 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
         "side_asymmetry:left_minus_right_m=-0.01".into(),
     ];
     fieldcal_ingest::write::write_items(&path, simulate(&sc)?, &Default::default())?;
-    let paths = vec![path.clone()];
+    let paths = [path.clone()];
     let mut rows = Vec::new();
     let all = rayon::current_num_threads();
     for threads in [1, all] {

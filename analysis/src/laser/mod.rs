@@ -114,10 +114,7 @@ pub struct LaserTables {
 
 /// Analyse `laser_box` recordings together.
 pub fn analyze(paths: &[Recording], opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
-    let trials: Vec<LaserTrial> = paths
-        .iter()
-        .map(|p| extract::load(p))
-        .collect::<Result<_>>()?;
+    let trials: Vec<LaserTrial> = paths.iter().map(extract::load).collect::<Result<_>>()?;
     let trial_refs = &trials;
     let table = extract::beam_table(trial_refs);
     let disc_problem = LaserProblem::new(trial_refs, &table, opts.beam_stride);
