@@ -35,6 +35,18 @@ fn analyze_json_names_the_hidden_laser_effects_and_writes_tables() {
     for k in ["model", "heldout_rms_m", "n"] {
         assert!(!a["baseline"][k].is_null(), "baseline.{k}");
     }
+    // The common head names units and counts every topic, whatever the domain.
+    assert_eq!(a["baseline"]["unit"], "m");
+    assert_eq!(a["baseline"]["heldout_rms"], a["baseline"]["heldout_rms_m"]);
+    let scans = a["recordings"][0]["messages"]["/scan"].as_u64().unwrap();
+    // Every simulated scan lies inside a segment.
+    assert_eq!(scans, a["recordings"][0]["scans"].as_u64().unwrap());
+    assert!(
+        a["recordings"][0]["messages"]["/ground_truth/pose"]
+            .as_u64()
+            .unwrap()
+            > 0
+    );
     // The demo hides incidence_bias 12 mm and side_asymmetry -10 mm (datasets/scenarios).
     let findings = a["findings"].as_array().unwrap();
     let mut names: Vec<&str> = findings

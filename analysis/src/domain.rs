@@ -970,6 +970,8 @@ mod tests {
             engine_version: "0".into(),
             baseline: Baseline {
                 model: "m".into(),
+                heldout_rms: 1.0,
+                unit: "m".into(),
                 heldout_rms_m: 1.0,
                 n: 1,
                 groups: 1,

@@ -14,8 +14,21 @@ pub struct RecordingUsed {
     pub path: String,
     pub trial_id: String,
     pub segments: usize,
+    /// Messages read, per topic (whatever the domain).
+    pub messages: BTreeMap<String, u64>,
+    /// The `/scan` count (kept for scripts that read it; `messages` has every topic).
     pub scans: usize,
     pub skipped: Vec<String>,
+}
+
+/// Count one message of `topic` (no allocation once the topic is known).
+pub fn count_message(messages: &mut BTreeMap<String, u64>, topic: &str) {
+    match messages.get_mut(topic) {
+        Some(n) => *n += 1,
+        None => {
+            messages.insert(topic.to_string(), 1);
+        }
+    }
 }
 
 /// One kept effect, in the JSON shape of `fieldcal analyze`.
@@ -50,6 +63,11 @@ impl FindingOut {
 #[derive(Debug, Clone, Serialize)]
 pub struct Baseline {
     pub model: String,
+    /// Held-out RMS of the baseline model, in `unit`.
+    pub heldout_rms: f64,
+    /// The unit of the domain's residuals (e.g. `m`, or `m (end position; heading × 1 m)`).
+    pub unit: String,
+    /// The same number (kept for scripts that read it; see `heldout_rms` and `unit`).
     pub heldout_rms_m: f64,
     pub n: usize,
     pub groups: usize,
@@ -90,6 +108,8 @@ impl AnalysisHeader {
             engine_version: env!("CARGO_PKG_VERSION").into(),
             baseline: Baseline {
                 model: baseline_model.into(),
+                heldout_rms: d.baseline_heldout_rms,
+                unit: "m".into(),
                 heldout_rms_m: d.baseline_heldout_rms,
                 n: d.n,
                 groups: d.groups,

@@ -391,6 +391,7 @@ pub fn analyze(
             path: o.clone(),
             trial_id: "dtu_initial_pose (published table)".into(),
             segments: 0,
+            messages: Default::default(),
             scans: 0,
             skipped: vec![],
         })
@@ -404,6 +405,7 @@ pub fn analyze(
         cause,
         "drives",
     );
+    header.baseline.unit = "m (lateral offset from the goal)".into();
     // Each estimator's bias: the mean heading error of the drives on it alone (t interval);
     // relative to the drive, since a drive heading error adds to both alike.
     let estimator_biases: std::collections::BTreeMap<String, ParamCi> = estimators

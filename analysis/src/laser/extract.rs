@@ -51,6 +51,8 @@ pub struct LaserTrial {
     /// Segments or messages that could not be used, and why.
     pub skipped: Vec<String>,
     pub messages_decoded: u64,
+    /// Messages read, per topic.
+    pub messages: std::collections::BTreeMap<String, u64>,
 }
 
 fn bad(path: &Path, reason: impl Into<String>) -> AnalysisError {
@@ -69,7 +71,9 @@ pub fn load(rec: &Recording) -> Result<LaserTrial> {
     let mut tf: Option<TfMessage> = None;
     let mut skipped = Vec::new();
     let mut decoded = 0u64;
+    let mut messages = std::collections::BTreeMap::new();
     let contents = rec.read(|m| {
+        crate::report::count_message(&mut messages, &m.channel.topic);
         let t = m.stamp_ns();
         let topic = m.channel.topic.as_str();
         let r = match topic {
@@ -186,6 +190,7 @@ pub fn load(rec: &Recording) -> Result<LaserTrial> {
         segments,
         skipped,
         messages_decoded: decoded,
+        messages,
     })
 }
 

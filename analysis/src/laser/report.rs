@@ -30,6 +30,7 @@ pub(super) fn assemble(
             path: t.source.clone(),
             trial_id: t.trial_id.clone(),
             segments: t.segments.len(),
+            messages: t.messages.clone(),
             scans: t.segments.iter().map(|s| s.scans.len()).sum(),
             skipped: t.skipped.clone(),
         })

@@ -63,7 +63,18 @@ fn wrap(a: f64) -> f64 {
 }
 
 /// Decode an `odometry_runs` recording. Returns (robot, trial id, runs, problems skipped).
-pub fn load(rec: &Recording, trial: u32) -> Result<(String, String, Vec<Run>, Vec<String>)> {
+/// Also the messages read, per topic.
+#[allow(clippy::type_complexity)]
+pub fn load(
+    rec: &Recording,
+    trial: u32,
+) -> Result<(
+    String,
+    String,
+    Vec<Run>,
+    Vec<String>,
+    std::collections::BTreeMap<String, u64>,
+)> {
     let path = rec.path.as_path();
     let bad = |reason: String| AnalysisError::Data {
         origin: path.display().to_string(),
@@ -74,7 +85,9 @@ pub fn load(rec: &Recording, trial: u32) -> Result<(String, String, Vec<Run>, Ve
     let mut odom: Vec<(u64, Odometry)> = Vec::new();
     let mut imu: Vec<(u64, f64)> = Vec::new();
     let mut skipped = Vec::new();
+    let mut messages = std::collections::BTreeMap::new();
     let contents = rec.read(|m| {
+        crate::report::count_message(&mut messages, &m.channel.topic);
         let t = m.stamp_ns();
         let topic = m.channel.topic.as_str();
         let r =
@@ -248,5 +261,5 @@ pub fn load(rec: &Recording, trial: u32) -> Result<(String, String, Vec<Run>, Ve
                 .into(),
         ));
     }
-    Ok((md.robot, md.trial_id, runs, skipped))
+    Ok((md.robot, md.trial_id, runs, skipped, messages))
 }

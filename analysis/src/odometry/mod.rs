@@ -116,12 +116,13 @@ pub fn analyze(paths: &[Recording], criteria: &Criteria) -> Result<OdometryAnaly
     let mut recordings = Vec::new();
     let mut robot = String::new();
     for (i, p) in paths.iter().enumerate() {
-        let (r, trial_id, mut rs, skipped) = extract::load(p, i as u32)?;
+        let (r, trial_id, mut rs, skipped, messages) = extract::load(p, i as u32)?;
         robot = r;
         recordings.push(RecordingUsed {
             path: p.path.display().to_string(),
             trial_id,
             segments: rs.len(),
+            messages,
             scans: 0,
             skipped,
         });
@@ -165,6 +166,7 @@ pub fn analyze(paths: &[Recording], criteria: &Criteria) -> Result<OdometryAnaly
         crate::sim::effects::cause,
         "runs",
     );
+    header.baseline.unit = "m (end position; heading × 1 m; rest gyro × 60 s)".into();
     let validity = design(&problem.runs);
     let mut constants = BTreeMap::new();
     for f in &header.findings {

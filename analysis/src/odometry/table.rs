@@ -524,10 +524,11 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
         path: t.origin.clone(),
         trial_id: "dtu_odometry_straight (published table)".into(),
         segments: n,
+        messages: Default::default(),
         scans: 0,
         skipped: vec![],
     }];
-    let header = AnalysisHeader::new(
+    let mut header = AnalysisHeader::new(
         KIND,
         crate::domain::TABLE_ROBOT.into(),
         recordings,
@@ -536,6 +537,7 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
         crate::sim::effects::cause,
         "table rows",
     );
+    header.baseline.unit = "m (along-track end position of the tabulated runs)".into();
 
     let unobservable = vec![
         super::Unobservable { effect: "gyro_scale".into(), reason: "straight runs only: a gyro scale error needs turns".into() },

@@ -99,6 +99,7 @@ impl Domain for ToyDomain {
                 path: p.path.display().to_string(),
                 trial_id: contents.report.library.clone(),
                 segments: 5,
+                messages: Default::default(),
                 scans: 0,
                 skipped: vec![],
             });
@@ -134,6 +135,8 @@ impl Domain for ToyDomain {
             engine_version: "test".into(),
             baseline: Baseline {
                 model: "no bias".into(),
+                heldout_rms: s.sd,
+                unit: "rad/s".into(),
                 heldout_rms_m: s.sd,
                 n: s.n,
                 groups: 5,
