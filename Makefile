@@ -41,8 +41,8 @@ build: setup
 	$(CARGO) build --workspace --all-targets
 
 # A simulated trial day: record a laser-box trial and an odometry trial (each with hidden
-# effects), inspect both, analyse both blind, ingest them into the store, run the
-# reanalysis, and serve the API and report on 127.0.0.1:8080 (Ctrl-C stops).
+# effects), inspect both, analyse both blind, ingest them and the published DTU tables into
+# the store, run the reanalysis, and serve the API and report on 127.0.0.1:8080 (Ctrl-C stops).
 demo: build
 	@mkdir -p $(DEMO)
 	$(BIN) record --source sim:datasets/scenarios/demo_laser_box.toml --speed 0 --out $(DEMO)/laser_box.mcap
@@ -50,7 +50,8 @@ demo: build
 	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap
 	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap --out $(DEMO)/analysis
 	$(BIN) analyze datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv --out $(DEMO)/analysis
-	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap
+	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap \
+	  datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv
 	$(BIN) reanalyze --data $(DEMO)/data > $(DEMO)/reanalysis.json
 	@echo; echo "demo recordings are in $(DEMO)/, tables and findings.json in $(DEMO)/analysis/, the store in $(DEMO)/data/"
 	$(BIN) serve --data $(DEMO)/data --listen 127.0.0.1:8080

@@ -173,6 +173,12 @@ pub trait Domain: Send + Sync {
     fn tables(&self) -> Vec<TableSpec> {
         Vec::new()
     }
+    /// The scenario section (`[NAME]` of a scenario TOML) its simulator reads, if any; the
+    /// simulator finds it in `Scenario::sections` (the built-in laser and odometry sections are
+    /// typed fields of `Scenario`).
+    fn scenario_section(&self) -> Option<&'static str> {
+        None
+    }
     /// Its effect catalogue.
     fn effects(&self) -> Vec<&'static EffectSpec> {
         Vec::new()
@@ -525,6 +531,22 @@ impl Registry {
         Ok(items)
     }
 
+    /// Every key of a scenario outside its own fields must be the section of a registered
+    /// domain; an unknown one is an error naming it and the known sections.
+    pub fn check_sections(&self, sc: &Scenario) -> Result<()> {
+        let known: Vec<&str> = self
+            .domains()
+            .filter_map(|d| d.scenario_section())
+            .collect();
+        match sc.sections.keys().find(|k| !known.contains(&k.as_str())) {
+            Some(k) => Err(AnalysisError::Scenario {
+                origin: "scenario".into(),
+                reason: format!("unknown key `{k}` (scenario keys: kind, seed, robot, trial_id, started_at, effects, and the sections {})", ["laser", "odometry"].iter().copied().chain(known.iter().copied()).collect::<Vec<_>>().join(", ")),
+            }),
+            None => Ok(()),
+        }
+    }
+
     /// Simulate a scenario into `sink`, in the order a recorder writes: metadata, attachments,
     /// messages by stamp; nothing is collected. Returns the number of messages.
     pub fn simulate_into(
@@ -532,6 +554,7 @@ impl Registry {
         sc: &Scenario,
         sink: &mut dyn FnMut(Item) -> Result<()>,
     ) -> Result<u64> {
+        self.check_sections(sc)?;
         let fx = self.effect_set(sc)?;
         let (_, domain) = self.domain_of(sc.kind.as_str())?;
         let started = sc.started_at()?;
@@ -648,6 +671,8 @@ pub struct GroupAnalysis {
     /// The `analyze --json` document, with `tables` naming the written files and
     /// `report_section` the domain's section.
     pub document: serde_json::Value,
+    /// The typed head: findings, engine version, criteria.
+    pub header: AnalysisHeader,
     pub text: String,
     pub constants: Vec<Constant>,
     pub section: ReportSection,
@@ -742,6 +767,7 @@ pub fn run_group(
         kind: kind.to_string(),
         robot: robot.to_string(),
         document,
+        header: r.header,
         text: r.text,
         constants,
         section: r.section,

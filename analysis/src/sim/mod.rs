@@ -14,6 +14,7 @@ pub mod world;
 #[cfg(test)]
 mod tests;
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::SystemTime;
 
@@ -31,9 +32,10 @@ pub const NS: u64 = 1_000_000_000;
 /// Default trial start of simulations, so that the same seed gives the same bytes.
 pub const DEFAULT_STARTED_AT: &str = "2026-01-05T08:00:00Z";
 
-/// Everything a simulation needs. Unknown keys are an error.
+/// Everything a simulation needs. Unknown keys are an error: a key that is neither a field
+/// here nor the protocol section a registered domain declares
+/// ([`crate::domain::Domain::scenario_section`]) is refused by the registry, naming it.
 #[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct Scenario {
     pub kind: TrialKind,
     #[serde(default)]
@@ -52,6 +54,9 @@ pub struct Scenario {
     pub laser: laser::LaserConfig,
     #[serde(default)]
     pub odometry: odometry::OdometryConfig,
+    /// The protocol sections of other domains (`[marker]`, …), each read by its simulator.
+    #[serde(flatten)]
+    pub sections: BTreeMap<String, toml::Value>,
 }
 
 fn default_robot() -> String {
@@ -69,16 +74,27 @@ impl Scenario {
             effects: Vec::new(),
             laser: Default::default(),
             odometry: Default::default(),
+            sections: BTreeMap::new(),
         }
     }
 
     /// Parse a scenario TOML; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        Scenario::from_toml_in(text, origin, &crate::domain::Registry::builtin())
+    }
+
+    /// Parse a scenario TOML and check it against `reg` (kind, effects, sections).
+    pub fn from_toml_in(text: &str, origin: &str, reg: &crate::domain::Registry) -> Result<Self> {
         let sc: Scenario = toml::from_str(text).map_err(|e| AnalysisError::Scenario {
             origin: origin.into(),
             reason: e.to_string(),
         })?;
-        sc.effect_set()?;
+        reg.check_sections(&sc)
+            .map_err(|e| AnalysisError::Scenario {
+                origin: origin.into(),
+                reason: e.to_string(),
+            })?;
+        reg.effect_set(&sc)?;
         sc.started_at()?;
         Ok(sc)
     }

@@ -340,4 +340,13 @@ fn scenario_toml_parses_and_rejects_unknown_keys() {
         .to_string();
     assert!(err.contains("t.toml") && err.contains("beamz"), "{err}");
     assert!(Scenario::from_toml("kind = \"juggling\"\n", "t").is_err());
+    // A key that is neither a field nor a registered domain's section is refused by name.
+    let err = Scenario::from_toml("kind = \"laser_box\"\nseeed = 3\n", "t.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("t.toml") && err.contains("seeed"), "{err}");
+    let err = Scenario::from_toml("kind = \"laser_box\"\n[marker]\nspheres = 2\n", "t.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("`marker`"), "{err}");
 }

@@ -525,7 +525,7 @@ pub async fn run_job(
                 store.insert_analysis(&job.id, robot, kind, &g.document, &serde_json::to_value(&tables)?).await?;
                 let versions = offer_constants(store, job, &g, &ids).await?;
                 analysed += 1;
-                results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "analysed", "findings": g.document["findings"].as_array().map_or(0, |f| f.len()), "constants": versions }));
+                results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "analysed", "findings": g.header.findings.len(), "constants": versions }));
             }
             Err(e) => results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "failed", "error": format!("{e:#}") })),
         }
@@ -559,7 +559,7 @@ async fn offer_constants(
 ) -> Result<Vec<serde_json::Value>> {
     let mut out = Vec::new();
     for c in &g.constants {
-        let provenance = serde_json::json!({ "recordings": ids, "engine_version": g.document["engine_version"], "parameters": g.document["criteria"], "job_id": job.id, "kind": g.kind });
+        let provenance = serde_json::json!({ "recordings": ids, "engine_version": g.header.engine_version, "parameters": g.header.criteria, "job_id": job.id, "kind": g.kind });
         let version = store
             .offer_constant(&g.robot, c, &provenance, &job.id)
             .await?;

@@ -53,6 +53,9 @@ impl Domain for ToyDomain {
     fn effects(&self) -> Vec<&'static EffectSpec> {
         TOY_EFFECTS.iter().collect()
     }
+    fn scenario_section(&self) -> Option<&'static str> {
+        Some("toy")
+    }
     fn simulate(&self, sim: &mut Simulation<'_>) -> fieldcal_analysis::Result<()> {
         let bias = sim
             .effects
@@ -60,10 +63,18 @@ impl Domain for ToyDomain {
             .iter()
             .find(|e| e.name() == "constant_bias")
             .map_or(0.0, |e| e.get("bias_rad_per_s"));
+        // Its own scenario section: `[toy] samples = N` (default 200 per segment).
+        let samples = sim
+            .scenario
+            .sections
+            .get("toy")
+            .and_then(|t| t.get("samples"))
+            .and_then(|v| v.as_integer())
+            .unwrap_or(200) as u64;
         for seg in 0..5u32 {
             let t0 = sim.t0_ns + u64::from(seg) * 30 * NS;
             sim.out.emit(sim::event(t0, &TrialEvent::start(seg)));
-            for i in 0..200u64 {
+            for i in 0..samples {
                 let t = t0 + NS + i * NS / 10;
                 let mut imu = Imu {
                     header: Header::new(t, "base_link"),
@@ -206,6 +217,18 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(7);
     let bias = rng.gen_range(0.004..0.02) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
     simulate_toy(&reg, 3, Some(bias), &rec);
+    // Its scenario section parses through the registry (and the built-in one refuses it).
+    let toml = "kind = \"toy_bias\"\nseed = 5\nrobot = \"toy-1\"\n[toy]\nsamples = 50\n";
+    let sc = Scenario::from_toml_in(toml, "toy.toml", &reg).unwrap();
+    let items = reg.simulate(&sc).unwrap();
+    let imu = items
+        .iter()
+        .filter(
+            |i| matches!(i, fieldcal_ingest::record::Item::Message(e) if e.topic == topics::IMU),
+        )
+        .count();
+    assert_eq!(imu, 5 * 50);
+    assert!(Scenario::from_toml_in(toml, "toy.toml", &Registry::builtin()).is_err());
     // The built-in registry does not know the kind (and says which it knows).
     let builtin = Registry::builtin();
     let err = builtin
