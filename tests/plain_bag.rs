@@ -162,6 +162,12 @@ fn plain_rosbag2_recordings_take_their_metadata_from_the_command_line_and_the_re
     let r = post("?kind=odometry_runs&robot=r1&trial_id=t1");
     assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.bytes));
     let rec = r.json()["recording"].clone();
+    // The same bytes with other metadata: a conflict, not a silent relabel.
+    let r = post("?kind=odometry_runs&robot=r2&trial_id=t1");
+    assert_eq!(r.status, 409, "{}", String::from_utf8_lossy(&r.bytes));
+    // A robot name that is no safe path component is refused.
+    let r = post_bytes("?kind=odometry_runs&robot=..%2Fevil&trial_id=t1", b"x");
+    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.bytes));
     assert_eq!(
         (rec["kind"].as_str(), rec["robot"].as_str()),
         (Some("odometry_runs"), Some("r1"))

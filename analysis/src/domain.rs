@@ -39,6 +39,8 @@ pub struct TableSpec {
     pub recognise: fn(&Table) -> bool,
     /// What the table is, in words (for the error that lists known tables).
     pub about: &'static str,
+    /// Analysed one table at a time (the service uses a robot's newest upload of the kind).
+    pub single: bool,
 }
 
 /// What one analysis reads: recordings of one kind and robot, or published tables of one kind.
@@ -407,6 +409,8 @@ pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec
             valid_for: c["valid_for"].clone(),
         });
     }
+    // A value or interval that is not finite is no constant a robot can use.
+    out.retain(|c| c.value.is_finite() && c.ci95.iter().all(|x| x.is_finite()));
     out
 }
 
@@ -596,10 +600,15 @@ impl Registry {
         sc: Scenario,
         capacity: usize,
     ) -> Result<SimStream> {
+        self.check_sections(&sc)?;
         self.effect_set(&sc)?;
         sc.started_at()?;
         let (tx, rx) = std::sync::mpsc::sync_channel(capacity.max(1));
-        let outcome = std::sync::Arc::new(std::sync::Mutex::new(None));
+        // Until the simulation finishes, the outcome says it did not: a panic on the thread
+        // leaves this, so a truncated stream is never taken for a whole one.
+        let outcome = std::sync::Arc::new(std::sync::Mutex::new(Some(
+            "the simulator stopped before the end of the trial".to_string(),
+        )));
         let slot = outcome.clone();
         std::thread::Builder::new()
             .name("simulator".into())
@@ -614,9 +623,11 @@ impl Registry {
                         }
                     })
                 });
-                if let (Err(e), false) = (r, consumer_gone) {
-                    *slot.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.to_string());
-                }
+                let mut outcome = slot.lock().unwrap_or_else(|p| p.into_inner());
+                *outcome = match (r, consumer_gone) {
+                    (Err(e), false) => Some(e.to_string()),
+                    _ => None,
+                };
             })
             .map_err(|e| AnalysisError::Scenario {
                 origin: "simulator".into(),
@@ -722,7 +733,19 @@ pub fn run_group(
         domain.name()
     );
     let mut r = domain.analyze(kind, robot, &input)?;
-    let dir = out.join(format!("{robot}-{kind}"));
+    // A robot name comes from a recording; it never leaves `out` (admission refuses unsafe
+    // names, and this keeps a stray one inside).
+    let name: String = format!("{robot}-{kind}")
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "._-".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let dir = out.join(name.trim_start_matches('.'));
     let mut table_paths = write_tables(&mut r.tables, &dir)?;
     table_paths.insert(
         "report".into(),

@@ -30,13 +30,17 @@ impl Given {
         environment: Option<Environment>,
     ) -> Result<Self> {
         let kind = TrialKind::new(kind)?;
-        for (field, v) in [("robot", robot), ("trial_id", trial_id)] {
-            if v.trim().is_empty() || v.len() > 200 || v.chars().any(char::is_control) {
-                return Err(IngestError::Metadata {
-                    field: field.into(),
-                    reason: format!("`{v}` must be 1 to 200 printable characters"),
-                });
-            }
+        if !crate::trial::is_safe_name(robot) {
+            return Err(IngestError::Metadata { field: "robot".into(), reason: format!("`{robot}` must be 1 to 200 ASCII letters, digits, `.`, `_` or `-`, not starting with `.`") });
+        }
+        if trial_id.trim().is_empty()
+            || trial_id.len() > 200
+            || trial_id.chars().any(char::is_control)
+        {
+            return Err(IngestError::Metadata {
+                field: "trial_id".into(),
+                reason: format!("`{trial_id}` must be 1 to 200 printable characters"),
+            });
         }
         let mut md = TrialMetadata::new(kind, robot, trial_id, std::time::UNIX_EPOCH);
         md.notes = Some("trial metadata given with a plain rosbag2 recording".into());
@@ -168,5 +172,11 @@ mod tests {
         );
         assert!(Given::new("Bad Kind", "r", "t", None).is_err());
         assert!(Given::new("odometry_runs", " ", "t", None).is_err());
+        for robot in ["../../etc", "/abs", "a/b", ".hidden", ""] {
+            assert!(
+                Given::new("odometry_runs", robot, "t", None).is_err(),
+                "{robot:?}"
+            );
+        }
     }
 }

@@ -86,6 +86,15 @@ impl FromStr for TrialKind {
     }
 }
 
+/// Is `s` a name fieldcal can use in paths and URLs (robots): ASCII letters, digits, `.`, `_`
+/// and `-`, 1 to 200 bytes, not starting with `.`?
+pub fn is_safe_name(s: &str) -> bool {
+    (1..=200).contains(&s.len())
+        && !s.starts_with('.')
+        && s.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b))
+}
+
 /// The `fieldcal.trial` metadata, parsed. Invariant: `started_at` is valid RFC 3339.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrialMetadata {

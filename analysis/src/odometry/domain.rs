@@ -46,6 +46,7 @@ impl Domain for OdometryDomain {
         vec![crate::domain::TableSpec {
             kind: table::KIND,
             recognise: |t| t.kind() == Some(TableKind::OdometryStraight),
+            single: true,
             about: "the DTU straight-run table (direction, commanded_m, compensation_pct, mean_offset_x_cm)",
         }]
     }

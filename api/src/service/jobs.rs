@@ -54,6 +54,46 @@ pub fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
+/// A temporary upload under `incoming/`: removed when dropped unless it was moved into place
+/// ([`TempUpload::keep`]), so no error path leaves a `.part` file behind.
+struct TempUpload<'a> {
+    path: &'a Path,
+    armed: bool,
+}
+
+impl<'a> TempUpload<'a> {
+    fn new(path: &'a Path) -> Self {
+        TempUpload { path, armed: true }
+    }
+    /// Move the upload to `dest` and disarm the guard.
+    fn keep_as(mut self, dest: &Path) -> Result<()> {
+        std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
+        std::fs::rename(self.path, dest)
+            .with_context(|| format!("moving the upload to {}", dest.display()))?;
+        self.armed = false;
+        Ok(())
+    }
+}
+
+impl Drop for TempUpload<'_> {
+    fn drop(&mut self) {
+        if self.armed {
+            let _ = std::fs::remove_file(self.path);
+        }
+    }
+}
+
+/// Remove uploads left in `incoming/` by a service that stopped while receiving them.
+pub fn sweep_incoming(data_dir: &Path) -> usize {
+    let Ok(dir) = std::fs::read_dir(data_dir.join("incoming")) else {
+        return 0;
+    };
+    dir.filter_map(|e| e.ok())
+        .filter(|e| e.path().extension().is_some_and(|x| x == "part"))
+        .filter(|e| std::fs::remove_file(e.path()).is_ok())
+        .count()
+}
+
 /// Validate a file already written to `tmp` (under the data directory) and admit it as
 /// `recordings/HASH.mcap`. Returns the row and whether it was new. On any rejection the
 /// temporary file is removed and nothing is stored.
@@ -73,31 +113,45 @@ pub async fn admit(
             field,
         }))
     };
+    let guard = TempUpload::new(tmp);
     if let Some(existing) = store.recording(hash).await? {
-        let _ = std::fs::remove_file(tmp);
+        if let Some(g) = given {
+            let same = [
+                ("kind", &existing.kind),
+                ("robot", &existing.robot),
+                ("trial_id", &existing.trial_id),
+            ]
+            .iter()
+            .all(|(k, v)| g.metadata.get(*k) == Some(v));
+            if !same {
+                return reject(409, format!("this recording is already stored as {} of {} (trial {}); the metadata given now differs", existing.kind, existing.robot, existing.trial_id), Some("kind".into()));
+            }
+        }
         return Ok(Ok((existing, false)));
     }
-    let fail = |r: Result<std::result::Result<(RecordingRow, bool), Rejection>>| {
-        let _ = std::fs::remove_file(tmp);
-        r
-    };
     if given.is_some() && Recording::has_own_metadata(tmp).unwrap_or(false) {
-        return fail(reject(422, "the recording has its own fieldcal.trial metadata; send it without kind, robot and trial_id".into(), Some("kind".into())));
+        return reject(422, "the recording has its own fieldcal.trial metadata; send it without kind, robot and trial_id".into(), Some("kind".into()));
     }
     let rec = Recording {
         path: tmp.to_path_buf(),
         given: given.cloned(),
     };
     let rules = reg.inspect_rules();
-    let inspection = tokio::task::spawn_blocking(move || inspect_recording(&rec, &rules)).await?;
+    let inspection = tokio::task::spawn_blocking(move || inspect_recording(&rec, &rules))
+        .await
+        .unwrap_or_else(|e| {
+            Err(fieldcal_ingest::IngestError::Recorder(format!(
+                "the reader failed on this file ({e})"
+            )))
+        });
     let inspection = match inspection {
         Ok(i) => i,
         Err(e) => {
-            return fail(reject(
+            return reject(
                 422,
                 format!("not a readable MCAP recording: {e}"),
                 Some("body".into()),
-            ))
+            )
         }
     };
     if !inspection.recovery.is_intact() {
@@ -108,7 +162,7 @@ pub async fn admit(
             .take(3)
             .map(|d| format!("{d:?}"))
             .collect();
-        return fail(reject(
+        return reject(
             422,
             format!(
                 "the recording is truncated or damaged ({}{}); re-upload the complete file (`fieldcal inspect` shows what is missing)",
@@ -116,7 +170,7 @@ pub async fn admit(
                 if what.is_empty() { String::new() } else { format!("; {}", what.join("; ")) }
             ),
             Some("body".into()),
-        ));
+        );
     }
     if let Some(e) = inspection.errors.first() {
         let field = match (&e.topic, &e.field) {
@@ -125,7 +179,7 @@ pub async fn admit(
             (None, Some(f)) => Some(f.clone()),
             _ => None,
         };
-        return fail(reject(
+        return reject(
             422,
             format!(
                 "not a valid trial: {} ({} error(s) in all)",
@@ -133,29 +187,24 @@ pub async fn admit(
                 inspection.errors.len()
             ),
             field,
-        ));
+        );
     }
     let md = &inspection.metadata;
     let (Some(kind), Some(robot), Some(trial_id)) =
         (md.get("kind"), md.get("robot"), md.get("trial_id"))
     else {
-        return fail(reject(
+        return reject(
             422,
             "no fieldcal.trial metadata (kind, robot, trial_id)".into(),
             Some("metadata.fieldcal.trial".into()),
-        ));
+        );
     };
+    if !fieldcal_ingest::trial::is_safe_name(robot) {
+        return reject(422, format!("robot `{robot}` is not a name fieldcal stores (letters, digits, `.`, `_`, `-`; 1 to 200, not starting with `.`)"), Some("fieldcal.trial.robot".into()));
+    }
     let rel = format!("recordings/{hash}.mcap");
     let dest = data_dir.join(&rel);
-    std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
-    // What was given travels beside the file (its bytes stay as uploaded).
-    let sidecar = given_path(&dest);
-    if let Some(g) = given {
-        std::fs::write(&sidecar, serde_json::to_vec_pretty(g)?)
-            .with_context(|| format!("writing {}", sidecar.display()))?;
-    }
-    std::fs::rename(tmp, &dest)
-        .with_context(|| format!("moving the upload to {}", dest.display()))?;
+    guard.keep_as(&dest)?;
     let row = RecordingRow {
         id: hash.to_string(),
         robot: robot.clone(),
@@ -172,7 +221,12 @@ pub async fn admit(
         path: rel,
         uploaded_at: now(),
     };
-    let validation = serde_json::to_value(&inspection)?;
+    let mut validation = serde_json::to_value(&inspection)?;
+    // What was given for a plain rosbag2 file is stored with the row (the file's bytes stay
+    // as uploaded), so the two cannot disagree.
+    if let (Some(g), Some(obj)) = (given, validation.as_object_mut()) {
+        obj.insert("given".into(), serde_json::to_value(g)?);
+    }
     match store.insert_recording(&row, &validation).await {
         Ok(new) => Ok(Ok((
             if new {
@@ -185,31 +239,33 @@ pub async fn admit(
         Err(e) => {
             if store.recording(hash).await.ok().flatten().is_none() {
                 let _ = std::fs::remove_file(&dest);
-                let _ = std::fs::remove_file(&sidecar);
             }
             Err(e)
         }
     }
 }
 
-/// Where the metadata given for a stored recording is kept: `recordings/HASH.given.json`.
-pub fn given_path(stored: &Path) -> PathBuf {
-    stored.with_extension("given.json")
-}
-
-/// A stored recording as the analyses read it: with the metadata given at upload, if any.
-pub fn stored_recording(path: PathBuf) -> Result<Recording> {
-    let sidecar = given_path(&path);
-    let given = match std::fs::read(&sidecar) {
-        Ok(b) => Some(
-            serde_json::from_slice(&b).with_context(|| format!("reading {}", sidecar.display()))?,
-        ),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-        Err(e) => {
-            return Err(anyhow::Error::from(e).context(format!("reading {}", sidecar.display())))
-        }
+/// A stored recording as the analyses read it: with the metadata given at upload, if any
+/// (kept in the row's validation document).
+pub async fn stored_recording(
+    store: &Store,
+    data_dir: &Path,
+    row: &RecordingRow,
+) -> Result<Recording> {
+    let given = match store
+        .validation(&row.id)
+        .await?
+        .and_then(|v| v.get("given").cloned())
+    {
+        Some(g) => Some(serde_json::from_value(g).with_context(|| {
+            format!("recording {}: the stored metadata given at upload", row.id)
+        })?),
+        None => None,
     };
-    Ok(Recording { path, given })
+    Ok(Recording {
+        path: data_dir.join(&row.path),
+        given,
+    })
 }
 
 /// Admit a local file (the `fieldcal ingest` path): copied under the data directory first.
@@ -224,9 +280,16 @@ pub async fn admit_local(
     let incoming = data_dir.join("incoming");
     std::fs::create_dir_all(&incoming)?;
     let tmp = incoming.join(format!("{}.part", random_id()));
-    std::fs::copy(file, &tmp).with_context(|| format!("copying {}", file.display()))?;
-    let size = std::fs::metadata(&tmp)?.len();
-    let hash = sha256_file(&tmp)?;
+    let copied = std::fs::copy(file, &tmp)
+        .with_context(|| format!("copying {}", file.display()))
+        .and_then(|size| Ok((size, sha256_file(&tmp)?)));
+    let (size, hash) = match copied {
+        Ok(x) => x,
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
+    };
     if file
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("csv"))
@@ -258,15 +321,14 @@ pub async fn admit_table(
     robot: Option<&str>,
 ) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     let reject = |message: String, field: &str| {
-        let _ = std::fs::remove_file(tmp);
         Ok(Err(Rejection {
             status: 422,
             message,
             field: Some(field.to_string()),
         }))
     };
+    let guard = TempUpload::new(tmp);
     if let Some(existing) = store.recording(hash).await? {
-        let _ = std::fs::remove_file(tmp);
         return Ok(Ok((existing, false)));
     }
     if name.is_empty()
@@ -280,31 +342,37 @@ pub async fn admit_table(
             "name",
         );
     }
-    let table = match Table::read(tmp) {
-        Ok(t) => t,
-        Err(e) => {
-            return reject(
-                format!("{name}: {}", strip_origin(&e.to_string(), tmp)),
-                "body",
-            )
-        }
-    };
-    let Some(spec) = reg.table_spec(&table) else {
-        let known: Vec<&str> = reg
-            .domains()
-            .flat_map(|d| d.tables())
-            .map(|s| s.about)
-            .collect();
-        return reject(
-            format!(
-                "{name}: not a table fieldcal analyses (known: {})",
-                known.join("; ")
-            ),
-            "body",
-        );
+    let robot = robot.unwrap_or(TABLE_ROBOT);
+    if !fieldcal_ingest::trial::is_safe_name(robot) {
+        return reject(format!("robot `{robot}` is not a name fieldcal stores (letters, digits, `.`, `_`, `-`; 1 to 200, not starting with `.`)"), "robot");
+    }
+    // Parsing untrusted CSV runs off the async runtime; a failure there is the table's fault.
+    let (t, n) = (tmp.to_path_buf(), name.to_string());
+    let specs: Vec<_> = reg.domains().flat_map(|d| d.tables()).collect();
+    let read = tokio::task::spawn_blocking(
+        move || -> std::result::Result<(Table, fieldcal_analysis::domain::TableSpec), String> {
+            let table = Table::read(&t).map_err(|e| strip_origin(&e.to_string(), &t))?;
+            let known: Vec<&str> = specs.iter().map(|s| s.about).collect();
+            let spec = *specs
+                .iter()
+                .find(|s| (s.recognise)(&table))
+                .ok_or_else(|| {
+                    format!(
+                        "not a table fieldcal analyses (known: {})",
+                        known.join("; ")
+                    )
+                })?;
+            Ok((table, spec))
+        },
+    )
+    .await
+    .unwrap_or_else(|e| Err(format!("the table could not be read ({e})")));
+    let (table, spec) = match read {
+        Ok(x) => x,
+        Err(e) => return reject(format!("{name}: {e}"), "body"),
     };
     let (_, domain) = reg.domain_of(spec.kind)?;
-    if let Err(e) = domain.check_table(spec.kind, Path::new(name), &table) {
+    if let Err(e) = domain.check_table(spec.kind, Path::new(&n), &table) {
         return reject(
             format!("{name}: {}", strip_origin(&e.to_string(), tmp)),
             "body",
@@ -312,12 +380,10 @@ pub async fn admit_table(
     }
     let rel = format!("tables/{hash}.csv");
     let dest = data_dir.join(&rel);
-    std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
-    std::fs::rename(tmp, &dest)
-        .with_context(|| format!("moving the upload to {}", dest.display()))?;
+    guard.keep_as(&dest)?;
     let row = RecordingRow {
         id: hash.to_string(),
-        robot: robot.unwrap_or(TABLE_ROBOT).to_string(),
+        robot: robot.to_string(),
         kind: spec.kind.to_string(),
         trial_id: name.to_string(),
         start_ns: None,
@@ -382,6 +448,7 @@ struct JobInput {
     table_name: Option<String>,
     /// Metadata given at upload for a plain rosbag2 recording.
     given: Option<Given>,
+    uploaded_at: String,
 }
 
 /// Largest number of times a job is started before it is marked failed.
@@ -451,6 +518,7 @@ pub async fn run_job(
                 id: r.id.clone(),
                 table_name: Some(r.trial_id.clone()),
                 given: None,
+                uploaded_at: r.uploaded_at.clone(),
             };
             table_groups
                 .entry((r.kind.clone(), r.robot.clone()))
@@ -458,7 +526,7 @@ pub async fn run_job(
                 .push(input);
             continue;
         }
-        let rec = match stored_recording(path.clone()) {
+        let rec = match stored_recording(store, data_dir, r).await {
             Ok(rec) => rec,
             Err(e) => {
                 failed_recordings
@@ -467,16 +535,39 @@ pub async fn run_job(
             }
         };
         let given = rec.given.clone();
-        match tokio::task::spawn_blocking(move || recording_kind(&rec)).await? {
+        let kind = tokio::task::spawn_blocking(move || recording_kind(&rec))
+            .await
+            .unwrap_or_else(|e| {
+                Err(fieldcal_analysis::AnalysisError::Data {
+                    origin: "reader".into(),
+                    reason: format!("reading the metadata failed ({e})"),
+                })
+            });
+        match kind {
             Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push(JobInput {
                 path,
                 id: r.id.clone(),
                 table_name: None,
                 given,
+                uploaded_at: r.uploaded_at.clone(),
             }),
             Err(e) => {
                 failed_recordings.push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") }))
             }
+        }
+    }
+    // A table kind analysed one table at a time (`TableSpec::single`): the newest upload.
+    let mut superseded = Vec::new();
+    for ((kind, _), inputs) in table_groups.iter_mut() {
+        let single = reg
+            .domains()
+            .flat_map(|d| d.tables())
+            .any(|t| t.kind == kind && t.single);
+        if single && inputs.len() > 1 {
+            inputs.sort_by(|a, b| a.uploaded_at.cmp(&b.uploaded_at));
+            let newest = inputs.pop().expect("more than one");
+            superseded.extend(inputs.drain(..).map(|i| serde_json::json!({ "id": i.id, "table": i.table_name, "superseded_by": newest.id })));
+            inputs.push(newest);
         }
     }
     let work: Vec<((String, String), Vec<JobInput>)> =
@@ -516,7 +607,13 @@ pub async fn run_job(
                     run_group(&reg, &k, &r, Input::Recordings(&paths), &o)
                 }
             })
-            .await?;
+            .await
+            .unwrap_or_else(|e| {
+                Err(fieldcal_analysis::AnalysisError::Data {
+                    origin: kind.clone(),
+                    reason: format!("the analysis stopped ({e})"),
+                })
+            });
         let ids: Vec<&String> = recs.iter().map(|i| &i.id).collect();
         match outcome {
             Ok(g) => {
@@ -530,7 +627,11 @@ pub async fn run_job(
             Err(e) => results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "failed", "error": format!("{e:#}") })),
         }
     }
-    let result = serde_json::json!({ "groups": results, "failed_recordings": failed_recordings });
+    let mut result =
+        serde_json::json!({ "groups": results, "failed_recordings": failed_recordings });
+    if !superseded.is_empty() {
+        result["superseded_tables"] = superseded.into();
+    }
     if analysed == 0 && !(work.is_empty() && failed_recordings.is_empty()) {
         store
             .finish_job(

@@ -117,6 +117,13 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
         let token = cfg.token()?;
+        let swept = jobs::sweep_incoming(&cfg.data_dir);
+        if swept > 0 {
+            eprintln!(
+                "removed {swept} unfinished upload(s) from {}",
+                cfg.data_dir.join("incoming").display()
+            );
+        }
         let requeued = store.requeue_interrupted().await?;
         if requeued > 0 {
             eprintln!(

@@ -71,6 +71,12 @@ impl Domain for ToyDomain {
             .and_then(|t| t.get("samples"))
             .and_then(|v| v.as_integer())
             .unwrap_or(200) as u64;
+        let toy = sim.scenario.sections.get("toy");
+        if toy.and_then(|t| t.get("panic_in_segment")).is_some() {
+            // A simulator bug, to show a stream that dies is never taken for a whole trial.
+            sim.out.emit(sim::event(sim.t0_ns, &TrialEvent::start(0)));
+            panic!("toy simulator bug");
+        }
         for seg in 0..5u32 {
             let t0 = sim.t0_ns + u64::from(seg) * 30 * NS;
             sim.out.emit(sim::event(t0, &TrialEvent::start(seg)));
@@ -229,6 +235,28 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         .count();
     assert_eq!(imu, 5 * 50);
     assert!(Scenario::from_toml_in(toml, "toy.toml", &Registry::builtin()).is_err());
+    // Streamed on a thread: a simulator that panics leaves an error, not a short "success".
+    let whole = reg.clone().simulate_stream(sc.clone(), 16).unwrap();
+    let outcome = whole.outcome();
+    assert_eq!(whole.count(), items.len());
+    assert_eq!(*outcome.lock().unwrap(), None);
+    let mut bad = sc.clone();
+    bad.sections.insert(
+        "toy".into(),
+        toml::from_str::<toml::Value>("panic_in_segment = 0").unwrap(),
+    );
+    let dying = reg.clone().simulate_stream(bad, 16).unwrap();
+    let outcome = dying.outcome();
+    assert!(dying.count() < items.len());
+    assert!(
+        outcome
+            .lock()
+            .unwrap()
+            .as_deref()
+            .is_some_and(|e| e.contains("stopped before the end")),
+        "{:?}",
+        outcome.lock().unwrap()
+    );
     // The built-in registry does not know the kind (and says which it knows).
     let builtin = Registry::builtin();
     let err = builtin
@@ -425,6 +453,43 @@ fn published_tables_are_admitted_analysed_and_served() {
                 "{row:?}"
             );
         }
+        // A robot name that would leave the data directory is refused; nothing stays behind.
+        let tmp = data.join("incoming/evil.part");
+        std::fs::copy(measured.join("dtu_odometry_straight.csv"), &tmp).unwrap();
+        let rej = super::jobs::admit_table(
+            &store,
+            &reg,
+            &data,
+            &tmp,
+            "0badc0de",
+            10,
+            "x.csv",
+            Some("../../evil"),
+        )
+        .await
+        .unwrap()
+        .expect_err("unsafe robot");
+        assert_eq!(
+            (rej.status, rej.field.as_deref()),
+            (422, Some("robot")),
+            "{}",
+            rej.message
+        );
+        assert!(!tmp.exists(), "the refused upload was left in incoming/");
+        // A second straight-run table (other bytes, same rows): the newest is analysed, the
+        // older one is named as superseded.
+        let newer = dir.path().join("dtu_odometry_straight_again.csv");
+        std::fs::write(
+            &newer,
+            std::fs::read_to_string(measured.join("dtu_odometry_straight.csv"))
+                .unwrap()
+                .replacen("of the mean", "of the mean (again)", 1),
+        )
+        .unwrap();
+        let (second, _) = super::jobs::admit_local(&store, &reg, &data, &newer, None)
+            .await
+            .unwrap()
+            .expect("admitted");
         let id = super::jobs::new_job_id();
         store
             .create_job(&id, &serde_json::json!({ "all": true }))
@@ -441,6 +506,12 @@ fn published_tables_are_admitted_analysed_and_served() {
             .unwrap()
             .clone();
         assert_eq!(groups.len(), 2, "{groups:?}");
+        let superseded = job.result.as_ref().unwrap()["superseded_tables"]
+            .as_array()
+            .cloned()
+            .unwrap_or_default();
+        assert_eq!(superseded.len(), 1, "{:?}", job.result);
+        assert_eq!(superseded[0]["superseded_by"], second.id.as_str());
         assert!(
             groups.iter().all(|g| g["status"] == "analysed"),
             "{groups:?}"
