@@ -113,10 +113,17 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     eprintln!("recording {} → {}", source.describe(), args.out.display());
     let tty = std::io::stderr().is_terminal();
     let mut printer = StatusPrinter::new(tty);
+    let stopped = stop.clone();
     let status = record::record(source, &opts, stop, |s| printer.show(s))?;
     printer.done();
     eprintln!("{}", summary(&status));
-    if let Some(e) = sim_outcome.and_then(|o| o.lock().unwrap_or_else(|p| p.into_inner()).take()) {
+    // A recording the operator stopped ends the simulation early on purpose; one that ended by
+    // itself must have had the whole simulated trial.
+    let asked_to_stop = stopped.load(std::sync::atomic::Ordering::SeqCst);
+    if let Some(e) = sim_outcome
+        .filter(|_| !asked_to_stop)
+        .and_then(|o| o.lock().unwrap_or_else(|p| p.into_inner()).take())
+    {
         bail!(
             "the simulator stopped early: {e} (the recording holds what was simulated until then)"
         );
