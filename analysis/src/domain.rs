@@ -538,6 +538,11 @@ impl Registry {
     /// Every key of a scenario outside its own fields must be the section of a registered
     /// domain; an unknown one is an error naming it and the known sections.
     pub fn check_sections(&self, sc: &Scenario) -> Result<()> {
+        sc.check_protocols()
+            .map_err(|reason| AnalysisError::Scenario {
+                origin: "scenario".into(),
+                reason,
+            })?;
         let known: Vec<&str> = self
             .domains()
             .filter_map(|d| d.scenario_section())

@@ -25,7 +25,20 @@ pub struct Table {
 }
 
 impl Table {
+    /// Read a table to analyse: one without rows is an error.
     pub fn read(path: &Path) -> Result<Table> {
+        let t = Table::read_any(path)?;
+        if t.df.height() == 0 {
+            return Err(AnalysisError::Data {
+                origin: t.origin,
+                reason: "the table has no rows".into(),
+            });
+        }
+        Ok(t)
+    }
+
+    /// Read a table to serve: a header without rows is an empty table.
+    pub fn read_any(path: &Path) -> Result<Table> {
         let origin = path.display().to_string();
         let bad = |e: PolarsError| AnalysisError::Data {
             origin: origin.clone(),
@@ -37,12 +50,6 @@ impl Table {
             .map_err(bad)?
             .finish()
             .map_err(bad)?;
-        if df.height() == 0 {
-            return Err(AnalysisError::Data {
-                origin,
-                reason: "the table has no rows".into(),
-            });
-        }
         Ok(Table { origin, df })
     }
 

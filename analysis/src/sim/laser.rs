@@ -164,6 +164,58 @@ impl LaserConfig {
     }
 }
 
+impl LaserConfig {
+    /// Every protocol number that must be positive (or non-negative) and finite is; the error
+    /// names the key.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let positive = [
+            ("angle_increment_deg", self.angle_increment_deg),
+            ("range_max_m", self.range_max_m),
+            ("box_edge_m", self.box_edge_m),
+            ("scan_rate_hz", self.scan_rate_hz),
+        ];
+        let non_negative = [
+            ("range_noise_m", self.range_noise_m),
+            ("range_min_m", self.range_min_m),
+            ("range_quantum_m", self.range_quantum_m),
+            ("move_time_s", self.move_time_s),
+            ("reference_noise_m", self.reference_noise_m),
+            ("reference_noise_deg", self.reference_noise_deg),
+            ("dropout_prob", self.dropout_prob),
+        ];
+        super::check_numbers("laser", &positive, &non_negative)?;
+        if !(1..=100_000).contains(&self.beams) {
+            return Err(format!(
+                "[laser] beams must be 1 to 100000, is {}",
+                self.beams
+            ));
+        }
+        if self.range_min_m >= self.range_max_m {
+            return Err(format!(
+                "[laser] range_min_m ({}) must be below range_max_m ({})",
+                self.range_min_m, self.range_max_m
+            ));
+        }
+        if self.dropout_prob > 1.0 {
+            return Err(format!(
+                "[laser] dropout_prob is a probability, is {}",
+                self.dropout_prob
+            ));
+        }
+        if !self.angle_min_deg.is_finite()
+            || !self.mount_yaw_deg.is_finite()
+            || !self.mount_x_m.is_finite()
+            || !self.mount_y_m.is_finite()
+        {
+            return Err(
+                "[laser] angle_min_deg, mount_x_m, mount_y_m and mount_yaw_deg must be finite"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+}
+
 /// Simulate a whole laser-box trial into `out`, in stamp order (nothing is held in memory but
 /// one scan). `t0_ns` is the trial start (= laser power-on).
 pub fn simulate(

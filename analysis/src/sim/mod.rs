@@ -89,11 +89,13 @@ impl Scenario {
             origin: origin.into(),
             reason: e.to_string(),
         })?;
-        reg.check_sections(&sc)
-            .map_err(|e| AnalysisError::Scenario {
+        reg.check_sections(&sc).map_err(|e| match e {
+            AnalysisError::Scenario { reason, .. } => AnalysisError::Scenario {
                 origin: origin.into(),
-                reason: e.to_string(),
-            })?;
+                reason,
+            },
+            other => other,
+        })?;
         reg.effect_set(&sc)?;
         sc.started_at()?;
         Ok(sc)
@@ -105,6 +107,12 @@ impl Scenario {
             reason: e.to_string(),
         })?;
         Scenario::from_toml(&text, &path.display().to_string())
+    }
+
+    /// The built-in protocol sections hold numbers a simulation can run with.
+    pub fn check_protocols(&self) -> std::result::Result<(), String> {
+        self.laser.check()?;
+        self.odometry.check()
     }
 
     /// The scenario's effects, checked against its kind's domain in the built-in registry.
@@ -131,6 +139,28 @@ impl Scenario {
             .clone()
             .unwrap_or_else(|| format!("sim-{}-seed{}", self.kind, self.seed))
     }
+}
+
+/// `[section] key` numbers: `positive` must be finite and > 0, `non_negative` finite and ≥ 0.
+pub(crate) fn check_numbers(
+    section: &str,
+    positive: &[(&str, f64)],
+    non_negative: &[(&str, f64)],
+) -> std::result::Result<(), String> {
+    if let Some((k, v)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+        return Err(format!(
+            "[{section}] {k} must be positive and finite, is {v}"
+        ));
+    }
+    if let Some((k, v)) = non_negative
+        .iter()
+        .find(|(_, v)| !(v.is_finite() && *v >= 0.0))
+    {
+        return Err(format!(
+            "[{section}] {k} must be zero or more and finite, is {v}"
+        ));
+    }
+    Ok(())
 }
 
 /// Encode a typed message as a recorder item.

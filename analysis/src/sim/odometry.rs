@@ -90,6 +90,56 @@ pub struct OdometryConfig {
     pub runs: Vec<RunSpec>,
 }
 
+impl OdometryConfig {
+    /// Every protocol number that must be positive (or non-negative) and finite is; the error
+    /// names the key. (A zero speed would make a run last forever.)
+    pub fn check(&self) -> std::result::Result<(), String> {
+        let positive = [
+            ("rate_hz", self.rate_hz),
+            ("speed_mps", self.speed_mps),
+            ("accel_mps2", self.accel_mps2),
+            ("turn_radius_m", self.turn_radius_m),
+        ];
+        let non_negative = [
+            ("gyro_noise_deg_per_s", self.gyro_noise_deg_per_s),
+            ("run_scale_sigma", self.run_scale_sigma),
+            ("placement_sigma_m", self.placement_sigma_m),
+            ("placement_sigma_deg", self.placement_sigma_deg),
+            ("reference_noise_m", self.reference_noise_m),
+            ("reference_noise_deg", self.reference_noise_deg),
+            ("rest_s", self.rest_s),
+        ];
+        super::check_numbers("odometry", &positive, &non_negative)?;
+        if self.rate_hz > 10_000.0 {
+            return Err(format!(
+                "[odometry] rate_hz is at most 10000, is {}",
+                self.rate_hz
+            ));
+        }
+        for (i, r) in self.runs.iter().enumerate() {
+            let (key, v) = if r.path == PathType::Straight {
+                ("length_m", r.length_m)
+            } else {
+                ("side_m", r.side_m)
+            };
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!(
+                    "[odometry] runs[{i}].{key} must be positive and finite, is {v}"
+                ));
+            }
+            if let Some(c) = r
+                .compensation_pct
+                .filter(|c| !c.is_finite() || *c <= -100.0)
+            {
+                return Err(format!(
+                    "[odometry] runs[{i}].compensation_pct must be finite and above -100, is {c}"
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for OdometryConfig {
     fn default() -> Self {
         use Direction::*;

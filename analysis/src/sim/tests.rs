@@ -349,4 +349,37 @@ fn scenario_toml_parses_and_rejects_unknown_keys() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("`marker`"), "{err}");
+    // Protocol numbers a simulation cannot run with are refused by key (issue 10: a zero
+    // speed used to make a run last forever).
+    for (section, key, value) in [
+        ("odometry", "speed_mps", "0.0"),
+        ("odometry", "rate_hz", "-5.0"),
+        ("odometry", "accel_mps2", "nan"),
+        ("laser", "scan_rate_hz", "0.0"),
+        ("laser", "beams", "0"),
+        ("laser", "range_noise_m", "-0.1"),
+    ] {
+        let kind = if section == "laser" {
+            "laser_box"
+        } else {
+            "odometry_runs"
+        };
+        let err = Scenario::from_toml(
+            &format!("kind = \"{kind}\"\n[{section}]\n{key} = {value}\n"),
+            "p.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("p.toml") && err.contains(key),
+            "{key} = {value}: {err}"
+        );
+    }
+    let err = Scenario::from_toml(
+        "kind = \"odometry_runs\"\n[odometry]\nruns = [{ path = \"straight\", length_m = 0.0 }]\n",
+        "p.toml",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("runs[0].length_m"), "{err}");
 }

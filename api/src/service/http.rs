@@ -622,12 +622,10 @@ async fn get_table(
             .into_response()),
         "json" => {
             let csv = t.4.clone();
-            let rows = tokio::task::spawn_blocking(move || {
-                fieldcal_analysis::measured::Table::read(&csv).map(|t| t.to_json_rows())
-            })
-            .await
-            .map_err(anyhow::Error::from)?
-            .map_err(anyhow::Error::from)?;
+            let rows = tokio::task::spawn_blocking(move || json_rows(&csv))
+                .await
+                .map_err(anyhow::Error::from)?
+                .map_err(anyhow::Error::from)?;
             Ok(
                 Json(serde_json::json!({ "name": name, "robot": t.1, "kind": t.2, "rows": rows }))
                     .into_response(),
@@ -639,6 +637,28 @@ async fn get_table(
             Some("format"),
         )),
     }
+}
+
+/// A stored table's rows as JSON objects; a table without rows is `[]` (issue 10: it was a 500).
+fn json_rows(
+    csv: &std::path::Path,
+) -> fieldcal_analysis::Result<Vec<serde_json::Map<String, serde_json::Value>>> {
+    fieldcal_analysis::measured::Table::read_any(csv).map(|t| t.to_json_rows())
+}
+
+#[cfg(test)]
+#[test]
+fn an_empty_table_is_an_empty_json_array() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("t.csv");
+    std::fs::write(&p, "a,b\n").unwrap();
+    assert_eq!(json_rows(&p).unwrap().len(), 0);
+    std::fs::write(&p, "a,b\n1,x\n").unwrap();
+    let rows = json_rows(&p).unwrap();
+    assert_eq!(
+        (rows.len(), rows[0]["a"].as_f64(), rows[0]["b"].as_str()),
+        (1, Some(1.0), Some("x"))
+    );
 }
 
 async fn findings(State(s): S, Query(q): Query<RobotQuery>) -> ApiResult<Json<serde_json::Value>> {
