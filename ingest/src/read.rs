@@ -24,6 +24,18 @@ use crate::{IngestError, Result};
 const MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Largest chunk we agree to decompress (a damaged header could claim anything).
 const MAX_CHUNK_UNCOMPRESSED: u64 = 1 << 30;
+/// A chunk is believed to expand at most this much (real MCAP chunks stay far below; zstd on
+/// sensor data gives 2–30×), so a crafted header cannot make the reader allocate more than
+/// 256 × the bytes it actually holds (plus 1 MiB).
+const MAX_COMPRESSION_RATIO: u64 = 256;
+
+/// The largest uncompressed size a chunk of `compressed_len` bytes may claim.
+fn uncompressed_bound(compressed_len: usize) -> u64 {
+    (compressed_len as u64)
+        .saturating_mul(MAX_COMPRESSION_RATIO)
+        .saturating_add(1 << 20)
+        .min(MAX_CHUNK_UNCOMPRESSED)
+}
 
 /// A channel as the file declares it.
 #[derive(Debug, Clone, PartialEq)]
@@ -576,13 +588,15 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         };
         let range = Some((header.message_start_time, header.message_end_time));
         let data: &[u8] = &data;
-        if header.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
+        if header.uncompressed_size > uncompressed_bound(data.len()) {
             return self.damage(
                 pos,
                 body.len() + 9,
                 format!(
-                    "chunk claims {} uncompressed bytes",
-                    header.uncompressed_size
+                    "chunk claims {} uncompressed bytes for {} compressed (at most {} believed)",
+                    header.uncompressed_size,
+                    data.len(),
+                    uncompressed_bound(data.len())
                 ),
                 range,
             );
@@ -667,7 +681,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
 }
 
 fn chunk_crc_ok(header: &mcap::records::ChunkHeader, data: &[u8]) -> bool {
-    if header.uncompressed_size > MAX_CHUNK_UNCOMPRESSED {
+    if header.uncompressed_size > uncompressed_bound(data.len()) {
         return false;
     }
     match header.compression.as_str() {
@@ -1044,5 +1058,33 @@ mod tests {
             read_bytes(b"", |_| {}),
             Err(IngestError::NotMcap { .. })
         ));
+    }
+
+    /// Issue 10: a chunk header's uncompressed size is untrusted; one far beyond what its
+    /// compressed bytes can hold is damage, refused before anything is allocated for it.
+    #[test]
+    fn a_chunk_claiming_far_more_than_it_can_hold_is_refused_before_allocating() {
+        let mut bytes = recording(10, 10);
+        let mut pos = MAGIC.len();
+        let chunk = loop {
+            let len = le_u64(&bytes[pos + 1..]) as usize;
+            if bytes[pos] == op::CHUNK {
+                break pos;
+            }
+            pos += 9 + len;
+        };
+        // Chunk body: start u64, end u64, uncompressed_size u64, ...
+        let at = chunk + 9 + 16;
+        bytes[at..at + 8].copy_from_slice(&400_000_000u64.to_le_bytes());
+        let (got, c) = xs(&bytes);
+        assert!(got.is_empty(), "{got:?}");
+        assert!(
+            c.report
+                .damage
+                .iter()
+                .any(|d| d.reason.contains("claims 400000000 uncompressed bytes")),
+            "{:?}",
+            c.report.damage
+        );
     }
 }
