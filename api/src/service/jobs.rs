@@ -302,7 +302,16 @@ pub async fn admit_local(
     }
     // Given metadata applies to the files that have none of their own.
     let given = given.filter(|_| Recording::has_own_metadata(file).is_ok_and(|own| !own));
-    admit(store, reg, data_dir, &tmp, &hash, size, given).await
+    // A refusal names the user's file, not the temporary copy.
+    let named = |mut r: Rejection| {
+        r.message = r
+            .message
+            .replace(&tmp.display().to_string(), &file.display().to_string());
+        r
+    };
+    Ok(admit(store, reg, data_dir, &tmp, &hash, size, given)
+        .await?
+        .map_err(named))
 }
 
 /// Validate a CSV table already written to `tmp` and admit it as `tables/HASH.csv`: its

@@ -217,6 +217,16 @@ fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
     b
 }
 
+/// A line above the progress bar, or on stderr when there is no terminal to draw it on (a
+/// hidden bar drops its lines).
+fn say(pb: &indicatif::ProgressBar, line: String) {
+    if pb.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        pb.println(line);
+    }
+}
+
 /// `fieldcal ingest`: admit local recordings into the store (as an upload would).
 pub fn ingest(
     cfg: Config,
@@ -231,17 +241,20 @@ pub fn ingest(
         for f in files {
             pb.set_message(f.display().to_string());
             match jobs::admit_local(&store, reg, &cfg.data_dir, f, given).await? {
-                Ok((row, new)) => pb.println(format!(
-                    "{} {} → {} ({} {})",
-                    if new { "stored" } else { "already stored" },
-                    f.display(),
-                    &row.id[..12],
-                    row.kind,
-                    row.robot
-                )),
+                Ok((row, new)) => say(
+                    &pb,
+                    format!(
+                        "{} {} → {} ({} {})",
+                        if new { "stored" } else { "already stored" },
+                        f.display(),
+                        &row.id[..12],
+                        row.kind,
+                        row.robot
+                    ),
+                ),
                 Err(rej) => {
                     refused += 1;
-                    pb.println(format!("REFUSED {}: {rej}", f.display()));
+                    say(&pb, format!("REFUSED {}: {rej}", f.display()));
                 }
             }
             pb.inc(1);
