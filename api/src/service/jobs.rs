@@ -227,18 +227,30 @@ pub async fn admit(
     if let (Some(g), Some(obj)) = (given, validation.as_object_mut()) {
         obj.insert("given".into(), serde_json::to_value(g)?);
     }
-    match store.insert_recording(&row, &validation).await {
-        Ok(new) => Ok(Ok((
-            if new {
-                row
-            } else {
-                store.recording(hash).await?.expect("exists")
-            },
-            new,
+    record_row(store, row, &validation, &dest).await
+}
+
+/// Record the row of a file already moved to `dest`. A concurrent upload of the same bytes
+/// may have won (then its row is returned, not new); if recording fails and no row exists,
+/// the file is removed, so there is never a file without its row.
+async fn record_row(
+    store: &Store,
+    row: RecordingRow,
+    validation: &serde_json::Value,
+    dest: &Path,
+) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+    match store.insert_recording(&row, validation).await {
+        Ok(true) => Ok(Ok((row, true))),
+        Ok(false) => Ok(Ok((
+            store
+                .recording(&row.id)
+                .await?
+                .context("the row of a stored recording vanished")?,
+            false,
         ))),
         Err(e) => {
-            if store.recording(hash).await.ok().flatten().is_none() {
-                let _ = std::fs::remove_file(&dest);
+            if store.recording(&row.id).await.ok().flatten().is_none() {
+                let _ = std::fs::remove_file(dest);
             }
             Err(e)
         }
@@ -409,22 +421,7 @@ pub async fn admit_table(
         .map(|c| c.to_string())
         .collect();
     let validation = serde_json::json!({ "table": name, "kind": spec.kind, "rows": table.df.height(), "columns": columns });
-    match store.insert_recording(&row, &validation).await {
-        Ok(new) => Ok(Ok((
-            if new {
-                row
-            } else {
-                store.recording(hash).await?.expect("exists")
-            },
-            new,
-        ))),
-        Err(e) => {
-            if store.recording(hash).await.ok().flatten().is_none() {
-                let _ = std::fs::remove_file(&dest);
-            }
-            Err(e)
-        }
-    }
+    record_row(store, row, &validation, &dest).await
 }
 
 /// An error about a temporary file, told about the table instead.
