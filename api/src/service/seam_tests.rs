@@ -214,6 +214,39 @@ fn simulate_toy(reg: &Registry, seed: u64, bias: Option<f64>, path: &Path) {
     write_items(path, reg.simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
 }
 
+/// Queue `{"all": true}`, run it as the worker does, and return the finished job (done).
+async fn run_all_job(
+    store: &super::store::Store,
+    reg: &Arc<Registry>,
+    data: &Path,
+) -> super::store::JobRow {
+    let id = super::jobs::new_job_id();
+    store
+        .create_job(&id, &serde_json::json!({ "all": true }))
+        .await
+        .unwrap();
+    let job = store.claim_job().await.unwrap().expect("queued");
+    super::jobs::run_job(store, reg, data, &job, None)
+        .await
+        .unwrap();
+    let job = store.job(&id).await.unwrap().unwrap();
+    assert_eq!(job.status, "done", "{:?}", job.result);
+    job
+}
+
+/// The report page the service would serve for this store.
+async fn report(store: &super::store::Store, reg: &Arc<Registry>, data: &Path) -> String {
+    let state = super::http::AppState {
+        store: store.clone(),
+        registry: reg.clone(),
+        data_dir: data.to_path_buf(),
+        token: "t".into(),
+        max_upload_bytes: 1 << 20,
+        wake: Arc::new(tokio::sync::Notify::new()),
+    };
+    super::http::build_report(&state).await.unwrap()
+}
+
 #[test]
 fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
     let reg = Arc::new(Registry::builtin().with(Box::new(ToyDomain)));
@@ -336,17 +369,7 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
             .unwrap()
             .expect("admitted");
         assert!(new && row.kind == TOY_KIND);
-        let id = super::jobs::new_job_id();
-        store
-            .create_job(&id, &serde_json::json!({ "all": true }))
-            .await
-            .unwrap();
-        let job = store.claim_job().await.unwrap().expect("queued");
-        super::jobs::run_job(&store, &reg, &data, &job, None)
-            .await
-            .unwrap();
-        let job = store.job(&id).await.unwrap().unwrap();
-        assert_eq!(job.status, "done", "{:?}", job.result);
+        run_all_job(&store, &reg, &data).await;
         let constants = store.constants_in_force("toy-1").await.unwrap();
         assert_eq!(constants.len(), 1);
         assert_eq!(
@@ -357,15 +380,7 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
             ),
             ("toy.constant_bias.bias_rad_per_s", "rad/s", 1)
         );
-        let state = super::http::AppState {
-            store: store.clone(),
-            registry: reg.clone(),
-            data_dir: data.clone(),
-            token: "t".into(),
-            max_upload_bytes: 1 << 20,
-            wake: Arc::new(tokio::sync::Notify::new()),
-        };
-        let html = super::http::build_report(&state).await.unwrap();
+        let html = report(&store, &reg, &data).await;
         assert!(html.contains("Toy bias — toy-1"), "no toy section");
         assert!(html.contains("id=\"plot-toy-rates-toy-1\""), "no toy plot");
         assert!(
@@ -490,17 +505,7 @@ fn published_tables_are_admitted_analysed_and_served() {
             .await
             .unwrap()
             .expect("admitted");
-        let id = super::jobs::new_job_id();
-        store
-            .create_job(&id, &serde_json::json!({ "all": true }))
-            .await
-            .unwrap();
-        let job = store.claim_job().await.unwrap().expect("queued");
-        super::jobs::run_job(&store, &reg, &data, &job, None)
-            .await
-            .unwrap();
-        let job = store.job(&id).await.unwrap().unwrap();
-        assert_eq!(job.status, "done", "{:?}", job.result);
+        let job = run_all_job(&store, &reg, &data).await;
         let groups = job.result.as_ref().unwrap()["groups"]
             .as_array()
             .unwrap()
@@ -533,15 +538,7 @@ fn published_tables_are_admitted_analysed_and_served() {
                 "{n} not served; have {names:?}"
             );
         }
-        let state = super::http::AppState {
-            store: store.clone(),
-            registry: reg.clone(),
-            data_dir: data.clone(),
-            token: "t".into(),
-            max_upload_bytes: 1 << 20,
-            wake: Arc::new(tokio::sync::Notify::new()),
-        };
-        let html = super::http::build_report(&state).await.unwrap();
+        let html = report(&store, &reg, &data).await;
         for title in [
             "Odometry — published straight-run table",
             "Initial pose — published tables",
