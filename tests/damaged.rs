@@ -178,3 +178,67 @@ fn inspect_names_topic_and_field_of_format_violations() {
         "{all:?}"
     );
 }
+
+/// A recording re-written by the Python `mcap` writer (one chunk per MiB, lz4 or zstd) and cut
+/// inside its last chunk: the complete records of the cut chunk are salvaged, reported as
+/// unverified, and `fieldcal analyze` runs on what was kept.
+#[test]
+fn cut_large_chunks_of_another_writer_give_up_their_complete_records() {
+    let dir = tempdir();
+    let src = dir.path().join("odo.mcap");
+    simulate("odometry_runs", 11, &[], &src);
+    let (code, full) = inspect_json(&src);
+    assert_eq!(code, 0, "{full}");
+    let total = full["recovery"]["messages_read"].as_u64().unwrap();
+    for compression in ["lz4", "zstd"] {
+        let big = dir.path().join(format!("big_{compression}.mcap"));
+        let out = std::process::Command::new(python())
+            .arg(workspace_root().join("tests/interop/rewrite.py"))
+            .args([&src, &big])
+            .arg(compression)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let (code, whole) = inspect_json(&big);
+        assert_eq!(code, 0, "{compression}: {whole}");
+        assert_eq!(whole["recovery"]["messages_read"], total, "{compression}");
+        assert_eq!(whole["recovery"]["unverified_messages"], 0, "{compression}");
+        // Cut where the last chunk is about half read: the summary is at most a few kB.
+        let bytes = std::fs::read(&big).unwrap();
+        let cut = dir.path().join(format!("cut_{compression}.mcap"));
+        let at = bytes.len() - bytes.len() / 6;
+        std::fs::write(&cut, &bytes[..at]).unwrap();
+        let (_, ins) = inspect_json(&cut);
+        let got = ins["recovery"]["messages_read"].as_u64().unwrap();
+        let unverified = ins["recovery"]["unverified_messages"].as_u64().unwrap();
+        assert!(
+            unverified > 0 && got < total,
+            "{compression}: {got} of {total} read, {unverified} unverified"
+        );
+        let warned = ins["warnings"].as_array().unwrap().iter().any(|w| {
+            w["message"]
+                .as_str()
+                .unwrap_or("")
+                .contains(&format!("{unverified} messages were salvaged"))
+        });
+        assert!(warned, "{compression}: {ins}");
+        let (code, _, err) = run_fieldcal(&[
+            "analyze",
+            cut.to_str().unwrap(),
+            "--out",
+            dir.path()
+                .join(format!("analysis_{compression}"))
+                .to_str()
+                .unwrap(),
+        ]);
+        assert_eq!(code, 0, "{compression}: analyze of the cut file: {err}");
+        eprintln!(
+            "{compression}: {} bytes, cut at {at}: {got} of {total} messages kept, {unverified} of them salvaged unverified",
+            bytes.len()
+        );
+    }
+}

@@ -361,13 +361,18 @@ fn render_inspection(ins: &Inspection, colour: bool) -> String {
     let _ = writeln!(s, "{}", ins.file);
     let _ = writeln!(
         s,
-        "  read: {:?}, {} bytes, profile `{}`, library `{}`, {} chunks, {} messages{}",
+        "  read: {:?}, {} bytes, profile `{}`, library `{}`, {} chunks, {} messages{}{}",
         r.mode,
         r.file_bytes,
         r.profile,
         r.library,
         r.chunks_read,
         r.messages_read,
+        if r.unverified_messages > 0 {
+            format!(" ({} salvaged unverified)", r.unverified_messages)
+        } else {
+            String::new()
+        },
         if r.complete { "" } else { " (no footer)" }
     );
     if !ins.metadata.is_empty() {

@@ -407,6 +407,19 @@ fn finish(
     if !report.complete {
         out.push(finding(Severity::Warning, None, None, "file has no footer (recording was interrupted); read linearly, every complete chunk recovered"));
     }
+    if report.unverified_messages > 0 {
+        out.push(finding(
+            Severity::Warning,
+            None,
+            None,
+            format!(
+                "{} messages were salvaged from the cut last chunk: complete records, but no CRC \
+                 vouches for them (the chunk's checksum covers bytes that are not in the file); \
+                 `fieldcal analyze` uses them",
+                report.unverified_messages
+            ),
+        ));
+    }
     if report.messages_without_channel > 0 {
         out.push(finding(
             Severity::Error,

@@ -12,6 +12,14 @@
 //! Either way every complete chunk is recovered and [`ReadReport::damage`] says what was
 //! dropped. A chunk's messages are only handed out once the whole chunk has decompressed and
 //! passed its CRC, so a damaged chunk never yields half of its messages.
+//!
+//! One exception: the last chunk of a file that was cut (a crash, a full disk, a copy that
+//! stopped). Other writers make large chunks (the Python `mcap` writer: one per MiB), so
+//! dropping it whole would lose up to a MiB of sensor data. Its compressed stream (zstd, lz4 or
+//! none) is decoded as far as it goes and every complete inner record is handed out with
+//! [`RawMessage::verified`] `false`: the chunk's CRC covers bytes that are not in the file, so
+//! nothing checked them. [`ReadReport::unverified_messages`] counts them and the damage entry
+//! for the lost tail says how many were salvaged.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -56,6 +64,10 @@ pub struct RawMessage<'a> {
     pub log_time_ns: u64,
     pub publish_time_ns: u64,
     pub data: &'a [u8],
+    /// The message's chunk passed its CRC (or the file wrote it outside a chunk). `false` for a
+    /// message salvaged from the cut last chunk of a truncated file: a complete record that
+    /// decompressed cleanly, but that no checksum vouches for.
+    pub verified: bool,
 }
 
 impl RawMessage<'_> {
@@ -111,6 +123,9 @@ pub struct ReadReport {
     pub library: String,
     pub chunks_read: u64,
     pub messages_read: u64,
+    /// Of `messages_read`, those salvaged from a truncated last chunk without a CRC check
+    /// ([`RawMessage::verified`] `false`).
+    pub unverified_messages: u64,
     /// Messages whose channel was never declared in what could be read.
     pub messages_without_channel: u64,
     pub damage: Vec<Damage>,
@@ -308,6 +323,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                     library: String::new(),
                     chunks_read: 0,
                     messages_read: 0,
+                    unverified_messages: 0,
                     messages_without_channel: 0,
                     damage: Vec::new(),
                 },
@@ -460,12 +476,14 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                     None => {
                         let range = (opcode == op::CHUNK && buf.len() - pos >= 9 + 16)
                             .then(|| (le_u64(&buf[pos + 9..]), le_u64(&buf[pos + 17..])));
-                        let what = if opcode == op::CHUNK {
-                            "chunk"
+                        let left = buf.len() - pos - 9;
+                        let reason = if opcode == op::CHUNK {
+                            let salvage = self.salvage_cut_chunk(&buf[pos + 9..]);
+                            format!("chunk (op 0x{opcode:02x}) runs past the end of the file (truncated): claims {claimed} bytes, {left} left; {salvage}")
                         } else {
-                            "record"
+                            format!("record (op 0x{opcode:02x}) runs past the end of the file (truncated): claims {claimed} bytes, {left} left")
                         };
-                        self.damage(pos, buf.len() - pos, format!("{what} (op 0x{opcode:02x}) runs past the end of the file (truncated): claims {claimed} bytes, {} left", buf.len() - pos - 9), range);
+                        self.damage(pos, buf.len() - pos, reason, range);
                         break;
                     }
                 }
@@ -484,12 +502,14 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         }
     }
 
-    /// Next offset after `from` where an intact chunk record starts (CRC checked).
+    /// Next offset after `from` where an intact chunk record starts. Only a chunk with a real
+    /// CRC that matches counts: bytes inside another chunk (zeros, say) can look like a chunk
+    /// whose CRC is 0, "not checked".
     fn resync(&mut self, from: usize) -> Option<usize> {
         let buf = self.buf;
         (from..buf.len().saturating_sub(9)).find(|&p| {
             buf[p] == op::CHUNK
-                && self.record_at(p).is_some_and(|(_, body)| matches!(mcap::parse_record(op::CHUNK, body), Ok(Record::Chunk { header, data }) if chunk_crc_ok(&header, &data)))
+                && self.record_at(p).is_some_and(|(_, body)| matches!(mcap::parse_record(op::CHUNK, body), Ok(Record::Chunk { header, data }) if header.uncompressed_crc != 0 && chunk_crc_ok(&header, &data)))
         })
     }
 
@@ -550,25 +570,77 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                     },
                 );
             }
-            Record::Message { header, data } => self.emit(header, &data),
+            Record::Message { header, data } => self.emit(header, &data, true),
             _ => {}
         }
     }
 
-    fn emit(&mut self, header: mcap::records::MessageHeader, data: &[u8]) {
+    fn emit(&mut self, header: mcap::records::MessageHeader, data: &[u8], verified: bool) {
         match self.contents.channels.get(&header.channel_id) {
             Some(channel) => {
                 self.contents.report.messages_read += 1;
+                self.contents.report.unverified_messages += u64::from(!verified);
                 (self.visit)(RawMessage {
                     channel,
                     sequence: header.sequence,
                     log_time_ns: header.log_time,
                     publish_time_ns: header.publish_time,
                     data,
+                    verified,
                 });
             }
             None => self.contents.report.messages_without_channel += 1,
         }
+    }
+
+    /// The cut last chunk of a truncated file (`body`: from the chunk's body to the end of the
+    /// file): decode what its compressed stream holds and hand out every complete inner record,
+    /// messages marked unverified. Says what was salvaged, for the damage entry.
+    fn salvage_cut_chunk(&mut self, body: &[u8]) -> String {
+        // Chunk body: start u64, end u64, uncompressed size u64, CRC u32, compression
+        // (u32 length + bytes), records length u64, records.
+        let Some(records_at) = body
+            .get(28..32)
+            .map(|b| 32 + u32::from_le_bytes(b.try_into().expect("4 bytes")) as usize)
+            .and_then(|c| c.checked_add(8))
+            .filter(|&r| r <= body.len())
+        else {
+            return "0 complete messages salvaged (the chunk header is cut)".into();
+        };
+        let Ok(compression) = std::str::from_utf8(&body[32..records_at - 8]) else {
+            return "0 complete messages salvaged (the compression name is not UTF-8)".into();
+        };
+        let claimed = le_u64(&body[16..]);
+        let data = &body[records_at..];
+        let cap = claimed.min(uncompressed_bound(data.len())) as usize;
+        let mut scratch = std::mem::take(&mut self.scratch);
+        let stopped = decompress_stream(compression, data, cap, &mut scratch).err();
+        let mut messages = 0u64;
+        let mut p = 0usize;
+        while scratch.len() - p >= 9 {
+            let len = le_u64(&scratch[p + 1..]) as usize;
+            let Some(end) = (p + 9).checked_add(len).filter(|&e| e <= scratch.len()) else {
+                break;
+            };
+            match mcap::parse_record(scratch[p], &scratch[p + 9..end]) {
+                Ok(Record::Message { header, data }) => {
+                    messages += 1;
+                    self.emit(header, &data, false);
+                }
+                Ok(r) => self.inner_record(r),
+                Err(_) => break,
+            }
+            p = end;
+        }
+        self.scratch = scratch;
+        if messages > 0 {
+            self.contents.report.chunks_read += 1;
+        }
+        let how = match stopped {
+            Some(e) if messages == 0 => format!(" ({compression:?} stream: {e})"),
+            _ => String::new(),
+        };
+        format!("{messages} complete messages salvaged from its {} bytes without a CRC check (RawMessage::verified = false), the rest lost{how}", data.len())
     }
 
     /// Decompress and check a whole chunk, then hand out its records. `pos` is the offset of
@@ -633,13 +705,29 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 }
             }
             other => {
-                self.scratch = scratch;
-                return self.damage(
-                    pos,
-                    body.len() + 9,
-                    format!("chunk compression `{other}` is not supported (zstd or none)"),
-                    range,
-                );
+                let size = header.uncompressed_size as usize;
+                match decompress_stream(other, data, size, &mut scratch) {
+                    Ok(()) if scratch.len() == size => &scratch[..],
+                    Ok(()) => {
+                        let n = scratch.len();
+                        self.scratch = scratch;
+                        return self.damage(
+                            pos,
+                            body.len() + 9,
+                            format!("chunk decompressed to {n} bytes or more, header says {size}"),
+                            range,
+                        );
+                    }
+                    Err(e) => {
+                        self.scratch = scratch;
+                        return self.damage(
+                            pos,
+                            body.len() + 9,
+                            format!("chunk does not decompress: {e}"),
+                            range,
+                        );
+                    }
+                }
             }
         };
         if header.uncompressed_crc != 0 && crc32fast::hash(records) != header.uncompressed_crc {
@@ -692,8 +780,44 @@ fn chunk_crc_ok(header: &mcap::records::ChunkHeader, data: &[u8]) -> bool {
                 && (header.uncompressed_crc == 0
                     || crc32fast::hash(&out) == header.uncompressed_crc)
         }
-        _ => false,
+        other => {
+            let size = header.uncompressed_size as usize;
+            let mut out = Vec::new();
+            decompress_stream(other, data, size, &mut out).is_ok()
+                && out.len() == size
+                && (header.uncompressed_crc == 0
+                    || crc32fast::hash(&out) == header.uncompressed_crc)
+        }
     }
+}
+
+/// Decode the compressed records `data` into `out`: at most `cap` bytes, plus one to tell a
+/// stream that holds more than claimed. A stream that is cut short leaves the prefix it held in
+/// `out` and says what stopped it.
+fn decompress_stream(
+    compression: &str,
+    data: &[u8],
+    cap: usize,
+    out: &mut Vec<u8>,
+) -> std::result::Result<(), String> {
+    use std::io::Read;
+    out.clear();
+    let limit = cap as u64 + 1;
+    let done = match compression {
+        "" => {
+            out.extend_from_slice(&data[..data.len().min(cap + 1)]);
+            return Ok(());
+        }
+        "zstd" => zstd::stream::read::Decoder::with_buffer(data)
+            .and_then(|d| d.take(limit).read_to_end(out)),
+        "lz4" => lz4::Decoder::new(data).and_then(|d| d.take(limit).read_to_end(out)),
+        other => {
+            return Err(format!(
+                "chunk compression `{other}` is not supported (zstd, lz4 or none)"
+            ))
+        }
+    };
+    done.map(|_| ()).map_err(|e| e.to_string())
 }
 
 fn zstd_decompress(src: &[u8], dst: &mut [u8]) -> std::io::Result<usize> {
@@ -710,7 +834,11 @@ mod tests {
 
     /// A recording of `n` odometry messages, flushed (one chunk) every `per_chunk`.
     fn recording(n: u64, per_chunk: u64) -> Vec<u8> {
-        let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
+        recording_with(n, per_chunk, &WriterOptions::default())
+    }
+
+    fn recording_with(n: u64, per_chunk: u64, options: &WriterOptions) -> Vec<u8> {
+        let mut w = TrialWriter::new(Cursor::new(Vec::new()), options).unwrap();
         w.write_trial_metadata(&TrialMetadata::new(
             TrialKind::new("odometry_runs").unwrap(),
             "r1",
@@ -734,21 +862,154 @@ mod tests {
     }
 
     fn xs(bytes: &[u8]) -> (Vec<u64>, Contents) {
+        let (xs, c) = xs_verified(bytes);
+        (xs.into_iter().map(|(x, _)| x).collect(), c)
+    }
+
+    /// The `/odom` x values with each message's `verified` flag.
+    fn xs_verified(bytes: &[u8]) -> (Vec<(u64, bool)>, Contents) {
         let mut xs = Vec::new();
         let c = read_bytes(bytes, |m| {
             if m.channel.topic == "/odom" {
-                xs.push(
-                    Odometry::from_cdr(m.data, "/odom")
-                        .unwrap()
-                        .pose
-                        .pose
-                        .position
-                        .x as u64,
-                );
+                let x = Odometry::from_cdr(m.data, "/odom")
+                    .unwrap()
+                    .pose
+                    .pose
+                    .position
+                    .x as u64;
+                xs.push((x, m.verified));
             }
         })
         .unwrap();
         (xs, c)
+    }
+
+    /// `bytes` (written with uncompressed chunks) up to its data end, every chunk re-written
+    /// with lz4 frame compression, as other writers make them (no summary, no footer).
+    fn with_lz4_chunks(bytes: &[u8]) -> Vec<u8> {
+        use std::io::Write;
+        let mut out = bytes[..MAGIC.len()].to_vec();
+        let mut pos = MAGIC.len();
+        while pos + 9 <= bytes.len() {
+            let opcode = bytes[pos];
+            let end = pos + 9 + le_u64(&bytes[pos + 1..]) as usize;
+            if opcode == op::DATA_END {
+                break;
+            }
+            if opcode != op::CHUNK {
+                out.extend_from_slice(&bytes[pos..end]);
+                pos = end;
+                continue;
+            }
+            let body = &bytes[pos + 9..end];
+            let name_len = u32::from_le_bytes(body[28..32].try_into().unwrap()) as usize;
+            assert_eq!(name_len, 0, "the source chunks are uncompressed");
+            let records = &body[32 + 8..];
+            let mut enc = lz4::EncoderBuilder::new().build(Vec::new()).unwrap();
+            enc.write_all(records).unwrap();
+            let (packed, done) = enc.finish();
+            done.unwrap();
+            let mut chunk = body[..28].to_vec();
+            chunk.extend_from_slice(&3u32.to_le_bytes());
+            chunk.extend_from_slice(b"lz4");
+            chunk.extend_from_slice(&(packed.len() as u64).to_le_bytes());
+            chunk.extend_from_slice(&packed);
+            out.push(op::CHUNK);
+            out.extend_from_slice(&(chunk.len() as u64).to_le_bytes());
+            out.extend_from_slice(&chunk);
+            pos = end;
+        }
+        out
+    }
+
+    /// Cut `bytes` at `fraction` of its largest chunk's records and check what the read salvages.
+    fn cut_last_chunk(bytes: &[u8], n: u64, fraction: f64) -> (u64, Contents) {
+        let (full, _) = xs_verified(bytes);
+        assert_eq!(full.len() as u64, n);
+        assert!(full.iter().all(|&(_, v)| v), "an intact chunk is verified");
+        // The chunk of the /odom messages (the largest; the trial events follow in their own).
+        let last = {
+            let (mut pos, mut best) = (MAGIC.len(), (0, 0));
+            while pos + 9 <= bytes.len() && bytes[pos] != op::DATA_END {
+                let len = le_u64(&bytes[pos + 1..]) as usize;
+                if bytes[pos] == op::CHUNK && len > best.1 {
+                    best = (pos, len);
+                }
+                pos += 9 + len;
+            }
+            best.0
+        };
+        let chunk_len = le_u64(&bytes[last + 1..]) as usize;
+        let cut = last + 9 + (chunk_len as f64 * fraction) as usize;
+        let (got, c) = xs_verified(&bytes[..cut]);
+        assert_eq!(c.report.mode, ReadMode::Linear);
+        let xs: Vec<u64> = got.iter().map(|&(x, _)| x).collect();
+        assert_eq!(xs, (0..xs.len() as u64).collect::<Vec<_>>(), "not a prefix");
+        let unverified = got.iter().filter(|&&(_, v)| !v).count() as u64;
+        assert_eq!(c.report.unverified_messages, unverified);
+        assert!(
+            got.iter().skip_while(|&&(_, v)| v).all(|&(_, v)| !v),
+            "the unverified messages are the tail"
+        );
+        let d = c.report.damage.last().expect("the cut is reported");
+        assert!(
+            d.reason
+                .contains(&format!("{unverified} complete messages salvaged")),
+            "{}",
+            d.reason
+        );
+        (unverified, c)
+    }
+
+    #[test]
+    fn cut_last_chunk_gives_up_its_complete_records_unverified() {
+        let n = 3000; // one chunk of about 2 MB of odometry
+        for (name, bytes) in [
+            ("zstd", recording(n, n)),
+            (
+                "none",
+                recording_with(
+                    n,
+                    n,
+                    &WriterOptions {
+                        zstd: false,
+                        ..WriterOptions::default()
+                    },
+                ),
+            ),
+            (
+                "lz4",
+                with_lz4_chunks(&recording_with(
+                    n,
+                    n,
+                    &WriterOptions {
+                        zstd: false,
+                        ..WriterOptions::default()
+                    },
+                )),
+            ),
+        ] {
+            let (half, _) = cut_last_chunk(&bytes, n, 0.5);
+            let (most, _) = cut_last_chunk(&bytes, n, 0.9);
+            // Roughly proportional (stream blocks are 64–128 KiB of a ~2 MB chunk).
+            assert!(
+                half > n / 4 && half < n * 3 / 4,
+                "{name}: {half} of {n} salvaged at half"
+            );
+            assert!(most > half && most < n, "{name}: {most} of {n} at 90 %");
+            // A cut inside the chunk header salvages nothing and says so.
+            let (none, c) = cut_last_chunk(&bytes, n, 0.0);
+            assert_eq!(none, 0, "{name}");
+            assert!(
+                c.report
+                    .damage
+                    .last()
+                    .unwrap()
+                    .reason
+                    .contains("header is cut"),
+                "{name}"
+            );
+        }
     }
 
     #[test]
@@ -776,21 +1037,24 @@ mod tests {
         let bytes = recording(100, 10);
         let (_, full) = xs(&bytes);
         assert!(full.report.chunks_read >= 10);
-        // Cut at every 97th byte: the result is always a prefix in whole chunks of 10.
+        // Cut at every 97th byte: the result is always a prefix, verified in whole chunks of 10
+        // (a cut chunk may add a few salvaged, unverified ones).
         for cut in (16..bytes.len()).step_by(97) {
-            let (got, c) = xs(&bytes[..cut]);
+            let (got, c) = xs_verified(&bytes[..cut]);
             assert_eq!(c.report.mode, ReadMode::Linear);
             assert!(!c.report.complete);
+            let xs: Vec<u64> = got.iter().map(|&(x, _)| x).collect();
             assert_eq!(
-                got,
+                xs,
                 (0..got.len() as u64).collect::<Vec<_>>(),
                 "cut {cut}: not a prefix"
             );
+            let verified = got.iter().filter(|&&(_, v)| v).count();
             assert!(
-                got.len() % 10 == 0 || got.len() == 100,
-                "cut {cut}: {} messages, not whole chunks",
-                got.len()
+                verified % 10 == 0 || verified == 100,
+                "cut {cut}: {verified} verified messages, not whole chunks"
             );
+            assert!(got.len() - verified < 10, "cut {cut}");
         }
         // Cutting just the end magic still recovers everything.
         let (got, _) = xs(&bytes[..bytes.len() - 8]);
