@@ -13,7 +13,7 @@ APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv 
 DEMO := out/demo
 BIN := target/debug/fieldcal
 
-.PHONY: setup system-packages toolchain python-env build demo test lint bench clean
+.PHONY: setup system-packages toolchain python-env build demo test lint bench clean fuzz fuzz-seeds soak
 
 setup: system-packages toolchain python-env
 
@@ -67,6 +67,34 @@ lint: setup
 
 bench: build
 	$(CARGO) run --release -p fieldcal -- bench record --seconds 60
+
+# Fuzzing (nightly toolchain + cargo-fuzz, installed if missing): every target of
+# fuzz/src/lib.rs for FUZZ_SECONDS each, from its seed corpus (and ../shared/interop/ for the
+# MCAP targets). New inputs go to out/fuzz/corpus/, crashes to fuzz/artifacts/TARGET/: fix the
+# crash, then keep its reproducer in fuzz/regressions/TARGET/ (`make test` replays it).
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS := mcap_reader cdr_messages bridge_frames measured_csv trial_metadata environment_json scenario_toml upload_validation
+fuzz: setup
+	@rustup toolchain list | grep -q nightly || { echo "make fuzz needs a nightly toolchain (rustup toolchain install nightly)"; exit 1; }
+	@command -v cargo-fuzz >/dev/null || $(CARGO) install cargo-fuzz --locked
+	@mkdir -p out/fuzz
+	@for t in $(FUZZ_TARGETS); do \
+	  mkdir -p out/fuzz/corpus/$$t fuzz/artifacts/$$t; \
+	  extra=""; case $$t in mcap_reader|upload_validation) [ -d ../shared/interop ] && extra=../shared/interop;; esac; \
+	  echo "fuzzing $$t for $(FUZZ_SECONDS) s"; \
+	  $(CARGO) +nightly fuzz run --features libfuzzer $$t out/fuzz/corpus/$$t fuzz/corpus/$$t $$extra -- \
+	    -max_total_time=$(FUZZ_SECONDS) -rss_limit_mb=2048 -max_len=1048576 -print_final_stats=1 \
+	    > out/fuzz/$$t.log 2>&1 || { tail -40 out/fuzz/$$t.log; echo "$$t: crash, reproducer in fuzz/artifacts/$$t/"; exit 1; }; \
+	  grep -E "^Done|stat::number_of_executed_units" out/fuzz/$$t.log | tail -1 | sed "s/^/  $$t: /"; \
+	done
+
+# The seed corpora's generated files (deterministic).
+fuzz-seeds: build
+	target/debug/examples/make_seeds
+
+# The recorder's kill storm at full size: 200 SIGKILLs under TCP load (make test runs 30).
+soak: build
+	FIELDCAL_KILLS=200 FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace --test integration -- --nocapture sigkill_storm
 
 clean:
 	rm -rf target $(VENV) out

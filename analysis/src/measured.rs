@@ -40,17 +40,29 @@ impl Table {
     /// Read a table to serve: a header without rows is an empty table.
     pub fn read_any(path: &Path) -> Result<Table> {
         let origin = path.display().to_string();
-        let bad = |e: PolarsError| AnalysisError::Data {
+        let bytes = std::fs::read(path).map_err(|e| AnalysisError::Data {
             origin: origin.clone(),
+            reason: format!("cannot read: {e}"),
+        })?;
+        Table::from_csv_bytes(&origin, &bytes)
+    }
+
+    /// Parse CSV bytes (the one CSV path: files, uploads and the fuzz target); `origin` names
+    /// the table in errors.
+    pub fn from_csv_bytes(origin: &str, bytes: &[u8]) -> Result<Table> {
+        let bad = |e: PolarsError| AnalysisError::Data {
+            origin: origin.to_string(),
             reason: format!("not a readable CSV table: {e}"),
         };
         let df = CsvReadOptions::default()
             .with_has_header(true)
-            .try_into_reader_with_file_path(Some(path.to_path_buf()))
-            .map_err(bad)?
+            .into_reader_with_file_handle(std::io::Cursor::new(bytes))
             .finish()
             .map_err(bad)?;
-        Ok(Table { origin, df })
+        Ok(Table {
+            origin: origin.to_string(),
+            df,
+        })
     }
 
     pub fn has(&self, col: &str) -> bool {
