@@ -43,7 +43,8 @@ fn sigkill_at_random_moments_loses_at_most_one_second() {
     let dir = tempdir();
     let scenario = write_scenario(dir.path());
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20261212);
-    for k in 0..20 {
+    // The simulator as source (the TCP storm below covers bridges under load).
+    for k in 0..8 {
         let out = dir.path().join(format!("kill_{k:02}.mcap"));
         let mut child = spawn_record(&[
             "--source",
@@ -84,6 +85,152 @@ fn sigkill_at_random_moments_loses_at_most_one_second() {
             "kill {k} after {wait_ms} ms: {lost_s:.3} s lost (> 1 s)"
         );
     }
+}
+
+/// One bridge: sends `frame(i)` as fast as `period` allows until the recorder dies, and
+/// returns (stamp, wall time the write returned) of every frame it sent.
+fn bridge(
+    port: u16,
+    period: Duration,
+    frame: impl Fn(u64) -> Frame + Send + 'static,
+) -> std::thread::JoinHandle<Vec<(u64, u64)>> {
+    std::thread::spawn(move || {
+        let mut sent = Vec::new();
+        let Ok(mut s) = TcpStream::connect(("127.0.0.1", port)) else {
+            return sent;
+        };
+        let start = Instant::now();
+        for i in 0.. {
+            let f = frame(i);
+            let Frame::Message { stamp_ns, .. } = &f else {
+                unreachable!("bridges send messages")
+            };
+            let stamp = *stamp_ns;
+            if s.write_all(&encode(&f)).is_err() {
+                break;
+            }
+            sent.push((stamp, now_ns()));
+            let due = start + period * (i as u32 + 1);
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+        sent
+    })
+}
+
+/// The kill storm: `fieldcal record` fed over TCP by three bridges (odometry and IMU at
+/// 200 Hz, camera images of 120 kB at 20 Hz: about 2.5 MB/s) and SIGKILLed at a random
+/// moment, `FIELDCAL_KILLS` times (30 in `make test`, 200 in `make soak`). Every file must open,
+/// and every message a bridge sent more than 1 s before the kill must be in it.
+#[test]
+fn sigkill_storm_under_tcp_load_keeps_everything_older_than_one_second() {
+    use fieldcal_ingest::msgs::{CompressedImage, Imu};
+    use fieldcal_ingest::trial::topics;
+    let kills: usize = std::env::var("FIELDCAL_KILLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(30);
+    let dir = tempdir();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20261216);
+    let (mut sent_total, mut kept_total, mut lost_young, mut bytes_total) =
+        (0usize, 0usize, 0usize, 0u64);
+    let mut worst_lost_age_s = 0.0f64;
+    // (sent, kept) of odometry, IMU and camera.
+    let mut per_topic = [(0usize, 0usize); 3];
+    for k in 0..kills {
+        let out = dir.path().join(format!("storm_{k:03}.mcap"));
+        let (mut child, port) = tcp_recorder(
+            &out,
+            &[
+                "--kind",
+                "odometry_runs",
+                "--robot",
+                "storm",
+                "--trial-id",
+                &format!("kill-{k}"),
+            ],
+        );
+        let odom = bridge(port, Duration::from_millis(5), |i| Frame::Message {
+            topic: topics::ODOM.into(),
+            type_name: Odometry::TYPE_NAME.into(),
+            stamp_ns: 1_000_000 + i,
+            data: Odometry::default().to_cdr(),
+        });
+        let imu = bridge(port, Duration::from_millis(5), |i| Frame::Message {
+            topic: topics::IMU.into(),
+            type_name: Imu::TYPE_NAME.into(),
+            stamp_ns: 2_000_000 + i,
+            data: Imu::default().to_cdr(),
+        });
+        // Incompressible images, a new one each frame (JPEG bytes look random to zstd).
+        let camera = bridge(port, Duration::from_millis(50), move |i| {
+            let mut pixels = rand_chacha::ChaCha8Rng::seed_from_u64(i);
+            Frame::Message {
+                topic: topics::IMAGE.into(),
+                type_name: CompressedImage::TYPE_NAME.into(),
+                stamp_ns: 3_000_000 + i,
+                data: CompressedImage {
+                    format: "jpeg".into(),
+                    data: (0..120_000).map(|_| pixels.gen()).collect(),
+                    ..Default::default()
+                }
+                .to_cdr(),
+            }
+        });
+        std::thread::sleep(Duration::from_millis(rng.gen_range(300..1800)));
+        let killed_at_ns = now_ns();
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        let sent: Vec<(u64, u64)> = [odom, imu, camera]
+            .into_iter()
+            .flat_map(|b| b.join().unwrap())
+            .collect();
+        let mut kept = std::collections::HashSet::new();
+        let contents = read_file(&out, |m| {
+            kept.insert(m.stamp_ns());
+        })
+        .unwrap_or_else(|e| panic!("kill {k}: the file does not open: {e}"));
+        assert!(
+            contents.metadata_named("fieldcal.trial").is_some(),
+            "kill {k}: trial metadata lost"
+        );
+        for &(stamp, sent_at_ns) in &sent {
+            if kept.contains(&stamp) {
+                continue;
+            }
+            let age_s = killed_at_ns.saturating_sub(sent_at_ns) as f64 * 1e-9;
+            worst_lost_age_s = worst_lost_age_s.max(age_s);
+            lost_young += 1;
+            assert!(
+                age_s <= 1.0,
+                "kill {k}: message {stamp} sent {age_s:.3} s before the kill is lost"
+            );
+        }
+        for &(stamp, _) in &sent {
+            let t = (stamp / 1_000_000 - 1) as usize;
+            per_topic[t].0 += 1;
+            per_topic[t].1 += usize::from(kept.contains(&stamp));
+        }
+        sent_total += sent.len();
+        kept_total += kept.len();
+        bytes_total += contents.report.file_bytes;
+    }
+    eprintln!(
+        "kill storm: {kills} SIGKILLs, every file opened; {sent_total} messages sent, {kept_total} kept, \
+         {lost_young} lost (all younger than 1 s; the oldest lost was sent {worst_lost_age_s:.3} s \
+         before its kill); {:.1} MB recorded",
+        bytes_total as f64 / 1e6
+    );
+    eprintln!(
+        "  sent/kept: odometry {}/{}, imu {}/{}, camera {}/{}",
+        per_topic[0].0,
+        per_topic[0].1,
+        per_topic[1].0,
+        per_topic[1].1,
+        per_topic[2].0,
+        per_topic[2].1
+    );
 }
 
 #[test]
@@ -344,4 +491,45 @@ fn split_by_duration_makes_parts_that_each_carry_the_trial_metadata() {
             last_end = last;
         }
     }
+}
+
+/// Disk full, as a file-size limit (`ulimit -f`): the recorder stops with an error naming the
+/// cause and the file, and what it wrote before reads back.
+#[test]
+fn a_file_size_limit_stops_the_recorder_with_the_cause_and_a_readable_file() {
+    let dir = tempdir();
+    let out = dir.path().join("full.mcap");
+    let scenario = workspace_root().join("datasets/scenarios/demo_odometry_runs.toml");
+    let limit_kib = 1024;
+    let output = Command::new("bash")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -f {limit_kib} && exec \"$0\" record --source sim:\"$1\" --speed 0 --out \"$2\""
+        ))
+        .arg(fieldcal_bin())
+        .arg(&scenario)
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success(),
+        "the recorder kept going: {stderr}"
+    );
+    assert_eq!(
+        output.status.code(),
+        Some(1),
+        "killed instead of stopping: {stderr}"
+    );
+    assert!(
+        stderr.contains("file-size limit") && stderr.contains(out.to_str().unwrap()),
+        "{stderr}"
+    );
+    let size = std::fs::metadata(&out).unwrap().len();
+    assert!(size <= limit_kib * 1024, "{size} bytes");
+    let mut n = 0;
+    let contents = read_file(&out, |_| n += 1).unwrap();
+    assert!(contents.metadata_named("fieldcal.trial").is_some());
+    assert!(n > 1000, "only {n} messages kept of a {size}-byte file");
+    eprintln!("file-size limit {limit_kib} KiB: recorder stopped at {size} bytes with {n} messages readable");
 }

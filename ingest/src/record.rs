@@ -263,14 +263,20 @@ pub fn record(
     let source_result = source_thread
         .join()
         .map_err(|_| IngestError::Recorder("source thread panicked".into()))?;
+    let path = opts.part_path(out.part);
     if let Some(w) = out.writer.take() {
-        w.finish()?;
+        // After a failed write (a full disk) closing fails too; the write's error is the one
+        // that says what happened.
+        let closed = w.finish();
+        if result.is_ok() {
+            closed.map_err(|e| out_of_space(e, &path))?;
+        }
     }
     let mut final_status = status.lock().expect("status lock").clone();
     final_status.elapsed_s = started.elapsed().as_secs_f64();
     final_status.queue_len = 0;
     on_status(&final_status);
-    result?;
+    result.map_err(|e| out_of_space(e, &path))?;
     source_result?;
     Ok(final_status)
 }
@@ -294,6 +300,27 @@ fn open_part(opts: &RecorderOptions, out: &mut Output, status: &Mutex<Status>) -
     out.opened_at = Instant::now();
     status.lock().expect("status lock").files.push(path);
     Ok(())
+}
+
+/// A write that failed because the disk is full or the file-size limit was reached, said in
+/// those words with the file and what it still holds; any other error as it was.
+fn out_of_space(e: IngestError, path: &std::path::Path) -> IngestError {
+    let io = match &e {
+        IngestError::Io { source, .. } | IngestError::Stream(source) => Some(source),
+        IngestError::McapWrite(mcap::McapError::Io(source)) => Some(source),
+        _ => None,
+    };
+    let cause = match io.and_then(|s| s.raw_os_error()) {
+        Some(28) => "the disk is full (ENOSPC)",
+        Some(27) => "the file-size limit was reached (EFBIG; see `ulimit -f`)",
+        Some(122) => "the disk quota is exhausted (EDQUOT)",
+        _ => return e,
+    };
+    IngestError::Recorder(format!(
+        "recording stopped: writing {} failed: {cause}. The file keeps every message up to the \
+         last flush (at most 1 s before); `fieldcal inspect` reads it",
+        path.display()
+    ))
 }
 
 fn write_item(
