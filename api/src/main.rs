@@ -79,7 +79,8 @@ enum Command {
     Serve {
         #[command(flatten)]
         svc: ServiceArgs,
-        /// Address to listen on (default 127.0.0.1:8080).
+        /// Address to listen on (default 127.0.0.1:8080); one that is not loopback needs a
+        /// configured token (FIELDCAL_TOKEN, or `token` in --config).
         #[arg(long)]
         listen: Option<String>,
         /// Reanalysis schedule, cron with seconds in UTC (default `0 0 2 * * *`, nightly 02:00); `off` disables it.
@@ -153,7 +154,8 @@ impl GivenArgs {
 /// Where the service keeps its data.
 #[derive(clap::Args)]
 struct ServiceArgs {
-    /// Service config (TOML: listen, data_dir, database_url, schedule, max_upload_mb, token).
+    /// Service config (TOML: listen, data_dir, database_url, schedule, max_upload_mb, token,
+    /// header_read_timeout, body_timeout).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Data directory (recordings, tables, the SQLite store, the token); default fieldcal-data.

@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 use axum::body::Body;
 use axum::extract::{DefaultBodyLimit, Path as UrlPath, Query, State};
@@ -13,6 +14,7 @@ use axum::{Json, Router};
 use futures_util::StreamExt;
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
 use tokio::io::AsyncWriteExt;
 
 use super::jobs::{self, hex, new_job_id, random_id};
@@ -25,8 +27,13 @@ pub struct AppState {
     pub data_dir: PathBuf,
     pub token: String,
     pub max_upload_bytes: u64,
+    /// A JSON body must arrive within it, and an upload may not pause longer (408).
+    pub body_timeout: Duration,
     pub wake: Arc<tokio::sync::Notify>,
 }
+
+/// The largest JSON request body (and the limit of any body extractor outside uploads).
+pub const MAX_JSON_BODY: usize = 1 << 20;
 
 type S = State<Arc<AppState>>;
 
@@ -44,6 +51,11 @@ impl ApiError {
             message: message.into(),
             field: field.map(str::to_string),
         }
+    }
+
+    #[cfg(test)]
+    pub fn status(&self) -> StatusCode {
+        self.status
     }
 }
 
@@ -88,14 +100,148 @@ fn authorize(s: &AppState, headers: &HeaderMap) -> ApiResult<()> {
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "));
     match got {
-        Some(t) if constant_time_eq(t.trim().as_bytes(), s.token.as_bytes()) => Ok(()),
+        Some(t) if token_matches(t.trim(), &s.token) => Ok(()),
         Some(_) => Err(ApiError::new(StatusCode::UNAUTHORIZED, "the bearer token is not valid", Some("Authorization"))),
-        None => Err(ApiError::new(StatusCode::UNAUTHORIZED, "write endpoints need `Authorization: Bearer TOKEN` (printed at the service's first start, kept in DATA/token)", Some("Authorization"))),
+        None => Err(ApiError::new(StatusCode::UNAUTHORIZED, "write endpoints need `Authorization: Bearer TOKEN` (the token configured for the service, else the one it generated in DATA/token)", Some("Authorization"))),
     }
 }
 
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// Constant time in the content: both sides are hashed to 32 bytes first, so a token of
+/// another length takes the same comparison (and an empty token never matches).
+pub(super) fn token_matches(given: &str, token: &str) -> bool {
+    let (a, b) = (
+        Sha256::digest(given.as_bytes()),
+        Sha256::digest(token.as_bytes()),
+    );
+    bool::from(a.as_slice().ct_eq(b.as_slice())) && !token.is_empty()
+}
+
+/// A robot, constant, table, recording or job name from the URL or the query: one the store
+/// can hold (letters, digits, `.`, `_`, `-`; not starting with `.`), else a 400 before
+/// anything is looked up. Rules out `..`, `/`, `\`, NUL and quotes however they are encoded.
+fn checked_name<'a>(value: &'a str, field: &str) -> ApiResult<&'a str> {
+    if fieldcal_ingest::trial::is_safe_name(value) {
+        return Ok(value);
+    }
+    let shown: String = value.chars().take(80).collect();
+    Err(ApiError::new(
+        StatusCode::BAD_REQUEST,
+        format!("{field} {shown:?} is not a name fieldcal stores (letters, digits, `.`, `_` and `-`, 1 to 200 characters, not starting with `.`)"),
+        Some(field),
+    ))
+}
+
+fn checked_opt<'a>(value: &'a Option<String>, field: &str) -> ApiResult<Option<&'a str>> {
+    value.as_deref().map(|v| checked_name(v, field)).transpose()
+}
+
+/// A JSON endpoint's body: at most [`MAX_JSON_BODY`] bytes (413), in full within the body
+/// timeout (408), both as JSON errors.
+pub(super) async fn read_json_body(
+    s: &AppState,
+    headers: &HeaderMap,
+    body: Body,
+) -> ApiResult<Vec<u8>> {
+    let too_large = || {
+        ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("the body exceeds the limit of {MAX_JSON_BODY} bytes"),
+            Some("body"),
+        )
+    };
+    if headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok())
+        .is_some_and(|n| n > MAX_JSON_BODY as u64)
+    {
+        return Err(too_large());
+    }
+    let mut stream = body.into_data_stream();
+    let mut out = Vec::new();
+    let read = async {
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk.map_err(|e| {
+                ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    format!("the body was interrupted: {e}"),
+                    Some("body"),
+                )
+            })?;
+            if out.len() + chunk.len() > MAX_JSON_BODY {
+                return Err(too_large());
+            }
+            out.extend_from_slice(&chunk);
+        }
+        Ok(())
+    };
+    match tokio::time::timeout(s.body_timeout, read).await {
+        Ok(r) => r.map(|()| out),
+        Err(_) => Err(body_timed_out(s.body_timeout, "in full")),
+    }
+}
+
+fn body_timed_out(t: Duration, how: &str) -> ApiError {
+    ApiError::new(
+        StatusCode::REQUEST_TIMEOUT,
+        format!(
+            "the body did not arrive {how} within {}",
+            humantime::format_duration(t)
+        ),
+        Some("body"),
+    )
+}
+
+/// Serve `app` on `listener` until `shutdown`, then finish the requests in flight. Like
+/// `axum::serve`, with a header-read timeout: a connection that has not sent a request's
+/// headers within `header_read_timeout` (also between kept-alive requests) is closed.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    app: Router,
+    header_read_timeout: Duration,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> std::io::Result<()> {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    let (stop, stopped) = tokio::sync::watch::channel(());
+    let mut connections = tokio::task::JoinSet::new();
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let stream = tokio::select! {
+            r = listener.accept() => match r {
+                Ok((stream, _)) => stream,
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionAborted | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::ConnectionRefused) => continue,
+                Err(e) => {
+                    // Out of file descriptors and the like: wait, as axum::serve does.
+                    eprintln!("accepting a connection: {e}");
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                    continue;
+                }
+            },
+            () = &mut shutdown => break,
+        };
+        let service = hyper_util::service::TowerToHyperService::new(app.clone());
+        let mut stopped = stopped.clone();
+        connections.spawn(async move {
+            let mut builder = hyper::server::conn::http1::Builder::new();
+            builder
+                .timer(TokioTimer::new())
+                .header_read_timeout(header_read_timeout);
+            let conn = builder.serve_connection(TokioIo::new(stream), service);
+            let mut conn = std::pin::pin!(conn);
+            tokio::select! {
+                _ = conn.as_mut() => {}
+                _ = stopped.changed() => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = conn.await;
+                }
+            }
+        });
+        while connections.try_join_next().is_some() {}
+    }
+    drop(listener);
+    let _ = stop.send(());
+    while connections.join_next().await.is_some() {}
+    Ok(())
 }
 
 pub fn router(state: Arc<AppState>) -> Router {
@@ -131,6 +277,8 @@ pub fn router(state: Arc<AppState>) -> Router {
                 None,
             )
         })
+        // Any body extractor outside uploads; JSON endpoints read with `read_json_body`.
+        .layer(DefaultBodyLimit::max(MAX_JSON_BODY))
         .with_state(state)
 }
 
@@ -187,7 +335,11 @@ async fn upload(
     let mut size = 0u64;
     let mut stream = body.into_data_stream();
     let outcome: ApiResult<()> = async {
-        while let Some(chunk) = stream.next().await {
+        loop {
+            let next = tokio::time::timeout(s.body_timeout, stream.next())
+                .await
+                .map_err(|_| body_timed_out(s.body_timeout, "without a pause"))?;
+            let Some(chunk) = next else { break };
             let chunk = chunk.map_err(|e| {
                 ApiError::new(
                     StatusCode::BAD_REQUEST,
@@ -321,7 +473,7 @@ async fn list_recordings(
     Query(q): Query<RobotQuery>,
 ) -> ApiResult<Json<serde_json::Value>> {
     Ok(Json(
-        serde_json::json!({ "recordings": s.store.recordings(q.robot.as_deref()).await? }),
+        serde_json::json!({ "recordings": s.store.recordings(checked_opt(&q.robot, "robot")?).await? }),
     ))
 }
 
@@ -329,6 +481,7 @@ async fn get_recording(
     State(s): S,
     UrlPath(id): UrlPath<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
+    checked_name(&id, "id")?;
     let r = s.store.recording(&id).await?.ok_or_else(|| {
         ApiError::new(
             StatusCode::NOT_FOUND,
@@ -341,12 +494,9 @@ async fn get_recording(
     ))
 }
 
-async fn create_job(
-    State(s): S,
-    headers: HeaderMap,
-    body: axum::body::Bytes,
-) -> ApiResult<Response> {
+async fn create_job(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Response> {
     authorize(&s, &headers)?;
+    let body = read_json_body(&s, &headers, body).await?;
     let v: serde_json::Value = serde_json::from_slice(&body).map_err(|e| {
         ApiError::new(
             StatusCode::BAD_REQUEST,
@@ -374,13 +524,15 @@ async fn create_job(
             )
         })?;
         for (i, id) in ids.iter().enumerate() {
+            let field = format!("recordings[{i}]");
             let id = id.as_str().ok_or_else(|| {
                 ApiError::new(
                     StatusCode::BAD_REQUEST,
                     "recording ids are strings",
-                    Some(&format!("recordings[{i}]")),
+                    Some(&field),
                 )
             })?;
+            checked_name(id, &field)?;
             if s.store.recording(id).await?.is_none() {
                 return Err(ApiError::new(
                     StatusCode::UNPROCESSABLE_ENTITY,
@@ -398,6 +550,7 @@ async fn create_job(
                 Some("robot"),
             )
         })?;
+        checked_name(robot, "robot")?;
         if s.store.recordings(Some(robot)).await?.is_empty() {
             return Err(ApiError::new(
                 StatusCode::UNPROCESSABLE_ENTITY,
@@ -436,6 +589,7 @@ async fn list_jobs(State(s): S) -> ApiResult<Json<serde_json::Value>> {
 }
 
 async fn get_job(State(s): S, UrlPath(id): UrlPath<String>) -> ApiResult<Json<serde_json::Value>> {
+    checked_name(&id, "id")?;
     let j =
         s.store.job(&id).await?.ok_or_else(|| {
             ApiError::new(StatusCode::NOT_FOUND, format!("no job {id}"), Some("id"))
@@ -468,6 +622,7 @@ async fn calibration(
     headers: HeaderMap,
     UrlPath(robot): UrlPath<String>,
 ) -> ApiResult<Response> {
+    checked_name(&robot, "robot")?;
     let c = s.store.constants_in_force(&robot).await?;
     if c.is_empty() && !s.store.robots().await?.contains(&robot) {
         return Err(ApiError::new(
@@ -493,6 +648,8 @@ async fn calibration_at(
     UrlPath((robot, name)): UrlPath<(String, String)>,
     Query(q): Query<AtQuery>,
 ) -> ApiResult<Response> {
+    checked_name(&robot, "robot")?;
+    checked_name(&name, "name")?;
     let at = match &q.at {
         Some(t) => Some(canonical_time(humantime::parse_rfc3339_weak(t).map_err(
             |e| {
@@ -529,6 +686,8 @@ async fn calibration_history(
     State(s): S,
     UrlPath((robot, name)): UrlPath<(String, String)>,
 ) -> ApiResult<Json<serde_json::Value>> {
+    checked_name(&robot, "robot")?;
+    checked_name(&name, "name")?;
     let versions = s.store.constant_history(&robot, &name).await?;
     if versions.is_empty() {
         return Err(ApiError::new(
@@ -580,6 +739,8 @@ async fn get_table(
     UrlPath(name): UrlPath<String>,
     Query(q): Query<TableQuery>,
 ) -> ApiResult<Response> {
+    checked_name(&name, "name")?;
+    checked_opt(&q.robot, "robot")?;
     let all = tables(&s).await?;
     let matching: Vec<_> = all
         .iter()
@@ -663,7 +824,7 @@ fn an_empty_table_is_an_empty_json_array() {
 
 async fn findings(State(s): S, Query(q): Query<RobotQuery>) -> ApiResult<Json<serde_json::Value>> {
     Ok(Json(
-        serde_json::json!({ "findings": s.store.findings(q.robot.as_deref()).await? }),
+        serde_json::json!({ "findings": s.store.findings(checked_opt(&q.robot, "robot")?).await? }),
     ))
 }
 

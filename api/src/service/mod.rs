@@ -10,6 +10,7 @@ use fieldcal_analysis::domain::Registry;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
@@ -18,7 +19,7 @@ use store::Store;
 
 /// Service settings: a TOML file (`--config`), then flags, then `DATABASE_URL` and
 /// `FIELDCAL_TOKEN` from the environment.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     pub listen: String,
@@ -29,7 +30,50 @@ pub struct Config {
     /// empty disables it.
     pub schedule: String,
     pub max_upload_mb: u64,
+    /// The write token, configured (config file or `FIELDCAL_TOKEN`); without it the service
+    /// uses `DATA/token` (generated at first start) and listens only on loopback addresses.
     pub token: Option<String>,
+    /// Time a client has to send a request's headers, and on a kept-alive connection to
+    /// start its next request; the connection is closed after it (`"10s"`, `"500ms"`).
+    #[serde(deserialize_with = "duration_text")]
+    pub header_read_timeout: Duration,
+    /// Time a client has to send a JSON body in full, and the longest pause between two
+    /// pieces of an upload's body; a 408 after it.
+    #[serde(deserialize_with = "duration_text")]
+    pub body_timeout: Duration,
+}
+
+/// The shortest token `serve` accepts when one is configured.
+pub const MIN_TOKEN_LEN: usize = 16;
+
+fn duration_text<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Duration, D::Error> {
+    let s = String::deserialize(d)?;
+    humantime::parse_duration(&s).map_err(|e| {
+        serde::de::Error::custom(format!(
+            "`{s}` is not a duration like \"10s\" or \"500ms\": {e}"
+        ))
+    })
+}
+
+/// Never the token, nor the database password.
+impl std::fmt::Debug for Config {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Config")
+            .field("listen", &self.listen)
+            .field("data_dir", &self.data_dir)
+            .field(
+                "database_url",
+                &self.database_url.as_deref().map(store::redact),
+            )
+            .field("schedule", &self.schedule)
+            .field("max_upload_mb", &self.max_upload_mb)
+            .field("token", &self.token.as_ref().map(|_| "(configured)"))
+            .field("header_read_timeout", &self.header_read_timeout)
+            .field("body_timeout", &self.body_timeout)
+            .finish()
+    }
 }
 
 impl Default for Config {
@@ -41,6 +85,8 @@ impl Default for Config {
             schedule: "0 0 2 * * *".into(),
             max_upload_mb: 4096,
             token: None,
+            header_read_timeout: Duration::from_secs(30),
+            body_timeout: Duration::from_secs(60),
         }
     }
 }
@@ -48,10 +94,21 @@ impl Default for Config {
 impl Config {
     pub fn load(path: Option<&Path>) -> Result<Config> {
         let mut c = match path {
-            Some(p) => toml::from_str(
-                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-            )
-            .with_context(|| format!("{}", p.display()))?,
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading {}", p.display()))?;
+                // The message and the line, not the quoted source: that line may hold the token.
+                toml::from_str(&text).map_err(|e| {
+                    let line = e
+                        .span()
+                        .map_or(0, |r| text[..r.start].lines().count().max(1));
+                    anyhow::anyhow!(
+                        "{} line {line}: {}",
+                        p.display(),
+                        e.message().trim().replace('\n', "; ")
+                    )
+                })?
+            }
             None => Config::default(),
         };
         if let Ok(url) = std::env::var("DATABASE_URL") {
@@ -67,20 +124,64 @@ impl Config {
         Ok(c)
     }
 
+    /// What `serve` refuses before it touches anything: a configured token that is blank or
+    /// short, a zero timeout, and an address other than loopback without a configured token
+    /// (every address `listen` resolves to must be loopback then).
+    pub async fn check_serve(&self) -> Result<()> {
+        if let Some(t) = &self.token {
+            if t.trim().chars().count() < MIN_TOKEN_LEN {
+                bail!("the configured token (FIELDCAL_TOKEN or `token` in the config file) is shorter than {MIN_TOKEN_LEN} characters; use a long random one, e.g. `openssl rand -hex 32`");
+            }
+        }
+        for (key, d) in [
+            ("header_read_timeout", self.header_read_timeout),
+            ("body_timeout", self.body_timeout),
+        ] {
+            if d.is_zero() {
+                bail!("{key} is zero; give a duration like \"10s\"");
+            }
+        }
+        if self.token.is_none() {
+            let addrs: Vec<std::net::SocketAddr> = tokio::net::lookup_host(&self.listen)
+                .await
+                .with_context(|| format!("listen address {}", self.listen))?
+                .collect();
+            if let Some(a) = addrs.iter().find(|a| !a.ip().to_canonical().is_loopback()) {
+                bail!(
+                    "refusing to listen on {} ({}, not a loopback address) without a configured token: \
+                     set FIELDCAL_TOKEN in the environment or `token = \"…\"` in the --config file \
+                     (at least {MIN_TOKEN_LEN} characters); the generated DATA/token serves loopback addresses only",
+                    self.listen,
+                    a.ip()
+                );
+            }
+        }
+        Ok(())
+    }
+
     pub async fn store(&self) -> Result<Store> {
         Store::open(self.database_url.as_deref(), &self.data_dir).await
     }
 
     /// The configured token, else the one saved in the data directory, else a new one
-    /// (saved, and printed once).
+    /// (saved, and the file named on stderr; the token itself is never printed).
     pub fn token(&self) -> Result<String> {
-        if let Some(t) = &self.token {
-            return Ok(t.clone());
+        let (t, notice) = self.token_and_notice()?;
+        if let Some(n) = notice {
+            eprintln!("{n}");
         }
-        let path = self.data_dir.join("token");
+        Ok(t)
+    }
+
+    /// The token, and the line to print when it was generated now.
+    fn token_and_notice(&self) -> Result<(String, Option<String>)> {
+        if let Some(t) = &self.token {
+            return Ok((t.trim().to_string(), None));
+        }
+        let path = self.token_path();
         if let Ok(t) = std::fs::read_to_string(&path) {
             if !t.trim().is_empty() {
-                return Ok(t.trim().to_string());
+                return Ok((t.trim().to_string(), None));
             }
         }
         std::fs::create_dir_all(&self.data_dir)?;
@@ -91,19 +192,59 @@ impl Config {
             jobs::random_id(),
             jobs::random_id()
         );
-        std::fs::write(&path, format!("{t}\n"))
-            .with_context(|| format!("writing {}", path.display()))?;
+        let mut open = std::fs::OpenOptions::new();
+        open.write(true).create(true).truncate(true);
         #[cfg(unix)]
         {
-            use std::os::unix::fs::PermissionsExt;
-            let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600));
+            use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+            open.mode(0o600);
+            // An empty file left before keeps its mode through `open`.
+            if path.exists() {
+                let _ = std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600));
+            }
         }
-        eprintln!(
-            "generated an API token for write endpoints (saved in {}):\n  {t}",
-            path.display()
-        );
-        Ok(t)
+        std::io::Write::write_all(
+            &mut open
+                .open(&path)
+                .with_context(|| format!("writing {}", path.display()))?,
+            format!("{t}\n").as_bytes(),
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
+        Ok((t, Some(token_notice(&path))))
     }
+
+    fn token_path(&self) -> PathBuf {
+        self.data_dir.join("token")
+    }
+}
+
+/// The first-start line about a generated token: where it is, never what it is.
+fn token_notice(path: &Path) -> String {
+    format!(
+        "generated an API token for write endpoints; it is in {} (readable by this user only): \
+         send it as `Authorization: Bearer TOKEN`, e.g. curl -H \"Authorization: Bearer $(cat {})\"",
+        path.display(),
+        path.display()
+    )
+}
+
+/// The lines `serve` prints when it listens (the token's source, never its value).
+fn startup_message(cfg: &Config, addr: std::net::SocketAddr, backend: &str) -> String {
+    let mut m = format!(
+        "fieldcal service on http://{addr} ({backend} store, data in {})\n",
+        cfg.data_dir.display()
+    );
+    m += &format!("  report:      http://{addr}/report\n");
+    m += &format!("  API:         http://{addr}/v1/openapi.json\n");
+    m += &format!("  calibration: http://{addr}/v1/robots/ROBOT/calibration\n");
+    m += &match &cfg.token {
+        Some(_) => "  write token: configured (FIELDCAL_TOKEN or the config file)\n".to_string(),
+        None => format!("  write token: in {}\n", cfg.token_path().display()),
+    };
+    if !cfg.schedule.trim().is_empty() {
+        m += &format!("  reanalysis:  `{}` (UTC)\n", cfg.schedule);
+    }
+    m
 }
 
 fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -115,6 +256,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 /// `fieldcal serve`.
 pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
+        cfg.check_serve().await?;
         let store = cfg.store().await?;
         let token = cfg.token()?;
         let swept = jobs::sweep_incoming(&cfg.data_dir);
@@ -152,29 +294,24 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
             data_dir: cfg.data_dir.clone(),
             token,
             max_upload_bytes: cfg.max_upload_mb * 1024 * 1024,
+            body_timeout: cfg.body_timeout,
             wake,
         });
         let listener = tokio::net::TcpListener::bind(&cfg.listen)
             .await
             .with_context(|| format!("listening on {}", cfg.listen))?;
         let addr = listener.local_addr()?;
-        eprintln!(
-            "fieldcal service on http://{addr} ({} store, data in {})",
-            store.backend,
-            cfg.data_dir.display()
-        );
-        eprintln!("  report:      http://{addr}/report");
-        eprintln!("  API:         http://{addr}/v1/openapi.json");
-        eprintln!("  calibration: http://{addr}/v1/robots/ROBOT/calibration");
-        if !cfg.schedule.trim().is_empty() {
-            eprintln!("  reanalysis:  `{}` (UTC)", cfg.schedule);
-        }
-        axum::serve(listener, http::router(state))
-            .with_graceful_shutdown(async {
+        eprint!("{}", startup_message(&cfg, addr, store.backend));
+        http::serve(
+            listener,
+            http::router(state),
+            cfg.header_read_timeout,
+            async {
                 let _ = tokio::signal::ctrl_c().await;
                 eprintln!("stopping");
-            })
-            .await?;
+            },
+        )
+        .await?;
         Ok(std::process::ExitCode::SUCCESS)
     })
 }
@@ -305,3 +442,5 @@ pub fn reanalyze(
 
 #[cfg(test)]
 mod seam_tests;
+#[cfg(test)]
+mod security_tests;

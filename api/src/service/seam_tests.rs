@@ -242,6 +242,7 @@ async fn report(store: &super::store::Store, reg: &Arc<Registry>, data: &Path) -
         data_dir: data.to_path_buf(),
         token: "t".into(),
         max_upload_bytes: 1 << 20,
+        body_timeout: std::time::Duration::from_secs(30),
         wake: Arc::new(tokio::sync::Notify::new()),
     };
     super::http::build_report(&state).await.unwrap()
