@@ -581,3 +581,57 @@ fn uploads_beyond_the_limit_are_refused() {
         .is_empty());
     assert!(stored_files(&data).is_empty(), "{:?}", stored_files(&data));
 }
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
+    }
+}
+
+/// A store made by the previous schema version, kept as `tests/fixtures/store_v1` (migration
+/// 0001 only: no `unit` column; analysis documents without `report_section`, as the engine
+/// then wrote them): it opens, migrates, serves what it held, renders the report and takes new
+/// work, whose versions carry their unit.
+#[test]
+fn a_store_of_the_previous_schema_version_opens_and_migrates() {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    copy_dir(&workspace_root().join("tests/fixtures/store_v1"), &data);
+    let s = Server::start(&data, None);
+    let cal = s.get("/v1/robots/dtu_field_robot/calibration");
+    assert_eq!(cal.status, 200);
+    let constants = cal.json()["constants"].as_array().unwrap().clone();
+    assert_eq!(constants.len(), 2, "{constants:?}");
+    for c in &constants {
+        assert_eq!(c["version"], 1, "{c}");
+        assert_eq!(c["unit"], "", "versions stored before 0002 have no unit: {c}");
+        assert!(c["value"].as_f64().unwrap() > 1.0, "{c}");
+    }
+    assert_eq!(s.get("/v1/recordings").status, 200);
+    let report = s.get("/report");
+    assert_eq!(report.status, 200);
+    let html = String::from_utf8_lossy(&report.bytes).into_owned();
+    assert!(
+        html.contains("dtu_field_robot") && html.contains("sim-field-1"),
+        "the old analyses are in the report"
+    );
+    // New work on the migrated store: the same inputs give the same values, so no new
+    // version (the versioning rule), and the new job is recorded.
+    let job = post_job(&s, r#"{"all": true}"#);
+    assert_eq!(job.status, 202, "{}", String::from_utf8_lossy(&job.bytes));
+    let id = job.json()["job"]["id"].as_str().unwrap().to_string();
+    let done = wait_job(&s, &id, 120);
+    assert_eq!(done["status"], "done", "{done}");
+    let after = s.get("/v1/robots/dtu_field_robot/calibration").json();
+    for (old, new) in constants.iter().zip(after["constants"].as_array().unwrap()) {
+        assert_eq!(old["name"], new["name"]);
+        assert_eq!(old["value"], new["value"], "the same table re-analysed");
+    }
+}

@@ -18,8 +18,11 @@ use fieldcal_ingest::msgs::*;
 use fieldcal_ingest::read::{read_bytes, RawMessage};
 use fieldcal_ingest::trial::{pair_segments, Environment, TrialEvent, TrialMetadata};
 
+/// A fuzz target's entry point.
+pub type Entry = fn(&[u8]);
+
 /// Every target: its name (the fuzz_targets/ file and the corpus folder) and entry point.
-pub const TARGETS: &[(&str, fn(&[u8]))] = &[
+pub const TARGETS: &[(&str, Entry)] = &[
     ("mcap_reader", mcap_reader),
     ("cdr_messages", cdr_messages),
     ("bridge_frames", bridge_frames),
