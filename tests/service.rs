@@ -611,7 +611,10 @@ fn a_store_of_the_previous_schema_version_opens_and_migrates() {
     assert_eq!(constants.len(), 2, "{constants:?}");
     for c in &constants {
         assert_eq!(c["version"], 1, "{c}");
-        assert_eq!(c["unit"], "", "versions stored before 0002 have no unit: {c}");
+        assert_eq!(
+            c["unit"], "",
+            "versions stored before 0002 have no unit: {c}"
+        );
         assert!(c["value"].as_f64().unwrap() > 1.0, "{c}");
     }
     assert_eq!(s.get("/v1/recordings").status, 200);
@@ -634,4 +637,39 @@ fn a_store_of_the_previous_schema_version_opens_and_migrates() {
         assert_eq!(old["name"], new["name"]);
         assert_eq!(old["value"], new["value"], "the same table re-analysed");
     }
+}
+
+/// A full disk, as a file-size limit on the service: an upload that cannot be written gets 507
+/// and leaves nothing (no part file, no row); the store stays consistent and takes the next
+/// upload that fits.
+#[test]
+fn an_upload_onto_a_full_disk_is_a_507_and_stores_nothing() {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    let big = dir.path().join("big.mcap");
+    simulate("odometry_runs", 5, &[], &big);
+    let big = std::fs::read(&big).unwrap();
+    let limit_kib = 512;
+    assert!(big.len() as u64 > limit_kib * 1024);
+    let s = Server::start_with_file_size_limit(&data, limit_kib);
+    let r = upload(&s, &big);
+    assert_eq!(r.status, 507, "{}", String::from_utf8_lossy(&r.bytes));
+    assert!(r.json()["error"].as_str().unwrap().contains("disk is full"));
+    assert!(stored_files(&data).is_empty(), "{:?}", stored_files(&data));
+    assert_eq!(
+        s.get("/v1/recordings").json()["recordings"],
+        serde_json::json!([])
+    );
+    let small =
+        std::fs::read(workspace_root().join("fuzz/corpus/mcap_reader/odometry_runs.mcap")).unwrap();
+    let r = upload(&s, &small);
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.bytes));
+    assert_eq!(stored_files(&data).len(), 1);
+    assert_eq!(
+        s.get("/v1/recordings").json()["recordings"]
+            .as_array()
+            .unwrap()
+            .len(),
+        1
+    );
 }

@@ -60,14 +60,6 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
     }
-    // A file-size limit (`ulimit -f`) would kill the recorder with SIGXFSZ before it could say
-    // why; with the signal caught, the write fails with EFBIG and the recorder stops with an
-    // error that names it, leaving a readable file.
-    signal_hook::flag::register(
-        signal_hook::consts::SIGXFSZ,
-        Arc::new(AtomicBool::new(false)),
-    )
-    .context("installing signal handlers")?;
     let mut opts = RecorderOptions::new(&args.out);
     opts.flush_interval = Duration::from_millis(args.flush_interval_ms);
     opts.queue_capacity = args.queue;

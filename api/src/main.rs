@@ -181,6 +181,15 @@ impl ServiceArgs {
 
 fn main() -> ExitCode {
     use clap::CommandFactory;
+    // A file-size limit (`ulimit -f`) would kill the process with SIGXFSZ before it could say
+    // why; with the signal caught, the write fails with EFBIG: the recorder stops with an error
+    // naming it and leaves a readable file, an upload gets 507 and stores nothing.
+    if let Err(e) = signal_hook::flag::register(
+        signal_hook::consts::SIGXFSZ,
+        std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false)),
+    ) {
+        eprintln!("fieldcal: warning: cannot catch SIGXFSZ: {e}");
+    }
     let registry = std::sync::Arc::new(Registry::builtin());
     let help = format!(
         "Analysis domains (kinds of recordings and tables):\n{}",

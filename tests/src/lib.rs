@@ -144,8 +144,32 @@ impl Server {
 
     /// [`Server::start`] with extra `serve` flags.
     pub fn start_with(data: &Path, database_url: Option<&str>, extra: &[&str]) -> Server {
+        Self::spawn(data, database_url, extra, None)
+    }
+
+    /// [`Server::start`] under a file-size limit (`ulimit -f`, KiB): no file it writes may grow
+    /// beyond it, as on a full disk.
+    pub fn start_with_file_size_limit(data: &Path, limit_kib: u64) -> Server {
+        Self::spawn(data, None, &[], Some(limit_kib))
+    }
+
+    fn spawn(
+        data: &Path,
+        database_url: Option<&str>,
+        extra: &[&str],
+        file_size_limit_kib: Option<u64>,
+    ) -> Server {
         use std::io::BufRead;
-        let mut cmd = Command::new(fieldcal_bin());
+        let mut cmd = match file_size_limit_kib {
+            Some(kib) => {
+                let mut c = Command::new("bash");
+                c.arg("-c")
+                    .arg(format!("ulimit -f {kib} && exec \"$0\" \"$@\""))
+                    .arg(fieldcal_bin());
+                c
+            }
+            None => Command::new(fieldcal_bin()),
+        };
         cmd.args([
             "serve",
             "--listen",

@@ -59,8 +59,26 @@ impl ApiError {
     }
 }
 
+/// Is this (or what caused it) the disk being full, a quota, or the file-size limit?
+fn out_of_space(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .and_then(|io| io.raw_os_error())
+            .is_some_and(|code| matches!(code, 27 | 28 | 122)) // EFBIG, ENOSPC, EDQUOT
+            || c.to_string().contains("database or disk is full")
+    })
+}
+
 impl From<anyhow::Error> for ApiError {
     fn from(e: anyhow::Error) -> Self {
+        if out_of_space(&e) {
+            eprintln!("storage full: {e:#}");
+            return ApiError {
+                status: StatusCode::INSUFFICIENT_STORAGE,
+                message: "the service's disk is full (or its file-size limit was reached); nothing was stored, try again when there is space".into(),
+                field: None,
+            };
+        }
         let id = random_id();
         eprintln!("internal error {id}: {e:#}");
         ApiError {
