@@ -73,6 +73,9 @@ bench: build
 # MCAP targets). New inputs go to out/fuzz/corpus/, crashes to fuzz/artifacts/TARGET/: fix the
 # crash, then keep its reproducer in fuzz/regressions/TARGET/ (`make test` replays it).
 FUZZ_SECONDS ?= 60
+# The fuzzed code is safe Rust and the C codecs (zstd, lz4) are not instrumented by cargo fuzz,
+# so AddressSanitizer adds build and run time for little; FUZZ_FLAGS= turns it back on.
+FUZZ_FLAGS ?= --sanitizer none
 FUZZ_TARGETS := mcap_reader cdr_messages bridge_frames measured_csv trial_metadata environment_json scenario_toml upload_validation
 fuzz: setup
 	@rustup toolchain list | grep -q nightly || { echo "make fuzz needs a nightly toolchain (rustup toolchain install nightly)"; exit 1; }
@@ -82,7 +85,7 @@ fuzz: setup
 	  mkdir -p out/fuzz/corpus/$$t fuzz/artifacts/$$t; \
 	  extra=""; case $$t in mcap_reader|upload_validation) [ -d ../shared/interop ] && extra=../shared/interop;; esac; \
 	  echo "fuzzing $$t for $(FUZZ_SECONDS) s"; \
-	  $(CARGO) +nightly fuzz run --features libfuzzer $$t out/fuzz/corpus/$$t fuzz/corpus/$$t $$extra -- \
+	  $(CARGO) +nightly fuzz run $(FUZZ_FLAGS) --features libfuzzer $$t out/fuzz/corpus/$$t fuzz/corpus/$$t $$extra -- \
 	    -max_total_time=$(FUZZ_SECONDS) -rss_limit_mb=2048 -max_len=1048576 -print_final_stats=1 \
 	    > out/fuzz/$$t.log 2>&1 || { tail -40 out/fuzz/$$t.log; echo "$$t: crash, reproducer in fuzz/artifacts/$$t/"; exit 1; }; \
 	  grep -E "^Done|stat::number_of_executed_units" out/fuzz/$$t.log | tail -1 | sed "s/^/  $$t: /"; \
@@ -92,9 +95,10 @@ fuzz: setup
 fuzz-seeds: build
 	target/debug/examples/make_seeds
 
-# The recorder's kill storm at full size: 200 SIGKILLs under TCP load (make test runs 30).
+# The kill storms at full size: the recorder SIGKILLed 200 times under TCP load and the
+# service 50 times during uploads and jobs (make test runs 30 and 10).
 soak: build
-	FIELDCAL_KILLS=200 FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace --test integration -- --nocapture sigkill_storm
+	FIELDCAL_KILLS=200 FIELDCAL_SERVICE_KILLS=50 FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace --test integration -- --nocapture sigkill_storm sigkill_during_uploads
 
 clean:
 	rm -rf target $(VENV) out

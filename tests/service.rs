@@ -673,3 +673,178 @@ fn an_upload_onto_a_full_disk_is_a_507_and_stores_nothing() {
         1
     );
 }
+
+/// The service SIGKILLed again and again while uploads stream in and jobs run
+/// (`FIELDCAL_SERVICE_KILLS` times, 10 by default): after the last restart every acknowledged
+/// upload is stored, no file is without its row nor a row without its file, nothing is left in
+/// `incoming/`, every acknowledged job ends (none lost) and none finishes twice.
+#[test]
+fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
+    use rand::{Rng, SeedableRng};
+    use std::collections::{BTreeMap, BTreeSet};
+    use std::sync::Mutex;
+    let kills: usize = std::env::var("FIELDCAL_SERVICE_KILLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10);
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    // Ten small, distinct odometry trials.
+    let files: Vec<Vec<u8>> = (0..10)
+        .map(|i| {
+            let toml = dir.path().join(format!("s{i}.toml"));
+            std::fs::write(&toml, format!("kind = \"odometry_runs\"\nseed = {i}\nrobot = \"storm-{}\"\ntrial_id = \"t{i}\"\n[odometry]\nruns = [{{ path = \"straight\", direction = \"forward\", length_m = 3.0, repeats = 2 }}]\n", i % 3)).unwrap();
+            let out = dir.path().join(format!("s{i}.mcap"));
+            let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", toml.display()), "--speed", "0", "--out", out.to_str().unwrap()]);
+            assert_eq!(code, 0, "{err}");
+            std::fs::read(&out).unwrap()
+        })
+        .collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20261216);
+    let uploads = Mutex::new(BTreeSet::new());
+    let jobs = Mutex::new(BTreeSet::new());
+    let mut logs = Vec::new();
+    for round in 0..kills {
+        let s = Server::start(&data, None);
+        let pid = s.child.id().to_string();
+        let wait = Duration::from_millis(rng.gen_range(200..1200));
+        std::thread::scope(|scope| {
+            // Uploads until the kill: the first round stores them, later ones stream them again
+            // (into incoming/, refused as already stored only after the whole body).
+            scope.spawn(|| {
+                for k in 0.. {
+                    let f = &files[(round * 3 + k) % files.len()];
+                    match s.try_request(
+                        "POST",
+                        "/v1/recordings",
+                        Some(TEST_TOKEN),
+                        Some(f),
+                        &[("Content-Type", "application/octet-stream")],
+                    ) {
+                        Ok(r) if r.status == 201 || r.status == 200 => {
+                            uploads
+                                .lock()
+                                .unwrap()
+                                .insert(r.json()["recording"]["id"].as_str().unwrap().to_string());
+                        }
+                        Ok(r) => {
+                            panic!("upload: {} {}", r.status, String::from_utf8_lossy(&r.bytes))
+                        }
+                        Err(_) => break, // killed
+                    }
+                }
+            });
+            scope.spawn(|| loop {
+                match s.try_request(
+                    "POST",
+                    "/v1/jobs",
+                    Some(TEST_TOKEN),
+                    Some(br#"{"all": true}"#),
+                    &[("Content-Type", "application/json")],
+                ) {
+                    Ok(r) if r.status == 202 => {
+                        jobs.lock()
+                            .unwrap()
+                            .insert(r.json()["job"]["id"].as_str().unwrap().to_string());
+                    }
+                    Ok(r) => panic!("job: {} {}", r.status, String::from_utf8_lossy(&r.bytes)),
+                    Err(_) => break,
+                }
+                std::thread::sleep(Duration::from_millis(300));
+            });
+            std::thread::sleep(wait);
+            let status = std::process::Command::new("kill")
+                .args(["-KILL", &pid])
+                .status()
+                .unwrap();
+            assert!(status.success());
+        });
+        logs.push(s.log.lock().unwrap().clone());
+        drop(s);
+    }
+    // The last restart: let every job end.
+    let s = Server::start(&data, None);
+    let t0 = Instant::now();
+    let all_jobs = loop {
+        let js = s.get("/v1/jobs").json()["jobs"].as_array().unwrap().clone();
+        if js
+            .iter()
+            .all(|j| j["status"] == "done" || j["status"] == "failed")
+        {
+            break js;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(300),
+            "jobs still pending: {js:?}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    logs.push(s.log.lock().unwrap().clone());
+    let status: BTreeMap<String, (String, String)> = all_jobs
+        .iter()
+        .map(|j| {
+            (
+                j["id"].as_str().unwrap().to_string(),
+                (
+                    j["status"].as_str().unwrap().to_string(),
+                    j["error"].as_str().unwrap_or("").to_string(),
+                ),
+            )
+        })
+        .collect();
+    let jobs = jobs.into_inner().unwrap();
+    for id in &jobs {
+        let (st, err) = status
+            .get(id)
+            .unwrap_or_else(|| panic!("acknowledged job {id} is lost"));
+        assert!(
+            st == "done" || err.contains("gave up"),
+            "job {id}: {st} {err}"
+        );
+        let finished = logs
+            .iter()
+            .map(|l| l.matches(&format!("job {id}: finished")).count())
+            .sum::<usize>();
+        assert!(finished <= 1, "job {id} finished {finished} times");
+    }
+    let rows = s.get("/v1/recordings").json()["recordings"]
+        .as_array()
+        .unwrap()
+        .clone();
+    let row_paths: BTreeSet<String> = rows
+        .iter()
+        .map(|r| r["path"].as_str().unwrap().to_string())
+        .collect();
+    let row_ids: BTreeSet<String> = rows
+        .iter()
+        .map(|r| r["id"].as_str().unwrap().to_string())
+        .collect();
+    let uploads = uploads.into_inner().unwrap();
+    assert!(
+        uploads.is_subset(&row_ids),
+        "acknowledged uploads lost: {:?}",
+        uploads.difference(&row_ids).collect::<Vec<_>>()
+    );
+    let on_disk: BTreeSet<String> = std::fs::read_dir(data.join("recordings"))
+        .unwrap()
+        .map(|e| format!("recordings/{}", e.unwrap().file_name().to_string_lossy()))
+        .collect();
+    assert_eq!(on_disk, row_paths, "files and rows differ");
+    let incoming: Vec<_> = std::fs::read_dir(data.join("incoming"))
+        .map(|rd| rd.collect::<Vec<_>>())
+        .unwrap_or_default();
+    assert!(incoming.is_empty(), "left in incoming/: {incoming:?}");
+    let done = status.values().filter(|(st, _)| st == "done").count();
+    let retried = logs
+        .iter()
+        .map(|l| l.matches("(attempt 2)").count())
+        .sum::<usize>();
+    let swept = logs.iter().filter(|l| l.contains("incoming")).count();
+    eprintln!(
+        "service kill storm: {kills} SIGKILLs; {} distinct uploads acknowledged, {} stored; {} jobs acknowledged, {done} done ({retried} re-run after a kill), {} given up; {swept} starts swept incoming/; no orphan file, no job lost or finished twice",
+        uploads.len(),
+        rows.len(),
+        jobs.len(),
+        status.len() - done
+    );
+}

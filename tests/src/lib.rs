@@ -223,6 +223,19 @@ impl Server {
         body: Option<&[u8]>,
         headers: &[(&str, &str)],
     ) -> Reply {
+        self.try_request(method, path, token, body, headers)
+            .unwrap_or_else(|e| panic!("{e}\nservice log:\n{}", self.log.lock().unwrap()))
+    }
+
+    /// [`Server::request`], with a transport failure (the service died) as an error.
+    pub fn try_request(
+        &self,
+        method: &str,
+        path: &str,
+        token: Option<&str>,
+        body: Option<&[u8]>,
+        headers: &[(&str, &str)],
+    ) -> Result<Reply, String> {
         let mut req = ureq::request(method, &self.url(path));
         if let Some(t) = token {
             req = req.set("Authorization", &format!("Bearer {t}"));
@@ -237,22 +250,20 @@ impl Server {
         let resp = match res {
             Ok(r) => r,
             Err(ureq::Error::Status(_, r)) => r,
-            Err(e) => panic!(
-                "{method} {path}: {e}\nservice log:\n{}",
-                self.log.lock().unwrap()
-            ),
+            Err(e) => return Err(format!("{method} {path}: {e}")),
         };
         let status = resp.status();
         let etag = resp.header("ETag").map(str::to_string);
         let content_type = resp.header("Content-Type").map(str::to_string);
         let mut bytes = Vec::new();
-        std::io::Read::read_to_end(&mut resp.into_reader(), &mut bytes).expect("reading body");
-        Reply {
+        std::io::Read::read_to_end(&mut resp.into_reader(), &mut bytes)
+            .map_err(|e| format!("{method} {path}: reading the body: {e}"))?;
+        Ok(Reply {
             status,
             etag,
             content_type,
             bytes,
-        }
+        })
     }
 
     pub fn get(&self, path: &str) -> Reply {
