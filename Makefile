@@ -7,7 +7,7 @@ SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
 CARGO ?= cargo
 VENV := .venv
-PY_PACKAGES := mcap-ros2-support==0.6.0 mcap==1.6.0
+PY_PACKAGES := mcap-ros2-support==0.6.0 mcap==1.6.0 schemathesis==4.32.5
 # Debian packages the build and the tests need (checked one by one, installed if missing).
 APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv postgresql postgresql-client chromium
 DEMO := out/demo

@@ -316,49 +316,67 @@ fn service_on_sqlite() {
     exercise(None);
 }
 
+/// A fresh database on the PostgreSQL server `make test` starts; dropped with the guard.
+struct PgDatabase {
+    admin: String,
+    name: String,
+    url: String,
+}
+
+impl PgDatabase {
+    fn new() -> Self {
+        let admin = std::env::var("FIELDCAL_TEST_PG_URL").expect("FIELDCAL_TEST_PG_URL is not set: `make test` (and .ci/run) start a local PostgreSQL server and set it");
+        assert!(
+            admin.starts_with("postgres://") && !admin.contains(char::is_whitespace),
+            "FIELDCAL_TEST_PG_URL must be one postgres:// URL, got {admin:?}"
+        );
+        let name = format!(
+            "fieldcal_test_{}_{}",
+            std::process::id(),
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .unwrap()
+                .as_nanos()
+        );
+        let out = std::process::Command::new("psql")
+            .args([
+                admin.as_str(),
+                "-v",
+                "ON_ERROR_STOP=1",
+                "-c",
+                &format!("CREATE DATABASE {name}"),
+            ])
+            .output()
+            .expect("psql");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let url = match admin.rfind('/') {
+            Some(i) => format!("{}/{name}", &admin[..i]),
+            None => panic!("FIELDCAL_TEST_PG_URL needs a database path"),
+        };
+        PgDatabase { admin, name, url }
+    }
+}
+
+impl Drop for PgDatabase {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("psql")
+            .args([
+                self.admin.as_str(),
+                "-c",
+                &format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.name),
+            ])
+            .output();
+    }
+}
+
 #[test]
 fn service_on_postgresql() {
-    let admin = std::env::var("FIELDCAL_TEST_PG_URL").expect("FIELDCAL_TEST_PG_URL is not set: `make test` (and .ci/run) start a local PostgreSQL server and set it");
-    assert!(
-        admin.starts_with("postgres://") && !admin.contains(char::is_whitespace),
-        "FIELDCAL_TEST_PG_URL must be one postgres:// URL, got {admin:?}"
-    );
-    // A fresh database per run.
-    let db = format!(
-        "fieldcal_test_{}_{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .as_millis()
-    );
-    let out = std::process::Command::new("psql")
-        .args([
-            admin.as_str(),
-            "-v",
-            "ON_ERROR_STOP=1",
-            "-c",
-            &format!("CREATE DATABASE {db}"),
-        ])
-        .output()
-        .expect("psql");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let url = match admin.rfind('/') {
-        Some(i) => format!("{}/{db}", &admin[..i]),
-        None => panic!("FIELDCAL_TEST_PG_URL needs a database path"),
-    };
-    exercise(Some(&url));
-    let _ = std::process::Command::new("psql")
-        .args([
-            admin.as_str(),
-            "-c",
-            &format!("DROP DATABASE IF EXISTS {db} WITH (FORCE)"),
-        ])
-        .output();
+    let db = PgDatabase::new();
+    exercise(Some(&db.url));
 }
 
 /// A job that is running when the service dies is retried after the restart; a recording
@@ -847,4 +865,104 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
         jobs.len(),
         status.len() - done
     );
+}
+
+/// What the issue asks of every response: no 5xx, and status, content type, body and headers
+/// as `/v1/openapi.json` declares them.
+const SCHEMATHESIS_CHECKS: &str = "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance,response_headers_conformance";
+
+/// schemathesis (PyPI; `make test` installs it) against a running service that holds a
+/// recording, the DTU table and the job that analysed them: bounded examples per operation,
+/// a fixed seed.
+fn schemathesis_against(database_url: Option<&str>) {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    let s = Server::start(&data, database_url);
+    let rec =
+        std::fs::read(workspace_root().join("fuzz/corpus/mcap_reader/odometry_runs.mcap")).unwrap();
+    assert_eq!(upload(&s, &rec).status, 201);
+    let table = std::fs::read(workspace_root().join("datasets/measured/dtu_odometry_straight.csv"))
+        .unwrap();
+    let r = s.request(
+        "POST",
+        "/v1/recordings?name=dtu_odometry_straight.csv",
+        Some(TEST_TOKEN),
+        Some(&table),
+        &[("Content-Type", "text/csv")],
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.bytes));
+    let job = post_job(&s, r#"{"all": true}"#).json()["job"]["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(wait_job(&s, &job, 120)["status"], "done");
+    let st = python().parent().unwrap().join("st");
+    let out = std::process::Command::new(&st)
+        .args([
+            "run",
+            &s.url("/v1/openapi.json"),
+            "-H",
+            &format!("Authorization: Bearer {TEST_TOKEN}"),
+        ])
+        .args([
+            "-n",
+            "25",
+            "--seed",
+            "20261216",
+            "-c",
+            SCHEMATHESIS_CHECKS,
+            "--request-timeout",
+            "30",
+            "--no-color",
+        ])
+        .current_dir(dir.path())
+        .output()
+        .unwrap_or_else(|e| {
+            panic!(
+                "{}: {e} (make test installs schemathesis into .venv)",
+                st.display()
+            )
+        });
+    let report = String::from_utf8_lossy(&out.stdout);
+    let tail: Vec<&str> = report
+        .lines()
+        .rev()
+        .take(60)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect();
+    assert!(
+        out.status.success(),
+        "schemathesis found failures:\n{}\n{}",
+        tail.join("\n"),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let cases = report
+        .lines()
+        .skip_while(|l| !l.starts_with("Test cases:"))
+        .nth(1)
+        .unwrap_or("")
+        .trim()
+        .to_string();
+    assert!(cases.contains("passed"), "{}", tail.join("\n"));
+    eprintln!(
+        "schemathesis ({}): {cases}",
+        if database_url.is_some() {
+            "PostgreSQL"
+        } else {
+            "SQLite"
+        }
+    );
+}
+
+#[test]
+fn schemathesis_finds_no_5xx_and_every_response_matches_the_schema_on_sqlite() {
+    schemathesis_against(None);
+}
+
+#[test]
+fn schemathesis_finds_no_5xx_and_every_response_matches_the_schema_on_postgresql() {
+    let db = PgDatabase::new();
+    schemathesis_against(Some(&db.url));
 }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use axum::body::Body;
-use axum::extract::{DefaultBodyLimit, Path as UrlPath, Query, State};
+use axum::extract::{DefaultBodyLimit, FromRequestParts, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
@@ -56,6 +56,39 @@ impl ApiError {
     #[cfg(test)]
     pub fn status(&self) -> StatusCode {
         self.status
+    }
+}
+
+/// `axum::extract::Query` whose rejection (a malformed or repeated parameter) is a 400 in the
+/// API's JSON error shape; axum's own is plain text.
+pub struct Query<T>(pub T);
+
+impl<T: serde::de::DeserializeOwned, St: Send + Sync> FromRequestParts<St> for Query<T> {
+    type Rejection = ApiError;
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &St,
+    ) -> Result<Self, ApiError> {
+        axum::extract::Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|axum::extract::Query(v)| Query(v))
+            .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text(), Some("query")))
+    }
+}
+
+/// `axum::extract::Path`, rejecting in the JSON error shape too.
+pub struct UrlPath<T>(pub T);
+
+impl<T: serde::de::DeserializeOwned + Send, St: Send + Sync> FromRequestParts<St> for UrlPath<T> {
+    type Rejection = ApiError;
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &St,
+    ) -> Result<Self, ApiError> {
+        axum::extract::Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|axum::extract::Path(v)| UrlPath(v))
+            .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, e.body_text(), Some("path")))
     }
 }
 

@@ -149,9 +149,14 @@ pub async fn admit(
         Err(e) => {
             return reject(
                 422,
-                format!("not a readable MCAP recording: {e}"),
+                // The temporary file's path is the service's business, not the client's.
+                format!(
+                    "not a readable MCAP recording: {}",
+                    e.to_string()
+                        .replace(&tmp.display().to_string(), "the upload")
+                ),
                 Some("body".into()),
-            )
+            );
         }
     };
     if !inspection.recovery.is_intact() {
