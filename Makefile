@@ -13,7 +13,7 @@ APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv 
 DEMO := out/demo
 BIN := target/debug/fieldcal
 
-.PHONY: setup system-packages toolchain python-env build demo test lint bench clean fuzz fuzz-seeds soak
+.PHONY: setup system-packages toolchain python-env build demo test lint bench bench-api clean fuzz fuzz-seeds soak
 
 setup: system-packages toolchain python-env
 
@@ -99,6 +99,15 @@ fuzz-seeds: build
 # service 50 times during uploads and jobs (make test runs 30 and 10).
 soak: build
 	FIELDCAL_KILLS=200 FIELDCAL_SERVICE_KILLS=50 FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace --test integration -- --nocapture sigkill_storm sigkill_during_uploads
+
+# The API under load (wrk, installed if missing): 200 clients on calibration GETs with and
+# without If-None-Match and 20 concurrent uploads, BENCH_SECONDS each, on SQLite and
+# PostgreSQL; prints p50/p99/errors and fails on any error or a GET p99 of 50 ms or more.
+BENCH_SECONDS ?= 10
+bench-api: build
+	@for p in wrk curl; do dpkg -s $$p >/dev/null 2>&1 || { SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get install -y -qq $$p; }; done
+	pg_url=$$(.ci/postgres.sh); FIELDCAL_TEST_PG_URL=$$pg_url .ci/bench-api.sh $(BIN) $(BENCH_SECONDS)
 
 clean:
 	rm -rf target $(VENV) out

@@ -3,10 +3,42 @@
 //! MCAP targets, the real recordings in `../shared/interop/` (read from there, never copied).
 //! An input that panics fails the test and is named.
 
+use std::alloc::{GlobalAlloc, Layout, System};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use fieldcal_fuzz::TARGETS;
+
+/// The system allocator, noting the largest single request: a reader that believes a length
+/// from the input and reserves it up front shows here (libFuzzer reports it as out-of-memory;
+/// on a machine with enough memory it would pass unnoticed).
+struct Largest;
+
+static LARGEST: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Largest {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        LARGEST.fetch_max(layout.size(), Ordering::Relaxed);
+        System.alloc(layout)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        System.dealloc(ptr, layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        LARGEST.fetch_max(new_size, Ordering::Relaxed);
+        System.realloc(ptr, layout, new_size)
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Largest = Largest;
+
+/// What one input may make a reader reserve at once: a chunk may expand 256 times (the
+/// reader's bound), plus room for the analyses' own tables.
+fn allocation_bound(input_len: usize) -> usize {
+    input_len * 260 + (64 << 20)
+}
 
 fn files(dir: &Path) -> Vec<PathBuf> {
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
@@ -43,7 +75,17 @@ fn every_corpus_file_and_crash_reproducer_replays_without_a_panic() {
         for path in inputs {
             let bytes = std::fs::read(&path).unwrap();
             replayed += 1;
-            if let Err(e) = catch_unwind(AssertUnwindSafe(|| run(&bytes))) {
+            LARGEST.store(0, Ordering::Relaxed);
+            let outcome = catch_unwind(AssertUnwindSafe(|| run(&bytes)));
+            let largest = LARGEST.load(Ordering::Relaxed);
+            if largest > allocation_bound(bytes.len()) {
+                failures.push(format!(
+                    "{name} on {}: one allocation of {largest} bytes for a {}-byte input",
+                    path.display(),
+                    bytes.len()
+                ));
+            }
+            if let Err(e) = outcome {
                 let what = e
                     .downcast_ref::<String>()
                     .cloned()

@@ -35,6 +35,28 @@ pub trait RosMessage: Serialize + for<'de> Deserialize<'de> {
     }
 }
 
+/// CDR strings and byte arrays decoded as what they are on the wire, a `u32` length and that
+/// many bytes (a string's ending in its NUL), read as a sequence of `u8`. The `cdr` crate's own
+/// string and bytes readers allocate the claimed length (up to 4 GiB) before they check that
+/// the input holds it, so one crafted length in a recording took gigabytes (found by the
+/// `mcap_reader` fuzz target: 4.1 GB peak for a 105 kB file); a sequence only grows as its
+/// elements arrive (serde caps what it reserves up front).
+mod bounded {
+    use serde::de::{Deserialize, Deserializer, Error};
+
+    pub fn string<'de, D: Deserializer<'de>>(d: D) -> Result<String, D::Error> {
+        let mut bytes = Vec::<u8>::deserialize(d)?;
+        if bytes.last() == Some(&0) {
+            bytes.pop();
+        }
+        String::from_utf8(bytes).map_err(D::Error::custom)
+    }
+
+    pub fn bytes<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        Vec::<u8>::deserialize(d)
+    }
+}
+
 /// `builtin_interfaces/msg/Time`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct Time {
@@ -64,6 +86,7 @@ impl Time {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Header {
     pub stamp: Time,
+    #[serde(deserialize_with = "bounded::string")]
     pub frame_id: String,
 }
 
@@ -204,6 +227,7 @@ pub struct Transform {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct TransformStamped {
     pub header: Header,
+    #[serde(deserialize_with = "bounded::string")]
     pub child_frame_id: String,
     pub transform: Transform,
 }
@@ -263,8 +287,12 @@ impl Default for Imu {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct CompressedImage {
     pub header: Header,
+    #[serde(deserialize_with = "bounded::string")]
     pub format: String,
-    #[serde(with = "serde_bytes")]
+    #[serde(
+        serialize_with = "serde_bytes::serialize",
+        deserialize_with = "bounded::bytes"
+    )]
     pub data: Vec<u8>,
 }
 
@@ -284,6 +312,7 @@ pub struct CameraInfo {
     pub header: Header,
     pub height: u32,
     pub width: u32,
+    #[serde(deserialize_with = "bounded::string")]
     pub distortion_model: String,
     pub d: Vec<f64>,
     pub k: [f64; 9],
@@ -298,6 +327,7 @@ pub struct CameraInfo {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Odometry {
     pub header: Header,
+    #[serde(deserialize_with = "bounded::string")]
     pub child_frame_id: String,
     pub pose: PoseWithCovariance,
     pub twist: TwistWithCovariance,
@@ -319,6 +349,7 @@ pub struct TfMessage {
 /// `std_msgs/msg/String`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct StringMsg {
+    #[serde(deserialize_with = "bounded::string")]
     pub data: String,
 }
 
