@@ -966,3 +966,96 @@ fn schemathesis_finds_no_5xx_and_every_response_matches_the_schema_on_postgresql
     let db = PgDatabase::new();
     schemathesis_against(Some(&db.url));
 }
+
+/// The load benchmark's small, bounded twin (`make bench-api` is the full one): 50 clients
+/// polling the calibration with and without `If-None-Match` while 5 clients upload, all at
+/// once. Every request must succeed; the latencies are printed, not asserted.
+#[test]
+fn concurrent_polls_and_uploads_all_succeed() {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    let s = Server::start(&data, None);
+    let table = std::fs::read(workspace_root().join("datasets/measured/dtu_odometry_straight.csv"))
+        .unwrap();
+    let r = s.request(
+        "POST",
+        "/v1/recordings?name=dtu_odometry_straight.csv",
+        Some(TEST_TOKEN),
+        Some(&table),
+        &[("Content-Type", "text/csv")],
+    );
+    assert_eq!(r.status, 201);
+    let job = post_job(&s, r#"{"all": true}"#).json()["job"]["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(wait_job(&s, &job, 120)["status"], "done");
+    let cal = "/v1/robots/dtu_field_robot/calibration";
+    let etag = s.get(cal).etag.expect("an ETag");
+    let recording =
+        std::fs::read(workspace_root().join("fuzz/corpus/mcap_reader/laser_box.mcap")).unwrap();
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|scope| {
+        for c in 0..50 {
+            let (s, results, etag) = (&s, &results, &etag);
+            scope.spawn(move || {
+                for i in 0..20 {
+                    let conditional = (c + i) % 2 == 0;
+                    let headers: &[(&str, &str)] = if conditional {
+                        &[("If-None-Match", etag.as_str())]
+                    } else {
+                        &[]
+                    };
+                    let t = Instant::now();
+                    let r = s.try_request("GET", cal, None, None, headers);
+                    let want = if conditional { 304 } else { 200 };
+                    results.lock().unwrap().push((
+                        "GET",
+                        r.map(|r| r.status == want).unwrap_or(false),
+                        t.elapsed(),
+                    ));
+                }
+            });
+        }
+        for _ in 0..5 {
+            let (s, results, recording) = (&s, &results, &recording);
+            scope.spawn(move || {
+                for _ in 0..4 {
+                    let t = Instant::now();
+                    let r = s.try_request(
+                        "POST",
+                        "/v1/recordings",
+                        Some(TEST_TOKEN),
+                        Some(recording),
+                        &[("Content-Type", "application/octet-stream")],
+                    );
+                    results.lock().unwrap().push((
+                        "POST",
+                        r.map(|r| r.status == 201 || r.status == 200)
+                            .unwrap_or(false),
+                        t.elapsed(),
+                    ));
+                }
+            });
+        }
+    });
+    let results = results.into_inner().unwrap();
+    let failed = results.iter().filter(|(_, ok, _)| !ok).count();
+    assert_eq!(failed, 0, "{failed} of {} requests failed", results.len());
+    assert_eq!(
+        s.get("/v1/recordings").json()["recordings"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    for what in ["GET", "POST"] {
+        let mut ms: Vec<f64> = results
+            .iter()
+            .filter(|r| r.0 == what)
+            .map(|r| r.2.as_secs_f64() * 1e3)
+            .collect();
+        ms.sort_by(f64::total_cmp);
+        eprintln!("{what}: {} requests, p50 {:.1} ms, p99 {:.1} ms (debug build, tests running beside it)", ms.len(), ms[ms.len() / 2], ms[ms.len() * 99 / 100]);
+    }
+}
