@@ -49,9 +49,11 @@ fn main() {
         }
     }
 
-    let mut scan = LaserScan::default();
-    scan.ranges = vec![1.0, 2.0, f32::NAN, 4.0];
-    scan.intensities = vec![0.5; 4];
+    let scan = LaserScan {
+        ranges: vec![1.0, 2.0, f32::NAN, 4.0],
+        intensities: vec![0.5; 4],
+        ..Default::default()
+    };
     let mut tf = TfMessage::default();
     tf.transforms.push(TransformStamped::default());
     let payloads: [(u8, Vec<u8>); 8] = [

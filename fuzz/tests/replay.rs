@@ -44,7 +44,7 @@ fn files(dir: &Path) -> Vec<PathBuf> {
     let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
         .map(|rd| rd.filter_map(|e| e.ok().map(|e| e.path())).collect())
         .unwrap_or_default();
-    out.retain(|p| p.is_file() && !p.file_name().is_some_and(|n| n == ".gitkeep"));
+    out.retain(|p| p.is_file() && p.file_name().is_none_or(|n| n != ".gitkeep"));
     out.sort();
     out
 }
@@ -64,7 +64,7 @@ fn every_corpus_file_and_crash_reproducer_replays_without_a_panic() {
     for (name, run) in TARGETS {
         let seeds = files(&root.join("corpus").join(name));
         assert!(
-            seeds.len() >= 1,
+            !seeds.is_empty(),
             "fuzz/corpus/{name}/ has no seeds (make fuzz-seeds)"
         );
         let mut inputs = seeds;
