@@ -674,59 +674,15 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             );
         }
         let mut scratch = std::mem::take(&mut self.scratch);
-        let records: &[u8] = match header.compression.as_str() {
-            "" => data,
-            "zstd" => {
-                scratch.clear();
-                scratch.resize(header.uncompressed_size as usize, 0);
-                match zstd_decompress(data, &mut scratch) {
-                    Ok(n) if n as u64 == header.uncompressed_size => &scratch[..],
-                    Ok(n) => {
-                        self.scratch = scratch;
-                        return self.damage(
-                            pos,
-                            body.len() + 9,
-                            format!(
-                                "chunk decompressed to {n} bytes, header says {}",
-                                header.uncompressed_size
-                            ),
-                            range,
-                        );
-                    }
-                    Err(e) => {
-                        self.scratch = scratch;
-                        return self.damage(
-                            pos,
-                            body.len() + 9,
-                            format!("chunk does not decompress: {e}"),
-                            range,
-                        );
-                    }
-                }
-            }
-            other => {
-                let size = header.uncompressed_size as usize;
-                match decompress_stream(other, data, size, &mut scratch) {
-                    Ok(()) if scratch.len() == size => &scratch[..],
-                    Ok(()) => {
-                        let n = scratch.len();
-                        self.scratch = scratch;
-                        return self.damage(
-                            pos,
-                            body.len() + 9,
-                            format!("chunk decompressed to {n} bytes or more, header says {size}"),
-                            range,
-                        );
-                    }
-                    Err(e) => {
-                        self.scratch = scratch;
-                        return self.damage(
-                            pos,
-                            body.len() + 9,
-                            format!("chunk does not decompress: {e}"),
-                            range,
-                        );
-                    }
+        let records: &[u8] = if header.compression.is_empty() {
+            data
+        } else {
+            let size = header.uncompressed_size as usize;
+            match decompress_chunk(&header.compression, data, size, &mut scratch) {
+                Ok(()) => &scratch[..],
+                Err(reason) => {
+                    self.scratch = scratch;
+                    return self.damage(pos, body.len() + 9, reason, range);
                 }
             }
         };
@@ -772,23 +728,50 @@ fn chunk_crc_ok(header: &mcap::records::ChunkHeader, data: &[u8]) -> bool {
     if header.uncompressed_size > uncompressed_bound(data.len()) {
         return false;
     }
-    match header.compression.as_str() {
-        "" => header.uncompressed_crc == 0 || crc32fast::hash(data) == header.uncompressed_crc,
-        "zstd" => {
-            let mut out = vec![0u8; header.uncompressed_size as usize];
-            matches!(zstd_decompress(data, &mut out), Ok(n) if n as u64 == header.uncompressed_size)
-                && (header.uncompressed_crc == 0
-                    || crc32fast::hash(&out) == header.uncompressed_crc)
-        }
-        other => {
-            let size = header.uncompressed_size as usize;
-            let mut out = Vec::new();
-            decompress_stream(other, data, size, &mut out).is_ok()
-                && out.len() == size
-                && (header.uncompressed_crc == 0
-                    || crc32fast::hash(&out) == header.uncompressed_crc)
-        }
+    let crc_ok = |records: &[u8]| {
+        header.uncompressed_crc == 0 || crc32fast::hash(records) == header.uncompressed_crc
+    };
+    if header.compression.is_empty() {
+        return crc_ok(data);
     }
+    let mut out = Vec::new();
+    decompress_chunk(
+        &header.compression,
+        data,
+        header.uncompressed_size as usize,
+        &mut out,
+    )
+    .is_ok()
+        && crc_ok(&out)
+}
+
+/// Decompress a whole chunk's records into `out`; they must come to exactly `size` bytes
+/// (the header's claim, already bounded). The error says why not, for the damage entry.
+fn decompress_chunk(
+    compression: &str,
+    data: &[u8],
+    size: usize,
+    out: &mut Vec<u8>,
+) -> std::result::Result<(), String> {
+    let got = if compression == "zstd" {
+        // One call into a buffer of the claimed size: the fast path for our own chunks.
+        out.clear();
+        out.resize(size, 0);
+        let n =
+            zstd_decompress(data, out).map_err(|e| format!("chunk does not decompress: {e}"))?;
+        out.truncate(n);
+        n
+    } else {
+        decompress_stream(compression, data, size, out)
+            .map_err(|e| format!("chunk does not decompress: {e}"))?;
+        out.len()
+    };
+    if got != size {
+        return Err(format!(
+            "chunk decompressed to {got} bytes, header says {size}"
+        ));
+    }
+    Ok(())
 }
 
 /// Decode the compressed records `data` into `out`: at most `cap` bytes, plus one to tell a
