@@ -887,8 +887,7 @@ mod tests {
                 if p.is_dir() {
                     stack.push(p);
                 } else if p.extension().is_some_and(|x| x == "rs")
-                    && p
-                        .file_name()
+                    && p.file_name()
                         .is_some_and(|n| !n.to_string_lossy().ends_with("tests.rs"))
                 {
                     let text = std::fs::read_to_string(&p).expect("readable");
