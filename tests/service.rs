@@ -1059,3 +1059,71 @@ fn concurrent_polls_and_uploads_all_succeed() {
         eprintln!("{what}: {} requests, p50 {:.1} ms, p99 {:.1} ms (debug build, tests running beside it)", ms.len(), ms[ms.len() / 2], ms[ms.len() * 99 / 100]);
     }
 }
+
+/// The store itself cannot grow (its write-ahead log reaches the file-size limit): uploads
+/// are refused with 507 from then on, never 500; every stored file keeps its row and no row
+/// lacks its file; and once there is room again (a restart without the limit) the store opens
+/// and takes the next upload.
+#[test]
+fn a_store_that_cannot_grow_refuses_uploads_with_507_and_stays_consistent() {
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    let files: Vec<Vec<u8>> = (0..30)
+        .map(|i| {
+            let toml = dir.path().join(format!("s{i}.toml"));
+            std::fs::write(&toml, format!("kind = \"odometry_runs\"\nseed = {i}\nrobot = \"full-{}\"\ntrial_id = \"t{i}\"\n[odometry]\nrate_hz = 5.0\nruns = [{{ path = \"straight\", direction = \"forward\", length_m = 1.0, repeats = 1 }}]\n", i % 3)).unwrap();
+            let out = dir.path().join(format!("s{i}.mcap"));
+            let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", toml.display()), "--speed", "0", "--out", out.to_str().unwrap()]);
+            assert_eq!(code, 0, "{err}");
+            std::fs::read(&out).unwrap()
+        })
+        .collect();
+    let consistent = |s: &Server| {
+        let rows = s.get("/v1/recordings").json()["recordings"]
+            .as_array()
+            .unwrap()
+            .clone();
+        let paths: std::collections::BTreeSet<String> = rows
+            .iter()
+            .map(|r| r["path"].as_str().unwrap().to_string())
+            .collect();
+        let on_disk: std::collections::BTreeSet<String> =
+            std::fs::read_dir(data.join("recordings"))
+                .unwrap()
+                .map(|e| format!("recordings/{}", e.unwrap().file_name().to_string_lossy()))
+                .collect();
+        assert_eq!(paths, on_disk, "rows and files differ");
+        assert!(
+            std::fs::read_dir(data.join("incoming"))
+                .unwrap()
+                .next()
+                .is_none(),
+            "left in incoming/"
+        );
+        rows.len()
+    };
+    let (stored, refused) = {
+        let s = Server::start_with_file_size_limit(&data, 200);
+        let mut statuses = Vec::new();
+        for f in &files[..29] {
+            statuses.push(upload(&s, f).status);
+        }
+        assert!(
+            statuses.iter().all(|&c| c == 201 || c == 507),
+            "{statuses:?}"
+        );
+        let stored = statuses.iter().filter(|&&c| c == 201).count();
+        let refused = statuses.len() - stored;
+        assert!(
+            stored > 0 && refused > 0,
+            "the limit never bit: {statuses:?}"
+        );
+        assert_eq!(consistent(&s), stored);
+        (stored, refused)
+    };
+    let s = Server::start(&data, None);
+    assert_eq!(consistent(&s), stored, "after the restart");
+    assert_eq!(upload(&s, &files[29]).status, 201);
+    assert_eq!(consistent(&s), stored + 1);
+    eprintln!("store at its file-size limit: {stored} uploads stored, {refused} refused with 507, rows and files agree");
+}

@@ -92,13 +92,18 @@ impl<T: serde::de::DeserializeOwned + Send, St: Send + Sync> FromRequestParts<St
     }
 }
 
-/// Is this (or what caused it) the disk being full, a quota, or the file-size limit?
+/// Is this (or what caused it) the disk being full, a quota, or the file-size limit? SQLite
+/// says "database or disk is full" (SQLITE_FULL) or, when its write-ahead log cannot grow,
+/// "disk I/O error" (SQLITE_IOERR_WRITE): either way the store could not write, and the
+/// transaction was rolled back.
 fn out_of_space(e: &anyhow::Error) -> bool {
     e.chain().any(|c| {
+        let text = c.to_string();
         c.downcast_ref::<std::io::Error>()
             .and_then(|io| io.raw_os_error())
             .is_some_and(|code| matches!(code, 27 | 28 | 122)) // EFBIG, ENOSPC, EDQUOT
-            || c.to_string().contains("database or disk is full")
+            || text.contains("database or disk is full")
+            || text.contains("disk I/O error")
     })
 }
 
@@ -108,7 +113,7 @@ impl From<anyhow::Error> for ApiError {
             eprintln!("storage full: {e:#}");
             return ApiError {
                 status: StatusCode::INSUFFICIENT_STORAGE,
-                message: "the service's disk is full (or its file-size limit was reached); nothing was stored, try again when there is space".into(),
+                message: "the service could not write (its disk is full, a file-size limit was reached, or the disk failed a write); nothing was stored, try again when there is space".into(),
                 field: None,
             };
         }
