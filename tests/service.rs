@@ -692,6 +692,53 @@ fn an_upload_onto_a_full_disk_is_a_507_and_stores_nothing() {
     );
 }
 
+/// `n` small, distinct odometry trials recorded with `fieldcal record` (robots PREFIX-0..2),
+/// one forward straight run (`run`: the rest of its inline table), `extra` more `[odometry]`
+/// keys.
+fn small_trials(
+    dir: &std::path::Path,
+    n: usize,
+    prefix: &str,
+    run: &str,
+    extra: &str,
+) -> Vec<Vec<u8>> {
+    (0..n)
+        .map(|i| {
+            let toml = dir.join(format!("{prefix}{i}.toml"));
+            std::fs::write(&toml, format!("kind = \"odometry_runs\"\nseed = {i}\nrobot = \"{prefix}-{}\"\ntrial_id = \"t{i}\"\n[odometry]\n{extra}runs = [{{ path = \"straight\", direction = \"forward\", {run} }}]\n", i % 3)).unwrap();
+            let out = dir.join(format!("{prefix}{i}.mcap"));
+            let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", toml.display()), "--speed", "0", "--out", out.to_str().unwrap()]);
+            assert_eq!(code, 0, "{err}");
+            std::fs::read(&out).unwrap()
+        })
+        .collect()
+}
+
+/// The store's invariant: the files under `recordings/` are exactly the rows' paths, and
+/// nothing is left in `incoming/`. Returns the number of rows.
+fn rows_match_files(s: &Server, data: &std::path::Path) -> usize {
+    let rows = s.get("/v1/recordings").json()["recordings"]
+        .as_array()
+        .unwrap()
+        .clone();
+    let paths: std::collections::BTreeSet<String> = rows
+        .iter()
+        .map(|r| r["path"].as_str().unwrap().to_string())
+        .collect();
+    let on_disk: std::collections::BTreeSet<String> = std::fs::read_dir(data.join("recordings"))
+        .map(|rd| {
+            rd.map(|e| format!("recordings/{}", e.unwrap().file_name().to_string_lossy()))
+                .collect()
+        })
+        .unwrap_or_default();
+    assert_eq!(paths, on_disk, "rows and files differ");
+    let incoming: Vec<_> = std::fs::read_dir(data.join("incoming"))
+        .map(|rd| rd.collect::<Vec<_>>())
+        .unwrap_or_default();
+    assert!(incoming.is_empty(), "left in incoming/: {incoming:?}");
+    rows.len()
+}
+
 /// The service SIGKILLed again and again while uploads stream in and jobs run
 /// (`FIELDCAL_SERVICE_KILLS` times, 10 by default): after the last restart every acknowledged
 /// upload is stored, no file is without its row nor a row without its file, nothing is left in
@@ -708,16 +755,7 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
     let dir = tempdir();
     let data = dir.path().join("data");
     // Ten small, distinct odometry trials.
-    let files: Vec<Vec<u8>> = (0..10)
-        .map(|i| {
-            let toml = dir.path().join(format!("s{i}.toml"));
-            std::fs::write(&toml, format!("kind = \"odometry_runs\"\nseed = {i}\nrobot = \"storm-{}\"\ntrial_id = \"t{i}\"\n[odometry]\nruns = [{{ path = \"straight\", direction = \"forward\", length_m = 3.0, repeats = 2 }}]\n", i % 3)).unwrap();
-            let out = dir.path().join(format!("s{i}.mcap"));
-            let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", toml.display()), "--speed", "0", "--out", out.to_str().unwrap()]);
-            assert_eq!(code, 0, "{err}");
-            std::fs::read(&out).unwrap()
-        })
-        .collect();
+    let files = small_trials(dir.path(), 10, "storm", "length_m = 3.0, repeats = 2", "");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20261216);
     let uploads = Mutex::new(BTreeSet::new());
     let jobs = Mutex::new(BTreeSet::new());
@@ -825,15 +863,10 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
             .sum::<usize>();
         assert!(finished <= 1, "job {id} finished {finished} times");
     }
-    let rows = s.get("/v1/recordings").json()["recordings"]
+    let stored = rows_match_files(&s, &data);
+    let row_ids: BTreeSet<String> = s.get("/v1/recordings").json()["recordings"]
         .as_array()
         .unwrap()
-        .clone();
-    let row_paths: BTreeSet<String> = rows
-        .iter()
-        .map(|r| r["path"].as_str().unwrap().to_string())
-        .collect();
-    let row_ids: BTreeSet<String> = rows
         .iter()
         .map(|r| r["id"].as_str().unwrap().to_string())
         .collect();
@@ -843,15 +876,6 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
         "acknowledged uploads lost: {:?}",
         uploads.difference(&row_ids).collect::<Vec<_>>()
     );
-    let on_disk: BTreeSet<String> = std::fs::read_dir(data.join("recordings"))
-        .unwrap()
-        .map(|e| format!("recordings/{}", e.unwrap().file_name().to_string_lossy()))
-        .collect();
-    assert_eq!(on_disk, row_paths, "files and rows differ");
-    let incoming: Vec<_> = std::fs::read_dir(data.join("incoming"))
-        .map(|rd| rd.collect::<Vec<_>>())
-        .unwrap_or_default();
-    assert!(incoming.is_empty(), "left in incoming/: {incoming:?}");
     let done = status.values().filter(|(st, _)| st == "done").count();
     let retried = logs
         .iter()
@@ -861,7 +885,7 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
     eprintln!(
         "service kill storm: {kills} SIGKILLs; {} distinct uploads acknowledged, {} stored; {} jobs acknowledged, {done} done ({retried} re-run after a kill), {} given up; {swept} starts swept incoming/; no orphan file, no job lost or finished twice",
         uploads.len(),
-        rows.len(),
+        stored,
         jobs.len(),
         status.len() - done
     );
@@ -1068,40 +1092,13 @@ fn concurrent_polls_and_uploads_all_succeed() {
 fn a_store_that_cannot_grow_refuses_uploads_with_507_and_stays_consistent() {
     let dir = tempdir();
     let data = dir.path().join("data");
-    let files: Vec<Vec<u8>> = (0..30)
-        .map(|i| {
-            let toml = dir.path().join(format!("s{i}.toml"));
-            std::fs::write(&toml, format!("kind = \"odometry_runs\"\nseed = {i}\nrobot = \"full-{}\"\ntrial_id = \"t{i}\"\n[odometry]\nrate_hz = 5.0\nruns = [{{ path = \"straight\", direction = \"forward\", length_m = 1.0, repeats = 1 }}]\n", i % 3)).unwrap();
-            let out = dir.path().join(format!("s{i}.mcap"));
-            let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", toml.display()), "--speed", "0", "--out", out.to_str().unwrap()]);
-            assert_eq!(code, 0, "{err}");
-            std::fs::read(&out).unwrap()
-        })
-        .collect();
-    let consistent = |s: &Server| {
-        let rows = s.get("/v1/recordings").json()["recordings"]
-            .as_array()
-            .unwrap()
-            .clone();
-        let paths: std::collections::BTreeSet<String> = rows
-            .iter()
-            .map(|r| r["path"].as_str().unwrap().to_string())
-            .collect();
-        let on_disk: std::collections::BTreeSet<String> =
-            std::fs::read_dir(data.join("recordings"))
-                .unwrap()
-                .map(|e| format!("recordings/{}", e.unwrap().file_name().to_string_lossy()))
-                .collect();
-        assert_eq!(paths, on_disk, "rows and files differ");
-        assert!(
-            std::fs::read_dir(data.join("incoming"))
-                .unwrap()
-                .next()
-                .is_none(),
-            "left in incoming/"
-        );
-        rows.len()
-    };
+    let files = small_trials(
+        dir.path(),
+        30,
+        "full",
+        "length_m = 1.0, repeats = 1",
+        "rate_hz = 5.0\n",
+    );
     let (stored, refused) = {
         let s = Server::start_with_file_size_limit(&data, 200);
         let mut statuses = Vec::new();
@@ -1118,12 +1115,12 @@ fn a_store_that_cannot_grow_refuses_uploads_with_507_and_stays_consistent() {
             stored > 0 && refused > 0,
             "the limit never bit: {statuses:?}"
         );
-        assert_eq!(consistent(&s), stored);
+        assert_eq!(rows_match_files(&s, &data), stored);
         (stored, refused)
     };
     let s = Server::start(&data, None);
-    assert_eq!(consistent(&s), stored, "after the restart");
+    assert_eq!(rows_match_files(&s, &data), stored, "after the restart");
     assert_eq!(upload(&s, &files[29]).status, 201);
-    assert_eq!(consistent(&s), stored + 1);
+    assert_eq!(rows_match_files(&s, &data), stored + 1);
     eprintln!("store at its file-size limit: {stored} uploads stored, {refused} refused with 507, rows and files agree");
 }
