@@ -54,3 +54,15 @@ impl IngestError {
         }
     }
 }
+
+/// What a failed write means when the disk is full, a quota is exhausted or the file-size
+/// limit (`ulimit -f`) was reached, in words; `None` for any other error. The recorder and the
+/// service both say it this way.
+pub fn out_of_space_cause(e: &std::io::Error) -> Option<&'static str> {
+    match e.raw_os_error()? {
+        28 => Some("the disk is full (ENOSPC)"),
+        27 => Some("the file-size limit was reached (EFBIG; see `ulimit -f`)"),
+        122 => Some("the disk quota is exhausted (EDQUOT)"),
+        _ => None,
+    }
+}

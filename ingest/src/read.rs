@@ -616,21 +616,15 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         let mut scratch = std::mem::take(&mut self.scratch);
         let stopped = decompress_stream(compression, data, cap, &mut scratch).err();
         let mut messages = 0u64;
-        let mut p = 0usize;
-        while scratch.len() - p >= 9 {
-            let len = le_u64(&scratch[p + 1..]) as usize;
-            let Some(end) = (p + 9).checked_add(len).filter(|&e| e <= scratch.len()) else {
-                break;
-            };
-            match mcap::parse_record(scratch[p], &scratch[p + 9..end]) {
-                Ok(Record::Message { header, data }) => {
+        // The complete records of the prefix; the one the cut went through is lost.
+        for r in inner_records(&scratch).0 {
+            match r {
+                Record::Message { header, data } => {
                     messages += 1;
                     self.emit(header, &data, false);
                 }
-                Ok(r) => self.inner_record(r),
-                Err(_) => break,
+                r => self.inner_record(r),
             }
-            p = end;
         }
         self.scratch = scratch;
         if messages > 0 {
@@ -691,22 +685,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             return self.damage(pos, body.len() + 9, "chunk CRC mismatch".into(), range);
         }
         // Frame and parse every inner record before handing any out.
-        let mut parsed = Vec::new();
-        let mut p = 0usize;
-        while p < records.len() {
-            if records.len() - p < 9 {
-                break;
-            }
-            let len = le_u64(&records[p + 1..]) as usize;
-            let Some(end) = (p + 9).checked_add(len).filter(|&e| e <= records.len()) else {
-                break;
-            };
-            match mcap::parse_record(records[p], &records[p + 9..end]) {
-                Ok(r) => parsed.push(r),
-                Err(_) => break,
-            }
-            p = end;
-        }
+        let (parsed, p) = inner_records(records);
         if p != records.len() {
             let reason = format!(
                 "chunk's inner records are damaged at byte {p} of {}",
@@ -722,6 +701,26 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         }
         self.scratch = scratch;
     }
+}
+
+/// The records framed in a chunk's decompressed bytes, in order, up to the first that is
+/// incomplete or does not parse; with the offset where they stop (`records.len()` when all
+/// are whole).
+fn inner_records(records: &[u8]) -> (Vec<Record<'_>>, usize) {
+    let mut parsed = Vec::new();
+    let mut p = 0usize;
+    while records.len() - p >= 9 {
+        let len = le_u64(&records[p + 1..]) as usize;
+        let Some(end) = (p + 9).checked_add(len).filter(|&e| e <= records.len()) else {
+            break;
+        };
+        match mcap::parse_record(records[p], &records[p + 9..end]) {
+            Ok(r) => parsed.push(r),
+            Err(_) => break,
+        }
+        p = end;
+    }
+    (parsed, p)
 }
 
 fn chunk_crc_ok(header: &mcap::records::ChunkHeader, data: &[u8]) -> bool {

@@ -310,11 +310,8 @@ fn out_of_space(e: IngestError, path: &std::path::Path) -> IngestError {
         IngestError::McapWrite(mcap::McapError::Io(source)) => Some(source),
         _ => None,
     };
-    let cause = match io.and_then(|s| s.raw_os_error()) {
-        Some(28) => "the disk is full (ENOSPC)",
-        Some(27) => "the file-size limit was reached (EFBIG; see `ulimit -f`)",
-        Some(122) => "the disk quota is exhausted (EDQUOT)",
-        _ => return e,
+    let Some(cause) = io.and_then(crate::error::out_of_space_cause) else {
+        return e;
     };
     IngestError::Recorder(format!(
         "recording stopped: writing {} failed: {cause}. The file keeps every message up to the \

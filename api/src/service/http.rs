@@ -100,8 +100,8 @@ fn out_of_space(e: &anyhow::Error) -> bool {
     e.chain().any(|c| {
         let text = c.to_string();
         c.downcast_ref::<std::io::Error>()
-            .and_then(|io| io.raw_os_error())
-            .is_some_and(|code| matches!(code, 27 | 28 | 122)) // EFBIG, ENOSPC, EDQUOT
+            .and_then(fieldcal_ingest::error::out_of_space_cause)
+            .is_some()
             || text.contains("database or disk is full")
             || text.contains("disk I/O error")
     })
