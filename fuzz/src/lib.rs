@@ -15,7 +15,7 @@ use fieldcal_analysis::sim::Scenario;
 use fieldcal_ingest::frame::{Frame, FrameDecoder};
 use fieldcal_ingest::inspect::inspect_bytes;
 use fieldcal_ingest::msgs::*;
-use fieldcal_ingest::read::{read_bytes, RawMessage};
+use fieldcal_ingest::read::read_bytes;
 use fieldcal_ingest::trial::{pair_segments, Environment, TrialEvent, TrialMetadata};
 
 /// A fuzz target's entry point.
@@ -33,22 +33,6 @@ pub const TARGETS: &[(&str, Entry)] = &[
     ("upload_validation", upload_validation),
 ];
 
-/// Decode a message as the type its channel declares (what every extractor does).
-fn decode_declared(m: &RawMessage<'_>) {
-    let (t, d) = (m.channel.topic.as_str(), m.data);
-    let _ = match m.channel.type_name.as_str() {
-        LaserScan::TYPE_NAME => LaserScan::from_cdr(d, t).map(drop),
-        Imu::TYPE_NAME => Imu::from_cdr(d, t).map(drop),
-        CompressedImage::TYPE_NAME => CompressedImage::from_cdr(d, t).map(drop),
-        CameraInfo::TYPE_NAME => CameraInfo::from_cdr(d, t).map(drop),
-        Odometry::TYPE_NAME => Odometry::from_cdr(d, t).map(drop),
-        PoseStamped::TYPE_NAME => PoseStamped::from_cdr(d, t).map(drop),
-        TfMessage::TYPE_NAME => TfMessage::from_cdr(d, t).map(drop),
-        StringMsg::TYPE_NAME => StringMsg::from_cdr(d, t).map(drop),
-        _ => Ok(()),
-    };
-}
-
 /// The MCAP reader, indexed and linear (recovery) paths, and CDR decoding of what it yields.
 pub fn mcap_reader(data: &[u8]) {
     let mut handed_out = 0u64;
@@ -56,7 +40,8 @@ pub fn mcap_reader(data: &[u8]) {
     let Ok(contents) = read_bytes(data, |m| {
         handed_out += 1;
         unverified += u64::from(!m.verified);
-        decode_declared(&m);
+        // Decoded as the type its channel declares, as the validator does.
+        let _ = check_decodes(&m.channel.type_name, m.data, &m.channel.topic);
     }) else {
         return;
     };
