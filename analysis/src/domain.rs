@@ -201,6 +201,15 @@ pub trait Domain: Send + Sync {
     }
     /// Analyse one group: inputs of one kind (and robot).
     fn analyze(&self, kind: &str, robot: &str, input: &Input<'_>) -> Result<DomainResult>;
+    /// The engine's search alone (no compensations, tables or report), for power studies
+    /// (`fieldcal bench power`); `None` when the domain does not offer it.
+    fn discover(
+        &self,
+        _kind: &str,
+        _input: &Input<'_>,
+    ) -> Result<Option<crate::discovery::Discovery>> {
+        Ok(None)
+    }
 }
 
 /// What a domain's simulator works with and writes into.
@@ -1038,6 +1047,7 @@ mod tests {
             confounded: vec![],
             constants: BTreeMap::new(),
             search: vec![],
+            limits: vec![],
             criteria: Default::default(),
             tables: BTreeMap::new(),
         };

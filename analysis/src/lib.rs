@@ -1,7 +1,7 @@
 //! fieldcal-analysis: the science. The simulator ([`sim`]), the shared effect-discovery
 //! engine ([`discovery`]), one module per domain ([`laser`], [`odometry`],
-//! [`initial_pose`]), the published tables ([`measured`]) and the common report head
-//! ([`report`]).
+//! [`initial_pose`]), the published tables ([`measured`]), power studies ([`power`]) and the
+//! common report head ([`report`]).
 //!
 //! Architecture invariant: this crate knows nothing about HTTP, SQL or MCAP framing; it reads
 //! and writes through `fieldcal-ingest` types only.
@@ -13,6 +13,7 @@ pub mod initial_pose;
 pub mod laser;
 pub mod measured;
 pub mod odometry;
+pub mod power;
 pub mod report;
 pub mod sim;
 pub mod stats;

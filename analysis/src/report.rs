@@ -54,7 +54,7 @@ impl FindingOut {
             parameters: f.parameters.iter().cloned().collect(),
             ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
             gain_pct: f.gain_pct,
-            evidence: format!("held-out RMS −{:.1} % when added to the others; paired z {:.1} over {groups}; ΔBIC {:.0}", f.gain_pct, f.z, f.delta_bic),
+            evidence: format!("p {} (the engine's test of adding it to the others); held-out RMS −{:.1} %; paired z {:.1} over {groups}; ΔBIC {:.0}", discovery::fmt_p(f.p_value, 999), f.gain_pct, f.z, f.delta_bic),
             cause: cause(&f.effect, &f.parameters),
         }
     }
@@ -85,6 +85,8 @@ pub struct AnalysisHeader {
     pub confounded: Vec<discovery::Confounded>,
     pub constants: BTreeMap<String, serde_json::Value>,
     pub search: Vec<discovery::Step>,
+    /// What this recording's design could have found of each effect not found.
+    pub limits: Vec<discovery::Limit>,
     pub criteria: Criteria,
     pub tables: BTreeMap<String, String>,
 }
@@ -122,22 +124,67 @@ impl AnalysisHeader {
             confounded: d.confounded.clone(),
             constants: BTreeMap::new(),
             search: d.steps.clone(),
+            limits: d.limits.clone(),
             criteria: d.criteria.clone(),
             tables: BTreeMap::new(),
         }
     }
 }
 
+/// The decision rule in one sentence (the report and the text reports state it).
+pub fn rule_sentence(c: &Criteria) -> String {
+    format!(
+        "an effect is found when the engine's max-T test over the candidates rejects \"no further effect\" at p ≤ {} ({} noise replicates from the current model; pairs at p ≤ {}) and it lowers the held-out RMS; at most {} % false claims per analysis of data with no effect",
+        c.alpha_singles(),
+        c.replicates,
+        c.alpha_pairs,
+        c.alpha * 100.0
+    )
+}
+
+/// One detection limit in words: "not found; would have been found above X".
+pub fn limit_sentence(l: &discovery::Limit) -> String {
+    let unit = crate::domain::unit_of(&l.key);
+    if let Some(g) = &l.contained_in {
+        return format!("{}: a special case of the found {g}", l.effect);
+    }
+    if !l.observable {
+        return format!("{}: not observable with this design", l.effect);
+    }
+    match l.detectable_above {
+        Some(x) => format!(
+            "{}: not found; this design finds {} ≥ {} {unit} in {:.0} % of trials",
+            l.effect,
+            l.key,
+            sig3(x),
+            l.power * 100.0
+        ),
+        None => format!(
+            "{}: not found; this design cannot find it {:.0} % of the time anywhere within its physical range (|{}| ≤ {} {unit})",
+            l.effect,
+            l.power * 100.0,
+            l.key,
+            sig3(l.physical_max)
+        ),
+    }
+}
+
+/// Three significant digits, without exponent for everyday magnitudes.
+pub fn sig3(x: f64) -> String {
+    if x == 0.0 || !x.is_finite() {
+        return format!("{x}");
+    }
+    let digits = (2 - x.abs().log10().floor() as i32).max(0) as usize;
+    format!("{x:.digits$}")
+}
+
 /// Findings and confounded effects in words, as every domain's text report prints them.
-pub fn render_findings(
-    findings: &[FindingOut],
-    confounded: &[discovery::Confounded],
-    c: &Criteria,
-) -> String {
+pub fn render_findings(h: &AnalysisHeader) -> String {
     use std::fmt::Write;
+    let (findings, confounded, c) = (&h.findings, &h.confounded, &h.criteria);
     let mut s = String::new();
     if findings.is_empty() {
-        let _ = writeln!(s, "  findings: none — no catalogue effect improves held-out error enough (gain ≥ {} %, z ≥ {}, ΔBIC ≤ {})", c.min_gain_pct, c.min_z, c.max_delta_bic);
+        let _ = writeln!(s, "  findings: none — {}", rule_sentence(c));
     }
     for f in findings {
         let params: Vec<String> = f
@@ -157,6 +204,9 @@ pub fn render_findings(
             k.reason,
             k.separate_by
         );
+    }
+    for l in &h.limits {
+        let _ = writeln!(s, "  {}", limit_sentence(l));
     }
     s
 }

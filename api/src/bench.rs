@@ -28,13 +28,103 @@ pub enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
+    /// Detection limits and false-claim rate of the engine on each domain's standard design
+    /// (`datasets/scenarios/demo_KIND.toml` without its effects), through the simulator.
+    Power {
+        /// Only this domain (default: every domain that offers a power study).
+        #[arg(long)]
+        domain: Option<String>,
+        /// Seeds per magnitude.
+        #[arg(long, default_value_t = 50)]
+        seeds: u64,
+        /// Clean seeds for the false-claim rate.
+        #[arg(long, default_value_t = 100)]
+        null_seeds: u64,
+        /// Write the tables into docs/effects.md and datasets/power/DOMAIN.json.
+        #[arg(long)]
+        write: bool,
+    },
 }
 
 pub fn run(what: BenchWhat) -> Result<ExitCode> {
     match what {
         BenchWhat::Record { seconds, json } => bench_record(seconds, json),
         BenchWhat::Analyze { json } => bench_analyze(json),
+        BenchWhat::Power {
+            domain,
+            seeds,
+            null_seeds,
+            write,
+        } => bench_power(domain.as_deref(), seeds, null_seeds, write),
     }
+}
+
+/// `fieldcal bench power`: one table per domain, printed as markdown; `--write` puts each
+/// into `docs/effects.md` (between `<!-- power:DOMAIN -->` and `<!-- /power:DOMAIN -->`) and
+/// `datasets/power/DOMAIN.json` (what the report serves).
+fn bench_power(only: Option<&str>, seeds: u64, null_seeds: u64, write: bool) -> Result<ExitCode> {
+    use anyhow::Context;
+    use fieldcal_analysis::power::{self, PowerOptions};
+    use fieldcal_analysis::sim::Scenario;
+    let reg = fieldcal_analysis::domain::Registry::builtin();
+    let opts = PowerOptions {
+        seeds,
+        null_seeds,
+        ..Default::default()
+    };
+    let mut done = 0;
+    for kind in reg.recording_kinds() {
+        let (_, domain) = reg.domain_of(&kind)?;
+        if only.is_some_and(|d| d != domain.name()) {
+            continue;
+        }
+        let path = format!("datasets/scenarios/demo_{kind}.toml");
+        let Ok(text) = std::fs::read_to_string(&path) else {
+            eprintln!("{kind}: no standard design at {path}; skipped");
+            continue;
+        };
+        let mut design = Scenario::from_toml_in(&text, &path, &reg)?;
+        design.effects.clear();
+        let started = Instant::now();
+        let progress =
+            |line: &str| eprintln!("  [{:>6.0} s] {line}", started.elapsed().as_secs_f64());
+        eprintln!(
+            "power study of {} on {path} ({seeds} seeds per magnitude, {null_seeds} clean)…",
+            domain.name()
+        );
+        let table = match power::measure(&reg, &design, &path, &opts, &progress) {
+            Ok(t) => t,
+            Err(e) if only.is_none() => {
+                eprintln!("  {}: {e}; skipped", domain.name());
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let md = power::markdown(&table);
+        println!("## {}\n\n{md}", domain.name());
+        if write {
+            std::fs::create_dir_all("datasets/power")?;
+            let json_path = format!("datasets/power/{}.json", domain.name());
+            std::fs::write(&json_path, serde_json::to_string_pretty(&table)? + "\n")
+                .with_context(|| json_path.clone())?;
+            let docs = std::fs::read_to_string("docs/effects.md").context("docs/effects.md")?;
+            let (open, close) = (
+                format!("<!-- power:{} -->", domain.name()),
+                format!("<!-- /power:{} -->", domain.name()),
+            );
+            let (Some(a), Some(b)) = (docs.find(&open), docs.find(&close)) else {
+                anyhow::bail!("docs/effects.md has no {open} … {close} block for the table");
+            };
+            let new = format!("{}{open}\n{md}{}", &docs[..a], &docs[b..]);
+            std::fs::write("docs/effects.md", new)?;
+            eprintln!("  wrote {json_path} and the table in docs/effects.md");
+        }
+        done += 1;
+    }
+    if done == 0 {
+        anyhow::bail!("no domain's power study ran (domain {only:?})");
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// Laser analysis throughput on the full DTU protocol (27 poses x 10 scans + 19 headings x

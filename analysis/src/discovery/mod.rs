@@ -21,11 +21,13 @@
 //!    sandwich covariance, so correlated observations within a pose do not shrink them.
 
 mod fit;
+pub mod test;
 
 use rayon::prelude::*;
 use serde::Serialize;
 
 pub use fit::{fit_model, Fit};
+pub use test::{Linear, Noise, TestOutcome};
 
 /// One parameter of a candidate effect. `scale` is its typical magnitude (the optimiser works
 /// in units of it); `bounds` are physical limits (a bounded parameter is fitted through a
@@ -109,6 +111,11 @@ pub trait Problem: Sync {
     fn paired_statistic(&self) -> PairedStatistic {
         PairedStatistic::LogRatio
     }
+    /// How the test draws noise replicates; the default assumes only that groups are
+    /// independent ([`Noise::WildCluster`]).
+    fn noise(&self) -> Noise<'_> {
+        Noise::WildCluster
+    }
     /// Which extra measurements would separate two candidates the design cannot tell apart.
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let c = self.candidates();
@@ -119,13 +126,24 @@ pub trait Problem: Sync {
     }
 }
 
-/// Acceptance thresholds; the defaults are what the findings report states.
+/// The decision rule's settings; the defaults are what the findings report states
+/// (`docs/discovery.md`).
 #[derive(Debug, Clone, Serialize)]
 pub struct Criteria {
     pub folds: usize,
+    /// The false-claim rate per search step (and so per analysis of data with no effect):
+    /// `alpha − alpha_pairs` for single candidates, `alpha_pairs` for pairs.
+    pub alpha: f64,
+    pub alpha_pairs: f64,
+    /// Noise replicates of the test's null distribution.
+    pub replicates: usize,
+    /// Seed of the replicates (a decision is reproducible).
+    pub seed: u64,
+    /// Held-out RMS gain a model must also show, in percent (> 0: it must predict held-out
+    /// groups better, not only fit the data better).
     pub min_gain_pct: f64,
-    pub min_z: f64,
-    pub max_delta_bic: f64,
+    /// The power at which detection limits are stated.
+    pub power: f64,
     pub max_effects: usize,
 }
 
@@ -133,11 +151,21 @@ impl Default for Criteria {
     fn default() -> Self {
         Criteria {
             folds: 6,
-            min_gain_pct: 1.0,
-            min_z: 3.0,
-            max_delta_bic: -10.0,
+            alpha: 0.05,
+            alpha_pairs: 0.01,
+            replicates: 999,
+            seed: 0x5EED,
+            min_gain_pct: 0.0,
+            power: 0.9,
             max_effects: 4,
         }
+    }
+}
+
+impl Criteria {
+    /// The level single candidates are tested at.
+    pub fn alpha_singles(&self) -> f64 {
+        self.alpha - self.alpha_pairs
     }
 }
 
@@ -280,9 +308,29 @@ pub struct Finding {
     pub ci95: Vec<(String, f64, f64)>,
     /// Held-out RMS reduction from adding this effect to the others, in percent.
     pub gain_pct: f64,
-    /// z of the paired per-group held-out improvement, ΔBIC of adding it last.
+    /// p-value of adding it last to the others (the engine's test, one member).
+    pub p_value: f64,
+    /// z of the paired per-group held-out improvement, ΔBIC of adding it last (for the
+    /// record; the decision is the test's).
     pub z: f64,
     pub delta_bic: f64,
+}
+
+/// How small an effect the recording could have shown: for a candidate not in the final
+/// model, the smallest magnitude of its first parameter (the others at their null value) that
+/// the test at the final step would find with probability `power`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Limit {
+    pub effect: String,
+    pub key: String,
+    /// `None`: not found with that probability anywhere within the physical range.
+    pub detectable_above: Option<f64>,
+    pub physical_max: f64,
+    pub power: f64,
+    /// The design does not observe it at all (its columns add nothing to the model).
+    pub observable: bool,
+    /// A found effect that contains it as a special case.
+    pub contained_in: Option<String>,
 }
 
 /// Two or more effects the trial's design cannot tell apart.
@@ -311,6 +359,8 @@ pub struct Discovery {
     pub findings: Vec<Finding>,
     pub confounded: Vec<Confounded>,
     pub steps: Vec<Step>,
+    /// Detection limits of the effects not found.
+    pub limits: Vec<Limit>,
     pub criteria: Criteria,
     /// Indices of the chosen effects and their fitted parameters (all data).
     #[serde(skip)]
@@ -324,6 +374,15 @@ fn names(problem: &dyn Problem, effects: &[usize]) -> Vec<String> {
         .iter()
         .map(|&e| problem.candidates()[e].name.clone())
         .collect()
+}
+
+/// A p-value as the report prints it: below the replicates' resolution it is a bound.
+pub fn fmt_p(p: f64, replicates: usize) -> String {
+    if p <= 1.0 / (replicates + 1) as f64 + 1e-12 {
+        format!("< {:.3}", 1.0 / replicates.max(1) as f64)
+    } else {
+        format!("{p:.3}")
+    }
 }
 
 fn bic(problem: &dyn Problem, effects: &[usize]) -> (f64, Fit) {
@@ -344,12 +403,18 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         heldout_rms: base.rms,
     }];
     let mut current = base.clone();
-    let mut current_bic = bic(problem, &[]).0;
+    let (mut current_bic, mut current_fit) = bic(problem, &[]);
+    let mut step_no = 0u64;
     // Forward selection.
     while current.effects.len() < criteria.max_effects {
-        let tries: Vec<CvScore> = (0..cands.len())
+        step_no += 1;
+        let seed = criteria.seed ^ step_no.wrapping_mul(0x2545_F491_4F6C_DD1D);
+        let outside: Vec<usize> = (0..cands.len())
             .filter(|c| !current.effects.contains(c))
-            .map(|c| {
+            .collect();
+        let tries: Vec<CvScore> = outside
+            .iter()
+            .map(|&c| {
                 let mut e = current.effects.clone();
                 e.push(c);
                 cv(&e)
@@ -364,7 +429,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
             let (t_bic, t_fit) = bic(problem, &t.effects);
             let name = &cands[*t.effects.last().expect("one added")].name;
             if identifiable(problem, &t.effects, &t_fit) && !t_fit.at_bound {
-                chosen = Some((t, t_bic));
+                chosen = Some((t, t_bic, t_fit));
                 break;
             }
             if t.rms < current.rms {
@@ -377,27 +442,164 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 });
             }
         }
-        let Some((best, new_bic)) = chosen else { break };
-        let gain = (current.rms - best.rms) / current.rms * 100.0;
-        let (d, se) = paired_by(&current, &best, problem.paired_statistic());
-        let z = d / se;
-        let dbic = new_bic - current_bic;
-        let added = cands[*best.effects.last().expect("one added")].name.clone();
-        let accept =
-            gain >= criteria.min_gain_pct && z >= criteria.min_z && dbic <= criteria.max_delta_bic;
-        steps.push(Step {
-            action: format!(
-                "{} {added} (gain {gain:.2} %, z {z:.1}, ΔBIC {dbic:.1})",
-                if accept { "add" } else { "reject" }
-            ),
-            effects: names(problem, &best.effects),
-            heldout_rms: best.rms,
-        });
-        if !accept {
-            break;
+        // The test: max-T over every candidate outside the model.
+        let family: Vec<Vec<usize>> = outside.iter().map(|&c| vec![c]).collect();
+        let noise_from = chosen
+            .as_ref()
+            .map(|(t, _, f)| (&t.effects[..], &f.params[..]));
+        let lin = Linear::new(
+            problem,
+            &current.effects,
+            &current_fit.params,
+            &family,
+            noise_from,
+        );
+        let (outcome, _) = lin.test(problem, criteria.alpha_singles(), criteria.replicates, seed);
+        let mut accepted = None;
+        if let Some((best, new_bic, new_fit)) = chosen {
+            let added_idx = *best.effects.last().expect("one added");
+            let k = outside
+                .iter()
+                .position(|&c| c == added_idx)
+                .expect("in family");
+            let p = outcome.p[k];
+            let gain = (current.rms - best.rms) / current.rms * 100.0;
+            let (d, se) = paired_by(&current, &best, problem.paired_statistic());
+            let dbic = new_bic - current_bic;
+            let accept = p <= criteria.alpha_singles() && gain > criteria.min_gain_pct;
+            steps.push(Step {
+                action: format!(
+                    "{} {} (p {}, max-T over {} candidates; gain {gain:.2} %, z {:.1}, ΔBIC {dbic:.1})",
+                    if accept { "add" } else { "reject" },
+                    cands[added_idx].name,
+                    fmt_p(p, outcome.replicates),
+                    outcome.testable.iter().filter(|t| **t).count(),
+                    d / se
+                ),
+                effects: names(problem, &best.effects),
+                heldout_rms: best.rms,
+            });
+            if accept {
+                accepted = Some((best, new_bic, new_fit));
+            }
         }
+        // A general candidate is kept over the special case it contains only when its extra
+        // parameters pass the test against that special case.
+        if let Some((best, _, best_fit)) = &accepted {
+            let general = *best.effects.last().expect("one added");
+            let special = outside
+                .iter()
+                .copied()
+                .filter(|&s| s != general && problem.nests(general, s))
+                .find(|&s| {
+                    let mut e = current.effects.clone();
+                    e.push(s);
+                    let (_, f) = bic(problem, &e);
+                    if !identifiable(problem, &e, &f) || f.at_bound {
+                        return false;
+                    }
+                    let lin = Linear::new(
+                        problem,
+                        &e,
+                        &f.params,
+                        &[vec![general]],
+                        Some((&best.effects, &best_fit.params)),
+                    );
+                    let (o, _) = lin.test(
+                        problem,
+                        criteria.alpha_singles(),
+                        criteria.replicates,
+                        seed ^ 1,
+                    );
+                    let keep_special = o.p[0] > criteria.alpha_singles();
+                    steps.push(Step {
+                        action: format!(
+                            "{} {} over {} (p {} for its extra parameters)",
+                            if keep_special { "prefer" } else { "keep" },
+                            if keep_special {
+                                &cands[s].name
+                            } else {
+                                &cands[general].name
+                            },
+                            if keep_special {
+                                &cands[general].name
+                            } else {
+                                &cands[s].name
+                            },
+                            fmt_p(o.p[0], o.replicates)
+                        ),
+                        effects: names(problem, &e),
+                        heldout_rms: f64::NAN,
+                    });
+                    keep_special
+                });
+            if let Some(s) = special {
+                let mut e = current.effects.clone();
+                e.push(s);
+                let sc = cv(&e);
+                let (b, f) = bic(problem, &e);
+                accepted = Some((sc, b, f));
+            }
+        }
+        // No single candidate: the pairs that only help together, at their own share of alpha.
+        if accepted.is_none() && current.effects.len() + 2 <= criteria.max_effects {
+            let pairs: Vec<Vec<usize>> = outside
+                .iter()
+                .enumerate()
+                .flat_map(|(i, &a)| outside[i + 1..].iter().map(move |&b| vec![a, b]))
+                .filter(|pr| !problem.nests(pr[0], pr[1]) && !problem.nests(pr[1], pr[0]))
+                .collect();
+            if !pairs.is_empty() {
+                let lin = Linear::new(problem, &current.effects, &current_fit.params, &pairs, None);
+                let (o, _) = lin.test(problem, criteria.alpha_pairs, criteria.replicates, seed ^ 2);
+                let best = (0..pairs.len())
+                    .filter(|&k| o.testable[k])
+                    .max_by(|&a, &b| o.statistic[a].total_cmp(&o.statistic[b]));
+                if let Some(k) = best {
+                    let mut e = current.effects.clone();
+                    e.extend(&pairs[k]);
+                    let (b, f) = bic(problem, &e);
+                    // Again, with the noise fitted to the residuals of that pair's model.
+                    let lin = Linear::new(
+                        problem,
+                        &current.effects,
+                        &current_fit.params,
+                        &pairs,
+                        Some((&e, &f.params)),
+                    );
+                    let (o, _) =
+                        lin.test(problem, criteria.alpha_pairs, criteria.replicates, seed ^ 2);
+                    let sc = cv(&e);
+                    let gain = (current.rms - sc.rms) / current.rms * 100.0;
+                    let ok = o.p[k] <= criteria.alpha_pairs
+                        && gain > criteria.min_gain_pct
+                        && !sc.at_bound
+                        && !f.at_bound
+                        && identifiable(problem, &e, &f);
+                    steps.push(Step {
+                        action: format!(
+                            "{} the pair {} + {} (p {}, max-T over {} pairs; gain {gain:.2} %)",
+                            if ok { "add" } else { "reject" },
+                            cands[pairs[k][0]].name,
+                            cands[pairs[k][1]].name,
+                            fmt_p(o.p[k], o.replicates),
+                            o.testable.iter().filter(|t| **t).count()
+                        ),
+                        effects: names(problem, &e),
+                        heldout_rms: sc.rms,
+                    });
+                    if ok {
+                        accepted = Some((sc, b, f));
+                    }
+                }
+            }
+        }
+        let Some((best, new_bic, new_fit)) = accepted else {
+            break;
+        };
         current = best;
         current_bic = new_bic;
+        current_fit = new_fit;
     }
     // Backward elimination and swaps, one-standard-error rule.
     let mut confounded: Vec<Confounded> = Vec::new();
@@ -499,7 +701,21 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         let s = cv(&others);
         let (d, se) = paired_by(&s, &current, problem.paired_statistic());
         let gain = (s.rms - current.rms) / s.rms * 100.0;
-        let dbic = full_bic - bic(problem, &others).0;
+        let (others_bic, others_fit) = bic(problem, &others);
+        let dbic = full_bic - others_bic;
+        let p_value = {
+            let lin = Linear::new(
+                problem,
+                &others,
+                &others_fit.params,
+                &[vec![e]],
+                Some((&current.effects, &fit.params)),
+            );
+            let seed = criteria.seed ^ (0xF1D ^ e as u64).wrapping_mul(0x9E37_79B9);
+            lin.test(problem, criteria.alpha_singles(), criteria.replicates, seed)
+                .0
+                .p[0]
+        };
         let parameters = cand
             .params
             .iter()
@@ -521,6 +737,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
             parameters,
             ci95,
             gain_pct: gain,
+            p_value,
             z: d / se,
             delta_bic: dbic,
         });
@@ -555,6 +772,45 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
             }
         }
     }
+    // Detection limits of what was not found, at the final step's critical value.
+    let limits = {
+        let outside: Vec<usize> = (0..cands.len())
+            .filter(|c| !current.effects.contains(c))
+            .collect();
+        let family: Vec<Vec<usize>> = outside.iter().map(|&c| vec![c]).collect();
+        let lin = Linear::new(problem, &current.effects, &fit.params, &family, None);
+        let seed = criteria.seed ^ 0x11A1_7u64;
+        let (o, null) = lin.test(problem, criteria.alpha_singles(), criteria.replicates, seed);
+        outside
+            .iter()
+            .enumerate()
+            .filter_map(|(k, &c)| {
+                let first = cands[c].params.first()?;
+                let physical_max = first
+                    .bounds
+                    .map_or(first.scale * 10.0, |(lo, hi)| lo.abs().max(hi.abs()));
+                let contained_in = current
+                    .effects
+                    .iter()
+                    .find(|&&g| problem.nests(g, c))
+                    .map(|&g| cands[g].name.clone());
+                let detectable_above = if contained_in.is_some() {
+                    None
+                } else {
+                    lin.detectable(&null, k, o.critical, criteria.power, physical_max)
+                };
+                Some(Limit {
+                    effect: cands[c].name.clone(),
+                    key: first.key.clone(),
+                    detectable_above,
+                    physical_max,
+                    power: criteria.power,
+                    observable: o.testable[k],
+                    contained_in,
+                })
+            })
+            .collect()
+    };
     steps.push(Step {
         action: "final".into(),
         effects: names(problem, &current.effects),
@@ -568,6 +824,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         findings,
         confounded,
         steps,
+        limits,
         criteria: criteria.clone(),
         chosen: current.effects.clone(),
         params: fit.params,

@@ -78,11 +78,7 @@ pub fn render(a: &InitialPoseAnalysis) -> String {
         a.offset_per_deg_m * 100.0,
         a.header.engine_version
     );
-    s.push_str(&render_findings(
-        &a.header.findings,
-        &a.header.confounded,
-        &a.header.criteria,
-    ));
+    s.push_str(&render_findings(&a.header));
     if let Some(f) = &a.fusion {
         let p: Vec<String> = f
             .predicted_rms_m

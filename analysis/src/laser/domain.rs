@@ -43,6 +43,16 @@ impl Domain for LaserDomain {
         crate::sim::simulate_laser(sim);
         Ok(())
     }
+    fn discover(
+        &self,
+        kind: &str,
+        input: &Input<'_>,
+    ) -> Result<Option<crate::discovery::Discovery>> {
+        Ok(Some(super::discover_only(
+            input.recordings(kind)?,
+            &LaserOptions::default(),
+        )?))
+    }
     fn analyze(&self, kind: &str, _robot: &str, input: &Input<'_>) -> Result<DomainResult> {
         let (a, tables) = analyze(input.recordings(kind)?, &LaserOptions::default())?;
         let mut r = DomainResult::new(a.header.clone(), &a)?;
@@ -119,11 +129,7 @@ pub fn render(a: &LaserAnalysis) -> String {
         a.header.baseline.model,
         mm(a.header.baseline.heldout_rms_m)
     );
-    s.push_str(&render_findings(
-        &a.header.findings,
-        &a.header.confounded,
-        &a.header.criteria,
-    ));
+    s.push_str(&render_findings(&a.header));
     let h = &a.compensation.heldout_rms_m;
     let _ = writeln!(
         s,

@@ -112,6 +112,14 @@ pub struct LaserTables {
     pub group_labels: Vec<(u32, String, String)>,
 }
 
+/// The engine's search on `laser_box` recordings, nothing else (power studies).
+pub fn discover_only(paths: &[Recording], opts: &LaserOptions) -> Result<discovery::Discovery> {
+    let trials: Vec<LaserTrial> = paths.iter().map(extract::load).collect::<Result<_>>()?;
+    let table = extract::beam_table(&trials);
+    let problem = LaserProblem::new(&trials, &table, opts.beam_stride);
+    Ok(discovery::discover(&problem, &opts.criteria))
+}
+
 /// Analyse `laser_box` recordings together.
 pub fn analyze(paths: &[Recording], opts: &LaserOptions) -> Result<(LaserAnalysis, LaserTables)> {
     let trials: Vec<LaserTrial> = paths.iter().map(extract::load).collect::<Result<_>>()?;

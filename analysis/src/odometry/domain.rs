@@ -65,6 +65,16 @@ impl Domain for OdometryDomain {
         crate::sim::simulate_odometry(sim);
         Ok(())
     }
+    fn discover(
+        &self,
+        kind: &str,
+        input: &Input<'_>,
+    ) -> Result<Option<crate::discovery::Discovery>> {
+        Ok(Some(super::discover_only(
+            input.recordings(kind)?,
+            &Criteria::default(),
+        )?))
+    }
     fn analyze(&self, kind: &str, _robot: &str, input: &Input<'_>) -> Result<DomainResult> {
         if kind == table::KIND {
             let tables = input.tables(kind)?;
@@ -231,11 +241,7 @@ pub fn render(a: &OdometryAnalysis) -> String {
     for p in &a.percentage_method {
         let _ = writeln!(s, "  DTU percentage method, {:?} {} m ({} runs): mean along-track error {:+.1} cm → compensation {:.3} % [{:.3}, {:.3}]", p.direction, p.commanded_m, p.runs, p.mean_along_error_m * 100.0, p.compensation_pct, p.ci95_pct[0], p.ci95_pct[1]);
     }
-    s.push_str(&render_findings(
-        &a.header.findings,
-        &a.header.confounded,
-        &a.header.criteria,
-    ));
+    s.push_str(&render_findings(&a.header));
     for u in &a.unobservable {
         let _ = writeln!(
             s,

@@ -111,6 +111,15 @@ pub fn percentage_method(runs: &[Run]) -> Vec<PercentageFactor> {
 }
 
 /// Analyse `odometry_runs` recordings together.
+/// The engine's search on odometry recordings, nothing else (power studies).
+pub fn discover_only(paths: &[Recording], criteria: &Criteria) -> Result<discovery::Discovery> {
+    let mut runs = Vec::new();
+    for (i, p) in paths.iter().enumerate() {
+        runs.append(&mut extract::load(p, i as u32)?.2);
+    }
+    Ok(discovery::discover(&OdometryProblem::new(runs), criteria))
+}
+
 pub fn analyze(paths: &[Recording], criteria: &Criteria) -> Result<OdometryAnalysis> {
     let mut runs = Vec::new();
     let mut recordings = Vec::new();

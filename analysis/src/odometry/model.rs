@@ -10,7 +10,7 @@
 use fieldcal_ingest::trial::Direction;
 
 use super::extract::Run;
-use crate::discovery::{Candidate, Problem, ProblemData};
+use crate::discovery::{Candidate, Noise, Problem, ProblemData};
 use crate::sim::effects::{self, OdometryEffects};
 
 /// Seconds that turn a gyro rate at rest into a heading-equivalent row.
@@ -67,6 +67,10 @@ pub struct OdometryProblem {
     pub w: Vec<f64>,
     pub g: Vec<u32>,
     pub rows: Vec<(usize, RowKind)>,
+    /// The noise model's class (row kind, straight or turning run) and growth (run length,
+    /// m) of each row.
+    pub class: Vec<u8>,
+    pub growth: Vec<f64>,
     pub cands: Vec<Candidate>,
 }
 
@@ -77,15 +81,26 @@ impl OdometryProblem {
             w: vec![],
             g: vec![],
             rows: vec![],
+            class: vec![],
+            growth: vec![],
             cands: candidates(),
             runs: vec![],
         };
         for (i, r) in runs.iter().enumerate() {
+            let length_m: f64 = r.steps.iter().map(|s| s.ds_m).sum();
             let mut push = |kind: RowKind, v: f64| {
                 p.y.push(v);
                 p.w.push(1.0);
                 p.g.push(i as u32);
                 p.rows.push((i, kind));
+                // Straight and turning runs gather noise differently: classes apart.
+                let turning = u8::from(r.path != fieldcal_ingest::trial::PathType::Straight);
+                p.class.push(kind as u8 + 4 * turning);
+                p.growth.push(if kind == RowKind::RestGyro {
+                    0.0
+                } else {
+                    length_m
+                });
             };
             push(RowKind::EndX, r.true_along_m);
             push(RowKind::EndY, r.true_lateral_m);
@@ -131,6 +146,17 @@ impl Problem for OdometryProblem {
     }
     fn nests(&self, general: usize, special: usize) -> bool {
         effects::nests(&self.cands[general].name, &self.cands[special].name)
+    }
+    /// Runs of one design share their noise sources (reference poses at start and end, a
+    /// per-run scale error, gyro noise): per row kind and for straight and turning runs
+    /// apart, a variance `a + b·length²` fitted to the
+    /// residuals, so an effect seen only in the few turning runs is tested against the noise
+    /// level of every run.
+    fn noise(&self) -> Noise<'_> {
+        Noise::Gaussian {
+            class: &self.class,
+            growth: &self.growth,
+        }
     }
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let (na, nb) = (self.cands[a].name.as_str(), self.cands[b].name.as_str());

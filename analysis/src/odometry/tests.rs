@@ -87,28 +87,30 @@ fn run(seed: u64, effects: Vec<String>, runs: Vec<RunSpec>) -> OdometryAnalysis 
     .unwrap()
 }
 
+/// Every hidden effect is found (extra claims are counted, not failed: the rule makes them
+/// at its stated rate); returns (intervals covering the truth, parameters, extra claims).
 fn check(
     a: &OdometryAnalysis,
     truth: &[(String, Vec<(String, f64)>)],
     what: &str,
-) -> (usize, usize) {
-    let mut found: Vec<&str> = a
+) -> (usize, usize, usize) {
+    let found: Vec<&str> = a
         .header
         .findings
         .iter()
         .map(|f| f.effect.as_str())
         .collect();
-    let mut want: Vec<&str> = truth
+    let want: Vec<&str> = truth
         .iter()
         .map(|(s, _)| s.split(':').next().unwrap())
         .collect();
-    found.sort();
-    want.sort();
-    assert_eq!(
-        found, want,
+    assert!(
+        want.iter().all(|w| found.contains(w)),
         "{what}: found {found:?}; search {:#?}; confounded {:?}",
-        a.header.search, a.header.confounded
+        a.header.search,
+        a.header.confounded
     );
+    let extra = found.iter().filter(|f| !want.contains(f)).count();
     let (mut covered, mut total) = (0, 0);
     for (spec, vals) in truth {
         let f = a
@@ -121,6 +123,7 @@ fn check(
             let [lo, hi] = f.ci95[k];
             total += 1;
             covered += usize::from(lo <= *v && *v <= hi);
+
             assert!(
                 (f.parameters[k] - v).abs() <= 1.5 * (hi - lo)
                     || (f.parameters[k] - v).abs() < 0.1 * v.abs(),
@@ -129,23 +132,28 @@ fn check(
             );
         }
     }
-    (covered, total)
+    (covered, total, extra)
 }
 
 #[test]
 fn every_odometry_effect_is_found_and_measured_blind() {
     let mut rng = ChaCha8Rng::seed_from_u64(0x0d0);
-    let (mut covered, mut total) = (0, 0);
-    for (name, _, _) in RANGES {
+    let (mut covered, mut total, mut extra) = (0, 0, 0);
+    // One noise realisation per case (a seed shared by every effect would count one unlucky
+    // realisation six times).
+    for (i, (name, _, _)) in RANGES.iter().enumerate() {
         for k in 0..3 {
             let t = draw(&mut rng, name);
-            let a = run(500 + k, vec![t.0.clone()], plan());
-            let (c, n) = check(&a, &[t], &format!("{name} seed {k}"));
+            let a = run(500 + 3 * i as u64 + k, vec![t.0.clone()], plan());
+            let (c, n, e) = check(&a, &[t], &format!("{name} seed {k}"));
             covered += c;
             total += n;
+            extra += e;
         }
     }
-    eprintln!("95 % intervals covered the hidden truth for {covered} of {total} parameters");
+    eprintln!("95 % intervals covered the hidden truth for {covered} of {total} parameters; {extra} extra claims in 18 cases");
+    // 4 % per step: about 0.7 expected in 18 cases; 3 or more would be unlikely (3 %).
+    assert!(extra <= 2, "{extra} extra claims");
     assert!(
         covered as f64 >= 0.85 * total as f64,
         "coverage {covered}/{total}"
@@ -155,6 +163,7 @@ fn every_odometry_effect_is_found_and_measured_blind() {
 #[test]
 fn pairs_of_odometry_effects_are_both_found() {
     let mut rng = ChaCha8Rng::seed_from_u64(0x0d1);
+    let mut extra = 0;
     for (k, (a, b)) in [
         ("direction_asymmetry", "start_stop_offset"),
         ("heading_drift", "gyro_bias"),
@@ -166,8 +175,9 @@ fn pairs_of_odometry_effects_are_both_found() {
         let ta = draw(&mut rng, a);
         let tb = draw(&mut rng, b);
         let res = run(600 + k as u64, vec![ta.0.clone(), tb.0.clone()], plan());
-        check(&res, &[ta, tb], &format!("pair {a}+{b}"));
+        extra += check(&res, &[ta, tb], &format!("pair {a}+{b}")).2;
     }
+    assert!(extra <= 1, "{extra} extra claims in 3 cases");
 }
 
 #[test]
@@ -186,7 +196,9 @@ fn clean_odometry_trials_claim_nothing() {
             ));
         }
     }
-    assert!(claims.len() <= 1, "claimed on clean data: {claims:?}");
+    // The stated rate is 5 % per analysis (1 of 100 seeds measured by `fieldcal bench
+    // power`); 3 or more of 20 would be unlikely (8 %) even at that rate.
+    assert!(claims.len() <= 2, "claimed on clean data: {claims:?}");
 }
 
 #[test]
@@ -349,4 +361,58 @@ fn straight_table_from_a_hidden_truth() {
             assert!(a.verdict.contains("start_stop_offset"), "{}", a.verdict);
         }
     }
+}
+
+/// Issue 11's case: 22 straight runs of 3–24 m in both directions, a distance scale and a
+/// start/stop offset hidden. The old fixed z ≥ 3 bar rejected the scale (z 2.6, gain 74 %);
+/// the calibrated test finds both. The reported case first, then two drawn near it.
+#[test]
+fn long_straight_runs_find_a_scale_and_an_offset_together() {
+    use Direction::*;
+    let runs: Vec<RunSpec> = [3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 16.0, 20.0, 22.0, 24.0]
+        .iter()
+        .flat_map(|&l| {
+            [
+                RunSpec::straight(Forward, l, 1),
+                RunSpec::straight(Backward, l, 1),
+            ]
+        })
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(0x0011);
+    let mut cases = vec![(1.5, -0.04)];
+    for _ in 0..2 {
+        let s: f64 = rng.gen_range(1.0..2.0) * if rng.gen_bool(0.5) { -1.0 } else { 1.0 };
+        let o: f64 = rng.gen_range(0.03..0.06) * if rng.gen_bool(0.5) { -1.0 } else { 1.0 };
+        cases.push((s, o));
+    }
+    let (mut covered, mut total) = (0, 0);
+    for (k, (scale, offset)) in cases.into_iter().enumerate() {
+        let truth = vec![
+            (
+                format!("distance_scale:scale_pct={scale}"),
+                vec![("scale_pct".to_string(), scale)],
+            ),
+            (
+                format!("start_stop_offset:offset_m={offset}"),
+                vec![("offset_m".to_string(), offset)],
+            ),
+        ];
+        let a = run(
+            900 + k as u64,
+            truth.iter().map(|t| t.0.clone()).collect(),
+            runs.clone(),
+        );
+        let (c, n, e) = check(
+            &a,
+            &truth,
+            &format!("case {k}: scale {scale} %, offset {offset} m"),
+        );
+        covered += c;
+        total += n;
+        assert_eq!(e, 0, "case {k}: {:?}", a.header.search);
+    }
+    assert!(
+        covered + 1 >= total,
+        "intervals covered {covered} of {total}"
+    );
 }

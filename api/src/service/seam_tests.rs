@@ -162,6 +162,7 @@ impl Domain for ToyDomain {
             confounded: vec![],
             constants: Default::default(),
             search: vec![],
+            limits: vec![],
             criteria: Criteria::default(),
             tables: Default::default(),
         };
