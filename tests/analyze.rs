@@ -191,11 +191,23 @@ fn analyze_published_dtu_tables() {
     {
         assert!(p["z"].as_f64().unwrap() < -3.0, "{p}");
     }
-    assert!(s["findings"]
-        .as_array()
+    // Six rows cannot split a forward scale from a per-run offset (only the forward rows
+    // have more than one length): the engine finds both but reports them as confounded, and
+    // the model that fits every row is served as a hypothesis, saying why.
+    assert!(
+        s["confounded"].as_array().unwrap().iter().any(|c| {
+            let e = c["effects"].to_string();
+            e.contains("direction_asymmetry") && e.contains("start_stop_offset")
+        }),
+        "{}",
+        s["confounded"]
+    );
+    let forward = &s["constants"]["odometry.direction_asymmetry.forward_scale_pct"];
+    assert_eq!(forward["status"], "hypothesis", "{forward}");
+    assert!(forward["evidence"]
+        .as_str()
         .unwrap()
-        .iter()
-        .any(|f| f["effect"] == "direction_asymmetry"));
+        .contains("fits every row"));
     assert!(s["verdict"]
         .as_str()
         .unwrap()
@@ -216,6 +228,22 @@ fn analyze_published_dtu_tables() {
             < 0.0
     );
     assert_eq!(p["difference_check"]["consistent"], true);
+    // The laser − vision difference is a finding now (p < 0.001; the old z ≥ 3 bar rejected
+    // it at z 2.8), the per-estimator biases are hypotheses: their common part is not found.
+    assert!(p["findings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|f| f["effect"] == "heading_bias_difference"));
+    let laser = &p["constants"]["initial_pose.laser.heading_bias_deg"];
+    assert_eq!(laser["status"], "hypothesis", "{laser}");
+    assert!(
+        laser["evidence"]
+            .as_str()
+            .unwrap()
+            .contains("common_heading_bias"),
+        "{laser}"
+    );
     // A table fieldcal does not know is refused by name.
     let (code, _, err) = run_fieldcal(&[
         "analyze",

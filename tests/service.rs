@@ -643,17 +643,40 @@ fn a_store_of_the_previous_schema_version_opens_and_migrates() {
         html.contains("dtu_field_robot") && html.contains("sim-field-1"),
         "the old analyses are in the report"
     );
-    // New work on the migrated store: the same inputs give the same values, so no new
-    // version (the versioning rule), and the new job is recorded.
+    // New work on the migrated store: a constant whose value stays inside its interval and
+    // whose status is unchanged keeps its version (the versioning rule); one this engine
+    // estimates elsewhere or with another status (issue 11: the straight-run table's
+    // direction asymmetry is now a hypothesis fitted with the start/stop offset) gets
+    // version 2 with its status, and the old version stays in its history.
     let job = post_job(&s, r#"{"all": true}"#);
     assert_eq!(job.status, 202, "{}", String::from_utf8_lossy(&job.bytes));
     let id = job.json()["job"]["id"].as_str().unwrap().to_string();
     let done = wait_job(&s, &id, 120);
     assert_eq!(done["status"], "done", "{done}");
     let after = s.get("/v1/robots/dtu_field_robot/calibration").json();
-    for (old, new) in constants.iter().zip(after["constants"].as_array().unwrap()) {
-        assert_eq!(old["name"], new["name"]);
-        assert_eq!(old["value"], new["value"], "the same table re-analysed");
+    let after = after["constants"].as_array().unwrap();
+    for old in &constants {
+        let new = after
+            .iter()
+            .find(|c| c["name"] == old["name"])
+            .unwrap_or_else(|| panic!("{} no longer served: {after:?}", old["name"]));
+        let status = new["status"].as_str().unwrap();
+        assert!(["finding", "hypothesis"].contains(&status), "{new}");
+        let [lo, hi] = [0, 1].map(|i| old["ci95"][i].as_f64().unwrap());
+        let v = new["value"].as_f64().unwrap();
+        let moved = v < lo || v > hi || status != "finding";
+        assert_eq!(new["version"], if moved { 2 } else { 1 }, "{old} → {new}");
+        let name = old["name"].as_str().unwrap();
+        let history = s
+            .get(&format!(
+                "/v1/robots/dtu_field_robot/calibration/{name}/history"
+            ))
+            .json();
+        assert_eq!(
+            history["versions"].as_array().map(Vec::len),
+            Some(if moved { 2 } else { 1 }),
+            "{history}"
+        );
     }
 }
 

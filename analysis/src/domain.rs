@@ -201,6 +201,11 @@ pub trait Domain: Send + Sync {
     }
     /// Analyse one group: inputs of one kind (and robot).
     fn analyze(&self, kind: &str, robot: &str, input: &Input<'_>) -> Result<DomainResult>;
+    /// The power table of the domain's standard design (`datasets/power/DOMAIN.json`,
+    /// written by `fieldcal bench power --write`, embedded at build time).
+    fn power_table(&self) -> Option<&'static str> {
+        None
+    }
     /// The engine's search alone (no compensations, tables or report), for power studies
     /// (`fieldcal bench power`); `None` when the domain does not offer it.
     fn discover(
@@ -348,7 +353,15 @@ pub struct Constant {
     pub unit: String,
     /// The design the estimate holds for.
     pub valid_for: serde_json::Value,
+    /// `finding` (the engine found the effect) or `hypothesis` (the domain serves it with
+    /// evidence that falls short of a finding; `evidence` says which).
+    pub status: String,
+    pub evidence: String,
 }
+
+/// The two statuses a constant can have.
+pub const FINDING: &str = "finding";
+pub const HYPOTHESIS: &str = "hypothesis";
 
 /// The unit a key names by its suffix (units are in names: `offset_m`, `scale_pct`).
 pub fn unit_of(key: &str) -> &'static str {
@@ -373,8 +386,9 @@ pub fn unit_of(key: &str) -> &'static str {
 }
 
 /// The one constant rule: every finding parameter is `DOMAIN.EFFECT.KEY` (valid for what the
-/// head's constant of that name says, else for the kind and number of inputs), and every
-/// scalar constant the head declares (`{"value", "ci95", "valid_for"}`) is served as it is.
+/// head's constant of that name says, else for the kind and number of inputs), status
+/// `finding`; every other scalar constant the head declares (`{"value", "ci95", "valid_for",
+/// "status", "evidence"}`) is served as it is, status `hypothesis` unless it says `finding`.
 pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec<Constant> {
     let mut out: Vec<Constant> = Vec::new();
     for f in &header.findings {
@@ -395,6 +409,8 @@ pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec
                 value: *value,
                 ci95,
                 valid_for,
+                status: FINDING.into(),
+                evidence: f.evidence.clone(),
             });
         }
     }
@@ -410,12 +426,24 @@ pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec
             ci[0].as_f64().unwrap_or(f64::NAN),
             ci[1].as_f64().unwrap_or(f64::NAN),
         ];
+        // A constant the engine did not find is a hypothesis unless its domain says it is a
+        // finding's (and then it must say which): nothing bypasses the verdict silently.
+        let status = match c["status"].as_str() {
+            Some(FINDING) => FINDING,
+            _ => HYPOTHESIS,
+        };
+        let evidence = c["evidence"].as_str().map_or_else(
+            || "served by the domain without an engine finding".to_string(),
+            str::to_string,
+        );
         out.push(Constant {
             name: name.clone(),
             value,
             ci95,
             unit: unit_of(key).into(),
             valid_for: c["valid_for"].clone(),
+            status: status.into(),
+            evidence,
         });
     }
     // A value or interval that is not finite is no constant a robot can use.
@@ -747,6 +775,27 @@ pub fn run_group(
         domain.name()
     );
     let mut r = domain.analyze(kind, robot, &input)?;
+    // Every section says what the rule is, what this design could have found, and what the
+    // domain's standard design was measured to find (`fieldcal bench power`).
+    let limits: Vec<String> = r
+        .header
+        .limits
+        .iter()
+        .map(crate::report::limit_sentence)
+        .collect();
+    if !limits.is_empty() {
+        r.section.paragraphs.push(format!(
+            "Decision rule: {}. What this recording's design could have found of the effects not found: {}.",
+            crate::report::rule_sentence(&r.header.criteria),
+            limits.join("; ")
+        ));
+    }
+    if let Some(t) = domain
+        .power_table()
+        .and_then(|j| crate::power::PowerTable::parse(j).ok())
+    {
+        r.section.paragraphs.push(crate::power::sentence(&t));
+    }
     // A robot name comes from a recording; it never leaves `out` (admission refuses unsafe
     // names, and this keeps a stray one inside).
     let name: String = format!("{robot}-{kind}")

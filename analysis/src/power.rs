@@ -8,7 +8,7 @@ use std::path::Path;
 use fieldcal_ingest::recording::Recording;
 use fieldcal_ingest::write::{write_items, WriterOptions};
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::domain::{Input, Registry};
 use crate::sim::effects::{EffectSpec, Fit};
@@ -39,7 +39,7 @@ impl Default for PowerOptions {
 }
 
 /// One magnitude tried.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Rung {
     pub magnitude: f64,
     pub found: u64,
@@ -47,7 +47,7 @@ pub struct Rung {
 }
 
 /// One effect's detection limit on the design.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EffectPower {
     pub effect: String,
     pub key: String,
@@ -61,7 +61,7 @@ pub struct EffectPower {
 }
 
 /// A domain's power table.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PowerTable {
     pub domain: String,
     pub design: String,
@@ -261,6 +261,43 @@ impl Drop for TempDir {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
     }
+}
+
+impl PowerTable {
+    /// Read a table written by `fieldcal bench power --write`.
+    pub fn parse(json: &str) -> Result<Self> {
+        serde_json::from_str(json).map_err(|e| AnalysisError::Data {
+            origin: "power table".into(),
+            reason: e.to_string(),
+        })
+    }
+}
+
+/// The table in one sentence, for the report.
+pub fn sentence(t: &PowerTable) -> String {
+    let parts: Vec<String> = t
+        .effects
+        .iter()
+        .map(|e| match e.detectable_at {
+            Some(m) => format!("{} from {} {}", e.effect, crate::report::sig3(m), e.unit),
+            None => format!(
+                "{} not within ±{} {}",
+                e.effect,
+                crate::report::sig3(e.physical_max),
+                e.unit
+            ),
+        })
+        .collect();
+    format!(
+        "Measured power of the standard design ({}, engine {}, `fieldcal bench power`): found in ≥ {:.0} % of {} simulated trials at {}; false claims on {} of {} clean trials.",
+        t.design,
+        t.engine_version,
+        t.power * 100.0,
+        t.seeds,
+        parts.join(", "),
+        t.null_claims,
+        t.null_seeds
+    )
 }
 
 /// The table as markdown (docs/effects.md, the report).

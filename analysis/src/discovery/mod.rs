@@ -779,7 +779,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
             .collect();
         let family: Vec<Vec<usize>> = outside.iter().map(|&c| vec![c]).collect();
         let lin = Linear::new(problem, &current.effects, &fit.params, &family, None);
-        let seed = criteria.seed ^ 0x11A1_7u64;
+        let seed = criteria.seed ^ 0x0001_1A17_u64;
         let (o, null) = lin.test(problem, criteria.alpha_singles(), criteria.replicates, seed);
         outside
             .iter()

@@ -426,11 +426,41 @@ pub fn analyze(
         || difference_check.as_ref().is_some_and(|c| {
             c.consistent && (c.direct_deg.ci95[0] > 0.0 || c.direct_deg.ci95[1] < 0.0)
         });
+    // Each estimator's bias is common ± difference/2: a finding only when the engine found
+    // both parts; otherwise a hypothesis, with what is missing.
+    let found: Vec<&str> = d.findings.iter().map(|f| f.effect.as_str()).collect();
+    let both = found.contains(&"common_heading_bias") && found.contains(&"heading_bias_difference");
+    let evidence = if both {
+        "the engine found the common part and the laser − vision difference".to_string()
+    } else {
+        let missing: Vec<String> = ["heading_bias_difference", "common_heading_bias"]
+            .iter()
+            .filter(|e| !found.contains(e))
+            .map(|e| {
+                d.limits
+                    .iter()
+                    .find(|l| l.effect == *e)
+                    .map_or_else(|| format!("{e} not found"), crate::report::limit_sentence)
+            })
+            .collect();
+        format!(
+            "relative to the drive heading; not a finding: {}{}",
+            missing.join("; "),
+            difference_check.as_ref().map_or(String::new(), |c| format!(
+                "; the laser − vision difference {} the direct measurement of table 5.3",
+                if c.consistent {
+                    "agrees with"
+                } else {
+                    "disagrees with"
+                }
+            ))
+        )
+    };
     if supported {
         for (n, b) in &estimator_biases {
             header.constants.insert(
                 format!("initial_pose.{n}.heading_bias_deg"),
-                serde_json::json!({ "value": b.value, "ci95": b.ci95, "valid_for": { "drive_m": geo.drive_m(), "start_m": geo.start_m, "goal_m": geo.goal_m, "relative_to": "the robot's drive heading", "from": "drives on that estimator alone; the laser − vision difference checked against table 5.3" } }),
+                serde_json::json!({ "value": b.value, "ci95": b.ci95, "valid_for": { "drive_m": geo.drive_m(), "start_m": geo.start_m, "goal_m": geo.goal_m, "relative_to": "the robot's drive heading", "from": "drives on that estimator alone; the laser − vision difference checked against table 5.3" }, "status": if both { crate::domain::FINDING } else { crate::domain::HYPOTHESIS }, "evidence": evidence }),
             );
         }
     }
@@ -593,7 +623,11 @@ pub fn analyze(
     };
     verdict.push_str(&format!(
         "{engine}; {}. ",
-        if supported { "with the direct laser − vision measurement agreeing, the biases are served as constants (the naive unbiased-estimator simulation is rejected)" } else { "the biases are not served as constants" }
+        match (supported, both) {
+            (true, true) => "the per-estimator biases are served as constants from those findings (the naive unbiased-estimator simulation is rejected)",
+            (true, false) => "the laser − vision difference is served as a finding; the per-estimator biases are served as hypotheses (status `hypothesis`: their common part is not a finding)",
+            _ => "the biases are not served as constants",
+        }
     ));
     verdict.push_str(&format!("Held-out lateral RMS (leave one drive out): unbiased {:.1} cm, one bias per estimator {:.1} cm ({gain_pct:.0} % gain).", naive * 100.0, biased * 100.0));
     if let Some(f) = &fusion {

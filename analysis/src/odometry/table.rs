@@ -538,6 +538,46 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
         "table rows",
     );
     header.baseline.unit = "m (along-track end position of the tabulated runs)".into();
+    // The model that fits every row is served, as a hypothesis, for what the engine does not
+    // report as a finding (its effects confounded on these rows, or rejected): with the
+    // reason, so no constant bypasses the verdict silently.
+    if let Some(m) = extended_model.as_ref().filter(|m| m.fits_all_rows) {
+        let found: Vec<&str> = d.findings.iter().map(|f| f.effect.as_str()).collect();
+        let why = if d.confounded.is_empty() {
+            "the engine does not find it on these rows".to_string()
+        } else {
+            d.confounded
+                .iter()
+                .map(|c| {
+                    format!(
+                        "{} confounded on these rows ({})",
+                        c.effects.join(" / "),
+                        c.reason
+                    )
+                })
+                .collect::<Vec<_>>()
+                .join("; ")
+        };
+        let owners = m.effects.iter().flat_map(|e| {
+            let k = crate::sim::effects::spec(e).map_or(0, |s| s.params.len());
+            std::iter::repeat_n(e.as_str(), k)
+        });
+        for (p, effect) in m.params.iter().zip(owners) {
+            let key = &p.key;
+            if found.contains(&effect) {
+                continue;
+            }
+            header.constants.insert(
+                format!("{}.{effect}.{key}", crate::sim::effects::ODOMETRY),
+                serde_json::json!({
+                    "value": p.value, "ci95": p.ci95,
+                    "valid_for": { "kind": KIND, "model": m.effects, "rows": n },
+                    "status": crate::domain::HYPOTHESIS,
+                    "evidence": format!("the model {} fits every row (χ² {:.1} for {} dof); {why}", m.effects.join(" + "), m.chi2, m.dof),
+                }),
+            );
+        }
+    }
 
     let unobservable = vec![
         super::Unobservable { effect: "gyro_scale".into(), reason: "straight runs only: a gyro scale error needs turns".into() },
@@ -642,10 +682,22 @@ pub fn analyze(t: &Table) -> Result<StraightTableAnalysis> {
                 .filter(|s| s.action.starts_with("reject"))
                 .map(|s| s.action.clone())
                 .collect();
+            let confounded: Vec<String> = d
+                .confounded
+                .iter()
+                .map(|c| format!("{}: {}", c.effects.join(" / "), c.reason))
+                .collect();
+            let reasons = if confounded.is_empty() {
+                format!("it rejects them ({})", why.join("; "))
+            } else {
+                format!(
+                    "it cannot tell them apart on these rows ({})",
+                    confounded.join("; ")
+                )
+            };
             format!(
-                "The discovery engine does not accept {} at its criteria ({}): only the long rows, two runs each, carry it, so it is a hypothesis, not a constant; runs of 3, 7 and 15 m in both directions in one session would settle it.",
+                "The discovery engine does not report {} as findings: {reasons}. Only the long rows, two runs each, carry the offset, so it is a hypothesis, not a constant; runs of 3, 7 and 15 m in both directions in one session would settle it.",
                 missing.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
-                why.join("; ")
             )
         };
         format!(

@@ -208,7 +208,7 @@ pub fn plain_words(text: Option<&str>) -> String {
 
 /// The constants a robot fetches, with their intervals and provenance.
 pub fn constants_table(robot: &str, constants: &[super::store::ConstantRow]) -> String {
-    let mut s = format!("<section><h2>Constants in force — {}</h2><table class=\"constants\"><thead><tr><th>name</th><th>version</th><th>value</th><th>95 % interval</th><th>unit</th><th>valid from</th><th>from recordings</th><th>engine</th></tr></thead><tbody>", esc(robot));
+    let mut s = format!("<section><h2>Constants in force — {}</h2><table class=\"constants\"><thead><tr><th>name</th><th>status</th><th>version</th><th>value</th><th>95 % interval</th><th>unit</th><th>valid from</th><th>from recordings</th><th>engine</th></tr></thead><tbody>", esc(robot));
     for c in constants {
         let recs: Vec<String> = c.provenance["recordings"]
             .as_array()
@@ -219,8 +219,15 @@ pub fn constants_table(robot: &str, constants: &[super::store::ConstantRow]) -> 
             .collect();
         let _ = write!(
             s,
-            "<tr><td>{}</td><td>{}</td><td>{:.5}</td><td>[{:.5}, {:.5}]</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            "<tr><td>{}</td><td class=\"status-{}\" title=\"{}\">{}</td><td>{}</td><td>{:.5}</td><td>[{:.5}, {:.5}]</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             esc(&c.name),
+            esc(&c.status),
+            esc(&c.evidence),
+            if c.status == "finding" {
+                "finding".to_string()
+            } else {
+                format!("<b>{}</b>: {}", esc(&c.status), esc(&c.evidence))
+            },
             c.version,
             c.value,
             c.ci95[0],

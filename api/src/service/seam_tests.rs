@@ -523,22 +523,30 @@ fn published_tables_are_admitted_analysed_and_served() {
             groups.iter().all(|g| g["status"] == "analysed"),
             "{groups:?}"
         );
-        let names: Vec<String> = store
+        let served = store
             .constants_in_force(fieldcal_analysis::domain::TABLE_ROBOT)
             .await
-            .unwrap()
-            .into_iter()
-            .map(|c| c.name)
-            .collect();
-        for n in [
-            "initial_pose.laser.heading_bias_deg",
-            "initial_pose.vision.heading_bias_deg",
-            "odometry.direction_asymmetry.forward_scale_pct",
+            .unwrap();
+        let names: Vec<&str> = served.iter().map(|c| c.name.as_str()).collect();
+        // Served with the status the analysis gave: a finding, or a hypothesis saying why.
+        for (n, status) in [
+            ("initial_pose.laser.heading_bias_deg", "hypothesis"),
+            ("initial_pose.vision.heading_bias_deg", "hypothesis"),
+            (
+                "initial_pose.heading_bias_difference.laser_minus_vision_deg",
+                "finding",
+            ),
+            (
+                "odometry.direction_asymmetry.forward_scale_pct",
+                "hypothesis",
+            ),
         ] {
-            assert!(
-                names.iter().any(|x| x == n),
-                "{n} not served; have {names:?}"
-            );
+            let c = served
+                .iter()
+                .find(|c| c.name == n)
+                .unwrap_or_else(|| panic!("{n} not served; have {names:?}"));
+            assert_eq!(c.status, status, "{n}: {c:?}");
+            assert!(!c.evidence.is_empty(), "{n}: no evidence");
         }
         let html = report(&store, &reg, &data).await;
         for title in [
@@ -547,5 +555,9 @@ fn published_tables_are_admitted_analysed_and_served() {
         ] {
             assert!(html.contains(title), "no section {title}");
         }
+        assert!(
+            html.contains("<b>hypothesis</b>: relative to the drive heading; not a finding"),
+            "the report does not show the biases' status"
+        );
     });
 }

@@ -68,6 +68,9 @@ pub struct ConstantRow {
     pub provenance: serde_json::Value,
     /// Unit of the value (empty for a version stored before units were recorded).
     pub unit: String,
+    /// `finding` (an engine finding) or `hypothesis` (served with evidence short of one).
+    pub status: String,
+    pub evidence: String,
 }
 
 fn json(s: &str) -> serde_json::Value {
@@ -115,6 +118,8 @@ fn constant(r: &AnyRow) -> Result<ConstantRow> {
         valid_for: json(&r.try_get::<String, _>("valid_for")?),
         provenance: json(&r.try_get::<String, _>("provenance")?),
         unit: r.try_get("unit")?,
+        status: r.try_get("status")?,
+        evidence: r.try_get("evidence")?,
     })
 }
 
@@ -123,7 +128,7 @@ const RECORDING_COLS: &str =
 const JOB_COLS: &str =
     "id, request, status, progress, stage, attempts, result, error, created_at, updated_at";
 const CONSTANT_COLS: &str =
-    "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit";
+    "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit, status, evidence";
 
 impl Store {
     /// Open (creating if needed) and migrate. `url` None: SQLite `fieldcal.sqlite` in `data_dir`.
@@ -488,13 +493,15 @@ impl Store {
         let (name, value, ci95, valid_for) = (c.name.as_str(), c.value, c.ci95, &c.valid_for);
         let t = now();
         let current = self.constant_at(robot, name, None).await?;
+        // A new version when the value leaves the interval in force, or its status changes
+        // (a hypothesis confirmed as a finding, or a finding no longer supported).
         let moved = current
             .as_ref()
-            .is_none_or(|c| value < c.ci95[0] || value > c.ci95[1]);
+            .is_none_or(|k| value < k.ci95[0] || value > k.ci95[1] || k.status != c.status);
         let new_version = moved.then(|| current.as_ref().map_or(1, |c| c.version + 1));
         let mut tx = self.pool.begin().await?;
         if let Some(v) = new_version {
-            sqlx::query("INSERT INTO constant_versions (robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)")
+            sqlx::query("INSERT INTO constant_versions (robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit, status, evidence) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)")
                 .bind(robot)
                 .bind(name)
                 .bind(v)
@@ -505,6 +512,8 @@ impl Store {
                 .bind(valid_for.to_string())
                 .bind(provenance.to_string())
                 .bind(&c.unit)
+                .bind(&c.status)
+                .bind(&c.evidence)
                 .execute(&mut *tx)
                 .await?;
         }
