@@ -790,6 +790,18 @@ pub fn run_group(
             limits.join("; ")
         ));
     }
+    if !r.header.design_advice.is_empty() {
+        let a: Vec<String> = r
+            .header
+            .design_advice
+            .iter()
+            .map(crate::report::advice_sentence)
+            .collect();
+        r.section.paragraphs.push(format!(
+            "To see more (simulated with the fitted model, limits from the engine's own test): {}.",
+            a.join("; ")
+        ));
+    }
     if let Some(t) = domain
         .power_table()
         .and_then(|j| crate::power::PowerTable::parse(j).ok())
@@ -1097,6 +1109,7 @@ mod tests {
             constants: BTreeMap::new(),
             search: vec![],
             limits: vec![],
+            design_advice: vec![],
             criteria: Default::default(),
             tables: BTreeMap::new(),
         };

@@ -87,6 +87,9 @@ pub struct AnalysisHeader {
     pub search: Vec<discovery::Step>,
     /// What this recording's design could have found of each effect not found.
     pub limits: Vec<discovery::Limit>,
+    /// Extra runs or poses that would make an effect not found observable, or find it
+    /// smaller (computed: simulated with the fitted model, limits from the engine's test).
+    pub design_advice: Vec<Advice>,
     pub criteria: Criteria,
     pub tables: BTreeMap<String, String>,
 }
@@ -125,6 +128,7 @@ impl AnalysisHeader {
             constants: BTreeMap::new(),
             search: d.steps.clone(),
             limits: d.limits.clone(),
+            design_advice: Vec::new(),
             criteria: d.criteria.clone(),
             tables: BTreeMap::new(),
         }
@@ -169,6 +173,60 @@ pub fn limit_sentence(l: &discovery::Limit) -> String {
     }
 }
 
+/// One proposal of extra measurements for one effect, with the detection limit it would give.
+#[derive(Debug, Clone, Serialize)]
+pub struct Advice {
+    pub effect: String,
+    pub key: String,
+    /// What to add, in words (e.g. "2 UMBmark squares each way, 4 m sides").
+    pub add: String,
+    /// The limit now (`None`: not found anywhere within the physical range, or not
+    /// observable) and with the proposal.
+    pub detectable_now: Option<f64>,
+    pub detectable_with: f64,
+    pub power: f64,
+}
+
+/// A proposal in words.
+pub fn advice_sentence(a: &Advice) -> String {
+    let unit = crate::domain::unit_of(&a.key);
+    format!(
+        "{}: add {} and this design finds {} ≥ {} {unit} in {:.0} % of trials (now: {})",
+        a.effect,
+        a.add,
+        a.key,
+        sig3(a.detectable_with),
+        a.power * 100.0,
+        a.detectable_now
+            .map_or("not within its physical range".to_string(), |x| format!(
+                "≥ {} {unit}",
+                sig3(x)
+            ))
+    )
+}
+
+/// From the limits of a design (`now`) and of the design with a proposal added (`with`), the
+/// effects the proposal makes observable or finds at under 70 % of today's limit.
+pub fn advice_from(now: &[discovery::Limit], with: &[discovery::Limit], add: &str) -> Vec<Advice> {
+    with.iter()
+        .filter_map(|w| {
+            let n = now.iter().find(|n| n.effect == w.effect)?;
+            let x = w.detectable_above?;
+            if n.contained_in.is_some() || n.detectable_above.is_some_and(|y| x >= 0.7 * y) {
+                return None;
+            }
+            Some(Advice {
+                effect: w.effect.clone(),
+                key: w.key.clone(),
+                add: add.into(),
+                detectable_now: n.detectable_above,
+                detectable_with: x,
+                power: w.power,
+            })
+        })
+        .collect()
+}
+
 /// Three significant digits, without exponent for everyday magnitudes.
 pub fn sig3(x: f64) -> String {
     if x == 0.0 || !x.is_finite() {
@@ -207,6 +265,9 @@ pub fn render_findings(h: &AnalysisHeader) -> String {
     }
     for l in &h.limits {
         let _ = writeln!(s, "  {}", limit_sentence(l));
+    }
+    for a in &h.design_advice {
+        let _ = writeln!(s, "  DESIGN {}", advice_sentence(a));
     }
     s
 }

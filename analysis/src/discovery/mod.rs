@@ -773,44 +773,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         }
     }
     // Detection limits of what was not found, at the final step's critical value.
-    let limits = {
-        let outside: Vec<usize> = (0..cands.len())
-            .filter(|c| !current.effects.contains(c))
-            .collect();
-        let family: Vec<Vec<usize>> = outside.iter().map(|&c| vec![c]).collect();
-        let lin = Linear::new(problem, &current.effects, &fit.params, &family, None);
-        let seed = criteria.seed ^ 0x0001_1A17_u64;
-        let (o, null) = lin.test(problem, criteria.alpha_singles(), criteria.replicates, seed);
-        outside
-            .iter()
-            .enumerate()
-            .filter_map(|(k, &c)| {
-                let first = cands[c].params.first()?;
-                let physical_max = first
-                    .bounds
-                    .map_or(first.scale * 10.0, |(lo, hi)| lo.abs().max(hi.abs()));
-                let contained_in = current
-                    .effects
-                    .iter()
-                    .find(|&&g| problem.nests(g, c))
-                    .map(|&g| cands[g].name.clone());
-                let detectable_above = if contained_in.is_some() {
-                    None
-                } else {
-                    lin.detectable(&null, k, o.critical, criteria.power, physical_max)
-                };
-                Some(Limit {
-                    effect: cands[c].name.clone(),
-                    key: first.key.clone(),
-                    detectable_above,
-                    physical_max,
-                    power: criteria.power,
-                    observable: o.testable[k],
-                    contained_in,
-                })
-            })
-            .collect()
-    };
+    let limits = limits(problem, &current.effects, &fit.params, criteria);
     steps.push(Step {
         action: "final".into(),
         effects: names(problem, &current.effects),
@@ -829,6 +792,51 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         chosen: current.effects.clone(),
         params: fit.params,
     }
+}
+
+/// Detection limits of every candidate outside the model `effects` (fitted with `params`) on
+/// `problem`'s design, at the critical value of the test that would come next. A domain
+/// calls it on its design with proposed extra runs appended (design advice).
+pub fn limits(
+    problem: &dyn Problem,
+    effects: &[usize],
+    params: &[f64],
+    criteria: &Criteria,
+) -> Vec<Limit> {
+    let cands = problem.candidates();
+    let outside: Vec<usize> = (0..cands.len()).filter(|c| !effects.contains(c)).collect();
+    let family: Vec<Vec<usize>> = outside.iter().map(|&c| vec![c]).collect();
+    let lin = Linear::new(problem, effects, params, &family, None);
+    let seed = criteria.seed ^ 0x0001_1A17_u64;
+    let (o, null) = lin.test(problem, criteria.alpha_singles(), criteria.replicates, seed);
+    outside
+        .iter()
+        .enumerate()
+        .filter_map(|(k, &c)| {
+            let first = cands[c].params.first()?;
+            let physical_max = first
+                .bounds
+                .map_or(first.scale * 10.0, |(lo, hi)| lo.abs().max(hi.abs()));
+            let contained_in = effects
+                .iter()
+                .find(|&&g| problem.nests(g, c))
+                .map(|&g| cands[g].name.clone());
+            let detectable_above = if contained_in.is_some() {
+                None
+            } else {
+                lin.detectable(&null, k, o.critical, criteria.power, physical_max)
+            };
+            Some(Limit {
+                effect: cands[c].name.clone(),
+                key: first.key.clone(),
+                detectable_above,
+                physical_max,
+                power: criteria.power,
+                observable: o.testable[k],
+                contained_in,
+            })
+        })
+        .collect()
 }
 
 /// Held-out predictions of every observation under the model `effects`: each fold's rows are

@@ -23,6 +23,7 @@ use serde::Serialize;
 use crate::discovery::{self, fit_model, Criteria, Problem};
 use crate::domain::NamedTable;
 use crate::report::{AnalysisHeader, RecordingUsed};
+use crate::sim::odometry::RunSpec;
 use crate::stats::summary;
 use crate::{AnalysisError, Result};
 pub use domain::{OdometryDomain, KIND};
@@ -111,6 +112,99 @@ pub fn percentage_method(runs: &[Run]) -> Vec<PercentageFactor> {
 }
 
 /// Analyse `odometry_runs` recordings together.
+/// Extra runs that would show more: each proposal is simulated with the fitted model (the
+/// effects the engine kept, at their fitted values), appended to the recording's runs, and
+/// the engine's detection limits are computed on the combined design.
+pub fn design_advice(
+    problem: &OdometryProblem,
+    d: &discovery::Discovery,
+    criteria: &Criteria,
+) -> Vec<crate::report::Advice> {
+    let proposals: [(&str, Vec<RunSpec>); 2] = [
+        (
+            "2 UMBmark squares each way (4 m sides)",
+            vec![
+                RunSpec::square(PathType::SquareCw, 4.0, 2),
+                RunSpec::square(PathType::SquareCcw, 4.0, 2),
+            ],
+        ),
+        (
+            "straight runs of 3, 7 and 15 m, forward and backward",
+            [3.0, 7.0, 15.0]
+                .iter()
+                .flat_map(|&l| {
+                    [
+                        RunSpec::straight(Direction::Forward, l, 1),
+                        RunSpec::straight(Direction::Backward, l, 1),
+                    ]
+                })
+                .collect(),
+        ),
+    ];
+    let cands = problem.candidates();
+    let mut fitted = Vec::new();
+    let mut o = 0;
+    for &e in &d.chosen {
+        let n = cands[e].params.len();
+        let vals: Vec<String> = cands[e]
+            .params
+            .iter()
+            .zip(&d.params[o..o + n])
+            .map(|(p, v)| format!("{}={v}", p.key))
+            .collect();
+        fitted.push(format!("{}:{}", cands[e].name, vals.join(",")));
+        o += n;
+    }
+    let mut advice: Vec<crate::report::Advice> = Vec::new();
+    for (k, (add, runs)) in proposals.into_iter().enumerate() {
+        let Ok(extra) = simulate_runs(runs, &fitted, 0xAD_71CE + k as u64) else {
+            continue;
+        };
+        let mut all = problem.runs.clone();
+        let trial = all.iter().map(|r| r.trial).max().map_or(0, |t| t + 1);
+        all.extend(extra.into_iter().map(|mut r| {
+            r.trial = trial;
+            r
+        }));
+        let combined = OdometryProblem::new(all);
+        let with = discovery::limits(&combined, &d.chosen, &d.params, criteria);
+        for a in crate::report::advice_from(&d.limits, &with, add) {
+            match advice.iter_mut().find(|b| b.effect == a.effect) {
+                Some(b) if b.detectable_with <= a.detectable_with => {}
+                Some(b) => *b = a,
+                None => advice.push(a),
+            }
+        }
+    }
+    advice
+}
+
+/// Simulate `runs` with `effects` and extract them, as a recording of them would be.
+fn simulate_runs(runs: Vec<RunSpec>, effects: &[String], seed: u64) -> Result<Vec<Run>> {
+    let kind = fieldcal_ingest::trial::TrialKind::new(KIND).map_err(|e| AnalysisError::Data {
+        origin: KIND.into(),
+        reason: e.to_string(),
+    })?;
+    let mut sc = crate::sim::Scenario::new(kind, seed);
+    sc.odometry.runs = runs;
+    sc.effects = effects.to_vec();
+    let path = std::env::temp_dir().join(format!(
+        "fieldcal-advice-{}-{seed}-{:?}.mcap",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    let items = crate::sim::simulate(&sc)?;
+    fieldcal_ingest::write::write_items(&path, items, &Default::default()).map_err(|e| {
+        AnalysisError::Data {
+            origin: path.display().to_string(),
+            reason: e.to_string(),
+        }
+    })?;
+    let runs = extract::load(&Recording::file(path.clone()), 0).map(|r| r.2);
+    let _ = std::fs::remove_file(&path);
+    runs
+}
+
 /// The engine's search on odometry recordings, nothing else (power studies).
 pub fn discover_only(paths: &[Recording], criteria: &Criteria) -> Result<discovery::Discovery> {
     let mut runs = Vec::new();
@@ -176,6 +270,7 @@ pub fn analyze(paths: &[Recording], criteria: &Criteria) -> Result<OdometryAnaly
         "runs",
     );
     header.baseline.unit = "m (end position; heading × 1 m; rest gyro × 60 s)".into();
+    header.design_advice = design_advice(&problem, &d, criteria);
     let validity = design(&problem.runs);
     let mut constants = BTreeMap::new();
     for f in &header.findings {

@@ -207,11 +207,47 @@ fn straight_runs_only_cannot_observe_gyro_scale_and_say_so() {
         .into_iter()
         .filter(|r| r.path == PathType::Straight)
         .collect();
-    let a = run(800, vec!["distance_scale:scale_pct=2.5".into()], runs);
+    let a = run(
+        800,
+        vec!["distance_scale:scale_pct=2.5".into()],
+        runs.clone(),
+    );
     assert!(
         a.unobservable.iter().any(|u| u.effect == "gyro_scale"),
         "{:?}",
         a.unobservable
+    );
+    // The design advice is computed: squares would make it observable, down to a size…
+    let advice = a
+        .header
+        .design_advice
+        .iter()
+        .find(|x| x.effect == "gyro_scale")
+        .unwrap_or_else(|| panic!("no advice for gyro_scale: {:?}", a.header.design_advice));
+    assert!(advice.add.contains("squares"), "{advice:?}");
+    assert!(advice.detectable_now.is_none(), "{advice:?}");
+    assert!(
+        advice.detectable_with > 0.0 && advice.detectable_with < 2.0,
+        "{advice:?}"
+    );
+    // …and the advice holds: those runs added, a gyro scale at 3× the advised limit (the
+    // limit counts the test alone, not the search) is found.
+    let mut more = runs;
+    more.push(RunSpec::square(PathType::SquareCw, 4.0, 2));
+    more.push(RunSpec::square(PathType::SquareCcw, 4.0, 2));
+    let scale = 3.0 * advice.detectable_with;
+    let b = run(
+        801,
+        vec![
+            "distance_scale:scale_pct=2.5".into(),
+            format!("gyro_scale:scale_pct={scale}"),
+        ],
+        more,
+    );
+    assert!(
+        b.header.findings.iter().any(|f| f.effect == "gyro_scale"),
+        "gyro_scale {scale} % with the advised squares: {:?}",
+        b.header.search
     );
     assert!(a
         .header

@@ -163,6 +163,7 @@ impl Domain for ToyDomain {
             constants: Default::default(),
             search: vec![],
             limits: vec![],
+            design_advice: vec![],
             criteria: Criteria::default(),
             tables: Default::default(),
         };
