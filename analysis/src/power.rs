@@ -3,10 +3,6 @@
 //! the smallest magnitude found in ≥ 90 % of the seeds, and the share of clean trials on which
 //! anything is claimed.
 
-use std::path::Path;
-
-use fieldcal_ingest::recording::Recording;
-use fieldcal_ingest::write::{write_items, WriterOptions};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -110,25 +106,16 @@ fn trial(
     sc: &Scenario,
     effects: &[String],
     seed: u64,
-    dir: &Path,
 ) -> Result<crate::discovery::Discovery> {
     let mut sc = sc.clone();
     sc.seed = seed;
     sc.effects = effects.to_vec();
     let (_, domain) = reg.domain_of(sc.kind.as_str())?;
-    let path = dir.join(format!(
-        "power-{seed}-{}.mcap",
-        rayon::current_thread_index().unwrap_or(0)
-    ));
-    write_items(&path, reg.simulate(&sc)?, &WriterOptions::default()).map_err(|e| {
-        AnalysisError::Data {
-            origin: path.display().to_string(),
-            reason: e.to_string(),
-        }
-    })?;
-    let recs = [Recording::file(path.clone())];
-    let d = domain.discover(sc.kind.as_str(), &Input::Recordings(&recs));
-    let _ = std::fs::remove_file(&path);
+    let rec = crate::sim::simulate_to_temp(reg, &sc)?;
+    let d = domain.discover(
+        sc.kind.as_str(),
+        &Input::Recordings(std::slice::from_ref(&rec.0)),
+    );
     d?.ok_or_else(|| AnalysisError::Data {
         origin: domain.name().into(),
         reason: "this domain offers no power study (Domain::discover)".into(),
@@ -145,11 +132,10 @@ pub fn measure(
     progress: &(dyn Fn(&str) + Sync),
 ) -> Result<PowerTable> {
     let (_, domain) = reg.domain_of(design.kind.as_str())?;
-    let dir = tempfile_dir()?;
     // Clean trials: the false-claim rate, and the first one's own detection limits.
     let nulls: Vec<crate::discovery::Discovery> = (0..opts.null_seeds)
         .into_par_iter()
-        .map(|k| trial(reg, design, &[], opts.first_seed + k, dir.path()))
+        .map(|k| trial(reg, design, &[], opts.first_seed + k))
         .collect::<Result<_>>()?;
     let mut claimed: std::collections::BTreeMap<String, u64> = Default::default();
     let mut null_claims = 0;
@@ -195,7 +181,7 @@ pub fn measure(
                     .into_par_iter()
                     .map(|k| {
                         let seed = opts.first_seed + 10_000 * (i as u64 + 1) + done + k;
-                        trial(reg, design, &fx, seed, dir.path())
+                        trial(reg, design, &fx, seed)
                             .map(|d| d.findings.iter().any(|f| f.effect == spec.name))
                     })
                     .collect::<Result<_>>()?;
@@ -240,27 +226,6 @@ pub fn measure(
         power: opts.power,
         effects,
     })
-}
-
-fn tempfile_dir() -> Result<TempDir> {
-    let base = std::env::temp_dir().join(format!("fieldcal-power-{}", std::process::id()));
-    std::fs::create_dir_all(&base).map_err(|e| AnalysisError::Data {
-        origin: base.display().to_string(),
-        reason: e.to_string(),
-    })?;
-    Ok(TempDir(base))
-}
-
-struct TempDir(std::path::PathBuf);
-impl TempDir {
-    fn path(&self) -> &Path {
-        &self.0
-    }
-}
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
 }
 
 impl PowerTable {

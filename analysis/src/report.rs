@@ -205,14 +205,23 @@ pub fn advice_sentence(a: &Advice) -> String {
     )
 }
 
+/// Whether a design needs advice: an effect not found (and not contained in a finding) that
+/// it cannot find within its physical range, or only above a tenth of it.
+pub fn wants_advice(limits: &[discovery::Limit]) -> bool {
+    limits.iter().any(|l| {
+        l.contained_in.is_none() && l.detectable_above.is_none_or(|x| x > 0.1 * l.physical_max)
+    })
+}
+
 /// From the limits of a design (`now`) and of the design with a proposal added (`with`), the
-/// effects the proposal makes observable or finds at under 70 % of today's limit.
+/// effects the proposal makes observable or finds at under half of today's limit (more of
+/// the same data would also lower a limit, by √2 for twice the data: that is no advice).
 pub fn advice_from(now: &[discovery::Limit], with: &[discovery::Limit], add: &str) -> Vec<Advice> {
     with.iter()
         .filter_map(|w| {
             let n = now.iter().find(|n| n.effect == w.effect)?;
             let x = w.detectable_above?;
-            if n.contained_in.is_some() || n.detectable_above.is_some_and(|y| x >= 0.7 * y) {
+            if n.contained_in.is_some() || n.detectable_above.is_some_and(|y| x >= 0.5 * y) {
                 return None;
             }
             Some(Advice {
@@ -225,6 +234,17 @@ pub fn advice_from(now: &[discovery::Limit], with: &[discovery::Limit], add: &st
             })
         })
         .collect()
+}
+
+/// Keep, per effect, the proposal with the smallest limit.
+pub fn merge_advice(into: &mut Vec<Advice>, new: Vec<Advice>) {
+    for a in new {
+        match into.iter_mut().find(|b| b.effect == a.effect) {
+            Some(b) if b.detectable_with <= a.detectable_with => {}
+            Some(b) => *b = a,
+            None => into.push(a),
+        }
+    }
 }
 
 /// Three significant digits, without exponent for everyday magnitudes.

@@ -127,5 +127,71 @@ pub fn analyze(paths: &[Recording], opts: &LaserOptions) -> Result<(LaserAnalysi
     let table = extract::beam_table(trial_refs);
     let disc_problem = LaserProblem::new(trial_refs, &table, opts.beam_stride);
     let d = discovery::discover(&disc_problem, &opts.criteria);
-    report::assemble(trial_refs, table, &disc_problem, &d, opts)
+    let advice = design_advice(&trials, &d, opts);
+    let (mut a, t) = report::assemble(trial_refs, table, &disc_problem, &d, opts)?;
+    a.header.design_advice = advice;
+    Ok((a, t))
+}
+
+/// Extra poses that would show more: each proposal is simulated with the fitted model (the
+/// effects the engine kept, at their fitted values), added to the recorded trials, and the
+/// engine's detection limits are computed on the combined design.
+pub fn design_advice(
+    trials: &[LaserTrial],
+    d: &discovery::Discovery,
+    opts: &LaserOptions,
+) -> Vec<crate::report::Advice> {
+    if !crate::report::wants_advice(&d.limits) {
+        return Vec::new();
+    }
+    use crate::sim::laser::{LaserConfig, LaserProtocol};
+    let base = LaserConfig {
+        protocol: LaserProtocol::NinePoint,
+        ..Default::default()
+    };
+    let wide = LaserConfig {
+        nine_point_headings_deg: vec![-45.0, 0.0, 45.0],
+        ..base.clone()
+    };
+    let scale = 3.0 / base.box_edge_m;
+    let big = LaserConfig {
+        box_edge_m: 3.0,
+        nine_point_positions_m: base
+            .nine_point_positions_m
+            .iter()
+            .map(|p| [p[0] * scale, p[1] * scale])
+            .collect(),
+        ..base.clone()
+    };
+    let proposals = [
+        ("the nine-point protocol at headings −45°, 0° and 45°", wide),
+        ("the nine-point protocol in a 3.0 m box", big),
+    ];
+    let cands = model::candidates(0.0);
+    let fitted = crate::sim::effects::effect_strings(&cands, &d.chosen, &d.params);
+    let reg = crate::domain::Registry::builtin();
+    let mut advice: Vec<crate::report::Advice> = Vec::new();
+    for (k, (add, cfg)) in proposals.into_iter().enumerate() {
+        let kind = match fieldcal_ingest::trial::TrialKind::new(KIND) {
+            Ok(k) => k,
+            Err(_) => continue,
+        };
+        let mut sc = crate::sim::Scenario::new(kind, 0xAD_71CE + k as u64);
+        sc.laser = cfg;
+        sc.effects = fitted.clone();
+        let Ok(extra) = crate::sim::simulate_to_temp(&reg, &sc).and_then(|r| extract::load(&r.0))
+        else {
+            continue;
+        };
+        let mut all: Vec<LaserTrial> = trials.to_vec();
+        all.push(extra);
+        let table = extract::beam_table(&all);
+        let combined = LaserProblem::new(&all, &table, opts.beam_stride);
+        let with = discovery::limits(&combined, &d.chosen, &d.params, &opts.criteria);
+        crate::report::merge_advice(
+            &mut advice,
+            crate::report::advice_from(&d.limits, &with, add),
+        );
+    }
+    advice
 }

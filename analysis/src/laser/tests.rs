@@ -231,4 +231,18 @@ fn a_design_that_cannot_separate_two_effects_says_so() {
         "{c:?}"
     );
     assert!(!c.separate_by.is_empty());
+    // The design advice is computed: a proposed protocol, simulated with the fitted model and
+    // added to this trial, makes an effect this design cannot see observable.
+    let gained: Vec<_> = a
+        .header
+        .design_advice
+        .iter()
+        .filter(|x| x.detectable_now.is_none() && x.add.contains("nine-point"))
+        .collect();
+    assert!(
+        !gained.is_empty(),
+        "no advice: limits {:?}, advice {:?}",
+        a.header.limits,
+        a.header.design_advice
+    );
 }

@@ -120,6 +120,9 @@ pub fn design_advice(
     d: &discovery::Discovery,
     criteria: &Criteria,
 ) -> Vec<crate::report::Advice> {
+    if !crate::report::wants_advice(&d.limits) {
+        return Vec::new();
+    }
     let proposals: [(&str, Vec<RunSpec>); 2] = [
         (
             "2 UMBmark squares each way (4 m sides)",
@@ -141,20 +144,7 @@ pub fn design_advice(
                 .collect(),
         ),
     ];
-    let cands = problem.candidates();
-    let mut fitted = Vec::new();
-    let mut o = 0;
-    for &e in &d.chosen {
-        let n = cands[e].params.len();
-        let vals: Vec<String> = cands[e]
-            .params
-            .iter()
-            .zip(&d.params[o..o + n])
-            .map(|(p, v)| format!("{}={v}", p.key))
-            .collect();
-        fitted.push(format!("{}:{}", cands[e].name, vals.join(",")));
-        o += n;
-    }
+    let fitted = crate::sim::effects::effect_strings(problem.candidates(), &d.chosen, &d.params);
     let mut advice: Vec<crate::report::Advice> = Vec::new();
     for (k, (add, runs)) in proposals.into_iter().enumerate() {
         let Ok(extra) = simulate_runs(runs, &fitted, 0xAD_71CE + k as u64) else {
@@ -168,13 +158,10 @@ pub fn design_advice(
         }));
         let combined = OdometryProblem::new(all);
         let with = discovery::limits(&combined, &d.chosen, &d.params, criteria);
-        for a in crate::report::advice_from(&d.limits, &with, add) {
-            match advice.iter_mut().find(|b| b.effect == a.effect) {
-                Some(b) if b.detectable_with <= a.detectable_with => {}
-                Some(b) => *b = a,
-                None => advice.push(a),
-            }
-        }
+        crate::report::merge_advice(
+            &mut advice,
+            crate::report::advice_from(&d.limits, &with, add),
+        );
     }
     advice
 }
@@ -188,20 +175,8 @@ fn simulate_runs(runs: Vec<RunSpec>, effects: &[String], seed: u64) -> Result<Ve
     let mut sc = crate::sim::Scenario::new(kind, seed);
     sc.odometry.runs = runs;
     sc.effects = effects.to_vec();
-    let path = std::env::temp_dir().join(format!(
-        "fieldcal-advice-{}-{seed}-{:?}.mcap",
-        std::process::id(),
-        std::thread::current().id()
-    ));
-    let items = crate::sim::simulate(&sc)?;
-    fieldcal_ingest::write::write_items(&path, items, &Default::default()).map_err(|e| {
-        AnalysisError::Data {
-            origin: path.display().to_string(),
-            reason: e.to_string(),
-        }
-    })?;
-    let runs = extract::load(&Recording::file(path.clone()), 0).map(|r| r.2);
-    let _ = std::fs::remove_file(&path);
+    let rec = crate::sim::simulate_to_temp(&crate::domain::Registry::builtin(), &sc)?;
+    let runs = extract::load(&rec.0, 0).map(|r| r.2);
     runs
 }
 

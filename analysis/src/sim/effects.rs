@@ -507,6 +507,24 @@ pub fn nests(general: &str, special: &str) -> bool {
     spec(special).is_some_and(|s| s.nests_in.contains(&general))
 }
 
+/// A fitted model as simulator effect strings (`name:key=value,...`), for simulating with it.
+pub fn effect_strings(cands: &[Candidate], effects: &[usize], params: &[f64]) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut o = 0;
+    for &e in effects {
+        let n = cands[e].params.len();
+        let vals: Vec<String> = cands[e]
+            .params
+            .iter()
+            .zip(&params[o..o + n])
+            .map(|(p, v)| format!("{}={v}", p.key))
+            .collect();
+        out.push(format!("{}:{}", cands[e].name, vals.join(",")));
+        o += n;
+    }
+    out
+}
+
 /// Terms of a model: candidate indices into `cands` and their concatenated parameters, each
 /// applied through its catalogue entry. Also says whether any term is geometric.
 pub fn terms_of(cands: &[Candidate], effects: &[usize], params: &[f64]) -> (Terms, bool) {

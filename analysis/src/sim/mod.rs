@@ -183,6 +183,34 @@ pub fn simulate(sc: &Scenario) -> Result<Vec<Item>> {
     crate::domain::Registry::builtin().simulate(sc)
 }
 
+/// A simulated recording in a temporary file, removed when dropped (design advice and power
+/// studies analyse simulated trials exactly as recordings).
+pub struct TempRecording(pub fieldcal_ingest::recording::Recording);
+
+impl Drop for TempRecording {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0.path);
+    }
+}
+
+/// Simulate `sc` with `reg`'s domains into a temporary recording.
+pub fn simulate_to_temp(reg: &crate::domain::Registry, sc: &Scenario) -> Result<TempRecording> {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let path = std::env::temp_dir().join(format!(
+        "fieldcal-sim-{}-{}.mcap",
+        std::process::id(),
+        NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ));
+    let rec = TempRecording(fieldcal_ingest::recording::Recording::file(path.clone()));
+    fieldcal_ingest::write::write_items(&path, reg.simulate(sc)?, &Default::default()).map_err(
+        |e| AnalysisError::Data {
+            origin: path.display().to_string(),
+            reason: e.to_string(),
+        },
+    )?;
+    Ok(rec)
+}
+
 /// The laser-box simulation of a scenario (the laser domain's simulator).
 pub(crate) fn simulate_laser(sim: &mut crate::domain::Simulation<'_>) {
     let sc = sim.scenario;
