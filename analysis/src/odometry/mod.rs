@@ -176,8 +176,7 @@ fn simulate_runs(runs: Vec<RunSpec>, effects: &[String], seed: u64) -> Result<Ve
     sc.odometry.runs = runs;
     sc.effects = effects.to_vec();
     let rec = crate::sim::simulate_to_temp(&crate::domain::Registry::builtin(), &sc)?;
-    let runs = extract::load(&rec.0, 0).map(|r| r.2);
-    runs
+    extract::load(&rec.0, 0).map(|r| r.2)
 }
 
 /// The engine's search on odometry recordings, nothing else (power studies).
