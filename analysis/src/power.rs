@@ -151,7 +151,13 @@ pub fn measure(
         opts.null_seeds
     ));
     let mut effects = Vec::new();
-    for spec in domain.effects() {
+    // `seeds == 0`: the false-claim rate only.
+    let specs = if opts.seeds == 0 {
+        Vec::new()
+    } else {
+        domain.effects()
+    };
+    for spec in specs {
         let Some(first) = spec.params.first() else {
             continue;
         };
@@ -253,6 +259,12 @@ pub fn sentence(t: &PowerTable) -> String {
             ),
         })
         .collect();
+    if t.effects.is_empty() {
+        return format!(
+            "Measured on the standard design ({}, engine {}, `fieldcal bench power`): false claims on {} of {} clean trials; detection limits not measured yet.",
+            t.design, t.engine_version, t.null_claims, t.null_seeds
+        );
+    }
     format!(
         "Measured power of the standard design ({}, engine {}, `fieldcal bench power`): found in ≥ {:.0} % of {} simulated trials at {}; false claims on {} of {} clean trials.",
         t.design,
@@ -291,6 +303,13 @@ pub fn markdown(t: &PowerTable) -> String {
             )
         }
     );
+    if t.effects.is_empty() {
+        let _ = writeln!(
+            s,
+            "Detection limits not measured in this run (`--seeds 0`: the false-claim rate only)."
+        );
+        return s;
+    }
     let _ = writeln!(
         s,
         "| effect | parameter | found in ≥ {:.0} % of seeds at | recording's own estimate | tried (found/seeds) |",
@@ -332,4 +351,56 @@ pub fn markdown(t: &PowerTable) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn hidden_effects_are_valid_simulator_inputs_and_tables_read_back() {
+        // Every effect of the catalogue, hidden at a magnitude, parses as the simulator reads
+        // it (a positive time constant for the warm-up, the others at their null).
+        for spec in crate::sim::effects::of_domain(crate::sim::effects::LASER)
+            .into_iter()
+            .chain(crate::sim::effects::of_domain(
+                crate::sim::effects::ODOMETRY,
+            ))
+        {
+            let s = effect_string(spec, 0.01);
+            let e = crate::sim::effects::Effect::parse_in(&s, &[spec])
+                .unwrap_or_else(|e| panic!("{s}: {e}"));
+            assert_eq!(e.get(spec.params[0].key), 0.01, "{s}");
+        }
+        let t = PowerTable {
+            domain: "odometry".into(),
+            design: "d.toml".into(),
+            engine_version: "0".into(),
+            seeds: 50,
+            null_seeds: 100,
+            null_claims: 1,
+            null_claimed: vec![("heading_drift".into(), 1)],
+            power: 0.9,
+            effects: vec![EffectPower {
+                effect: "gyro_scale".into(),
+                key: "scale_pct".into(),
+                unit: "%".into(),
+                detectable_at: Some(0.1),
+                predicted: None,
+                physical_max: 20.0,
+                rungs: vec![Rung {
+                    magnitude: 0.1,
+                    found: 46,
+                    seeds: 50,
+                }],
+            }],
+        };
+        let back = PowerTable::parse(&serde_json::to_string(&t).unwrap()).unwrap();
+        assert!(
+            sentence(&back).contains("gyro_scale from 0.100 %"),
+            "{}",
+            sentence(&back)
+        );
+        assert!(markdown(&back).contains("| gyro_scale | `scale_pct` | 0.100 % |"));
+    }
 }

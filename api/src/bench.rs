@@ -34,7 +34,7 @@ pub enum BenchWhat {
         /// Only this domain (default: every domain that offers a power study).
         #[arg(long)]
         domain: Option<String>,
-        /// Seeds per magnitude.
+        /// Seeds per magnitude (0: the false-claim rate only).
         #[arg(long, default_value_t = 50)]
         seeds: u64,
         /// Clean seeds for the false-claim rate.
