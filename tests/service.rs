@@ -535,6 +535,16 @@ fn restart_during_a_job_then_the_report_in_chromium() {
         );
         assert!(attr("data-marks") >= 2.0, "{id} has no marks: {tag}");
     }
+    // Every domain section states the decision rule with this recording's detection limits,
+    // and what the domain's standard design was measured to find (`bench power`).
+    for words in [
+        "Decision rule: an effect is found when",
+        "this design finds",
+        "standard design (datasets/scenarios/demo_odometry_runs.toml",
+        "standard design (datasets/scenarios/demo_laser_box.toml",
+    ] {
+        assert!(dom.contains(words), "the report does not say: {words}");
+    }
     assert!(
         dom.contains("incidence_bias") && dom.contains("direction_asymmetry"),
         "findings table"

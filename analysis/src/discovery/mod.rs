@@ -405,6 +405,9 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
     let mut current = base.clone();
     let (mut current_bic, mut current_fit) = bic(problem, &[]);
     let mut step_no = 0u64;
+    // Pairs the test accepted jointly: their parameters are expected to correlate (that is
+    // why neither passes alone), so correlation does not make them a confound.
+    let mut joint: Vec<(usize, usize)> = Vec::new();
     // Forward selection.
     while current.effects.len() < criteria.max_effects {
         step_no += 1;
@@ -589,6 +592,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                         heldout_rms: sc.rms,
                     });
                     if ok {
+                        joint.push((pairs[k][0], pairs[k][1]));
                         accepted = Some((sc, b, f));
                     }
                 }
@@ -758,8 +762,9 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 for pb in 0..cands[current.effects[b]].params.len() {
                     let (i, j) = (starts[a] + pa, starts[b] + pb);
                     let rho = fit.cov[(i, j)] / (fit.cov[(i, i)] * fit.cov[(j, j)]).sqrt();
-                    if rho.abs() > 0.95 {
-                        let (ea, eb) = (current.effects[a], current.effects[b]);
+                    let (ea, eb) = (current.effects[a], current.effects[b]);
+                    let together = joint.contains(&(ea, eb)) || joint.contains(&(eb, ea));
+                    if rho.abs() > 0.95 && !together {
                         confounded.push(Confounded {
                             effects: vec![cands[ea].name.clone(), cands[eb].name.clone()],
                             reason: format!("their fitted parameters are correlated at {rho:.3}"),
@@ -870,3 +875,6 @@ pub fn heldout_predictions(problem: &dyn Problem, effects: &[usize], folds: usiz
     }
     out
 }
+
+#[cfg(test)]
+mod tests;

@@ -43,6 +43,9 @@ impl Domain for LaserDomain {
         crate::sim::simulate_laser(sim);
         Ok(())
     }
+    fn power_table(&self) -> Option<&'static str> {
+        Some(include_str!("../../../datasets/power/laser.json"))
+    }
     fn discover(
         &self,
         kind: &str,
