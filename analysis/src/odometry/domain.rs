@@ -65,6 +65,9 @@ impl Domain for OdometryDomain {
         crate::sim::simulate_odometry(sim);
         Ok(())
     }
+    fn power_table(&self) -> Option<&'static str> {
+        Some(include_str!("../../../datasets/power/odometry.json"))
+    }
     fn discover(
         &self,
         kind: &str,
