@@ -1,6 +1,6 @@
 //! Hidden-bias tests: estimator heading biases drawn from a seeded RNG, found with their
-//! magnitude; a null test over 20 seeds finds none; the analysis of the published tables
-//! reproduces the report's signs.
+//! magnitude; a null test over 100 seeds claims at the stated rate; the analysis of the
+//! published tables reproduces the report's signs.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -141,15 +141,21 @@ fn a_shared_bias_is_named_common_not_difference() {
 }
 
 #[test]
-fn null_finds_no_bias_over_20_seeds() {
-    let mut false_finds = 0;
-    for seed in 0..20u64 {
-        let a = run(&PoseSimConfig::default(), 1000 + seed);
-        false_finds += a.header.findings.len();
-    }
+fn null_finds_no_bias_over_100_seeds() {
+    // The stated rate is 5 % per analysis; each analysis is cheap, so the rate is measured
+    // here over 100 unbiased simulations (9 or more would be unlikely, 6 %, even at 5 %).
+    let claims = (0..100u64)
+        .filter(|&seed| {
+            !run(&PoseSimConfig::default(), 1000 + seed)
+                .header
+                .findings
+                .is_empty()
+        })
+        .count();
+    eprintln!("{claims} of 100 unbiased simulations claimed a bias");
     assert!(
-        false_finds <= 1,
-        "{false_finds} biases found in 20 unbiased simulations"
+        claims <= 8,
+        "{claims} of 100 unbiased simulations claimed a bias"
     );
 }
 
