@@ -251,10 +251,24 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("fieldcal: error: {e:#}");
+            eprintln!("fieldcal: error: {}", error_chain(&e));
             ExitCode::from(1)
         }
     }
+}
+
+/// An error and its causes, each cause once: the crates' error messages already name their
+/// source (`{path}: {source}`), so a cause whose text the message holds is not repeated.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !out.contains(&c) {
+            out.push_str(": ");
+            out.push_str(&c);
+        }
+    }
+    out
 }
 
 fn simulate(
@@ -474,5 +488,24 @@ fn where_what(f: &inspect::Finding) -> String {
         (Some(t), None) => format!("{t}: {}", f.message),
         (None, Some(fl)) => format!("{fl}: {}", f.message),
         (None, None) => f.message.clone(),
+    }
+}
+
+#[cfg(test)]
+mod error_chain_tests {
+    use super::error_chain;
+
+    #[test]
+    fn each_cause_is_printed_once() {
+        let io = || std::io::Error::new(std::io::ErrorKind::NotFound, "No such file");
+        // A crate error that names its source already: not repeated.
+        let e = anyhow::Error::new(fieldcal_ingest::IngestError::Io {
+            path: "/x.mcap".into(),
+            source: io(),
+        });
+        assert_eq!(error_chain(&e), "/x.mcap: No such file");
+        // Context that does not: the cause follows it.
+        let e = anyhow::Error::new(io()).context("reading /y.csv");
+        assert_eq!(error_chain(&e), "reading /y.csv: No such file");
     }
 }
