@@ -44,17 +44,19 @@ pub struct FindingOut {
 
 impl FindingOut {
     /// From an engine finding; `cause` writes the sentence, `groups` names what a group is.
+    /// `replicates`: of the engine's test, for the resolution of the p-value printed.
     pub fn from_finding(
         f: &discovery::Finding,
         cause: impl Fn(&str, &[(String, f64)]) -> String,
         groups: &str,
+        replicates: usize,
     ) -> Self {
         FindingOut {
             effect: f.effect.clone(),
             parameters: f.parameters.iter().cloned().collect(),
             ci95: f.ci95.iter().map(|(k, lo, hi)| (k.clone(), [*lo, *hi])).collect(),
             gain_pct: f.gain_pct,
-            evidence: format!("p {} (the engine's test of adding it to the others); held-out RMS −{:.1} %; paired z {:.1} over {groups}; ΔBIC {:.0}", discovery::fmt_p(f.p_value, 999), f.gain_pct, f.z, f.delta_bic),
+            evidence: format!("p {} (the engine's test of adding it to the others); held-out RMS −{:.1} %; paired z {:.1} over {groups}; ΔBIC {:.0}", discovery::fmt_p(f.p_value, replicates), f.gain_pct, f.z, f.delta_bic),
             cause: cause(&f.effect, &f.parameters),
         }
     }
@@ -122,7 +124,7 @@ impl AnalysisHeader {
             findings: d
                 .findings
                 .iter()
-                .map(|f| FindingOut::from_finding(f, &cause, groups))
+                .map(|f| FindingOut::from_finding(f, &cause, groups, d.criteria.replicates))
                 .collect(),
             confounded: d.confounded.clone(),
             constants: BTreeMap::new(),

@@ -210,14 +210,6 @@ impl Linear {
         (q.transpose() * e).norm_squared()
     }
 
-    /// Number of members.
-    pub fn len(&self) -> usize {
-        self.members.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.members.is_empty()
-    }
-
     /// Draw `replicates` null projections per member, seeded.
     fn null_draws(
         &self,
