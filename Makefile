@@ -9,7 +9,10 @@ CARGO ?= cargo
 VENV := .venv
 PY_PACKAGES := mcap-ros2-support==0.6.0 mcap==1.6.0 schemathesis==4.32.5
 # Debian packages the build and the tests need (checked one by one, installed if missing).
-APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv postgresql postgresql-client chromium
+# libopencv-dev, clang and libclang-dev: the `opencv` crate's bindings to Debian's OpenCV 4.6
+# (the camera domains; `cargo build -p fieldcal --no-default-features` builds without them).
+APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv postgresql postgresql-client chromium \
+  libopencv-dev clang libclang-dev
 DEMO := out/demo
 BIN := target/debug/fieldcal
 
@@ -40,17 +43,18 @@ $(VENV)/.installed: Makefile
 build: setup
 	$(CARGO) build --workspace --all-targets
 
-# A simulated trial day: record a laser-box trial and an odometry trial (each with hidden
-# effects), inspect both, analyse both blind, ingest them and the published DTU tables into
+# A simulated trial day: record a laser-box, an odometry and a two-sphere marker trial (each
+# with hidden effects), inspect them, analyse them blind, ingest them and the published DTU tables into
 # the store, run the reanalysis, and serve the API and report on 127.0.0.1:8080 (Ctrl-C stops).
 demo: build
 	@mkdir -p $(DEMO)
 	$(BIN) record --source sim:datasets/scenarios/demo_laser_box.toml --speed 0 --out $(DEMO)/laser_box.mcap
 	$(BIN) record --source sim:datasets/scenarios/demo_odometry_runs.toml --speed 0 --out $(DEMO)/odometry_runs.mcap
-	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap
-	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap --out $(DEMO)/analysis
+	$(BIN) record --source sim:datasets/scenarios/demo_marker_sphere.toml --speed 0 --out $(DEMO)/marker_sphere.mcap
+	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap
+	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap --out $(DEMO)/analysis
 	$(BIN) analyze datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv --out $(DEMO)/analysis
-	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap \
+	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap \
 	  datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv
 	$(BIN) reanalyze --data $(DEMO)/data > $(DEMO)/reanalysis.json
 	@echo; echo "demo recordings are in $(DEMO)/, tables and findings.json in $(DEMO)/analysis/, the store in $(DEMO)/data/"

@@ -476,6 +476,7 @@ impl Registry {
             .with(Box::new(crate::laser::LaserDomain))
             .with(Box::new(crate::odometry::OdometryDomain))
             .with(Box::new(crate::initial_pose::InitialPoseDomain))
+            .with(Box::new(crate::marker::MarkerDomain))
     }
 
     /// Add a domain (one call: everything else follows from the trait).

@@ -11,6 +11,7 @@ pub mod domain;
 pub mod error;
 pub mod initial_pose;
 pub mod laser;
+pub mod marker;
 pub mod measured;
 pub mod odometry;
 pub mod power;

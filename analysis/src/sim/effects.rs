@@ -15,6 +15,8 @@ pub const LASER: &str = "laser";
 pub const ODOMETRY: &str = "odometry";
 /// The initial-pose domain (estimator heading biases in the published tables).
 pub const INITIAL_POSE: &str = "initial_pose";
+/// The camera domains (the two-sphere marker; constants `camera.*`).
+pub const CAMERA: &str = "camera";
 
 /// How the engine fits one parameter: where it starts, its step scale, and its physical
 /// bounds (a fit that needs more is not that effect).
@@ -68,6 +70,7 @@ pub struct Terms {
     pub laser: LaserEffects,
     pub odometry: OdometryEffects,
     pub initial_pose: PoseBiases,
+    pub camera: super::marker::CameraEffects,
 }
 
 /// Heading biases of the two initial-pose estimators, as a difference and a common part
@@ -97,6 +100,7 @@ impl Default for Terms {
             },
             odometry: OdometryEffects::default(),
             initial_pose: PoseBiases::default(),
+            camera: Default::default(),
         }
     }
 }
@@ -468,6 +472,103 @@ pub const CATALOGUE: &[EffectSpec] = &[
         separate_any: Some("drives on each estimator alone (tables 5.1 and 5.2) as well as on their mean"),
         unobservable: None,
     },
+    EffectSpec {
+        name: "radius_bias",
+        domain: CAMERA,
+        params: &[sym("bias_px", "px", 10.0, 1.0)],
+        summary: "detected outline radius = true outline radius + bias_px",
+        apply: |t, p| t.camera.radius_bias_px = p[0],
+        cause: |v| format!("Each sphere's outline is found {:.2} px {} than it is (threshold, blur or bloom at the sphere's edge): distances from the apparent size come out {} and the error grows with the square of the distance.", v("bias_px").abs(), if v("bias_px") >= 0.0 { "wider" } else { "narrower" }, if v("bias_px") >= 0.0 { "short" } else { "long" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[("focal_error", "poses at clearly different distances (160 mm to 1 m): a radius bias grows with distance², a focal error with distance")],
+        separate_any: None,
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "focal_error",
+        domain: CAMERA,
+        params: &[sym("scale_pct", "%", 20.0, 2.0)],
+        summary: "true fx, fy = nominal * (1 + scale_pct/100)",
+        apply: |t, p| t.camera.focal_scale_pct = p[0],
+        cause: |v| format!("The lens's focal length is {:.2} % {} than the calibration says: every distance from apparent size is off by that fraction, and off-centre directions scale with it.", v("scale_pct").abs(), if v("scale_pct") >= 0.0 { "longer" } else { "shorter" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "principal_point_offset",
+        domain: CAMERA,
+        params: &[sym("dx_px", "px", 100.0, 10.0), sym("dy_px", "px", 100.0, 10.0)],
+        summary: "true (cx, cy) = nominal + (dx_px, dy_px)",
+        apply: |t, p| {
+            t.camera.principal_dx_px = p[0];
+            t.camera.principal_dy_px = p[1];
+        },
+        cause: |v| format!("The optical centre sits ({:.1}, {:.1}) px from the calibrated one: directions to the marker are off by a fixed angle near the image centre, and differently towards the edges.", v("dx_px"), v("dy_px")),
+        geometric: true,
+        nests_in: &[],
+        separate: &[
+            ("camera_yaw_offset", "the marker seen at several places across the image (camera angles or distances that move it from the centre to the edges): a yaw offset shifts every direction alike, a principal-point offset does not"),
+            ("camera_tilt", "the marker seen at several heights in the image"),
+        ],
+        separate_any: None,
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "camera_tilt",
+        domain: CAMERA,
+        params: &[sym("pitch_deg", "deg", 20.0, 2.0)],
+        summary: "true optical axis pitched up by pitch_deg about the camera x axis",
+        apply: |t, p| t.camera.pitch_rad = p[0].to_radians(),
+        cause: |v| format!("The camera is pitched {:.2}° {} relative to its nominal mounting: the marker appears {} than it is, and a marker turned by θ about the vertical seems to roll by about −pitch·tan θ (the seed's Z error that grows with |Y|, with opposite signs on either side).", v("pitch_deg").abs(), if v("pitch_deg") >= 0.0 { "up" } else { "down" }, if v("pitch_deg") >= 0.0 { "lower" } else { "higher" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "camera_yaw_offset",
+        domain: CAMERA,
+        params: &[sym("yaw_deg", "deg", 20.0, 2.0)],
+        summary: "true optical axis yawed right by yaw_deg about the camera y axis",
+        apply: |t, p| t.camera.yaw_rad = p[0].to_radians(),
+        cause: |v| format!("The camera is turned {:.2}° to the {} of its nominal mounting: every bearing to the marker is off by that angle.", v("yaw_deg").abs(), if v("yaw_deg") >= 0.0 { "right" } else { "left" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "unmodelled_distortion",
+        domain: CAMERA,
+        params: &[sym("k1", "1", 0.5, 0.05)],
+        summary: "true k1 = nominal k1 + k1",
+        apply: |t, p| t.camera.k1_extra = p[0],
+        cause: |v| format!("The lens bends rays {} than its calibration (radial k1 off by {:+.3}): positions and sizes near the image edges are off, the centre is right.", if v("k1") >= 0.0 { "more outward" } else { "more inward" }, v("k1")),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("the marker seen both near the image centre and near its edges"),
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "lighting_gain",
+        domain: CAMERA,
+        params: &[sym("gain", "1", 0.9, 0.2)],
+        summary: "image brightness = nominal * (1 + gain)",
+        apply: |t, p| t.camera.lighting_gain = p[0],
+        cause: |v| format!("The scene is {:.0} % {} than the set-up's normal light: a nuisance for detection (HSV thresholds), not for geometry.", v("gain").abs() * 100.0, if v("gain") >= 0.0 { "brighter" } else { "darker" }),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: Some("geometry: brightness changes which images detect, not where the spheres are"),
+    },
 ];
 
 /// The cause sentence of a kept effect (built-in catalogue; the name when unknown).
@@ -775,6 +876,7 @@ pub struct EffectSet {
     pub effects: Vec<Effect>,
     pub laser: LaserEffects,
     pub odometry: OdometryEffects,
+    pub camera: super::marker::CameraEffects,
 }
 
 impl EffectSet {
@@ -795,12 +897,14 @@ impl EffectSet {
         let Terms {
             laser,
             odometry: odo,
+            camera,
             ..
         } = t;
         Ok(EffectSet {
             effects,
             laser,
             odometry: odo,
+            camera,
         })
     }
 }

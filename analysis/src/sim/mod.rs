@@ -8,6 +8,7 @@
 
 pub mod effects;
 pub mod laser;
+pub mod marker;
 pub mod odometry;
 pub mod world;
 
