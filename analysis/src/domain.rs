@@ -181,6 +181,11 @@ pub trait Domain: Send + Sync {
     fn scenario_section(&self) -> Option<&'static str> {
         None
     }
+    /// Check its scenario section when a scenario is read (unknown keys, numbers a
+    /// simulation cannot run with), so a bad section is refused before anything is written.
+    fn check_section(&self, _section: &toml::Value) -> Result<()> {
+        Ok(())
+    }
     /// Its effect catalogue.
     fn effects(&self) -> Vec<&'static EffectSpec> {
         Vec::new()
@@ -585,13 +590,18 @@ impl Registry {
             .domains()
             .filter_map(|d| d.scenario_section())
             .collect();
-        match sc.sections.keys().find(|k| !known.contains(&k.as_str())) {
-            Some(k) => Err(AnalysisError::Scenario {
+        if let Some(k) = sc.sections.keys().find(|k| !known.contains(&k.as_str())) {
+            return Err(AnalysisError::Scenario {
                 origin: "scenario".into(),
                 reason: format!("unknown key `{k}` (scenario keys: kind, seed, robot, trial_id, started_at, effects, and the sections {})", ["laser", "odometry"].iter().copied().chain(known.iter().copied()).collect::<Vec<_>>().join(", ")),
-            }),
-            None => Ok(()),
+            });
         }
+        for d in self.domains() {
+            if let Some(v) = d.scenario_section().and_then(|n| sc.sections.get(n)) {
+                d.check_section(v)?;
+            }
+        }
+        Ok(())
     }
 
     /// Simulate a scenario into `sink`, in the order a recorder writes: metadata, attachments,
@@ -1061,7 +1071,7 @@ mod tests {
             assert!(err.contains(&k), "{err} does not list {k}");
         }
         let names: Vec<&str> = reg.domains().map(|d| d.name()).collect();
-        assert_eq!(names.len(), 3, "{names:?}");
+        assert_eq!(names.len(), 4, "{names:?}");
         for d in reg.domains() {
             assert!(
                 !d.recording_kinds().is_empty() || !d.tables().is_empty(),
@@ -1073,7 +1083,7 @@ mod tests {
             }
         }
         let help = reg.help();
-        assert_eq!(help.lines().count(), 3, "{help}");
+        assert_eq!(help.lines().count(), 4, "{help}");
     }
 
     #[test]

@@ -19,20 +19,23 @@ pub struct MarkerDomain;
 pub fn config_of(
     sim_sections: &std::collections::BTreeMap<String, toml::Value>,
 ) -> Result<MarkerConfig> {
-    let cfg: MarkerConfig = match sim_sections.get("marker") {
-        Some(v) => v
-            .clone()
-            .try_into()
-            .map_err(|e: toml::de::Error| AnalysisError::Scenario {
-                origin: "[marker]".into(),
-                reason: e.to_string(),
-            })?,
-        None => MarkerConfig::default(),
-    };
-    cfg.check().map_err(|reason| AnalysisError::Scenario {
+    match sim_sections.get("marker") {
+        Some(v) => parse_section(v),
+        None => Ok(MarkerConfig::default()),
+    }
+}
+
+/// Parse and check a `[marker]` section (unknown keys and impossible numbers named).
+fn parse_section(v: &toml::Value) -> Result<MarkerConfig> {
+    let bad = |reason: String| AnalysisError::Scenario {
         origin: "[marker]".into(),
         reason,
-    })?;
+    };
+    let cfg: MarkerConfig = v
+        .clone()
+        .try_into()
+        .map_err(|e: toml::de::Error| bad(e.to_string()))?;
+    cfg.check().map_err(bad)?;
     Ok(cfg)
 }
 
@@ -63,6 +66,9 @@ impl Domain for MarkerDomain {
     }
     fn scenario_section(&self) -> Option<&'static str> {
         Some("marker")
+    }
+    fn check_section(&self, section: &toml::Value) -> Result<()> {
+        parse_section(section).map(|_| ())
     }
     fn simulate(&self, sim: &mut Simulation<'_>) -> Result<()> {
         let cfg = config_of(&sim.scenario.sections)?;

@@ -132,7 +132,7 @@ mod analysis {
     pub fn discover_only(paths: &[Recording], criteria: &Criteria) -> Result<discovery::Discovery> {
         let data = detect(paths, &Settings::default())?;
         let p = problem(&data).ok_or_else(|| AnalysisError::Data {
-            origin: "marker_sphere".into(),
+            origin: super::KIND.into(),
             reason: "no image has a camera_info".into(),
         })?;
         Ok(discovery::discover(&p, criteria))

@@ -546,7 +546,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
     EffectSpec {
         name: "unmodelled_distortion",
         domain: CAMERA,
-        params: &[sym("k1", "1", 0.5, 0.05)],
+        params: &[sym("k1", "", 0.5, 0.05)],
         summary: "true k1 = nominal k1 + k1",
         apply: |t, p| t.camera.k1_extra = p[0],
         cause: |v| format!("The lens bends rays {} than its calibration (radial k1 off by {:+.3}): positions and sizes near the image edges are off, the centre is right.", if v("k1") >= 0.0 { "more outward" } else { "more inward" }, v("k1")),
@@ -559,7 +559,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
     EffectSpec {
         name: "lighting_gain",
         domain: CAMERA,
-        params: &[sym("gain", "1", 0.9, 0.2)],
+        params: &[sym("gain", "", 0.9, 0.2)],
         summary: "image brightness = nominal * (1 + gain)",
         apply: |t, p| t.camera.lighting_gain = p[0],
         cause: |v| format!("The scene is {:.0} % {} than the set-up's normal light: a nuisance for detection (HSV thresholds), not for geometry.", v("gain").abs() * 100.0, if v("gain") >= 0.0 { "brighter" } else { "darker" }),

@@ -345,10 +345,15 @@ fn scenario_toml_parses_and_rejects_unknown_keys() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("t.toml") && err.contains("seeed"), "{err}");
+    let err = Scenario::from_toml("kind = \"laser_box\"\n[topo]\nnodes = 2\n", "t.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("`topo`"), "{err}");
+    // A registered domain's section is checked when the scenario is read.
     let err = Scenario::from_toml("kind = \"laser_box\"\n[marker]\nspheres = 2\n", "t.toml")
         .unwrap_err()
         .to_string();
-    assert!(err.contains("`marker`"), "{err}");
+    assert!(err.contains("t.toml") && err.contains("spheres"), "{err}");
     // Protocol numbers a simulation cannot run with are refused by key (issue 10: a zero
     // speed used to make a run last forever).
     for (section, key, value) in [
