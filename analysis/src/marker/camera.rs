@@ -180,17 +180,7 @@ mod tests {
     use super::*;
 
     fn capra() -> Camera {
-        Camera::new(
-            1280,
-            720,
-            [
-                [746.09, 0.0, 611.06],
-                [0.0, 746.32, 357.96],
-                [0.0, 0.0, 1.0],
-            ],
-            [0.1253, -0.252, -0.001, -0.009, 0.111],
-        )
-        .unwrap()
+        crate::sim::marker::capra_camera()
     }
 
     #[test]

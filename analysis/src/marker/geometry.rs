@@ -227,17 +227,7 @@ mod tests {
 
     #[test]
     fn the_cone_fit_recovers_a_sphere_from_its_true_outline() {
-        let cam = Camera::new(
-            1280,
-            720,
-            [
-                [746.09, 0.0, 611.06],
-                [0.0, 746.32, 357.96],
-                [0.0, 0.0, 1.0],
-            ],
-            [0.1253, -0.252, -0.001, -0.009, 0.111],
-        )
-        .unwrap();
+        let cam = crate::sim::marker::capra_camera();
         for centre in [
             Vector3::new(0.0, 0.0, 0.3),
             Vector3::new(0.25, -0.1, 0.6),

@@ -467,6 +467,28 @@ pub fn render(cache: &RayCache, cfg: &MarkerConfig, scene: &Scene, fx: &CameraEf
     img
 }
 
+/// One pass of a separable convolution over packed RGB rows, along x or y, clamped at the
+/// border; `k` has `2·rad + 1` taps.
+fn convolve(src: &[f32], dst: &mut [f32], w: usize, h: usize, k: &[f32], rad: i64, along_x: bool) {
+    dst.par_chunks_mut(w * 3).enumerate().for_each(|(y, row)| {
+        for x in 0..w {
+            for c in 0..3 {
+                let mut s = 0.0;
+                for (j, kv) in k.iter().enumerate() {
+                    let o = j as i64 - rad;
+                    let i = if along_x {
+                        y * w + (x as i64 + o).clamp(0, w as i64 - 1) as usize
+                    } else {
+                        (y as i64 + o).clamp(0, h as i64 - 1) as usize * w + x
+                    };
+                    s += kv * src[i * 3 + c];
+                }
+                row[x * 3 + c] = s;
+            }
+        }
+    });
+}
+
 /// Blur (separable Gaussian), add sensor noise, quantise to 8 bits.
 pub fn finish(
     img: &mut [f32],
@@ -483,30 +505,9 @@ pub fn finish(
         let sum: f32 = k.iter().sum();
         let k: Vec<f32> = k.iter().map(|v| v / sum).collect();
         let mut tmp = vec![0f32; img.len()];
-        tmp.par_chunks_mut(w * 3).enumerate().for_each(|(y, row)| {
-            for x in 0..w {
-                for c in 0..3 {
-                    let mut s = 0.0;
-                    for (j, kv) in k.iter().enumerate() {
-                        let xx = (x as i64 + j as i64 - rad).clamp(0, w as i64 - 1) as usize;
-                        s += kv * img[(y * w + xx) * 3 + c];
-                    }
-                    row[x * 3 + c] = s;
-                }
-            }
-        });
-        img.par_chunks_mut(w * 3).enumerate().for_each(|(y, row)| {
-            for x in 0..w {
-                for c in 0..3 {
-                    let mut s = 0.0;
-                    for (j, kv) in k.iter().enumerate() {
-                        let yy = (y as i64 + j as i64 - rad).clamp(0, h as i64 - 1) as usize;
-                        s += kv * tmp[(yy * w + x) * 3 + c];
-                    }
-                    row[x * 3 + c] = s;
-                }
-            }
-        });
+        // One pass along x (neighbours 1 pixel apart), then one along y (w pixels apart).
+        convolve(img, &mut tmp, w, h, &k, rad, true);
+        convolve(&tmp, img, w, h, &k, rad, false);
     }
     // Noise from one seeded stream per image (a row seed each, so rows run in parallel).
     let seed: u64 = rng.gen();
