@@ -14,6 +14,7 @@ pub mod detect;
 mod domain;
 pub mod extract;
 pub mod geometry;
+#[cfg(feature = "vision")]
 pub mod model;
 pub mod outline;
 #[cfg(all(test, feature = "vision"))]
