@@ -193,6 +193,31 @@ pub fn render(a: &super::MarkerAnalysis) -> String {
             );
         }
     }
+    if let Some(c) = &a.compensation {
+        let _ = writeln!(
+            s,
+            "  compensation with {} ({}, {} images): distance RMS {:.2} → {:.2} mm, yaw RMS {:.2} → {:.2}°, elevation RMS {:.2} → {:.2}°",
+            c.effects.join(" + "),
+            c.validation,
+            c.images,
+            c.distance_rms_mm[0],
+            c.distance_rms_mm[1],
+            c.yaw_rms_deg[0],
+            c.yaw_rms_deg[1],
+            c.elevation_rms_deg[0],
+            c.elevation_rms_deg[1]
+        );
+        let parts: Vec<String> = c
+            .by_distance_mm
+            .iter()
+            .map(|(d, b, a)| format!("{d:.0} mm {b:+.1} → {a:+.1}"))
+            .collect();
+        let _ = writeln!(
+            s,
+            "    mean distance error per distance, before → after: {}",
+            parts.join(", ")
+        );
+    }
     for w in &a.working_range {
         let _ = writeln!(
             s,
@@ -263,9 +288,23 @@ fn section(a: &super::MarkerAnalysis) -> crate::domain::ReportSection {
             )
         })
         .collect();
+    let mut paragraphs = vec![format!("{}.", words.join("; "))];
+    if let Some(c) = &a.compensation {
+        paragraphs.push(format!(
+            "Compensated with {} ({}): distance RMS {:.1} → {:.1} mm, yaw RMS {:.2} → {:.2}°, elevation RMS {:.2} → {:.2}°.",
+            c.effects.join(" + "),
+            c.validation,
+            c.distance_rms_mm[0],
+            c.distance_rms_mm[1],
+            c.yaw_rms_deg[0],
+            c.yaw_rms_deg[1],
+            c.elevation_rms_deg[0],
+            c.elevation_rms_deg[1]
+        ));
+    }
     ReportSection {
         title: "Camera: two-sphere marker".into(),
-        paragraphs: vec![format!("{}.", words.join("; "))],
+        paragraphs,
         plots: vec![Plot {
             id: "plot-marker-distance".into(),
             title: "Distance error (measured − true) of both pipelines, mean ± 1 sd per distance"

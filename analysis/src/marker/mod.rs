@@ -37,7 +37,7 @@ mod analysis {
     use super::extract::{load, MarkerTrial};
     use super::geometry::{wilson95, wrap_deg};
     use super::model::MarkerProblem;
-    use crate::discovery::{self, Criteria};
+    use crate::discovery::{self, Criteria, Problem};
     use crate::domain::NamedTable;
     use crate::report::{AnalysisHeader, RecordingUsed};
     use crate::{AnalysisError, Result};
@@ -72,6 +72,20 @@ mod analysis {
         pub meets_requirement: bool,
     }
 
+    /// The improved pipeline before and after compensation with the engine's findings, each
+    /// pose compensated by the model fitted without its fold (grouped K-fold over poses).
+    #[derive(Debug, Clone, Serialize)]
+    pub struct Compensation {
+        pub effects: Vec<String>,
+        pub validation: String,
+        pub images: usize,
+        pub distance_rms_mm: [f64; 2],
+        pub yaw_rms_deg: [f64; 2],
+        pub elevation_rms_deg: [f64; 2],
+        /// Per distance bin: (distance mm, mean distance error before, after).
+        pub by_distance_mm: Vec<(f64, f64, f64)>,
+    }
+
     /// The whole analysis (`analyze --json`).
     #[derive(Debug, Clone, Serialize)]
     pub struct MarkerAnalysis {
@@ -85,6 +99,8 @@ mod analysis {
         pub working_range: Vec<WorkingRange>,
         pub requirement_mm: f64,
         pub requirement_range_mm: f64,
+        /// `None` when the engine found nothing to compensate.
+        pub compensation: Option<Compensation>,
     }
 
     /// The trials and every image's result.
@@ -175,6 +191,94 @@ mod analysis {
     }
 
     pub const PIPELINES: [&str; 2] = ["seed", "improved"];
+
+    fn rms(v: &[f64]) -> f64 {
+        (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt()
+    }
+
+    /// Held-out compensation of the improved pipeline with the chosen effects.
+    fn compensation(
+        data: &MarkerData,
+        p: &MarkerProblem,
+        d: &discovery::Discovery,
+        folds: usize,
+    ) -> Option<Compensation> {
+        if d.chosen.is_empty() || p.n_groups() < 2 {
+            return None;
+        }
+        let fold_of = discovery::fold_of_group(p.n_groups(), folds);
+        let k = fold_of.iter().copied().max().unwrap_or(0) + 1;
+        let fx_of_fold: Vec<_> = (0..k)
+            .map(|f| {
+                let train: Vec<bool> = p
+                    .groups()
+                    .iter()
+                    .map(|&g| fold_of[g as usize] != f)
+                    .collect();
+                let fit = discovery::fit_model(p, &d.chosen, Some(&train));
+                p.effects_of(&d.chosen, &fit.params)
+            })
+            .collect();
+        let (mut before, mut after): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (Vec::new(), Vec::new());
+        let mut dist_bins: BTreeMap<i64, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+        for (t, pose, r) in &data.results {
+            let (Some(m), Some(fo), Some(fb)) = (r.improved, r.spheres[0].fit, r.spheres[1].fit)
+            else {
+                continue;
+            };
+            let g = p.group_of_pose[*pose];
+            if g == u32::MAX {
+                continue;
+            }
+            let fx = &fx_of_fold[fold_of[g as usize]];
+            let (Some(o), Some(b)) = (
+                super::model::compensate(&p.camera, fx, &fo, r.spheres[0].radius_m),
+                super::model::compensate(&p.camera, fx, &fb, r.spheres[1].radius_m),
+            ) else {
+                continue;
+            };
+            let c = super::geometry::MarkerPose::from_centres(&o, &b);
+            let e = |q: &super::geometry::MarkerPose| {
+                [
+                    (q.distance_m - r.truth.distance_m) * 1e3,
+                    wrap_deg(q.yaw_deg - r.truth.yaw_deg),
+                    q.elevation_deg - r.truth.elevation_deg,
+                ]
+            };
+            let (e0, e1) = (e(&m), e(&c));
+            let key = data.trials[*t].poses[r.pose]
+                .distance_mm
+                .unwrap_or((r.truth.distance_m * 100.0).round() * 10.0);
+            let bin = dist_bins.entry(key.round() as i64).or_default();
+            bin.0.push(e0[0]);
+            bin.1.push(e1[0]);
+            before.push(e0);
+            after.push(e1);
+        }
+        if before.is_empty() {
+            return None;
+        }
+        let col = |v: &[[f64; 3]], i: usize| rms(&v.iter().map(|e| e[i]).collect::<Vec<_>>());
+        let names = d
+            .chosen
+            .iter()
+            .map(|&e| p.candidates()[e].name.clone())
+            .collect();
+        Some(Compensation {
+            effects: names,
+            validation: format!(
+                "{k}-fold over poses: each pose compensated by the model fitted without its fold"
+            ),
+            images: before.len(),
+            distance_rms_mm: [col(&before, 0), col(&after, 0)],
+            yaw_rms_deg: [col(&before, 1), col(&after, 1)],
+            elevation_rms_deg: [col(&before, 2), col(&after, 2)],
+            by_distance_mm: dist_bins
+                .into_iter()
+                .map(|(k, (b, a))| (k as f64, mean_sd(&b).0, mean_sd(&a).0))
+                .collect(),
+        })
+    }
 
     fn bins(data: &MarkerData) -> Vec<BinRow> {
         type Key = fn(&MarkerData, usize, &ImageResult) -> f64;
@@ -318,6 +422,7 @@ mod analysis {
             }
         }
         let bins = bins(&data);
+        let compensation = compensation(&data, &p, &d, criteria.folds);
         let requirement_mm = 10.0;
         let a = MarkerAnalysis {
             header,
@@ -328,6 +433,7 @@ mod analysis {
             bins,
             requirement_mm,
             requirement_range_mm: 1000.0,
+            compensation,
         };
         Ok((a, data))
     }

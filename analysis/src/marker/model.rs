@@ -39,6 +39,8 @@ pub struct SphereRow {
 pub struct MarkerProblem {
     pub camera: Camera,
     pub rows: Vec<SphereRow>,
+    /// The engine's group of each pose (`u32::MAX`: no sphere found in it).
+    pub group_of_pose: Vec<u32>,
     y: Vec<f64>,
     w: Vec<f64>,
     g: Vec<u32>,
@@ -66,6 +68,24 @@ pub fn predict_one(nominal: &Camera, fx: &CameraEffects, c: &Vector3<f64>, r: f6
         }
         None => [f64::NAN; 3],
     }
+}
+
+/// A sphere's centre re-estimated with camera effects applied (first order, from the
+/// pipeline's cone through the nominal camera): the cone axis pixel is sent back through the
+/// camera `fx` describes and turned into the nominal frame; the half-angle is read with the
+/// true focal length and the radius bias removed.
+pub fn compensate(
+    nominal: &Camera,
+    fx: &CameraEffects,
+    fit: &super::geometry::SphereFit,
+    radius_m: f64,
+) -> Option<Vector3<f64>> {
+    let axis_px = nominal.project(&fit.centre_in_camera_m)?;
+    let r_px = nominal.fx_px * fit.half_angle_rad.tan();
+    let t = fx.true_camera(nominal);
+    let axis = fx.nominal_from_true() * t.ray(axis_px);
+    let alpha = (r_px / t.fx_px).atan() - fx.radius_bias_px / t.fx_px;
+    (alpha > 1e-6).then(|| axis * (radius_m / alpha.sin()))
 }
 
 impl MarkerProblem {
@@ -119,6 +139,7 @@ impl MarkerProblem {
         let mut p = MarkerProblem {
             camera,
             rows,
+            group_of_pose: group_of,
             y,
             w,
             g,

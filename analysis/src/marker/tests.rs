@@ -341,3 +341,31 @@ fn bad_images_are_counted_skips_never_a_panic() {
     };
     assert!(err.to_string().contains("/camera/camera_info"), "{err}");
 }
+
+#[test]
+fn compensation_with_the_findings_brings_the_held_out_distance_error_within_the_requirement() {
+    // The demo's two effects: 0.6 px wide outlines and a 1.5° pitch up.
+    let effects = [
+        "radius_bias:bias_px=0.6".to_string(),
+        "camera_tilt:pitch_deg=1.5".to_string(),
+    ];
+    let (a, _, _) = run(&scenario(21, &effects, &DISTANCES, &ANGLES, 1));
+    let c = a.compensation.expect("findings to compensate with");
+    assert!(
+        c.effects.iter().any(|e| e == "radius_bias")
+            && c.effects.iter().any(|e| e == "camera_tilt"),
+        "{c:?}"
+    );
+    // Before: the bias alone puts the metre out by about 4 %; after: within ±10 mm everywhere.
+    assert!(
+        c.distance_rms_mm[0] > 15.0 && c.distance_rms_mm[1] < 5.0,
+        "{c:?}"
+    );
+    assert!(
+        c.by_distance_mm
+            .iter()
+            .all(|(_, _, after)| after.abs() < 10.0),
+        "{c:?}"
+    );
+    assert!(c.elevation_rms_deg[1] < c.elevation_rms_deg[0], "{c:?}");
+}
