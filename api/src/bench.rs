@@ -23,7 +23,8 @@ pub enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
-    /// Laser analysis throughput (scans/s) with and without decoding, one core and all cores.
+    /// Analysis throughput, one core and all cores: laser (scans/s, with and without
+    /// decoding) and the camera marker (images/s decode + detect + pose, each pipeline alone).
     Analyze {
         #[arg(long)]
         json: bool,
@@ -177,10 +178,20 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             "full_analysis_s": full_s, "full_analysis_scans_per_s": scans as f64 / full_s,
         }));
     }
+    let camera = bench_camera(&dir)?;
     std::fs::remove_dir_all(&dir).ok();
     if json {
-        println!("{}", serde_json::to_string_pretty(&rows)?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"laser": rows, "camera": camera}))?
+        );
     } else {
+        for r in &camera {
+            println!(
+                "camera marker, {} thread(s), {} images 1280x720 JPEG: decode + detect + pose, seed pipeline {:.1} images/s, improved {:.1} images/s, both {:.1} images/s",
+                r["threads"], r["images"], r["seed_images_per_s"].as_f64().unwrap_or(0.0), r["improved_images_per_s"].as_f64().unwrap_or(0.0), r["both_images_per_s"].as_f64().unwrap_or(0.0)
+            );
+        }
         for r in &rows {
             println!(
                 "laser analysis, {} thread(s): {} scans; decode {:.0} scans/s; beam table (ray casting, no decoding) {:.0} scans/s; full analysis incl. decoding, discovery, compensations, RANSAC {:.1} s = {:.0} scans/s",
@@ -189,6 +200,56 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Camera images/s: the demo marker design without effects, each pipeline alone and both,
+/// on one thread and on all (decode, detection and the pose of each image; no engine).
+#[cfg(feature = "vision")]
+fn bench_camera(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
+    use fieldcal_analysis::marker::{
+        detect::{detect_all, Settings},
+        extract,
+    };
+    use fieldcal_analysis::sim::Scenario;
+    let path = dir.join("marker.mcap");
+    let mut sc = Scenario::from_file(std::path::Path::new(
+        "datasets/scenarios/demo_marker_sphere.toml",
+    ))?;
+    sc.effects.clear();
+    fieldcal_ingest::write::write_items(
+        &path,
+        fieldcal_analysis::sim::simulate(&sc)?,
+        &Default::default(),
+    )?;
+    let trial = extract::load(&fieldcal_ingest::recording::Recording::file(&path))?;
+    let n = trial.images.len() as f64;
+    let mut rows = Vec::new();
+    for threads in [1, rayon::current_num_threads()] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
+        let time = |s: Settings| {
+            pool.install(|| {
+                let t = Instant::now();
+                let r = detect_all(&trial, &s);
+                std::hint::black_box(r);
+                n / t.elapsed().as_secs_f64()
+            })
+        };
+        let base = Settings::default();
+        rows.push(serde_json::json!({
+            "threads": threads, "images": trial.images.len(),
+            "seed_images_per_s": time(Settings { run_improved: false, ..base }),
+            "improved_images_per_s": time(Settings { run_seed: false, ..base }),
+            "both_images_per_s": time(base),
+        }));
+    }
+    Ok(rows)
+}
+
+#[cfg(not(feature = "vision"))]
+fn bench_camera(_dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
+    Ok(Vec::new())
 }
 
 /// A 640x480 grey PNG that compresses like a camera frame: smooth shading plus sensor noise.

@@ -23,6 +23,9 @@ pub struct Settings {
     pub blue: fieldcal_vision::HsvRange,
     pub min_area_px: f64,
     pub min_circularity: f64,
+    /// Which pipelines run (both by default; `fieldcal bench analyze` times each alone).
+    pub run_seed: bool,
+    pub run_improved: bool,
 }
 
 impl Default for Settings {
@@ -47,6 +50,8 @@ impl Default for Settings {
             },
             min_area_px: 12.0,
             min_circularity: 0.6,
+            run_seed: true,
+            run_improved: true,
         }
     }
 }
@@ -192,7 +197,7 @@ pub fn detect_all(trial: &MarkerTrial, s: &Settings) -> Vec<ImageResult> {
                 }
             };
             // The seed pipeline.
-            if let Some(det) = seed_detector(cache, cam, s) {
+            if let Some(det) = seed_detector(cache, cam, s).filter(|_| s.run_seed) {
                 if let Ok(found) = det.detect(&frame) {
                     r.seed_circles = found.circles;
                     if let (Some(oc), Some(bc)) = (found.orange, found.blue) {
@@ -215,6 +220,9 @@ pub fn detect_all(trial: &MarkerTrial, s: &Settings) -> Vec<ImageResult> {
                 }
             }
             // The improved pipeline.
+            if !s.run_improved {
+                return r;
+            }
             let rgb = match frame.rgb() {
                 Ok(v) => v,
                 Err(e) => {
