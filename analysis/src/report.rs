@@ -21,6 +21,27 @@ pub struct RecordingUsed {
     pub skipped: Vec<String>,
 }
 
+/// The trial metadata of a read recording, checked to be of `kind` (the one check every
+/// extractor makes; errors name the file).
+pub fn trial_metadata_of_kind(
+    contents: &fieldcal_ingest::read::Contents,
+    path: &std::path::Path,
+    kind: &str,
+) -> crate::Result<fieldcal_ingest::trial::TrialMetadata> {
+    let bad = |reason: String| crate::AnalysisError::Data {
+        origin: path.display().to_string(),
+        reason,
+    };
+    let md = contents
+        .metadata_named(fieldcal_ingest::trial::METADATA_NAME)
+        .ok_or_else(|| bad("no fieldcal.trial metadata".into()))?;
+    let md = fieldcal_ingest::trial::TrialMetadata::from_map(md)?;
+    if md.kind.as_str() != kind {
+        return Err(bad(format!("is a {} trial, not {kind}", md.kind)));
+    }
+    Ok(md)
+}
+
 /// Count one message of `topic` (no allocation once the topic is known).
 pub fn count_message(messages: &mut BTreeMap<String, u64>, topic: &str) {
     match messages.get_mut(topic) {

@@ -6,8 +6,7 @@ use std::path::Path;
 use fieldcal_ingest::msgs::{LaserScan, PoseStamped, RosMessage, StringMsg, TfMessage};
 use fieldcal_ingest::recording::Recording;
 use fieldcal_ingest::trial::{
-    pair_segments, topics, within, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT,
-    METADATA_NAME,
+    pair_segments, topics, within, Environment, TrialEvent, ENVIRONMENT_ATTACHMENT,
 };
 use nalgebra::{Isometry2, Point2, Vector2};
 use rayon::prelude::*;
@@ -99,16 +98,7 @@ pub fn load(rec: &Recording) -> Result<LaserTrial> {
             Err(e) => skipped.push(e.to_string()),
         }
     })?;
-    let md = contents
-        .metadata_named(METADATA_NAME)
-        .ok_or_else(|| bad(path, "no fieldcal.trial metadata"))?;
-    let md = TrialMetadata::from_map(md)?;
-    if md.kind.as_str() != super::KIND {
-        return Err(bad(
-            path,
-            format!("is a {} trial, not {}", md.kind, super::KIND),
-        ));
-    }
+    let md = crate::report::trial_metadata_of_kind(&contents, path, super::KIND)?;
     let env = contents
         .attachment_named(ENVIRONMENT_ATTACHMENT)
         .ok_or_else(|| bad(path, "no environment.json attachment"))?;

@@ -3,18 +3,16 @@
 //! Images stay compressed here; [`super::detect`] decodes them one at a time.
 
 use std::collections::BTreeMap;
-use std::path::Path;
 
 use fieldcal_ingest::msgs::{CameraInfo, CompressedImage, PoseStamped, RosMessage, StringMsg};
 use fieldcal_ingest::recording::Recording;
 use fieldcal_ingest::trial::{
-    pair_segments, topics, Environment, TrialEvent, TrialMetadata, ENVIRONMENT_ATTACHMENT,
-    METADATA_NAME,
+    pair_segments, topics, Environment, TrialEvent, ENVIRONMENT_ATTACHMENT,
 };
 use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
 
 use super::camera::Camera;
-use crate::{AnalysisError, Result};
+use crate::Result;
 
 /// The marker of one pose, in `map` (from its `segment_start`).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,13 +59,6 @@ pub struct MarkerTrial {
     /// Messages, segments or images that could not be used, and why.
     pub skipped: Vec<String>,
     pub messages: BTreeMap<String, u64>,
-}
-
-fn bad(path: &Path, reason: impl Into<String>) -> AnalysisError {
-    AnalysisError::Data {
-        origin: path.display().to_string(),
-        reason: reason.into(),
-    }
 }
 
 fn vec3(v: &serde_json::Value, key: &str) -> std::result::Result<Point3<f64>, String> {
@@ -131,16 +122,7 @@ pub fn load(rec: &Recording) -> Result<MarkerTrial> {
             skipped.push(e.to_string());
         }
     })?;
-    let md = contents
-        .metadata_named(METADATA_NAME)
-        .ok_or_else(|| bad(path, "no fieldcal.trial metadata"))?;
-    let md = TrialMetadata::from_map(md)?;
-    if md.kind.as_str() != super::KIND {
-        return Err(bad(
-            path,
-            format!("is a {} trial, not {}", md.kind, super::KIND),
-        ));
-    }
+    let md = crate::report::trial_metadata_of_kind(&contents, path, super::KIND)?;
     if let Some(env) = contents.attachment_named(ENVIRONMENT_ATTACHMENT) {
         let env = Environment::from_json(&env.data)?;
         if !env.extra.contains_key("markers") {

@@ -5,9 +5,7 @@
 
 use fieldcal_ingest::msgs::{Imu, Odometry, PoseStamped, RosMessage, StringMsg};
 use fieldcal_ingest::recording::Recording;
-use fieldcal_ingest::trial::{
-    pair_segments, topics, within, Direction, PathType, TrialEvent, TrialMetadata, METADATA_NAME,
-};
+use fieldcal_ingest::trial::{pair_segments, topics, within, Direction, PathType, TrialEvent};
 
 use crate::{AnalysisError, Result};
 
@@ -106,14 +104,7 @@ pub fn load(
             skipped.push(e.to_string());
         }
     })?;
-    let md = TrialMetadata::from_map(
-        contents
-            .metadata_named(METADATA_NAME)
-            .ok_or_else(|| bad("no fieldcal.trial metadata".into()))?,
-    )?;
-    if md.kind.as_str() != super::KIND {
-        return Err(bad(format!("is a {} trial, not {}", md.kind, super::KIND)));
-    }
+    let md = crate::report::trial_metadata_of_kind(&contents, path, super::KIND)?;
     gt.sort_by_key(|g| g.0);
     odom.sort_by_key(|o| o.0);
     imu.sort_by_key(|i| i.0);
