@@ -41,6 +41,9 @@ pub struct TableSpec {
     pub about: &'static str,
     /// Analysed one table at a time (the service uses a robot's newest upload of the kind).
     pub single: bool,
+    /// The robot (rig) the published table describes: its analyses' and constants' robot
+    /// unless an upload names another.
+    pub robot: &'static str,
 }
 
 /// What one analysis reads: recordings of one kind and robot, or published tables of one kind.
@@ -533,6 +536,15 @@ impl Registry {
             })
     }
 
+    /// The robot of a table kind's published tables ([`TableSpec::robot`]); [`TABLE_ROBOT`]
+    /// for a kind no spec declares.
+    pub fn table_robot(&self, kind: &str) -> &'static str {
+        self.domains()
+            .flat_map(|d| d.tables())
+            .find(|s| s.kind == kind)
+            .map_or(TABLE_ROBOT, |s| s.robot)
+    }
+
     /// Which table spec a CSV table matches (the first, in registry order).
     pub fn table_spec(&self, t: &Table) -> Option<TableSpec> {
         self.domains()
@@ -724,7 +736,7 @@ pub fn recording_kind(rec: &Recording) -> Result<(String, String)> {
     Ok((md.kind.as_str().to_string(), md.robot))
 }
 
-/// The robot name of published tables, which name none.
+/// The robot of the DTU field robot's published tables (which name none).
 pub const TABLE_ROBOT: &str = "dtu_field_robot";
 
 /// One analysed group, as the CLI prints it and the service stores it.

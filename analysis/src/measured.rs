@@ -16,6 +16,10 @@ pub enum TableKind {
     InitialPoseSingle,
     /// DTU table 5.3: both estimators, the robot drove on their mean.
     InitialPoseCombined,
+    /// Capra table 5.1: real vs measured distance of the two-sphere marker.
+    MarkerDistance,
+    /// Capra tables 5.2–5.12: true Y rotation and distance vs the seed's measured Y and Z.
+    MarkerOrientation,
 }
 
 /// A table read into memory.
@@ -90,6 +94,21 @@ impl Table {
             .all(|c| self.has(c))
         {
             Some(TableKind::InitialPoseSingle)
+        } else if ["real_distance_mm", "measured_distance_mm"]
+            .iter()
+            .all(|c| self.has(c))
+        {
+            Some(TableKind::MarkerDistance)
+        } else if [
+            "true_rot_y_deg",
+            "distance_mm",
+            "measured_rot_y_deg",
+            "measured_rot_z_deg",
+        ]
+        .iter()
+        .all(|c| self.has(c))
+        {
+            Some(TableKind::MarkerOrientation)
         } else {
             None
         }

@@ -5,9 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Result;
-use fieldcal_analysis::domain::{
-    group_inputs, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT,
-};
+use fieldcal_analysis::domain::{group_inputs, run_group, GroupAnalysis, Input, Registry};
 use fieldcal_ingest::recording::Given;
 
 pub fn analyze(
@@ -23,7 +21,7 @@ pub fn analyze(
         done.push(run_group(
             reg,
             kind,
-            TABLE_ROBOT,
+            reg.table_robot(kind),
             Input::Tables(tables),
             out,
         )?);

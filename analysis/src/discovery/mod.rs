@@ -680,7 +680,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 {
                     confounded.push(Confounded {
                         effects: vec![cands[e].name.clone(), cands[c].name.clone()],
-                        reason: format!("swapping one for the other changes the held-out RMS by {:.3} mm (within one standard error or 0.5 %): this design cannot tell them apart", (current.rms - s.rms).abs() * 1e3),
+                        reason: format!("swapping one for the other changes the held-out RMS by {:.2} % (within one standard error or 0.5 %): this design cannot tell them apart", (current.rms - s.rms).abs() / current.rms * 100.0),
                         separate_by: problem.separation_hint(e, c),
                     });
                 }

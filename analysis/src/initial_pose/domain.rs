@@ -29,6 +29,7 @@ impl Domain for InitialPoseDomain {
             kind: KIND,
             recognise: |t| matches!(t.kind(), Some(TableKind::InitialPoseSingle | TableKind::InitialPoseCombined)),
             single: false,
+            robot: crate::domain::TABLE_ROBOT,
             about: "the DTU initial-pose tables (final_offset_y_cm with est_theta_deg, or laser_theta_deg and vision_theta_deg)",
         }]
     }

@@ -5,13 +5,16 @@ use fieldcal_ingest::inspect::{KindRules, Severity};
 use fieldcal_ingest::record::Item;
 use fieldcal_ingest::trial::{topics, ENVIRONMENT_ATTACHMENT};
 
-use crate::domain::{Domain, DomainResult, Input, Simulation};
+use crate::domain::{Domain, DomainResult, Input, ReportSection, Simulation, TableSpec};
+use crate::measured::Table;
 use crate::sim::effects::{self, EffectSpec};
 use crate::sim::marker::MarkerConfig;
 use crate::{AnalysisError, Result};
 
 /// The trial kind of two-sphere marker recordings.
 pub const KIND: &str = "marker_sphere";
+/// The analysis kind of the seed's published tables 5.1–5.12.
+pub const TABLE_KIND: &str = "marker_sphere_table";
 
 pub struct MarkerDomain;
 
@@ -64,6 +67,18 @@ impl Domain for MarkerDomain {
     fn effects(&self) -> Vec<&'static EffectSpec> {
         effects::of_domain(effects::CAMERA)
     }
+    fn tables(&self) -> Vec<TableSpec> {
+        vec![TableSpec {
+            kind: TABLE_KIND,
+            recognise: super::tables::recognise,
+            single: false,
+            robot: super::tables::TABLE_ROBOT,
+            about: "the Capra two-sphere marker tables 5.1–5.12 (real_distance_mm + measured_distance_mm, or true_rot_y_deg, distance_mm, measured_rot_y_deg, measured_rot_z_deg)",
+        }]
+    }
+    fn check_table(&self, _kind: &str, name: &std::path::Path, t: &Table) -> Result<()> {
+        super::tables::read_rows(t, name, 0).map(|_| ())
+    }
     fn scenario_section(&self) -> Option<&'static str> {
         Some("marker")
     }
@@ -100,6 +115,9 @@ impl Domain for MarkerDomain {
     }
     #[cfg(feature = "vision")]
     fn analyze(&self, kind: &str, _robot: &str, input: &Input<'_>) -> Result<DomainResult> {
+        if kind == TABLE_KIND {
+            return analyze_tables(input);
+        }
         let (a, data) = super::analyze(input.recordings(kind)?, &Default::default())?;
         let mut r = DomainResult::new(a.header.clone(), &a)?;
         r.summary = format!("{} images, {} skipped", a.images, a.images_skipped);
@@ -109,7 +127,10 @@ impl Domain for MarkerDomain {
         Ok(r)
     }
     #[cfg(not(feature = "vision"))]
-    fn analyze(&self, kind: &str, _robot: &str, _input: &Input<'_>) -> Result<DomainResult> {
+    fn analyze(&self, kind: &str, _robot: &str, input: &Input<'_>) -> Result<DomainResult> {
+        if kind == TABLE_KIND {
+            return analyze_tables(input);
+        }
         Err(AnalysisError::Data {
             origin: kind.into(),
             reason: "this fieldcal was built without the `vision` feature (OpenCV): camera recordings cannot be analysed".into(),
@@ -314,4 +335,214 @@ fn section(a: &super::MarkerAnalysis) -> crate::domain::ReportSection {
             series,
         }],
     }
+}
+
+/// The published tables through the engine (no OpenCV: the forward model is geometry).
+fn analyze_tables(input: &Input<'_>) -> Result<DomainResult> {
+    let tables = input.tables(TABLE_KIND)?;
+    let a = super::tables::analyze(tables, &Default::default())?;
+    let mut r = DomainResult::new(a.header.clone(), &a)?;
+    r.summary = format!(
+        "{} rows of {} table(s)",
+        a.rows.len(),
+        a.header.recordings.len()
+    );
+    r.text = render_tables(&a);
+    r.section = ReportSection {
+        title: "Two-sphere marker — the published tables (seed 002)".into(),
+        paragraphs: std::iter::once(artefact_sentence(&a.artefacts))
+            .chain(
+                a.answers
+                    .iter()
+                    .map(|q| format!("{} {}", q.question, q.answer)),
+            )
+            .collect(),
+        plots: table_plots(&a),
+    };
+    r.tables = vec![crate::domain::NamedTable {
+        name: "published_rows".into(),
+        df: rows_table(&a.rows)?,
+    }];
+    Ok(r)
+}
+
+/// The published rows with the artefacts removed (one row per published row).
+fn rows_table(rows: &[super::tables::PublishedRow]) -> Result<crate::domain::DataFrame> {
+    use crate::domain::{Column, DataFrame};
+    let f = |g: &dyn Fn(&super::tables::PublishedRow) -> Option<f64>| -> Vec<Option<f64>> {
+        rows.iter().map(g).collect()
+    };
+    let cols = vec![
+        Column::new(
+            "table".into(),
+            rows.iter().map(|r| r.table.clone()).collect::<Vec<_>>(),
+        ),
+        Column::new(
+            "row".into(),
+            rows.iter().map(|r| r.row as u32).collect::<Vec<_>>(),
+        ),
+        Column::new(
+            "pose".into(),
+            rows.iter().map(|r| r.pose as u32).collect::<Vec<_>>(),
+        ),
+        Column::new("true_yaw_deg".into(), f(&|r| Some(r.true_yaw_deg))),
+        Column::new("distance_mm".into(), f(&|r| Some(r.distance_mm))),
+        Column::new(
+            "measured_distance_mm".into(),
+            f(&|r| r.measured_distance_mm),
+        ),
+        Column::new("measured_rot_y_deg".into(), f(&|r| r.measured_rot_y_deg)),
+        Column::new("measured_rot_z_deg".into(), f(&|r| r.measured_rot_z_deg)),
+        Column::new(
+            "published_error_y_deg".into(),
+            f(&|r| r.published_error_y_deg),
+        ),
+        Column::new(
+            "published_error_z_deg".into(),
+            f(&|r| r.published_error_z_deg),
+        ),
+        Column::new("yaw_error_deg".into(), f(&|r| r.yaw_error_deg)),
+        Column::new("elevation_deg".into(), f(&|r| r.elevation_deg)),
+        Column::new(
+            "consistent".into(),
+            rows.iter().map(|r| r.consistent).collect::<Vec<_>>(),
+        ),
+        Column::new(
+            "lighting".into(),
+            rows.iter().map(|r| r.lighting.clone()).collect::<Vec<_>>(),
+        ),
+    ];
+    DataFrame::new_infer_height(cols).map_err(|e| AnalysisError::Data {
+        origin: "published_rows".into(),
+        reason: e.to_string(),
+    })
+}
+
+/// Elevation vs the marker's turn and distance error vs distance: the published rows (the
+/// artefacts removed) beside the seed model with and without the explanations.
+fn table_plots(a: &super::tables::MarkerTableAnalysis) -> Vec<crate::domain::Plot> {
+    use super::tables::{Quantity, RowKind};
+    use crate::domain::{Plot, Series};
+    const COLOURS: [&str; 4] = ["#1d4f91", "#b05a00", "#2e7d32", "#7b1fa2"];
+    let mut plots = Vec::new();
+    for (q, id, title, x, y) in [
+        (Quantity::ElevationDeg, "plot-marker-tables-elevation", "The seed's Z as the orange→blue vector's elevation, against the marker's turn (published rows; model curves at 360 mm)", "true Y rotation (deg)", "elevation (deg)"),
+        (Quantity::DistanceMm, "plot-marker-tables-distance", "Distance error (measured − real) of table 5.1 against distance, with the seed model's curves", "distance (mm)", "distance error (mm)"),
+    ] {
+        let Some(ans) = a.answers.iter().find(|x| x.quantity == q) else {
+            continue;
+        };
+        let pts: Vec<(f64, f64)> = a
+            .rows
+            .iter()
+            .filter_map(|r| match (q, r.kind) {
+                (Quantity::ElevationDeg, RowKind::Orientation) => {
+                    r.elevation_deg.map(|e| (super::geometry::wrap_deg(r.true_yaw_deg), e))
+                }
+                (Quantity::DistanceMm, RowKind::Distance) => r
+                    .measured_distance_mm
+                    .map(|m| (r.distance_mm, m - r.distance_mm)),
+                _ => None,
+            })
+            .collect();
+        let mut series = vec![Series::Points {
+            name: "published".into(),
+            color: "#555555".into(),
+            pts,
+        }];
+        for (k, (name, pts)) in ans.curves.iter().enumerate() {
+            series.push(Series::Line {
+                name: name.clone(),
+                color: COLOURS[k % COLOURS.len()].into(),
+                pts: pts.clone(),
+            });
+        }
+        plots.push(Plot {
+            id: id.into(),
+            title: title.into(),
+            x_label: x.into(),
+            y_label: y.into(),
+            series,
+        });
+    }
+    plots
+}
+
+fn artefact_sentence(x: &super::tables::Artefacts) -> String {
+    let mut s = format!(
+        "Of {} orientation rows, {} print a Y error beyond ±180° (true − measured, not wrapped) and {} a Z near ±180° (ψ = atan2(y, x) of a vector pointing left, |θ| > 90°); θ and ψ of every row but {} describe one vector. Wrapped, the Y error is {:+.2} ± {:.2}° (RMS {:.1}° as published); as the vector's elevation, Z is {:+.2} ± {:.2}° (RMS {:.1}° as published).",
+        x.orientation_rows,
+        x.y_unwrapped,
+        x.z_flipped,
+        x.inconsistent,
+        x.yaw_error.mean,
+        x.yaw_error.sd,
+        x.published_y_rms_deg,
+        x.elevation.mean,
+        x.elevation.sd,
+        x.published_z_rms_deg
+    );
+    if !x.published_error_mismatches.is_empty() {
+        s.push_str(&format!(
+            " Published error columns that are not true − measured: {} (fieldcal uses the measured columns).",
+            x.published_error_mismatches.join("; ")
+        ));
+    }
+    s
+}
+
+/// The text report of the published tables.
+pub fn render_tables(a: &super::tables::MarkerTableAnalysis) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{TABLE_KIND}: the seed's published tables ({} rows from {} file(s), engine {})",
+        a.rows.len(),
+        a.header.recordings.len(),
+        a.header.engine_version
+    );
+    let _ = writeln!(s, "  artefacts: {}", artefact_sentence(&a.artefacts));
+    let naive: Vec<String> = a
+        .naive_formula_error_mm
+        .iter()
+        .map(|(d, e)| format!("{d:.0} mm {e:+.1}"))
+        .collect();
+    if !naive.is_empty() {
+        let _ = writeln!(
+            s,
+            "  the naive formula on a perfect camera (table 5.1 poses): {} mm",
+            naive.join(", ")
+        );
+    }
+    s.push_str(&crate::report::render_findings(&a.header));
+    for q in &a.answers {
+        let _ = writeln!(s, "  {}", q.question);
+        let _ = writeln!(s, "    {}", q.answer);
+        let alts: Vec<String> = q
+            .alternatives
+            .iter()
+            .map(|x| {
+                format!(
+                    "{}{} {:.2}",
+                    if x.effects.is_empty() {
+                        "none".to_string()
+                    } else {
+                        x.effects.join("+")
+                    },
+                    if x.chosen { " (kept)" } else { "" },
+                    x.heldout_rms
+                )
+            })
+            .collect();
+        let _ = writeln!(
+            s,
+            "    held-out RMS ({} rows, {}): seed model {:.2}; {}",
+            q.rows,
+            q.unit,
+            q.baseline_heldout_rms,
+            alts.join(", ")
+        );
+    }
+    s
 }

@@ -17,10 +17,11 @@ pub mod geometry;
 #[cfg(feature = "vision")]
 pub mod model;
 pub mod outline;
+pub mod tables;
 #[cfg(all(test, feature = "vision"))]
 mod tests;
 
-pub use domain::{MarkerDomain, KIND};
+pub use domain::{MarkerDomain, KIND, TABLE_KIND};
 
 #[cfg(feature = "vision")]
 pub use analysis::*;

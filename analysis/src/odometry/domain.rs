@@ -47,6 +47,7 @@ impl Domain for OdometryDomain {
             kind: table::KIND,
             recognise: |t| t.kind() == Some(TableKind::OdometryStraight),
             single: true,
+            robot: crate::domain::TABLE_ROBOT,
             about: "the DTU straight-run table (direction, commanded_m, compensation_pct, mean_offset_x_cm)",
         }]
     }

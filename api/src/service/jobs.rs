@@ -7,9 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use fieldcal_analysis::domain::{
-    recording_kind, run_group, GroupAnalysis, Input, Registry, TABLE_ROBOT,
-};
+use fieldcal_analysis::domain::{recording_kind, run_group, GroupAnalysis, Input, Registry};
 use fieldcal_analysis::measured::Table;
 use fieldcal_ingest::inspect::inspect_recording;
 use fieldcal_ingest::recording::{Given, Recording};
@@ -368,8 +366,7 @@ pub async fn admit_table(
             "name",
         );
     }
-    let robot = robot.unwrap_or(TABLE_ROBOT);
-    if !fieldcal_ingest::trial::is_safe_name(robot) {
+    if let Some(robot) = robot.filter(|r| !fieldcal_ingest::trial::is_safe_name(r)) {
         return reject(format!("robot `{robot}` is not a name fieldcal stores (letters, digits, `.`, `_`, `-`; 1 to 200, not starting with `.`)"), "robot");
     }
     // Parsing untrusted CSV runs off the async runtime; a failure there is the table's fault.
@@ -397,6 +394,8 @@ pub async fn admit_table(
         Ok(x) => x,
         Err(e) => return reject(format!("{name}: {e}"), "body"),
     };
+    // A table names no robot: the rig its spec describes, unless the upload names one.
+    let robot = robot.unwrap_or(spec.robot);
     let (_, domain) = reg.domain_of(spec.kind)?;
     if let Err(e) = domain.check_table(spec.kind, Path::new(&n), &table) {
         return reject(
