@@ -44,7 +44,7 @@ build: setup
 	$(CARGO) build --workspace --all-targets
 
 # A simulated trial day: record a laser-box, an odometry and a two-sphere marker trial (each
-# with hidden effects), inspect them, analyse them blind, ingest them and the published DTU tables into
+# with hidden effects), inspect them, analyse them blind, ingest them and the published DTU and Capra tables into
 # the store, run the reanalysis, and serve the API and report on 127.0.0.1:8080 (Ctrl-C stops).
 demo: build
 	@mkdir -p $(DEMO)
@@ -53,9 +53,10 @@ demo: build
 	$(BIN) record --source sim:datasets/scenarios/demo_marker_sphere.toml --speed 0 --out $(DEMO)/marker_sphere.mcap
 	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap
 	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap --out $(DEMO)/analysis
-	$(BIN) analyze datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv --out $(DEMO)/analysis
+	$(BIN) analyze datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv \
+	  datasets/measured/capra_*.csv --out $(DEMO)/analysis
 	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap \
-	  datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv
+	  datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv datasets/measured/capra_*.csv
 	$(BIN) reanalyze --data $(DEMO)/data > $(DEMO)/reanalysis.json
 	@echo; echo "demo recordings are in $(DEMO)/, tables and findings.json in $(DEMO)/analysis/, the store in $(DEMO)/data/"
 	$(BIN) serve --data $(DEMO)/data --listen 127.0.0.1:8080

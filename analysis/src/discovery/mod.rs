@@ -690,6 +690,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
     let _ = current_bic;
     // Final fit and per-effect evidence.
     let (full_bic, fit) = bic(problem, &current.effects);
+    let t_groups = crate::stats::t95((problem.n_groups().max(2) - 1) as f64);
     let mut findings = Vec::new();
     let mut offset = 0;
     for (i, &e) in current.effects.iter().enumerate() {
@@ -731,8 +732,10 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
             .iter()
             .enumerate()
             .map(|(k, p)| {
+                // Student t on (groups − 1) degrees of freedom: the cluster-robust standard
+                // error is estimated from the groups (≈ 1.96 with many, wider with few).
                 let v = fit.params[offset + k];
-                let h = 1.96 * fit.se[offset + k];
+                let h = t_groups * fit.se[offset + k];
                 (p.key.clone(), v - h, v + h)
             })
             .collect();

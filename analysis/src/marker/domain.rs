@@ -194,7 +194,7 @@ pub fn render(a: &super::MarkerAnalysis) -> String {
             fmt_pm(b.tilt_error_mean_deg, b.tilt_error_sd_deg, "°"),
         );
     }
-    for by in ["camera_angle_deg", "marker_yaw_deg"] {
+    for by in ["camera_angle_deg", "marker_yaw_deg", "lighting"] {
         let rows: Vec<_> = a.bins.iter().filter(|b| b.by == by).collect();
         if rows.is_empty() {
             continue;

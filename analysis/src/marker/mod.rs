@@ -283,7 +283,7 @@ mod analysis {
 
     fn bins(data: &MarkerData) -> Vec<BinRow> {
         type Key = fn(&MarkerData, usize, &ImageResult) -> f64;
-        let by: [(&'static str, Key); 3] = [
+        let by: [(&'static str, Key); 4] = [
             ("distance_mm", |d, t, r| {
                 d.trials[t].poses[r.pose]
                     .distance_mm
@@ -298,6 +298,11 @@ mod analysis {
                 d.trials[t].poses[r.pose]
                     .marker_yaw_deg
                     .unwrap_or(r.truth.yaw_deg.round())
+            }),
+            // The illumination level of the seed's lighting test (detection rate is what a
+            // lighting change moves, not geometry).
+            ("lighting", |d, t, r| {
+                d.trials[t].poses[r.pose].lighting.unwrap_or(f64::NAN)
             }),
         ];
         let mut out = Vec::new();

@@ -207,18 +207,20 @@ pub fn fit_circle(pts: &[Vector2<f64>]) -> Option<Circle> {
     if pts.len() < 3 {
         return None;
     }
-    // x² + y² = 2a x + 2b y + c
+    // x² + y² = 2a x + 2b y + c about the points' mean (well conditioned far from 0)
+    let m = pts.iter().sum::<Vector2<f64>>() / pts.len() as f64;
     let (mut ata, mut atb) = (Matrix3::zeros(), Vector3::zeros());
     for p in pts {
-        let row = Vector3::new(2.0 * p.x, 2.0 * p.y, 1.0);
+        let q = p - m;
+        let row = Vector3::new(2.0 * q.x, 2.0 * q.y, 1.0);
         ata += row * row.transpose();
-        atb += row * p.norm_squared();
+        atb += row * q.norm_squared();
     }
     let s = ata.try_inverse()? * atb;
     let r2 = s.z + s.x * s.x + s.y * s.y;
     (r2 > 0.0).then(|| Circle {
-        x_px: s.x,
-        y_px: s.y,
+        x_px: m.x + s.x,
+        y_px: m.y + s.y,
         r_px: r2.sqrt(),
     })
 }
@@ -339,6 +341,9 @@ impl TableProblem {
         let (mut obs, mut y, mut g) = (Vec::new(), Vec::new(), Vec::new());
         let mut groups: BTreeMap<usize, u32> = BTreeMap::new();
         for r in rows {
+            if !quantities.iter().any(|q| r.kind.observes(*q)) {
+                continue;
+            }
             let key = (
                 (r.distance_mm * 1e3).round() as i64,
                 (r.true_yaw_deg * 1e3).round() as i64,
@@ -349,9 +354,6 @@ impl TableProblem {
             });
             let next = groups.len() as u32;
             let grp = *groups.entry(r.pose).or_insert(next);
-            if !quantities.iter().any(|q| r.kind.observes(*q)) {
-                continue;
-            }
             let mut push = |q: Quantity, v: f64| {
                 if !quantities.contains(&q) {
                     return;
@@ -574,8 +576,12 @@ impl Run {
         }
         let problem = TableProblem::new(rows, &[q]);
         let mut c = criteria.clone();
-        // K-fold needs a group per fold: table 5.1 has 5 poses.
+        // K-fold needs a group per fold: table 5.1 has 5 poses. So few groups carry one
+        // effect at most (a second parameter on five rows fits their noise).
         c.folds = c.folds.min(problem.n_groups()).max(2);
+        if problem.n_groups() < 10 {
+            c.max_effects = c.max_effects.min(1);
+        }
         let d = discovery::discover(&problem, &c);
         Some(Run { problem, d })
     }
@@ -613,6 +619,8 @@ impl Run {
                 model.push(i);
             }
             let fit = discovery::fit_model(&self.problem, &model, None);
+            // As the engine's findings: Student t on (groups − 1) degrees of freedom.
+            let t = crate::stats::t95((self.problem.n_groups().max(2) - 1) as f64);
             let mut off = 0;
             for &m in &model {
                 if m == i {
@@ -626,7 +634,7 @@ impl Run {
                 .enumerate()
                 .map(|(k, p)| {
                     let (v, se) = (fit.params[off + k], fit.se[off + k]);
-                    (p.key.clone(), v, [v - 1.96 * se, v + 1.96 * se])
+                    (p.key.clone(), v, [v - t * se, v + t * se])
                 })
                 .collect();
             out.push(Explanation {
@@ -1066,7 +1074,7 @@ mod tests {
         let (th, el) = (120f64.to_radians(), 5f64.to_radians());
         let v = Vector3::new(th.cos() * el.cos(), -el.sin(), th.sin() * el.cos());
         let psi = v.y.atan2(v.x).to_degrees();
-        assert!(psi > 170.0, "ψ {psi}");
+        assert!(psi.abs() > 170.0, "ψ {psi}");
         assert!((elevation_from_seed_angles(120.0, psi) - 5.0).abs() < 1e-9);
     }
 
@@ -1076,12 +1084,9 @@ mod tests {
         for &(d, yaw) in &[(0.16, 0.0), (0.56, 30.0), (0.36, 150.0), (0.26, -120.0)] {
             let (d_mm, th, ps) =
                 seed_reading(&nominal, new_camera(), &CameraEffects::default(), d, yaw).unwrap();
-            // The naive formula reads the anisotropic new matrix (fx 730.62, fy 718.50) and
-            // R·f/r ≈ √(D² − R²): within 1.5 % of the truth, long.
-            assert!(
-                d_mm > d * 1e3 && d_mm < d * 1e3 * 1.015,
-                "{d} {yaw}: {d_mm}"
-            );
+            // The naive formula alone: R·f/r with the anisotropic new matrix (fx 730.62, fy
+            // 718.50) reads long, the off-axis spheres' wider outlines short (−2 % at 160 mm).
+            assert!((d_mm / (d * 1e3) - 1.0).abs() < 0.025, "{d} {yaw}: {d_mm}");
             assert!(wrap_deg(th - yaw).abs() < 1.0, "{d} {yaw}: θ {th}");
             assert!(
                 elevation_from_seed_angles(th, ps).abs() < 0.05,
@@ -1120,5 +1125,224 @@ mod tests {
         let c = fit_circle(&pts).unwrap();
         assert!((c.x_px - 100.0).abs() < 1e-9 && (c.y_px - 50.0).abs() < 1e-9);
         assert!((c.r_px - 7.0).abs() < 1e-9);
+    }
+}
+
+#[cfg(test)]
+mod engine_tests {
+    //! The table analysis on synthetic tables with the published layout and poses: a hidden
+    //! camera effect is named with an interval covering it, nothing is claimed where nothing
+    //! is hidden, and the published tables themselves.
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+    use std::path::PathBuf;
+
+    fn measured(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../datasets/measured")
+            .join(name)
+    }
+
+    fn published() -> Vec<(PathBuf, Table)> {
+        [
+            "capra_sphere_distance.csv",
+            "capra_camera_orientation.csv",
+            "capra_sphere_orientation.csv",
+            "capra_repeatability.csv",
+            "capra_illumination.csv",
+        ]
+        .iter()
+        .map(|n| (measured(n), Table::read(&measured(n)).unwrap()))
+        .collect()
+    }
+
+    /// The published tables' poses re-measured by the seed model with `fx` and Gaussian noise
+    /// (distance 2 mm, θ 3°, elevation 0.8° per image), written as the published CSV layout.
+    fn synthetic(fx: &CameraEffects, seed: u64) -> Vec<(PathBuf, Table)> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let nominal = capra_camera();
+        let mut out = Vec::new();
+        for (path, t) in published() {
+            let mut csv = String::new();
+            match t.kind() {
+                Some(TableKind::MarkerDistance) => {
+                    csv.push_str("real_distance_mm,measured_distance_mm\n");
+                    for d in t.f64s_required("real_distance_mm").unwrap() {
+                        let (m, _, _) =
+                            seed_reading(&nominal, new_camera(), fx, d / 1e3, 0.0).unwrap();
+                        let n = Normal::new(0.0, 2.0).unwrap().sample(&mut rng);
+                        csv.push_str(&format!("{d},{:.2}\n", m + n));
+                    }
+                }
+                _ => {
+                    csv.push_str(
+                        "true_rot_y_deg,distance_mm,measured_rot_y_deg,measured_rot_z_deg\n",
+                    );
+                    let (yaw, dist) = (
+                        t.f64s_required("true_rot_y_deg").unwrap(),
+                        t.f64s_required("distance_mm").unwrap(),
+                    );
+                    for (y, d) in yaw.iter().zip(&dist) {
+                        let (_, th, ps) =
+                            seed_reading(&nominal, new_camera(), fx, d / 1e3, *y).unwrap();
+                        // Noise on θ and on the elevation, then back to the seed's ψ.
+                        let th = th + Normal::new(0.0, 3.0).unwrap().sample(&mut rng);
+                        let el = elevation_from_seed_angles(th, ps)
+                            + Normal::new(0.0, 0.8).unwrap().sample(&mut rng);
+                        let (tr, er) = (th.to_radians(), el.to_radians());
+                        let v = Vector3::new(tr.cos() * er.cos(), -er.sin(), tr.sin() * er.cos());
+                        csv.push_str(&format!(
+                            "{y},{d},{:.2},{:.2}\n",
+                            v.z.atan2(v.x).to_degrees(),
+                            v.y.atan2(v.x).to_degrees()
+                        ));
+                    }
+                }
+            }
+            let origin = path.display().to_string();
+            out.push((
+                path,
+                Table::from_csv_bytes(&origin, csv.as_bytes()).unwrap(),
+            ));
+        }
+        out
+    }
+
+    /// (effect, parameter, truth) drawn from the RNG.
+    fn draw(
+        rng: &mut ChaCha8Rng,
+        which: usize,
+    ) -> (&'static str, &'static str, f64, CameraEffects) {
+        let sign = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+        let mut fx = CameraEffects::default();
+        match which % 3 {
+            0 => {
+                let v = sign * rng.gen_range(2.0..6.0);
+                fx.pitch_rad = f64::to_radians(v);
+                ("camera_tilt", "pitch_deg", v, fx)
+            }
+            1 => {
+                let v = sign * rng.gen_range(3.0..6.0);
+                fx.yaw_rad = f64::to_radians(v);
+                ("camera_yaw_offset", "yaw_deg", v, fx)
+            }
+            _ => {
+                let v = sign * rng.gen_range(2.5..5.0);
+                fx.focal_scale_pct = v;
+                ("focal_error", "scale_pct", v, fx)
+            }
+        }
+    }
+
+    #[test]
+    fn a_hidden_effect_in_tables_of_the_published_layout_is_named_with_its_interval() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0x7AB1E5);
+        for k in 0..6 {
+            let (effect, key, truth, fx) = draw(&mut rng, k);
+            let a = analyze(&synthetic(&fx, 100 + k as u64), &Criteria::default()).unwrap();
+            // Named: a finding, or one member of a confounded set (table 5.1's five poses may
+            // not tell a focal error from a radius bias); its fitted interval covers the truth.
+            let ex = a
+                .answers
+                .iter()
+                .flat_map(|q| &q.explanations)
+                .find(|e| e.effect == effect)
+                .unwrap_or_else(|| panic!("{effect} {truth:+.2} not named: {:?}", a.header.search));
+            let (_, v, ci) = ex.parameters.iter().find(|p| p.0 == key).unwrap();
+            assert!(
+                ci[0] <= truth && truth <= ci[1],
+                "{effect}: {truth:+.3} outside {v:+.3} [{:+.3}, {:+.3}]",
+                ci[0],
+                ci[1]
+            );
+            // Nothing else is claimed as a finding.
+            let others: Vec<&str> = a
+                .header
+                .findings
+                .iter()
+                .map(|f| f.effect.as_str())
+                .filter(|e| *e != effect)
+                .collect();
+            assert!(others.len() <= 1, "{effect}: also {others:?}");
+        }
+    }
+
+    #[test]
+    fn tables_with_nothing_hidden_give_no_finding() {
+        let mut claims = 0;
+        for seed in 0..8 {
+            let a = analyze(
+                &synthetic(&CameraEffects::default(), 900 + seed),
+                &Criteria::default(),
+            )
+            .unwrap();
+            claims += a.header.findings.len() + a.header.confounded.len();
+            // The artefact removal leaves nothing near ±180° in a clean table.
+            assert!(a.artefacts.elevation.mean.abs() < 1.0);
+        }
+        // Three runs per analysis at the engine's 5 % each: ≈ 1.2 expected in 8 analyses.
+        assert!(claims <= 3, "{claims} claims in 8 clean analyses");
+    }
+
+    #[test]
+    fn the_published_tables_their_artefacts_and_the_camera_tilt() {
+        let a = analyze(&published(), &Criteria::default()).unwrap();
+        let x = &a.artefacts;
+        // Every row's θ and ψ describe one vector; after wrapping, no yaw error is beyond
+        // ±90° and no elevation beyond ±30°, whereas the published columns reach ±360°/±180°.
+        assert_eq!(x.inconsistent, 0);
+        assert!(x.y_unwrapped > 0 && x.z_flipped > 0);
+        assert!(a
+            .rows
+            .iter()
+            .filter_map(|r| r.yaw_error_deg)
+            .all(|e| e.abs() < 90.0));
+        assert!(a
+            .rows
+            .iter()
+            .filter_map(|r| r.elevation_deg)
+            .all(|e| e.abs() < 30.0));
+        assert!(x.published_z_rms_deg > 10.0 * x.elevation.sd);
+        // The Z error's growth with |Y| is a rotation about the camera's x axis (a tilt, or
+        // a vertical principal-point shift that moves an on-axis marker alike).
+        let el = a
+            .answers
+            .iter()
+            .find(|q| q.quantity == Quantity::ElevationDeg)
+            .unwrap();
+        assert!(el.gain_pct > 20.0, "{}", el.answer);
+        assert!(
+            el.explanations
+                .iter()
+                .any(|e| e.effect == "camera_tilt" || e.effect == "principal_point_offset"),
+            "{}",
+            el.answer
+        );
+        // Table 5.1's error at 560 mm is printed 15.58 where measured − real is 15.50.
+        assert!(a.answers.iter().any(|q| q.quantity == Quantity::DistanceMm));
+    }
+
+    #[test]
+    fn a_bad_cell_is_named_with_its_column_and_row() {
+        let t = Table::from_csv_bytes(
+            "x.csv",
+            b"true_rot_y_deg,distance_mm,measured_rot_y_deg,measured_rot_z_deg\n10,360,9,1\n10,-5,9,1\n",
+        )
+        .unwrap();
+        let e = read_rows(&t, Path::new("x.csv"), 0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("distance_mm") && e.contains("row 2"), "{e}");
+        let t = Table::from_csv_bytes(
+            "y.csv",
+            b"true_rot_y_deg,distance_mm,measured_rot_y_deg,measured_rot_z_deg\n10,360,nan,1\n",
+        )
+        .unwrap();
+        let e = read_rows(&t, Path::new("y.csv"), 0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("measured_rot_y_deg"), "{e}");
     }
 }

@@ -369,3 +369,32 @@ fn compensation_with_the_findings_brings_the_held_out_distance_error_within_the_
     );
     assert!(c.elevation_rms_deg[1] < c.elevation_rms_deg[0], "{c:?}");
 }
+
+#[test]
+fn a_dark_lighting_level_costs_the_seeds_thresholds_detections_not_geometry() {
+    // The seed's lighting test (table 5.12) at two levels: its fixed HSV thresholds lose the
+    // spheres in the dark, the improved pipeline's colour blobs keep them; per-level bins.
+    let mut sc = scenario(21, &[], &[400.0], &[0.0], 2);
+    if let Some(toml::Value::Table(t)) = sc.sections.get_mut("marker") {
+        t.insert(
+            "lighting".into(),
+            toml::Value::Array(vec![toml::Value::Float(0.3), toml::Value::Float(1.0)]),
+        );
+    }
+    let (a, _, _) = run(&sc);
+    let bin = |p: &str, l: f64| {
+        a.bins
+            .iter()
+            .find(|b| b.pipeline == p && b.by == "lighting" && (b.value - l).abs() < 1e-9)
+            .unwrap_or_else(|| panic!("no {p} bin at lighting {l}: {:?}", a.bins))
+            .clone()
+    };
+    let (dark, bright) = (bin("seed", 0.3), bin("seed", 1.0));
+    assert!(
+        dark.detection_rate < bright.detection_rate,
+        "seed: dark {dark:?} bright {bright:?}"
+    );
+    let improved = bin("improved", 0.3);
+    assert!(improved.detection_rate >= 0.9, "{improved:?}");
+    assert!(improved.distance_error_mean_mm.abs() < 5.0, "{improved:?}");
+}
