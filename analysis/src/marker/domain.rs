@@ -14,7 +14,7 @@ use crate::{AnalysisError, Result};
 /// The trial kind of two-sphere marker recordings.
 pub const KIND: &str = "marker_sphere";
 /// The analysis kind of the seed's published tables 5.1–5.12.
-pub const TABLE_KIND: &str = "marker_sphere_table";
+pub use super::tables::KIND as TABLE_KIND;
 
 pub struct MarkerDomain;
 

@@ -560,6 +560,9 @@ fn rms_of(v: impl Iterator<Item = f64>) -> f64 {
     (s / n.max(1) as f64).sqrt()
 }
 
+/// The analysis kind of the seed's published tables 5.1–5.12.
+pub const KIND: &str = "marker_sphere_table";
+
 /// The robot the Capra tables describe.
 pub const TABLE_ROBOT: &str = "capra_trailer_marker";
 
@@ -780,7 +783,7 @@ pub fn analyze(
     let mut header: Option<AnalysisHeader> = None;
     for (q, _, r) in &runs {
         let h = AnalysisHeader::new(
-            super::TABLE_KIND,
+            KIND,
             TABLE_ROBOT.into(),
             recordings.clone(),
             baseline,
@@ -808,7 +811,7 @@ pub fn analyze(
         }
     }
     let header = header.ok_or_else(|| AnalysisError::Data {
-        origin: super::TABLE_KIND.into(),
+        origin: KIND.into(),
         reason: "no row observes a distance or an orientation".into(),
     })?;
     let mut answers: Vec<Answer> = runs
