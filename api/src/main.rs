@@ -51,14 +51,15 @@ enum Command {
     Simulate {
         /// Trial kind (see the domains listed in `fieldcal --help`).
         kind: String,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        /// Seed of the simulation (default: the scenario's, else 1).
+        #[arg(long)]
+        seed: Option<u64>,
         #[arg(long)]
         out: PathBuf,
         /// Hidden effect, repeatable: `name:key=value,...` (see docs/effects.md).
         #[arg(long = "effect")]
         effects: Vec<String>,
-        /// Scenario TOML with protocol overrides; --seed and --effect add to it.
+        /// Scenario TOML with protocol overrides; --seed replaces its seed, --effect adds to its effects.
         #[arg(long)]
         scenario: Option<PathBuf>,
     },
@@ -274,7 +275,7 @@ fn error_chain(e: &anyhow::Error) -> String {
 fn simulate(
     reg: &std::sync::Arc<Registry>,
     kind: &str,
-    seed: u64,
+    seed: Option<u64>,
     out: &std::path::Path,
     effects: Vec<String>,
     scenario: Option<PathBuf>,
@@ -293,9 +294,11 @@ fn simulate(
             }
             sc
         }
-        None => Scenario::new(kind, seed),
+        None => Scenario::new(kind, seed.unwrap_or(1)),
     };
-    sc.seed = seed;
+    if let Some(seed) = seed {
+        sc.seed = seed;
+    }
     sc.effects.extend(effects);
     // Streamed: the simulator runs ahead of the writer by at most 4096 items.
     let stream = reg.clone().simulate_stream(sc.clone(), 4096)?;

@@ -6,7 +6,7 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 use rayon::prelude::*;
 
 use super::camera::Camera;
-use super::extract::{MarkerTrial, PoseRec};
+use super::extract::{ImageRec, MarkerTrial, PoseRec};
 use super::geometry::{fit_sphere, seed_pose, Circle, MarkerPose, SeedPose, SphereFit};
 use super::outline::{refine, Colour, RgbView};
 
@@ -156,14 +156,97 @@ fn seed_detector<'a>(
     cache.last().map(|(_, d)| d)
 }
 
-/// Run both pipelines on every image of a trial (rayon; one decoded image per worker at a
-/// time, so memory stays flat in the number of images).
+/// Run both pipelines on every image of a trial held in memory (rayon; one decoded image per
+/// worker at a time).
 pub fn detect_all(trial: &MarkerTrial, s: &Settings) -> Vec<ImageResult> {
     trial
         .images
         .par_iter()
         .enumerate()
         .map_init(Detectors::new, |cache, (i, img)| {
+            detect_one(cache, trial, i, img, s)
+        })
+        .collect()
+}
+
+/// Images decoded per batch of [`detect_recording`], per worker thread.
+const BATCH_PER_THREAD: usize = 4;
+
+/// Run both pipelines on every image of `trial` (an index from
+/// [`super::extract::load_index`], images without their bytes), reading the bytes from the
+/// recording as they come, in batches of a few images per worker: memory stays flat in the
+/// number of images (the recording is memory-mapped, not read into memory).
+pub fn detect_recording(
+    rec: &fieldcal_ingest::recording::Recording,
+    trial: &MarkerTrial,
+    s: &Settings,
+) -> crate::Result<Vec<ImageResult>> {
+    use fieldcal_ingest::msgs::{CompressedImage, RosMessage};
+    use fieldcal_ingest::trial::topics;
+    // Which index entries an image stamp is (stamps may repeat in a foreign file).
+    let mut by_stamp: std::collections::HashMap<u64, std::collections::VecDeque<usize>> =
+        std::collections::HashMap::new();
+    for (i, img) in trial.images.iter().enumerate() {
+        by_stamp.entry(img.stamp_ns).or_default().push_back(i);
+    }
+    let threads = rayon::current_num_threads().max(1);
+    let mut pool: Vec<Detectors> = (0..threads).map(|_| Detectors::new()).collect();
+    let cap = threads * BATCH_PER_THREAD;
+    let mut batch: Vec<(usize, ImageRec)> = Vec::with_capacity(cap);
+    let mut out: Vec<ImageResult> = Vec::with_capacity(trial.images.len());
+    let run = |batch: &mut Vec<(usize, ImageRec)>,
+               pool: &mut Vec<Detectors>,
+               out: &mut Vec<ImageResult>| {
+        let chunk = batch.len().div_ceil(pool.len()).max(1);
+        let parts: Vec<Vec<ImageResult>> = batch
+            .par_chunks(chunk)
+            .zip(pool.par_iter_mut())
+            .map(|(items, cache)| {
+                items
+                    .iter()
+                    .map(|(i, img)| detect_one(cache, trial, *i, img, s))
+                    .collect()
+            })
+            .collect();
+        out.extend(parts.into_iter().flatten());
+        batch.clear();
+    };
+    rec.read(|m| {
+        if m.channel.topic != topics::IMAGE {
+            return;
+        }
+        // Undecodable messages were counted as skips by the index.
+        let Ok(ci) = CompressedImage::from_cdr(m.data, topics::IMAGE) else {
+            return;
+        };
+        let Some(i) = by_stamp
+            .get_mut(&ci.header.stamp.to_ns())
+            .and_then(|q| q.pop_front())
+        else {
+            return;
+        };
+        let mut img = trial.images[i].clone();
+        img.data = ci.data;
+        batch.push((i, img));
+        if batch.len() >= cap {
+            run(&mut batch, &mut pool, &mut out);
+        }
+    })?;
+    run(&mut batch, &mut pool, &mut out);
+    out.sort_by_key(|r| r.image);
+    Ok(out)
+}
+
+/// Both pipelines on one image (`i`: its index in `trial.images`).
+fn detect_one(
+    cache: &mut Detectors,
+    trial: &MarkerTrial,
+    i: usize,
+    img: &ImageRec,
+    s: &Settings,
+) -> ImageResult {
+    {
+        {
             let pose = &trial.poses[img.pose];
             let (o, b, truth) = truth_of(pose);
             let m = &pose.marker;
@@ -284,6 +367,6 @@ pub fn detect_all(trial: &MarkerTrial, s: &Settings) -> Vec<ImageResult> {
                 r.improved_cov_m2 = Some((fo.cov_m2 + fb.cov_m2) / 4.0);
             }
             r
-        })
-        .collect()
+        }
+    }
 }

@@ -93,8 +93,18 @@ fn marker_of(
     })
 }
 
-/// Decode a `marker_sphere` recording.
+/// Decode a `marker_sphere` recording, every image's compressed bytes in memory.
 pub fn load(rec: &Recording) -> Result<MarkerTrial> {
+    load_with(rec, true)
+}
+
+/// Decode a `marker_sphere` recording without keeping the images' bytes (`data` empty): the
+/// index [`super::detect::detect_recording`] streams the images against.
+pub fn load_index(rec: &Recording) -> Result<MarkerTrial> {
+    load_with(rec, false)
+}
+
+fn load_with(rec: &Recording, keep_data: bool) -> Result<MarkerTrial> {
     let path = rec.path.as_path();
     let mut events: Vec<(u64, TrialEvent)> = Vec::new();
     let mut truths: Vec<(u64, PoseStamped)> = Vec::new();
@@ -108,8 +118,12 @@ pub fn load(rec: &Recording) -> Result<MarkerTrial> {
         let t = m.stamp_ns();
         let topic = m.channel.topic.as_str();
         let r = match topic {
-            topics::IMAGE => CompressedImage::from_cdr(m.data, topic)
-                .map(|i| images.push((i.header.stamp.to_ns(), i))),
+            topics::IMAGE => CompressedImage::from_cdr(m.data, topic).map(|mut i| {
+                if !keep_data {
+                    i.data = Vec::new();
+                }
+                images.push((i.header.stamp.to_ns(), i))
+            }),
             topics::CAMERA_INFO => CameraInfo::from_cdr(m.data, topic)
                 .map(|c| infos.push((c.header.stamp.to_ns(), Camera::from_info(&c)))),
             topics::GROUND_TRUTH => PoseStamped::from_cdr(m.data, topic)

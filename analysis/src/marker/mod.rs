@@ -34,8 +34,8 @@ mod analysis {
     use polars::prelude::*;
     use serde::Serialize;
 
-    use super::detect::{detect_all, ImageResult, Settings};
-    use super::extract::{load, MarkerTrial};
+    use super::detect::{detect_recording, ImageResult, Settings};
+    use super::extract::{load_index, MarkerTrial};
     use super::geometry::{wilson95, wrap_deg};
     use super::model::MarkerProblem;
     use crate::discovery::{self, Criteria, Problem};
@@ -112,13 +112,14 @@ mod analysis {
         pub n_poses: usize,
     }
 
-    /// Load and run both pipelines over every image.
+    /// Index each recording and run both pipelines over its images as they are read (memory
+    /// flat in the number of images).
     pub fn detect(paths: &[Recording], s: &Settings) -> Result<MarkerData> {
-        let trials: Vec<MarkerTrial> = paths.iter().map(load).collect::<Result<_>>()?;
+        let trials: Vec<MarkerTrial> = paths.iter().map(load_index).collect::<Result<_>>()?;
         let mut results = Vec::new();
         let mut offset = 0;
-        for (t, trial) in trials.iter().enumerate() {
-            for r in detect_all(trial, s) {
+        for (t, (trial, rec)) in trials.iter().zip(paths).enumerate() {
+            for r in detect_recording(rec, trial, s)? {
                 results.push((t, offset + r.pose, r));
             }
             offset += trial.poses.len();
