@@ -402,3 +402,62 @@ fn a_dark_lighting_level_costs_the_seeds_thresholds_detections_not_geometry() {
     );
     assert!(improved.distance_error_mean_mm.abs() < 5.0, "{improved:?}");
 }
+
+#[test]
+fn one_pose_with_a_poor_rig_names_the_yaw_offset_or_explains_why_not_and_nothing_else() {
+    // One camera pose (400 mm, the marker at the image centre) measured by a tape-and-
+    // protractor rig (5 mm, 2° per axis): to first order a yaw offset moves the marker as a
+    // principal-point shift would. The engine may name the yaw offset (the renders separate
+    // them through the distortion centre, which a principal-point shift moves: ≈ 0.1 px of
+    // radius at 400 mm) or say what it cannot separate; it must not name another effect.
+    let mut rng = ChaCha8Rng::seed_from_u64(0xC0FF);
+    for seed in 0..3u64 {
+        let v = if rng.gen::<bool>() { 1.0 } else { -1.0 } * rng.gen_range(2.0..4.0);
+        let mut sc = scenario(
+            40 + seed,
+            &[format!("camera_yaw_offset:yaw_deg={v}")],
+            &[400.0; 6],
+            &[0.0],
+            2,
+        );
+        if let Some(toml::Value::Table(t)) = sc.sections.get_mut("marker") {
+            t.insert(
+                "aims_deg".into(),
+                toml::Value::Array(vec![toml::Value::Array(vec![
+                    toml::Value::Float(0.0),
+                    toml::Value::Float(0.0),
+                ])]),
+            );
+            t.insert("reference_noise_mm".into(), toml::Value::Float(5.0));
+            t.insert("reference_noise_deg".into(), toml::Value::Float(2.0));
+        }
+        let (a, _, _) = run(&sc);
+        let h = &a.header;
+        let wrong: Vec<&str> = h
+            .findings
+            .iter()
+            .map(|f| f.effect.as_str())
+            .filter(|e| *e != "camera_yaw_offset")
+            .collect();
+        assert!(wrong.is_empty(), "yaw {v:+.2}: also found {wrong:?}");
+        if let Some(f) = h.findings.iter().find(|f| f.effect == "camera_yaw_offset") {
+            let ci = f.ci95["yaw_deg"];
+            assert!(ci[0] <= v && v <= ci[1], "yaw {v:+.2} outside {ci:?}");
+        } else {
+            // Not named: the report says why (a confounded set, or a limit above it).
+            let said = h
+                .confounded
+                .iter()
+                .any(|c| c.effects.iter().any(|e| e == "camera_yaw_offset"))
+                || h.limits.iter().any(|l| {
+                    l.effect == "camera_yaw_offset"
+                        && l.detectable_above.is_none_or(|d| d > v.abs())
+                });
+            assert!(
+                said,
+                "yaw {v:+.2} neither named nor explained: {:?}",
+                h.search
+            );
+        }
+    }
+}
