@@ -461,6 +461,11 @@ fn published_tables_are_admitted_analysed_and_served() {
             "dtu_initial_pose_laser.csv",
             "dtu_initial_pose_vision.csv",
             "dtu_initial_pose_combined.csv",
+            "capra_sphere_distance.csv",
+            "capra_camera_orientation.csv",
+            "capra_sphere_orientation.csv",
+            "capra_repeatability.csv",
+            "capra_illumination.csv",
         ] {
             let (row, new) = super::jobs::admit_local(&store, &reg, &data, &measured.join(f), None)
                 .await
@@ -513,7 +518,15 @@ fn published_tables_are_admitted_analysed_and_served() {
             .as_array()
             .unwrap()
             .clone();
-        assert_eq!(groups.len(), 2, "{groups:?}");
+        assert_eq!(groups.len(), 3, "{groups:?}");
+        // Each table describes its own rig: the Capra tables are the marker's, not the DTU
+        // robot's.
+        assert!(
+            groups
+                .iter()
+                .any(|g| g["robot"] == "capra_trailer_marker" && g["kind"] == "marker_sphere_table"),
+            "{groups:?}"
+        );
         let superseded = job.result.as_ref().unwrap()["superseded_tables"]
             .as_array()
             .cloned()
@@ -549,10 +562,21 @@ fn published_tables_are_admitted_analysed_and_served() {
             assert_eq!(c.status, status, "{n}: {c:?}");
             assert!(!c.evidence.is_empty(), "{n}: no evidence");
         }
+        let capra = store
+            .constants_in_force("capra_trailer_marker")
+            .await
+            .unwrap();
+        assert!(
+            capra
+                .iter()
+                .any(|c| c.name == "camera.camera_tilt.pitch_deg" && c.status == "finding"),
+            "{capra:?}"
+        );
         let html = report(&store, &reg, &data).await;
         for title in [
             "Odometry — published straight-run table",
             "Initial pose — published tables",
+            "Two-sphere marker — the published tables (seed 002)",
         ] {
             assert!(html.contains(title), "no section {title}");
         }
