@@ -240,6 +240,14 @@ pub fn render(a: &super::MarkerAnalysis) -> String {
         );
     }
     for w in &a.working_range {
+        if w.working_range_mm.is_none() {
+            let _ = writeln!(
+                s,
+                "  working range, {} pipeline: none (both spheres in fewer than 90 % of the images at every distance): the ±{:.0} mm requirement is met nowhere",
+                w.pipeline, a.requirement_mm
+            );
+            continue;
+        }
         let _ = writeln!(
             s,
             "  working range, {} pipeline: {} (largest distance with both spheres in ≥ 90 % of images); worst mean distance error up to it {:.1} mm — {} the ±{:.0} mm requirement{}",
@@ -299,14 +307,15 @@ fn section(a: &super::MarkerAnalysis) -> crate::domain::ReportSection {
     let words: Vec<String> = a
         .working_range
         .iter()
-        .map(|w| {
-            format!(
-                "{} pipeline: working range {}, worst mean distance error {:.1} mm",
-                w.pipeline,
-                w.working_range_mm
-                    .map_or("none".into(), |r| format!("{r:.0} mm")),
-                w.worst_mean_distance_error_mm
-            )
+        .map(|w| match w.working_range_mm {
+            Some(r) => format!(
+                "{} pipeline: working range {r:.0} mm, worst mean distance error {:.1} mm",
+                w.pipeline, w.worst_mean_distance_error_mm
+            ),
+            None => format!(
+                "{} pipeline: no working range (both spheres in fewer than 90 % of the images at every distance)",
+                w.pipeline
+            ),
         })
         .collect();
     let mut paragraphs = vec![format!("{}.", words.join("; "))];
