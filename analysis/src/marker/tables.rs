@@ -1269,6 +1269,30 @@ mod engine_tests {
                 .filter(|e| *e != effect)
                 .collect();
             assert!(others.len() <= 1, "{effect}: also {others:?}");
+            // The tables' confounded design: every pose on the optical axis, so a tilt and a
+            // vertical principal-point shift move the marker alike; the answer says the
+            // shift is not excluded and names the design that would separate them.
+            if effect == "camera_tilt" {
+                let el = a
+                    .answers
+                    .iter()
+                    .find(|q| q.quantity == Quantity::ElevationDeg)
+                    .unwrap();
+                let pp = el
+                    .alternatives
+                    .iter()
+                    .find(|x| x.effects == ["principal_point_offset"])
+                    .unwrap();
+                assert!(
+                    pp.heldout_rms <= el.model_heldout_rms * 1.05
+                        && el
+                            .answer
+                            .contains("not excluded by these rows: principal_point_offset")
+                        && el.answer.contains("several heights in the image"),
+                    "{}",
+                    el.answer
+                );
+            }
         }
     }
 
