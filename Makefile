@@ -54,9 +54,10 @@ demo: build
 	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap
 	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap --out $(DEMO)/analysis
 	$(BIN) analyze datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv \
-	  datasets/measured/capra_*.csv --out $(DEMO)/analysis
+	  datasets/measured/dtu_camera_alignment.csv datasets/measured/capra_*.csv --out $(DEMO)/analysis
 	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap \
-	  datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv datasets/measured/capra_*.csv
+	  datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv \
+	  datasets/measured/dtu_camera_alignment.csv datasets/measured/capra_*.csv
 	$(BIN) reanalyze --data $(DEMO)/data > $(DEMO)/reanalysis.json
 	@echo; echo "demo recordings are in $(DEMO)/, tables and findings.json in $(DEMO)/analysis/, the store in $(DEMO)/data/"
 	$(BIN) serve --data $(DEMO)/data --listen 127.0.0.1:8080

@@ -485,6 +485,7 @@ impl Registry {
             .with(Box::new(crate::odometry::OdometryDomain))
             .with(Box::new(crate::initial_pose::InitialPoseDomain))
             .with(Box::new(crate::marker::MarkerDomain))
+            .with(Box::new(crate::vision_pose::VisionPoseDomain))
     }
 
     /// Add a domain (one call: everything else follows from the trait).
@@ -1083,7 +1084,7 @@ mod tests {
             assert!(err.contains(&k), "{err} does not list {k}");
         }
         let names: Vec<&str> = reg.domains().map(|d| d.name()).collect();
-        assert_eq!(names.len(), 4, "{names:?}");
+        assert_eq!(names.len(), 5, "{names:?}");
         for d in reg.domains() {
             assert!(
                 !d.recording_kinds().is_empty() || !d.tables().is_empty(),
@@ -1095,7 +1096,7 @@ mod tests {
             }
         }
         let help = reg.help();
-        assert_eq!(help.lines().count(), 4, "{help}");
+        assert_eq!(help.lines().count(), 5, "{help}");
     }
 
     #[test]
