@@ -245,15 +245,17 @@ fn analyze_published_dtu_tables() {
         "{laser}"
     );
     // A table fieldcal does not know is refused by name.
+    let unknown = dir.path().join("lap_times.csv");
+    std::fs::write(&unknown, "lap,split_s\n1,62.5\n2,61.9\n").unwrap();
     let (code, _, err) = run_fieldcal(&[
         "analyze",
         "--out",
         dir.path().to_str().unwrap(),
-        m.join("dtu_camera_alignment.csv").to_str().unwrap(),
+        unknown.to_str().unwrap(),
     ]);
     assert_ne!(code, 0);
     assert!(
-        err.contains("dtu_camera_alignment.csv") && err.contains("not a table"),
+        err.contains("lap_times.csv") && err.contains("not a table"),
         "{err}"
     );
 }

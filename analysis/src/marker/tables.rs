@@ -77,6 +77,8 @@ pub struct PublishedRow {
     pub distance_mm: f64,
     pub lighting: Option<String>,
     pub measured_distance_mm: Option<f64>,
+    /// Table 5.1's published error column, when present (`measured − real`).
+    pub published_error_mm: Option<f64>,
     pub measured_rot_y_deg: Option<f64>,
     pub measured_rot_z_deg: Option<f64>,
     /// As published (`true − measured`, unwrapped; Z against a true 0).
@@ -117,6 +119,7 @@ pub fn read_rows(t: &Table, path: &Path, pose0: usize) -> Result<Vec<PublishedRo
         Some(TableKind::MarkerDistance) => {
             let real = t.f64s_required("real_distance_mm")?;
             let meas = t.f64s_required("measured_distance_mm")?;
+            let err = t.has("error_mm").then(|| t.f64s("error_mm")).transpose()?;
             for (i, (r, m)) in real.iter().zip(&meas).enumerate() {
                 if *r <= 0.0 {
                     return Err(bad_row(t, "real_distance_mm", i, "must be > 0"));
@@ -130,6 +133,7 @@ pub fn read_rows(t: &Table, path: &Path, pose0: usize) -> Result<Vec<PublishedRo
                     distance_mm: *r,
                     lighting: None,
                     measured_distance_mm: Some(*m),
+                    published_error_mm: err.as_ref().and_then(|e| e[i]),
                     measured_rot_y_deg: None,
                     measured_rot_z_deg: None,
                     published_error_y_deg: None,
@@ -174,6 +178,7 @@ pub fn read_rows(t: &Table, path: &Path, pose0: usize) -> Result<Vec<PublishedRo
                     distance_mm: dist[i],
                     lighting: light.as_ref().map(|l| l[i].clone()),
                     measured_distance_mm: None,
+                    published_error_mm: None,
                     measured_rot_y_deg: Some(my[i]),
                     measured_rot_z_deg: Some(mz[i]),
                     published_error_y_deg: ey.as_ref().and_then(|v| v[i]),
@@ -1015,7 +1020,16 @@ fn artefacts(rows: &[PublishedRow]) -> Artefacts {
                     ));
                 }
             }
-            RowKind::Distance => {}
+            RowKind::Distance => {
+                if let (Some(e), Some(m)) = (r.published_error_mm, r.measured_distance_mm) {
+                    if (e - (m - r.distance_mm)).abs() > 0.011 {
+                        mismatches.push(format!(
+                            "{at}: error_mm {e} but measured − real is {:.2}",
+                            m - r.distance_mm
+                        ));
+                    }
+                }
+            }
         }
     }
     let mut by_pose: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
@@ -1347,8 +1361,16 @@ mod engine_tests {
             "{}",
             el.answer
         );
-        // Table 5.1's error at 560 mm is printed 15.58 where measured − real is 15.50.
+        // Table 5.1's error at 560 mm is printed 15.58 where measured − real is 15.50; every
+        // other published error column is true − measured (or measured − real).
         assert!(a.answers.iter().any(|q| q.quantity == Quantity::DistanceMm));
+        assert_eq!(
+            x.published_error_mismatches.len(),
+            1,
+            "{:?}",
+            x.published_error_mismatches
+        );
+        assert!(x.published_error_mismatches[0].contains("capra_sphere_distance row 1"));
     }
 
     #[test]

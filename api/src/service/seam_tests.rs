@@ -432,16 +432,12 @@ fn published_tables_are_admitted_analysed_and_served() {
             "{}",
             rej.message
         );
-        let rej = super::jobs::admit_local(
-            &store,
-            &reg,
-            &data,
-            &measured.join("dtu_camera_alignment.csv"),
-            None,
-        )
-        .await
-        .unwrap()
-        .expect_err("unknown table");
+        let unknown = dir.path().join("unknown_table.csv");
+        std::fs::write(&unknown, "lap,split_s\n1,62.5\n2,61.9\n").unwrap();
+        let rej = super::jobs::admit_local(&store, &reg, &data, &unknown, None)
+            .await
+            .unwrap()
+            .expect_err("unknown table");
         assert!(
             rej.message.contains("not a table fieldcal analyses"),
             "{}",
