@@ -49,6 +49,18 @@ pub fn summary(v: &[f64]) -> Summary {
 }
 
 /// The median of `v` (reordered in place); NaN when empty.
+/// Robust sd of the finite values (1.4826 × the median absolute deviation about the median),
+/// at least `floor`; `None` with fewer than 3 finite values.
+pub fn robust_sd(values: impl Iterator<Item = f64>, floor: f64) -> Option<f64> {
+    let mut r: Vec<f64> = values.filter(|v| v.is_finite()).collect();
+    if r.len() < 3 {
+        return None;
+    }
+    let med = median(&mut r);
+    let mut dev: Vec<f64> = r.iter().map(|v| (v - med).abs()).collect();
+    Some((1.4826 * median(&mut dev)).max(floor))
+}
+
 pub fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;

@@ -159,17 +159,10 @@ impl MarkerProblem {
         let mut pred = vec![0.0; self.y.len()];
         self.predict(&[], &[], &mut pred);
         for kind in 0..3 {
-            let mut r: Vec<f64> = (kind..self.y.len())
-                .step_by(3)
-                .map(|i| self.y[i] - pred[i])
-                .filter(|v| v.is_finite())
-                .collect();
-            if r.len() < 3 {
+            let residuals = (kind..self.y.len()).step_by(3).map(|i| self.y[i] - pred[i]);
+            let Some(sd) = crate::stats::robust_sd(residuals, 1e-3) else {
                 continue;
-            }
-            let med = crate::stats::median(&mut r);
-            let mut dev: Vec<f64> = r.iter().map(|v| (v - med).abs()).collect();
-            let sd = (1.4826 * crate::stats::median(&mut dev)).max(1e-3);
+            };
             for i in (kind..self.y.len()).step_by(3) {
                 self.w[i] /= sd * sd;
             }

@@ -403,17 +403,10 @@ impl TableProblem {
         self.predict(&[], &[], &mut pred);
         for q in Quantity::ALL {
             let idx: Vec<usize> = (0..self.y.len()).filter(|&i| self.obs[i].1 == q).collect();
-            let mut r: Vec<f64> = idx
-                .iter()
-                .map(|&i| self.y[i] - pred[i])
-                .filter(|v| v.is_finite())
-                .collect();
-            if r.len() < 3 {
+            let Some(sd) = crate::stats::robust_sd(idx.iter().map(|&i| self.y[i] - pred[i]), 1e-3)
+            else {
                 continue;
-            }
-            let med = crate::stats::median(&mut r);
-            let mut dev: Vec<f64> = r.iter().map(|v| (v - med).abs()).collect();
-            let sd = (1.4826 * crate::stats::median(&mut dev)).max(1e-3);
+            };
             for i in idx {
                 self.w[i] = 1.0 / (sd * sd);
             }

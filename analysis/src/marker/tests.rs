@@ -34,6 +34,21 @@ fn scenario(
     sc
 }
 
+/// Set one key of a scenario's `[marker]` section.
+fn set(sc: &mut Scenario, key: &str, v: toml::Value) {
+    if let Some(toml::Value::Table(t)) = sc.sections.get_mut("marker") {
+        t.insert(key.into(), v);
+    }
+}
+
+/// One aim: the marker at the image centre.
+fn centre_aim() -> toml::Value {
+    toml::Value::Array(vec![toml::Value::Array(vec![
+        toml::Value::Float(0.0),
+        toml::Value::Float(0.0),
+    ])])
+}
+
 fn run(sc: &Scenario) -> (MarkerAnalysis, MarkerData, TempRecording) {
     let rec = simulate_to_temp(&Registry::builtin(), sc).unwrap();
     let (a, d) = analyze(std::slice::from_ref(&rec.0), &Criteria::default()).unwrap();
@@ -249,15 +264,7 @@ fn bad_images_are_counted_skips_never_a_panic() {
     // size, image 3 a grey frame without the marker; a second copy has no camera_info at all.
     let sc = scenario(5, &[], &[400.0, 700.0, 1000.0], &[0.0], 2);
     let mut sc = sc;
-    if let Some(toml::Value::Table(t)) = sc.sections.get_mut("marker") {
-        t.insert(
-            "aims_deg".into(),
-            toml::Value::Array(vec![toml::Value::Array(vec![
-                toml::Value::Float(0.0),
-                toml::Value::Float(0.0),
-            ])]),
-        );
-    }
+    set(&mut sc, "aims_deg", centre_aim());
     let items = Registry::builtin().simulate(&sc).unwrap();
     let grey = fieldcal_vision::encode_png_rgb(1280, 720, &vec![128u8; 1280 * 720 * 3]).unwrap();
     let small = fieldcal_vision::encode_png_rgb(64, 48, &vec![128u8; 64 * 48 * 3]).unwrap();
@@ -376,12 +383,11 @@ fn a_dark_lighting_level_costs_the_seeds_thresholds_detections_not_geometry() {
     // spheres in the dark; the improved pipeline's colour blobs keep at least as many, and a
     // sphere found in the dark is measured as well as in the light; per-level bins.
     let mut sc = scenario(21, &[], &[400.0], &[0.0], 2);
-    if let Some(toml::Value::Table(t)) = sc.sections.get_mut("marker") {
-        t.insert(
-            "lighting".into(),
-            toml::Value::Array(vec![toml::Value::Float(0.3), toml::Value::Float(1.0)]),
-        );
-    }
+    set(
+        &mut sc,
+        "lighting",
+        toml::Value::Array(vec![toml::Value::Float(0.3), toml::Value::Float(1.0)]),
+    );
     let (a, _, _) = run(&sc);
     let bin = |p: &str, l: f64| {
         a.bins
@@ -420,17 +426,9 @@ fn one_pose_with_a_poor_rig_names_the_yaw_offset_or_explains_why_not_and_nothing
             &[0.0],
             2,
         );
-        if let Some(toml::Value::Table(t)) = sc.sections.get_mut("marker") {
-            t.insert(
-                "aims_deg".into(),
-                toml::Value::Array(vec![toml::Value::Array(vec![
-                    toml::Value::Float(0.0),
-                    toml::Value::Float(0.0),
-                ])]),
-            );
-            t.insert("reference_noise_mm".into(), toml::Value::Float(5.0));
-            t.insert("reference_noise_deg".into(), toml::Value::Float(2.0));
-        }
+        set(&mut sc, "aims_deg", centre_aim());
+        set(&mut sc, "reference_noise_mm", toml::Value::Float(5.0));
+        set(&mut sc, "reference_noise_deg", toml::Value::Float(2.0));
         let (a, _, _) = run(&sc);
         let h = &a.header;
         let wrong: Vec<&str> = h
