@@ -348,6 +348,34 @@ mod tests {
     }
 
     #[test]
+    fn an_aligned_camera_is_not_called_misaligned() {
+        // The null case: no yaw, no offset, 1 px spot noise. The aligned hypothesis passes
+        // its χ² test (2 dof, 95 %) and both intervals hold 0, each in ≥ 34 of 40 seeds.
+        let mut rng = ChaCha8Rng::seed_from_u64(0xA1);
+        let (mut passed, mut zero) = (0, (0, 0));
+        for _ in 0..40 {
+            let a = analyze(
+                &table(&simulate_table(0.0, 0.0, 0.18, 1.0, &mut rng)),
+                FOCAL_PX,
+                1.0,
+            )
+            .unwrap();
+            passed += usize::from(a.hypotheses[0].chi2 < 5.99);
+            let h = a
+                .hypotheses
+                .iter()
+                .find(|h| h.name == "yaw and lateral offset")
+                .unwrap();
+            zero.0 += usize::from(!h.yaw_deg.unwrap().excludes_zero());
+            zero.1 += usize::from(!h.lateral_left_mm.unwrap().excludes_zero());
+        }
+        assert!(
+            passed >= 34 && zero.0 >= 34 && zero.1 >= 34,
+            "{passed} {zero:?} of 40"
+        );
+    }
+
+    #[test]
     fn the_ratio_test_sees_a_yaw_and_not_a_lateral_offset() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let lateral = analyze(
