@@ -393,7 +393,8 @@ pub fn unit_of(key: &str) -> &'static str {
         .map_or("", |(_, u)| u)
 }
 
-/// The one constant rule: every finding parameter is `DOMAIN.EFFECT.KEY` (valid for what the
+/// The one constant rule: every finding parameter is `DOMAIN.EFFECT.KEY` (an effect of the
+/// shared camera catalogue is `camera.*` whichever domain saw it; valid for what the
 /// head's constant of that name says, else for the kind and number of inputs), status
 /// `finding`; every other scalar constant the head declares (`{"value", "ci95", "valid_for",
 /// "status", "evidence"}`) is served as it is, status `hypothesis` unless it says `finding`.
@@ -401,7 +402,12 @@ pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec
     let mut out: Vec<Constant> = Vec::new();
     for f in &header.findings {
         for (key, value) in &f.parameters {
-            let name = format!("{domain}.{}.{key}", f.effect);
+            // An effect of the shared camera catalogue is the camera's, whichever domain saw it.
+            let owner = match crate::sim::effects::spec(&f.effect) {
+                Some(s) if s.domain == crate::sim::effects::CAMERA => s.domain,
+                _ => domain,
+            };
+            let name = format!("{owner}.{}.{key}", f.effect);
             let ci95 = f.ci95.get(key).copied().unwrap_or([f64::NAN, f64::NAN]);
             let declared = header
                 .constants
@@ -553,9 +559,16 @@ impl Registry {
             .find(|s| (s.recognise)(t))
     }
 
-    /// Every effect of every domain.
+    /// Every effect of every domain, once (domains that see through a camera share the
+    /// camera catalogue).
     pub fn effects(&self) -> Vec<&'static EffectSpec> {
-        self.domains().flat_map(|d| d.effects()).collect()
+        let mut out: Vec<&'static EffectSpec> = Vec::new();
+        for e in self.domains().flat_map(|d| d.effects()) {
+            if !out.iter().any(|o| o.name == e.name) {
+                out.push(e);
+            }
+        }
+        out
     }
 
     /// Parse `name:key=value,...` against the registry's catalogue.
@@ -572,7 +585,12 @@ impl Registry {
             .map(|e| self.parse_effect(e))
             .collect::<Result<Vec<Effect>>>()?;
         let set = EffectSet::new(effects)?;
-        if let Some(e) = set.effects.iter().find(|e| e.domain() != domain.name()) {
+        let listed = domain.effects();
+        if let Some(e) = set
+            .effects
+            .iter()
+            .find(|e| !listed.iter().any(|s| s.name == e.name()))
+        {
             return Err(AnalysisError::Effect {
                 effect: e.name().into(),
                 reason: format!("does not apply to {} trials", sc.kind),
@@ -1092,7 +1110,13 @@ mod tests {
                 d.name()
             );
             for e in d.effects() {
-                assert_eq!(e.domain, d.name(), "{} is listed by {}", e.name, d.name());
+                // Its own effects, or the shared camera catalogue's.
+                assert!(
+                    e.domain == d.name() || e.domain == crate::sim::effects::CAMERA,
+                    "{} is listed by {}",
+                    e.name,
+                    d.name()
+                );
             }
         }
         let help = reg.help();
@@ -1128,6 +1152,7 @@ mod tests {
             findings: vec![
                 finding("mount_yaw", "yaw_deg", 0.4),
                 finding("gyro_bias", "bias_deg_per_s", 0.01),
+                finding("focal_error", "scale_pct", -1.0),
             ],
             confounded: vec![],
             constants: BTreeMap::new(),
@@ -1155,11 +1180,12 @@ mod tests {
             [
                 "d.mount_yaw.yaw_deg",
                 "d.gyro_bias.bias_deg_per_s",
+                "camera.focal_error.scale_pct",
                 "d.extra.heading_bias_deg"
             ]
         );
         assert_eq!(
-            (c[0].unit.as_str(), c[1].unit.as_str(), c[2].unit.as_str()),
+            (c[0].unit.as_str(), c[1].unit.as_str(), c[3].unit.as_str()),
             ("deg", "deg/s", "deg")
         );
         assert_eq!(
@@ -1167,6 +1193,6 @@ mod tests {
             serde_json::json!({ "kind": "k", "recordings": 2 })
         );
         assert_eq!(c[1].valid_for, serde_json::json!({ "runs": 3 }));
-        assert_eq!(c[2].ci95, [1.0, 2.0]);
+        assert_eq!(c[3].ci95, [1.0, 2.0]);
     }
 }

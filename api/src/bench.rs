@@ -24,7 +24,8 @@ pub enum BenchWhat {
         json: bool,
     },
     /// Analysis throughput, one core and all cores: laser (scans/s, with and without
-    /// decoding) and the camera marker (images/s decode + detect + pose, each pipeline alone).
+    /// decoding), the camera marker (images/s decode + detect + pose, each pipeline alone) and
+    /// the chessboard start pose (images/s decode + corners + poses).
     Analyze {
         #[arg(long)]
         json: bool,
@@ -179,17 +180,26 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
         }));
     }
     let camera = bench_camera(&dir)?;
+    let boards = bench_chessboard(&dir)?;
     std::fs::remove_dir_all(&dir).ok();
     if json {
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({"laser": rows, "camera": camera}))?
+            serde_json::to_string_pretty(
+                &serde_json::json!({"laser": rows, "camera": camera, "chessboard": boards})
+            )?
         );
     } else {
         for r in &camera {
             println!(
                 "camera marker, {} thread(s), {} images 1280x720 JPEG: decode + detect + pose, seed pipeline {:.1} images/s, improved {:.1} images/s, both {:.1} images/s",
                 r["threads"], r["images"], r["seed_images_per_s"].as_f64().unwrap_or(0.0), r["improved_images_per_s"].as_f64().unwrap_or(0.0), r["both_images_per_s"].as_f64().unwrap_or(0.0)
+            );
+        }
+        for r in &boards {
+            println!(
+                "chessboard start pose, {} thread(s) (OpenCV's own loops on as many), {} images 1024x768 JPEG with two boards: decode + corners + EPnP/LM + IPPE + covariance {:.1} images/s (goal 15 on one core)",
+                r["threads"], r["images"], r["images_per_s"].as_f64().unwrap_or(0.0)
             );
         }
         for r in &rows {
@@ -249,6 +259,49 @@ fn bench_camera(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
 
 #[cfg(not(feature = "vision"))]
 fn bench_camera(_dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
+    Ok(Vec::new())
+}
+
+/// Chessboard images/s: the demo start-pose design without effects, on one thread (OpenCV
+/// limited to one too) and on all (decode, both boards' corners, the poses; no engine).
+#[cfg(feature = "vision")]
+fn bench_chessboard(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
+    use fieldcal_analysis::vision_pose::{estimate, extract, set_opencv_threads, TRIAL_KIND};
+    let path = dir.join("vision_pose.mcap");
+    let mut sc = fieldcal_analysis::sim::Scenario::from_file(std::path::Path::new(
+        "datasets/scenarios/demo_vision_pose.toml",
+    ))?;
+    sc.effects.clear();
+    fieldcal_ingest::write::write_items(
+        &path,
+        fieldcal_analysis::sim::simulate(&sc)?,
+        &Default::default(),
+    )?;
+    let trial = extract::load(
+        &fieldcal_ingest::recording::Recording::file(&path),
+        TRIAL_KIND,
+    )?;
+    let n = trial.images.len();
+    let trials = [trial];
+    let mut rows = Vec::new();
+    for threads in [1, rayon::current_num_threads()] {
+        set_opencv_threads(threads as i32)?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
+        let rate = pool.install(|| {
+            let t = Instant::now();
+            std::hint::black_box(estimate::analyse(&trials));
+            n as f64 / t.elapsed().as_secs_f64()
+        });
+        rows.push(serde_json::json!({ "threads": threads, "images": n, "images_per_s": rate }));
+    }
+    set_opencv_threads(-1)?;
+    Ok(rows)
+}
+
+#[cfg(not(feature = "vision"))]
+fn bench_chessboard(_dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
     Ok(Vec::new())
 }
 

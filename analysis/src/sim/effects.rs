@@ -15,8 +15,13 @@ pub const LASER: &str = "laser";
 pub const ODOMETRY: &str = "odometry";
 /// The initial-pose domain (estimator heading biases in the published tables).
 pub const INITIAL_POSE: &str = "initial_pose";
-/// The camera domains (the two-sphere marker; constants `camera.*`).
+/// The camera catalogue (intrinsics and the optical axis: constants `camera.*`), shared by
+/// every domain that sees through a camera (the two-sphere marker, the chessboard pose).
 pub const CAMERA: &str = "camera";
+/// The chessboard pose domain's own terms (the camera's place on the robot, the boards'
+/// places in the world, the corner detector; constants `vision_pose.*`).
+/// The domain is named after its trial kind.
+pub const VISION_POSE: &str = crate::vision_pose::extract::KIND;
 
 /// How the engine fits one parameter: where it starts, its step scale, and its physical
 /// bounds (a fit that needs more is not that effect).
@@ -71,6 +76,26 @@ pub struct Terms {
     pub odometry: OdometryEffects,
     pub initial_pose: PoseBiases,
     pub camera: super::marker::CameraEffects,
+    pub vision_pose: MountEffects,
+}
+
+/// The chessboard scene's terms (zero = off): the camera's position on the robot off its
+/// nominal mount, one board's true pose off its tape-measured one, extra corner scatter.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MountEffects {
+    /// The camera sits this far to the robot's left of its nominal mount (base_link +y).
+    pub lateral_m: f64,
+    /// … and this far above it (base_link +z).
+    pub height_m: f64,
+    /// Which board of the environment's `landmarks` is off (index).
+    pub board: usize,
+    /// That board's true centre off the recorded one, in `map` (m) …
+    pub board_dx_m: f64,
+    pub board_dy_m: f64,
+    /// … and turned about the vertical through its centre (rad).
+    pub board_dyaw_rad: f64,
+    /// Each inner corner printed off its place by this SD, in pixels at its distance.
+    pub corner_noise_px: f64,
 }
 
 /// Heading biases of the two initial-pose estimators, as a difference and a common part
@@ -101,6 +126,7 @@ impl Default for Terms {
             odometry: OdometryEffects::default(),
             initial_pose: PoseBiases::default(),
             camera: Default::default(),
+            vision_pose: Default::default(),
         }
     }
 }
@@ -507,7 +533,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
             t.camera.principal_dx_px = p[0];
             t.camera.principal_dy_px = p[1];
         },
-        cause: |v| format!("The optical centre sits ({:.1}, {:.1}) px from the calibrated one: directions to the marker are off by a fixed angle near the image centre, and differently towards the edges.", v("dx_px"), v("dy_px")),
+        cause: |v| format!("The optical centre sits ({:.1}, {:.1}) px from the calibrated one: directions are off by a fixed angle near the image centre, and differently towards the edges.", v("dx_px"), v("dy_px")),
         geometric: true,
         nests_in: &[],
         separate: &[
@@ -536,7 +562,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
         params: &[sym("yaw_deg", "deg", 20.0, 2.0)],
         summary: "true optical axis yawed right by yaw_deg about the camera y axis",
         apply: |t, p| t.camera.yaw_rad = p[0].to_radians(),
-        cause: |v| format!("The camera is turned {:.2}° to the {} of its nominal mounting: every bearing to the marker is off by that angle.", v("yaw_deg").abs(), if v("yaw_deg") >= 0.0 { "right" } else { "left" }),
+        cause: |v| format!("The camera is turned {:.2}° to the {} of its nominal mounting: every bearing to what it sees (marker, board corners) is off by that angle.", v("yaw_deg").abs(), if v("yaw_deg") >= 0.0 { "right" } else { "left" }),
         geometric: true,
         nests_in: &[],
         separate: &[],
@@ -568,6 +594,81 @@ pub const CATALOGUE: &[EffectSpec] = &[
         separate: &[],
         separate_any: None,
         unobservable: Some("geometry: brightness changes which images detect, not where the spheres are"),
+    },
+    EffectSpec {
+        name: "camera_lateral_offset",
+        domain: VISION_POSE,
+        params: &[sym("dy_m", "m", 0.5, 0.02)],
+        summary: "true camera position = nominal mount + dy_m along base_link +y (left)",
+        apply: |t, p| t.vision_pose.lateral_m = p[0],
+        cause: |v| format!("The camera sits {:.0} mm to the robot's {} of where the mount drawing puts it: every position the robot computes from the boards is off sideways by that much, and bearings to near boards turn more than to far ones.", v("dy_m").abs() * 1e3, if v("dy_m") >= 0.0 { "left" } else { "right" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[
+            ("camera_yaw_offset", "starts at clearly different distances from the boards: a lateral offset shifts the image by f·dy/distance, a yaw by a constant"),
+            ("board_pose_error", "boards at other places (or one board seen from both sides): a lateral camera offset moves both boards alike"),
+        ],
+        separate_any: None,
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "camera_height_offset",
+        domain: VISION_POSE,
+        params: &[sym("dz_m", "m", 0.5, 0.02)],
+        summary: "true camera position = nominal mount + dz_m along base_link +z (up)",
+        apply: |t, p| t.vision_pose.height_m = p[0],
+        cause: |v| format!("The camera sits {:.0} mm {} its nominal mount: the boards appear {} in the image, more so when they are near.", v("dz_m").abs() * 1e3, if v("dz_m") >= 0.0 { "above" } else { "below" }, if v("dz_m") >= 0.0 { "lower" } else { "higher" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("starts at clearly different distances from the boards (a height offset shifts the image by f·dz/distance, a tilt by a constant)"),
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "board_pose_error",
+        domain: VISION_POSE,
+        params: &[
+            Param {
+                key: "board",
+                unit: "",
+                fit: Fit::Bounded { initial: 1.0, scale: 1.0, lo: 0.0, hi: 1.0 },
+                positive: false,
+            },
+            sym("dx_m", "m", 0.3, 0.01),
+            sym("dy_m", "m", 0.3, 0.01),
+            sym("dyaw_deg", "deg", 30.0, 1.0),
+        ],
+        summary: "board `board` (index in `landmarks`) truly sits (dx_m, dy_m) off its recorded centre in map, turned dyaw_deg about the vertical",
+        apply: |t, p| {
+            t.vision_pose.board = p[0].round().max(0.0) as usize;
+            t.vision_pose.board_dx_m = p[1];
+            t.vision_pose.board_dy_m = p[2];
+            t.vision_pose.board_dyaw_rad = p[3].to_radians();
+        },
+        cause: |v| format!("The {} board is not where the tape measure put it: ({:+.0}, {:+.0}) mm in the map and turned {:+.1}°: a pose computed from both boards is pulled towards a compromise between them.", if v("board") >= 0.5 { "second" } else { "first" }, v("dx_m") * 1e3, v("dy_m") * 1e3, v("dyaw_deg")),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("a pose from each board alone (per-board IPPE): a board that is off disagrees with the other"),
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "corner_noise",
+        domain: VISION_POSE,
+        params: &[Param {
+            key: "sigma_px",
+            unit: "px",
+            fit: Fit::Bounded { initial: 0.0, scale: 0.1, lo: 0.0, hi: 5.0 },
+            positive: false,
+        }],
+        summary: "each inner corner of each image lands off its place by N(0, sigma_px) in each axis (print, flatness, detector)",
+        apply: |t, p| t.vision_pose.corner_noise_px = p[0].abs(),
+        cause: |v| format!("Corners scatter by {:.2} px about where the geometry puts them (print quality, board flatness or the detector): a random error per image, which averaging images removes.", v("sigma_px")),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: Some("the mean model: a scatter moves no corner on average; it is read from the residuals' scatter within images"),
     },
 ];
 
@@ -877,6 +978,7 @@ pub struct EffectSet {
     pub laser: LaserEffects,
     pub odometry: OdometryEffects,
     pub camera: super::marker::CameraEffects,
+    pub vision_pose: MountEffects,
 }
 
 impl EffectSet {
@@ -898,6 +1000,7 @@ impl EffectSet {
             laser,
             odometry: odo,
             camera,
+            vision_pose,
             ..
         } = t;
         Ok(EffectSet {
@@ -905,6 +1008,7 @@ impl EffectSet {
             laser,
             odometry: odo,
             camera,
+            vision_pose,
         })
     }
 }
@@ -988,8 +1092,8 @@ mod tests {
                 .chain(s.nests_in.iter().map(|o| (o, &"")))
             {
                 assert!(
-                    spec(other).is_some_and(|o| o.domain == s.domain),
-                    "{} names {other}, not of its domain",
+                    spec(other).is_some_and(|o| o.domain == s.domain || o.domain == CAMERA),
+                    "{} names {other}, not of its domain (or the shared camera catalogue)",
                     s.name
                 );
             }

@@ -282,6 +282,12 @@ impl RayCache {
             .collect();
         RayCache { camera, rays }
     }
+
+    /// The unit ray of pixel (u, v) in the camera frame.
+    pub fn ray_at(&self, u: usize, v: usize) -> Vector3<f64> {
+        let r = self.rays[v * self.camera.width_px as usize + u];
+        Vector3::new(r[0] as f64, r[1] as f64, r[2] as f64)
+    }
 }
 
 struct Ball {
@@ -313,7 +319,7 @@ fn hit(balls: &[Ball], dir: &Vector3<f64>) -> Option<(f64, usize)> {
 
 /// A smooth matte texture in [0, 1]: hashed lattice values at 2 cm and 5 mm, smoothstep-
 /// interpolated (deterministic, no state, a few integer operations per sample).
-fn value_noise(x: f64, y: f64) -> f64 {
+pub(crate) fn texture(x: f64, y: f64) -> f64 {
     fn lattice(ix: i64, iy: i64) -> f64 {
         let mut h = (ix as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
             ^ (iy as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
@@ -404,12 +410,12 @@ pub fn render(cache: &RayCache, cfg: &MarkerConfig, scene: &Scene, fx: &CameraEf
                     return [0.1, 0.3, 0.8];
                 }
             }
-            let v = 0.78 + 0.08 * (value_noise(p.y, p.z) - 0.5);
+            let v = 0.78 + 0.08 * (texture(p.y, p.z) - 0.5);
             return [v, v, v * 0.97];
         }
         if t_floor.is_finite() {
             let p = o + d * t_floor;
-            let v = 0.45 + 0.15 * (value_noise(p.x, p.y) - 0.5);
+            let v = 0.45 + 0.15 * (texture(p.x, p.y) - 0.5);
             return [v, v * 0.95, v * 0.9];
         }
         [0.6, 0.6, 0.62]
@@ -494,13 +500,14 @@ pub fn finish(
     img: &mut [f32],
     w: usize,
     h: usize,
-    cfg: &MarkerConfig,
+    blur_px: f64,
+    noise_dn: f64,
     rng: &mut ChaCha8Rng,
 ) -> Vec<u8> {
-    if cfg.blur_px > 0.0 {
-        let rad = (cfg.blur_px * 3.0).ceil() as i64;
+    if blur_px > 0.0 {
+        let rad = (blur_px * 3.0).ceil() as i64;
         let k: Vec<f32> = (-rad..=rad)
-            .map(|i| (-(i * i) as f64 / (2.0 * cfg.blur_px * cfg.blur_px)).exp() as f32)
+            .map(|i| (-(i * i) as f64 / (2.0 * blur_px * blur_px)).exp() as f32)
             .collect();
         let sum: f32 = k.iter().sum();
         let k: Vec<f32> = k.iter().map(|v| v / sum).collect();
@@ -511,7 +518,7 @@ pub fn finish(
     }
     // Noise from one seeded stream per image (a row seed each, so rows run in parallel).
     let seed: u64 = rng.gen();
-    let sd = cfg.noise_dn;
+    let sd = noise_dn;
     let mut out = vec![0u8; img.len()];
     out.par_chunks_mut(w * 3).enumerate().for_each(|(y, row)| {
         use rand::SeedableRng;
@@ -526,10 +533,10 @@ pub fn finish(
     out
 }
 
-/// Encode packed RGB rows as the configured format.
-pub fn encode(rgb: &[u8], w: u32, h: u32, cfg: &MarkerConfig) -> Vec<u8> {
+/// Encode packed RGB rows as `png` or (anything else) JPEG of `jpeg_quality`.
+pub fn encode(rgb: &[u8], w: u32, h: u32, format: &str, jpeg_quality: u8) -> Vec<u8> {
     let mut buf = Vec::new();
-    if cfg.format == "png" {
+    if format == "png" {
         let mut enc = png::Encoder::new(&mut buf, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
@@ -539,7 +546,7 @@ pub fn encode(rgb: &[u8], w: u32, h: u32, cfg: &MarkerConfig) -> Vec<u8> {
         wr.write_image_data(rgb).expect("png data");
         drop(wr);
     } else {
-        let enc = jpeg_encoder::Encoder::new(&mut buf, cfg.jpeg_quality);
+        let enc = jpeg_encoder::Encoder::new(&mut buf, jpeg_quality);
         enc.encode(rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
             .expect("jpeg of a valid RGB buffer");
     }
@@ -649,8 +656,15 @@ pub fn simulate(
         let mut ts = t + NS / 5;
         for _ in 0..cfg.repeats {
             let mut img = render(&cache, cfg, &scene, fx);
-            let rgb = finish(&mut img, w as usize, h as usize, cfg, rng);
-            let data = encode(&rgb, w, h, cfg);
+            let rgb = finish(
+                &mut img,
+                w as usize,
+                h as usize,
+                cfg.blur_px,
+                cfg.noise_dn,
+                rng,
+            );
+            let data = encode(&rgb, w, h, &cfg.format, cfg.jpeg_quality);
             let mut info = nominal.to_info("camera_optical_frame");
             info.header.stamp = fieldcal_ingest::msgs::Time::from_ns(ts);
             out(message(topics::CAMERA_INFO, ts, &info));

@@ -6,6 +6,7 @@
 //! order, which `fieldcal simulate` writes to MCAP and `fieldcal record --source sim:` paces
 //! in real time.
 
+pub mod chessboard;
 pub mod effects;
 pub mod laser;
 pub mod marker;

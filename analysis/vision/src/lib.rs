@@ -5,6 +5,10 @@
 //! image as recorded (distorted) unless a name says otherwise; the geometry and statistics
 //! live in `fieldcal-analysis` (nalgebra), testable without OpenCV.
 
+pub mod chessboard;
+
+pub use chessboard::{find_chessboards, project, solve_ippe, solve_pnp, PnpSolution};
+
 use opencv::core::{self, Mat, Point, Scalar, Size, Vector};
 use opencv::prelude::*;
 use opencv::{calib3d, imgcodecs, imgproc};
@@ -23,6 +27,10 @@ pub enum VisionError {
         expected_width: u32,
         expected_height: u32,
     },
+    /// Unusable geometric input: point sets of different lengths, too few points, a
+    /// non-finite value, a chessboard pattern too small, or points a solver finds degenerate.
+    #[error("points: {reason}")]
+    Points { reason: String },
     #[error("OpenCV: {0}")]
     OpenCv(#[from] opencv::Error),
 }
@@ -343,6 +351,12 @@ impl SeedDetector {
         }
         Ok(out)
     }
+}
+
+/// The number of threads OpenCV's own parallel loops may use (benchmarks on one core).
+pub fn set_threads(n: i32) -> Result<()> {
+    core::set_num_threads(n)?;
+    Ok(())
 }
 
 /// Encode packed RGB rows as PNG through OpenCV (tests of the decoder's inputs).

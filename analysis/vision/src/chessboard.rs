@@ -1,0 +1,1729 @@
+//! Chessboard corners and planar/general PnP at the OpenCV edge.
+//!
+//! [`find_chessboards`] finds several boards of the same pattern in one image (the seed's
+//! approach: detect one, paint it out in mid-grey, detect again) and returns their inner
+//! corners in one canonical order. [`solve_pnp`], [`solve_ippe`] and [`project`] wrap
+//! calib3d's pose solvers and projection for plain arrays. Pixel coordinates are those of the
+//! image as given (pixel centres at integer coordinates, OpenCV's convention); a camera
+//! matrix is row-major `[fx, 0, cx, 0, fy, cy, 0, 0, 1]`, distortion is plumb_bob
+//! `[k1, k2, p1, p2, k3]`; a pose maps object points into the camera frame as
+//! `x_cam = R(rvec)·X + tvec` (Rodrigues vector, OpenCV's convention).
+
+use opencv::core::{
+    self, Mat, Point, Point2d, Point2f, Point3d, Scalar, Size, TermCriteria, Vec3d, Vector,
+};
+use opencv::prelude::*;
+use opencv::{calib3d, imgproc};
+
+use crate::{Frame, Result, VisionError};
+
+/// How one board is searched for and refined (the tests compare variants).
+#[derive(Debug, Clone, Copy)]
+struct Strategy {
+    /// `findChessboardCornersSB` flags of the search over the whole (painted-out) image.
+    search_flags: i32,
+    /// How many coarser levels of an image pyramid (each half the size of the one below, of
+    /// 2×2 pixel means) are searched first, coarsest first; a finer level only once the
+    /// coarser finds nothing, the full-size image last. The corners are refined at full size
+    /// wherever they are found.
+    coarse_levels: usize,
+    /// `findChessboardCornersSB` flags of the searches of the coarser levels.
+    coarse_flags: i32,
+    /// What refines the corners the search found.
+    refine: Refine,
+    /// Try the classic `findChessboardCorners` (with `cornerSubPix`) when SB finds nothing at
+    /// full size.
+    classic_fallback: bool,
+}
+
+#[derive(Debug, Clone, Copy)]
+#[cfg_attr(not(test), allow(dead_code))]
+enum Refine {
+    /// Keep the search's corners.
+    None,
+    /// SB once more, with these flags, on a crop around the board found.
+    SbCrop(i32),
+    /// `cornerSubPix` on the grayscale image.
+    SubPix,
+    /// `cornerSubPix`, then the point-symmetry fit of [`refine_symmetric`].
+    Symmetric,
+}
+
+/// The chosen strategy, from the comparison test of this module (8 synthetic 1024×768
+/// two-board scenes: plain, dim, low-contrast, small, tiny, steep, blurred; a blank and a
+/// cluttered image; times on one thread).
+///
+/// Search. SB over the whole 1024×768 image costs 80–100 ms per board (NORMALIZE_IMAGE |
+/// EXHAUSTIVE); over the half-size copy 15–25 ms, and it finds every board of the scenes
+/// (squares down to 10–11 px at full size; SB at full size finds them down to 6 px, hence
+/// the full-size search once the half-size one finds nothing). NORMALIZE_IMAGE gives
+/// exposure independence; EXHAUSTIVE changed no result and costs mostly on searches that
+/// find nothing in clutter; it is kept for the harder real images it is made for.
+///
+/// Refinement at full size, worst corner error over the scenes (plain 40 px boards):
+/// - SB with ACCURACY on a crop of each board: 0.33 px (0.04), and 30–95 ms per board —
+///   more than the search; on small (22 px) squares under a strong perspective it is off by
+///   up to 0.33 px (RMS 0.11).
+/// - `cornerSubPix`: 0.20 px (0.08), under 1 ms per board.
+/// - `cornerSubPix` then the point-symmetry fit: 0.08 px (0.013), 1–3 ms per board.
+const STRATEGY: Strategy = Strategy {
+    search_flags: calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_EXHAUSTIVE,
+    coarse_levels: 2,
+    coarse_flags: calib3d::CALIB_CB_NORMALIZE_IMAGE,
+    refine: Refine::Symmetric,
+    classic_fallback: true,
+};
+
+/// Flags of the classic `findChessboardCorners` fallback (FAST_CHECK keeps an image with no
+/// board cheap).
+const CLASSIC_FLAGS: i32 = calib3d::CALIB_CB_ADAPTIVE_THRESH
+    | calib3d::CALIB_CB_NORMALIZE_IMAGE
+    | calib3d::CALIB_CB_FAST_CHECK;
+
+/// How far (in squares) the paint-out of a found board reaches past its outer inner corners:
+/// one square is the board's own edge, the rest covers part of a white margin.
+const MASK_GROW_SQUARES: f64 = 1.5;
+
+/// How far (in squares) the refinement crop reaches past the outer inner corners.
+const CROP_GROW_SQUARES: f64 = 2.0;
+
+/// The grey a found board is painted out with.
+const MASK_GREY: f64 = 128.0;
+
+/// `cornerSubPix`'s search window, half-width as a fraction of a square.
+const SUB_PIX_WINDOW: f64 = 0.3;
+
+/// The point-symmetry fit's window: radius as a fraction of a square, and its bounds (px).
+const SYM_WINDOW: f64 = 0.5;
+const SYM_RADIUS_MIN: f64 = 2.0;
+const SYM_RADIUS_MAX: f64 = 20.0;
+
+/// Standard deviation (px) of the Gaussian blur of the image the point-symmetry fit samples
+/// (it averages the noise and the pixel grid's aliasing; a point-symmetric blur keeps a
+/// corner's symmetry).
+const SYM_SIGMA: f64 = 1.0;
+
+/// Reach of that blur's kernel (OpenCV's for SYM_SIGMA on float images: 9 taps).
+const SYM_BLUR_REACH: f64 = 4.0;
+
+/// Gauss–Newton iterations of the point-symmetry fit, and the step (px) that ends them.
+const SYM_ITERATIONS: usize = 20;
+const SYM_CONVERGED_PX: f64 = 5e-3;
+
+/// Find up to `max_boards` chessboards of `cols`×`rows` inner corners.
+///
+/// Each board found is painted out (the quadrilateral of its outer inner corners grown by
+/// 1.5 squares, filled with grey 128) before the next search, until `max_boards` are found or
+/// a search finds nothing. The search is `findChessboardCornersSB` with NORMALIZE_IMAGE |
+/// EXHAUSTIVE over a half-size copy of the image (2×2 pixel means); once that finds nothing,
+/// over the full-size image (boards with squares under ~11 px), and then the classic
+/// `findChessboardCorners`. The corners found are refined at full size: `cornerSubPix`
+/// (window ±0.3 square), then a fit of the centre of point symmetry of the image around each
+/// corner (window radius 0.5 square, on the image blurred by σ = 1 px); a corner that fit
+/// does not settle within a quarter square keeps `cornerSubPix`'s place.
+///
+/// Each board's corners come in a canonical order: row-major, `cols` corners per row, the
+/// rows advancing along +x of the image and successive rows along +y, so the first corner is
+/// the top-left one. (The order is well defined for boards turned less than 45° in the image;
+/// beyond that it still is one of the four row-major labelings, chosen by the signs of the x
+/// component of the rows and the y component of the columns.) Boards are sorted by the mean x
+/// of their corners, leftmost first.
+///
+/// A pattern with fewer than 3 inner corners on a side is [`VisionError::Points`]; one too
+/// large for the image (squares under 2 px) finds nothing.
+pub fn find_chessboards(
+    frame: &Frame,
+    cols: i32,
+    rows: i32,
+    max_boards: usize,
+) -> Result<Vec<Vec<[f64; 2]>>> {
+    find_chessboards_with(frame, cols, rows, max_boards, &STRATEGY)
+}
+
+/// The images and buffers of one [`find_chessboards`] call, allocated once.
+#[derive(Default)]
+struct Scratch {
+    /// The grayscale image, found boards painted out.
+    gray: Mat,
+    /// The coarser levels of its pyramid (`coarse[k]` of `2^(k+1)` times fewer pixels on a
+    /// side, [`half_size`]), found boards painted out.
+    coarse: Vec<Mat>,
+    /// The corners OpenCV reads and writes.
+    corners: Vector<Point2f>,
+    /// The point-symmetry fit's.
+    sym: SymScratch,
+}
+
+/// The buffers of [`refine_symmetric`].
+#[derive(Default)]
+struct SymScratch {
+    /// A crop of the grayscale image as floats, and blurred.
+    crop: Mat,
+    blurred: Mat,
+    /// The offsets of the window (one of each pair ±d).
+    offsets: Vec<[f64; 2]>,
+}
+
+/// [`find_chessboards`] with the strategy given.
+fn find_chessboards_with(
+    frame: &Frame,
+    cols: i32,
+    rows: i32,
+    max_boards: usize,
+    strategy: &Strategy,
+) -> Result<Vec<Vec<[f64; 2]>>> {
+    if cols < 3 || rows < 3 {
+        return Err(VisionError::Points {
+            reason: format!("a chessboard needs at least 3x3 inner corners, not {cols}x{rows}"),
+        });
+    }
+    let mut boards: Vec<Vec<[f64; 2]>> = Vec::new();
+    // Squares of 2 px or more along the image's longer side, or no board can be seen.
+    let longest = frame.width().max(frame.height()) as i64;
+    let span = i64::from(cols.max(rows)) + 1;
+    if max_boards == 0 || 2 * span > longest {
+        return Ok(boards);
+    }
+    let (nc, nr) = (cols as usize, rows as usize);
+    let size = Size::new(cols, rows);
+    let mut s = Scratch::default();
+    imgproc::cvt_color(&frame.bgr, &mut s.gray, imgproc::COLOR_BGR2GRAY, 0)?;
+    // The coarser levels in which the pattern can still have squares of 2 px.
+    let mut level = 0;
+    while level < strategy.coarse_levels && (2 * span) << (level + 1) <= longest {
+        let mut next = Mat::default();
+        half_size(s.coarse.last().unwrap_or(&s.gray), &mut next)?;
+        s.coarse.push(next);
+        level += 1;
+    }
+    while boards.len() < max_boards {
+        let Some(board) = detect_one(&mut s, level, size, strategy)? else {
+            if level > 0 {
+                // Nothing more at this level: go on at the next finer one (smaller boards).
+                level -= 1;
+                continue;
+            }
+            break;
+        };
+        // A board found again (its paint-out failed) would repeat forever: stop.
+        let (centre, square) = (centroid(&board), mean_square_px(&board, nc));
+        if boards.iter().any(|b| {
+            let c = centroid(b);
+            (c[0] - centre[0]).hypot(c[1] - centre[1]) < square
+        }) {
+            break;
+        }
+        paint_out(&mut s.gray, &board, nc, nr)?;
+        for (k, image) in s.coarse.iter_mut().enumerate().take(level) {
+            let scaled: Vec<[f64; 2]> = board.iter().map(|p| to_level(*p, k + 1)).collect();
+            paint_out(image, &scaled, nc, nr)?;
+        }
+        boards.push(board);
+    }
+    boards.sort_by(|a, b| mean_x(a).total_cmp(&mean_x(b)));
+    Ok(boards)
+}
+
+/// `gray` (its even part: a last odd row or column is dropped) at half size, each pixel the
+/// mean of 2×2; pixel (i, j) there is centred on (2i + ½, 2j + ½) of `gray`.
+fn half_size(gray: &Mat, half: &mut Mat) -> Result<()> {
+    let (w, h) = (gray.cols() & !1, gray.rows() & !1);
+    let even = Mat::roi(gray, core::Rect::new(0, 0, w, h))?;
+    imgproc::resize(
+        &even,
+        half,
+        Size::new(w / 2, h / 2),
+        0.0,
+        0.0,
+        imgproc::INTER_AREA,
+    )?;
+    Ok(())
+}
+
+/// A point of pyramid level `level` (0 the full size, [`half_size`] from one to the next) in
+/// full-size pixels: pixel `i` there covers full-size pixels `2^level·i ..= 2^level·(i + 1) − 1`.
+fn from_level(p: [f64; 2], level: usize) -> [f64; 2] {
+    let scale = f64::from(1u32 << level);
+    let shift = (scale - 1.0) / 2.0;
+    [scale * p[0] + shift, scale * p[1] + shift]
+}
+
+/// A full-size point in pixels of pyramid level `level` ([`from_level`]).
+fn to_level(p: [f64; 2], level: usize) -> [f64; 2] {
+    let scale = f64::from(1u32 << level);
+    let shift = (scale - 1.0) / 2.0;
+    [(p[0] - shift) / scale, (p[1] - shift) / scale]
+}
+
+fn mean_x(board: &[[f64; 2]]) -> f64 {
+    centroid(board)[0]
+}
+
+fn centroid(board: &[[f64; 2]]) -> [f64; 2] {
+    let n = board.len().max(1) as f64;
+    let (sx, sy) = board
+        .iter()
+        .fold((0.0, 0.0), |(x, y), p| (x + p[0], y + p[1]));
+    [sx / n, sy / n]
+}
+
+/// The corners, if all `n` and finite, in canonical order.
+fn board_of(corners: &Vector<Point2f>, cols: usize, rows: usize) -> Option<Vec<[f64; 2]>> {
+    if corners.len() != cols * rows {
+        return None;
+    }
+    let mut board: Vec<[f64; 2]> = corners
+        .iter()
+        .map(|p| [f64::from(p.x), f64::from(p.y)])
+        .collect();
+    if !board.iter().flatten().all(|v| v.is_finite()) {
+        return None;
+    }
+    canonical_order(&mut board, cols, rows);
+    Some(board)
+}
+
+/// One board (canonical order, full-size pixels), or none: searched in pyramid level `level`
+/// (0 the full-size image, then with the classic fallback); refined at full size.
+fn detect_one(
+    s: &mut Scratch,
+    level: usize,
+    size: Size,
+    strategy: &Strategy,
+) -> Result<Option<Vec<[f64; 2]>>> {
+    let (nc, nr) = (size.width as usize, size.height as usize);
+    s.corners.clear();
+    let (image, flags) = match level.checked_sub(1).and_then(|k| s.coarse.get(k)) {
+        Some(coarse) => (coarse, strategy.coarse_flags),
+        None => (&s.gray, strategy.search_flags),
+    };
+    if calib3d::find_chessboard_corners_sb(image, size, &mut s.corners, flags)? {
+        let Some(mut board) = board_of(&s.corners, nc, nr) else {
+            return Ok(None);
+        };
+        board.iter_mut().for_each(|p| *p = from_level(*p, level));
+        let board = match strategy.refine {
+            Refine::None => board,
+            Refine::SubPix => sub_pix(&s.gray, board, nc, &mut s.corners)?,
+            Refine::Symmetric => {
+                let mut board = sub_pix(&s.gray, board, nc, &mut s.corners)?;
+                refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
+                board
+            }
+            Refine::SbCrop(flags) => {
+                match sb_on_crop(&s.gray, &board, size, flags, &mut s.corners)? {
+                    Some(refined) => refined,
+                    None => sub_pix(&s.gray, board, nc, &mut s.corners)?,
+                }
+            }
+        };
+        return Ok(Some(board));
+    }
+    if level > 0 || !strategy.classic_fallback {
+        return Ok(None);
+    }
+    let Some(mut board) = classic(&s.gray, size, &mut s.corners)? else {
+        return Ok(None);
+    };
+    if matches!(strategy.refine, Refine::Symmetric) {
+        refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
+    }
+    Ok(Some(board))
+}
+
+/// The classic `findChessboardCorners` ([`CLASSIC_FLAGS`]) refined by `cornerSubPix`.
+fn classic(gray: &Mat, size: Size, corners: &mut Vector<Point2f>) -> Result<Option<Vec<[f64; 2]>>> {
+    let (nc, nr) = (size.width as usize, size.height as usize);
+    corners.clear();
+    if !calib3d::find_chessboard_corners(gray, size, corners, CLASSIC_FLAGS)? {
+        return Ok(None);
+    }
+    match board_of(corners, nc, nr) {
+        Some(board) => sub_pix(gray, board, nc, corners).map(Some),
+        None => Ok(None),
+    }
+}
+
+/// SB with `flags` on the crop around `coarse`; the refined corners (image pixels, canonical
+/// order) if it finds the same board (every corner within a quarter square of `coarse`).
+#[cfg_attr(not(test), allow(dead_code))]
+fn sb_on_crop(
+    gray: &Mat,
+    coarse: &[[f64; 2]],
+    size: Size,
+    flags: i32,
+    corners: &mut Vector<Point2f>,
+) -> Result<Option<Vec<[f64; 2]>>> {
+    let (nc, nr) = (size.width as usize, size.height as usize);
+    let quad = outer_quad(coarse, nc, nr, CROP_GROW_SQUARES);
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for p in &quad {
+        x0 = x0.min(p[0]);
+        y0 = y0.min(p[1]);
+        x1 = x1.max(p[0]);
+        y1 = y1.max(p[1]);
+    }
+    let x0 = (x0.floor().max(0.0)) as i32;
+    let y0 = (y0.floor().max(0.0)) as i32;
+    let x1 = (x1.ceil().min(f64::from(gray.cols()))) as i32;
+    let y1 = (y1.ceil().min(f64::from(gray.rows()))) as i32;
+    if x1 - x0 < 16 || y1 - y0 < 16 {
+        return Ok(None);
+    }
+    let rect = core::Rect::new(x0, y0, x1 - x0, y1 - y0);
+    let crop = Mat::roi(gray, rect)?;
+    corners.clear();
+    if !calib3d::find_chessboard_corners_sb(&crop, size, corners, flags)? {
+        return Ok(None);
+    }
+    let Some(mut board) = board_of(corners, nc, nr) else {
+        return Ok(None);
+    };
+    for p in &mut board {
+        p[0] += f64::from(x0);
+        p[1] += f64::from(y0);
+    }
+    let tol = 0.25 * mean_square_px(coarse, nc);
+    let same = board
+        .iter()
+        .zip(coarse)
+        .all(|(a, b)| (a[0] - b[0]).hypot(a[1] - b[1]) <= tol);
+    Ok(same.then_some(board))
+}
+
+/// `cornerSubPix` on `board` (search window 0.3 square each side, never reaching the next
+/// corner); a corner that would move out of its window keeps its place. The order is kept.
+fn sub_pix(
+    gray: &Mat,
+    mut board: Vec<[f64; 2]>,
+    cols: usize,
+    corners: &mut Vector<Point2f>,
+) -> Result<Vec<[f64; 2]>> {
+    corners.clear();
+    for p in &board {
+        corners.push(Point2f::new(p[0] as f32, p[1] as f32));
+    }
+    let half = (mean_square_px(&board, cols) * SUB_PIX_WINDOW)
+        .round()
+        .clamp(2.0, 15.0) as i32;
+    let criteria = TermCriteria::new(
+        core::TermCriteria_Type::COUNT as i32 | core::TermCriteria_Type::EPS as i32,
+        40,
+        0.001,
+    )?;
+    imgproc::corner_sub_pix(
+        gray,
+        corners,
+        Size::new(half, half),
+        Size::new(-1, -1),
+        criteria,
+    )?;
+    let reach = f64::from(half);
+    for (b, p) in board.iter_mut().zip(corners.iter()) {
+        let (x, y) = (f64::from(p.x), f64::from(p.y));
+        if x.is_finite() && y.is_finite() && (x - b[0]).hypot(y - b[1]) <= reach {
+            *b = [x, y];
+        }
+    }
+    Ok(board)
+}
+
+/// Move each corner of `board` to the centre of point symmetry of the image around it.
+///
+/// Around an inner corner a chessboard is point-symmetric (each square maps onto the
+/// opposite one, of the same colour), and stays so under any locally affine view and any
+/// point-symmetric blur; a corner `c` minimises `Σ_d (I(c + d) − I(c − d))²` over the
+/// offsets `d` of a disc (radius [`SYM_WINDOW`] square, in [`SYM_RADIUS_MIN`],
+/// [`SYM_RADIUS_MAX`] px). `I` is `gray` blurred by [`SYM_SIGMA`] and interpolated
+/// bilinearly; Gauss–Newton from the corner given. A corner keeps its place if the fit is
+/// singular (no corner there), leaves a quarter square from its start, meets the image border
+/// on half its window or does not converge.
+fn refine_symmetric(
+    gray: &Mat,
+    board: &mut [[f64; 2]],
+    cols: usize,
+    s: &mut SymScratch,
+) -> Result<()> {
+    let square = mean_square_px(board, cols);
+    if !(square.is_finite() && square >= 2.0 * SYM_RADIUS_MIN) {
+        return Ok(());
+    }
+    let radius = (SYM_WINDOW * square)
+        .round()
+        .clamp(SYM_RADIUS_MIN, SYM_RADIUS_MAX);
+    let reach = 0.25 * square;
+    // The crop: every sample of every corner (moved at most `reach`), its bilinear neighbour
+    // and the blur kernel beyond it.
+    let margin = radius + reach + 2.0 + SYM_BLUR_REACH;
+    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+    for p in board.iter() {
+        x0 = x0.min(p[0]);
+        y0 = y0.min(p[1]);
+        x1 = x1.max(p[0]);
+        y1 = y1.max(p[1]);
+    }
+    let x0 = (x0 - margin).floor().max(0.0) as i32;
+    let y0 = (y0 - margin).floor().max(0.0) as i32;
+    let x1 = ((x1 + margin).ceil().min(f64::from(gray.cols()))) as i32;
+    let y1 = ((y1 + margin).ceil().min(f64::from(gray.rows()))) as i32;
+    if x1 - x0 < 8 || y1 - y0 < 8 {
+        return Ok(());
+    }
+    let crop = Mat::roi(gray, core::Rect::new(x0, y0, x1 - x0, y1 - y0))?;
+    crop.convert_to(&mut s.crop, core::CV_32F, 1.0, 0.0)?;
+    imgproc::gaussian_blur(
+        &s.crop,
+        &mut s.blurred,
+        Size::new(0, 0),
+        SYM_SIGMA,
+        SYM_SIGMA,
+        core::BORDER_REPLICATE,
+    )?;
+    let image = Sampled {
+        px: s.blurred.data_typed::<f32>()?,
+        w: (x1 - x0) as usize,
+        h: (y1 - y0) as usize,
+    };
+    // One offset of each pair ±d: the upper half disc and the positive x axis.
+    let r = radius as i32;
+    s.offsets.clear();
+    for j in 0..=r {
+        for i in -r..=r {
+            if (j > 0 || i > 0) && i * i + j * j <= r * r {
+                s.offsets.push([f64::from(i), f64::from(j)]);
+            }
+        }
+    }
+    let (ox, oy) = (f64::from(x0), f64::from(y0));
+    for p in board.iter_mut() {
+        if let Some(c) = symmetry_centre(&image, [p[0] - ox, p[1] - oy], &s.offsets, reach) {
+            *p = [c[0] + ox, c[1] + oy];
+        }
+    }
+    Ok(())
+}
+
+/// A row-major float image, sampled bilinearly.
+struct Sampled<'a> {
+    px: &'a [f32],
+    w: usize,
+    h: usize,
+}
+
+impl Sampled<'_> {
+    /// The value and gradient (of the bilinear interpolant) at (x, y), if inside.
+    fn at(&self, x: f64, y: f64) -> Option<(f64, f64, f64)> {
+        let (xf, yf) = (x.floor(), y.floor());
+        if !(xf >= 0.0 && yf >= 0.0 && xf + 1.0 < self.w as f64 && yf + 1.0 < self.h as f64) {
+            return None;
+        }
+        let (fx, fy) = (x - xf, y - yf);
+        let i = yf as usize * self.w + xf as usize;
+        let v00 = f64::from(self.px[i]);
+        let v10 = f64::from(self.px[i + 1]);
+        let v01 = f64::from(self.px[i + self.w]);
+        let v11 = f64::from(self.px[i + self.w + 1]);
+        let top = v00 + fx * (v10 - v00);
+        let bottom = v01 + fx * (v11 - v01);
+        let gx = (v10 - v00) + fy * ((v11 - v01) - (v10 - v00));
+        Some((top + fy * (bottom - top), gx, bottom - top))
+    }
+}
+
+/// The centre of point symmetry near `start` ([`refine_symmetric`]), or none.
+///
+/// The residual of an offset `d` is `I(c + d) − I(c − d) − (g·d)(I(c + d) + I(c − d))`: the
+/// gain gradient `g` (fitted with `c`) takes out a linear change of illumination across the
+/// window, which would otherwise pull the centre towards the darker side.
+fn symmetry_centre(
+    image: &Sampled,
+    start: [f64; 2],
+    offsets: &[[f64; 2]],
+    reach: f64,
+) -> Option<[f64; 2]> {
+    let radius = offsets.iter().map(|d| d[0].hypot(d[1])).fold(0.0, f64::max);
+    let (mut c, mut g) = (start, [0.0f64; 2]);
+    for _ in 0..SYM_ITERATIONS {
+        // Normal equations in (cx, cy, gx, gy).
+        let (mut a, mut b) = ([[0.0f64; 4]; 4], [0.0f64; 4]);
+        let mut n = 0usize;
+        for d in offsets {
+            let (Some((v1, gx1, gy1)), Some((v2, gx2, gy2))) = (
+                image.at(c[0] + d[0], c[1] + d[1]),
+                image.at(c[0] - d[0], c[1] - d[1]),
+            ) else {
+                continue;
+            };
+            let gd = g[0] * d[0] + g[1] * d[1];
+            let sum = v1 + v2;
+            let r = (v1 - v2) - gd * sum;
+            let jac = [
+                (gx1 - gx2) - gd * (gx1 + gx2),
+                (gy1 - gy2) - gd * (gy1 + gy2),
+                -d[0] * sum,
+                -d[1] * sum,
+            ];
+            for (ai, ji) in a.iter_mut().zip(jac) {
+                for (aij, jj) in ai.iter_mut().zip(jac) {
+                    *aij += ji * jj;
+                }
+            }
+            for (bi, ji) in b.iter_mut().zip(jac) {
+                *bi -= ji * r;
+            }
+            n += 1;
+        }
+        // Half the window inside the image, and both directions of the centre constrained (a
+        // corner, not an edge or a flat patch).
+        let (a11, a12, a22) = (a[0][0], a[0][1], a[1][1]);
+        if 2 * n < offsets.len() || !(a11 * a22 - a12 * a12 > 1e-3 * (a11 + a22).powi(2)) {
+            return None;
+        }
+        let x = solve_spd4(&a, &b)?;
+        let mut step = [x[0], x[1]];
+        let len = step[0].hypot(step[1]);
+        if len > 1.0 {
+            step = [step[0] / len, step[1] / len];
+        }
+        c = [c[0] + step[0], c[1] + step[1]];
+        g = [g[0] + x[2], g[1] + x[3]];
+        // Within reach of the start, and the gain changing by less than half over the window.
+        if !((c[0] - start[0]).hypot(c[1] - start[1]) <= reach && g[0].hypot(g[1]) * radius < 0.5)
+        {
+            return None;
+        }
+        if len < SYM_CONVERGED_PX {
+            return Some(c);
+        }
+    }
+    None
+}
+
+/// `x` with `a·x = b` for a symmetric positive definite 4×4 `a` (Cholesky), or none.
+fn solve_spd4(a: &[[f64; 4]; 4], b: &[f64; 4]) -> Option<[f64; 4]> {
+    let mut l = [[0.0f64; 4]; 4];
+    for i in 0..4 {
+        for j in 0..=i {
+            let s = a[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
+            if i == j {
+                if !(s > 0.0) {
+                    return None;
+                }
+                l[i][i] = s.sqrt();
+            } else {
+                l[i][j] = s / l[j][j];
+            }
+        }
+    }
+    let mut y = [0.0f64; 4];
+    for i in 0..4 {
+        y[i] = (b[i] - (0..i).map(|k| l[i][k] * y[k]).sum::<f64>()) / l[i][i];
+    }
+    let mut x = [0.0f64; 4];
+    for i in (0..4).rev() {
+        x[i] = (y[i] - (i + 1..4).map(|k| l[k][i] * x[k]).sum::<f64>()) / l[i][i];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// Mean distance between neighbours within the rows (pixels).
+fn mean_square_px(board: &[[f64; 2]], cols: usize) -> f64 {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for row in board.chunks(cols.max(1)) {
+        for w in row.windows(2) {
+            sum += (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+            n += 1;
+        }
+    }
+    if n == 0 {
+        0.0
+    } else {
+        sum / n as f64
+    }
+}
+
+/// Reorder a row-major `cols`×`rows` grid in place so the rows advance along +x and the
+/// columns along +y (first corner top-left). Only the four row-major labelings of the grid are
+/// considered (a `cols`≠`rows` grid cannot come transposed).
+fn canonical_order(c: &mut [[f64; 2]], cols: usize, rows: usize) {
+    if cols == 0 || rows == 0 || c.len() != cols * rows {
+        return;
+    }
+    let row_dx: f64 = c.chunks(cols).map(|r| r[cols - 1][0] - r[0][0]).sum();
+    if row_dx < 0.0 {
+        c.chunks_mut(cols).for_each(|r| r.reverse());
+    }
+    let last = (rows - 1) * cols;
+    let col_dy: f64 = (0..cols).map(|q| c[last + q][1] - c[q][1]).sum();
+    if col_dy < 0.0 {
+        for r in 0..rows / 2 {
+            let (top, bottom) = c.split_at_mut((rows - 1 - r) * cols);
+            top[r * cols..(r + 1) * cols].swap_with_slice(&mut bottom[..cols]);
+        }
+    }
+}
+
+/// The four outer inner corners of a board, each extrapolated `grow` squares outward along
+/// the grid (its row and column neighbours), in the order TL, TR, BR, BL of the grid.
+fn outer_quad(c: &[[f64; 2]], cols: usize, rows: usize, grow: f64) -> [[f64; 2]; 4] {
+    let at = |r: usize, q: usize| c[r * cols + q];
+    let (lr, lq) = (rows - 1, cols - 1);
+    // Each outer corner, its neighbour along the row and its neighbour along the column.
+    [
+        (at(0, 0), at(0, 1), at(1, 0)),
+        (at(0, lq), at(0, lq - 1), at(1, lq)),
+        (at(lr, lq), at(lr, lq - 1), at(lr - 1, lq)),
+        (at(lr, 0), at(lr, 1), at(lr - 1, 0)),
+    ]
+    .map(|(p, a, b)| {
+        [
+            p[0] + grow * ((p[0] - a[0]) + (p[0] - b[0])),
+            p[1] + grow * ((p[1] - a[1]) + (p[1] - b[1])),
+        ]
+    })
+}
+
+/// Fill a found board (its outer inner corners extrapolated [`MASK_GROW_SQUARES`] squares
+/// outward along the grid) with grey, so the next search cannot find it again.
+fn paint_out(gray: &mut Mat, c: &[[f64; 2]], cols: usize, rows: usize) -> Result<()> {
+    // Clamped far outside any image: fillConvexPoly clips, but keeps i32 sane.
+    let clamp = |v: f64| v.round().clamp(-1.0e6, 1.0e6) as i32;
+    let quad: Vector<Point> = outer_quad(c, cols, rows, MASK_GROW_SQUARES)
+        .iter()
+        .map(|p| Point::new(clamp(p[0]), clamp(p[1])))
+        .collect();
+    let mut hull = Vector::<Point>::with_capacity(4);
+    imgproc::convex_hull(&quad, &mut hull, false, true)?;
+    imgproc::fill_convex_poly(gray, &hull, Scalar::all(MASK_GREY), imgproc::LINE_8, 0)?;
+    Ok(())
+}
+
+/// A camera pose from PnP: the object frame in the camera frame, `x_cam = R(rvec)·X + tvec`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PnpSolution {
+    /// Rodrigues rotation vector (radians).
+    pub rvec: [f64; 3],
+    /// Translation, in the units of the object points.
+    pub tvec: [f64; 3],
+    /// RMS over all points of the reprojection error (pixels, Euclidean per point).
+    pub reprojection_rms_px: f64,
+}
+
+/// Pose from at least 4 object/image correspondences: EPnP, then (if `refine_lm`)
+/// Levenberg–Marquardt on the reprojection error (`solvePnPRefineLM`, at most 50 iterations
+/// or a relative step under 1e-12). Should LM end with a larger RMS than EPnP's (it does not
+/// on sane input), the EPnP pose is kept.
+///
+/// Fewer than 4 points, lengths that differ, or non-finite values are
+/// [`VisionError::Points`]; so is an EPnP failure (degenerate points).
+pub fn solve_pnp(
+    object_m: &[[f64; 3]],
+    image_px: &[[f64; 2]],
+    k: &[f64; 9],
+    dist: &[f64; 5],
+    refine_lm: bool,
+) -> Result<PnpSolution> {
+    check_correspondences(object_m, image_px, k, dist)?;
+    let obj = object_vector(object_m);
+    let img = image_vector(image_px);
+    let km = Mat::new_rows_cols_with_data(3, 3, k)?;
+    let dm = Mat::new_rows_cols_with_data(1, 5, dist)?;
+    let mut rvec = Vec3d::default();
+    let mut tvec = Vec3d::default();
+    let found = calib3d::solve_pnp(
+        &obj,
+        &img,
+        &km,
+        &dm,
+        &mut rvec,
+        &mut tvec,
+        false,
+        calib3d::SOLVEPNP_EPNP,
+    )?;
+    if !found || !finite_pose(&rvec, &tvec) {
+        return Err(VisionError::Points {
+            reason: "EPnP found no pose (degenerate points?)".to_string(),
+        });
+    }
+    let mut scratch = Vector::<Point2d>::with_capacity(object_m.len());
+    let rms = reprojection_rms(&obj, image_px, &rvec, &tvec, &km, &dm, &mut scratch)?;
+    let mut best = (rvec, tvec, rms);
+    if refine_lm {
+        let criteria = TermCriteria::new(
+            core::TermCriteria_Type::COUNT as i32 | core::TermCriteria_Type::EPS as i32,
+            50,
+            1e-12,
+        )?;
+        let (mut r, mut t) = (rvec, tvec);
+        calib3d::solve_pnp_refine_lm(&obj, &img, &km, &dm, &mut r, &mut t, criteria)?;
+        if finite_pose(&r, &t) {
+            let refined = reprojection_rms(&obj, image_px, &r, &t, &km, &dm, &mut scratch)?;
+            if refined <= rms {
+                best = (r, t, refined);
+            }
+        }
+    }
+    Ok(solution(&best.0, &best.1, best.2))
+}
+
+/// Both IPPE poses of ONE planar target (object points coplanar, typically z = 0 in the board
+/// frame; at least 4 points), best reprojection RMS first. The ratio of the second RMS to the
+/// first is the usual measure of the planar pose ambiguity.
+///
+/// Input errors as in [`solve_pnp`]; non-coplanar object points are OpenCV's error.
+pub fn solve_ippe(
+    object_m: &[[f64; 3]],
+    image_px: &[[f64; 2]],
+    k: &[f64; 9],
+    dist: &[f64; 5],
+) -> Result<Vec<PnpSolution>> {
+    check_correspondences(object_m, image_px, k, dist)?;
+    let obj = object_vector(object_m);
+    let img = image_vector(image_px);
+    let km = Mat::new_rows_cols_with_data(3, 3, k)?;
+    let dm = Mat::new_rows_cols_with_data(1, 5, dist)?;
+    let mut rvecs = Vector::<Vec3d>::with_capacity(2);
+    let mut tvecs = Vector::<Vec3d>::with_capacity(2);
+    calib3d::solve_pnp_generic(
+        &obj,
+        &img,
+        &km,
+        &dm,
+        &mut rvecs,
+        &mut tvecs,
+        false,
+        calib3d::SolvePnPMethod::SOLVEPNP_IPPE,
+        &Mat::default(),
+        &Mat::default(),
+        &mut core::no_array(),
+    )?;
+    let mut scratch = Vector::<Point2d>::with_capacity(object_m.len());
+    let mut out = Vec::with_capacity(rvecs.len());
+    for (r, t) in rvecs.iter().zip(tvecs.iter()) {
+        if !finite_pose(&r, &t) {
+            continue;
+        }
+        let rms = reprojection_rms(&obj, image_px, &r, &t, &km, &dm, &mut scratch)?;
+        out.push(solution(&r, &t, rms));
+    }
+    if out.is_empty() {
+        return Err(VisionError::Points {
+            reason: "IPPE found no pose (degenerate or non-planar points?)".to_string(),
+        });
+    }
+    out.sort_by(|a, b| a.reprojection_rms_px.total_cmp(&b.reprojection_rms_px));
+    Ok(out)
+}
+
+/// Project object points through a pose and camera (`projectPoints`). Non-finite input is
+/// [`VisionError::Points`]; no points give no pixels.
+pub fn project(
+    object_m: &[[f64; 3]],
+    rvec: &[f64; 3],
+    tvec: &[f64; 3],
+    k: &[f64; 9],
+    dist: &[f64; 5],
+) -> Result<Vec<[f64; 2]>> {
+    check_camera(k, dist)?;
+    if !object_m
+        .iter()
+        .flatten()
+        .chain(rvec)
+        .chain(tvec)
+        .all(|v| v.is_finite())
+    {
+        return Err(VisionError::Points {
+            reason: "object points or pose have a non-finite value".to_string(),
+        });
+    }
+    if object_m.is_empty() {
+        return Ok(Vec::new());
+    }
+    let obj = object_vector(object_m);
+    let km = Mat::new_rows_cols_with_data(3, 3, k)?;
+    let dm = Mat::new_rows_cols_with_data(1, 5, dist)?;
+    let mut px = Vector::<Point2d>::with_capacity(object_m.len());
+    calib3d::project_points_def(
+        &obj,
+        &Vec3d::from_array(*rvec),
+        &Vec3d::from_array(*tvec),
+        &km,
+        &dm,
+        &mut px,
+    )?;
+    Ok(px.iter().map(|p| [p.x, p.y]).collect())
+}
+
+fn check_camera(k: &[f64; 9], dist: &[f64; 5]) -> Result<()> {
+    if !k.iter().chain(dist).all(|v| v.is_finite()) {
+        return Err(VisionError::Points {
+            reason: "camera matrix or distortion has a non-finite value".to_string(),
+        });
+    }
+    Ok(())
+}
+
+fn check_correspondences(
+    object_m: &[[f64; 3]],
+    image_px: &[[f64; 2]],
+    k: &[f64; 9],
+    dist: &[f64; 5],
+) -> Result<()> {
+    check_camera(k, dist)?;
+    let reason = if object_m.len() != image_px.len() {
+        format!(
+            "{} object points but {} image points",
+            object_m.len(),
+            image_px.len()
+        )
+    } else if object_m.len() < 4 {
+        format!("PnP needs at least 4 points, got {}", object_m.len())
+    } else if !object_m
+        .iter()
+        .flatten()
+        .chain(image_px.iter().flatten())
+        .all(|v| v.is_finite())
+    {
+        "a point has a non-finite coordinate".to_string()
+    } else {
+        return Ok(());
+    };
+    Err(VisionError::Points { reason })
+}
+
+fn object_vector(object_m: &[[f64; 3]]) -> Vector<Point3d> {
+    object_m
+        .iter()
+        .map(|p| Point3d::new(p[0], p[1], p[2]))
+        .collect()
+}
+
+fn image_vector(image_px: &[[f64; 2]]) -> Vector<Point2d> {
+    image_px.iter().map(|p| Point2d::new(p[0], p[1])).collect()
+}
+
+fn finite_pose(r: &Vec3d, t: &Vec3d) -> bool {
+    r.iter().chain(t.iter()).all(|v| v.is_finite())
+}
+
+fn solution(r: &Vec3d, t: &Vec3d, rms: f64) -> PnpSolution {
+    PnpSolution {
+        rvec: [r[0], r[1], r[2]],
+        tvec: [t[0], t[1], t[2]],
+        reprojection_rms_px: rms,
+    }
+}
+
+/// RMS (over points) of the Euclidean reprojection error; `scratch` holds the projections.
+fn reprojection_rms(
+    obj: &Vector<Point3d>,
+    image_px: &[[f64; 2]],
+    rvec: &Vec3d,
+    tvec: &Vec3d,
+    km: &impl core::ToInputArray,
+    dm: &impl core::ToInputArray,
+    scratch: &mut Vector<Point2d>,
+) -> Result<f64> {
+    calib3d::project_points_def(obj, rvec, tvec, km, dm, scratch)?;
+    let sum: f64 = scratch
+        .iter()
+        .zip(image_px)
+        .map(|(p, q)| (p.x - q[0]).powi(2) + (p.y - q[1]).powi(2))
+        .sum();
+    Ok((sum / image_px.len().max(1) as f64).sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::encode_png_rgb;
+    use std::time::Instant;
+
+    const W: usize = 1024;
+    const H: usize = 768;
+    const SQUARE_PX: f64 = 40.0;
+
+    /// 3×3 row-major matrix product.
+    fn mul(a: &[f64; 9], b: &[f64; 9]) -> [f64; 9] {
+        let mut m = [0.0; 9];
+        for r in 0..3 {
+            for c in 0..3 {
+                m[r * 3 + c] = (0..3).map(|i| a[r * 3 + i] * b[i * 3 + c]).sum();
+            }
+        }
+        m
+    }
+
+    fn inverse(m: &[f64; 9]) -> [f64; 9] {
+        let [a, b, c, d, e, f, g, h, i] = *m;
+        let det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g);
+        let adj = [
+            e * i - f * h,
+            c * h - b * i,
+            b * f - c * e,
+            f * g - d * i,
+            a * i - c * g,
+            c * d - a * f,
+            d * h - e * g,
+            b * g - a * h,
+            a * e - b * d,
+        ];
+        adj.map(|v| v / det)
+    }
+
+    fn apply(m: &[f64; 9], u: f64, v: f64) -> [f64; 2] {
+        let w = m[6] * u + m[7] * v + m[8];
+        [
+            (m[0] * u + m[1] * v + m[2]) / w,
+            (m[3] * u + m[4] * v + m[5]) / w,
+        ]
+    }
+
+    /// Board coordinates (squares; the 8×6 squares span [0,8]×[0,6], the white margin one more
+    /// square around) to pixels: squares of `square_px`, a mild perspective about the board
+    /// centre, a turn by `angle` and the centre placed at `centre`.
+    fn board_homography(centre: [f64; 2], angle: f64, persp: [f64; 2], square_px: f64) -> [f64; 9] {
+        let q = square_px;
+        let s = [q, 0.0, -4.0 * q, 0.0, q, -3.0 * q, 0.0, 0.0, 1.0];
+        let p = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, persp[0], persp[1], 1.0];
+        let (sn, cs) = angle.sin_cos();
+        let rt = [cs, -sn, centre[0], sn, cs, centre[1], 0.0, 0.0, 1.0];
+        mul(&rt, &mul(&p, &s))
+    }
+
+    /// The true inner corners (row-major, first top-left) of a board.
+    fn true_corners(h: &[f64; 9]) -> Vec<[f64; 2]> {
+        (1..=5)
+            .flat_map(|j| (1..=7).map(move |i| (i, j)))
+            .map(|(i, j)| apply(h, i as f64, j as f64))
+            .collect()
+    }
+
+    /// Grey levels of a rendering: black squares, white squares and margin, background.
+    #[derive(Clone, Copy)]
+    struct Look {
+        black: f64,
+        white: f64,
+        background: f64,
+        /// Standard deviation of the (deterministic) per-pixel noise.
+        noise_sd: f64,
+    }
+
+    const PLAIN: Look = Look {
+        black: 20.0,
+        white: 235.0,
+        background: 128.0,
+        noise_sd: 0.0,
+    };
+
+    /// The boards drawn on the background, 4×4 supersampled per pixel (pixel (x, y) covers
+    /// [x−½, x+½]×[y−½, y+½]), then the noise added.
+    fn render(boards: &[[f64; 9]], look: Look) -> Vec<u8> {
+        let inv: Vec<[f64; 9]> = boards.iter().map(inverse).collect();
+        let mut noise = gaussian(0x2545_F491_4F6C_DD1D);
+        let mut rgb = vec![0u8; W * H * 3];
+        for y in 0..H {
+            for x in 0..W {
+                let (xf, yf) = (x as f64, y as f64);
+                let hit = inv.iter().find(|hi| {
+                    let [u, v] = apply(hi, xf, yf);
+                    (-1.2..9.2).contains(&u) && (-1.2..7.2).contains(&v)
+                });
+                let mut g = look.background;
+                if let Some(hi) = hit {
+                    let mut sum = 0.0f64;
+                    for sy in 0..4 {
+                        for sx in 0..4 {
+                            let px = xf + (sx as f64 - 1.5) / 4.0;
+                            let py = yf + (sy as f64 - 1.5) / 4.0;
+                            let [u, v] = apply(hi, px, py);
+                            sum += if (0.0..8.0).contains(&u) && (0.0..6.0).contains(&v) {
+                                if (u.floor() + v.floor()) as i64 % 2 == 0 {
+                                    look.black
+                                } else {
+                                    look.white
+                                }
+                            } else if (-1.0..9.0).contains(&u) && (-1.0..7.0).contains(&v) {
+                                look.white
+                            } else {
+                                look.background
+                            };
+                        }
+                    }
+                    g = sum / 16.0;
+                }
+                if look.noise_sd > 0.0 {
+                    g += look.noise_sd * noise();
+                }
+                let g = g.round().clamp(0.0, 255.0) as u8;
+                let i = (y * W + x) * 3;
+                rgb[i..i + 3].copy_from_slice(&[g, g, g]);
+            }
+        }
+        rgb
+    }
+
+    fn frame_of(boards: &[[f64; 9]]) -> Frame {
+        frame_looking(boards, PLAIN)
+    }
+
+    fn frame_looking(boards: &[[f64; 9]], look: Look) -> Frame {
+        let png = encode_png_rgb(W as u32, H as u32, &render(boards, look)).unwrap();
+        Frame::decode(&png, "png").unwrap()
+    }
+
+    /// Deterministic uniform draws in (0, 1) (xorshift64).
+    fn uniform(seed: u64) -> impl FnMut() -> f64 {
+        let mut s = seed;
+        move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+    }
+
+    /// Deterministic standard normal draws (Box–Muller on [`uniform`]; one of each pair used).
+    fn gaussian(seed: u64) -> impl FnMut() -> f64 {
+        let mut u = uniform(seed);
+        move || {
+            let (u1, u2) = (u(), u());
+            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+        }
+    }
+
+    fn left_board() -> [f64; 9] {
+        board_homography([265.0, 380.0], 0.07, [0.0004, -0.0002], SQUARE_PX)
+    }
+
+    fn right_board() -> [f64; 9] {
+        board_homography([760.0, 390.0], -0.10, [-0.0003, 0.0003], SQUARE_PX)
+    }
+
+    /// The robot's far starts: two boards with 20–25 px squares under a strong perspective
+    /// (the left one first).
+    fn far_boards() -> [[f64; 9]; 2] {
+        [
+            board_homography([300.0, 430.0], 0.10, [0.0008, 0.0030], 24.0),
+            board_homography([720.0, 400.0], -0.15, [-0.0010, 0.0032], 21.0),
+        ]
+    }
+
+    fn max_err(found: &[[f64; 2]], truth: &[[f64; 2]]) -> f64 {
+        assert_eq!(found.len(), truth.len());
+        found
+            .iter()
+            .zip(truth)
+            .map(|(a, b)| (a[0] - b[0]).hypot(a[1] - b[1]))
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn chessboard_two_boards_are_found_in_order_and_to_a_fraction_of_a_pixel() {
+        let (l, r) = (left_board(), right_board());
+        let frame = frame_of(&[r, l]);
+        let t0 = Instant::now();
+        let boards = find_chessboards(&frame, 7, 5, 4).unwrap();
+        let dt = t0.elapsed();
+        println!("find_chessboards (1024x768, two boards): {dt:?}");
+        assert_eq!(boards.len(), 2);
+        for (found, h) in boards.iter().zip([l, r]) {
+            let truth = true_corners(&h);
+            // First corner top-left, rows along +x, columns along +y.
+            assert!(
+                (found[0][0] - truth[0][0]).abs() < 1.0,
+                "{:?} vs {:?}",
+                found[0],
+                truth[0]
+            );
+            assert!(found[1][0] > found[0][0] && found[7][1] > found[0][1]);
+            let e = max_err(found, &truth);
+            println!("max corner error {e:.4} px");
+            assert!(e < 0.15, "max corner error {e} px");
+        }
+        // Repeated calls (warm): the time per call.
+        let n = 5;
+        let t0 = Instant::now();
+        for _ in 0..n {
+            assert_eq!(find_chessboards(&frame, 7, 5, 4).unwrap().len(), 2);
+        }
+        println!("find_chessboards warm: {:?} per call", t0.elapsed() / n);
+        // max_boards bounds the search.
+        assert_eq!(find_chessboards(&frame, 7, 5, 1).unwrap().len(), 1);
+        assert!(find_chessboards(&frame, 7, 5, 0).unwrap().is_empty());
+    }
+
+    #[test]
+    fn chessboard_blank_image_has_none_and_one_board_is_one() {
+        let blank = frame_of(&[]);
+        assert_eq!(
+            find_chessboards(&blank, 7, 5, 2).unwrap(),
+            Vec::<Vec<[f64; 2]>>::new()
+        );
+        let r = right_board();
+        let one = find_chessboards(&frame_of(&[r]), 7, 5, 2).unwrap();
+        assert_eq!(one.len(), 1);
+        assert!(max_err(&one[0], &true_corners(&r)) < 0.15);
+        assert!(matches!(
+            find_chessboards(&blank, 2, 5, 2),
+            Err(VisionError::Points { .. })
+        ));
+        assert!(find_chessboards(&blank, 7, i32::MAX, usize::MAX)
+            .unwrap()
+            .is_empty());
+        // Edges, corners and T-junctions everywhere, but no chessboard.
+        assert!(find_chessboards(&clutter(), 7, 5, 2).unwrap().is_empty());
+    }
+
+    #[test]
+    fn chessboard_classic_fallback_finds_a_board_to_a_fraction_of_a_pixel() {
+        let r = right_board();
+        let frame = frame_of(&[r]);
+        let mut gray = Mat::default();
+        imgproc::cvt_color(&frame.bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
+        let mut corners = Vector::new();
+        let board = classic(&gray, Size::new(7, 5), &mut corners)
+            .unwrap()
+            .expect("the classic detector finds the board");
+        let e = max_err(&board, &true_corners(&r));
+        println!("classic + cornerSubPix: max corner error {e:.4} px");
+        assert!(e < 0.15, "max corner error {e} px");
+        let blank = frame_of(&[]);
+        imgproc::cvt_color(&blank.bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
+        assert!(classic(&gray, Size::new(7, 5), &mut corners)
+            .unwrap()
+            .is_none());
+    }
+
+    #[test]
+    fn chessboard_canonical_order_undoes_every_row_major_labeling() {
+        let truth = true_corners(&left_board());
+        let flip_rows = |c: &[[f64; 2]]| -> Vec<[f64; 2]> {
+            c.chunks(7).flat_map(|r| r.iter().rev().copied()).collect()
+        };
+        let flip_cols =
+            |c: &[[f64; 2]]| -> Vec<[f64; 2]> { c.chunks(7).rev().flatten().copied().collect() };
+        let reversed: Vec<_> = truth.iter().rev().copied().collect();
+        for mut c in [
+            truth.clone(),
+            flip_rows(&truth),
+            flip_cols(&truth),
+            reversed,
+        ] {
+            canonical_order(&mut c, 7, 5);
+            assert_eq!(c, truth);
+        }
+    }
+
+    /// Rodrigues vector to row-major rotation matrix.
+    fn rodrigues(r: &[f64; 3]) -> [f64; 9] {
+        let th = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+        let (x, y, z) = (r[0] / th, r[1] / th, r[2] / th);
+        let (s, c) = th.sin_cos();
+        let v = 1.0 - c;
+        [
+            c + x * x * v,
+            x * y * v - z * s,
+            x * z * v + y * s,
+            y * x * v + z * s,
+            c + y * y * v,
+            y * z * v - x * s,
+            z * x * v - y * s,
+            z * y * v + x * s,
+            c + z * z * v,
+        ]
+    }
+
+    const K: [f64; 9] = [1000.0, 0.0, 511.13, 0.0, 1000.0, 371.68, 0.0, 0.0, 1.0];
+    const NO_DIST: [f64; 5] = [0.0; 5];
+
+    /// A room corner: board A (7×5, 5 cm) in the object's z = 0 plane along +x, board B in the
+    /// x = 0 plane along +z; 70 points. The pose puts their centroid 1 m ahead on the optical
+    /// axis, looking into the corner.
+    fn corner_scene() -> (Vec<[f64; 3]>, [f64; 3], [f64; 3]) {
+        let mut obj = Vec::with_capacity(70);
+        for j in 0..5 {
+            for i in 0..7 {
+                obj.push([0.05 + 0.05 * i as f64, 0.05 * j as f64, 0.0]);
+            }
+        }
+        for j in 0..5 {
+            for i in 0..7 {
+                obj.push([0.0, 0.05 * j as f64, 0.05 + 0.05 * i as f64]);
+            }
+        }
+        let rvec = [0.12, 2.30, -0.05];
+        let rm = rodrigues(&rvec);
+        let n = obj.len() as f64;
+        let c: Vec<f64> = (0..3)
+            .map(|a| obj.iter().map(|p| p[a]).sum::<f64>() / n)
+            .collect();
+        let rc: Vec<f64> = (0..3)
+            .map(|r| (0..3).map(|a| rm[r * 3 + a] * c[a]).sum())
+            .collect();
+        let tvec = [-rc[0], -rc[1], 1.0 - rc[2]];
+        // Every point in front of the camera.
+        for p in &obj {
+            let z: f64 = (0..3).map(|a| rm[6 + a] * p[a]).sum::<f64>() + tvec[2];
+            assert!(z > 0.7, "point {p:?} at camera z {z}");
+        }
+        (obj, rvec, tvec)
+    }
+
+    fn close(a: &[f64; 3], b: &[f64; 3], tol: f64) -> bool {
+        a.iter().zip(b).all(|(x, y)| (x - y).abs() < tol)
+    }
+
+    /// The pixels with deterministic Gaussian noise of standard deviation `sd` on each axis.
+    fn noisy(px: &[[f64; 2]], sd: f64) -> Vec<[f64; 2]> {
+        let mut n = gaussian(0x9E37_79B9_7F4A_7C15);
+        px.iter()
+            .map(|p| [p[0] + sd * n(), p[1] + sd * n()])
+            .collect()
+    }
+
+    #[test]
+    fn chessboard_pnp_recovers_a_known_pose_and_lm_improves_on_epnp() {
+        let (obj, rvec, tvec) = corner_scene();
+        let px = project(&obj, &rvec, &tvec, &K, &NO_DIST).unwrap();
+        assert_eq!(px.len(), 70);
+        assert!(px
+            .iter()
+            .all(|p| (0.0..1024.0).contains(&p[0]) && (0.0..768.0).contains(&p[1])));
+        for lm in [false, true] {
+            let s = solve_pnp(&obj, &px, &K, &NO_DIST, lm).unwrap();
+            assert!(
+                close(&s.rvec, &rvec, 1e-6) && close(&s.tvec, &tvec, 1e-6),
+                "{s:?}"
+            );
+            assert!(s.reprojection_rms_px < 1e-6, "{s:?}");
+        }
+        // Through a distorted lens (plumb_bob order k1, k2, p1, p2, k3).
+        let dist = [-0.12, 0.05, 0.001, -0.0008, 0.01];
+        let px_d = project(&obj, &rvec, &tvec, &K, &dist).unwrap();
+        assert!(max_err(&px_d, &px) > 1.0, "the distortion moves the pixels");
+        let s = solve_pnp(&obj, &px_d, &K, &dist, true).unwrap();
+        assert!(
+            close(&s.rvec, &rvec, 1e-6) && close(&s.tvec, &tvec, 1e-6),
+            "{s:?}"
+        );
+        let noisy_px = noisy(&px, 0.2);
+        let epnp = solve_pnp(&obj, &noisy_px, &K, &NO_DIST, false).unwrap();
+        let lm = solve_pnp(&obj, &noisy_px, &K, &NO_DIST, true).unwrap();
+        println!(
+            "0.2 px noise: EPnP RMS {:.5} px, LM RMS {:.5} px",
+            epnp.reprojection_rms_px, lm.reprojection_rms_px
+        );
+        assert!(lm.reprojection_rms_px < epnp.reprojection_rms_px);
+        assert!((0.1..0.4).contains(&lm.reprojection_rms_px));
+        assert!(close(&lm.rvec, &rvec, 0.01) && close(&lm.tvec, &tvec, 0.01));
+    }
+
+    #[test]
+    fn chessboard_ippe_gives_both_planar_poses_best_first() {
+        let (obj, rvec, tvec) = corner_scene();
+        let board = &obj[..35];
+        let px = project(board, &rvec, &tvec, &K, &NO_DIST).unwrap();
+        let sols = solve_ippe(board, &px, &K, &NO_DIST).unwrap();
+        assert_eq!(sols.len(), 2);
+        let best = &sols[0];
+        assert!(
+            close(&best.rvec, &rvec, 1e-6) && close(&best.tvec, &tvec, 1e-6),
+            "{best:?}"
+        );
+        assert!(best.reprojection_rms_px < 1e-6);
+        assert!(sols[1].reprojection_rms_px > best.reprojection_rms_px);
+        // Both boards together are not planar: an error, not a panic.
+        let all = project(&obj, &rvec, &tvec, &K, &NO_DIST).unwrap();
+        assert!(solve_ippe(&obj, &all, &K, &NO_DIST).is_err());
+        println!(
+            "IPPE ambiguity ratio (noise-free): {:.3e}",
+            sols[1].reprojection_rms_px / best.reprojection_rms_px.max(f64::MIN_POSITIVE)
+        );
+    }
+
+    #[test]
+    fn chessboard_bad_point_sets_are_errors() {
+        let (obj, rvec, tvec) = corner_scene();
+        let px = project(&obj, &rvec, &tvec, &K, &NO_DIST).unwrap();
+        let points_err = |r: Result<PnpSolution>| matches!(r, Err(VisionError::Points { .. }));
+        assert!(points_err(solve_pnp(&obj, &px[..69], &K, &NO_DIST, true)));
+        assert!(points_err(solve_pnp(
+            &obj[..3],
+            &px[..3],
+            &K,
+            &NO_DIST,
+            true
+        )));
+        assert!(points_err(solve_pnp(&[], &[], &K, &NO_DIST, false)));
+        let mut bad = px.clone();
+        bad[5][0] = f64::NAN;
+        assert!(points_err(solve_pnp(&obj, &bad, &K, &NO_DIST, true)));
+        let mut k_bad = K;
+        k_bad[0] = f64::INFINITY;
+        assert!(points_err(solve_pnp(&obj, &px, &k_bad, &NO_DIST, true)));
+        assert!(matches!(
+            solve_ippe(&obj[..3], &px[..3], &K, &NO_DIST),
+            Err(VisionError::Points { .. })
+        ));
+        assert!(matches!(
+            solve_ippe(&obj[..35], &px[..34], &K, &NO_DIST),
+            Err(VisionError::Points { .. })
+        ));
+        assert!(matches!(
+            project(&[[f64::NAN, 0.0, 1.0]], &rvec, &tvec, &K, &NO_DIST),
+            Err(VisionError::Points { .. })
+        ));
+        assert!(project(&[], &rvec, &tvec, &K, &NO_DIST).unwrap().is_empty());
+        // All points identical: an error (OpenCV's or ours), not a panic.
+        let same = vec![[0.1, 0.2, 0.0]; 6];
+        let same_px = vec![[500.0, 400.0]; 6];
+        let _ = solve_pnp(&same, &same_px, &K, &NO_DIST, true);
+        let _ = solve_ippe(&same, &same_px, &K, &NO_DIST);
+    }
+
+    /// No board: 400 random grey rectangles (edges, corners and T-junctions everywhere).
+    fn clutter() -> Frame {
+        let mut u = uniform(7);
+        let mut rgb = vec![128u8; W * H * 3];
+        for _ in 0..400 {
+            let (x0, y0) = ((u() * W as f64) as usize, (u() * H as f64) as usize);
+            let (w, h) = (10 + (u() * 110.0) as usize, 10 + (u() * 110.0) as usize);
+            let g = (u() * 255.0) as u8;
+            for y in y0..(y0 + h).min(H) {
+                for x in x0..(x0 + w).min(W) {
+                    let i = (y * W + x) * 3;
+                    rgb[i..i + 3].copy_from_slice(&[g, g, g]);
+                }
+            }
+        }
+        let png = encode_png_rgb(W as u32, H as u32, &rgb).unwrap();
+        Frame::decode(&png, "png").unwrap()
+    }
+
+    /// The result of `f` and the least time of three runs.
+    fn timed<T>(mut f: impl FnMut() -> T) -> (T, std::time::Duration) {
+        let mut best = std::time::Duration::MAX;
+        let mut out = None;
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            out = Some(f());
+            best = best.min(t0.elapsed());
+        }
+        (out.unwrap(), best)
+    }
+
+    /// What is done to a rendered frame.
+    #[derive(Clone, Copy)]
+    enum Effect {
+        /// Gaussian blur of this standard deviation (px).
+        Blur(f64),
+        /// Illumination falling from 100 % at the right edge to 30 % at the left.
+        Ramp,
+        /// JPEG at this quality.
+        Jpeg(i32),
+    }
+
+    impl Effect {
+        fn apply(self, f: &Frame) -> Frame {
+            let mut out = Mat::default();
+            match self {
+                Effect::Blur(sd) => {
+                    imgproc::gaussian_blur(
+                        &f.bgr,
+                        &mut out,
+                        Size::new(0, 0),
+                        sd,
+                        sd,
+                        core::BORDER_DEFAULT,
+                    )
+                    .unwrap();
+                }
+                Effect::Ramp => {
+                    out = f.bgr.try_clone().unwrap();
+                    let bytes = out.data_bytes_mut().unwrap();
+                    for (i, v) in bytes.iter_mut().enumerate() {
+                        let x = (i / 3) % W;
+                        let gain = 0.3 + 0.7 * x as f64 / W as f64;
+                        *v = (f64::from(*v) * gain).round() as u8;
+                    }
+                }
+                Effect::Jpeg(q) => {
+                    let mut buf = Vector::<u8>::new();
+                    let params = Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, q]);
+                    opencv::imgcodecs::imencode(".jpg", &f.bgr, &mut buf, &params).unwrap();
+                    return Frame::decode(buf.as_slice(), "jpeg").unwrap();
+                }
+            }
+            Frame { bgr: out }
+        }
+    }
+
+    /// The comparison behind [`STRATEGY`] (times and corner errors printed, nothing
+    /// asserted on time): `cargo test -p fieldcal-vision chessboard_strategy_comparison --
+    /// --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn chessboard_strategy_comparison() {
+        use calib3d::{
+            CALIB_CB_ACCURACY as A, CALIB_CB_EXHAUSTIVE as E, CALIB_CB_NORMALIZE_IMAGE as N,
+        };
+        let (l, r) = (left_board(), right_board());
+        // Smaller (22 px squares) boards under a stronger perspective.
+        let small = [
+            board_homography([230.0, 300.0], 0.35, [0.0025, 0.0012], 22.0),
+            board_homography([700.0, 480.0], -0.25, [-0.002, 0.0018], 22.0),
+        ];
+        let dim = Look {
+            black: 6.0,
+            white: 46.0,
+            background: 26.0,
+            noise_sd: 1.5,
+        };
+        let flat = Look {
+            black: 105.0,
+            white: 150.0,
+            background: 128.0,
+            noise_sd: 3.0,
+        };
+        // Tiny (12 px squares) boards, and 40 px boards under a strong perspective.
+        let tiny = [
+            board_homography([300.0, 350.0], 0.2, [0.003, -0.002], 12.0),
+            board_homography([650.0, 420.0], -0.3, [-0.002, 0.003], 12.0),
+        ];
+        let steep = [
+            board_homography([260.0, 380.0], 0.5, [0.0012, 0.0004], 40.0),
+            board_homography([770.0, 390.0], -0.4, [-0.0010, 0.0006], 36.0),
+        ];
+        use Effect::{Blur, Jpeg, Ramp};
+        let scenes = [
+            ("plain", [l, r], PLAIN, None),
+            ("dim", [l, r], dim, None),
+            ("flat", [l, r], flat, None),
+            ("small", small, PLAIN, None),
+            ("small dim", small, dim, None),
+            ("far", far_boards(), PLAIN, None),
+            ("tiny", tiny, PLAIN, None),
+            ("steep", steep, PLAIN, None),
+            ("blur3", [l, r], flat, Some(Blur(3.0))),
+            ("ramp", [l, r], PLAIN, Some(Ramp)),
+            ("jpeg75", small, PLAIN, Some(Jpeg(75))),
+        ];
+        let frames: Vec<(&str, [[f64; 9]; 2], Frame)> = scenes
+            .iter()
+            .map(|(name, b, look, effect)| {
+                let f = frame_looking(b, *look);
+                let f = match effect {
+                    Some(e) => e.apply(&f),
+                    None => f,
+                };
+                (*name, *b, f)
+            })
+            .collect();
+        let blank = frame_of(&[]);
+        let clutter = clutter();
+        let sb = |coarse_levels, refine| Strategy {
+            search_flags: N | E,
+            coarse_levels,
+            coarse_flags: N,
+            refine,
+            classic_fallback: false,
+        };
+        let strategies = [
+            ("full N|E + crop A", sb(0, Refine::SbCrop(A))),
+            ("full N|E + subpix", sb(0, Refine::SubPix)),
+            ("full N|E + sym", sb(0, Refine::Symmetric)),
+            ("half N", sb(1, Refine::None)),
+            ("half N + crop A", sb(1, Refine::SbCrop(A))),
+            ("half N + subpix", sb(1, Refine::SubPix)),
+            ("half N + sym", sb(1, Refine::Symmetric)),
+            ("quarter N", sb(2, Refine::None)),
+            ("quarter N + subpix", sb(2, Refine::SubPix)),
+            ("chosen", STRATEGY),
+        ];
+        core::set_num_threads(1).unwrap();
+        for (name, strategy) in &strategies {
+            let mut line = format!("{name:16}");
+            for (scene, truth, frame) in &frames {
+                let (boards, dt) =
+                    timed(|| find_chessboards_with(frame, 7, 5, 4, strategy).unwrap());
+                let err = boards
+                    .iter()
+                    .map(|b| {
+                        truth
+                            .iter()
+                            .map(|h| max_err(b, &true_corners(h)))
+                            .fold(f64::MAX, f64::min)
+                    })
+                    .fold(0.0, f64::max);
+                let rms = (boards
+                    .iter()
+                    .map(|b| {
+                        truth
+                            .iter()
+                            .map(|h| {
+                                b.iter()
+                                    .zip(true_corners(h))
+                                    .map(|(p, q)| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2))
+                                    .sum::<f64>()
+                            })
+                            .fold(f64::MAX, f64::min)
+                    })
+                    .sum::<f64>()
+                    / 70.0)
+                    .sqrt();
+                let err = [err, rms];
+                line += &format!(
+                    " | {scene}: {} {:.3}/{:.3}px {:.0}ms",
+                    boards.len(),
+                    err[0],
+                    err[1],
+                    dt.as_secs_f64() * 1e3
+                );
+            }
+            for (scene, frame) in [("blank", &blank), ("clutter", &clutter)] {
+                let (none, dt) = timed(|| {
+                    find_chessboards_with(frame, 7, 5, 4, strategy)
+                        .unwrap()
+                        .len()
+                });
+                line += &format!(" | {scene}: {none} {:.0}ms", dt.as_secs_f64() * 1e3);
+            }
+            println!("{line}");
+        }
+    }
+
+    /// Time per call, one thread, of the strategy before the half-size search (SB over the
+    /// whole image, ACCURACY on a crop) and of the chosen one, and of the chosen one's parts
+    /// (nothing asserted): `cargo test -p fieldcal-vision chessboard_timing -- --ignored
+    /// --nocapture`.
+    #[test]
+    #[ignore]
+    fn chessboard_timing() {
+        use calib3d::{
+            CALIB_CB_ACCURACY as A, CALIB_CB_EXHAUSTIVE as E, CALIB_CB_NORMALIZE_IMAGE as N,
+        };
+        core::set_num_threads(1).unwrap();
+        let before = Strategy {
+            search_flags: N | E,
+            coarse_levels: 0,
+            coarse_flags: 0,
+            refine: Refine::SbCrop(A),
+            classic_fallback: true,
+        };
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        let best = |f: &mut dyn FnMut()| {
+            let mut b = std::time::Duration::MAX;
+            for _ in 0..7 {
+                let t0 = Instant::now();
+                f();
+                b = b.min(t0.elapsed());
+            }
+            ms(b)
+        };
+        let frames = [
+            ("two boards", frame_of(&[left_board(), right_board()])),
+            ("far boards", frame_of(&far_boards())),
+            ("blank", frame_of(&[])),
+            ("clutter", clutter()),
+        ];
+        for (name, f) in &frames {
+            for max_boards in [2, 4] {
+                let (mut n0, mut n1) = (0, 0);
+                let t0 = best(&mut || {
+                    n0 = find_chessboards_with(f, 7, 5, max_boards, &before)
+                        .unwrap()
+                        .len()
+                });
+                let t1 = best(&mut || n1 = find_chessboards(f, 7, 5, max_boards).unwrap().len());
+                println!(
+                    "{name:10} max {max_boards}: before {n0} boards {t0:6.1} ms, \
+                     after {n1} boards {t1:6.1} ms"
+                );
+            }
+            // The parts: the searches of the first board, the refinements of its corners.
+            let mut s = Scratch::default();
+            imgproc::cvt_color(&f.bgr, &mut s.gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
+            let (mut half, mut quarter) = (Mat::default(), Mat::default());
+            let t_half = best(&mut || half_size(&s.gray, &mut half).unwrap());
+            half_size(&half, &mut quarter).unwrap();
+            let size = Size::new(7, 5);
+            let mut line = format!("{name:10} parts: half size {t_half:.2} ms");
+            let mut coarse = None;
+            for (level, image, scale) in [(2, &quarter, "1/4"), (1, &half, "1/2"), (0, &s.gray, "1")] {
+                for (flags, fname) in [(N, "N"), (N | E, "N|E")] {
+                    let mut found = false;
+                    let t = best(&mut || {
+                        found = calib3d::find_chessboard_corners_sb(
+                            image,
+                            size,
+                            &mut s.corners,
+                            flags,
+                        )
+                        .unwrap()
+                    });
+                    line += &format!(", SB {fname} {scale} {found} {t:.1} ms");
+                    if found && coarse.is_none() {
+                        coarse = Some(
+                            board_of(&s.corners, 7, 5)
+                                .unwrap()
+                                .into_iter()
+                                .map(|p| from_level(p, level))
+                                .collect::<Vec<_>>(),
+                        );
+                    }
+                }
+            }
+            let t_classic = best(&mut || {
+                classic(&s.gray, size, &mut s.corners).unwrap();
+            });
+            line += &format!(", classic {t_classic:.1} ms");
+            if let Some(coarse) = coarse {
+                let t_acc = best(&mut || {
+                    sb_on_crop(&s.gray, &coarse, size, A, &mut s.corners).unwrap();
+                });
+                let t_sub = best(&mut || {
+                    sub_pix(&s.gray, coarse.clone(), 7, &mut s.corners).unwrap();
+                });
+                let sub = sub_pix(&s.gray, coarse.clone(), 7, &mut s.corners).unwrap();
+                let t_sym = best(&mut || {
+                    let mut b = sub.clone();
+                    refine_symmetric(&s.gray, &mut b, 7, &mut s.sym).unwrap();
+                });
+                line += &format!(
+                    "; per board: ACCURACY crop {t_acc:.1} ms, cornerSubPix {t_sub:.2} ms, \
+                     symmetry fit {t_sym:.2} ms"
+                );
+            }
+            println!("{line}");
+        }
+    }
+
+    /// SCRATCH: quarter size.
+    #[test]
+    #[ignore]
+    fn scratch_quarter() {
+        use calib3d::{CALIB_CB_EXHAUSTIVE as E, CALIB_CB_NORMALIZE_IMAGE as N};
+        core::set_num_threads(1).unwrap();
+        let size = Size::new(7, 5);
+        for (name, f) in [("two", frame_of(&[left_board(), right_board()])), ("far", frame_of(&far_boards())), ("blank", frame_of(&[])), ("clutter", clutter())] {
+            let mut gray = Mat::default();
+            imgproc::cvt_color(&f.bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
+            let mut half = Mat::default();
+            half_size(&gray, &mut half).unwrap();
+            let mut q = Mat::default();
+            half_size(&half, &mut q).unwrap();
+            let mut c = Vector::<Point2f>::new();
+            for fl in [N, N | E] {
+                let mut best = f64::MAX;
+                let mut ok = false;
+                for _ in 0..5 {
+                    let t0 = Instant::now();
+                    ok = calib3d::find_chessboard_corners_sb(&q, size, &mut c, fl).unwrap();
+                    best = best.min(t0.elapsed().as_secs_f64() * 1e3);
+                }
+                println!("{name} quarter flags {fl}: {ok} {best:.1} ms");
+            }
+        }
+    }
+}
