@@ -197,6 +197,17 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             );
         }
         for r in &boards {
+            if let Some(range) = r["range"].as_array() {
+                for x in range {
+                    println!(
+                        "chessboard range: start turned {}° off the corner, {:.2} m from it: {} board(s) found, heading error {}, position error {}",
+                        x["turn_deg"], x["distance_to_corner_m"].as_f64().unwrap_or(f64::NAN), x["boards_found"],
+                        x["heading_error_deg"].as_f64().map_or("—".into(), |v| format!("{v:+.3}°")),
+                        x["position_error_mm"].as_f64().map_or("—".into(), |v| format!("{v:.1} mm"))
+                    );
+                }
+                continue;
+            }
             println!(
                 "chessboard start pose, {} thread(s) (OpenCV's own loops on as many), {} images 1024x768 JPEG with two boards: decode + corners + EPnP/LM + IPPE + covariance {:.1} images/s (goal 15 on one core)",
                 r["threads"], r["images"], r["images_per_s"].as_f64().unwrap_or(0.0)
@@ -297,6 +308,34 @@ fn bench_chessboard(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
         rows.push(serde_json::json!({ "threads": threads, "images": n, "images_per_s": rate }));
     }
     set_opencv_threads(-1)?;
+    // How far the corners are found: starts moved back along the diagonal (distance to the
+    // corner) and turned off the corner (the boards towards the image edge, seen more
+    // obliquely on one side).
+    let mut range = Vec::new();
+    for turn_deg in [0.0, 8.0] {
+        let text = format!(
+            "kind = \"{TRIAL_KIND}\"\nseed = 9\n[{TRIAL_KIND}]\nstarts = 8\nimages_per_start = 1\nstart_scatter_m = 0.0\nstart_scatter_deg = 0.0\nstart_heading_deg = {}\nback_offs_m = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5]\n",
+            -135.0 + turn_deg
+        );
+        let sc = fieldcal_analysis::sim::Scenario::from_toml(&text, "bench")?;
+        let p = dir.join("range.mcap");
+        fieldcal_ingest::write::write_items(
+            &p,
+            fieldcal_analysis::sim::simulate(&sc)?,
+            &Default::default(),
+        )?;
+        let t = extract::load(&fieldcal_ingest::recording::Recording::file(&p), TRIAL_KIND)?;
+        let results = estimate::analyse(std::slice::from_ref(&t));
+        for r in &results {
+            let d = (r.truth.x_m.powi(2) + r.truth.y_m.powi(2)).sqrt();
+            let err = r.pose.map(|p| p.minus(&r.truth));
+            range.push(serde_json::json!({
+                "turn_deg": turn_deg, "distance_to_corner_m": d, "boards_found": r.boards.len(),
+                "heading_error_deg": err.map(|e| e[2]), "position_error_mm": err.map(|e| e[0].hypot(e[1]) * 1e3),
+            }));
+        }
+    }
+    rows.push(serde_json::json!({ "range": range }));
     Ok(rows)
 }
 

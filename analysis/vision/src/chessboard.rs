@@ -49,26 +49,32 @@ enum Refine {
     Symmetric,
 }
 
-/// The chosen strategy, from the comparison test of this module (8 synthetic 1024×768
-/// two-board scenes: plain, dim, low-contrast, small, tiny, steep, blurred; a blank and a
-/// cluttered image; times on one thread).
+/// The chosen strategy, from the comparison and timing tests of this module (11 synthetic
+/// 1024×768 two-board scenes: plain, dim, low-contrast, small, far, tiny, steep, blurred,
+/// unevenly lit, JPEG; a blank and a cluttered image; one thread, two boards asked for).
 ///
-/// Search. SB over the whole 1024×768 image costs 80–100 ms per board (NORMALIZE_IMAGE |
-/// EXHAUSTIVE); over the half-size copy 15–25 ms, and it finds every board of the scenes
-/// (squares down to 10–11 px at full size; SB at full size finds them down to 6 px, hence
-/// the full-size search once the half-size one finds nothing). NORMALIZE_IMAGE gives
-/// exposure independence; EXHAUSTIVE changed no result and costs mostly on searches that
-/// find nothing in clutter; it is kept for the harder real images it is made for.
+/// Search. SB (NORMALIZE_IMAGE) over the whole image costs ~80 ms per board; over the
+/// half-size copy ~20 ms, and there it finds every board of the scenes — squares down to
+/// 10–12 px at full size, where the full-size search finds them down to 6 px (hence that
+/// search, the former one, once the half-size one finds nothing). A quarter-size level would
+/// halve the time for large boards (~8 ms per search), but it sees squares only from
+/// 20–24 px: on boards of 16–32 px squares (the far starts) its searches that fail cost
+/// 60–75 ms, and the far scenes took 60–108 ms instead of 40. EXHAUSTIVE changed no result
+/// and costs mostly on searches that find nothing in clutter (half size: 130 against 50 ms),
+/// so only the full-size search, the last resort, uses it.
 ///
 /// Refinement at full size, worst corner error over the scenes (plain 40 px boards):
-/// - SB with ACCURACY on a crop of each board: 0.33 px (0.04), and 30–95 ms per board —
-///   more than the search; on small (22 px) squares under a strong perspective it is off by
-///   up to 0.33 px (RMS 0.11).
-/// - `cornerSubPix`: 0.20 px (0.08), under 1 ms per board.
-/// - `cornerSubPix` then the point-symmetry fit: 0.08 px (0.013), 1–3 ms per board.
+/// - SB with ACCURACY on a crop of each board: 0.35 px (0.030), 30–60 ms per board — more
+///   than the search; it is worst on small squares under a strong perspective and on JPEG.
+/// - `cornerSubPix`: 0.20 px (0.084), under 1 ms per board.
+/// - `cornerSubPix` then the point-symmetry fit ([`refine_symmetric`]): 0.08 px (0.014),
+///   1–3 ms per board.
+///
+/// A board found at half size is kept only if every corner's point-symmetry fit settles
+/// within a quarter square of the search's corner (else the full-size search takes over).
 const STRATEGY: Strategy = Strategy {
     search_flags: calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_EXHAUSTIVE,
-    coarse_levels: 2,
+    coarse_levels: 1,
     coarse_flags: calib3d::CALIB_CB_NORMALIZE_IMAGE,
     refine: Refine::Symmetric,
     classic_fallback: true,
@@ -110,17 +116,22 @@ const SYM_BLUR_REACH: f64 = 4.0;
 const SYM_ITERATIONS: usize = 20;
 const SYM_CONVERGED_PX: f64 = 5e-3;
 
+/// The largest relative change of illumination over the point-symmetry window the fit allows.
+const SYM_MAX_GAIN_CHANGE: f64 = 0.5;
+
 /// Find up to `max_boards` chessboards of `cols`×`rows` inner corners.
 ///
 /// Each board found is painted out (the quadrilateral of its outer inner corners grown by
 /// 1.5 squares, filled with grey 128) before the next search, until `max_boards` are found or
-/// a search finds nothing. The search is `findChessboardCornersSB` with NORMALIZE_IMAGE |
-/// EXHAUSTIVE over a half-size copy of the image (2×2 pixel means); once that finds nothing,
-/// over the full-size image (boards with squares under ~11 px), and then the classic
-/// `findChessboardCorners`. The corners found are refined at full size: `cornerSubPix`
-/// (window ±0.3 square), then a fit of the centre of point symmetry of the image around each
-/// corner (window radius 0.5 square, on the image blurred by σ = 1 px); a corner that fit
-/// does not settle within a quarter square keeps `cornerSubPix`'s place.
+/// a search finds nothing. The search is `findChessboardCornersSB` with NORMALIZE_IMAGE over a
+/// half-size copy of the image (2×2 pixel means); once that finds nothing more, with
+/// NORMALIZE_IMAGE | EXHAUSTIVE over the full-size image (boards with squares under ~11 px),
+/// and then the classic `findChessboardCorners`. The corners found are refined at full size:
+/// `cornerSubPix` (window ±0.3 square), then a fit of the centre of point symmetry of the
+/// image around each corner (window radius 0.5 square, on the image blurred by σ = 1 px,
+/// allowing for a linear change of illumination). A board from the half-size search whose
+/// refined corners do not all settle within a quarter square of the search's is left to the
+/// full-size search; there a corner that fit does not settle keeps `cornerSubPix`'s place.
 ///
 /// Each board's corners come in a canonical order: row-major, `cols` corners per row, the
 /// rows advancing along +x of the image and successive rows along +y, so the first corner is
@@ -179,8 +190,9 @@ fn find_chessboards_with(
     }
     let mut boards: Vec<Vec<[f64; 2]>> = Vec::new();
     // Squares of 2 px or more along the image's longer side, or no board can be seen.
-    let longest = frame.width().max(frame.height()) as i64;
-    let span = i64::from(cols.max(rows)) + 1;
+    let longest = i64::from(frame.width().max(frame.height()));
+    let shortest = i64::from(frame.width().min(frame.height()));
+    let (span, short_span) = (i64::from(cols.max(rows)) + 1, i64::from(cols.min(rows)) + 1);
     if max_boards == 0 || 2 * span > longest {
         return Ok(boards);
     }
@@ -190,7 +202,10 @@ fn find_chessboards_with(
     imgproc::cvt_color(&frame.bgr, &mut s.gray, imgproc::COLOR_BGR2GRAY, 0)?;
     // The coarser levels in which the pattern can still have squares of 2 px.
     let mut level = 0;
-    while level < strategy.coarse_levels && (2 * span) << (level + 1) <= longest {
+    while level < strategy.coarse_levels
+        && (2 * span) << (level + 1) <= longest
+        && (2 * short_span) << (level + 1) <= shortest
+    {
         let mut next = Mat::default();
         half_size(s.coarse.last().unwrap_or(&s.gray), &mut next)?;
         s.coarse.push(next);
@@ -306,8 +321,13 @@ fn detect_one(
             Refine::None => board,
             Refine::SubPix => sub_pix(&s.gray, board, nc, &mut s.corners)?,
             Refine::Symmetric => {
+                let coarse = board.clone();
                 let mut board = sub_pix(&s.gray, board, nc, &mut s.corners)?;
-                refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
+                let all_fitted = refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
+                if level > 0 && !(all_fitted && same_board(&board, &coarse, nc)) {
+                    // Not refined to the same board: left to the next finer level.
+                    return Ok(None);
+                }
                 board
             }
             Refine::SbCrop(flags) => {
@@ -383,12 +403,17 @@ fn sb_on_crop(
         p[0] += f64::from(x0);
         p[1] += f64::from(y0);
     }
-    let tol = 0.25 * mean_square_px(coarse, nc);
-    let same = board
-        .iter()
-        .zip(coarse)
-        .all(|(a, b)| (a[0] - b[0]).hypot(a[1] - b[1]) <= tol);
-    Ok(same.then_some(board))
+    Ok(same_board(&board, coarse, nc).then_some(board))
+}
+
+/// Whether `refined` is the board `coarse`: every corner within a quarter square of it.
+fn same_board(refined: &[[f64; 2]], coarse: &[[f64; 2]], cols: usize) -> bool {
+    let tol = 0.25 * mean_square_px(coarse, cols);
+    refined.len() == coarse.len()
+        && refined
+            .iter()
+            .zip(coarse)
+            .all(|(a, b)| (a[0] - b[0]).hypot(a[1] - b[1]) <= tol)
 }
 
 /// `cornerSubPix` on `board` (search window 0.3 square each side, never reaching the next
@@ -434,19 +459,20 @@ fn sub_pix(
 /// opposite one, of the same colour), and stays so under any locally affine view and any
 /// point-symmetric blur; a corner `c` minimises `Σ_d (I(c + d) − I(c − d))²` over the
 /// offsets `d` of a disc (radius [`SYM_WINDOW`] square, in [`SYM_RADIUS_MIN`],
-/// [`SYM_RADIUS_MAX`] px). `I` is `gray` blurred by [`SYM_SIGMA`] and interpolated
+/// [`SYM_RADIUS_MAX`] px), allowing for a linear change of illumination across it ([`symmetry_centre`]). `I` is `gray` blurred by [`SYM_SIGMA`] and interpolated
 /// bilinearly; Gauss–Newton from the corner given. A corner keeps its place if the fit is
-/// singular (no corner there), leaves a quarter square from its start, meets the image border
-/// on half its window or does not converge.
+/// singular (no corner there), leaves a quarter square from its start, has less than half
+/// its window in the image, needs more than [`SYM_MAX_GAIN_CHANGE`] or does not converge.
+/// Whether every corner was fitted (none on boards of squares under 4 px).
 fn refine_symmetric(
     gray: &Mat,
     board: &mut [[f64; 2]],
     cols: usize,
     s: &mut SymScratch,
-) -> Result<()> {
+) -> Result<bool> {
     let square = mean_square_px(board, cols);
     if !(square.is_finite() && square >= 2.0 * SYM_RADIUS_MIN) {
-        return Ok(());
+        return Ok(false);
     }
     let radius = (SYM_WINDOW * square)
         .round()
@@ -467,7 +493,7 @@ fn refine_symmetric(
     let x1 = ((x1 + margin).ceil().min(f64::from(gray.cols()))) as i32;
     let y1 = ((y1 + margin).ceil().min(f64::from(gray.rows()))) as i32;
     if x1 - x0 < 8 || y1 - y0 < 8 {
-        return Ok(());
+        return Ok(false);
     }
     let crop = Mat::roi(gray, core::Rect::new(x0, y0, x1 - x0, y1 - y0))?;
     crop.convert_to(&mut s.crop, core::CV_32F, 1.0, 0.0)?;
@@ -495,12 +521,14 @@ fn refine_symmetric(
         }
     }
     let (ox, oy) = (f64::from(x0), f64::from(y0));
+    let mut all_fitted = true;
     for p in board.iter_mut() {
-        if let Some(c) = symmetry_centre(&image, [p[0] - ox, p[1] - oy], &s.offsets, reach) {
-            *p = [c[0] + ox, c[1] + oy];
+        match symmetry_centre(&image, [p[0] - ox, p[1] - oy], &s.offsets, reach) {
+            Some(c) => *p = [c[0] + ox, c[1] + oy],
+            None => all_fitted = false,
         }
     }
-    Ok(())
+    Ok(all_fitted)
 }
 
 /// A row-major float image, sampled bilinearly.
@@ -576,7 +604,8 @@ fn symmetry_centre(
         // Half the window inside the image, and both directions of the centre constrained (a
         // corner, not an edge or a flat patch).
         let (a11, a12, a22) = (a[0][0], a[0][1], a[1][1]);
-        if 2 * n < offsets.len() || !(a11 * a22 - a12 * a12 > 1e-3 * (a11 + a22).powi(2)) {
+        let corner = a11 * a22 - a12 * a12 > 1e-3 * (a11 + a22).powi(2);
+        if 2 * n < offsets.len() || !corner {
             return None;
         }
         let x = solve_spd4(&a, &b)?;
@@ -587,13 +616,19 @@ fn symmetry_centre(
         }
         c = [c[0] + step[0], c[1] + step[1]];
         g = [g[0] + x[2], g[1] + x[3]];
-        // Within reach of the start, and the gain changing by less than half over the window.
-        if !((c[0] - start[0]).hypot(c[1] - start[1]) <= reach && g[0].hypot(g[1]) * radius < 0.5)
-        {
+        // The gain changing by at most half over the window (far from the centre it takes up
+        // some of the asymmetry); at convergence, by less.
+        let change = g[0].hypot(g[1]) * radius;
+        let clamped = change > SYM_MAX_GAIN_CHANGE;
+        if clamped {
+            g = g.map(|v| v * SYM_MAX_GAIN_CHANGE / change);
+        }
+        let within = (c[0] - start[0]).hypot(c[1] - start[1]) <= reach;
+        if !within {
             return None;
         }
         if len < SYM_CONVERGED_PX {
-            return Some(c);
+            return (!clamped).then_some(c);
         }
     }
     None
@@ -606,7 +641,7 @@ fn solve_spd4(a: &[[f64; 4]; 4], b: &[f64; 4]) -> Option<[f64; 4]> {
         for j in 0..=i {
             let s = a[i][j] - (0..j).map(|k| l[i][k] * l[j][k]).sum::<f64>();
             if i == j {
-                if !(s > 0.0) {
+                if s.is_nan() || s <= 0.0 {
                     return None;
                 }
                 l[i][i] = s.sqrt();
@@ -1175,6 +1210,175 @@ mod tests {
         assert!(find_chessboards(&clutter(), 7, 5, 2).unwrap().is_empty());
     }
 
+    /// Neighbour distances (within the rows) of the true corners: shortest and longest.
+    fn square_range(h: &[f64; 9]) -> (f64, f64) {
+        let c = true_corners(h);
+        c.chunks(7)
+            .flat_map(|r| {
+                r.windows(2)
+                    .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]))
+            })
+            .fold((f64::MAX, 0.0), |(lo, hi), d| (lo.min(d), hi.max(d)))
+    }
+
+    #[test]
+    fn chessboard_far_boards_small_squares_under_perspective_are_both_found() {
+        let [l, r] = far_boards();
+        for h in [l, r] {
+            let mean = mean_square_px(&true_corners(&h), 7);
+            let (lo, hi) = square_range(&h);
+            assert!((20.0..=25.0).contains(&mean), "mean square {mean} px");
+            assert!(hi / lo > 1.3, "perspective: squares of {lo}..{hi} px");
+        }
+        let dim = Look {
+            black: 6.0,
+            white: 46.0,
+            background: 26.0,
+            noise_sd: 1.5,
+        };
+        for (name, look) in [("plain", PLAIN), ("dim", dim)] {
+            let frame = frame_looking(&[r, l], look);
+            for max_boards in [2, 4] {
+                let boards = find_chessboards(&frame, 7, 5, max_boards).unwrap();
+                assert_eq!(boards.len(), 2, "{name}, max_boards {max_boards}");
+                for (found, h) in boards.iter().zip([l, r]) {
+                    let truth = true_corners(&h);
+                    assert!((found[0][0] - truth[0][0]).abs() < 1.0);
+                    assert!(found[1][0] > found[0][0] && found[7][1] > found[0][1]);
+                    let e = max_err(found, &truth);
+                    println!("far boards ({name}): max corner error {e:.4} px");
+                    assert!(e < 0.15, "{name}: max corner error {e} px");
+                }
+            }
+        }
+    }
+
+    /// A board too small for the coarser levels (8 px squares) is found by the full-size
+    /// search, next to one the coarsest level finds.
+    #[test]
+    fn chessboard_small_board_is_found_at_full_size_next_to_a_large_one() {
+        let tiny = board_homography([780.0, 250.0], 0.15, [0.002, -0.001], 8.0);
+        let large = left_board();
+        let frame = frame_of(&[tiny, large]);
+        let mut s = Scratch::default();
+        imgproc::cvt_color(&frame.bgr, &mut s.gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
+        let mut half = Mat::default();
+        half_size(&s.gray, &mut half).unwrap();
+        paint_out(
+            &mut half,
+            &true_corners(&large)
+                .iter()
+                .map(|p| to_level(*p, 1))
+                .collect::<Vec<_>>(),
+            7,
+            5,
+        )
+        .unwrap();
+        let size = Size::new(7, 5);
+        assert!(
+            !calib3d::find_chessboard_corners_sb(
+                &half,
+                size,
+                &mut s.corners,
+                STRATEGY.coarse_flags
+            )
+            .unwrap(),
+            "the half-size search does not see the small board"
+        );
+        let boards = find_chessboards(&frame, 7, 5, 2).unwrap();
+        assert_eq!(boards.len(), 2);
+        for (found, h) in boards.iter().zip([large, tiny]) {
+            let e = max_err(found, &true_corners(&h));
+            println!("large and small boards: max corner error {e:.4} px");
+            assert!(e < 0.15, "max corner error {e} px");
+        }
+    }
+
+    /// Odd image sizes (the half-size copy drops a row and a column) and a strip too thin for
+    /// the half-size search.
+    #[test]
+    fn chessboard_odd_and_thin_images() {
+        let (l, r) = (left_board(), right_board());
+        let frame = frame_of(&[l, r]);
+        let odd = Frame {
+            bgr: Mat::roi(&frame.bgr, core::Rect::new(1, 1, 1023, 767))
+                .unwrap()
+                .try_clone()
+                .unwrap(),
+        };
+        let boards = find_chessboards(&odd, 7, 5, 2).unwrap();
+        assert_eq!(boards.len(), 2);
+        for (found, h) in boards.iter().zip([l, r]) {
+            let truth: Vec<[f64; 2]> = true_corners(&h)
+                .iter()
+                .map(|p| [p[0] - 1.0, p[1] - 1.0])
+                .collect();
+            let e = max_err(found, &truth);
+            assert!(e < 0.15, "odd size: max corner error {e} px");
+        }
+        for (w, h) in [(1024, 1), (1024, 17), (3, 768), (16, 16)] {
+            let strip = Frame {
+                bgr: Mat::roi(&frame.bgr, core::Rect::new(0, 300, w, h.min(468)))
+                    .unwrap()
+                    .try_clone()
+                    .unwrap(),
+            };
+            let found = find_chessboards(&strip, 7, 5, 2);
+            assert!(
+                matches!(&found, Ok(b) if b.is_empty()),
+                "{w}x{h}: {found:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn chessboard_symmetry_fit_refines_corners_and_leaves_non_corners_alone() {
+        let h = right_board();
+        let truth = true_corners(&h);
+        let mut u = uniform(11);
+        // Up to 3 px off on each axis (the cornerSubPix corners are within 0.2 px).
+        let start: Vec<[f64; 2]> = truth
+            .iter()
+            .map(|p| [p[0] + 6.0 * (u() - 0.5), p[1] + 6.0 * (u() - 0.5)])
+            .collect();
+        let mut gray = Mat::default();
+        imgproc::cvt_color(&frame_of(&[h]).bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
+        let mut sym = SymScratch::default();
+        let mut board = start.clone();
+        assert!(refine_symmetric(&gray, &mut board, 7, &mut sym).unwrap());
+        let e = max_err(&board, &truth);
+        println!("symmetry fit from 3 px off: max corner error {e:.4} px");
+        assert!(e < 0.05, "max corner error {e} px");
+        // No corner (a uniform image, an edge): the corners keep their places.
+        let mut blank = Mat::default();
+        imgproc::cvt_color(&frame_of(&[]).bgr, &mut blank, imgproc::COLOR_BGR2GRAY, 0).unwrap();
+        let mut board = start.clone();
+        assert!(!refine_symmetric(&blank, &mut board, 7, &mut sym).unwrap());
+        assert_eq!(board, start);
+        let mut edge = blank.try_clone().unwrap();
+        imgproc::rectangle(
+            &mut edge,
+            core::Rect::new(0, 0, 1024, 384),
+            Scalar::all(20.0),
+            imgproc::FILLED,
+            imgproc::LINE_8,
+            0,
+        )
+        .unwrap();
+        let on_edge: Vec<[f64; 2]> = (0..35).map(|i| [200.0 + 15.0 * i as f64, 384.0]).collect();
+        let mut board = on_edge.clone();
+        assert!(!refine_symmetric(&edge, &mut board, 7, &mut sym).unwrap());
+        assert_eq!(board, on_edge);
+        // The pyramid's coordinates.
+        for level in 0..4 {
+            let p = [123.25, 45.5];
+            let q = from_level(to_level(p, level), level);
+            assert!((q[0] - p[0]).abs() < 1e-12 && (q[1] - p[1]).abs() < 1e-12);
+        }
+        assert_eq!(from_level([0.0, 0.0], 1), [0.5, 0.5]);
+        assert_eq!(from_level([0.0, 0.0], 2), [1.5, 1.5]);
+    }
+
     #[test]
     fn chessboard_classic_fallback_finds_a_board_to_a_fraction_of_a_pixel() {
         let r = right_board();
@@ -1450,7 +1654,8 @@ mod tests {
                 }
                 Effect::Jpeg(q) => {
                     let mut buf = Vector::<u8>::new();
-                    let params = Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, q]);
+                    let params =
+                        Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, q]);
                     opencv::imgcodecs::imencode(".jpg", &f.bgr, &mut buf, &params).unwrap();
                     return Frame::decode(buf.as_slice(), "jpeg").unwrap();
                 }
@@ -1522,23 +1727,25 @@ mod tests {
             .collect();
         let blank = frame_of(&[]);
         let clutter = clutter();
-        let sb = |coarse_levels, refine| Strategy {
+        let sb = |coarse_levels, coarse_flags, refine| Strategy {
             search_flags: N | E,
             coarse_levels,
-            coarse_flags: N,
+            coarse_flags,
             refine,
             classic_fallback: false,
         };
         let strategies = [
-            ("full N|E + crop A", sb(0, Refine::SbCrop(A))),
-            ("full N|E + subpix", sb(0, Refine::SubPix)),
-            ("full N|E + sym", sb(0, Refine::Symmetric)),
-            ("half N", sb(1, Refine::None)),
-            ("half N + crop A", sb(1, Refine::SbCrop(A))),
-            ("half N + subpix", sb(1, Refine::SubPix)),
-            ("half N + sym", sb(1, Refine::Symmetric)),
-            ("quarter N", sb(2, Refine::None)),
-            ("quarter N + subpix", sb(2, Refine::SubPix)),
+            ("full N|E + crop A", sb(0, 0, Refine::SbCrop(A))),
+            ("full N|E + subpix", sb(0, 0, Refine::SubPix)),
+            ("full N|E + sym", sb(0, 0, Refine::Symmetric)),
+            ("half N", sb(1, N, Refine::None)),
+            ("half N + crop A", sb(1, N, Refine::SbCrop(A))),
+            ("half N + subpix", sb(1, N, Refine::SubPix)),
+            ("half N + sym", sb(1, N, Refine::Symmetric)),
+            ("half N|E + sym", sb(1, N | E, Refine::Symmetric)),
+            ("quarter N", sb(2, N, Refine::None)),
+            ("quarter N + subpix", sb(2, N, Refine::SubPix)),
+            ("quarter N + sym", sb(2, N, Refine::Symmetric)),
             ("chosen", STRATEGY),
         ];
         core::set_num_threads(1).unwrap();
@@ -1546,7 +1753,7 @@ mod tests {
             let mut line = format!("{name:16}");
             for (scene, truth, frame) in &frames {
                 let (boards, dt) =
-                    timed(|| find_chessboards_with(frame, 7, 5, 4, strategy).unwrap());
+                    timed(|| find_chessboards_with(frame, 7, 5, 2, strategy).unwrap());
                 let err = boards
                     .iter()
                     .map(|b| {
@@ -1583,11 +1790,40 @@ mod tests {
             }
             for (scene, frame) in [("blank", &blank), ("clutter", &clutter)] {
                 let (none, dt) = timed(|| {
-                    find_chessboards_with(frame, 7, 5, 4, strategy)
+                    find_chessboards_with(frame, 7, 5, 2, strategy)
                         .unwrap()
                         .len()
                 });
                 line += &format!(" | {scene}: {none} {:.0}ms", dt.as_secs_f64() * 1e3);
+            }
+            println!("{line}");
+        }
+        // Which pyramid level finds a board of which squares (SB, NORMALIZE_IMAGE; three
+        // poses each, mild to strong perspective): what the levels' fallbacks are for.
+        let size = Size::new(7, 5);
+        let mut corners = Vector::<Point2f>::new();
+        for sq in [6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0, 24.0] {
+            let mut line = format!("squares {sq:2} px:");
+            let k = 12.0 / sq;
+            for h in [
+                board_homography([500.0, 380.0], 0.0, [0.0, 0.0], sq),
+                board_homography([300.0, 350.0], 0.2, [0.003 * k, -0.002 * k], sq),
+                board_homography([650.0, 420.0], -0.3, [-0.002 * k, 0.003 * k], sq),
+            ] {
+                let f = frame_of(&[h]);
+                let mut levels = vec![Mat::default()];
+                imgproc::cvt_color(&f.bgr, &mut levels[0], imgproc::COLOR_BGR2GRAY, 0).unwrap();
+                for _ in 0..2 {
+                    let mut next = Mat::default();
+                    half_size(levels.last().unwrap(), &mut next).unwrap();
+                    levels.push(next);
+                }
+                line += " |";
+                for (level, image) in levels.iter().enumerate() {
+                    let found =
+                        calib3d::find_chessboard_corners_sb(image, size, &mut corners, N).unwrap();
+                    line += &format!(" 1/{}:{}", 1 << level, if found { "yes" } else { "no" });
+                }
             }
             println!("{line}");
         }
@@ -1650,17 +1886,15 @@ mod tests {
             let size = Size::new(7, 5);
             let mut line = format!("{name:10} parts: half size {t_half:.2} ms");
             let mut coarse = None;
-            for (level, image, scale) in [(2, &quarter, "1/4"), (1, &half, "1/2"), (0, &s.gray, "1")] {
+            for (level, image, scale) in
+                [(2, &quarter, "1/4"), (1, &half, "1/2"), (0, &s.gray, "1")]
+            {
                 for (flags, fname) in [(N, "N"), (N | E, "N|E")] {
                     let mut found = false;
                     let t = best(&mut || {
-                        found = calib3d::find_chessboard_corners_sb(
-                            image,
-                            size,
-                            &mut s.corners,
-                            flags,
-                        )
-                        .unwrap()
+                        found =
+                            calib3d::find_chessboard_corners_sb(image, size, &mut s.corners, flags)
+                                .unwrap()
                     });
                     line += &format!(", SB {fname} {scale} {found} {t:.1} ms");
                     if found && coarse.is_none() {
@@ -1696,34 +1930,6 @@ mod tests {
                 );
             }
             println!("{line}");
-        }
-    }
-
-    /// SCRATCH: quarter size.
-    #[test]
-    #[ignore]
-    fn scratch_quarter() {
-        use calib3d::{CALIB_CB_EXHAUSTIVE as E, CALIB_CB_NORMALIZE_IMAGE as N};
-        core::set_num_threads(1).unwrap();
-        let size = Size::new(7, 5);
-        for (name, f) in [("two", frame_of(&[left_board(), right_board()])), ("far", frame_of(&far_boards())), ("blank", frame_of(&[])), ("clutter", clutter())] {
-            let mut gray = Mat::default();
-            imgproc::cvt_color(&f.bgr, &mut gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
-            let mut half = Mat::default();
-            half_size(&gray, &mut half).unwrap();
-            let mut q = Mat::default();
-            half_size(&half, &mut q).unwrap();
-            let mut c = Vector::<Point2f>::new();
-            for fl in [N, N | E] {
-                let mut best = f64::MAX;
-                let mut ok = false;
-                for _ in 0..5 {
-                    let t0 = Instant::now();
-                    ok = calib3d::find_chessboard_corners_sb(&q, size, &mut c, fl).unwrap();
-                    best = best.min(t0.elapsed().as_secs_f64() * 1e3);
-                }
-                println!("{name} quarter flags {fl}: {ok} {best:.1} ms");
-            }
         }
     }
 }
