@@ -248,6 +248,28 @@ pub fn fold_of_group(n_groups: usize, folds: usize) -> Vec<usize> {
     (0..n_groups).map(|g| (g * 7919) % k).collect()
 }
 
+/// The model `effects` fitted once per fold without that fold's groups (for held-out
+/// compensation): each group's fold, and the fitted parameters of each fold.
+pub fn fold_fits(
+    problem: &dyn Problem,
+    effects: &[usize],
+    folds: usize,
+) -> (Vec<usize>, Vec<Vec<f64>>) {
+    let fold_of = fold_of_group(problem.n_groups(), folds);
+    let k = fold_of.iter().copied().max().unwrap_or(0) + 1;
+    let fits = (0..k)
+        .map(|f| {
+            let train: Vec<bool> = problem
+                .groups()
+                .iter()
+                .map(|&g| fold_of[g as usize] != f)
+                .collect();
+            fit_model(problem, effects, Some(&train)).params
+        })
+        .collect();
+    (fold_of, fits)
+}
+
 /// Grouped K-fold cross-validation of the model `effects`.
 pub fn cross_validate(problem: &dyn Problem, effects: &[usize], folds: usize) -> CvScore {
     let n_groups = problem.n_groups();

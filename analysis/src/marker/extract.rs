@@ -208,38 +208,16 @@ fn load_with(rec: &Recording, keep_data: bool) -> Result<MarkerTrial> {
         });
         ranges.push((start_ns, end_ns));
     }
-    let mut out_images = Vec::new();
-    let mut outside = 0usize;
-    let mut info_i = 0usize;
-    let mut current: Option<std::result::Result<Camera, String>> = None;
-    for (t, img) in images {
-        while info_i < infos.len() && infos[info_i].0 <= t {
-            current = Some(infos[info_i].1.clone());
-            info_i += 1;
-        }
-        let Some(k) = ranges.iter().position(|(a, b)| t >= *a && t <= *b) else {
-            outside += 1;
-            continue;
-        };
-        let camera = match &current {
-            Some(Ok(c)) => Some(*c),
-            Some(Err(e)) => {
-                skipped.push(format!("image at {t} ns: its camera_info is unusable: {e}"));
-                None
-            }
-            None => None,
-        };
-        out_images.push(ImageRec {
-            pose: k,
-            stamp_ns: t,
+    let out_images = images_in_segments(images, &infos, &ranges, &mut skipped)
+        .into_iter()
+        .map(|(pose, stamp_ns, img, camera)| ImageRec {
+            pose,
+            stamp_ns,
             format: img.format,
             data: img.data,
             camera,
-        });
-    }
-    if outside > 0 {
-        skipped.push(format!("{outside} image(s) outside every segment"));
-    }
+        })
+        .collect();
     Ok(MarkerTrial {
         source: path.display().to_string(),
         robot: md.robot.clone(),
@@ -249,4 +227,42 @@ fn load_with(rec: &Recording, keep_data: bool) -> Result<MarkerTrial> {
         skipped,
         messages,
     })
+}
+
+/// The images inside segments (`ranges`, inclusive), each with the segment's index and the
+/// camera_info in force (the last one stamped before it). Images outside every segment are
+/// counted, an unusable camera_info named, in `skipped`. All inputs sorted by stamp.
+pub(crate) fn images_in_segments(
+    images: Vec<(u64, CompressedImage)>,
+    infos: &[(u64, std::result::Result<Camera, String>)],
+    ranges: &[(u64, u64)],
+    skipped: &mut Vec<String>,
+) -> Vec<(usize, u64, CompressedImage, Option<Camera>)> {
+    let mut out = Vec::new();
+    let mut outside = 0usize;
+    let mut info_i = 0usize;
+    let mut current: Option<&std::result::Result<Camera, String>> = None;
+    for (t, img) in images {
+        while info_i < infos.len() && infos[info_i].0 <= t {
+            current = Some(&infos[info_i].1);
+            info_i += 1;
+        }
+        let Some(k) = ranges.iter().position(|(a, b)| t >= *a && t <= *b) else {
+            outside += 1;
+            continue;
+        };
+        let camera = match current {
+            Some(Ok(c)) => Some(*c),
+            Some(Err(e)) => {
+                skipped.push(format!("image at {t} ns: its camera_info is unusable: {e}"));
+                None
+            }
+            None => None,
+        };
+        out.push((k, t, img, camera));
+    }
+    if outside > 0 {
+        skipped.push(format!("{outside} image(s) outside every segment"));
+    }
+    out
 }

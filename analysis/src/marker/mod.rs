@@ -208,19 +208,9 @@ mod analysis {
         if d.chosen.is_empty() || p.n_groups() < 2 {
             return None;
         }
-        let fold_of = discovery::fold_of_group(p.n_groups(), folds);
-        let k = fold_of.iter().copied().max().unwrap_or(0) + 1;
-        let fx_of_fold: Vec<_> = (0..k)
-            .map(|f| {
-                let train: Vec<bool> = p
-                    .groups()
-                    .iter()
-                    .map(|&g| fold_of[g as usize] != f)
-                    .collect();
-                let fit = discovery::fit_model(p, &d.chosen, Some(&train));
-                p.effects_of(&d.chosen, &fit.params)
-            })
-            .collect();
+        let (fold_of, params) = discovery::fold_fits(p, &d.chosen, folds);
+        let k = params.len();
+        let fx_of_fold: Vec<_> = params.iter().map(|q| p.effects_of(&d.chosen, q)).collect();
         let (mut before, mut after): (Vec<[f64; 3]>, Vec<[f64; 3]>) = (Vec::new(), Vec::new());
         let mut dist_bins: BTreeMap<i64, (Vec<f64>, Vec<f64>)> = BTreeMap::new();
         for (t, pose, r) in &data.results {

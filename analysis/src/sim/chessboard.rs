@@ -534,9 +534,7 @@ pub fn simulate(
     out: &mut dyn FnMut(fieldcal_ingest::record::Item),
 ) {
     use super::{event, message, NS};
-    use fieldcal_ingest::msgs::{
-        CompressedImage, Header, PoseStamped, TfMessage, Transform, TransformStamped,
-    };
+    use fieldcal_ingest::msgs::{Header, PoseStamped, TfMessage, Transform, TransformStamped};
     use fieldcal_ingest::trial::{topics, TrialEvent};
     let nominal = dtu_camera();
     let cache = RayCache::new(cam_fx.true_camera(&nominal));
@@ -623,18 +621,7 @@ pub fn simulate(
                 rng,
             );
             let data = super::marker::encode(&rgb, w, h, &cfg.format, cfg.jpeg_quality);
-            let mut info = nominal.to_info("camera_optical_frame");
-            info.header.stamp = fieldcal_ingest::msgs::Time::from_ns(ts);
-            out(message(topics::CAMERA_INFO, ts, &info));
-            out(message(
-                topics::IMAGE,
-                ts,
-                &CompressedImage {
-                    header: Header::new(ts, "camera_optical_frame"),
-                    format: cfg.format.clone(),
-                    data,
-                },
-            ));
+            super::marker::emit_frame(out, &nominal, ts, &cfg.format, data);
             ts += frame_dt;
         }
         out(event(ts, &TrialEvent::SegmentEnd { segment }));

@@ -569,6 +569,32 @@ pub fn environment_json() -> serde_json::Value {
     })
 }
 
+/// One frame as a camera driver publishes it: the (nominal) `camera_info`, then the
+/// compressed image, both stamped `ts` in `camera_optical_frame`.
+pub(crate) fn emit_frame(
+    out: &mut dyn FnMut(fieldcal_ingest::record::Item),
+    nominal: &Camera,
+    ts: u64,
+    format: &str,
+    data: Vec<u8>,
+) {
+    use super::message;
+    use fieldcal_ingest::msgs::{CompressedImage, Header};
+    use fieldcal_ingest::trial::topics;
+    let mut info = nominal.to_info("camera_optical_frame");
+    info.header.stamp = fieldcal_ingest::msgs::Time::from_ns(ts);
+    out(message(topics::CAMERA_INFO, ts, &info));
+    out(message(
+        topics::IMAGE,
+        ts,
+        &CompressedImage {
+            header: Header::new(ts, "camera_optical_frame"),
+            format: format.into(),
+            data,
+        },
+    ));
+}
+
 /// The nominal camera of the seed (Logitech C930e, 1280×720, its published calibration).
 pub fn capra_camera() -> Camera {
     // The constants are finite with positive focal lengths.
@@ -586,7 +612,7 @@ pub fn simulate(
     out: &mut dyn FnMut(fieldcal_ingest::record::Item),
 ) {
     use super::{event, message, NS};
-    use fieldcal_ingest::msgs::{CompressedImage, Header, Point, Pose, PoseStamped, Quaternion};
+    use fieldcal_ingest::msgs::{Header, Point, Pose, PoseStamped, Quaternion};
     use fieldcal_ingest::trial::{topics, TrialEvent};
     let nominal = capra_camera();
     let cache = RayCache::new(fx.true_camera(&nominal));
@@ -665,18 +691,7 @@ pub fn simulate(
                 rng,
             );
             let data = encode(&rgb, w, h, &cfg.format, cfg.jpeg_quality);
-            let mut info = nominal.to_info("camera_optical_frame");
-            info.header.stamp = fieldcal_ingest::msgs::Time::from_ns(ts);
-            out(message(topics::CAMERA_INFO, ts, &info));
-            out(message(
-                topics::IMAGE,
-                ts,
-                &CompressedImage {
-                    header: Header::new(ts, "camera_optical_frame"),
-                    format: cfg.format.clone(),
-                    data,
-                },
-            ));
+            emit_frame(out, &nominal, ts, &cfg.format, data);
             ts += frame_dt;
         }
         out(event(ts, &TrialEvent::SegmentEnd { segment }));

@@ -224,38 +224,17 @@ pub fn load(rec: &Recording, kind: &str) -> Result<BoardTrial> {
             Err(e) => skipped.push(format!("segment {}: {e}", s.segment)),
         }
     }
-    let mut out_images = Vec::new();
-    let mut outside = 0usize;
-    let mut info_i = 0usize;
-    let mut current: Option<std::result::Result<Camera, String>> = None;
-    for (t, img) in images {
-        while info_i < infos.len() && infos[info_i].0 <= t {
-            current = Some(infos[info_i].1.clone());
-            info_i += 1;
-        }
-        let Some(k) = ranges.iter().position(|(a, b)| t >= *a && t <= *b) else {
-            outside += 1;
-            continue;
-        };
-        let camera = match &current {
-            Some(Ok(c)) => Some(*c),
-            Some(Err(e)) => {
-                skipped.push(format!("image at {t} ns: its camera_info is unusable: {e}"));
-                None
-            }
-            None => None,
-        };
-        out_images.push(ImageRec {
-            start: k,
-            stamp_ns: t,
-            format: img.format,
-            data: img.data,
-            camera,
-        });
-    }
-    if outside > 0 {
-        skipped.push(format!("{outside} image(s) outside every segment"));
-    }
+    let out_images =
+        crate::marker::extract::images_in_segments(images, &infos, &ranges, &mut skipped)
+            .into_iter()
+            .map(|(start, stamp_ns, img, camera)| ImageRec {
+                start,
+                stamp_ns,
+                format: img.format,
+                data: img.data,
+                camera,
+            })
+            .collect();
     Ok(BoardTrial {
         source: origin,
         robot: md.robot.clone(),

@@ -306,19 +306,9 @@ mod analysis {
         if d.chosen.is_empty() || p.n_groups() < 2 {
             return None;
         }
-        let fold_of = discovery::fold_of_group(p.n_groups(), folds);
-        let k = fold_of.iter().copied().max().unwrap_or(0) + 1;
-        let fits: Vec<_> = (0..k)
-            .map(|f| {
-                let train: Vec<bool> = p
-                    .groups()
-                    .iter()
-                    .map(|&g| fold_of[g as usize] != f)
-                    .collect();
-                let fit = discovery::fit_model(p, &d.chosen, Some(&train));
-                p.effects_of(&d.chosen, &fit.params)
-            })
-            .collect();
+        let (fold_of, params) = discovery::fold_fits(p, &d.chosen, folds);
+        let k = params.len();
+        let fits: Vec<_> = params.iter().map(|q| p.effects_of(&d.chosen, q)).collect();
         // Group of each start (as the problem numbered them).
         let mut group_of_start = vec![u32::MAX; data.n_starts];
         for (c, g) in p.corners.iter().zip(p.groups().iter().step_by(2)) {

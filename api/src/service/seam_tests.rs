@@ -582,3 +582,52 @@ fn published_tables_are_admitted_analysed_and_served() {
         );
     });
 }
+
+/// A chessboard start-pose trial through the service: admitted, analysed by a job, the
+/// camera effect served as `camera.*` and the board's as `vision_pose.*` (valid for the board
+/// it was found on), and the section with its plots in the report.
+#[cfg(feature = "vision")]
+#[test]
+fn a_chessboard_trial_is_served_as_camera_and_vision_pose_constants() {
+    let reg = Arc::new(Registry::builtin());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let kind = fieldcal_analysis::vision_pose::TRIAL_KIND;
+    let text = format!(
+        "kind = \"{kind}\"\nseed = 8\nrobot = \"dtu-field-1\"\neffects = [\"board_pose_error:board=1,dx_m=0,dy_m=0.02,dyaw_deg=2\", \"focal_error:scale_pct=2\"]\n[{kind}]\nstarts = 6\nimages_per_start = 1\n"
+    );
+    let sc = Scenario::from_toml_in(&text, "test", &reg).unwrap();
+    let path = dir.path().join("vp.mcap");
+    write_items(&path, reg.simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let store = super::store::Store::open(None, &data).await.unwrap();
+        super::jobs::admit_local(&store, &reg, &data, &path, None)
+            .await
+            .unwrap()
+            .expect("admitted");
+        run_all_job(&store, &reg, &data).await;
+        let served = store.constants_in_force("dtu-field-1").await.unwrap();
+        let names: Vec<&str> = served.iter().map(|c| c.name.as_str()).collect();
+        let dy = served
+            .iter()
+            .find(|c| c.name == "vision_pose.board_pose_error.dy_m")
+            .unwrap_or_else(|| panic!("no board constant; have {names:?}"));
+        assert!((dy.value - 0.02).abs() < 0.006, "{dy:?}");
+        assert_eq!(dy.valid_for["board"], "right", "{dy:?}");
+        assert!(
+            names.contains(&"camera.focal_error.scale_pct"),
+            "the focal error is the camera's: {names:?}"
+        );
+        let html = report(&store, &reg, &data).await;
+        assert!(
+            html.contains("Camera: the start pose from two chessboards (seed 000)"),
+            "no section"
+        );
+        assert!(html.contains("plot-vision-pose-corners"), "no corner plot");
+    });
+}
