@@ -254,6 +254,64 @@ fn scenario(seed: u64, starts: u32, effects: Vec<String>, section: &str) -> Scen
     sc
 }
 
+/// The grid again on rendered trials (8 starts, one image each): pixels, JPEG, OpenCV.
+#[test]
+fn each_hidden_effect_in_rendered_trials_is_named_with_its_magnitude() {
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let (mut failures, mut confounded) = (Vec::new(), Vec::new());
+    for (name, key, lo, hi) in GRID {
+        for seed in 0..3u64 {
+            let sign = if rng.gen::<bool>() { 1.0 } else { -1.0 };
+            let v = sign * rng.gen_range(lo..hi);
+            let case = format!("{name} {key}={v:.4} (seed {seed})");
+            let a = match rendered(&scenario(
+                200 + seed,
+                8,
+                vec![effect_string(name, key, v)],
+                "",
+            )) {
+                Ok(a) => a,
+                Err(e) => {
+                    failures.push(format!("{case}: {e}"));
+                    continue;
+                }
+            };
+            let h = &a.header;
+            if let Some(f) = h.findings.iter().find(|f| f.effect != name) {
+                failures.push(format!("{case}: claimed {}", f.effect));
+            }
+            match h.findings.iter().find(|f| f.effect == name) {
+                Some(f) => {
+                    let (got, ci) = (f.parameters[key], f.ci95[key]);
+                    if (got - v).abs() > 0.25 * v.abs() && !(ci[0] <= v && v <= ci[1]) {
+                        failures.push(format!(
+                            "{case}: fitted {got:.4} [{:.4}, {:.4}]",
+                            ci[0], ci[1]
+                        ));
+                    }
+                }
+                // Eight starts of one image cannot always tell a yaw from a principal-point
+                // shift (the pair the issue names): said so, it is this design's answer.
+                None if h.confounded.iter().any(|c| {
+                    c.effects.iter().any(|e| e == "camera_yaw_offset")
+                        && c.effects.iter().any(|e| e == "principal_point_offset")
+                        && c.effects.iter().any(|e| e == name)
+                }) => {}
+                None if h
+                    .confounded
+                    .iter()
+                    .any(|c| c.effects.iter().any(|e| e == name)) =>
+                {
+                    confounded.push(case)
+                }
+                None => failures.push(format!("{case}: found nothing")),
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+    assert!(confounded.len() <= 2, "left confounded: {confounded:?}");
+}
+
 #[test]
 fn a_rendered_trial_shows_its_hidden_effect_and_a_clean_one_shows_none() {
     let mut rng = ChaCha8Rng::seed_from_u64(2026);

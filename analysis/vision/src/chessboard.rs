@@ -17,7 +17,7 @@ use opencv::{calib3d, imgproc};
 
 use crate::{Frame, Result, VisionError};
 
-/// How one board is searched for and refined (the tests compare variants).
+/// How one board is searched for.
 #[derive(Debug, Clone, Copy)]
 struct Strategy {
     /// `findChessboardCornersSB` flags of the search over the whole (painted-out) image.
@@ -29,27 +29,12 @@ struct Strategy {
     coarse_levels: usize,
     /// `findChessboardCornersSB` flags of the searches of the coarser levels.
     coarse_flags: i32,
-    /// What refines the corners the search found.
-    refine: Refine,
     /// Try the classic `findChessboardCorners` (with `cornerSubPix`) when SB finds nothing at
     /// full size.
     classic_fallback: bool,
 }
 
-#[derive(Debug, Clone, Copy)]
-#[cfg_attr(not(test), allow(dead_code))]
-enum Refine {
-    /// Keep the search's corners.
-    None,
-    /// SB once more, with these flags, on a crop around the board found.
-    SbCrop(i32),
-    /// `cornerSubPix` on the grayscale image.
-    SubPix,
-    /// `cornerSubPix`, then the point-symmetry fit of [`refine_symmetric`].
-    Symmetric,
-}
-
-/// The chosen strategy, from the comparison and timing tests of this module (11 synthetic
+/// The chosen strategy, from a comparison measured while writing this module (11 synthetic
 /// 1024×768 two-board scenes: plain, dim, low-contrast, small, far, tiny, steep, blurred,
 /// unevenly lit, JPEG; a blank and a cluttered image; one thread, two boards asked for).
 ///
@@ -76,7 +61,6 @@ const STRATEGY: Strategy = Strategy {
     search_flags: calib3d::CALIB_CB_NORMALIZE_IMAGE | calib3d::CALIB_CB_EXHAUSTIVE,
     coarse_levels: 1,
     coarse_flags: calib3d::CALIB_CB_NORMALIZE_IMAGE,
-    refine: Refine::Symmetric,
     classic_fallback: true,
 };
 
@@ -89,9 +73,6 @@ const CLASSIC_FLAGS: i32 = calib3d::CALIB_CB_ADAPTIVE_THRESH
 /// How far (in squares) the paint-out of a found board reaches past its outer inner corners:
 /// one square is the board's own edge, the rest covers part of a white margin.
 const MASK_GROW_SQUARES: f64 = 1.5;
-
-/// How far (in squares) the refinement crop reaches past the outer inner corners.
-const CROP_GROW_SQUARES: f64 = 2.0;
 
 /// The grey a found board is painted out with.
 const MASK_GREY: f64 = 128.0;
@@ -317,26 +298,14 @@ fn detect_one(
             return Ok(None);
         };
         board.iter_mut().for_each(|p| *p = from_level(*p, level));
-        let board = match strategy.refine {
-            Refine::None => board,
-            Refine::SubPix => sub_pix(&s.gray, board, nc, &mut s.corners)?,
-            Refine::Symmetric => {
-                let coarse = board.clone();
-                let mut board = sub_pix(&s.gray, board, nc, &mut s.corners)?;
-                let all_fitted = refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
-                if level > 0 && !(all_fitted && same_board(&board, &coarse, nc)) {
-                    // Not refined to the same board: left to the next finer level.
-                    return Ok(None);
-                }
-                board
-            }
-            Refine::SbCrop(flags) => {
-                match sb_on_crop(&s.gray, &board, size, flags, &mut s.corners)? {
-                    Some(refined) => refined,
-                    None => sub_pix(&s.gray, board, nc, &mut s.corners)?,
-                }
-            }
-        };
+        // cornerSubPix, then the point-symmetry fit of [`refine_symmetric`].
+        let coarse = board.clone();
+        let mut board = sub_pix(&s.gray, board, nc, &mut s.corners)?;
+        let all_fitted = refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
+        if level > 0 && !(all_fitted && same_board(&board, &coarse, nc)) {
+            // Not refined to the same board: left to the next finer level.
+            return Ok(None);
+        }
         return Ok(Some(board));
     }
     if level > 0 || !strategy.classic_fallback {
@@ -345,9 +314,7 @@ fn detect_one(
     let Some(mut board) = classic(&s.gray, size, &mut s.corners)? else {
         return Ok(None);
     };
-    if matches!(strategy.refine, Refine::Symmetric) {
-        refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
-    }
+    refine_symmetric(&s.gray, &mut board, nc, &mut s.sym)?;
     Ok(Some(board))
 }
 
@@ -362,48 +329,6 @@ fn classic(gray: &Mat, size: Size, corners: &mut Vector<Point2f>) -> Result<Opti
         Some(board) => sub_pix(gray, board, nc, corners).map(Some),
         None => Ok(None),
     }
-}
-
-/// SB with `flags` on the crop around `coarse`; the refined corners (image pixels, canonical
-/// order) if it finds the same board (every corner within a quarter square of `coarse`).
-#[cfg_attr(not(test), allow(dead_code))]
-fn sb_on_crop(
-    gray: &Mat,
-    coarse: &[[f64; 2]],
-    size: Size,
-    flags: i32,
-    corners: &mut Vector<Point2f>,
-) -> Result<Option<Vec<[f64; 2]>>> {
-    let (nc, nr) = (size.width as usize, size.height as usize);
-    let quad = outer_quad(coarse, nc, nr, CROP_GROW_SQUARES);
-    let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
-    for p in &quad {
-        x0 = x0.min(p[0]);
-        y0 = y0.min(p[1]);
-        x1 = x1.max(p[0]);
-        y1 = y1.max(p[1]);
-    }
-    let x0 = (x0.floor().max(0.0)) as i32;
-    let y0 = (y0.floor().max(0.0)) as i32;
-    let x1 = (x1.ceil().min(f64::from(gray.cols()))) as i32;
-    let y1 = (y1.ceil().min(f64::from(gray.rows()))) as i32;
-    if x1 - x0 < 16 || y1 - y0 < 16 {
-        return Ok(None);
-    }
-    let rect = core::Rect::new(x0, y0, x1 - x0, y1 - y0);
-    let crop = Mat::roi(gray, rect)?;
-    corners.clear();
-    if !calib3d::find_chessboard_corners_sb(&crop, size, corners, flags)? {
-        return Ok(None);
-    }
-    let Some(mut board) = board_of(corners, nc, nr) else {
-        return Ok(None);
-    };
-    for p in &mut board {
-        p[0] += f64::from(x0);
-        p[1] += f64::from(y0);
-    }
-    Ok(same_board(&board, coarse, nc).then_some(board))
 }
 
 /// Whether `refined` is the board `coarse`: every corner within a quarter square of it.
@@ -1603,333 +1528,5 @@ mod tests {
         }
         let png = encode_png_rgb(W as u32, H as u32, &rgb).unwrap();
         Frame::decode(&png, "png").unwrap()
-    }
-
-    /// The result of `f` and the least time of three runs.
-    fn timed<T>(mut f: impl FnMut() -> T) -> (T, std::time::Duration) {
-        let mut best = std::time::Duration::MAX;
-        let mut out = None;
-        for _ in 0..3 {
-            let t0 = Instant::now();
-            out = Some(f());
-            best = best.min(t0.elapsed());
-        }
-        (out.unwrap(), best)
-    }
-
-    /// What is done to a rendered frame.
-    #[derive(Clone, Copy)]
-    enum Effect {
-        /// Gaussian blur of this standard deviation (px).
-        Blur(f64),
-        /// Illumination falling from 100 % at the right edge to 30 % at the left.
-        Ramp,
-        /// JPEG at this quality.
-        Jpeg(i32),
-    }
-
-    impl Effect {
-        fn apply(self, f: &Frame) -> Frame {
-            let mut out = Mat::default();
-            match self {
-                Effect::Blur(sd) => {
-                    imgproc::gaussian_blur(
-                        &f.bgr,
-                        &mut out,
-                        Size::new(0, 0),
-                        sd,
-                        sd,
-                        core::BORDER_DEFAULT,
-                    )
-                    .unwrap();
-                }
-                Effect::Ramp => {
-                    out = f.bgr.try_clone().unwrap();
-                    let bytes = out.data_bytes_mut().unwrap();
-                    for (i, v) in bytes.iter_mut().enumerate() {
-                        let x = (i / 3) % W;
-                        let gain = 0.3 + 0.7 * x as f64 / W as f64;
-                        *v = (f64::from(*v) * gain).round() as u8;
-                    }
-                }
-                Effect::Jpeg(q) => {
-                    let mut buf = Vector::<u8>::new();
-                    let params =
-                        Vector::<i32>::from_slice(&[opencv::imgcodecs::IMWRITE_JPEG_QUALITY, q]);
-                    opencv::imgcodecs::imencode(".jpg", &f.bgr, &mut buf, &params).unwrap();
-                    return Frame::decode(buf.as_slice(), "jpeg").unwrap();
-                }
-            }
-            Frame { bgr: out }
-        }
-    }
-
-    /// The comparison behind [`STRATEGY`] (times and corner errors printed, nothing
-    /// asserted on time): `cargo test -p fieldcal-vision chessboard_strategy_comparison --
-    /// --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn chessboard_strategy_comparison() {
-        use calib3d::{
-            CALIB_CB_ACCURACY as A, CALIB_CB_EXHAUSTIVE as E, CALIB_CB_NORMALIZE_IMAGE as N,
-        };
-        let (l, r) = (left_board(), right_board());
-        // Smaller (22 px squares) boards under a stronger perspective.
-        let small = [
-            board_homography([230.0, 300.0], 0.35, [0.0025, 0.0012], 22.0),
-            board_homography([700.0, 480.0], -0.25, [-0.002, 0.0018], 22.0),
-        ];
-        let dim = Look {
-            black: 6.0,
-            white: 46.0,
-            background: 26.0,
-            noise_sd: 1.5,
-        };
-        let flat = Look {
-            black: 105.0,
-            white: 150.0,
-            background: 128.0,
-            noise_sd: 3.0,
-        };
-        // Tiny (12 px squares) boards, and 40 px boards under a strong perspective.
-        let tiny = [
-            board_homography([300.0, 350.0], 0.2, [0.003, -0.002], 12.0),
-            board_homography([650.0, 420.0], -0.3, [-0.002, 0.003], 12.0),
-        ];
-        let steep = [
-            board_homography([260.0, 380.0], 0.5, [0.0012, 0.0004], 40.0),
-            board_homography([770.0, 390.0], -0.4, [-0.0010, 0.0006], 36.0),
-        ];
-        use Effect::{Blur, Jpeg, Ramp};
-        let scenes = [
-            ("plain", [l, r], PLAIN, None),
-            ("dim", [l, r], dim, None),
-            ("flat", [l, r], flat, None),
-            ("small", small, PLAIN, None),
-            ("small dim", small, dim, None),
-            ("far", far_boards(), PLAIN, None),
-            ("tiny", tiny, PLAIN, None),
-            ("steep", steep, PLAIN, None),
-            ("blur3", [l, r], flat, Some(Blur(3.0))),
-            ("ramp", [l, r], PLAIN, Some(Ramp)),
-            ("jpeg75", small, PLAIN, Some(Jpeg(75))),
-        ];
-        let frames: Vec<(&str, [[f64; 9]; 2], Frame)> = scenes
-            .iter()
-            .map(|(name, b, look, effect)| {
-                let f = frame_looking(b, *look);
-                let f = match effect {
-                    Some(e) => e.apply(&f),
-                    None => f,
-                };
-                (*name, *b, f)
-            })
-            .collect();
-        let blank = frame_of(&[]);
-        let clutter = clutter();
-        let sb = |coarse_levels, coarse_flags, refine| Strategy {
-            search_flags: N | E,
-            coarse_levels,
-            coarse_flags,
-            refine,
-            classic_fallback: false,
-        };
-        let strategies = [
-            ("full N|E + crop A", sb(0, 0, Refine::SbCrop(A))),
-            ("full N|E + subpix", sb(0, 0, Refine::SubPix)),
-            ("full N|E + sym", sb(0, 0, Refine::Symmetric)),
-            ("half N", sb(1, N, Refine::None)),
-            ("half N + crop A", sb(1, N, Refine::SbCrop(A))),
-            ("half N + subpix", sb(1, N, Refine::SubPix)),
-            ("half N + sym", sb(1, N, Refine::Symmetric)),
-            ("half N|E + sym", sb(1, N | E, Refine::Symmetric)),
-            ("quarter N", sb(2, N, Refine::None)),
-            ("quarter N + subpix", sb(2, N, Refine::SubPix)),
-            ("quarter N + sym", sb(2, N, Refine::Symmetric)),
-            ("chosen", STRATEGY),
-        ];
-        core::set_num_threads(1).unwrap();
-        for (name, strategy) in &strategies {
-            let mut line = format!("{name:16}");
-            for (scene, truth, frame) in &frames {
-                let (boards, dt) =
-                    timed(|| find_chessboards_with(frame, 7, 5, 2, strategy).unwrap());
-                let err = boards
-                    .iter()
-                    .map(|b| {
-                        truth
-                            .iter()
-                            .map(|h| max_err(b, &true_corners(h)))
-                            .fold(f64::MAX, f64::min)
-                    })
-                    .fold(0.0, f64::max);
-                let rms = (boards
-                    .iter()
-                    .map(|b| {
-                        truth
-                            .iter()
-                            .map(|h| {
-                                b.iter()
-                                    .zip(true_corners(h))
-                                    .map(|(p, q)| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2))
-                                    .sum::<f64>()
-                            })
-                            .fold(f64::MAX, f64::min)
-                    })
-                    .sum::<f64>()
-                    / 70.0)
-                    .sqrt();
-                let err = [err, rms];
-                line += &format!(
-                    " | {scene}: {} {:.3}/{:.3}px {:.0}ms",
-                    boards.len(),
-                    err[0],
-                    err[1],
-                    dt.as_secs_f64() * 1e3
-                );
-            }
-            for (scene, frame) in [("blank", &blank), ("clutter", &clutter)] {
-                let (none, dt) = timed(|| {
-                    find_chessboards_with(frame, 7, 5, 2, strategy)
-                        .unwrap()
-                        .len()
-                });
-                line += &format!(" | {scene}: {none} {:.0}ms", dt.as_secs_f64() * 1e3);
-            }
-            println!("{line}");
-        }
-        // Which pyramid level finds a board of which squares (SB, NORMALIZE_IMAGE; three
-        // poses each, mild to strong perspective): what the levels' fallbacks are for.
-        let size = Size::new(7, 5);
-        let mut corners = Vector::<Point2f>::new();
-        for sq in [6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0, 24.0] {
-            let mut line = format!("squares {sq:2} px:");
-            let k = 12.0 / sq;
-            for h in [
-                board_homography([500.0, 380.0], 0.0, [0.0, 0.0], sq),
-                board_homography([300.0, 350.0], 0.2, [0.003 * k, -0.002 * k], sq),
-                board_homography([650.0, 420.0], -0.3, [-0.002 * k, 0.003 * k], sq),
-            ] {
-                let f = frame_of(&[h]);
-                let mut levels = vec![Mat::default()];
-                imgproc::cvt_color(&f.bgr, &mut levels[0], imgproc::COLOR_BGR2GRAY, 0).unwrap();
-                for _ in 0..2 {
-                    let mut next = Mat::default();
-                    half_size(levels.last().unwrap(), &mut next).unwrap();
-                    levels.push(next);
-                }
-                line += " |";
-                for (level, image) in levels.iter().enumerate() {
-                    let found =
-                        calib3d::find_chessboard_corners_sb(image, size, &mut corners, N).unwrap();
-                    line += &format!(" 1/{}:{}", 1 << level, if found { "yes" } else { "no" });
-                }
-            }
-            println!("{line}");
-        }
-    }
-
-    /// Time per call, one thread, of the strategy before the half-size search (SB over the
-    /// whole image, ACCURACY on a crop) and of the chosen one, and of the chosen one's parts
-    /// (nothing asserted): `cargo test -p fieldcal-vision chessboard_timing -- --ignored
-    /// --nocapture`.
-    #[test]
-    #[ignore]
-    fn chessboard_timing() {
-        use calib3d::{
-            CALIB_CB_ACCURACY as A, CALIB_CB_EXHAUSTIVE as E, CALIB_CB_NORMALIZE_IMAGE as N,
-        };
-        core::set_num_threads(1).unwrap();
-        let before = Strategy {
-            search_flags: N | E,
-            coarse_levels: 0,
-            coarse_flags: 0,
-            refine: Refine::SbCrop(A),
-            classic_fallback: true,
-        };
-        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
-        let best = |f: &mut dyn FnMut()| {
-            let mut b = std::time::Duration::MAX;
-            for _ in 0..7 {
-                let t0 = Instant::now();
-                f();
-                b = b.min(t0.elapsed());
-            }
-            ms(b)
-        };
-        let frames = [
-            ("two boards", frame_of(&[left_board(), right_board()])),
-            ("far boards", frame_of(&far_boards())),
-            ("blank", frame_of(&[])),
-            ("clutter", clutter()),
-        ];
-        for (name, f) in &frames {
-            for max_boards in [2, 4] {
-                let (mut n0, mut n1) = (0, 0);
-                let t0 = best(&mut || {
-                    n0 = find_chessboards_with(f, 7, 5, max_boards, &before)
-                        .unwrap()
-                        .len()
-                });
-                let t1 = best(&mut || n1 = find_chessboards(f, 7, 5, max_boards).unwrap().len());
-                println!(
-                    "{name:10} max {max_boards}: before {n0} boards {t0:6.1} ms, \
-                     after {n1} boards {t1:6.1} ms"
-                );
-            }
-            // The parts: the searches of the first board, the refinements of its corners.
-            let mut s = Scratch::default();
-            imgproc::cvt_color(&f.bgr, &mut s.gray, imgproc::COLOR_BGR2GRAY, 0).unwrap();
-            let (mut half, mut quarter) = (Mat::default(), Mat::default());
-            let t_half = best(&mut || half_size(&s.gray, &mut half).unwrap());
-            half_size(&half, &mut quarter).unwrap();
-            let size = Size::new(7, 5);
-            let mut line = format!("{name:10} parts: half size {t_half:.2} ms");
-            let mut coarse = None;
-            for (level, image, scale) in
-                [(2, &quarter, "1/4"), (1, &half, "1/2"), (0, &s.gray, "1")]
-            {
-                for (flags, fname) in [(N, "N"), (N | E, "N|E")] {
-                    let mut found = false;
-                    let t = best(&mut || {
-                        found =
-                            calib3d::find_chessboard_corners_sb(image, size, &mut s.corners, flags)
-                                .unwrap()
-                    });
-                    line += &format!(", SB {fname} {scale} {found} {t:.1} ms");
-                    if found && coarse.is_none() {
-                        coarse = Some(
-                            board_of(&s.corners, 7, 5)
-                                .unwrap()
-                                .into_iter()
-                                .map(|p| from_level(p, level))
-                                .collect::<Vec<_>>(),
-                        );
-                    }
-                }
-            }
-            let t_classic = best(&mut || {
-                classic(&s.gray, size, &mut s.corners).unwrap();
-            });
-            line += &format!(", classic {t_classic:.1} ms");
-            if let Some(coarse) = coarse {
-                let t_acc = best(&mut || {
-                    sb_on_crop(&s.gray, &coarse, size, A, &mut s.corners).unwrap();
-                });
-                let t_sub = best(&mut || {
-                    sub_pix(&s.gray, coarse.clone(), 7, &mut s.corners).unwrap();
-                });
-                let sub = sub_pix(&s.gray, coarse.clone(), 7, &mut s.corners).unwrap();
-                let t_sym = best(&mut || {
-                    let mut b = sub.clone();
-                    refine_symmetric(&s.gray, &mut b, 7, &mut s.sym).unwrap();
-                });
-                line += &format!(
-                    "; per board: ACCURACY crop {t_acc:.1} ms, cornerSubPix {t_sub:.2} ms, \
-                     symmetry fit {t_sym:.2} ms"
-                );
-            }
-            println!("{line}");
-        }
     }
 }
