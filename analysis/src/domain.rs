@@ -492,6 +492,7 @@ impl Registry {
             .with(Box::new(crate::initial_pose::InitialPoseDomain))
             .with(Box::new(crate::marker::MarkerDomain))
             .with(Box::new(crate::vision_pose::VisionPoseDomain))
+            .with(Box::new(crate::topological::TopologicalDomain))
     }
 
     /// Add a domain (one call: everything else follows from the trait).
@@ -1102,7 +1103,7 @@ mod tests {
             assert!(err.contains(&k), "{err} does not list {k}");
         }
         let names: Vec<&str> = reg.domains().map(|d| d.name()).collect();
-        assert_eq!(names.len(), 5, "{names:?}");
+        assert_eq!(names.len(), 6, "{names:?}");
         for d in reg.domains() {
             assert!(
                 !d.recording_kinds().is_empty() || !d.tables().is_empty(),
@@ -1110,9 +1111,12 @@ mod tests {
                 d.name()
             );
             for e in d.effects() {
-                // Its own effects, or the shared camera catalogue's.
+                // Its own effects, or a shared catalogue's: the camera's (every domain that
+                // sees through a camera) or the odometry's (trials that drive with it).
                 assert!(
-                    e.domain == d.name() || e.domain == crate::sim::effects::CAMERA,
+                    e.domain == d.name()
+                        || e.domain == crate::sim::effects::CAMERA
+                        || e.domain == crate::sim::effects::ODOMETRY,
                     "{} is listed by {}",
                     e.name,
                     d.name()
@@ -1120,7 +1124,7 @@ mod tests {
             }
         }
         let help = reg.help();
-        assert_eq!(help.lines().count(), 5, "{help}");
+        assert_eq!(help.lines().count(), 6, "{help}");
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! fieldcal-analysis: the science. The simulator ([`sim`]), the shared effect-discovery
 //! engine ([`discovery`]), one module per domain ([`laser`], [`odometry`],
-//! [`initial_pose`], [`marker`], [`vision_pose`]), the published tables ([`measured`]), power studies ([`power`]) and the
+//! [`initial_pose`], [`marker`], [`vision_pose`], [`topological`]), the published tables ([`measured`]), power studies ([`power`]) and the
 //! common report head ([`report`]).
 //!
 //! Architecture invariant: this crate knows nothing about HTTP, SQL or MCAP framing; it reads
@@ -18,6 +18,7 @@ pub mod power;
 pub mod report;
 pub mod sim;
 pub mod stats;
+pub mod topological;
 pub mod vision_pose;
 
 pub use error::{AnalysisError, Result};

@@ -268,13 +268,28 @@ pub enum Direction {
     Backward,
 }
 
-/// Path of an odometry run.
+/// Path of a segment: an odometry run (`straight`, `square_cw`, `square_ccw`) or a
+/// `topological` segment (`panorama`: snapshots turning clockwise on a node; `route`: a drive
+/// among the nodes; `spin`: turns in place on a node).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PathType {
     Straight,
     SquareCw,
     SquareCcw,
+    Panorama,
+    Route,
+    Spin,
+}
+
+impl PathType {
+    /// An odometry run's path (what an `odometry_runs` segment may carry).
+    pub fn is_odometry_run(self) -> bool {
+        matches!(
+            self,
+            PathType::Straight | PathType::SquareCw | PathType::SquareCcw
+        )
+    }
 }
 
 /// One JSON object on `/trial/events`.

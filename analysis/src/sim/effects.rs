@@ -22,6 +22,9 @@ pub const CAMERA: &str = "camera";
 /// places in the world, the corner detector; constants `vision_pose.*`).
 /// The domain is named after its trial kind.
 pub const VISION_POSE: &str = crate::vision_pose::extract::KIND;
+/// The topological localization domain's own terms (the map's panoramas, the scene between
+/// mapping and runs; constants `topological.*`). Named after its trial kind.
+pub const TOPOLOGICAL: &str = crate::topological::extract::KIND;
 
 /// How the engine fits one parameter: where it starts, its step scale, and its physical
 /// bounds (a fit that needs more is not that effect).
@@ -77,6 +80,21 @@ pub struct Terms {
     pub initial_pose: PoseBiases,
     pub camera: super::marker::CameraEffects,
     pub vision_pose: MountEffects,
+    pub topological: SceneEffects,
+}
+
+/// The topological trial's terms (zero = off): what differs between the mapping and the runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SceneEffects {
+    /// The panoramas were started this far (rad, CCW) off the map's zero direction.
+    pub compass_offset_rad: f64,
+    /// The camera sits this much higher during the runs than while mapping (m).
+    pub camera_dz_m: f64,
+    /// A door of the plan (index) is open during the runs, closed while mapping.
+    pub door_changed: bool,
+    pub door: usize,
+    /// People walking about during the runs.
+    pub people: usize,
 }
 
 /// The chessboard scene's terms (zero = off): the camera's position on the robot off its
@@ -127,6 +145,7 @@ impl Default for Terms {
             initial_pose: PoseBiases::default(),
             camera: Default::default(),
             vision_pose: Default::default(),
+            topological: Default::default(),
         }
     }
 }
@@ -670,6 +689,71 @@ pub const CATALOGUE: &[EffectSpec] = &[
         separate_any: None,
         unobservable: Some("the mean model: a scatter moves no corner on average; it is read from the residuals' scatter within images"),
     },
+    EffectSpec {
+        name: "compass_offset",
+        domain: TOPOLOGICAL,
+        params: &[sym("yaw_deg", "deg", 180.0, 2.0)],
+        summary: "every panorama starts yaw_deg (CCW) off the map's zero direction: visual compass = true heading - yaw_deg",
+        apply: |t, p| t.topological.compass_offset_rad = p[0].to_radians(),
+        cause: |v| format!("The panoramas were started {:.1}° {} of the map's zero direction: the visual compass reads every heading {:.1}° {} and would turn the odometry by that much at each heading reset.", v("yaw_deg").abs(), if v("yaw_deg") >= 0.0 { "left (counter-clockwise)" } else { "right (clockwise)" }, v("yaw_deg").abs(), if v("yaw_deg") >= 0.0 { "low" } else { "high" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: Some("the compass heading against the reference heading at the node centres"),
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "camera_height_change",
+        domain: TOPOLOGICAL,
+        params: &[sym("dz_m", "m", 0.5, 0.05)],
+        summary: "during the runs the camera is dz_m higher than while the panoramas were taken",
+        apply: |t, p| t.topological.camera_dz_m = p[0],
+        cause: |v| format!("The camera sits {:.0} mm {} during the runs than when the map was made: every view is shifted vertically against its panorama and matches less well.", v("dz_m").abs() * 1e3, if v("dz_m") >= 0.0 { "higher" } else { "lower" }),
+        geometric: true,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: None,
+    },
+    EffectSpec {
+        name: "door_state_change",
+        domain: TOPOLOGICAL,
+        params: &[Param {
+            key: "door",
+            unit: "",
+            fit: Fit::Bounded { initial: 0.0, scale: 1.0, lo: 0.0, hi: 1.0 },
+            positive: false,
+        }],
+        summary: "door `door` of the plan (index) is closed in the panoramas and open during the runs",
+        apply: |t, p| {
+            t.topological.door_changed = true;
+            t.topological.door = p[0].round().max(0.0) as usize;
+        },
+        cause: |v| format!("Door {} was closed when the panoramas were taken and is open now: the nodes that see it match worse and are confused with their neighbours.", v("door").round()),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: Some("the heading and odometry models: a door changes which places match, read from where the failures fall"),
+    },
+    EffectSpec {
+        name: "occluders",
+        domain: TOPOLOGICAL,
+        params: &[Param {
+            key: "people",
+            unit: "",
+            fit: Fit::Bounded { initial: 0.0, scale: 1.0, lo: 0.0, hi: 20.0 },
+            positive: false,
+        }],
+        summary: "`people` people walk about the laboratory during the runs (not in the panoramas)",
+        apply: |t, p| t.topological.people = p[0].round().max(0.0) as usize,
+        cause: |v| format!("{:.0} people walked about during the runs: views are partly blocked, matches drop and single updates fail.", v("people")),
+        geometric: false,
+        nests_in: &[],
+        separate: &[],
+        separate_any: None,
+        unobservable: Some("the heading and odometry models: occlusion lowers matches at random places and times"),
+    },
 ];
 
 /// The cause sentence of a kept effect (built-in catalogue; the name when unknown).
@@ -979,6 +1063,7 @@ pub struct EffectSet {
     pub odometry: OdometryEffects,
     pub camera: super::marker::CameraEffects,
     pub vision_pose: MountEffects,
+    pub topological: SceneEffects,
 }
 
 impl EffectSet {
@@ -1001,6 +1086,7 @@ impl EffectSet {
             odometry: odo,
             camera,
             vision_pose,
+            topological,
             ..
         } = t;
         Ok(EffectSet {
@@ -1009,6 +1095,7 @@ impl EffectSet {
             odometry: odo,
             camera,
             vision_pose,
+            topological,
         })
     }
 }

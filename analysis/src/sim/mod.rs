@@ -8,9 +8,11 @@
 
 pub mod chessboard;
 pub mod effects;
+pub mod floorplan;
 pub mod laser;
 pub mod marker;
 pub mod odometry;
+pub mod topological;
 pub mod world;
 
 #[cfg(test)]

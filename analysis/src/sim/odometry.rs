@@ -117,6 +117,12 @@ impl OdometryConfig {
             ));
         }
         for (i, r) in self.runs.iter().enumerate() {
+            if !r.path.is_odometry_run() {
+                return Err(format!(
+                    "[odometry] runs[{i}].path must be straight, square_cw or square_ccw, is {:?}",
+                    r.path
+                ));
+            }
             let (key, v) = if r.path == PathType::Straight {
                 ("length_m", r.length_m)
             } else {
@@ -274,14 +280,15 @@ pub fn simulate(
             segment += 1;
             let forward = spec.direction == Direction::Forward;
             let sign = if forward { 1.0 } else { -1.0 };
+            // `check` refuses the topological paths (they would run straight).
             let (shape, commanded_m) = match spec.path {
-                PathType::Straight => (
+                PathType::Straight | PathType::Panorama | PathType::Route | PathType::Spin => (
                     PathShape::straight(
                         spec.length_m * (1.0 + spec.compensation_pct.unwrap_or(0.0) / 100.0),
                     ),
                     spec.length_m,
                 ),
-                PathType::SquareCw | PathType::SquareCcw => {
+                _ => {
                     let s = PathShape::square(
                         spec.side_m,
                         cfg.turn_radius_m,

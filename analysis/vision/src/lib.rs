@@ -353,6 +353,84 @@ impl SeedDetector {
     }
 }
 
+/// A grey image, row-major 8-bit (`px[row * width + col]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct GreyImage {
+    pub width: u32,
+    pub height: u32,
+    pub px: Vec<u8>,
+}
+
+impl GreyImage {
+    fn mat(&self) -> Result<Mat> {
+        if self.px.len() != (self.width * self.height) as usize || self.width == 0 {
+            return Err(VisionError::Points {
+                reason: format!(
+                    "a {}x{} grey image needs {} pixels, has {}",
+                    self.width,
+                    self.height,
+                    self.width * self.height,
+                    self.px.len()
+                ),
+            });
+        }
+        let m = Mat::new_rows_cols_with_data(self.height as i32, self.width as i32, &self.px)?;
+        Ok(m.try_clone()?)
+    }
+
+    fn of(m: &Mat) -> Result<GreyImage> {
+        Ok(GreyImage {
+            width: m.cols() as u32,
+            height: m.rows() as u32,
+            px: m.data_bytes()?.to_vec(),
+        })
+    }
+
+    /// Decode JPEG or PNG bytes (grey or colour) to grey; `format` only names the input in
+    /// errors.
+    pub fn decode(bytes: &[u8], format: &str) -> Result<GreyImage> {
+        let bad = || VisionError::Decode {
+            format: format.to_string(),
+            bytes: bytes.len(),
+        };
+        if bytes.is_empty() {
+            return Err(bad());
+        }
+        let buf = Vector::<u8>::from_slice(bytes);
+        let g = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_GRAYSCALE).map_err(|_| bad())?;
+        if g.empty() || g.typ() != core::CV_8UC1 {
+            return Err(bad());
+        }
+        GreyImage::of(&g)
+    }
+
+    /// Contrast Limited Adaptive Histogram Equalization (OpenCV's CLAHE) with `clip_limit`
+    /// and a `tiles` × `tiles` grid.
+    pub fn clahe(&self, clip_limit: f64, tiles: i32) -> Result<GreyImage> {
+        let mut c = imgproc::create_clahe(clip_limit, Size::new(tiles, tiles))?;
+        let mut out = Mat::default();
+        c.apply(&self.mat()?, &mut out)?;
+        GreyImage::of(&out)
+    }
+
+    /// Resized to `width` × `height` by pixel-area averaging (OpenCV INTER_AREA).
+    pub fn resized(&self, width: u32, height: u32) -> Result<GreyImage> {
+        if (width, height) == (self.width, self.height) {
+            return Ok(self.clone());
+        }
+        let mut out = Mat::default();
+        imgproc::resize(
+            &self.mat()?,
+            &mut out,
+            Size::new(width as i32, height as i32),
+            0.0,
+            0.0,
+            imgproc::INTER_AREA,
+        )?;
+        GreyImage::of(&out)
+    }
+}
+
 /// The number of threads OpenCV's own parallel loops may use (benchmarks on one core).
 pub fn set_threads(n: i32) -> Result<()> {
     core::set_num_threads(n)?;
@@ -374,6 +452,42 @@ pub fn encode_png_rgb(width: u32, height: u32, rgb: &[u8]) -> Result<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn grey_images_decode_equalize_and_resize() {
+        let (w, h) = (72u32, 58u32);
+        // A dim gradient: CLAHE widens its grey-level spread.
+        let rgb: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let v = (60 + (i % w) / 4 + (i / w) / 8) as u8;
+                [v, v, v]
+            })
+            .collect();
+        let png = encode_png_rgb(w, h, &rgb).unwrap();
+        let g = GreyImage::decode(&png, "png").unwrap();
+        assert_eq!((g.width, g.height, g.px[0], g.px[71]), (w, h, 60, 77));
+        let spread =
+            |g: &GreyImage| *g.px.iter().max().unwrap() as i32 - *g.px.iter().min().unwrap() as i32;
+        let eq = g.clahe(2.0, 4).unwrap();
+        assert!(
+            spread(&eq) > 2 * spread(&g),
+            "{} vs {}",
+            spread(&eq),
+            spread(&g)
+        );
+        let small = g.resized(36, 29).unwrap();
+        assert_eq!(
+            (small.width, small.height, small.px.len()),
+            (36, 29, 36 * 29)
+        );
+        assert!(GreyImage::decode(&png[..40], "png").is_err());
+        let bad = GreyImage {
+            width: 3,
+            height: 3,
+            px: vec![0; 4],
+        };
+        assert!(bad.clahe(2.0, 2).is_err());
+    }
 
     #[test]
     fn corrupt_bytes_are_a_decode_error_and_a_blob_is_found() {

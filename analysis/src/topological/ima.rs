@@ -1,0 +1,1182 @@
+//! The image-matching algorithm (IMA) of Bellotto et al. (seed 003): table 1 (slot matching
+//! by NCC rescaled to [0, 1], then best-match extraction with wrap-around, and the black-zone
+//! rule used while a panorama is built), table 2 (digital zoom), equations 1 (visual compass)
+//! and 4 (zoom-out factor), and the panorama construction of section 3.2.
+//!
+//! Conventions: columns and slots are 0-based here (`col` 0 is the panorama's zero
+//! direction); the paper's COL is `col + 1`. Images are grey, row-major, f32 in 0..=255.
+//!
+//! Implementation notes:
+//! - NCC of a slot and a region is rescaled to `(1 + ncc) / 2`. A side whose sum of squared
+//!   deviations is below `1e-6 ×` its pixel count counts as zero-variance and gives exactly
+//!   0.5 (the same test in [`ima_reference`] and [`Panorama::ima`]), so the black rule's
+//!   "MATCH_VAL = 0.5" is an exact comparison.
+//! - Table 1's MATCH_SLOT starts as "no slot"; with the strict `>` the first slot wins a
+//!   column where all slots score alike (e.g. a black zone, where every slot scores 0.5).
+//!   The black rule at the first slot (paper's n = 1, a division by zero) adds nothing.
+//! - [`Panorama`] keeps the image row-major in f64 (minus its mean, for conditioning) with a
+//!   wrap-around copy of the first `w − 1` columns appended to every row, so the row segment
+//!   `[c, c + w)` is contiguous for every `c`. Region means and variances come from
+//!   per-column means and sums of squared deviations of the band (cached for the full
+//!   height), combined with the parallel-variance formula. The cross terms of one slot
+//!   against all `w` columns are accumulated as `cross[c] += Σ_i α_i · P[row_i][c + k_i]`
+//!   over the slot's mean-removed pixels `α_i`, eight per pass: element-wise over `c`, so
+//!   LLVM vectorizes it, all in f64 (agrees with [`ima_reference`] to ~1e-13). Any band
+//!   `(row0, h)` costs the same as the full height.
+//! - [`build_panorama`]: the panorama starts black (0) with every column marked "empty"; the
+//!   first snapshot is written at column 0. Each next snapshot is matched by table 1 with the
+//!   black rule against the panorama so far, where a region that touches an empty column
+//!   counts as black (zero-variance, VAL = 0.5 for every slot), not only a region that is
+//!   entirely black. Without that, the slot straddling the filled/black boundary scores
+//!   neither its own match nor the black rule, adds 0 and drags the extrapolated mean down
+//!   (two good slots + one straddling slot → 2/3), so a wrong placement whose single
+//!   overlapping slot correlates by chance (smooth scenes: 0.9+) wins. COL is the
+//!   best-scoring column among those whose left edge lies on an already filled column (the
+//!   turn is clockwise and consecutive snapshots overlap, so the new one starts inside the
+//!   filled part; this also keeps all-black placements, which the literal table scores 0.5
+//!   because slot 1 "wins" a black column, out of the search). When no such column scores
+//!   above 0 all columns are searched. The snapshot is then written into the still-empty
+//!   columns it covers (wrapping); filled columns are never overwritten. "Black" is tracked
+//!   by the empty mask, not by pixel value, so dark scene content is not mistaken for it.
+
+/// A grey image, row-major (`px[row * w + col]`). Precondition everywhere in this module:
+/// `px.len() == w * h` (the matching functions panic with a message otherwise).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grey {
+    pub w: usize,
+    pub h: usize,
+    pub px: Vec<f32>,
+}
+
+/// What one IMA call returns.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImaOutput {
+    /// BEST_MATCH / N_s, in [0, 1].
+    pub best_match: f64,
+    /// The panorama column (0-based) where the new image's left edge matches best.
+    pub col: usize,
+}
+
+/// Which comparison of table 2 won.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Zoom {
+    None,
+    In,
+    Out,
+}
+
+/// Table 2's result: the best of the plain, zoomed-in and zoomed-out comparisons.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ZoomOutput {
+    pub best_match: f64,
+    /// Column of the UNZOOMED image's left edge implied by the winning comparison (the
+    /// zoomed image's centre put back where the plain image's centre would be), 0-based,
+    /// modulo the panorama width: the compass reads this.
+    pub col: usize,
+    pub zoom: Zoom,
+}
+
+/// A region (or slot) whose sum of squared deviations is below this times its pixel count
+/// is zero-variance: its NCC is 0, its VAL exactly 0.5.
+const ZERO_VARIANCE_SSD_PER_PX: f64 = 1e-6;
+
+/// MATCH_SLOT's initial "no slot" (the paper's 0).
+const NO_SLOT: usize = usize::MAX;
+
+/// The result of a degenerate call (no slot has a column, no rows, an empty panorama).
+const NO_MATCH: ImaOutput = ImaOutput {
+    best_match: 0.0,
+    col: 0,
+};
+
+fn check_grey(g: &Grey, what: &str) {
+    assert_eq!(
+        g.px.len(),
+        g.w * g.h,
+        "{what}: px.len() must be w * h ({} × {})",
+        g.w,
+        g.h
+    );
+}
+
+fn is_zero_variance(ssd: f64, n_px: usize) -> bool {
+    // NaN counts as zero-variance (no structure to correlate).
+    ssd.is_nan() || ssd < ZERO_VARIANCE_SSD_PER_PX * n_px as f64
+}
+
+/// VAL from the cross term and both sums of squared deviations (both non-zero-variance).
+fn ncc_val(cross: f64, ssd_a: f64, ssd_b: f64) -> f64 {
+    let ncc = (cross / (ssd_a * ssd_b).sqrt()).clamp(-1.0, 1.0);
+    (1.0 + ncc) / 2.0
+}
+
+/// Table 1 literally (O(N_s · W_ref · W_slot · H)): the reference the fast version is tested
+/// against. `reference.h` must equal `new.h` and `reference.w >= new.w`;
+/// W_slot = new.w / slots (integer division; columns past slots · W_slot are unused).
+/// `black_rule`: apply the "else if MATCH_VAL[i] = 0.5" branch (panorama building).
+///
+/// Panics when `reference.h != new.h`. Degenerate inputs (`slots == 0`, W_slot = 0, no rows,
+/// an empty reference) give `best_match` 0 at `col` 0.
+#[allow(clippy::needless_range_loop)] // table 1's loops, kept literal
+pub fn ima_reference(new: &Grey, reference: &Grey, slots: usize, black_rule: bool) -> ImaOutput {
+    check_grey(new, "ima_reference: new image");
+    check_grey(reference, "ima_reference: reference");
+    assert_eq!(
+        reference.h, new.h,
+        "ima_reference: the reference must have the new image's height"
+    );
+    let w_ref = reference.w;
+    let h = new.h;
+    if slots == 0 || w_ref == 0 || h == 0 {
+        return NO_MATCH;
+    }
+    let w_slot = new.w / slots;
+    if w_slot == 0 {
+        return NO_MATCH;
+    }
+    let n_px = w_slot * h;
+    let npx = n_px as f64;
+    let new_at = |r: usize, x: usize| f64::from(new.px[r * new.w + x]);
+    let ref_at = |r: usize, x: usize| f64::from(reference.px[r * w_ref + x % w_ref]);
+
+    // First part: slot matching.
+    let mut val = vec![0.0f64; w_ref];
+    let mut match_slot = vec![NO_SLOT; w_ref];
+    let mut match_val = vec![0.0f64; w_ref];
+    for n in 0..slots {
+        let x0 = n * w_slot;
+        // NCC(slot_n, I_ref, VAL)
+        for c in 0..w_ref {
+            let mut sum_a = 0.0;
+            let mut sum_b = 0.0;
+            for k in 0..w_slot {
+                for r in 0..h {
+                    sum_a += new_at(r, x0 + k);
+                    sum_b += ref_at(r, c + k);
+                }
+            }
+            let mean_a = sum_a / npx;
+            let mean_b = sum_b / npx;
+            let (mut cross, mut ssd_a, mut ssd_b) = (0.0, 0.0, 0.0);
+            for k in 0..w_slot {
+                for r in 0..h {
+                    let da = new_at(r, x0 + k) - mean_a;
+                    let db = ref_at(r, c + k) - mean_b;
+                    cross += da * db;
+                    ssd_a += da * da;
+                    ssd_b += db * db;
+                }
+            }
+            val[c] = if is_zero_variance(ssd_a, n_px) || is_zero_variance(ssd_b, n_px) {
+                0.5
+            } else {
+                ncc_val(cross, ssd_a, ssd_b)
+            };
+        }
+        for c in 0..w_ref {
+            if val[c] > match_val[c] {
+                match_slot[c] = n;
+                match_val[c] = val[c];
+            }
+        }
+    }
+
+    // Second part: best match extraction.
+    let mut best_match = 0.0;
+    let mut col = 0;
+    for c in 0..w_ref {
+        let mut sum = 0.0;
+        for n in 0..slots {
+            let i = (c + n * w_slot) % w_ref;
+            if match_slot[i] == n {
+                sum += match_val[i];
+            } else if black_rule && match_val[i] == 0.5 && n > 0 {
+                // paper: SUM / (n − 1) with 1-based n
+                sum += sum / n as f64;
+            }
+        }
+        if sum > best_match {
+            best_match = sum;
+            col = c;
+        }
+    }
+    ImaOutput {
+        best_match: best_match / slots as f64,
+        col,
+    }
+}
+
+/// `j mod w` for `j < 2w`.
+#[inline]
+fn wrap(j: usize, w: usize) -> usize {
+    if j >= w {
+        j - w
+    } else {
+        j
+    }
+}
+
+/// Table 1's first part: MATCH_SLOT and MATCH_VAL per panorama column.
+struct MatchTables {
+    match_slot: Vec<usize>,
+    match_val: Vec<f64>,
+    w_slot: usize,
+    slots: usize,
+}
+
+impl MatchTables {
+    /// Table 1's second part: SUM per column `c` (not yet divided by N_s).
+    fn sums(&self, black_rule: bool) -> Vec<f64> {
+        let w_ref = self.match_val.len();
+        (0..w_ref)
+            .map(|c| {
+                let mut sum = 0.0;
+                // i = (c + n · W_slot) mod W_ref, stepped (W_slot <= W_ref).
+                let mut i = c;
+                for n in 0..self.slots {
+                    if self.match_slot[i] == n {
+                        sum += self.match_val[i];
+                    } else if black_rule && self.match_val[i] == 0.5 && n > 0 {
+                        sum += sum / n as f64;
+                    }
+                    i = wrap(i + self.w_slot, w_ref);
+                }
+                sum
+            })
+            .collect()
+    }
+
+    /// The first column with the largest SUM among `allowed` ones (strict `>` from 0, as in
+    /// table 1), with BEST_MATCH / N_s.
+    fn best(&self, sums: &[f64], allowed: impl Fn(usize) -> bool) -> ImaOutput {
+        let mut best_match = 0.0;
+        let mut col = 0;
+        for (c, &s) in sums.iter().enumerate() {
+            if s > best_match && allowed(c) {
+                best_match = s;
+                col = c;
+            }
+        }
+        ImaOutput {
+            best_match: best_match / self.slots as f64,
+            col,
+        }
+    }
+}
+
+/// Terms per pass of [`axpy_terms`].
+const TERMS: usize = 8;
+
+/// `cross[c] += Σ_i alpha[i] · rows[i][c]` for every `c` in `0..cross.len()`: one pass over
+/// the accumulator for eight slot pixels. Element-wise over `c` (no reduction), so LLVM's
+/// loop vectorizer handles it; every `rows[i]` must hold at least `cross.len()` values.
+fn axpy_terms(cross: &mut [f64], alpha: &[f64; TERMS], rows: &[&[f64]; TERMS]) {
+    let n = cross.len();
+    let [p0, p1, p2, p3, p4, p5, p6, p7] = rows.map(|r| &r[..n]);
+    let [a0, a1, a2, a3, a4, a5, a6, a7] = *alpha;
+    for c in 0..n {
+        let s = ((a0 * p0[c] + a1 * p1[c]) + (a2 * p2[c] + a3 * p3[c]))
+            + ((a4 * p4[c] + a5 * p5[c]) + (a6 * p6[c] + a7 * p7[c]));
+        cross[c] += s;
+    }
+}
+
+/// Per-column mean and sum of squared deviations over rows `[row0, row0 + h)` of a
+/// row-major store with row stride `stride`; the first `w` columns.
+fn column_stats(
+    rm: &[f64],
+    stride: usize,
+    w: usize,
+    row0: usize,
+    h: usize,
+) -> (Vec<f64>, Vec<f64>) {
+    let mut mean = vec![0.0f64; w];
+    let mut ssd = vec![0.0f64; w];
+    if h == 0 {
+        return (mean, ssd);
+    }
+    for r in row0..row0 + h {
+        for (m, &x) in mean.iter_mut().zip(&rm[r * stride..r * stride + w]) {
+            *m += x;
+        }
+    }
+    for m in &mut mean {
+        *m /= h as f64;
+    }
+    for r in row0..row0 + h {
+        for ((s, &m), &x) in ssd
+            .iter_mut()
+            .zip(&mean)
+            .zip(&rm[r * stride..r * stride + w])
+        {
+            *s += (x - m) * (x - m);
+        }
+    }
+    (mean, ssd)
+}
+
+/// A panorama prepared for fast matching against many images.
+pub struct Panorama {
+    img: Grey,
+    /// Row-major, `(img.px − offset)` in f64, `stride = 2w − 1` columns per row: column
+    /// `w + k` repeats column `k` (wrap-around), so a row segment `[c, c + w)` is contiguous.
+    rm: Vec<f64>,
+    stride: usize,
+    /// Full-height per-column means (of the offset values) and sums of squared deviations.
+    col_mean: Vec<f64>,
+    col_ssd: Vec<f64>,
+}
+
+impl Panorama {
+    /// Prepare `img` (panics when `img.px.len() != img.w * img.h`).
+    pub fn new(img: Grey) -> Self {
+        check_grey(&img, "Panorama::new");
+        let (w, h) = (img.w, img.h);
+        let offset = if img.px.is_empty() {
+            0.0
+        } else {
+            img.px.iter().map(|&p| f64::from(p)).sum::<f64>() / img.px.len() as f64
+        };
+        let stride = (2 * w).saturating_sub(1);
+        let mut rm = vec![0.0f64; stride * h];
+        for r in 0..h {
+            let src = &img.px[r * w..(r + 1) * w];
+            for (col, dst) in rm[r * stride..(r + 1) * stride].iter_mut().enumerate() {
+                *dst = f64::from(src[col % w]) - offset;
+            }
+        }
+        let (col_mean, col_ssd) = column_stats(&rm, stride, w, 0, h);
+        Panorama {
+            img,
+            rm,
+            stride,
+            col_mean,
+            col_ssd,
+        }
+    }
+
+    /// Panorama width W_ref (columns).
+    pub fn width(&self) -> usize {
+        self.img.w
+    }
+
+    /// Panorama height (rows).
+    pub fn height(&self) -> usize {
+        self.img.h
+    }
+
+    /// The panorama as given to [`Panorama::new`].
+    pub fn image(&self) -> &Grey {
+        &self.img
+    }
+
+    /// Table 1 without the black rule, fast: same `best_match` (to 1e-9 relative) and `col`
+    /// as `ima_reference(new, self.image() restricted to rows [row0, row0 + new.h), slots,
+    /// false)`. Requires row0 + new.h <= height.
+    ///
+    /// Also requires `new.w / slots <= width` (both preconditions panic with a message).
+    pub fn ima(&self, new: &Grey, row0: usize, slots: usize) -> ImaOutput {
+        match self.tables(new, row0, slots, None) {
+            Some(t) => {
+                let sums = t.sums(false);
+                t.best(&sums, |_| true)
+            }
+            None => NO_MATCH,
+        }
+    }
+
+    /// Table 1's first part against rows `[row0, row0 + new.h)`; `None` when degenerate.
+    /// `empty`: per panorama column, "still black" (panorama building); a region touching
+    /// such a column counts as zero-variance (VAL = 0.5 for every slot).
+    fn tables(
+        &self,
+        new: &Grey,
+        row0: usize,
+        slots: usize,
+        empty: Option<&[bool]>,
+    ) -> Option<MatchTables> {
+        check_grey(new, "Panorama::ima: new image");
+        let (w_ref, hh, h) = (self.img.w, self.img.h, new.h);
+        assert!(
+            row0 + h <= hh,
+            "Panorama::ima: rows {row0}..{} lie outside the panorama's {hh} rows",
+            row0 + h
+        );
+        if slots == 0 || w_ref == 0 || h == 0 {
+            return None;
+        }
+        let w_slot = new.w / slots;
+        if w_slot == 0 {
+            return None;
+        }
+        assert!(
+            w_slot <= w_ref,
+            "Panorama::ima: slot width {w_slot} exceeds the panorama width {w_ref}"
+        );
+        let n_px = w_slot * h;
+        let npx = n_px as f64;
+        let stride = self.stride;
+
+        // Band column statistics (cached for the full height).
+        let band;
+        let (col_mean, col_ssd): (&[f64], &[f64]) = if row0 == 0 && h == hh {
+            (&self.col_mean, &self.col_ssd)
+        } else {
+            band = column_stats(&self.rm, stride, w_ref, row0, h);
+            (&band.0, &band.1)
+        };
+
+        // Cross terms, all slots × all columns: cross[n][c] = Σ_{r,k} (a − ā)[r][k] ·
+        // (P − offset)[row0 + r][c + k] = Σ (a − ā)(b − b̄), since Σ (a − ā) = 0. The slot's
+        // mean and sum of squared deviations use the reference's summation order, so the
+        // zero-variance test agrees exactly.
+        let mut cross = vec![0.0f64; slots * w_ref];
+        let mut ssd_a = vec![0.0f64; slots];
+        let mut zero_a = vec![false; slots];
+        // Terms in (row, column-in-slot) order, padded to a multiple of TERMS with zero
+        // weights (0 · finite = 0 exactly); `starts[t]`: where term t's panorama row segment
+        // begins (the same for every slot).
+        let n_terms = n_px.div_ceil(TERMS) * TERMS;
+        let mut starts = Vec::with_capacity(n_terms);
+        for r in 0..h {
+            for k in 0..w_slot {
+                starts.push((row0 + r) * stride + k);
+            }
+        }
+        starts.resize(n_terms, row0 * stride);
+        let mut alpha = vec![0.0f64; n_terms];
+        for n in 0..slots {
+            let x0 = n * w_slot;
+            let pixel = |r: usize, k: usize| f64::from(new.px[r * new.w + x0 + k]);
+            let mut sum = 0.0;
+            for k in 0..w_slot {
+                for r in 0..h {
+                    sum += pixel(r, k);
+                }
+            }
+            let mean = sum / npx;
+            let mut ss = 0.0;
+            for k in 0..w_slot {
+                for r in 0..h {
+                    let d = pixel(r, k) - mean;
+                    ss += d * d;
+                }
+            }
+            ssd_a[n] = ss;
+            zero_a[n] = is_zero_variance(ss, n_px);
+            if zero_a[n] {
+                continue;
+            }
+            for r in 0..h {
+                for k in 0..w_slot {
+                    alpha[r * w_slot + k] = pixel(r, k) - mean;
+                }
+            }
+            let acc = &mut cross[n * w_ref..(n + 1) * w_ref];
+            for (al, st) in alpha.chunks_exact(TERMS).zip(starts.chunks_exact(TERMS)) {
+                let al: &[f64; TERMS] = al.try_into().expect("chunks_exact(TERMS)");
+                let rows: [&[f64]; TERMS] = std::array::from_fn(|i| &self.rm[st[i]..st[i] + w_ref]);
+                axpy_terms(acc, al, &rows);
+            }
+        }
+
+        let mut match_slot = vec![NO_SLOT; w_ref];
+        let mut match_val = vec![0.0f64; w_ref];
+        let hf = h as f64;
+        for c in 0..w_ref {
+            // Region statistics from the column statistics (parallel-variance formula).
+            let mut sum_mean = 0.0;
+            for k in 0..w_slot {
+                sum_mean += col_mean[wrap(c + k, w_ref)];
+            }
+            let region_mean = sum_mean / w_slot as f64;
+            let mut ssd_b = 0.0;
+            for k in 0..w_slot {
+                let j = wrap(c + k, w_ref);
+                let d = col_mean[j] - region_mean;
+                ssd_b += col_ssd[j] + hf * d * d;
+            }
+            let touches_empty = empty.is_some_and(|e| (0..w_slot).any(|k| e[wrap(c + k, w_ref)]));
+            let zero_b = touches_empty || is_zero_variance(ssd_b, n_px);
+            for n in 0..slots {
+                let v = if zero_b || zero_a[n] {
+                    0.5
+                } else {
+                    ncc_val(cross[n * w_ref + c], ssd_a[n], ssd_b)
+                };
+                if v > match_val[c] {
+                    match_slot[c] = n;
+                    match_val[c] = v;
+                }
+            }
+        }
+        Some(MatchTables {
+            match_slot,
+            match_val,
+            w_slot,
+            slots,
+        })
+    }
+
+    /// Table 2: plain, zoomed in by `rho_in`, zoomed out by `rho_out(rho_in)` (compared
+    /// against the panorama's central rows of the shrunk image's height); the maximum.
+    /// `rho_in` <= 1 means no zoom (the plain comparison only).
+    ///
+    /// The plain and zoomed-in images are compared against the central `new.h` rows too
+    /// (all rows when `new.h == height`, which is the usual case). Requires
+    /// `new.h <= height` (panics otherwise). Ties keep the earlier comparison.
+    pub fn ima_zoom(&self, new: &Grey, slots: usize, rho_in: f64) -> ZoomOutput {
+        let hh = self.img.h;
+        assert!(
+            new.h <= hh,
+            "Panorama::ima_zoom: the image ({} rows) is taller than the panorama ({hh} rows)",
+            new.h
+        );
+        let row0 = (hh - new.h) / 2;
+        let plain = self.ima(new, row0, slots);
+        let mut best = ZoomOutput {
+            best_match: plain.best_match,
+            col: plain.col,
+            zoom: Zoom::None,
+        };
+        if !(rho_in.is_finite() && rho_in > 1.0) {
+            return best;
+        }
+        let zin = zoom(new, rho_in);
+        let r = self.ima(&zin, row0, slots);
+        if r.best_match > best.best_match {
+            best = ZoomOutput {
+                best_match: r.best_match,
+                col: r.col,
+                zoom: Zoom::In,
+            };
+        }
+        let zout = zoom(new, rho_out(rho_in));
+        if zout.h <= hh && zout.w <= new.w {
+            let r = self.ima(&zout, (hh - zout.h) / 2, slots);
+            if r.best_match > best.best_match {
+                let w_ref = self.img.w;
+                let shifted = r.col as f64 + zout.w as f64 / 2.0 - new.w as f64 / 2.0;
+                let col = (shifted.rem_euclid(w_ref as f64).round() as usize) % w_ref.max(1);
+                best = ZoomOutput {
+                    best_match: r.best_match,
+                    col,
+                    zoom: Zoom::Out,
+                };
+            }
+        }
+        best
+    }
+}
+
+/// Equation 4: the zoom-out factor that gives the same virtual shift as `rho_in`.
+pub fn rho_out(rho_in: f64) -> f64 {
+    rho_in / (2.0 * rho_in - 1.0)
+}
+
+/// Equation 3: the virtual shift of a zoom `rho` for a scene at depth `depth_m`.
+pub fn virtual_shift_m(rho: f64, depth_m: f64) -> f64 {
+    depth_m * (1.0 - 1.0 / rho)
+}
+
+/// Bilinear sample at (x, y) in pixel-centre coordinates, clamped to the image.
+fn bilinear(img: &Grey, x: f64, y: f64) -> f32 {
+    let xc = x.clamp(0.0, (img.w - 1) as f64);
+    let yc = y.clamp(0.0, (img.h - 1) as f64);
+    let (x0, y0) = (xc.floor() as usize, yc.floor() as usize);
+    let (x1, y1) = ((x0 + 1).min(img.w - 1), (y0 + 1).min(img.h - 1));
+    let (fx, fy) = (xc - x0 as f64, yc - y0 as f64);
+    let p = |r: usize, c: usize| f64::from(img.px[r * img.w + c]);
+    let top = p(y0, x0) * (1.0 - fx) + p(y0, x1) * fx;
+    let bottom = p(y1, x0) * (1.0 - fx) + p(y1, x1) * fx;
+    (top * (1.0 - fy) + bottom * fy) as f32
+}
+
+/// Digital zoom by bilinear interpolation about the image centre. `rho > 1`: enlarged, the
+/// centre w × h kept (same size). `rho < 1`: shrunk to round(w·rho) × round(h·rho).
+///
+/// Output pixel centres map to input coordinates `centre_in + (p − centre_out) / rho`
+/// (samples outside are clamped to the border). `rho == 1`, a non-positive or non-finite
+/// `rho`, an empty image or one with `px.len() != w * h` is returned unchanged.
+pub fn zoom(img: &Grey, rho: f64) -> Grey {
+    if !(rho.is_finite() && rho > 0.0) || rho == 1.0 || img.px.len() != img.w * img.h {
+        return img.clone();
+    }
+    if img.w == 0 || img.h == 0 {
+        return img.clone();
+    }
+    let (ow, oh) = if rho > 1.0 {
+        (img.w, img.h)
+    } else {
+        (
+            (img.w as f64 * rho).round() as usize,
+            (img.h as f64 * rho).round() as usize,
+        )
+    };
+    let (cx_in, cy_in) = ((img.w as f64 - 1.0) / 2.0, (img.h as f64 - 1.0) / 2.0);
+    let (cx_out, cy_out) = ((ow as f64 - 1.0) / 2.0, (oh as f64 - 1.0) / 2.0);
+    let mut px = Vec::with_capacity(ow * oh);
+    for y in 0..oh {
+        let sy = cy_in + (y as f64 - cy_out) / rho;
+        for x in 0..ow {
+            let sx = cx_in + (x as f64 - cx_out) / rho;
+            px.push(bilinear(img, sx, sy));
+        }
+    }
+    Grey { w: ow, h: oh, px }
+}
+
+/// Equation 1, 0-based: the clockwise angle (rad, in [0, 2π)) of the camera from the
+/// panorama's zero direction when the image's left edge matches at `col`.
+/// (`panorama_w == 0` gives 0.)
+pub fn compass_rad(col: usize, panorama_w: usize) -> f64 {
+    if panorama_w == 0 {
+        return 0.0;
+    }
+    let a = std::f64::consts::TAU * (col % panorama_w) as f64 / panorama_w as f64;
+    if a >= std::f64::consts::TAU {
+        0.0
+    } else {
+        a
+    }
+}
+
+/// Section 3.2: build a panorama of width `width` from snapshots taken in a clockwise turn,
+/// in order. The first goes at column 0; each next one is matched with the black rule
+/// against the panorama so far and written where it matches (only its columns that are still
+/// black are filled... see the module docs of your implementation). Returns the panorama and
+/// the column each snapshot went to; an error (text) when a snapshot has another size than
+/// the first, or the snapshots do not fill the panorama.
+///
+/// Also an error: no snapshots, an empty first snapshot, one wider than `width`, a
+/// malformed one (`px.len() != w * h`), or fewer than one column per slot.
+pub fn build_panorama(
+    snapshots: &[Grey],
+    width: usize,
+    slots: usize,
+) -> Result<(Grey, Vec<usize>), String> {
+    let first = snapshots.first().ok_or("build_panorama: no snapshots")?;
+    let (sw, sh) = (first.w, first.h);
+    if sw == 0 || sh == 0 {
+        return Err(format!(
+            "build_panorama: empty first snapshot ({sw} × {sh})"
+        ));
+    }
+    if sw > width {
+        return Err(format!(
+            "build_panorama: snapshots are {sw} wide, wider than the panorama ({width})"
+        ));
+    }
+    if slots == 0 || sw / slots == 0 {
+        return Err(format!(
+            "build_panorama: {slots} slots do not fit a {sw}-wide snapshot"
+        ));
+    }
+    for (i, s) in snapshots.iter().enumerate() {
+        if s.w != sw || s.h != sh {
+            return Err(format!(
+                "build_panorama: snapshot {i} is {} × {}, the first is {sw} × {sh}",
+                s.w, s.h
+            ));
+        }
+        if s.px.len() != sw * sh {
+            return Err(format!(
+                "build_panorama: snapshot {i} has {} pixels, not {sw} × {sh}",
+                s.px.len()
+            ));
+        }
+    }
+
+    let mut pano = Grey {
+        w: width,
+        h: sh,
+        px: vec![0.0; width * sh],
+    };
+    let mut filled = vec![false; width];
+    let write = |pano: &mut Grey, filled: &mut [bool], snap: &Grey, col: usize| {
+        for k in 0..sw {
+            let pc = (col + k) % width;
+            if !filled[pc] {
+                for r in 0..sh {
+                    pano.px[r * width + pc] = snap.px[r * sw + k];
+                }
+                filled[pc] = true;
+            }
+        }
+    };
+    write(&mut pano, &mut filled, first, 0);
+    let mut cols = vec![0];
+    for snap in &snapshots[1..] {
+        let prepared = Panorama::new(pano);
+        let empty: Vec<bool> = filled.iter().map(|&f| !f).collect();
+        let col = match prepared.tables(snap, 0, slots, Some(&empty)) {
+            Some(t) => {
+                let sums = t.sums(true);
+                let on_filled = t.best(&sums, |c| filled[c]);
+                if on_filled.best_match > 0.0 {
+                    on_filled.col
+                } else {
+                    t.best(&sums, |_| true).col
+                }
+            }
+            None => 0,
+        };
+        pano = prepared.img;
+        write(&mut pano, &mut filled, snap, col);
+        cols.push(col);
+    }
+    let black = filled.iter().filter(|&&f| !f).count();
+    if black > 0 {
+        return Err(format!(
+            "build_panorama: {black} of {width} columns are still black"
+        ));
+    }
+    Ok((pano, cols))
+}
+
+/// The column shift from each snapshot to the next of a clockwise turn, the last to the
+/// first included (so the shifts sum to the panorama's width: the turn closes on itself).
+/// Each shift maximises the NCC of the two images' overlap (`a[:, d..w]` against
+/// `b[:, 0..w − d]`), with at least a sixth of the width overlapping. fieldcal's addition
+/// to section 3.2: the panorama width and a placement that does not depend on the black-zone
+/// rule. Errors: fewer than two snapshots, or of different sizes.
+pub fn register_pairwise(snapshots: &[Grey]) -> Result<Vec<usize>, String> {
+    if snapshots.len() < 2 {
+        return Err(format!(
+            "a panorama needs at least 2 snapshots, has {}",
+            snapshots.len()
+        ));
+    }
+    let (w, h) = (snapshots[0].w, snapshots[0].h);
+    if w < 8 || h == 0 {
+        return Err(format!("snapshots of {w} × {h} are too small to register"));
+    }
+    for (i, s) in snapshots.iter().enumerate() {
+        if s.w != w || s.h != h || s.px.len() != w * h {
+            return Err(format!(
+                "snapshot {i} is {} × {}, the first is {w} × {h}",
+                s.w, s.h
+            ));
+        }
+    }
+    let n = snapshots.len();
+    let ncc = |a: &Grey, b: &Grey, d: usize| -> f64 {
+        let ow = w - d;
+        let cnt = (ow * h) as f64;
+        let (mut sa, mut sb) = (0.0f64, 0.0f64);
+        for r in 0..h {
+            for k in 0..ow {
+                sa += a.px[r * w + d + k] as f64;
+                sb += b.px[r * w + k] as f64;
+            }
+        }
+        let (ma, mb) = (sa / cnt, sb / cnt);
+        let (mut ab, mut aa, mut bb) = (0.0f64, 0.0f64, 0.0f64);
+        for r in 0..h {
+            for k in 0..ow {
+                let x = a.px[r * w + d + k] as f64 - ma;
+                let y = b.px[r * w + k] as f64 - mb;
+                ab += x * y;
+                aa += x * x;
+                bb += y * y;
+            }
+        }
+        if aa < 1e-6 * cnt || bb < 1e-6 * cnt {
+            0.0
+        } else {
+            ab / (aa * bb).sqrt()
+        }
+    };
+    let max_d = w - w / 6;
+    Ok((0..n)
+        .map(|i| {
+            let (a, b) = (&snapshots[i], &snapshots[(i + 1) % n]);
+            (1..=max_d)
+                .map(|d| (d, ncc(a, b, d)))
+                .fold(
+                    (1, f64::NEG_INFINITY),
+                    |best, x| if x.1 > best.1 { x } else { best },
+                )
+                .0
+        })
+        .collect())
+}
+
+/// A panorama from snapshots at given columns (each writes its still-black columns, in
+/// order, wrapping), as [`build_panorama`] writes them. Errors: sizes differ, or columns
+/// stay black.
+pub fn place_snapshots(snapshots: &[Grey], cols: &[usize], width: usize) -> Result<Grey, String> {
+    let first = snapshots.first().ok_or("no snapshots")?;
+    let (sw, sh) = (first.w, first.h);
+    if cols.len() != snapshots.len() || sw > width {
+        return Err(format!(
+            "{} snapshots {sw} wide for {} columns of a {width}-wide panorama",
+            snapshots.len(),
+            cols.len()
+        ));
+    }
+    let mut pano = Grey {
+        w: width,
+        h: sh,
+        px: vec![0.0; width * sh],
+    };
+    let mut filled = vec![false; width];
+    for (i, (snap, &col)) in snapshots.iter().zip(cols).enumerate() {
+        if snap.w != sw || snap.h != sh || snap.px.len() != sw * sh {
+            return Err(format!(
+                "snapshot {i} is {} × {}, the first is {sw} × {sh}",
+                snap.w, snap.h
+            ));
+        }
+        for k in 0..sw {
+            let pc = (col + k) % width;
+            if !filled[pc] {
+                for r in 0..sh {
+                    pano.px[r * width + pc] = snap.px[r * sw + k];
+                }
+                filled[pc] = true;
+            }
+        }
+    }
+    let black = filled.iter().filter(|&&f| !f).count();
+    if black > 0 {
+        return Err(format!("{black} of {width} columns are still black"));
+    }
+    Ok(pano)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A smooth random image: a few sinusoids (periodic in x over `w`) plus wrapping
+    /// rectangles, clamped to 0..=255.
+    fn smooth_image(rng: &mut ChaCha8Rng, w: usize, h: usize) -> Grey {
+        let mut px = vec![128.0f64; w * h];
+        for _ in 0..6 {
+            let kx = rng.gen_range(1..=(w / 12).max(2)) as f64;
+            let ky = rng.gen_range(0.0..2.5);
+            let amp = rng.gen_range(10.0..30.0);
+            let phase = rng.gen_range(0.0..std::f64::consts::TAU);
+            for r in 0..h {
+                for c in 0..w {
+                    let t = kx * c as f64 / w as f64 + ky * r as f64 / h as f64;
+                    px[r * w + c] += amp * (std::f64::consts::TAU * t + phase).sin();
+                }
+            }
+        }
+        for _ in 0..(w / 16).max(4) {
+            let (rw, rh) = (rng.gen_range(3..(w / 6).max(4)), rng.gen_range(3..h.max(4)));
+            let (c0, r0) = (rng.gen_range(0..w), rng.gen_range(0..h));
+            let add = rng.gen_range(-40.0..40.0);
+            for r in r0..(r0 + rh).min(h) {
+                for c in c0..c0 + rw {
+                    px[r * w + c % w] += add;
+                }
+            }
+        }
+        Grey {
+            w,
+            h,
+            px: px.iter().map(|&p| p.clamp(0.0, 255.0) as f32).collect(),
+        }
+    }
+
+    /// Columns `[col, col + w)` (wrapping) of `img`, rows `[row0, row0 + h)`.
+    fn cut(img: &Grey, col: usize, w: usize, row0: usize, h: usize) -> Grey {
+        let mut px = Vec::with_capacity(w * h);
+        for r in row0..row0 + h {
+            for k in 0..w {
+                px.push(img.px[r * img.w + (col + k) % img.w]);
+            }
+        }
+        Grey { w, h, px }
+    }
+
+    fn add_noise(rng: &mut ChaCha8Rng, img: &mut Grey, amp: f32) {
+        for p in &mut img.px {
+            *p = (*p + rng.gen_range(-amp..amp)).clamp(0.0, 255.0);
+        }
+    }
+
+    fn assert_same(fast: ImaOutput, reference: ImaOutput, what: &str) {
+        let tol = 1e-9 * reference.best_match.abs().max(1e-300);
+        assert!(
+            (fast.best_match - reference.best_match).abs() <= tol,
+            "{what}: best_match fast {} vs reference {}",
+            fast.best_match,
+            reference.best_match
+        );
+        assert_eq!(fast.col, reference.col, "{what}: col");
+    }
+
+    fn circular_distance(a: usize, b: usize, w: usize) -> usize {
+        let d = a.abs_diff(b) % w;
+        d.min(w - d)
+    }
+
+    #[test]
+    fn fast_equals_reference_on_random_images() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        // (new w, h, panorama w, slots): includes a width that is not a multiple of slots.
+        for &(nw, h, pw, slots) in &[(72, 58, 576, 8), (43, 20, 150, 5), (30, 17, 31, 3)] {
+            for trial in 0..2 {
+                let new = smooth_image(&mut rng, nw, h);
+                let pano = smooth_image(&mut rng, pw, h);
+                let fast = Panorama::new(pano.clone()).ima(&new, 0, slots);
+                let reference = ima_reference(&new, &pano, slots, false);
+                assert_same(fast, reference, &format!("{nw}×{h} vs {pw}, trial {trial}"));
+                assert!(fast.best_match > 0.0 && fast.best_match <= 1.0);
+            }
+        }
+    }
+
+    #[test]
+    fn fast_equals_reference_with_black_zone() {
+        // Zero-variance regions give exactly 0.5 in both implementations.
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let mut pano = smooth_image(&mut rng, 200, 24);
+        for r in 0..24 {
+            for c in 60..140 {
+                pano.px[r * 200 + c] = 0.0;
+            }
+        }
+        let mut new = cut(&pano, 30, 48, 0, 24);
+        add_noise(&mut rng, &mut new, 2.0);
+        let fast = Panorama::new(pano.clone()).ima(&new, 0, 6);
+        let reference = ima_reference(&new, &pano, 6, false);
+        assert_same(fast, reference, "black zone");
+    }
+
+    #[test]
+    fn cut_image_is_found_at_its_column() {
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let pano = smooth_image(&mut rng, 576, 58);
+        let prepared = Panorama::new(pano.clone());
+        // A random column, and one whose cut wraps around the right edge.
+        for col in [rng.gen_range(0..576), 540] {
+            let mut new = cut(&pano, col, 72, 0, 58);
+            add_noise(&mut rng, &mut new, 3.0);
+            let fast = prepared.ima(&new, 0, 8);
+            let reference = ima_reference(&new, &pano, 8, false);
+            assert_same(fast, reference, &format!("cut at {col}"));
+            assert_eq!(fast.col, col);
+            assert!(fast.best_match > 0.95, "match {}", fast.best_match);
+        }
+    }
+
+    #[test]
+    fn banded_fast_equals_reference() {
+        let mut rng = ChaCha8Rng::seed_from_u64(14);
+        let pano = smooth_image(&mut rng, 300, 40);
+        let prepared = Panorama::new(pano.clone());
+        let (row0, h) = (7, 25);
+        let band = cut(&pano, 0, 300, row0, h);
+        // A cut of the band (found) and an unrelated image (random match).
+        let mut found = cut(&pano, 123, 50, row0, h);
+        add_noise(&mut rng, &mut found, 2.0);
+        let unrelated = smooth_image(&mut rng, 50, h);
+        for (new, what) in [(&found, "cut"), (&unrelated, "unrelated")] {
+            let fast = prepared.ima(new, row0, 5);
+            let reference = ima_reference(new, &band, 5, false);
+            assert_same(fast, reference, what);
+        }
+        let fast = prepared.ima(&found, row0, 5);
+        assert_eq!(fast.col, 123);
+        assert!(fast.best_match > 0.95);
+        // The same band at the wrong rows matches worse.
+        assert!(prepared.ima(&found, 0, 5).best_match < fast.best_match);
+    }
+
+    #[test]
+    fn degenerate_inputs_give_no_match() {
+        let mut rng = ChaCha8Rng::seed_from_u64(15);
+        let pano = smooth_image(&mut rng, 100, 10);
+        let new = smooth_image(&mut rng, 4, 10);
+        let prepared = Panorama::new(pano.clone());
+        assert_eq!(prepared.ima(&new, 0, 0), NO_MATCH);
+        assert_eq!(prepared.ima(&new, 0, 5), NO_MATCH); // W_slot = 0
+        assert_eq!(ima_reference(&new, &pano, 5, false), NO_MATCH);
+    }
+
+    #[test]
+    fn black_rule_places_a_partly_overlapping_image() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let mut pano = smooth_image(&mut rng, 288, 40);
+        for r in 0..40 {
+            for c in 144..288 {
+                pano.px[r * 288 + c] = 0.0;
+            }
+        }
+        let full = smooth_image(&mut rng, 288, 40);
+        // Truth: the image starts at 120; its first 24 columns overlap the filled part.
+        let mut truth = full.clone();
+        for r in 0..40 {
+            for c in 0..144 {
+                truth.px[r * 288 + c] = pano.px[r * 288 + c];
+            }
+        }
+        let mut new = cut(&truth, 120, 64, 0, 40);
+        add_noise(&mut rng, &mut new, 2.0);
+        let with_rule = ima_reference(&new, &pano, 8, true);
+        assert_eq!(with_rule.col, 120);
+        assert!(with_rule.best_match > 0.9, "match {}", with_rule.best_match);
+        // Without the rule the black slots add nothing: the match is much weaker.
+        let without = ima_reference(&new, &pano, 8, false);
+        assert!(without.best_match < 0.6 * with_rule.best_match);
+        // The fast tables with the black rule agree with the reference.
+        let t = Panorama::new(pano.clone())
+            .tables(&new, 0, 8, None)
+            .unwrap();
+        let fast = t.best(&t.sums(true), |_| true);
+        assert_same(fast, with_rule, "black rule");
+    }
+
+    /// Snapshots of a known panorama: 12, 72 wide, starting at 48k + jitter (±3, so the step
+    /// varies by up to ±6), with noise. Returns the snapshots and the true columns.
+    fn snapshots_of(rng: &mut ChaCha8Rng, pano: &Grey) -> (Vec<Grey>, Vec<usize>) {
+        let mut snaps = Vec::new();
+        let mut truth = Vec::new();
+        for k in 0..12usize {
+            let col = if k == 0 {
+                0
+            } else {
+                (48 * k as i64 + rng.gen_range(-3..=3)) as usize
+            };
+            let mut s = cut(pano, col, 72, 0, pano.h);
+            add_noise(rng, &mut s, 2.0);
+            snaps.push(s);
+            truth.push(col);
+        }
+        (snaps, truth)
+    }
+
+    #[test]
+    fn build_panorama_recovers_snapshot_columns() {
+        for seed in [31, 32] {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let pano = smooth_image(&mut rng, 576, 58);
+            let (snaps, truth) = snapshots_of(&mut rng, &pano);
+            let (rebuilt, cols) = build_panorama(&snaps, 576, 8).unwrap();
+            assert_eq!(cols.len(), 12);
+            for (k, (&c, &t)) in cols.iter().zip(&truth).enumerate() {
+                assert!(
+                    circular_distance(c, t, 576) <= 1,
+                    "seed {seed} snapshot {k}: at {c}, truth {t}"
+                );
+            }
+            assert_eq!((rebuilt.w, rebuilt.h), (576, 58));
+            let mean_abs = rebuilt
+                .px
+                .iter()
+                .zip(&pano.px)
+                .map(|(a, b)| f64::from((a - b).abs()))
+                .sum::<f64>()
+                / pano.px.len() as f64;
+            assert!(
+                mean_abs < 2.0,
+                "seed {seed}: mean |rebuilt − original| = {mean_abs}"
+            );
+        }
+    }
+
+    #[test]
+    fn build_panorama_rejects_bad_input() {
+        let mut rng = ChaCha8Rng::seed_from_u64(33);
+        let pano = smooth_image(&mut rng, 576, 30);
+        let (mut snaps, _) = snapshots_of(&mut rng, &pano);
+        // Too few snapshots to fill the panorama.
+        assert!(build_panorama(&snaps[..4], 576, 8).is_err());
+        // A snapshot of another size.
+        snaps[5] = cut(&pano, 240, 70, 0, 30);
+        let err = build_panorama(&snaps, 576, 8).unwrap_err();
+        assert!(err.contains("snapshot 5"), "{err}");
+        assert!(build_panorama(&[], 576, 8).is_err());
+        assert!(build_panorama(&snaps[..1], 50, 8).is_err()); // wider than the panorama
+    }
+
+    #[test]
+    fn zoom_identity_and_sizes() {
+        let mut rng = ChaCha8Rng::seed_from_u64(41);
+        let img = smooth_image(&mut rng, 72, 58);
+        let same = zoom(&img, 1.0);
+        assert_eq!((same.w, same.h), (72, 58));
+        for (a, b) in same.px.iter().zip(&img.px) {
+            assert!((a - b).abs() < 1e-4);
+        }
+        let small = zoom(&img, rho_out(1.1));
+        assert_eq!((small.w, small.h), (66, 53)); // round(66.0), round(53.17)
+        let half = zoom(&img, 0.5);
+        assert_eq!((half.w, half.h), (36, 29));
+        let big = zoom(&img, 1.3);
+        assert_eq!((big.w, big.h), (72, 58));
+    }
+
+    #[test]
+    fn zoom_in_keeps_the_centre() {
+        let mut rng = ChaCha8Rng::seed_from_u64(42);
+        let img = smooth_image(&mut rng, 71, 51); // odd: the centre is a pixel
+        let rho = 1.25;
+        let big = zoom(&img, rho);
+        let (cx, cy) = (35usize, 25usize);
+        assert!((big.px[cy * 71 + cx] - img.px[cy * 71 + cx]).abs() < 1e-4);
+        // 8 px right of the centre in the zoomed image is 8 / 1.25 = 6.4 px in the original.
+        let expected = 0.6 * img.px[cy * 71 + cx + 6] + 0.4 * img.px[cy * 71 + cx + 7];
+        assert!((big.px[cy * 71 + cx + 8] - expected).abs() < 1e-3);
+        // Shrinking then enlarging a smooth image stays close in the centre.
+        let back = zoom(&zoom(&img, 1.25), 0.8);
+        assert_eq!((back.w, back.h), (57, 41));
+    }
+
+    #[test]
+    fn ima_zoom_recovers_a_zoomed_view() {
+        let mut rng = ChaCha8Rng::seed_from_u64(43);
+        let pano = smooth_image(&mut rng, 576, 58);
+        let prepared = Panorama::new(pano.clone());
+        let col = 300;
+        let plain_view = cut(&pano, col, 72, 0, 58);
+        let r = prepared.ima_zoom(&plain_view, 8, 1.2);
+        assert_eq!((r.zoom, r.col), (Zoom::None, col));
+        assert!(r.best_match > 0.99);
+        // A view magnified by 1 / rho_out(1.2): zooming it out by rho_out undoes that.
+        let rho_in = 1.2;
+        let magnified = zoom(&plain_view, 1.0 / rho_out(rho_in));
+        let r = prepared.ima_zoom(&magnified, 8, rho_in);
+        assert_eq!(r.zoom, Zoom::Out);
+        assert!(circular_distance(r.col, col, 576) <= 1, "col {}", r.col);
+        assert!(r.best_match > prepared.ima(&magnified, 0, 8).best_match);
+        // No zoom requested: the plain comparison only.
+        let r0 = prepared.ima_zoom(&magnified, 8, 1.0);
+        assert_eq!(r0.zoom, Zoom::None);
+    }
+
+    #[test]
+    fn ima_zoom_recovers_a_shrunk_view() {
+        // A view from farther away: a wider crop of the world shrunk to the image size,
+        // i.e. the panorama's content appears smaller by rho_in; zooming in by rho_in undoes it.
+        let mut rng = ChaCha8Rng::seed_from_u64(44);
+        let world = smooth_image(&mut rng, 576, 70);
+        let pano = cut(&world, 0, 576, 7, 56);
+        let prepared = Panorama::new(pano);
+        let (col, rho_in) = (200, 1.25);
+        let wide = cut(&world, col - 9, 90, 0, 70); // 90 × 70 = 1.25 × (72 × 56), same centre
+        let shrunk = zoom(&wide, 1.0 / rho_in);
+        assert_eq!((shrunk.w, shrunk.h), (72, 56));
+        let r = prepared.ima_zoom(&shrunk, 8, rho_in);
+        assert_eq!(r.zoom, Zoom::In);
+        assert!(circular_distance(r.col, col, 576) <= 1, "col {}", r.col);
+        assert!(r.best_match > prepared.ima(&shrunk, 0, 8).best_match);
+    }
+
+    #[test]
+    fn equations() {
+        assert!((rho_out(1.1) - 1.1 / 1.2).abs() < 1e-12);
+        assert!((virtual_shift_m(1.2, 4.0) - 0.6667).abs() < 1e-4);
+        assert_eq!(compass_rad(0, 576), 0.0);
+        assert!((compass_rad(144, 576) - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        assert!((compass_rad(576 + 288, 576) - std::f64::consts::PI).abs() < 1e-12);
+        assert_eq!(compass_rad(3, 0), 0.0);
+    }
+}

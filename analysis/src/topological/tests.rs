@@ -1,0 +1,204 @@
+//! Tests of the topological domain: hidden effects in rendered trials, bad inputs, and the
+//! exact tests the statistics use.
+
+use fieldcal_ingest::msgs::{CompressedImage, RosMessage};
+use fieldcal_ingest::record::Item;
+use fieldcal_ingest::recording::Recording;
+use fieldcal_ingest::trial::{topics, ENVIRONMENT_ATTACHMENT};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{Config, Outcome, Settings, TopologicalAnalysis, TopologicalData};
+use crate::domain::Registry;
+use crate::sim::Scenario;
+
+const LAB: &str = "map_nodes = [\"1\", \"2\", \"3\", \"4\", \"5\", \"6\", \"7\", \"8\"]";
+
+fn scenario(seed: u64, effects: Vec<String>, section: &str) -> Scenario {
+    let text = format!(
+        "kind = \"{}\"\nseed = {seed}\n[{}]\n{section}\n",
+        super::TRIAL_KIND,
+        crate::sim::effects::TOPOLOGICAL
+    );
+    let mut sc = Scenario::from_toml(&text, "test").unwrap();
+    sc.effects = effects;
+    sc
+}
+
+/// One lab round through the node centres and a turn in place on node 1, the lab mapped.
+fn lab_round(seed: u64, effects: Vec<String>) -> Scenario {
+    scenario(
+        seed,
+        effects,
+        &format!("{LAB}\nruns = [{{ route = \"lab_loop\", rounds = 1 }}, {{ route = \"spin\", rounds = 1, node = \"1\" }}]"),
+    )
+}
+
+fn analysed(sc: &Scenario) -> (TopologicalAnalysis, TopologicalData) {
+    let rec = crate::sim::simulate_to_temp(&Registry::builtin(), sc).unwrap();
+    super::analyze(std::slice::from_ref(&rec.0), &Settings::default()).unwrap()
+}
+
+fn from_items(items: Vec<Item>) -> (tempfile::TempDir, Recording) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.mcap");
+    fieldcal_ingest::write::write_items(&path, items, &Default::default()).unwrap();
+    (dir, Recording::file(path))
+}
+
+#[test]
+fn exact_tests_match_their_textbook_values() {
+    // McNemar: 0 vs 5 discordant steps, two-sided 2 · 2^-5.
+    assert!((super::mcnemar_exact_p(0, 5) - 0.0625).abs() < 1e-12);
+    assert!((super::mcnemar_exact_p(3, 3) - 1.0).abs() < 1e-12);
+    // Fisher's tea tasting [[3, 1], [1, 3]]: two-sided p = 34/70.
+    assert!((super::fisher_exact_p(3, 1, 1, 3) - 34.0 / 70.0).abs() < 1e-9);
+    let (p, ci) = super::wilson95(3, 253);
+    assert!(
+        (p - 3.0 / 253.0).abs() < 1e-12 && ci[0] > 0.0 && ci[1] < 0.04,
+        "{ci:?}"
+    );
+}
+
+/// The hidden compass offset, drawn from a seeded RNG, is found with its magnitude in three
+/// trials; a clean trial claims nothing; the localization itself stays correct.
+#[test]
+fn a_hidden_compass_offset_is_named_with_its_magnitude_and_a_clean_trial_shows_none() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2003);
+    for seed in 0..3u64 {
+        let mag: f64 = rng.gen_range(3.0..12.0);
+        let yaw = if rng.gen_bool(0.5) { mag } else { -mag };
+        let (a, _) = analysed(&lab_round(
+            40 + seed,
+            vec![format!("compass_offset:yaw_deg={yaw:.3}")],
+        ));
+        let f = a
+            .header
+            .findings
+            .iter()
+            .find(|f| f.effect == "compass_offset")
+            .unwrap_or_else(|| panic!("seed {seed}: hidden {yaw:.2}° not found: {:?}", a.compass));
+        let est = f.parameters["yaw_deg"];
+        let ci = f.ci95["yaw_deg"];
+        assert!(
+            (est - yaw).abs() < 1.5 && ci[0] - 0.5 < yaw && yaw < ci[1] + 0.5,
+            "seed {seed}: hidden {yaw:.2}°, found {est:.2}° ({ci:?})"
+        );
+        assert_eq!(a.header.findings.len(), 1, "{:?}", a.header.findings);
+    }
+    for seed in [70u64, 71] {
+        let (a, data) = analysed(&lab_round(seed, vec![]));
+        assert!(
+            a.header.findings.is_empty(),
+            "clean seed {seed}: {:?} ({:?})",
+            a.header.findings,
+            a.compass
+        );
+        // The compass reads the reference heading to within ±10° (fig. 12's band).
+        assert!(
+            a.compass.n >= 10 && a.compass.within_10deg > 0.9,
+            "{:?}",
+            a.compass
+        );
+        // With zoom and Markov most update steps name the right node.
+        let best = Config {
+            zoom: true,
+            markov: true,
+        };
+        let upd: Vec<_> = data
+            .steps
+            .iter()
+            .filter(|r| r.config == best && r.updated)
+            .collect();
+        let right = upd.iter().filter(|r| r.outcome == Outcome::Correct).count();
+        assert!(
+            upd.len() >= 10 && right * 10 >= upd.len() * 7,
+            "seed {seed}: {right} of {} right",
+            upd.len()
+        );
+    }
+}
+
+/// A node without a panorama, an image of the wrong size and a run without images are
+/// reported and the rest analysed; a trial with no run images at all is a clear error.
+#[test]
+fn a_missing_panorama_a_wrong_image_size_and_a_run_without_images_are_reported() {
+    let reg = Registry::builtin();
+    let sc = scenario(
+        5,
+        vec![],
+        &format!(
+            "{LAB}\nruns = [{{ route = \"lab_loop\", rounds = 1 }}, {{ route = \"spin\", rounds = 1, node = \"1\" }}]"
+        ),
+    );
+    let items = reg.simulate(&sc).unwrap();
+    // The environment lists node 9 too, which was never mapped.
+    let mut cfg = super::domain::config_of(&sc.sections).unwrap();
+    cfg.map_nodes.push("9".into());
+    let env = serde_json::to_vec(&crate::sim::topological::environment_json(&cfg)).unwrap();
+    // The spin's segment: the last segment_start.
+    let mut spin_range = (u64::MAX, 0u64);
+    let mut segment_starts = Vec::new();
+    for i in &items {
+        if let Item::Message(m) = i {
+            if m.topic == topics::EVENTS {
+                let s =
+                    fieldcal_ingest::msgs::StringMsg::from_cdr(&m.data, topics::EVENTS).unwrap();
+                if s.data.contains("segment_start") {
+                    segment_starts.push((m.stamp_ns, s.data.contains("spin")));
+                }
+            }
+        }
+    }
+    let spin_start = segment_starts.iter().find(|s| s.1).unwrap().0;
+    spin_range.0 = spin_start;
+    spin_range.1 = u64::MAX;
+    let mut resized_one = false;
+    let mut kept = Vec::new();
+    for mut i in items {
+        match &mut i {
+            Item::Attachment { name, data, .. } if name == ENVIRONMENT_ATTACHMENT => {
+                *data = env.clone();
+            }
+            Item::Message(m) if m.topic == topics::IMAGE && m.stamp_ns >= spin_range.0 => {
+                // The spin keeps no image.
+                continue;
+            }
+            Item::Message(m)
+                if m.topic == topics::IMAGE
+                    && !resized_one
+                    && segment_starts.len() > 9
+                    && m.stamp_ns > segment_starts[8].0 =>
+            {
+                // The first image of the lab run: 36 × 29 instead of 72 × 58.
+                let mut img = CompressedImage::from_cdr(&m.data, topics::IMAGE).unwrap();
+                img.data =
+                    fieldcal_vision::encode_png_rgb(36, 29, &vec![128u8; 36 * 29 * 3]).unwrap();
+                m.data = img.to_cdr();
+                resized_one = true;
+            }
+            _ => {}
+        }
+        kept.push(i);
+    }
+    assert!(resized_one);
+    let (_dir, rec) = from_items(kept.clone());
+    let (a, data) = super::analyze(std::slice::from_ref(&rec), &Settings::default()).unwrap();
+    let skipped = &a.header.recordings[0].skipped;
+    let has = |s: &str| skipped.iter().any(|k| k.contains(s));
+    assert!(has("node 9 has no panorama"), "{skipped:?}");
+    assert!(has("is 36x29, the camera_info says 72x58"), "{skipped:?}");
+    assert!(has("has no images"), "{skipped:?}");
+    assert!(!data.steps.is_empty());
+    // No run image at all: an error that says what is missing.
+    let none: Vec<Item> = kept
+        .into_iter()
+        .filter(|i| !matches!(i, Item::Message(m) if m.topic == topics::IMAGE && m.stamp_ns > segment_starts[8].0))
+        .collect();
+    let (_dir2, rec2) = from_items(none);
+    let e = super::analyze(std::slice::from_ref(&rec2), &Settings::default())
+        .err()
+        .expect("no run image")
+        .to_string();
+    assert!(e.contains("no update step"), "{e}");
+}
