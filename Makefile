@@ -43,8 +43,8 @@ $(VENV)/.installed: Makefile
 build: setup
 	$(CARGO) build --workspace --all-targets
 
-# A simulated trial day: record a laser-box, an odometry, a two-sphere marker and a chessboard
-# start-pose trial (each with hidden effects), inspect them, analyse them blind, ingest them and the published DTU and Capra tables into
+# A simulated trial day: record a laser-box, an odometry, a two-sphere marker, a chessboard
+# start-pose and a topological localization trial (each with hidden effects), inspect them, analyse them blind, ingest them and the published DTU and Capra tables into
 # the store, run the reanalysis, and serve the API and report on 127.0.0.1:8080 (Ctrl-C stops).
 demo: build
 	@mkdir -p $(DEMO)
@@ -52,11 +52,12 @@ demo: build
 	$(BIN) record --source sim:datasets/scenarios/demo_odometry_runs.toml --speed 0 --out $(DEMO)/odometry_runs.mcap
 	$(BIN) record --source sim:datasets/scenarios/demo_marker_sphere.toml --speed 0 --out $(DEMO)/marker_sphere.mcap
 	$(BIN) record --source sim:datasets/scenarios/demo_vision_pose.toml --speed 0 --out $(DEMO)/vision_pose.mcap
-	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap $(DEMO)/vision_pose.mcap
-	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap $(DEMO)/vision_pose.mcap --out $(DEMO)/analysis
+	$(BIN) record --source sim:datasets/scenarios/demo_topological.toml --speed 0 --out $(DEMO)/topological.mcap
+	$(BIN) inspect $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap $(DEMO)/vision_pose.mcap $(DEMO)/topological.mcap
+	$(BIN) analyze $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap $(DEMO)/vision_pose.mcap $(DEMO)/topological.mcap --out $(DEMO)/analysis
 	$(BIN) analyze datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv \
 	  datasets/measured/dtu_camera_alignment.csv datasets/measured/capra_*.csv --out $(DEMO)/analysis
-	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap $(DEMO)/vision_pose.mcap \
+	$(BIN) ingest --data $(DEMO)/data $(DEMO)/laser_box.mcap $(DEMO)/odometry_runs.mcap $(DEMO)/marker_sphere.mcap $(DEMO)/vision_pose.mcap $(DEMO)/topological.mcap \
 	  datasets/measured/dtu_odometry_straight.csv datasets/measured/dtu_initial_pose_*.csv \
 	  datasets/measured/dtu_camera_alignment.csv datasets/measured/capra_*.csv
 	$(BIN) reanalyze --data $(DEMO)/data > $(DEMO)/reanalysis.json

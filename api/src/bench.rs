@@ -25,7 +25,9 @@ pub enum BenchWhat {
     },
     /// Analysis throughput, one core and all cores: laser (scans/s, with and without
     /// decoding), the camera marker (images/s decode + detect + pose, each pipeline alone) and
-    /// the chessboard start pose (images/s decode + corners + poses).
+    /// the chessboard start pose (images/s decode + corners + poses) and topological
+    /// localization (updates/s against map size: IMA with zoom against every panorama plus
+    /// the Markov update, 72x58).
     Analyze {
         #[arg(long)]
         json: bool,
@@ -181,12 +183,13 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
     }
     let camera = bench_camera(&dir)?;
     let boards = bench_chessboard(&dir)?;
+    let topo = bench_topological()?;
     std::fs::remove_dir_all(&dir).ok();
     if json {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &serde_json::json!({"laser": rows, "camera": camera, "chessboard": boards})
+                &serde_json::json!({"laser": rows, "camera": camera, "chessboard": boards, "topological": topo})
             )?
         );
     } else {
@@ -211,6 +214,12 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             println!(
                 "chessboard start pose, {} thread(s) (OpenCV's own loops on as many), {} images 1024x768 JPEG with two boards: decode + corners + EPnP/LM + IPPE + covariance {:.1} images/s (goal 15 on one core)",
                 r["threads"], r["images"], r["images_per_s"].as_f64().unwrap_or(0.0)
+            );
+        }
+        for r in &topo {
+            println!(
+                "topological localization, {} thread(s), {} nodes (panoramas {} px wide, images 72x58): IMA with zoom against every panorama + Markov update {:.1} updates/s ({:.2} ms each; goals on one core: 200/s at 15 nodes, 5/s at 1000)",
+                r["threads"], r["nodes"], r["panorama_px"], r["updates_per_s"].as_f64().unwrap_or(0.0), r["ms_per_update"].as_f64().unwrap_or(0.0)
             );
         }
         for r in &rows {
@@ -336,6 +345,120 @@ fn bench_chessboard(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
         }
     }
     rows.push(serde_json::json!({ "range": range }));
+    Ok(rows)
+}
+
+/// Localization updates/s against map size: the 15 rendered panoramas of seed 003's plan
+/// repeated to 8, 15, 100 and 1000 nodes (the cost does not depend on their content), run
+/// images rendered beside the nodes; per update the table-2 IMA (plain, zoom in, zoom out)
+/// against every panorama and the Markov update of table 3.
+fn bench_topological() -> Result<Vec<serde_json::Value>> {
+    use fieldcal_analysis::sim::floorplan::{bellotto_lab, render, Intrinsics, SceneState, View};
+    use fieldcal_analysis::topological::ima::{Grey, Panorama, Zoomed};
+    use fieldcal_analysis::topological::markov::{self, Displacement, Localizer, Observation};
+    use fieldcal_analysis::topological::{build, Settings};
+    use rayon::prelude::*;
+    let s = Settings::default();
+    let plan = bellotto_lab(3);
+    let cam = Intrinsics {
+        w: 72,
+        h: 58,
+        hfov_deg: 45.0,
+    };
+    let state = SceneState {
+        doors_open: vec![false; plan.doors.len()],
+        chair_moves: vec![],
+        people: vec![],
+        gain: 1.0,
+    };
+    let grey = |x: f64, y: f64, yaw: f64| {
+        let px = render(
+            &plan,
+            &state,
+            &View {
+                x_m: x,
+                y_m: y,
+                yaw_rad: yaw,
+                height_m: 1.0,
+            },
+            &cam,
+            2,
+        );
+        Grey {
+            w: 72,
+            h: 58,
+            px: px.iter().map(|v| *v as f32).collect(),
+        }
+    };
+    let mut real = Vec::new();
+    for n in &plan.nodes {
+        let snaps: Vec<Grey> = (0..12)
+            .map(|k| grey(n.x_m, n.y_m, -(k as f64) * 30f64.to_radians()))
+            .collect();
+        let (img, _) =
+            build(&snaps, &s).map_err(|e| anyhow::anyhow!("panorama of node {}: {e}", n.id))?;
+        real.push(Panorama::new(img));
+    }
+    let width = real[0].width();
+    let images: Vec<Grey> = plan
+        .nodes
+        .iter()
+        .enumerate()
+        .map(|(k, n)| grey(n.x_m + 0.2, n.y_m - 0.1, k as f64 * 0.7))
+        .collect();
+    let mut rows = Vec::new();
+    for threads in [1, rayon::current_num_threads()] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
+        for nodes in [8usize, 15, 100, 1000] {
+            let panos: Vec<&Panorama> = (0..nodes).map(|k| &real[k % real.len()]).collect();
+            let map: Vec<markov::Node> = (0..nodes)
+                .map(|k| markov::Node {
+                    id: k.to_string(),
+                    x_m: (k % 40) as f64,
+                    y_m: (k / 40) as f64,
+                })
+                .collect();
+            let params = markov::Params {
+                epsilon_m: s.epsilon_m,
+                epsilon_phi: s.epsilon_phi,
+                markov: true,
+            };
+            let mut loc = Localizer::new(map, params, 0, 0.0);
+            let updates = (2000 / nodes).clamp(3, 60);
+            let t = Instant::now();
+            pool.install(|| {
+                for u in 0..updates {
+                    let z = Zoomed::new(&images[u % images.len()], s.zoom_rho);
+                    let obs: Vec<Observation> = panos
+                        .par_iter()
+                        .enumerate()
+                        .map(|(node, p)| {
+                            let b = p.ima_zoomed(&z, s.slots).best;
+                            Observation {
+                                node,
+                                match_value: b.best_match,
+                                heading_rad: -(b.col as f64) / width as f64 * std::f64::consts::TAU,
+                            }
+                        })
+                        .collect();
+                    let a = Displacement {
+                        forward_m: 0.5,
+                        left_m: 0.0,
+                        dyaw_rad: 0.0,
+                        odometry_heading_rad: 0.0,
+                    };
+                    std::hint::black_box(loc.update(&a, &obs));
+                }
+            });
+            let dt = t.elapsed().as_secs_f64();
+            rows.push(serde_json::json!({
+                "threads": threads, "nodes": nodes, "panorama_px": width, "updates": updates,
+                "updates_per_s": updates as f64 / dt, "ms_per_update": dt * 1e3 / updates as f64,
+            }));
+        }
+    }
     Ok(rows)
 }
 

@@ -526,7 +526,14 @@ impl Panorama {
     /// (all rows when `new.h == height`, which is the usual case). Requires
     /// `new.h <= height` (panics otherwise). Ties keep the earlier comparison.
     pub fn ima_zoom(&self, new: &Grey, slots: usize, rho_in: f64) -> ZoomOutput {
+        self.ima_zoomed(&Zoomed::new(new, rho_in), slots).best
+    }
+
+    /// Table 2 on an image zoomed once for every panorama ([`Zoomed`]), with each
+    /// comparison's own result (the zoom-out's column put back for the unzoomed image).
+    pub fn ima_zoomed(&self, z: &Zoomed, slots: usize) -> ZoomParts {
         let hh = self.img.h;
+        let new = &z.plain;
         assert!(
             new.h <= hh,
             "Panorama::ima_zoom: the image ({} rows) is taller than the panorama ({hh} rows)",
@@ -539,34 +546,76 @@ impl Panorama {
             col: plain.col,
             zoom: Zoom::None,
         };
-        if !(rho_in.is_finite() && rho_in > 1.0) {
-            return best;
-        }
-        let zin = zoom(new, rho_in);
-        let r = self.ima(&zin, row0, slots);
-        if r.best_match > best.best_match {
-            best = ZoomOutput {
-                best_match: r.best_match,
-                col: r.col,
-                zoom: Zoom::In,
-            };
-        }
-        let zout = zoom(new, rho_out(rho_in));
-        if zout.h <= hh && zout.w <= new.w {
-            let r = self.ima(&zout, (hh - zout.h) / 2, slots);
+        let zoom_in = z.zoom_in.as_ref().map(|zin| {
+            let r = self.ima(zin, row0, slots);
             if r.best_match > best.best_match {
+                best = ZoomOutput {
+                    best_match: r.best_match,
+                    col: r.col,
+                    zoom: Zoom::In,
+                };
+            }
+            r
+        });
+        let zoom_out = z
+            .zoom_out
+            .as_ref()
+            .filter(|zout| zout.h <= hh && zout.w <= new.w)
+            .map(|zout| {
+                let r = self.ima(zout, (hh - zout.h) / 2, slots);
                 let w_ref = self.img.w;
                 let shifted = r.col as f64 + zout.w as f64 / 2.0 - new.w as f64 / 2.0;
                 let col = (shifted.rem_euclid(w_ref as f64).round() as usize) % w_ref.max(1);
-                best = ZoomOutput {
+                if r.best_match > best.best_match {
+                    best = ZoomOutput {
+                        best_match: r.best_match,
+                        col,
+                        zoom: Zoom::Out,
+                    };
+                }
+                ImaOutput {
                     best_match: r.best_match,
                     col,
-                    zoom: Zoom::Out,
-                };
-            }
+                }
+            });
+        ZoomParts {
+            plain,
+            zoom_in,
+            zoom_out,
+            best,
         }
-        best
     }
+}
+
+/// A new image with its zoomed-in and zoomed-out versions (table 2), made once and compared
+/// with every panorama.
+#[derive(Debug, Clone)]
+pub struct Zoomed {
+    pub plain: Grey,
+    pub zoom_in: Option<Grey>,
+    pub zoom_out: Option<Grey>,
+}
+
+impl Zoomed {
+    /// `rho_in` <= 1 (or not finite): the plain image only.
+    pub fn new(new: &Grey, rho_in: f64) -> Zoomed {
+        let on = rho_in.is_finite() && rho_in > 1.0;
+        Zoomed {
+            plain: new.clone(),
+            zoom_in: on.then(|| zoom(new, rho_in)),
+            zoom_out: on.then(|| zoom(new, rho_out(rho_in))),
+        }
+    }
+}
+
+/// Each comparison of table 2 and the best of them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ZoomParts {
+    pub plain: ImaOutput,
+    pub zoom_in: Option<ImaOutput>,
+    /// Its column is the unzoomed image's (as [`ZoomOutput::col`]).
+    pub zoom_out: Option<ImaOutput>,
+    pub best: ZoomOutput,
 }
 
 /// Equation 4: the zoom-out factor that gives the same virtual shift as `rho_in`.
@@ -741,6 +790,17 @@ pub fn build_panorama(
 /// to section 3.2: the panorama width and a placement that does not depend on the black-zone
 /// rule. Errors: fewer than two snapshots, or of different sizes.
 pub fn register_pairwise(snapshots: &[Grey]) -> Result<Vec<usize>, String> {
+    let w = snapshots.first().map_or(0, |s| s.w);
+    register_pairwise_in(snapshots, 1, w - w / 6)
+}
+
+/// [`register_pairwise`] with each shift searched in `[d_min, d_max]` only (a node whose
+/// views have few features, registered with the step the other nodes show).
+pub fn register_pairwise_in(
+    snapshots: &[Grey],
+    d_min: usize,
+    d_max: usize,
+) -> Result<Vec<usize>, String> {
     if snapshots.len() < 2 {
         return Err(format!(
             "a panorama needs at least 2 snapshots, has {}",
@@ -787,11 +847,12 @@ pub fn register_pairwise(snapshots: &[Grey]) -> Result<Vec<usize>, String> {
             ab / (aa * bb).sqrt()
         }
     };
-    let max_d = w - w / 6;
+    let max_d = d_max.min(w - 1);
+    let min_d = d_min.clamp(1, max_d);
     Ok((0..n)
         .map(|i| {
             let (a, b) = (&snapshots[i], &snapshots[(i + 1) % n]);
-            (1..=max_d)
+            (min_d..=max_d)
                 .map(|d| (d, ncc(a, b, d)))
                 .fold(
                     (1, f64::NEG_INFINITY),

@@ -77,6 +77,8 @@ pub struct PanoramaNote {
     pub node: String,
     pub snapshots: usize,
     pub width_px: usize,
+    /// Where this node's own turn closes (the sum of its pairwise shifts).
+    pub closure_px: usize,
     /// The column of each snapshot (the chosen builder's).
     pub cols: Vec<usize>,
     /// The largest disagreement between the two builders' columns (px), when both built it.
@@ -415,32 +417,30 @@ fn heading_of(col: usize, w: usize) -> f64 {
 
 fn look(img: &Grey, panos: &[Option<Panorama>], s: &Settings, true_node: usize) -> Looks {
     use rayon::prelude::*;
-    type MatchHeading = Option<(f64, f64)>;
-    let per: Vec<(MatchHeading, MatchHeading)> = panos
+    let z = ima::Zoomed::new(img, s.zoom_rho);
+    let parts: Vec<Option<ima::ZoomParts>> = panos
         .par_iter()
-        .map(|p| match p {
-            None => (None, None),
-            Some(p) => {
-                let a = p.ima(img, 0, s.slots);
-                let z = p.ima_zoom(img, s.slots, s.zoom_rho);
-                (
-                    Some((a.best_match, heading_of(a.col, p.width()))),
-                    Some((z.best_match, heading_of(z.col, p.width()))),
-                )
-            }
-        })
+        .map(|p| p.as_ref().map(|p| p.ima_zoomed(&z, s.slots)))
         .collect();
-    let sweep = panos.get(true_node).and_then(|p| p.as_ref()).map(|p| {
-        let plain = p.ima(img, 0, s.slots).best_match;
-        let zin = p.ima(&ima::zoom(img, s.zoom_rho), 0, s.slots).best_match;
-        let out = ima::zoom(img, ima::rho_out(s.zoom_rho));
-        let row0 = (p.height() - out.h) / 2;
-        let zout = p.ima(&out, row0, s.slots).best_match;
-        (plain, zin, zout)
+    let w = |k: usize| panos[k].as_ref().map_or(1, |p| p.width());
+    let sweep = parts.get(true_node).copied().flatten().map(|p| {
+        (
+            p.plain.best_match,
+            p.zoom_in.map_or(f64::NAN, |o| o.best_match),
+            p.zoom_out.map_or(f64::NAN, |o| o.best_match),
+        )
     });
     Looks {
-        plain: per.iter().map(|x| x.0).collect(),
-        zoom: per.iter().map(|x| x.1).collect(),
+        plain: parts
+            .iter()
+            .enumerate()
+            .map(|(k, p)| p.map(|p| (p.plain.best_match, heading_of(p.plain.col, w(k)))))
+            .collect(),
+        zoom: parts
+            .iter()
+            .enumerate()
+            .map(|(k, p)| p.map(|p| (p.best.best_match, heading_of(p.best.col, w(k)))))
+            .collect(),
         sweep,
     }
 }
@@ -909,10 +909,22 @@ fn published_rows(stats: &[ConfigStats]) -> Vec<PublishedRow> {
 pub fn build(snaps: &[Grey], s: &Settings) -> std::result::Result<(Grey, PanoramaNote), String> {
     let shifts = ima::register_pairwise(snaps)?;
     let width: usize = shifts.iter().sum();
+    build_with(snaps, &shifts, width, s)
+}
+
+/// [`build`] with the shifts already registered and the width given (a node's own closure, once
+/// it agrees with the other nodes'; see `analyze`).
+
+pub fn build_with(
+    snaps: &[Grey],
+    shifts: &[usize],
+    width: usize,
+    s: &Settings,
+) -> std::result::Result<(Grey, PanoramaNote), String> {
     let pairwise: Vec<usize> = std::iter::once(0)
         .chain(shifts.iter().scan(0, |acc, d| {
             *acc += d;
-            Some(*acc)
+            Some(*acc % width.max(1))
         }))
         .take(snaps.len())
         .collect();
@@ -940,6 +952,7 @@ pub fn build(snaps: &[Grey], s: &Settings) -> std::result::Result<(Grey, Panoram
             node: String::new(),
             snapshots: snaps.len(),
             width_px: width,
+            closure_px: shifts.iter().sum(),
             cols,
             builders_disagree_px: disagree,
         },
@@ -987,6 +1000,8 @@ pub fn analyze(
         }
         let expected = Some((cam.width_px, cam.height_px));
         let mut panos: Vec<Option<Panorama>> = (0..t.nodes.len()).map(|_| None).collect();
+        // Pass 1: each node's snapshots and their pairwise shifts.
+        let mut registered = Vec::new();
         for p in &t.panoramas {
             let decoded = decode_all(&p.images, s, expected);
             n_images += decoded.len();
@@ -1000,10 +1015,47 @@ pub fn analyze(
                     )),
                 }
             }
+            match ima::register_pairwise(&snaps) {
+                Ok(shifts) => registered.push((p, snaps, shifts)),
+                Err(e) => t.skipped.push(format!(
+                    "panorama of node {} (segment {}): {e}",
+                    t.nodes[p.node].id, p.segment
+                )),
+            }
+        }
+        // One camera: the median closure is what every node's turn should close at.
+        let mut closures: Vec<usize> = registered.iter().map(|r| r.2.iter().sum()).collect();
+        closures.sort_unstable();
+        let width = closures.get(closures.len() / 2).copied().unwrap_or(0);
+        pano_w = width;
+        let mut all_shifts: Vec<usize> = registered
+            .iter()
+            .flat_map(|r| r.2.iter().copied())
+            .collect();
+        all_shifts.sort_unstable();
+        let step = all_shifts.get(all_shifts.len() / 2).copied().unwrap_or(0);
+        // Pass 2: a node whose own turn does not close near the median is registered again
+        // with each step within ±25 % of the others' median step.
+        for (p, snaps, shifts) in &mut registered {
             let id = t.nodes[p.node].id.clone();
-            match build(&snaps, s) {
+            let closure: usize = shifts.iter().sum();
+            if closure.abs_diff(width) * 100 > 3 * width {
+                if let Ok(again) =
+                    ima::register_pairwise_in(snaps, step - step / 4, step + step / 4)
+                {
+                    let c2: usize = again.iter().sum();
+                    t.skipped.push(format!(
+                        "panorama of node {id}: its turn closed at {closure} px, the other nodes' at {width} px (few features?); registered again within ±25 % of their {step} px step: closes at {c2} px"
+                    ));
+                    *shifts = again;
+                }
+            }
+            let (p, snaps, shifts) = (&*p, &*snaps, &*shifts);
+            // Each panorama closes at its own turn (the column ↔ angle scale of its own
+            // shifts), once those agree with the other nodes'.
+            let own: usize = shifts.iter().sum();
+            match build_with(snaps, shifts, own, s) {
                 Ok((img, note)) => {
-                    pano_w = note.width_px;
                     panos[p.node] = Some(Panorama::new(img));
                     n_panos += 1;
                     notes.push(PanoramaNote { node: id, ..note });

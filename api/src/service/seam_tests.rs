@@ -631,3 +631,49 @@ fn a_chessboard_trial_is_served_as_camera_and_vision_pose_constants() {
         assert!(html.contains("plot-vision-pose-corners"), "no corner plot");
     });
 }
+
+/// A topological trial through the service: admitted, analysed by a job, the compass offset
+/// served as `topological.compass_offset.yaw_deg` with its interval, the settings it was
+/// found with beside it, and the section with its plots in the report.
+#[cfg(feature = "vision")]
+#[test]
+fn a_topological_trial_is_served_as_topological_constants() {
+    let reg = Arc::new(Registry::builtin());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    let kind = fieldcal_analysis::topological::TRIAL_KIND;
+    let text = format!(
+        "kind = \"{kind}\"\nseed = 9\nrobot = \"peoplebot-1\"\neffects = [\"compass_offset:yaw_deg=7\"]\n[{kind}]\nmap_nodes = [\"1\", \"2\", \"3\", \"4\", \"5\", \"6\", \"7\", \"8\"]\nruns = [{{ route = \"lab_loop\" }}, {{ route = \"spin\", node = \"1\" }}]\n"
+    );
+    let sc = Scenario::from_toml_in(&text, "test", &reg).unwrap();
+    let path = dir.path().join("topo.mcap");
+    write_items(&path, reg.simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let store = super::store::Store::open(None, &data).await.unwrap();
+        super::jobs::admit_local(&store, &reg, &data, &path, None)
+            .await
+            .unwrap()
+            .expect("admitted");
+        run_all_job(&store, &reg, &data).await;
+        let served = store.constants_in_force("peoplebot-1").await.unwrap();
+        let names: Vec<&str> = served.iter().map(|c| c.name.as_str()).collect();
+        let c = served
+            .iter()
+            .find(|c| c.name == "topological.compass_offset.yaw_deg")
+            .unwrap_or_else(|| panic!("no compass constant; have {names:?}"));
+        assert!((c.value - 7.0).abs() < 1.5, "{c:?}");
+        assert!(c.ci95[0] < c.value && c.value < c.ci95[1], "{c:?}");
+        assert!(
+            names.contains(&"topological.settings.epsilon_m"),
+            "the threshold it was found with: {names:?}"
+        );
+        let html = report(&store, &reg, &data).await;
+        assert!(html.contains("Topological localization"), "no section");
+        assert!(html.contains("plot-topological-zoom"), "no zoom plot");
+    });
+}
