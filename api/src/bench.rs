@@ -189,7 +189,7 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &serde_json::json!({"laser": rows, "camera": camera, "chessboard": boards, "topological": topo})
+                &serde_json::json!({"laser": rows, "camera": camera, "chessboard": boards, "topological_localization": topo})
             )?
         );
     } else {

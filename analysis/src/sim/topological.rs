@@ -165,7 +165,7 @@ impl TopologicalConfig {
             ("gyro_noise_deg_per_s", self.gyro_noise_deg_per_s),
             ("chair_moves_m", self.chair_moves_m),
         ];
-        super::check_numbers("topological", &positive, &non_negative)?;
+        super::check_numbers(super::effects::TOPOLOGICAL, &positive, &non_negative)?;
         let bad = |s: String| Err(format!("[topological] {s}"));
         if !(16..=1920).contains(&self.image_w) || !(12..=1080).contains(&self.image_h) {
             return bad(format!(

@@ -244,6 +244,10 @@ pub struct CompassStats {
     pub sd_deg: f64,
     /// Share of those steps within ±10° (the seed's fig. 12 band).
     pub within_10deg: f64,
+    /// RMS compass error as recorded, and after subtracting the mean error fitted on the
+    /// OTHER nodes (leave one node out): the held-out gain of a compass-offset constant.
+    pub heldout_rms_before_deg: f64,
+    pub heldout_rms_after_deg: f64,
 }
 
 /// Fig. 12: turns in place on a node, compass and odometry heading error after each turn.
@@ -733,6 +737,8 @@ fn compass_stats(rows: &[StepRow], s: &Settings) -> CompassStats {
             ci95_deg: [f64::NAN, f64::NAN],
             sd_deg: f64::NAN,
             within_10deg: f64::NAN,
+            heldout_rms_before_deg: f64::NAN,
+            heldout_rms_after_deg: f64::NAN,
         };
     }
     let sm = crate::stats::summary(&errs);
@@ -745,6 +751,25 @@ fn compass_stats(rows: &[StepRow], s: &Settings) -> CompassStats {
             .or_default()
             .push(r.heading_error_deg);
     }
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let mut after = Vec::new();
+    for (key, v) in &by_node {
+        let others: Vec<f64> = by_node
+            .iter()
+            .filter(|(k, _)| *k != key)
+            .flat_map(|(_, o)| o.iter().copied())
+            .collect();
+        if others.is_empty() {
+            continue;
+        }
+        let m = others.iter().sum::<f64>() / others.len() as f64;
+        after.extend(v.iter().map(|e| e - m));
+    }
+    let (before_rms, after_rms) = if after.is_empty() {
+        (f64::NAN, f64::NAN)
+    } else {
+        (rms(&errs), rms(&after))
+    };
     let mut ci = sm.ci95;
     if by_node.len() >= 3 {
         let means: Vec<f64> = by_node
@@ -763,6 +788,8 @@ fn compass_stats(rows: &[StepRow], s: &Settings) -> CompassStats {
         ci95_deg: ci,
         sd_deg: sm.sd,
         within_10deg: errs.iter().filter(|e| e.abs() <= 10.0).count() as f64 / errs.len() as f64,
+        heldout_rms_before_deg: before_rms,
+        heldout_rms_after_deg: after_rms,
     }
 }
 
@@ -914,7 +941,6 @@ pub fn build(snaps: &[Grey], s: &Settings) -> std::result::Result<(Grey, Panoram
 
 /// [`build`] with the shifts already registered and the width given (a node's own closure, once
 /// it agrees with the other nodes'; see `analyze`).
-
 pub fn build_with(
     snaps: &[Grey],
     shifts: &[usize],
@@ -1170,15 +1196,21 @@ pub fn analyze(
         let v = -compass.mean_error_deg;
         let ci = [-compass.ci95_deg[1], -compass.ci95_deg[0]];
         let ps = vec![("yaw_deg".to_string(), v)];
+        let gain = if compass.heldout_rms_before_deg > 0.0 {
+            100.0 * (1.0 - compass.heldout_rms_after_deg / compass.heldout_rms_before_deg)
+        } else {
+            0.0
+        };
         let evidence = format!(
-            "{} update steps at the right node with MATCH > ε_φ: compass minus reference heading {:+.2}° (95 % {:+.2} to {:+.2}°, SD {:.2}°)",
-            compass.n, compass.mean_error_deg, compass.ci95_deg[0], compass.ci95_deg[1], compass.sd_deg
+            "{} update steps at the right node with MATCH > ε_φ: compass minus reference heading {:+.2}° (95 % {:+.2} to {:+.2}°, SD {:.2}°); held out by node, the compass RMS goes {:.2}° → {:.2}° ({gain:.0} % less)",
+            compass.n, compass.mean_error_deg, compass.ci95_deg[0], compass.ci95_deg[1], compass.sd_deg,
+            compass.heldout_rms_before_deg, compass.heldout_rms_after_deg
         );
         findings.push(FindingOut {
             effect: "compass_offset".into(),
             parameters: ps.iter().cloned().collect(),
             ci95: [("yaw_deg".to_string(), ci)].into_iter().collect(),
-            gain_pct: f64::NAN,
+            gain_pct: gain,
             evidence,
             cause: crate::sim::effects::cause("compass_offset", &ps),
         });
@@ -1216,7 +1248,7 @@ pub fn analyze(
         engine_version: env!("CARGO_PKG_VERSION").into(),
         baseline: Baseline {
             model: "the map's panoramas as taken, the compass's zero at map heading 0".into(),
-            heldout_rms: compass.sd_deg,
+            heldout_rms: compass.heldout_rms_before_deg,
             unit: "deg (compass minus reference heading, SD)".into(),
             heldout_rms_m: f64::NAN,
             n: best_stats.1,

@@ -85,6 +85,13 @@ fn a_hidden_compass_offset_is_named_with_its_magnitude_and_a_clean_trial_shows_n
             "seed {seed}: hidden {yaw:.2}°, found {est:.2}° ({ci:?})"
         );
         assert_eq!(a.header.findings.len(), 1, "{:?}", a.header.findings);
+        // Held out by node, the offset removes most of the compass error.
+        assert!(
+            f.gain_pct > 50.0,
+            "seed {seed}: gain {:.0} % ({})",
+            f.gain_pct,
+            f.evidence
+        );
     }
     for seed in [70u64, 71] {
         let (a, data) = analysed(&lab_round(seed, vec![]));
