@@ -42,6 +42,22 @@ pub fn trial_metadata_of_kind(
     Ok(md)
 }
 
+/// A recording's `environment.json`, required and checked; `holds` says what the kind needs
+/// from it (for the error that names the file).
+pub fn environment_of(
+    contents: &fieldcal_ingest::read::Contents,
+    path: &std::path::Path,
+    holds: &str,
+) -> crate::Result<fieldcal_ingest::trial::Environment> {
+    let env = contents
+        .attachment_named(fieldcal_ingest::trial::ENVIRONMENT_ATTACHMENT)
+        .ok_or_else(|| crate::AnalysisError::Data {
+            origin: path.display().to_string(),
+            reason: format!("no environment.json attachment ({holds})"),
+        })?;
+    Ok(fieldcal_ingest::trial::Environment::from_json(&env.data)?)
+}
+
 /// Count one message of `topic` (no allocation once the topic is known).
 pub fn count_message(messages: &mut BTreeMap<String, u64>, topic: &str) {
     match messages.get_mut(topic) {

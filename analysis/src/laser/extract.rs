@@ -99,10 +99,7 @@ pub fn load(rec: &Recording) -> Result<LaserTrial> {
         }
     })?;
     let md = crate::report::trial_metadata_of_kind(&contents, path, super::KIND)?;
-    let env = contents
-        .attachment_named(ENVIRONMENT_ATTACHMENT)
-        .ok_or_else(|| bad(path, "no environment.json attachment"))?;
-    let env = Environment::from_json(&env.data)?;
+    let env = crate::report::environment_of(&contents, path, "the box's walls")?;
     let base_from_laser = tf
         .and_then(|t| {
             t.transforms

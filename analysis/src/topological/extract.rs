@@ -8,9 +8,7 @@ use fieldcal_ingest::msgs::{
     CameraInfo, CompressedImage, Odometry, PoseStamped, RosMessage, StringMsg,
 };
 use fieldcal_ingest::recording::Recording;
-use fieldcal_ingest::trial::{
-    pair_segments, topics, Environment, PathType, TrialEvent, ENVIRONMENT_ATTACHMENT,
-};
+use fieldcal_ingest::trial::{pair_segments, topics, Environment, PathType, TrialEvent};
 
 use super::markov::Node;
 use crate::marker::camera::Camera;
@@ -184,10 +182,7 @@ pub fn load(rec: &Recording, kind: &str) -> Result<TopoTrial> {
         origin: origin.clone(),
         reason,
     };
-    let env = contents
-        .attachment_named(ENVIRONMENT_ATTACHMENT)
-        .ok_or_else(|| bad("no environment.json attachment (the map's nodes)".into()))?;
-    let env = Environment::from_json(&env.data)?;
+    let env = crate::report::environment_of(&contents, path, "the map's nodes")?;
     let (nodes, areas) = nodes_of(&env).map_err(bad)?;
     let camera = match camera {
         Some(Ok(c)) => Some(c),

@@ -9,9 +9,7 @@ use fieldcal_ingest::msgs::{
     CameraInfo, CompressedImage, PoseStamped, RosMessage, StringMsg, TfMessage,
 };
 use fieldcal_ingest::recording::Recording;
-use fieldcal_ingest::trial::{
-    pair_segments, topics, Environment, TrialEvent, ENVIRONMENT_ATTACHMENT,
-};
+use fieldcal_ingest::trial::{pair_segments, topics, Environment, TrialEvent};
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use crate::marker::camera::Camera;
@@ -174,10 +172,7 @@ pub fn load(rec: &Recording, kind: &str) -> Result<BoardTrial> {
         origin: origin.clone(),
         reason,
     };
-    let env = contents
-        .attachment_named(ENVIRONMENT_ATTACHMENT)
-        .ok_or_else(|| bad("no environment.json attachment (the boards' poses)".into()))?;
-    let env = Environment::from_json(&env.data)?;
+    let env = crate::report::environment_of(&contents, path, "the boards' poses")?;
     let boards = boards_of(&env).map_err(bad)?;
     let base_from_camera = match mount {
         Some(Ok(m)) => m,

@@ -44,6 +44,24 @@ pub struct HsvRange {
     pub high: [u8; 3],
 }
 
+/// JPEG or PNG bytes decoded by OpenCV with `flag`, required to be of type `typ`; `format`
+/// only names the input in errors.
+fn imdecode(bytes: &[u8], format: &str, flag: i32, typ: i32) -> Result<Mat> {
+    let bad = || VisionError::Decode {
+        format: format.to_string(),
+        bytes: bytes.len(),
+    };
+    if bytes.is_empty() {
+        return Err(bad());
+    }
+    let buf = Vector::<u8>::from_slice(bytes);
+    let m = imgcodecs::imdecode(&buf, flag).map_err(|_| bad())?;
+    if m.empty() || m.typ() != typ {
+        return Err(bad());
+    }
+    Ok(m)
+}
+
 /// A decoded colour image (8-bit BGR, as OpenCV decodes it).
 pub struct Frame {
     bgr: Mat,
@@ -52,19 +70,9 @@ pub struct Frame {
 impl Frame {
     /// Decode JPEG or PNG bytes; `format` only names the input in errors.
     pub fn decode(bytes: &[u8], format: &str) -> Result<Frame> {
-        let bad = || VisionError::Decode {
-            format: format.to_string(),
-            bytes: bytes.len(),
-        };
-        if bytes.is_empty() {
-            return Err(bad());
-        }
-        let buf = Vector::<u8>::from_slice(bytes);
-        let bgr = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR).map_err(|_| bad())?;
-        if bgr.empty() || bgr.typ() != core::CV_8UC3 {
-            return Err(bad());
-        }
-        Ok(Frame { bgr })
+        Ok(Frame {
+            bgr: imdecode(bytes, format, imgcodecs::IMREAD_COLOR, core::CV_8UC3)?,
+        })
     }
 
     pub fn width(&self) -> u32 {
@@ -389,19 +397,12 @@ impl GreyImage {
     /// Decode JPEG or PNG bytes (grey or colour) to grey; `format` only names the input in
     /// errors.
     pub fn decode(bytes: &[u8], format: &str) -> Result<GreyImage> {
-        let bad = || VisionError::Decode {
-            format: format.to_string(),
-            bytes: bytes.len(),
-        };
-        if bytes.is_empty() {
-            return Err(bad());
-        }
-        let buf = Vector::<u8>::from_slice(bytes);
-        let g = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_GRAYSCALE).map_err(|_| bad())?;
-        if g.empty() || g.typ() != core::CV_8UC1 {
-            return Err(bad());
-        }
-        GreyImage::of(&g)
+        GreyImage::of(&imdecode(
+            bytes,
+            format,
+            imgcodecs::IMREAD_GRAYSCALE,
+            core::CV_8UC1,
+        )?)
     }
 
     /// Contrast Limited Adaptive Histogram Equalization (OpenCV's CLAHE) with `clip_limit`
