@@ -5,9 +5,7 @@ use std::path::Path;
 
 use fieldcal_ingest::msgs::{LaserScan, PoseStamped, RosMessage, StringMsg, TfMessage};
 use fieldcal_ingest::recording::Recording;
-use fieldcal_ingest::trial::{
-    pair_segments, topics, within, Environment, TrialEvent, ENVIRONMENT_ATTACHMENT,
-};
+use fieldcal_ingest::trial::{pair_segments, topics, within, Environment, TrialEvent};
 use nalgebra::{Isometry2, Point2, Vector2};
 use rayon::prelude::*;
 
