@@ -91,6 +91,14 @@ pub struct NamedTable {
     pub df: DataFrame,
 }
 
+/// The error of a tidy table polars could not build (`name` is the table's).
+pub fn table_error(name: &str, e: PolarsError) -> AnalysisError {
+    AnalysisError::Table {
+        path: name.into(),
+        reason: e.to_string(),
+    }
+}
+
 /// One series of a report plot. Colours are CSS colours.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "type", rename_all = "snake_case")]

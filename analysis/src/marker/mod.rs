@@ -435,13 +435,6 @@ mod analysis {
         Ok((a, data))
     }
 
-    fn table_err(name: &str, e: PolarsError) -> AnalysisError {
-        AnalysisError::Table {
-            path: name.into(),
-            reason: e.to_string(),
-        }
-    }
-
     /// The detection table (one row per sphere per image), the pose table (one row per image,
     /// both pipelines) and the bins.
     pub fn named_tables(a: &MarkerAnalysis, data: &MarkerData) -> Result<Vec<NamedTable>> {
@@ -488,8 +481,8 @@ mod analysis {
         for (k, v) in det {
             cols.push(Column::new(k.into(), v));
         }
-        let detections =
-            DataFrame::new_infer_height(cols).map_err(|e| table_err("detections", e))?;
+        let detections = DataFrame::new_infer_height(cols)
+            .map_err(|e| crate::domain::table_error("detections", e))?;
         let mut pose_cols: BTreeMap<String, Vec<f64>> = BTreeMap::new();
         let (mut ptrial, mut pseg, mut pimg) = (vec![], vec![], vec![]);
         for (t, _, r) in rs {
@@ -539,7 +532,8 @@ mod analysis {
         for (k, v) in pose_cols {
             cols.push(Column::new(k.into(), v));
         }
-        let poses = DataFrame::new_infer_height(cols).map_err(|e| table_err("poses", e))?;
+        let poses = DataFrame::new_infer_height(cols)
+            .map_err(|e| crate::domain::table_error("poses", e))?;
         let b = &a.bins;
         let bins = df!(
             "pipeline" => b.iter().map(|x| x.pipeline).collect::<Vec<_>>(),
@@ -557,7 +551,7 @@ mod analysis {
             "tilt_error_mean_deg" => b.iter().map(|x| x.tilt_error_mean_deg).collect::<Vec<_>>(),
             "tilt_error_sd_deg" => b.iter().map(|x| x.tilt_error_sd_deg).collect::<Vec<_>>()
         )
-        .map_err(|e| table_err("bins", e))?;
+        .map_err(|e| crate::domain::table_error("bins", e))?;
         Ok(vec![
             NamedTable {
                 name: "detections".into(),

@@ -378,8 +378,8 @@ fn nearest(v: &[Stamped], t: u64) -> Option<&Stamped> {
 
 /// The update triggers of a run (the seed's rule: the robot moved `update_every_m` or turned
 /// `update_every_deg` since the last trigger, at most `max_update_hz`), from the odometry
-/// alone, so every configuration updates at the same steps: (trigger stamp, image index).
-fn triggers(run: &RunRec, s: &Settings) -> Vec<(u64, usize)> {
+/// alone, so every configuration updates at the same steps: the image index of each.
+fn triggers(run: &RunRec, s: &Settings) -> Vec<usize> {
     let mut out = Vec::new();
     let Some(first) = run.odometry.first() else {
         return out;
@@ -396,7 +396,7 @@ fn triggers(run: &RunRec, s: &Settings) -> Vec<(u64, usize)> {
             let i = run.images.partition_point(|im| im.stamp_ns < o.stamp_ns);
             if let Some(im) = run.images.get(i) {
                 if im.stamp_ns - o.stamp_ns <= 500_000_000 {
-                    out.push((o.stamp_ns, i));
+                    out.push(i);
                 }
             }
             last = *o;
@@ -544,7 +544,7 @@ fn localize_trial(
                 )
             })
             .collect();
-        for (step, (_trigger_ns, im)) in triggers(run, s).into_iter().enumerate() {
+        for (step, im) in triggers(run, s).into_iter().enumerate() {
             let Some(img) = run_images[ri].get(im).and_then(|g| g.as_ref()) else {
                 continue;
             };

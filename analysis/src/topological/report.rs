@@ -261,13 +261,6 @@ pub fn section(a: &TopologicalAnalysis, data: &TopologicalData) -> ReportSection
     }
 }
 
-fn table_err(name: &str, e: PolarsError) -> AnalysisError {
-    AnalysisError::Table {
-        path: name.into(),
-        reason: e.to_string(),
-    }
-}
-
 /// The `steps` table (one row per update trigger and configuration) and the `sweeps` table
 /// (one row per run image against its true node's panorama).
 pub fn named_tables(data: &TopologicalData) -> Result<Vec<NamedTable>> {
@@ -320,7 +313,7 @@ pub fn named_tables(data: &TopologicalData) -> Result<Vec<NamedTable>> {
         "heading_error_deg" => r.iter().map(|x| x.heading_error_deg).collect::<Vec<_>>(),
         "odometry_heading_error_deg" => r.iter().map(|x| x.odometry_heading_error_deg).collect::<Vec<_>>()
     )
-    .map_err(|e| table_err("steps", e))?;
+    .map_err(|e| crate::domain::table_error("steps", e))?;
     let w = &data.sweeps;
     let sweeps = df!(
         "trial" => w.iter().map(|x| x.trial as u32).collect::<Vec<_>>(),
@@ -335,7 +328,7 @@ pub fn named_tables(data: &TopologicalData) -> Result<Vec<NamedTable>> {
         "match_zoom_in" => w.iter().map(|x| x.match_zoom_in).collect::<Vec<_>>(),
         "match_zoom_out" => w.iter().map(|x| x.match_zoom_out).collect::<Vec<_>>()
     )
-    .map_err(|e| table_err("sweeps", e))?;
+    .map_err(|e| crate::domain::table_error("sweeps", e))?;
     Ok(vec![
         NamedTable {
             name: "topological_steps".into(),

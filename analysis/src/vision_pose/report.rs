@@ -213,13 +213,6 @@ pub fn section(a: &VisionPoseAnalysis) -> ReportSection {
     }
 }
 
-fn table_err(name: &str, e: PolarsError) -> AnalysisError {
-    AnalysisError::Table {
-        path: name.into(),
-        reason: e.to_string(),
-    }
-}
-
 /// The corner table (one row per detected corner, with its expectation from the recorded
 /// world through the nominal camera) and the pose table (one row per image).
 pub fn named_tables(data: &VisionPoseData) -> Result<Vec<NamedTable>> {
@@ -242,7 +235,7 @@ pub fn named_tables(data: &VisionPoseData) -> Result<Vec<NamedTable>> {
         "expected_u_px" => (0..c.len()).map(|k| expected[2 * k]).collect::<Vec<_>>(),
         "expected_v_px" => (0..c.len()).map(|k| expected[2 * k + 1]).collect::<Vec<_>>()
     )
-    .map_err(|e| table_err("corners", e))?;
+    .map_err(|e| crate::domain::table_error("corners", e))?;
     let r = &data.results;
     let est = |f: &dyn Fn(&super::estimate::PlanarPose) -> f64| -> Vec<f64> {
         r.iter()
@@ -276,7 +269,7 @@ pub fn named_tables(data: &VisionPoseData) -> Result<Vec<NamedTable>> {
         "heading_sd_deg" => r.iter().map(|x| x.pose_sd[2]).collect::<Vec<_>>(),
         "ippe_ambiguity_max" => r.iter().map(|x| x.boards.iter().map(|b| b.ippe_ambiguity).fold(f64::NAN, f64::max)).collect::<Vec<_>>()
     )
-    .map_err(|e| table_err("poses", e))?;
+    .map_err(|e| crate::domain::table_error("poses", e))?;
     Ok(vec![
         NamedTable {
             name: "corners".into(),
