@@ -6,7 +6,7 @@ use polars::prelude::*;
 
 use super::{Config, Outcome, TopologicalAnalysis, TopologicalData};
 use crate::domain::{NamedTable, Plot, ReportSection, Series};
-use crate::{AnalysisError, Result};
+use crate::Result;
 
 fn pct(v: f64) -> String {
     if v.is_finite() {

@@ -6,7 +6,7 @@ use polars::prelude::*;
 
 use super::analysis::{MeanSd, PoseErrors, VisionPoseAnalysis, VisionPoseData};
 use crate::domain::{NamedTable, Plot, ReportSection, Series};
-use crate::{AnalysisError, Result};
+use crate::Result;
 
 fn pm(m: &MeanSd, unit: &str) -> String {
     if m.mean.is_finite() {
