@@ -270,7 +270,8 @@ pub enum Direction {
 
 /// Path of a segment: an odometry run (`straight`, `square_cw`, `square_ccw`) or a
 /// `topological` segment (`panorama`: snapshots turning clockwise on a node; `route`: a drive
-/// among the nodes; `spin`: turns in place on a node).
+/// among the nodes; `spin`: turns in place on a node; `sweep`: a straight drive through a node
+/// facing one way, the digital-zoom test of seed 003's figs. 14 and 15).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PathType {
@@ -280,6 +281,7 @@ pub enum PathType {
     Panorama,
     Route,
     Spin,
+    Sweep,
 }
 
 impl PathType {

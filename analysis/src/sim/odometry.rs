@@ -282,7 +282,11 @@ pub fn simulate(
             let sign = if forward { 1.0 } else { -1.0 };
             // `check` refuses the topological paths (they would run straight).
             let (shape, commanded_m) = match spec.path {
-                PathType::Straight | PathType::Panorama | PathType::Route | PathType::Spin => (
+                PathType::Straight
+                | PathType::Panorama
+                | PathType::Route
+                | PathType::Spin
+                | PathType::Sweep => (
                     PathShape::straight(
                         spec.length_m * (1.0 + spec.compensation_pct.unwrap_or(0.0) / 100.0),
                     ),

@@ -29,7 +29,9 @@ use crate::marker::camera::Camera;
 #[serde(deny_unknown_fields)]
 pub struct RoutePlan {
     /// `lab_loop` (nodes 1–8 and back to 1, fig. 13a), `lab_corridor` (1 → 15 → 1 through
-    /// the entry, fig. 18; both doors open) or `spin` (turns in place on `node`, fig. 12).
+    /// the entry, fig. 18; both doors open), `spin` (turns in place on `node`, fig. 12) or
+    /// `sweep` (straight through `node` facing `heading_deg`, from `sweep_m` behind it to
+    /// `sweep_m` in front: the digital-zoom test of figs. 14 and 15; nobody walks about).
     pub route: String,
     /// Rounds of the route (full turns for `spin`).
     #[serde(default = "one")]
@@ -37,9 +39,35 @@ pub struct RoutePlan {
     /// How far beside the node centres the route passes (m, towards +x +y); 0 = through them.
     #[serde(default)]
     pub off_centre_m: f64,
-    /// The node of a `spin`.
+    /// The node of a `spin` or `sweep`.
     #[serde(default = "first_node")]
     pub node: String,
+    /// A sweep's view direction (map, degrees CCW from +x) and half length (m).
+    #[serde(default)]
+    pub heading_deg: f64,
+    #[serde(default = "one_m")]
+    pub sweep_m: f64,
+    /// This drive's speed (m/s); the trial's `speed_mps` when not given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub speed_mps: Option<f64>,
+}
+
+fn one_m() -> f64 {
+    1.0
+}
+
+impl Default for RoutePlan {
+    fn default() -> Self {
+        RoutePlan {
+            route: "lab_loop".into(),
+            rounds: 1,
+            off_centre_m: 0.0,
+            node: first_node(),
+            heading_deg: 0.0,
+            sweep_m: one_m(),
+            speed_mps: None,
+        }
+    }
 }
 
 fn one() -> usize {
@@ -57,7 +85,7 @@ pub fn route_nodes(route: &str) -> Option<Vec<&'static str>> {
             "1", "2", "3", "9", "10", "11", "12", "13", "14", "15", "14", "13", "12", "11", "10",
             "9", "3", "2", "1",
         ]),
-        "spin" => Some(vec![]),
+        "spin" | "sweep" => Some(vec![]),
         _ => None,
     }
 }
@@ -125,20 +153,18 @@ impl Default for TopologicalConfig {
                 RoutePlan {
                     route: "lab_loop".into(),
                     rounds: 1,
-                    off_centre_m: 0.0,
-                    node: first_node(),
+                    ..RoutePlan::default()
                 },
                 RoutePlan {
                     route: "lab_loop".into(),
                     rounds: 2,
                     off_centre_m: 0.25,
-                    node: first_node(),
+                    ..RoutePlan::default()
                 },
                 RoutePlan {
                     route: "spin".into(),
                     rounds: 4,
-                    off_centre_m: 0.0,
-                    node: first_node(),
+                    ..RoutePlan::default()
                 },
             ],
         }
@@ -200,7 +226,7 @@ impl TopologicalConfig {
         for (i, r) in self.runs.iter().enumerate() {
             if route_nodes(&r.route).is_none() {
                 return bad(format!(
-                    "runs[{i}].route must be lab_loop, lab_corridor or spin, is {}",
+                    "runs[{i}].route must be lab_loop, lab_corridor, spin or sweep, is {}",
                     r.route
                 ));
             }
@@ -213,8 +239,21 @@ impl TopologicalConfig {
                     r.off_centre_m
                 ));
             }
-            if r.route == "spin" && !plan.nodes.iter().any(|p| p.id == r.node) {
+            if (r.route == "spin" || r.route == "sweep")
+                && !plan.nodes.iter().any(|p| p.id == r.node)
+            {
                 return bad(format!("runs[{i}].node: the plan has no node {}", r.node));
+            }
+            if !(r.heading_deg.is_finite() && r.sweep_m > 0.0 && r.sweep_m <= 2.0) {
+                return bad(format!(
+                    "runs[{i}]: heading_deg must be finite and sweep_m 0–2 m, are {} and {}",
+                    r.heading_deg, r.sweep_m
+                ));
+            }
+            if let Some(v) = r.speed_mps {
+                if !(v > 0.0 && v <= 2.0) {
+                    return bad(format!("runs[{i}].speed_mps must be 0–2 m/s, is {v}"));
+                }
             }
         }
         Ok(())
@@ -480,6 +519,19 @@ impl Sim<'_> {
                 yaw: 0.0,
             };
             legs.push(Leg::Turn(-std::f64::consts::TAU * plan.rounds as f64));
+        } else if plan.route == "sweep" {
+            let c = self.node(&plan.node);
+            let h = plan.heading_deg.to_radians();
+            let (ux, uy) = (h.cos(), h.sin());
+            truth = Planar {
+                x: c[0] - plan.sweep_m * ux,
+                y: c[1] - plan.sweep_m * uy,
+                yaw: wrap(h),
+            };
+            legs.push(Leg::Drive([
+                c[0] + plan.sweep_m * ux,
+                c[1] + plan.sweep_m * uy,
+            ]));
         } else {
             let ids = route_nodes(&plan.route).unwrap_or_default();
             let pts: Vec<[f64; 2]> = ids
@@ -508,6 +560,9 @@ impl Sim<'_> {
                 }
             }
         }
+        let sweep = plan.route == "sweep";
+        let people = if sweep { 0 } else { people };
+        let speed_mps = plan.speed_mps.unwrap_or(cfg.speed_mps);
         let mut walkers: Vec<Walker> = (0..people).map(|_| Walker::new(self.rng)).collect();
         let gyro_noise =
             Normal::new(0.0, cfg.gyro_noise_deg_per_s.to_radians().max(1e-12)).expect("finite");
@@ -556,7 +611,16 @@ impl Sim<'_> {
             ("rounds", plan.rounds.into()),
             ("off_centre_m", plan.off_centre_m.into()),
         ];
-        let (path, extra) = if plan.route == "spin" {
+        let (path, extra) = if sweep {
+            (
+                PathType::Sweep,
+                vec![
+                    ("node", plan.node.clone().into()),
+                    ("heading_deg", plan.heading_deg.into()),
+                    ("sweep_m", plan.sweep_m.into()),
+                ],
+            )
+        } else if plan.route == "spin" {
             (
                 PathType::Spin,
                 vec![
@@ -578,7 +642,7 @@ impl Sim<'_> {
                 }
                 Leg::Drive(p) => {
                     let d = (p[0] - truth.x).hypot(p[1] - truth.y);
-                    let n = (d / (cfg.speed_mps * dt)).ceil().max(1.0);
+                    let n = (d / (speed_mps * dt)).ceil().max(1.0);
                     (n as usize, d / (n * dt), 0.0)
                 }
             };

@@ -1,6 +1,6 @@
 //! `topological` recordings → the map's nodes (`environment.json` `nodes`), the panorama
-//! snapshots of each mapped node (`panorama` segments), and each run (`route` and `spin`
-//! segments) with its odometry, reference poses and images (still compressed).
+//! snapshots of each mapped node (`panorama` segments), and each run (`route`, `spin` and
+//! `sweep` segments) with its odometry, reference poses and images (still compressed).
 
 use std::collections::BTreeMap;
 
@@ -52,6 +52,10 @@ pub struct RunRec {
     pub route: String,
     /// How far beside the node centres the route was driven, when stated.
     pub off_centre_m: Option<f64>,
+    /// The node of a `spin` or `sweep` (index into [`TopoTrial::nodes`]) and a sweep's view
+    /// direction (map, degrees CCW), when stated.
+    pub node: Option<usize>,
+    pub heading_deg: Option<f64>,
     pub images: Vec<ImageRec>,
     pub odometry: Vec<Stamped>,
     pub truth: Vec<Stamped>,
@@ -229,19 +233,31 @@ pub fn load(rec: &Recording, kind: &str) -> Result<TopoTrial> {
                     images: imgs,
                 });
             }
-            Some(p @ (PathType::Route | PathType::Spin)) => runs.push(RunRec {
+            Some(p @ (PathType::Route | PathType::Spin | PathType::Sweep)) => {
+                let node = node_id(extra.get("node"))
+                    .and_then(|id| nodes.iter().position(|n| n.id == id));
+                if *p == PathType::Sweep && node.is_none() {
+                    skipped.push(format!(
+                        "segment {}: a sweep without a `node` that environment.json lists",
+                        s.segment
+                    ));
+                    continue;
+                }
+                runs.push(RunRec {
                 segment: s.segment,
                 path: *p,
                 route: extra
                     .get("route")
                     .and_then(|v| v.as_str())
-                    .unwrap_or(if *p == PathType::Spin {
-                        "spin"
-                    } else {
-                        "route"
+                    .unwrap_or(match p {
+                        PathType::Spin => "spin",
+                        PathType::Sweep => "sweep",
+                        _ => "route",
                     })
                     .to_string(),
                 off_centre_m: extra.get("off_centre_m").and_then(|v| v.as_f64()),
+                node,
+                heading_deg: extra.get("heading_deg").and_then(|v| v.as_f64()),
                 images: imgs,
                 odometry: odom
                     .iter()
@@ -253,9 +269,10 @@ pub fn load(rec: &Recording, kind: &str) -> Result<TopoTrial> {
                     .filter(|o| within(o.stamp_ns, range))
                     .copied()
                     .collect(),
-            }),
+            })
+            }
             other => skipped.push(format!(
-                "segment {}: path {:?} is not a topological segment (panorama, route or spin)",
+                "segment {}: path {:?} is not a topological segment (panorama, route, spin or sweep)",
                 s.segment, other
             )),
         }

@@ -17,6 +17,7 @@ pub mod markov;
 pub mod report;
 #[cfg(all(test, feature = "vision"))]
 mod tests;
+pub mod zoom;
 
 use std::collections::BTreeMap;
 
@@ -297,12 +298,16 @@ pub struct TopologicalAnalysis {
     /// Nodes whose update steps fail most (node id, steps there, wrong there) with zoom and
     /// Markov: where to look for a changed scene (a door, furniture, light).
     pub failures_by_node: Vec<(String, usize, usize)>,
+    /// The digital-zoom model against the `sweep` segments (None without sweeps).
+    pub zoom: Option<zoom::ZoomStudy>,
 }
 
 /// The rows behind the analysis (the tidy tables).
 pub struct TopologicalData {
     pub steps: Vec<StepRow>,
     pub sweeps: Vec<SweepRow>,
+    /// Every sweep image at every ρ of [`zoom::RHOS`].
+    pub zoom: Vec<zoom::ZoomRow>,
     pub nodes: Vec<Node>,
 }
 
@@ -524,6 +529,10 @@ fn localize_trial(
     };
     let mut n_triggers = 0;
     for (ri, run) in t.runs.iter().enumerate() {
+        // Sweeps are the zoom study's (`zoom`), not localization runs.
+        if run.path == PathType::Sweep {
+            continue;
+        }
         let Some(t0) = run.truth.first() else {
             continue;
         };
@@ -1010,6 +1019,7 @@ pub fn analyze(
     let mut n_panos = 0;
     let mut pano_w = 0;
     let mut notes = Vec::new();
+    let (mut zoom_rows, mut zoom_sweeps, mut zoom_peaks) = (Vec::new(), Vec::new(), Vec::new());
     for (k, t) in trials.iter_mut().enumerate() {
         let bad = |reason: String| AnalysisError::Data {
             origin: t.source.clone(),
@@ -1127,11 +1137,24 @@ pub fn analyze(
             run_images.push(v);
         }
         n_triggers += localize_trial(k, t, &run_images, &panos, s, &mut steps, &mut sweeps);
+        let f_px = cam.fx_px * f64::from(s.ima_w) / f64::from(cam.width_px.max(1));
+        zoom::study_trial(
+            k,
+            t,
+            &run_images,
+            &panos,
+            s,
+            f_px,
+            &mut zoom_rows,
+            &mut zoom_sweeps,
+            &mut zoom_peaks,
+        );
     }
-    if steps.is_empty() {
+    let zoom_study = (!zoom_sweeps.is_empty()).then(|| zoom::summarize(zoom_sweeps, zoom_peaks));
+    if steps.is_empty() && zoom_study.is_none() {
         return Err(AnalysisError::Data {
             origin,
-            reason: "no update step: the runs have no images, odometry or ground truth (route or spin segments)".into(),
+            reason: "no update step and no sweep: the runs have no images, odometry or ground truth (route, spin or sweep segments)".into(),
         });
     }
     let all: Vec<&StepRow> = steps.iter().collect();
@@ -1278,12 +1301,14 @@ pub fn analyze(
         spins,
         published,
         failures_by_node: failures,
+        zoom: zoom_study,
     };
     Ok((
         a,
         TopologicalData {
             steps,
             sweeps,
+            zoom: zoom_rows,
             nodes: nodes_all,
         },
     ))

@@ -142,6 +142,9 @@ pub fn render(a: &TopologicalAnalysis) -> String {
             );
         }
     }
+    if let Some(z) = &a.zoom {
+        zoom_text(&mut s, z);
+    }
     if h.findings.is_empty() {
         let _ = writeln!(s, "\nFindings: none (the compass agrees with the reference heading within its resolution).");
     } else {
@@ -156,6 +159,178 @@ pub fn render(a: &TopologicalAnalysis) -> String {
         }
     }
     s
+}
+
+/// The zoom study in words (text report).
+fn zoom_text(s: &mut String, z: &super::zoom::ZoomStudy) {
+    let _ = writeln!(
+        s,
+        "\nDigital zoom against {} sweeps (IMA output along the view; peaks of the zoomed curves):",
+        z.sweeps.len()
+    );
+    for w in &z.sweeps {
+        let _ = writeln!(
+            s,
+            "  node {} facing {:.0}° (segment {}): scene {:.2} m ahead ({:.2}–{:.2} m across the view, D_eff {:.2} m); plain peak {:+.2} m ({:.2}), above ε_M over {:.2} m, with zoom {}",
+            w.node, w.heading_deg, w.segment, w.depth_ahead_m, w.depth_min_m, w.depth_max_m,
+            w.effective_depth_m, w.plain_peak_m, w.plain_peak_match, w.plain_width_m,
+            w.zoom_width_m
+                .iter()
+                .zip(super::zoom::RHOS)
+                .map(|(v, r)| format!("ρ {r}: {v:.2} m"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        for p in z.peaks.iter().filter(|p| p.segment == w.segment) {
+            let _ =
+                writeln!(
+                s,
+                "    ρ {} zoom {:<3}: peak {:+.2} m ({:.2}){}; eq. 3 {:+.2} m, extended {:+.2} m",
+                p.rho_in,
+                p.side,
+                p.measured_m,
+                p.peak_match,
+                if p.at_sweep_end { " at the sweep's end" } else { "" },
+                p.eq3_m,
+                p.extended_m
+            );
+        }
+    }
+    let _ = writeln!(
+        s,
+        "  {} peaks inside their sweeps: eq. 3 misses them by {:.3} m RMS (zoom in {:+.3} m, zoom out {:+.3} m on average); the zoom on the new image's side by {:.3} m RMS (in {:+.3}, out {:+.3} m): {:.0} % less; with the depth mix of the footprints {:.3} m",
+        z.peaks_used, z.rms_eq3_m, z.bias_eq3_in_m, z.bias_eq3_out_m, z.rms_extended_m,
+        z.bias_extended_in_m, z.bias_extended_out_m, z.gain_pct, z.rms_extended_mixed_m
+    );
+    let p = &z.published;
+    let _ = writeln!(
+        s,
+        "  the seed's case (ρ {}, D {} m): eq. 3 {:.2} m; extended zoom in {:.2} m, zoom out {:.2} m; the published ≤ {} m needs D ≤ {:.1} m (zoom out) or ≤ {:.1} m (zoom in)",
+        p.rho_in, p.depth_m, p.eq3_m, p.extended_in_m, p.extended_out_m, p.published_max_m,
+        p.depth_for_published_out_m, p.depth_for_published_in_m
+    );
+    let _ = writeln!(
+        s,
+        "  zoomed peaks over the plain peak: {}",
+        z.amplitude_ratio
+            .iter()
+            .zip(super::zoom::RHOS)
+            .map(|(v, r)| format!("ρ {r}: {v:.2}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+}
+
+/// The zoom study in sentences and plots (report section).
+fn zoom_section(
+    z: &super::zoom::ZoomStudy,
+    data: &TopologicalData,
+    paragraphs: &mut Vec<String>,
+    plots: &mut Vec<Plot>,
+) {
+    let p = &z.published;
+    paragraphs.push(format!(
+        "Digital zoom, {} sweeps through nodes: eq. 3 puts the zoomed curves' peaks D(1 − 1/ρ) from the node, but table 2 zooms the new image, not the node's: the zoom in matches D(ρ − 1) behind the node and the zoom out D(ρ − 1)/(2ρ − 1) in front. Over {} peaks eq. 3 misses by {:.2} m RMS (zoom-in peaks {:+.2} m, zoom-out {:+.2} m predicted minus measured distance), the corrected model by {:.2} m ({:.0} % less, nothing fitted). Weighting the depths across the view (footprints of environment.json) gives {:.2} m: the footprints omit what the camera sees above the desks, so the depth mix is not yet the better model.",
+        z.sweeps.len(), z.peaks_used, z.rms_eq3_m, z.bias_eq3_in_m, z.bias_eq3_out_m,
+        z.rms_extended_m, z.gain_pct, z.rms_extended_mixed_m
+    ));
+    paragraphs.push(format!(
+        "The seed's own mismatch (ρ {}, D {} m): eq. 3 says {:.2} m, the corrected model {:.2} m for the zoom out and {:.2} m for the zoom in. The published \"not further than {} m\" is the zoom-out side at a scene of about {:.1} m or nearer — its \"the higher the zoom, the bigger the error\" is the factor ρ/(2ρ − 1) between the two models. The zoomed peaks reach {} of the plain peak (ρ {}), the resolution lost in the zoom.",
+        p.rho_in, p.depth_m, p.eq3_m, p.extended_out_m, p.extended_in_m, p.published_max_m,
+        p.depth_for_published_out_m,
+        z.amplitude_ratio.iter().map(|v| format!("{:.0} %", v * 100.0)).collect::<Vec<_>>().join(", "),
+        super::zoom::RHOS.map(|r| r.to_string()).join(", ")
+    ));
+    let used: Vec<&super::zoom::ZoomPeak> = z.peaks.iter().filter(|p| !p.at_sweep_end).collect();
+    let lim = used
+        .iter()
+        .map(|p| {
+            p.measured_m
+                .abs()
+                .max(p.eq3_m.abs())
+                .max(p.extended_m.abs())
+        })
+        .fold(0.0_f64, f64::max);
+    plots.push(Plot {
+        id: "plot-topological-zoom-model".into(),
+        title: "Zoomed-curve peaks: eq. 3 and the extended model against measurement".into(),
+        x_label: "predicted peak (m from the node along the view)".into(),
+        y_label: "measured peak (m)".into(),
+        series: vec![
+            Series::Line {
+                name: "measured = predicted".into(),
+                color: "#7f7f7f".into(),
+                pts: vec![(-lim, -lim), (lim, lim)],
+            },
+            Series::Points {
+                name: "eq. 3 (seed)".into(),
+                color: "#d62728".into(),
+                pts: used.iter().map(|p| (p.eq3_m, p.measured_m)).collect(),
+            },
+            Series::Points {
+                name: "zoom on the new image (fieldcal)".into(),
+                color: "#2ca02c".into(),
+                pts: used.iter().map(|p| (p.extended_m, p.measured_m)).collect(),
+            },
+        ],
+    });
+    // Fig. 14/15 per sweep at ρ = 1.2, with both models' peak positions.
+    let rho = super::zoom::RHOS[1];
+    for w in &z.sweeps {
+        let rows: Vec<&super::zoom::ZoomRow> = data
+            .zoom
+            .iter()
+            .filter(|r| r.trial == w.trial && r.segment == w.segment && r.rho_in == rho)
+            .collect();
+        let line = |f: &dyn Fn(&super::zoom::ZoomRow) -> f64| -> Vec<(f64, f64)> {
+            rows.iter().map(|r| (r.along_view_m, f(r))).collect()
+        };
+        let mut series = vec![
+            Series::Line {
+                name: "no zoom".into(),
+                color: "#7f7f7f".into(),
+                pts: line(&|r| r.match_plain),
+            },
+            Series::Line {
+                name: format!("zoom in ρ {rho}"),
+                color: "#2ca02c".into(),
+                pts: line(&|r| r.match_zoom_in),
+            },
+            Series::Line {
+                name: format!("zoom out ρ {:.3}", super::ima::rho_out(rho)),
+                color: "#ff7f0e".into(),
+                pts: line(&|r| r.match_zoom_out),
+            },
+        ];
+        let marks = |f: &dyn Fn(&super::zoom::ZoomPeak) -> f64| -> Vec<(f64, f64)> {
+            z.peaks
+                .iter()
+                .filter(|p| p.segment == w.segment && p.rho_in == rho)
+                .flat_map(|p| [(f(p), 0.0), (f(p), 1.0), (f64::NAN, f64::NAN)])
+                .filter(|q| q.0.is_finite())
+                .collect()
+        };
+        series.push(Series::Points {
+            name: "eq. 3 peaks".into(),
+            color: "#d62728".into(),
+            pts: marks(&|p| p.eq3_m),
+        });
+        series.push(Series::Points {
+            name: "extended-model peaks".into(),
+            color: "#1f77b4".into(),
+            pts: marks(&|p| p.extended_m),
+        });
+        plots.push(Plot {
+            id: format!("plot-topological-sweep-{}", w.segment),
+            title: format!(
+                "IMA output through node {} facing {:.0}° (scene {:.1} m ahead), ρ {rho}",
+                w.node, w.heading_deg, w.depth_ahead_m
+            ),
+            x_label: "displacement towards the scene (m)".into(),
+            y_label: "IMA output".into(),
+            series,
+        });
+    }
 }
 
 /// The report section: the error counts in words, the compass and the zoom curves.
@@ -254,6 +429,9 @@ pub fn section(a: &TopologicalAnalysis, data: &TopologicalData) -> ReportSection
             ],
         });
     }
+    if let Some(z) = &a.zoom {
+        zoom_section(z, data, &mut paragraphs, &mut plots);
+    }
     ReportSection {
         title: "Topological localization — panoramas, zoom, compass, Markov update".into(),
         paragraphs,
@@ -329,10 +507,28 @@ pub fn named_tables(data: &TopologicalData) -> Result<Vec<NamedTable>> {
         "match_zoom_out" => w.iter().map(|x| x.match_zoom_out).collect::<Vec<_>>()
     )
     .map_err(|e| crate::domain::table_error("sweeps", e))?;
+    let z = &data.zoom;
+    let zoom = df!(
+        "trial" => z.iter().map(|x| x.trial as u32).collect::<Vec<_>>(),
+        "segment" => z.iter().map(|x| x.segment).collect::<Vec<_>>(),
+        "node" => z.iter().map(|x| id(x.node)).collect::<Vec<_>>(),
+        "along_view_m" => z.iter().map(|x| x.along_view_m).collect::<Vec<_>>(),
+        "across_m" => z.iter().map(|x| x.across_m).collect::<Vec<_>>(),
+        "rho_in" => z.iter().map(|x| x.rho_in).collect::<Vec<_>>(),
+        "rho_out" => z.iter().map(|x| x.rho_out).collect::<Vec<_>>(),
+        "match_plain" => z.iter().map(|x| x.match_plain).collect::<Vec<_>>(),
+        "match_zoom_in" => z.iter().map(|x| x.match_zoom_in).collect::<Vec<_>>(),
+        "match_zoom_out" => z.iter().map(|x| x.match_zoom_out).collect::<Vec<_>>()
+    )
+    .map_err(|e| crate::domain::table_error("zoom", e))?;
     Ok(vec![
         NamedTable {
             name: "topological_steps".into(),
             df: steps,
+        },
+        NamedTable {
+            name: "topological_zoom".into(),
+            df: zoom,
         },
         NamedTable {
             name: "topological_sweeps".into(),

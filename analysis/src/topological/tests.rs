@@ -209,3 +209,41 @@ fn a_missing_panorama_a_wrong_image_size_and_a_run_without_images_are_reported()
         .to_string();
     assert!(e.contains("no update step"), "{e}");
 }
+
+/// Sweeps through nodes facing far and near scenes (figs. 14 and 15): the zoomed curves peak
+/// where the zoom on the new image says, not where eq. 3 says, on two renders of the lab.
+#[test]
+fn sweeps_put_the_zoom_peaks_where_the_extended_model_says_and_eq3_misses_them() {
+    let sweeps = "map_nodes = [\"2\", \"4\", \"6\", \"7\", \"8\"]\nruns = [\
+        { route = \"sweep\", node = \"2\", heading_deg = 90.0, speed_mps = 0.1 }, \
+        { route = \"sweep\", node = \"4\", heading_deg = 0.0, speed_mps = 0.1 }, \
+        { route = \"sweep\", node = \"6\", heading_deg = -90.0, speed_mps = 0.1 }, \
+        { route = \"sweep\", node = \"7\", heading_deg = 90.0, sweep_m = 0.6, speed_mps = 0.1 }, \
+        { route = \"sweep\", node = \"8\", heading_deg = 0.0, sweep_m = 0.8, speed_mps = 0.1 }]";
+    for seed in [11u64, 12] {
+        let (a, data) = analysed(&scenario(seed, Vec::new(), sweeps));
+        let z = a.zoom.as_ref().expect("four sweeps give a zoom study");
+        assert_eq!(z.sweeps.len(), 5);
+        assert!(data.zoom.len() >= 5 * 50 * super::zoom::RHOS.len());
+        // The localization runs see none of the sweeps.
+        assert!(data.steps.is_empty());
+        assert!(z.peaks_used >= 20, "{}", z.peaks_used);
+        // Eq. 3 puts the zoom-in peaks too near the node and the zoom-out peaks too far.
+        assert!(z.bias_eq3_in_m < -0.04 && z.bias_eq3_out_m > 0.03, "{z:?}");
+        assert!(z.bias_extended_out_m.abs() < 0.04, "{z:?}");
+        assert!(
+            z.rms_extended_m < 0.75 * z.rms_eq3_m,
+            "seed {seed}: extended {:.3} m vs eq. 3 {:.3} m",
+            z.rms_extended_m,
+            z.rms_eq3_m
+        );
+        // Fig. 15: the closer scene (node 7, 1.6 m) recognizes over a shorter interval with
+        // zoom than the far one (node 2, about 3.6 m).
+        let w = |n: &str| z.sweeps.iter().find(|s| s.node == n).unwrap().zoom_width_m[0];
+        assert!(w("7") < w("2"), "{} vs {}", w("7"), w("2"));
+        // Every plain curve peaks at the node.
+        for s in &z.sweeps {
+            assert!(s.plain_peak_m.abs() < 0.15, "{s:?}");
+        }
+    }
+}
