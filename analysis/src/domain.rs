@@ -410,9 +410,16 @@ pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec
     let mut out: Vec<Constant> = Vec::new();
     for f in &header.findings {
         for (key, value) in &f.parameters {
-            // An effect of the shared camera catalogue is the camera's, whichever domain saw it.
+            // An effect of a shared catalogue (the camera's, the odometry's) is that sensor's,
+            // whichever domain saw it: a gyro scale found from the visual compass is the
+            // odometry's constant.
             let owner = match crate::sim::effects::spec(&f.effect) {
-                Some(s) if s.domain == crate::sim::effects::CAMERA => s.domain,
+                Some(s)
+                    if s.domain == crate::sim::effects::CAMERA
+                        || s.domain == crate::sim::effects::ODOMETRY =>
+                {
+                    s.domain
+                }
                 _ => domain,
             };
             let name = format!("{owner}.{}.{key}", f.effect);

@@ -42,6 +42,9 @@ pub struct RoutePlan {
     /// The node of a `spin` or `sweep`.
     #[serde(default = "first_node")]
     pub node: String,
+    /// A spin turns clockwise (as the mapping does) unless this is set.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub counter_clockwise: bool,
     /// A sweep's view direction (map, degrees CCW from +x) and half length (m).
     #[serde(default)]
     pub heading_deg: f64,
@@ -63,6 +66,7 @@ impl Default for RoutePlan {
             rounds: 1,
             off_centre_m: 0.0,
             node: first_node(),
+            counter_clockwise: false,
             heading_deg: 0.0,
             sweep_m: one_m(),
             speed_mps: None,
@@ -518,7 +522,8 @@ impl Sim<'_> {
                 y: c[1] + off,
                 yaw: 0.0,
             };
-            legs.push(Leg::Turn(-std::f64::consts::TAU * plan.rounds as f64));
+            let dir = if plan.counter_clockwise { 1.0 } else { -1.0 };
+            legs.push(Leg::Turn(dir * std::f64::consts::TAU * plan.rounds as f64));
         } else if plan.route == "sweep" {
             let c = self.node(&plan.node);
             let h = plan.heading_deg.to_radians();
@@ -626,6 +631,7 @@ impl Sim<'_> {
                 vec![
                     ("node", plan.node.clone().into()),
                     ("rounds", plan.rounds.into()),
+                    ("counter_clockwise", plan.counter_clockwise.into()),
                 ],
             )
         } else {

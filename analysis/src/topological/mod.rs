@@ -12,6 +12,7 @@
 
 pub mod domain;
 pub mod extract;
+pub mod gyro;
 pub mod ima;
 pub mod markov;
 pub mod report;
@@ -184,6 +185,15 @@ pub struct StepRow {
     /// Estimated minus true heading (wrapped, degrees).
     pub heading_error_deg: f64,
     pub odometry_heading_error_deg: f64,
+    /// The compass heading when it reset the odometry's (MATCH > ε_φ), NaN otherwise.
+    pub compass_deg: f64,
+    /// The raw odometry since the run's start: heading turned (unwrapped, deg CCW), distance
+    /// driven (m) and time (s).
+    pub odometry_turned_deg: f64,
+    pub odometry_distance_m: f64,
+    pub run_time_s: f64,
+    /// The raw odometry heading (its own frame, deg).
+    pub odometry_yaw_deg: f64,
 }
 
 /// One IMA comparison of a run image with its true node's panorama (a row of `sweeps`).
@@ -255,11 +265,13 @@ pub struct CompassStats {
 #[derive(Debug, Clone, Serialize)]
 pub struct SpinStats {
     pub segment: u32,
+    pub counter_clockwise: bool,
     pub turns: usize,
     pub compass_max_abs_error_deg: f64,
     /// Odometry heading error (uncorrected, unwrapped) at the end of each full turn.
     pub odometry_error_per_turn_deg: Vec<f64>,
-    /// (true turned angle deg, compass error deg, odometry error deg) per update step.
+    /// (true turned angle deg, in the spin's direction; compass error deg; odometry error deg)
+    /// per update step.
     pub series: Vec<(f64, f64, f64)>,
 }
 
@@ -298,6 +310,8 @@ pub struct TopologicalAnalysis {
     /// Nodes whose update steps fail most (node id, steps there, wrong there) with zoom and
     /// Markov: where to look for a changed scene (a door, furniture, light).
     pub failures_by_node: Vec<(String, usize, usize)>,
+    /// The odometry's heading effects against the compass (None: too few readings).
+    pub gyro: Option<gyro::GyroFit>,
     /// The digital-zoom model against the `sweep` segments (None without sweeps).
     pub zoom: Option<zoom::ZoomStudy>,
 }
@@ -540,6 +554,17 @@ fn localize_trial(
             continue;
         };
         let (start_node, _) = nearest_node(&t.nodes, t0.x_m, t0.y_m);
+        let odo_turn = unwrapped(&run.odometry);
+        let mut odo_dist = Vec::with_capacity(run.odometry.len());
+        let mut acc = 0.0;
+        for (i, o) in run.odometry.iter().enumerate() {
+            if i > 0 {
+                let p = &run.odometry[i - 1];
+                acc += (o.x_m - p.x_m).hypot(o.y_m - p.y_m);
+            }
+            odo_dist.push((o.stamp_ns, acc));
+        }
+        let run_t0 = run.odometry.first().map_or(0, |o| o.stamp_ns);
         // Per configuration: the localizer, the odometry pose at the last reset and the
         // correction from odometric to map heading.
         let mut state: Vec<(Config, Localizer, Stamped, f64)> = Config::ALL
@@ -652,6 +677,11 @@ fn localize_trial(
                     odometry_heading_deg: odometry_heading.to_degrees(),
                     heading_error_deg: wrap(st.heading_rad - truth.yaw_rad).to_degrees(),
                     odometry_heading_error_deg: wrap(odometry_heading - truth.yaw_rad).to_degrees(),
+                    compass_deg: st.heading_reset_rad.map_or(f64::NAN, f64::to_degrees),
+                    odometry_turned_deg: at(&odo_turn, o.stamp_ns).to_degrees(),
+                    odometry_distance_m: at(&odo_dist, o.stamp_ns),
+                    run_time_s: o.stamp_ns.saturating_sub(run_t0) as f64 * 1e-9,
+                    odometry_yaw_deg: o.yaw_rad.to_degrees(),
                 });
             }
         }
@@ -802,6 +832,43 @@ fn compass_stats(rows: &[StepRow], s: &Settings) -> CompassStats {
     }
 }
 
+/// Runs declared farther than this beside the node centres do not calibrate the gyro: off
+/// centre, parallax turns the compass by up to atan(offset / depth) (7° at 0.25 m and 2 m),
+/// and that error follows the route's turns.
+pub const GYRO_MAX_OFF_CENTRE_M: f64 = 0.05;
+
+/// The trusted compass readings of the zoom + Markov configuration as the gyro fit's rows:
+/// spins and runs through the node centres (sweeps are not localized).
+fn gyro_rows(rows: &[StepRow]) -> Vec<gyro::GyroRow> {
+    let best = Config {
+        zoom: true,
+        markov: true,
+    };
+    let mut out: Vec<gyro::GyroRow> = Vec::new();
+    for r in rows.iter().filter(|r| {
+        r.config == best
+            && r.compass_deg.is_finite()
+            // NaN (not stated, spins) counts as through the centre.
+            && (r.off_centre_m.is_nan() || r.off_centre_m.abs() < GYRO_MAX_OFF_CENTRE_M)
+    }) {
+        let raw = (r.odometry_yaw_deg - r.compass_deg).to_radians();
+        let run = (r.trial, r.segment);
+        // Unwrapped along the run (the previous reading of the same run).
+        let e = match out.iter().rev().find(|g| g.run == run) {
+            Some(p) => p.error_rad + wrap(raw - p.error_rad),
+            None => wrap(raw),
+        };
+        out.push(gyro::GyroRow {
+            run,
+            turned_rad: r.odometry_turned_deg.to_radians(),
+            time_s: r.run_time_s,
+            distance_m: r.odometry_distance_m,
+            error_rad: e,
+        });
+    }
+    out
+}
+
 /// Unwrapped heading (rad, CCW) of each sample from the first.
 fn unwrapped(v: &[Stamped]) -> Vec<(u64, f64)> {
     let mut out = Vec::with_capacity(v.len());
@@ -836,6 +903,12 @@ fn spin_stats(rows: &[StepRow], t: &[TopoTrial]) -> Vec<SpinStats> {
             }
             let truth = unwrapped(&run.truth);
             let odo = unwrapped(&run.odometry);
+            // Clockwise (the mapping's way, -1) or counter-clockwise (+1).
+            let dir = if truth.last().map_or(0.0, |s| s.1) < 0.0 {
+                -1.0
+            } else {
+                1.0
+            };
             let mut series = Vec::new();
             let mut max_c: f64 = 0.0;
             for r in rows
@@ -851,19 +924,20 @@ fn spin_stats(rows: &[StepRow], t: &[TopoTrial]) -> Vec<SpinStats> {
                 if c.is_finite() {
                     max_c = max_c.max(c.abs());
                 }
-                series.push((-tt.to_degrees(), c, (ot - tt).to_degrees()));
+                series.push(((dir * tt).to_degrees(), c, (ot - tt).to_degrees()));
             }
-            let total = truth.last().map_or(0.0, |s| -s.1);
+            let total = truth.last().map_or(0.0, |s| dir * s.1);
             let turns = (total / std::f64::consts::TAU).round() as usize;
             let per_turn = (1..=turns)
                 .filter_map(|n| {
-                    let target = -(n as f64) * std::f64::consts::TAU;
-                    let ts = truth.iter().find(|s| s.1 <= target + 1e-3)?.0;
+                    let target = n as f64 * std::f64::consts::TAU;
+                    let ts = truth.iter().find(|s| dir * s.1 >= target - 1e-3)?.0;
                     Some((at(&odo, ts) - at(&truth, ts)).to_degrees())
                 })
                 .collect();
             out.push(SpinStats {
                 segment: run.segment,
+                counter_clockwise: dir > 0.0,
                 turns,
                 compass_max_abs_error_deg: max_c,
                 odometry_error_per_turn_deg: per_turn,
@@ -1180,6 +1254,7 @@ pub fn analyze(
         paired_tests.push(paired(&rows, zm, zn, g));
     }
     let compass = compass_stats(&steps, s);
+    let gyro_fit = gyro::fit(&gyro_rows(&steps));
     let spins = spin_stats(&steps, &trials);
     let published = published_rows(&stats);
     let best = Config {
@@ -1237,6 +1312,29 @@ pub fn analyze(
             evidence,
             cause: crate::sim::effects::cause("compass_offset", &ps),
         });
+    }
+    if let Some(g) = &gyro_fit {
+        for p in g.params.iter().filter(|p| p.found) {
+            let ps = vec![(p.key.clone(), p.value)];
+            let gain = if g.heldout_rms_before_deg > 0.0 {
+                100.0 * (1.0 - g.heldout_rms_after_deg / g.heldout_rms_before_deg)
+            } else {
+                0.0
+            };
+            findings.push(FindingOut {
+                effect: p.effect.clone(),
+                parameters: ps.iter().cloned().collect(),
+                ci95: [(p.key.clone(), p.ci95)].into_iter().collect(),
+                gain_pct: gain,
+                evidence: format!(
+                    "{} trusted compass readings in {} runs ({} dropped as another node's): odometry minus compass heading grows by {} {:.4} (95 % {:.4} to {:.4}) {}; held out by run, the heading error goes {:.2}° → {:.2}° RMS with the effects found",
+                    g.n, g.runs, g.dropped, p.key, p.value, p.ci95[0], p.ci95[1],
+                    match p.effect.as_str() { "gyro_scale" => "of every turn", "gyro_bias" => "per second", _ => "per metre" },
+                    g.heldout_rms_before_deg, g.heldout_rms_after_deg
+                ),
+                cause: crate::sim::effects::cause(&p.effect, &ps),
+            });
+        }
     }
     let vf = serde_json::json!({ "kind": TRIAL_KIND, "recordings": recordings.len(), "slots": s.slots, "image_px": [s.ima_w, s.ima_h] });
     for (key, v) in [
@@ -1302,6 +1400,7 @@ pub fn analyze(
         published,
         failures_by_node: failures,
         zoom: zoom_study,
+        gyro: gyro_fit,
     };
     Ok((
         a,

@@ -142,6 +142,35 @@ pub fn render(a: &TopologicalAnalysis) -> String {
             );
         }
     }
+    if let Some(g) = &a.gyro {
+        let _ = writeln!(
+            s,
+            "\nOdometry heading against the compass ({} trusted readings in {} runs, {} dropped, residual SD {:.2}°):",
+            g.n, g.runs, g.dropped, g.residual_sd_deg
+        );
+        for p in &g.params {
+            let _ = writeln!(
+                s,
+                "  {} {} {:+.4} (95 % {:+.4} to {:+.4}){}{}",
+                p.effect,
+                p.key,
+                p.value,
+                p.ci95[0],
+                p.ci95[1],
+                if p.separable {
+                    ""
+                } else {
+                    ", not separable from another term in these runs"
+                },
+                if p.found { ": found" } else { "" }
+            );
+        }
+        let _ = writeln!(
+            s,
+            "  held out by run: {:.2}° → {:.2}° RMS",
+            g.heldout_rms_before_deg, g.heldout_rms_after_deg
+        );
+    }
     if let Some(z) = &a.zoom {
         zoom_text(&mut s, z);
     }
@@ -373,10 +402,15 @@ pub fn section(a: &TopologicalAnalysis, data: &TopologicalData) -> ReportSection
         plots.push(Plot {
             id: format!("plot-topological-spin-{}", sp.segment),
             title: format!(
-                "Fig. 12: heading error turning in place ({} turns)",
-                sp.turns
+                "Fig. 12: heading error turning in place ({} turns {})",
+                sp.turns,
+                if sp.counter_clockwise {
+                    "counter-clockwise"
+                } else {
+                    "clockwise"
+                }
             ),
-            x_label: "true turn (deg, clockwise)".into(),
+            x_label: "true turn (deg)".into(),
             y_label: "heading error (deg)".into(),
             series: vec![
                 Series::Points {
@@ -428,6 +462,31 @@ pub fn section(a: &TopologicalAnalysis, data: &TopologicalData) -> ReportSection
                 },
             ],
         });
+    }
+    if let Some(g) = &a.gyro {
+        let found: Vec<String> = g
+            .params
+            .iter()
+            .filter(|p| p.found)
+            .map(|p| {
+                format!(
+                    "{} {} {:+.3} (95 % {:+.3} to {:+.3})",
+                    p.effect, p.key, p.value, p.ci95[0], p.ci95[1]
+                )
+            })
+            .collect();
+        paragraphs.push(format!(
+            "The gyro against the visual compass ({} trusted readings in {} spins and runs through the node centres, no reference pose used): {}. Held out by run, the odometry-minus-compass heading error is {:.2}° RMS with a constant per run and {:.2}° with the effects found.",
+            g.n,
+            g.runs,
+            if found.is_empty() {
+                "no scale, bias or drift beyond the compass's resolution".to_string()
+            } else {
+                found.join("; ")
+            },
+            g.heldout_rms_before_deg,
+            g.heldout_rms_after_deg
+        ));
     }
     if let Some(z) = &a.zoom {
         zoom_section(z, data, &mut paragraphs, &mut plots);
@@ -489,7 +548,12 @@ pub fn named_tables(data: &TopologicalData) -> Result<Vec<NamedTable>> {
         "estimated_heading_deg" => r.iter().map(|x| x.estimated_heading_deg).collect::<Vec<_>>(),
         "odometry_heading_deg" => r.iter().map(|x| x.odometry_heading_deg).collect::<Vec<_>>(),
         "heading_error_deg" => r.iter().map(|x| x.heading_error_deg).collect::<Vec<_>>(),
-        "odometry_heading_error_deg" => r.iter().map(|x| x.odometry_heading_error_deg).collect::<Vec<_>>()
+        "odometry_heading_error_deg" => r.iter().map(|x| x.odometry_heading_error_deg).collect::<Vec<_>>(),
+        "compass_deg" => r.iter().map(|x| x.compass_deg).collect::<Vec<_>>(),
+        "odometry_turned_deg" => r.iter().map(|x| x.odometry_turned_deg).collect::<Vec<_>>(),
+        "odometry_distance_m" => r.iter().map(|x| x.odometry_distance_m).collect::<Vec<_>>(),
+        "run_time_s" => r.iter().map(|x| x.run_time_s).collect::<Vec<_>>(),
+        "odometry_yaw_deg" => r.iter().map(|x| x.odometry_yaw_deg).collect::<Vec<_>>()
     )
     .map_err(|e| crate::domain::table_error("steps", e))?;
     let w = &data.sweeps;

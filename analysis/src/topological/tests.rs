@@ -247,3 +247,51 @@ fn sweeps_put_the_zoom_peaks_where_the_extended_model_says_and_eq3_misses_them()
         }
     }
 }
+
+/// The odometry's heading effects, hidden one at a time with a magnitude from a seeded RNG,
+/// are named from the compass readings of the update steps (no reference pose used), with
+/// the magnitude inside the interval, and no other odometry effect is claimed. The clean
+/// trials of the compass test above claim none.
+#[test]
+fn hidden_gyro_scale_bias_and_drift_are_named_from_the_compass_readings() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2004);
+    let runs = format!(
+        "{LAB}\nruns = [{{ route = \"lab_loop\" }}, {{ route = \"lab_loop\" }}, {{ route = \"spin\", rounds = 3, node = \"1\" }}, {{ route = \"spin\", rounds = 3, node = \"5\", counter_clockwise = true }}]"
+    );
+    let cases: [(&str, &str, f64, f64); 3] = [
+        ("gyro_scale", "scale_pct", 1.5, 4.0),
+        ("gyro_bias", "bias_deg_per_s", 0.1, 0.3),
+        ("heading_drift", "curvature_deg_per_m", 0.6, 2.0),
+    ];
+    for (effect, key, lo, hi) in cases {
+        for seed in 0..3u64 {
+            let mag: f64 = rng.gen_range(lo..hi);
+            let v = if rng.gen_bool(0.5) { mag } else { -mag };
+            let (a, _) = analysed(&scenario(
+                80 + seed,
+                vec![format!("{effect}:{key}={v:.4}")],
+                &runs,
+            ));
+            let odo: Vec<_> = a
+                .header
+                .findings
+                .iter()
+                .filter(|f| f.effect != "compass_offset")
+                .collect();
+            let g = a.gyro.as_ref().expect("a gyro fit");
+            assert!(
+                odo.len() == 1 && odo[0].effect == effect,
+                "{effect} {v:.3} seed {seed}: claimed {:?}; fit {g:?}",
+                odo.iter().map(|f| &f.effect).collect::<Vec<_>>()
+            );
+            let est = odo[0].parameters[key];
+            let ci = odo[0].ci95[key];
+            let slack = 0.15 * v.abs();
+            assert!(
+                ci[0] - slack < v && v < ci[1] + slack && (est - v).abs() < 0.35 * v.abs(),
+                "{effect} seed {seed}: hidden {v:.3}, found {est:.3} ({ci:?})"
+            );
+            assert!(odo[0].gain_pct > 30.0, "{}", odo[0].evidence);
+        }
+    }
+}
