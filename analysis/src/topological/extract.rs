@@ -72,6 +72,9 @@ pub struct TopoTrial {
     pub areas: Vec<String>,
     /// The walls of `environment.json` (a → b, m), for the scene depth ahead.
     pub walls: Vec<([f64; 2], [f64; 2])>,
+    /// The doors: walls whose id `environment.json` lists in `floor_plan.doors` (or a
+    /// top-level `doors`), in that list's order (the `door_state_change` index).
+    pub doors: Vec<(String, [f64; 2], [f64; 2])>,
     /// The camera of the first camera_info (every image must have its size).
     pub camera: Option<Camera>,
     pub panoramas: Vec<PanoramaRec>,
@@ -122,6 +125,26 @@ pub fn nodes_of(env: &Environment) -> std::result::Result<(Vec<Node>, Vec<String
         return Err("environment.json `nodes` is empty".into());
     }
     Ok((nodes, areas))
+}
+
+/// The door walls of `environment.json` (ids in `floor_plan.doors` or `doors`).
+fn doors_of(env: &Environment) -> Vec<(String, [f64; 2], [f64; 2])> {
+    let ids = env
+        .extra
+        .get("doors")
+        .or_else(|| env.extra.get("floor_plan").and_then(|f| f.get("doors")))
+        .and_then(|d| d.as_array())
+        .cloned()
+        .unwrap_or_default();
+    ids.iter()
+        .filter_map(|id| id.as_str())
+        .filter_map(|id| {
+            env.walls
+                .iter()
+                .find(|w| w.id == id)
+                .map(|w| (w.id.clone(), w.a, w.b))
+        })
+        .collect()
 }
 
 fn planar(p: &fieldcal_ingest::msgs::Pose, stamp_ns: u64) -> Stamped {
@@ -284,6 +307,7 @@ pub fn load(rec: &Recording, kind: &str) -> Result<TopoTrial> {
         nodes,
         areas,
         walls: env.walls.iter().map(|w| (w.a, w.b)).collect(),
+        doors: doors_of(&env),
         camera,
         panoramas,
         runs,

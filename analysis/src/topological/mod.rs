@@ -16,6 +16,7 @@ pub mod gyro;
 pub mod ima;
 pub mod markov;
 pub mod report;
+pub mod scene;
 #[cfg(all(test, feature = "vision"))]
 mod tests;
 pub mod zoom;
@@ -310,6 +311,8 @@ pub struct TopologicalAnalysis {
     /// Nodes whose update steps fail most (node id, steps there, wrong there) with zoom and
     /// Markov: where to look for a changed scene (a door, furniture, light).
     pub failures_by_node: Vec<(String, usize, usize)>,
+    /// Each door's views against the other views at the same nodes (a changed door).
+    pub doors: Vec<scene::DoorViews>,
     /// The odometry's heading effects against the compass (None: too few readings).
     pub gyro: Option<gyro::GyroFit>,
     /// The digital-zoom model against the `sweep` segments (None without sweeps).
@@ -1094,6 +1097,7 @@ pub fn analyze(
     let mut pano_w = 0;
     let mut notes = Vec::new();
     let (mut zoom_rows, mut zoom_sweeps, mut zoom_peaks) = (Vec::new(), Vec::new(), Vec::new());
+    let mut door_views = Vec::new();
     for (k, t) in trials.iter_mut().enumerate() {
         let bad = |reason: String| AnalysisError::Data {
             origin: t.source.clone(),
@@ -1211,6 +1215,11 @@ pub fn analyze(
             run_images.push(v);
         }
         n_triggers += localize_trial(k, t, &run_images, &panos, s, &mut steps, &mut sweeps);
+        let half_fov = (f64::from(cam.width_px) / 2.0 / cam.fx_px).atan();
+        let ids: Vec<String> = t.nodes.iter().map(|n| n.id.clone()).collect();
+        door_views.extend(scene::door_views(
+            k, &steps, &sweeps, &t.walls, &t.doors, &ids, half_fov,
+        ));
         let f_px = cam.fx_px * f64::from(s.ima_w) / f64::from(cam.width_px.max(1));
         zoom::study_trial(
             k,
@@ -1336,6 +1345,24 @@ pub fn analyze(
             });
         }
     }
+    for d in door_views.iter().filter(|d| d.found) {
+        let ps = vec![("door".to_string(), d.index as f64)];
+        findings.push(FindingOut {
+            effect: "door_state_change".into(),
+            parameters: ps.iter().cloned().collect(),
+            ci95: [("door".to_string(), [d.index as f64, d.index as f64])]
+                .into_iter()
+                .collect(),
+            gain_pct: 0.0,
+            evidence: format!(
+                "door {} ({}): the {} views that look at it from node(s) {} match their own node's panorama {:.3} against {:.3} for the {} other views there ({:+.3}, 95 % {:+.3} to {:+.3}); wrong-node updates {} of {} against {} of {}",
+                d.index, d.door, d.views, d.nodes.join(", "), d.match_door, d.match_other,
+                d.other_views, d.difference, d.ci95[0], d.ci95[1], d.failures_door, d.views,
+                d.failures_other, d.other_views
+            ),
+            cause: crate::sim::effects::cause("door_state_change", &ps),
+        });
+    }
     let vf = serde_json::json!({ "kind": TRIAL_KIND, "recordings": recordings.len(), "slots": s.slots, "image_px": [s.ima_w, s.ima_h] });
     for (key, v) in [
         ("epsilon_m", s.epsilon_m),
@@ -1401,6 +1428,7 @@ pub fn analyze(
         failures_by_node: failures,
         zoom: zoom_study,
         gyro: gyro_fit,
+        doors: door_views,
     };
     Ok((
         a,

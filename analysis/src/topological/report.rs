@@ -171,6 +171,15 @@ pub fn render(a: &TopologicalAnalysis) -> String {
             g.heldout_rms_before_deg, g.heldout_rms_after_deg
         );
     }
+    for d in &a.doors {
+        let _ = writeln!(
+            s,
+            "  door {} ({}) seen {} times from node(s) {}: own-node match {:.3} vs {:.3} in the {} other views there ({:+.3}, 95 % {:+.3} to {:+.3}), wrong {} vs {}{}",
+            d.index, d.door, d.views, d.nodes.join(", "), d.match_door, d.match_other, d.other_views,
+            d.difference, d.ci95[0], d.ci95[1], d.failures_door, d.failures_other,
+            if d.found { ": changed" } else { "" }
+        );
+    }
     if let Some(z) = &a.zoom {
         zoom_text(&mut s, z);
     }

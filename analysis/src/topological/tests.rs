@@ -281,8 +281,9 @@ fn hidden_gyro_scale_bias_and_drift_are_named_from_the_compass_readings() {
             let g = a.gyro.as_ref().expect("a gyro fit");
             assert!(
                 odo.len() == 1 && odo[0].effect == effect,
-                "{effect} {v:.3} seed {seed}: claimed {:?}; fit {g:?}",
-                odo.iter().map(|f| &f.effect).collect::<Vec<_>>()
+                "{effect} {v:.3} seed {seed}: claimed {:?}; fit {g:?}; doors {:?}",
+                odo.iter().map(|f| &f.effect).collect::<Vec<_>>(),
+                a.doors
             );
             let est = odo[0].parameters[key];
             let ci = odo[0].ci95[key];
@@ -293,5 +294,37 @@ fn hidden_gyro_scale_bias_and_drift_are_named_from_the_compass_readings() {
             );
             assert!(odo[0].gain_pct > 30.0, "{}", odo[0].evidence);
         }
+    }
+}
+
+/// A door opened between mapping and runs (which one drawn from a seeded RNG) is named from
+/// the views that look at it; the same runs with every door as mapped name none.
+#[test]
+fn a_hidden_door_change_is_named_from_the_views_that_see_it_and_a_clean_trial_names_none() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2005);
+    let runs = "map_nodes = [\"1\", \"2\", \"3\", \"4\", \"5\", \"6\", \"7\", \"8\", \"9\", \"10\"]\nruns = [{ route = \"lab_loop\" }, { route = \"spin\", node = \"4\" }, { route = \"spin\", node = \"10\" }]";
+    let doors = |a: &TopologicalAnalysis| -> Vec<f64> {
+        a.header
+            .findings
+            .iter()
+            .filter(|f| f.effect == "door_state_change")
+            .map(|f| f.parameters["door"])
+            .collect()
+    };
+    for seed in 0..3u64 {
+        let door = rng.gen_range(0..2usize);
+        let (a, _) = analysed(&scenario(
+            90 + seed,
+            vec![format!("door_state_change:door={door}")],
+            runs,
+        ));
+        assert_eq!(doors(&a), vec![door as f64], "seed {seed}: {:?}", a.doors);
+        let d = a.doors.iter().find(|d| d.index == door).unwrap();
+        assert!(d.difference < -0.15, "{d:?}");
+    }
+    for seed in [95u64, 96] {
+        let (a, _) = analysed(&scenario(seed, Vec::new(), runs));
+        assert!(doors(&a).is_empty(), "clean seed {seed}: {:?}", a.doors);
+        assert_eq!(a.doors.len(), 2, "both doors are looked at: {:?}", a.doors);
     }
 }
