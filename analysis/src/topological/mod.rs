@@ -195,6 +195,9 @@ pub struct StepRow {
     pub run_time_s: f64,
     /// The raw odometry heading (its own frame, deg).
     pub odometry_yaw_deg: f64,
+    /// With a trusted compass: the image's mean grey level over that of the estimated node's
+    /// snapshot nearest in heading (as recorded, before CLAHE), NaN otherwise.
+    pub brightness_ratio: f64,
 }
 
 /// One IMA comparison of a run image with its true node's panorama (a row of `sweeps`).
@@ -311,6 +314,8 @@ pub struct TopologicalAnalysis {
     /// Nodes whose update steps fail most (node id, steps there, wrong there) with zoom and
     /// Markov: where to look for a changed scene (a door, furniture, light).
     pub failures_by_node: Vec<(String, usize, usize)>,
+    /// The light of the runs against the map's (None: too few trusted steps).
+    pub light: Option<LightStats>,
     /// Each door's views against the other views at the same nodes (a changed door).
     pub doors: Vec<scene::DoorViews>,
     /// The odometry's heading effects against the compass (None: too few readings).
@@ -471,13 +476,14 @@ fn look(img: &Grey, panos: &[Option<Panorama>], s: &Settings, true_node: usize) 
     }
 }
 
-/// Decoded, resized and (optionally) equalized grey images.
+/// Decoded, resized and (optionally) equalized grey images, each with its mean grey level
+/// as recorded (before equalization: the light of the scene).
 #[cfg(feature = "vision")]
 fn decode_all(
     images: &[extract::ImageRec],
     s: &Settings,
     expected: Option<(u32, u32)>,
-) -> Vec<std::result::Result<Grey, String>> {
+) -> Vec<std::result::Result<(Grey, f64), String>> {
     use fieldcal_vision::GreyImage;
     use rayon::prelude::*;
     images
@@ -493,17 +499,21 @@ fn decode_all(
                 }
             }
             let g = g.resized(s.ima_w, s.ima_h).map_err(|e| e.to_string())?;
+            let mean = g.px.iter().map(|v| f64::from(*v)).sum::<f64>() / g.px.len().max(1) as f64;
             let g = if s.clahe {
                 g.clahe(s.clahe_clip, s.clahe_tiles)
                     .map_err(|e| e.to_string())?
             } else {
                 g
             };
-            Ok(Grey {
-                w: g.width as usize,
-                h: g.height as usize,
-                px: g.px.iter().map(|v| *v as f32).collect(),
-            })
+            Ok((
+                Grey {
+                    w: g.width as usize,
+                    h: g.height as usize,
+                    px: g.px.iter().map(|v| *v as f32).collect(),
+                },
+                mean,
+            ))
         })
         .collect()
 }
@@ -528,6 +538,32 @@ fn depth_ahead(walls: &[([f64; 2], [f64; 2])], x: f64, y: f64, yaw: f64) -> f64 
     best
 }
 
+/// The mean grey level of every run image and of every snapshot (with its heading), per node.
+struct Light<'a> {
+    runs: &'a [Vec<f64>],
+    snapshots: &'a [Vec<(f64, f64)>],
+}
+
+impl Light<'_> {
+    /// Run image over the snapshot of `node` nearest in heading to `heading` (rad).
+    fn ratio(&self, run: usize, image: usize, node: usize, heading: f64) -> f64 {
+        let Some(m) = self.runs.get(run).and_then(|v| v.get(image)) else {
+            return f64::NAN;
+        };
+        let snap = self.snapshots.get(node).and_then(|v| {
+            v.iter().min_by(|a, b| {
+                wrap(a.0 - heading)
+                    .abs()
+                    .total_cmp(&wrap(b.0 - heading).abs())
+            })
+        });
+        match snap {
+            Some((_, sm)) if *sm > 1.0 => m / sm,
+            _ => f64::NAN,
+        }
+    }
+}
+
 /// Localize every run of one trial in every configuration.
 #[allow(clippy::too_many_arguments)]
 fn localize_trial(
@@ -535,6 +571,7 @@ fn localize_trial(
     t: &TopoTrial,
     run_images: &[Vec<Option<Grey>>],
     panos: &[Option<Panorama>],
+    light: &Light,
     s: &Settings,
     steps: &mut Vec<StepRow>,
     sweeps: &mut Vec<SweepRow>,
@@ -681,6 +718,9 @@ fn localize_trial(
                     heading_error_deg: wrap(st.heading_rad - truth.yaw_rad).to_degrees(),
                     odometry_heading_error_deg: wrap(odometry_heading - truth.yaw_rad).to_degrees(),
                     compass_deg: st.heading_reset_rad.map_or(f64::NAN, f64::to_degrees),
+                    brightness_ratio: st
+                        .heading_reset_rad
+                        .map_or(f64::NAN, |h| light.ratio(ri, im, st.node, h)),
                     odometry_turned_deg: at(&odo_turn, o.stamp_ns).to_degrees(),
                     odometry_distance_m: at(&odo_dist, o.stamp_ns),
                     run_time_s: o.stamp_ns.saturating_sub(run_t0) as f64 * 1e-9,
@@ -870,6 +910,88 @@ fn gyro_rows(rows: &[StepRow]) -> Vec<gyro::GyroRow> {
         });
     }
     out
+}
+
+/// The light of the runs against the map's: the mean log brightness ratio of the trusted
+/// update steps (outliers beyond 4 MAD dropped: people in view, a wrong node).
+#[derive(Debug, Clone, Serialize)]
+pub struct LightStats {
+    pub n: usize,
+    pub dropped: usize,
+    /// exp(mean log ratio) − 1 with its 95 % interval (the catalogue's `gain`).
+    pub gain: f64,
+    pub ci95: [f64; 2],
+    /// RMS log ratio as recorded and after the gain fitted on the other runs (leave one run
+    /// out), in per cent of brightness.
+    pub heldout_rms_before_pct: f64,
+    pub heldout_rms_after_pct: f64,
+}
+
+/// The smallest light change claimed (views from off the node centre differ by a few per cent).
+pub const LIGHT_MIN_GAIN: f64 = 0.05;
+
+fn light_stats(rows: &[StepRow]) -> Option<LightStats> {
+    let best = Config {
+        zoom: true,
+        markov: true,
+    };
+    let all: Vec<(u32, usize, f64)> = rows
+        .iter()
+        .filter(|r| r.config == best && r.brightness_ratio > 0.0)
+        .map(|r| (r.segment, r.trial, r.brightness_ratio.ln()))
+        .collect();
+    if all.len() < 5 {
+        return None;
+    }
+    let mut v: Vec<f64> = all.iter().map(|x| x.2).collect();
+    v.sort_by(f64::total_cmp);
+    let med = v[v.len() / 2];
+    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    let cut = (4.0 * 1.4826 * dev[dev.len() / 2]).max(0.02);
+    let kept: Vec<&(u32, usize, f64)> = all.iter().filter(|x| (x.2 - med).abs() <= cut).collect();
+    let logs: Vec<f64> = kept.iter().map(|x| x.2).collect();
+    if logs.len() < 5 {
+        return None;
+    }
+    let sm = crate::stats::summary(&logs);
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    let mut after = Vec::new();
+    let mut before = Vec::new();
+    let mut runs: Vec<(usize, u32)> = kept.iter().map(|x| (x.1, x.0)).collect();
+    runs.sort_unstable();
+    runs.dedup();
+    if runs.len() >= 2 {
+        for r in &runs {
+            let other: Vec<f64> = kept
+                .iter()
+                .filter(|x| (x.1, x.0) != *r)
+                .map(|x| x.2)
+                .collect();
+            let m = other.iter().sum::<f64>() / other.len() as f64;
+            for x in kept.iter().filter(|x| (x.1, x.0) == *r) {
+                before.push(x.2);
+                after.push(x.2 - m);
+            }
+        }
+    }
+    let pct = |v: f64| (v.exp() - 1.0) * 100.0;
+    Some(LightStats {
+        n: logs.len(),
+        dropped: all.len() - logs.len(),
+        gain: sm.mean.exp() - 1.0,
+        ci95: [sm.ci95[0].exp() - 1.0, sm.ci95[1].exp() - 1.0],
+        heldout_rms_before_pct: if before.is_empty() {
+            f64::NAN
+        } else {
+            pct(rms(&before))
+        },
+        heldout_rms_after_pct: if after.is_empty() {
+            f64::NAN
+        } else {
+            pct(rms(&after))
+        },
+    })
 }
 
 /// Unwrapped heading (rad, CCW) of each sample from the first.
@@ -1075,6 +1197,9 @@ pub fn build_with(
 /// within the compass's own resolution (one panorama column is about 0.66° at 72 px, 45°).
 pub const COMPASS_MIN_DEG: f64 = 1.0;
 
+/// The held-out gain (per cent less compass RMS, leave one node out) a compass offset needs.
+pub const COMPASS_MIN_GAIN_PCT: f64 = 10.0;
+
 /// Analyse `topological` recordings: each trial's own panoramas localize its own runs.
 #[cfg(feature = "vision")]
 pub fn analyze(
@@ -1120,9 +1245,13 @@ pub fn analyze(
             let decoded = decode_all(&p.images, s, expected);
             n_images += decoded.len();
             let mut snaps = Vec::new();
+            let mut means = Vec::new();
             for (i, d) in decoded.into_iter().enumerate() {
                 match d {
-                    Ok(g) => snaps.push(g),
+                    Ok((g, m)) => {
+                        snaps.push(g);
+                        means.push(m);
+                    }
                     Err(e) => t.skipped.push(format!(
                         "panorama of node {} (segment {}), snapshot {i}: {e}",
                         t.nodes[p.node].id, p.segment
@@ -1130,7 +1259,7 @@ pub fn analyze(
                 }
             }
             match ima::register_pairwise(&snaps) {
-                Ok(shifts) => registered.push((p, snaps, shifts)),
+                Ok(shifts) => registered.push((p, snaps, shifts, means)),
                 Err(e) => t.skipped.push(format!(
                     "panorama of node {} (segment {}): {e}",
                     t.nodes[p.node].id, p.segment
@@ -1139,6 +1268,8 @@ pub fn analyze(
         }
         // One camera: the median closure is what every node's turn should close at.
         let mut closures: Vec<usize> = registered.iter().map(|r| r.2.iter().sum()).collect();
+        // Per node: (heading, mean grey level) of each snapshot, for the light of the runs.
+        let mut snap_light: Vec<Vec<(f64, f64)>> = vec![Vec::new(); t.nodes.len()];
         closures.sort_unstable();
         let width = closures.get(closures.len() / 2).copied().unwrap_or(0);
         pano_w = width;
@@ -1150,7 +1281,7 @@ pub fn analyze(
         let step = all_shifts.get(all_shifts.len() / 2).copied().unwrap_or(0);
         // Pass 2: a node whose own turn does not close near the median is registered again
         // with each step within ±25 % of the others' median step.
-        for (p, snaps, shifts) in &mut registered {
+        for (p, snaps, shifts, means) in &mut registered {
             let id = t.nodes[p.node].id.clone();
             let closure: usize = shifts.iter().sum();
             if closure.abs_diff(width) * 100 > 3 * width {
@@ -1170,6 +1301,12 @@ pub fn analyze(
             let own: usize = shifts.iter().sum();
             match build_with(snaps, shifts, own, s) {
                 Ok((img, note)) => {
+                    snap_light[p.node] = note
+                        .cols
+                        .iter()
+                        .zip(means.iter())
+                        .map(|(c, m)| (heading_of(*c, own), *m))
+                        .collect();
                     panos[p.node] = Some(Panorama::new(img));
                     n_panos += 1;
                     notes.push(PanoramaNote { node: id, ..note });
@@ -1192,20 +1329,27 @@ pub fn analyze(
             return Err(bad("no panorama could be built (see skipped)".into()));
         }
         let mut run_images = Vec::new();
+        let mut run_means = Vec::new();
         for run in &t.runs {
             let decoded = decode_all(&run.images, s, expected);
             n_images += decoded.len();
             let mut v = Vec::new();
+            let mut mv = Vec::new();
             for (i, d) in decoded.into_iter().enumerate() {
                 match d {
-                    Ok(g) => v.push(Some(g)),
+                    Ok((g, m)) => {
+                        v.push(Some(g));
+                        mv.push(m);
+                    }
                     Err(e) => {
                         t.skipped
                             .push(format!("run segment {}, image {i}: {e}", run.segment));
                         v.push(None);
+                        mv.push(f64::NAN);
                     }
                 }
             }
+            run_means.push(mv);
             if run.images.is_empty() {
                 t.skipped.push(format!(
                     "run segment {} has no images: nothing to localize",
@@ -1214,7 +1358,20 @@ pub fn analyze(
             }
             run_images.push(v);
         }
-        n_triggers += localize_trial(k, t, &run_images, &panos, s, &mut steps, &mut sweeps);
+        let light = Light {
+            runs: &run_means,
+            snapshots: &snap_light,
+        };
+        n_triggers += localize_trial(
+            k,
+            t,
+            &run_images,
+            &panos,
+            &light,
+            s,
+            &mut steps,
+            &mut sweeps,
+        );
         let half_fov = (f64::from(cam.width_px) / 2.0 / cam.fx_px).atan();
         let ids: Vec<String> = t.nodes.iter().map(|n| n.id.clone()).collect();
         door_views.extend(scene::door_views(
@@ -1264,6 +1421,7 @@ pub fn analyze(
     }
     let compass = compass_stats(&steps, s);
     let gyro_fit = gyro::fit(&gyro_rows(&steps));
+    let light = light_stats(&steps);
     let spins = spin_stats(&steps, &trials);
     let published = published_rows(&stats);
     let best = Config {
@@ -1295,9 +1453,13 @@ pub fn analyze(
     let mut findings = Vec::new();
     let mut constants = BTreeMap::new();
     let name = domain::NAME;
+    // Held out by node, the offset must also predict the other nodes' compass better (by
+    // COMPASS_MIN_GAIN_PCT): a few nodes' own placement errors are not an offset of all.
     if compass.n >= 3
         && (compass.ci95_deg[0] > 0.0 || compass.ci95_deg[1] < 0.0)
         && compass.mean_error_deg.abs() >= COMPASS_MIN_DEG
+        && compass.heldout_rms_after_deg
+            < compass.heldout_rms_before_deg * (1.0 - COMPASS_MIN_GAIN_PCT / 100.0)
     {
         // compass = true − yaw_deg: the offset is minus the mean error.
         let v = -compass.mean_error_deg;
@@ -1344,6 +1506,28 @@ pub fn analyze(
                 cause: crate::sim::effects::cause(&p.effect, &ps),
             });
         }
+    }
+    if let Some(l) = light
+        .as_ref()
+        .filter(|l| l.gain.abs() >= LIGHT_MIN_GAIN && (l.ci95[0] > 0.0 || l.ci95[1] < 0.0))
+    {
+        let ps = vec![("gain".to_string(), l.gain)];
+        let gain = if l.heldout_rms_before_pct > 0.0 {
+            100.0 * (1.0 - l.heldout_rms_after_pct / l.heldout_rms_before_pct)
+        } else {
+            0.0
+        };
+        findings.push(FindingOut {
+            effect: "lighting_gain".into(),
+            parameters: ps.iter().cloned().collect(),
+            ci95: [("gain".to_string(), l.ci95)].into_iter().collect(),
+            gain_pct: gain,
+            evidence: format!(
+                "{} trusted update steps ({} dropped): each image's mean grey level over its node's snapshot nearest in heading, as recorded, averages {:+.1} % (95 % {:+.1} to {:+.1} %); the IMA's normalized correlation does not see it, CLAHE evens it out",
+                l.n, l.dropped, l.gain * 100.0, l.ci95[0] * 100.0, l.ci95[1] * 100.0
+            ),
+            cause: crate::sim::effects::cause("lighting_gain", &ps),
+        });
     }
     for d in door_views.iter().filter(|d| d.found) {
         let ps = vec![("door".to_string(), d.index as f64)];
@@ -1429,6 +1613,7 @@ pub fn analyze(
         zoom: zoom_study,
         gyro: gyro_fit,
         doors: door_views,
+        light,
     };
     Ok((
         a,

@@ -171,6 +171,13 @@ pub fn render(a: &TopologicalAnalysis) -> String {
             g.heldout_rms_before_deg, g.heldout_rms_after_deg
         );
     }
+    if let Some(l) = &a.light {
+        let _ = writeln!(
+            s,
+            "\nLight of the runs against the map's ({} trusted steps, {} dropped): {:+.1} % (95 % {:+.1} to {:+.1} %)",
+            l.n, l.dropped, l.gain * 100.0, l.ci95[0] * 100.0, l.ci95[1] * 100.0
+        );
+    }
     for d in &a.doors {
         let _ = writeln!(
             s,

@@ -328,3 +328,38 @@ fn a_hidden_door_change_is_named_from_the_views_that_see_it_and_a_clean_trial_na
         assert_eq!(a.doors.len(), 2, "both doors are looked at: {:?}", a.doors);
     }
 }
+
+/// A light change between mapping and runs (sign and size from a seeded RNG) is named from
+/// the images' grey levels against their nodes' snapshots, though the IMA itself is blind to
+/// it; the clean trials of the compass and door tests name none.
+#[test]
+fn a_hidden_lighting_change_is_named_with_its_size() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2006);
+    for seed in 0..3u64 {
+        let mag: f64 = rng.gen_range(0.1..0.3);
+        let g = if rng.gen_bool(0.5) { mag } else { -mag };
+        let (a, _) = analysed(&lab_round(
+            100 + seed,
+            vec![format!("lighting_gain:gain={g:.4}")],
+        ));
+        let f: Vec<_> = a
+            .header
+            .findings
+            .iter()
+            .map(|f| f.effect.as_str())
+            .collect();
+        assert_eq!(
+            f,
+            vec!["lighting_gain"],
+            "seed {seed}: hidden {g:.3}: {:?}",
+            a.light
+        );
+        let est = a.header.findings[0].parameters["gain"];
+        // Bright scenes clip at 255: the ratio under-reads a brightening a little.
+        let tol = if g > 0.0 { 0.25 } else { 0.1 } * g.abs();
+        assert!(
+            (est - g).abs() < tol,
+            "seed {seed}: hidden {g:.3}, found {est:.3}"
+        );
+    }
+}
