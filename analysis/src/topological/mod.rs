@@ -198,6 +198,11 @@ pub struct StepRow {
     /// With a trusted compass: the image's mean grey level over that of the estimated node's
     /// snapshot nearest in heading (as recorded, before CLAHE), NaN otherwise.
     pub brightness_ratio: f64,
+    /// With a trusted compass (zoom and Markov): how many rows (IMA image) the scene sits below
+    /// the panorama's at the compass column, and the depth ahead of the node along that
+    /// heading (environment.json walls); NaN otherwise.
+    pub vertical_shift_px: f64,
+    pub depth_ahead_m: f64,
 }
 
 /// One IMA comparison of a run image with its true node's panorama (a row of `sweeps`).
@@ -314,6 +319,8 @@ pub struct TopologicalAnalysis {
     /// Nodes whose update steps fail most (node id, steps there, wrong there) with zoom and
     /// Markov: where to look for a changed scene (a door, furniture, light).
     pub failures_by_node: Vec<(String, usize, usize)>,
+    /// The camera height of the runs against the map's (None: too few trusted steps).
+    pub height: Option<HeightStats>,
     /// The light of the runs against the map's (None: too few trusted steps).
     pub light: Option<LightStats>,
     /// Each door's views against the other views at the same nodes (a changed door).
@@ -671,6 +678,28 @@ fn localize_trial(
                     odometry_heading_rad: odometry_heading,
                 };
                 let st = loc.update(&a, &obs);
+                // The scene's vertical offset against the panorama the compass read (with zoom
+                // and Markov only: the camera height of the runs).
+                let (vshift, vdepth) = match (cfg.zoom && cfg.markov, st.heading_reset_rad) {
+                    (true, Some(h)) => {
+                        let pano = panos.get(st.node).and_then(|p| p.as_ref());
+                        let n = &t.nodes[st.node];
+                        let v = pano.and_then(|p| {
+                            let w = p.width();
+                            let col = (((-h).rem_euclid(std::f64::consts::TAU)
+                                / std::f64::consts::TAU)
+                                * w as f64)
+                                .round() as usize
+                                % w.max(1);
+                            scene::vertical_shift_px(img, p.image(), col, VERTICAL_MAX_PX)
+                        });
+                        (
+                            v.unwrap_or(f64::NAN),
+                            depth_ahead(&t.walls, n.x_m, n.y_m, h),
+                        )
+                    }
+                    _ => (f64::NAN, f64::NAN),
+                };
                 if st.reset_odometry {
                     *reset = *o;
                 }
@@ -718,6 +747,8 @@ fn localize_trial(
                     heading_error_deg: wrap(st.heading_rad - truth.yaw_rad).to_degrees(),
                     odometry_heading_error_deg: wrap(odometry_heading - truth.yaw_rad).to_degrees(),
                     compass_deg: st.heading_reset_rad.map_or(f64::NAN, f64::to_degrees),
+                    vertical_shift_px: vshift,
+                    depth_ahead_m: vdepth,
                     brightness_ratio: st
                         .heading_reset_rad
                         .map_or(f64::NAN, |h| light.ratio(ri, im, st.node, h)),
@@ -925,6 +956,60 @@ pub struct LightStats {
     /// out), in per cent of brightness.
     pub heldout_rms_before_pct: f64,
     pub heldout_rms_after_pct: f64,
+}
+
+/// The largest vertical offset searched (IMA rows; 6 rows = 0.2 m at 3 m with f 87 px).
+pub const VERTICAL_MAX_PX: usize = 6;
+
+/// The camera height of the runs against the map's: dz = shift × depth / f over the trusted
+/// steps (outliers beyond 4 MAD dropped).
+#[derive(Debug, Clone, Serialize)]
+pub struct HeightStats {
+    pub n: usize,
+    pub dropped: usize,
+    pub shift_px: f64,
+    pub dz_m: f64,
+    pub ci95: [f64; 2],
+    pub sd_m: f64,
+}
+
+/// The smallest camera height change claimed (m; a third of a row at 3 m).
+pub const HEIGHT_MIN_M: f64 = 0.02;
+
+fn height_stats(rows: &[StepRow], f_px: f64) -> Option<HeightStats> {
+    let all: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| r.vertical_shift_px.is_finite() && r.depth_ahead_m.is_finite())
+        .map(|r| {
+            (
+                r.vertical_shift_px,
+                r.vertical_shift_px * r.depth_ahead_m / f_px,
+            )
+        })
+        .collect();
+    if all.len() < 5 || !(f_px > 0.0) {
+        return None;
+    }
+    let mut v: Vec<f64> = all.iter().map(|x| x.1).collect();
+    v.sort_by(f64::total_cmp);
+    let med = v[v.len() / 2];
+    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    let cut = (4.0 * 1.4826 * dev[dev.len() / 2]).max(0.01);
+    let kept: Vec<&(f64, f64)> = all.iter().filter(|x| (x.1 - med).abs() <= cut).collect();
+    if kept.len() < 5 {
+        return None;
+    }
+    let dz: Vec<f64> = kept.iter().map(|x| x.1).collect();
+    let sm = crate::stats::summary(&dz);
+    Some(HeightStats {
+        n: kept.len(),
+        dropped: all.len() - kept.len(),
+        shift_px: kept.iter().map(|x| x.0).sum::<f64>() / kept.len() as f64,
+        dz_m: sm.mean,
+        ci95: sm.ci95,
+        sd_m: sm.sd,
+    })
 }
 
 /// The smallest light change claimed (views from off the node centre differ by a few per cent).
@@ -1422,6 +1507,10 @@ pub fn analyze(
     let compass = compass_stats(&steps, s);
     let gyro_fit = gyro::fit(&gyro_rows(&steps));
     let light = light_stats(&steps);
+    let f_ima = trials.iter().find_map(|t| t.camera).map_or(f64::NAN, |c| {
+        c.fx_px * f64::from(s.ima_w) / f64::from(c.width_px.max(1))
+    });
+    let height = height_stats(&steps, f_ima);
     let spins = spin_stats(&steps, &trials);
     let published = published_rows(&stats);
     let best = Config {
@@ -1529,6 +1618,40 @@ pub fn analyze(
             cause: crate::sim::effects::cause("lighting_gain", &ps),
         });
     }
+    if let Some(hs) = height
+        .as_ref()
+        .filter(|h| h.dz_m.abs() >= HEIGHT_MIN_M && (h.ci95[0] > 0.0 || h.ci95[1] < 0.0))
+    {
+        let ps = vec![("dz_m".to_string(), hs.dz_m)];
+        findings.push(FindingOut {
+            effect: "camera_height_change".into(),
+            parameters: ps.iter().cloned().collect(),
+            ci95: [("dz_m".to_string(), hs.ci95)].into_iter().collect(),
+            gain_pct: 0.0,
+            evidence: format!(
+                "{} trusted update steps ({} dropped): the scene sits {:+.2} rows below its panorama's at the compass column, {:+.3} m of camera height at the depth ahead (95 % {:+.3} to {:+.3} m, SD {:.3} m)",
+                hs.n, hs.dropped, hs.shift_px, hs.dz_m, hs.ci95[0], hs.ci95[1], hs.sd_m
+            ),
+            cause: crate::sim::effects::cause("camera_height_change", &ps),
+        });
+    }
+    // A camera height change lowers every match, the plain door views most: with one found,
+    // a door's drop is not told apart from it.
+    let height_found = findings.iter().any(|f| f.effect == "camera_height_change");
+    let mut confounded = Vec::new();
+    if height_found {
+        for d in door_views.iter_mut().filter(|d| d.found) {
+            d.found = false;
+            confounded.push(crate::discovery::Confounded {
+                effects: vec!["door_state_change".into(), "camera_height_change".into()],
+                reason: format!(
+                    "door {} ({}): its views match {:+.3} worse, but the camera height changed too, which lowers the plain door views most",
+                    d.index, d.door, d.difference
+                ),
+                separate_by: "runs with the camera at its mapping height".into(),
+            });
+        }
+    }
     for d in door_views.iter().filter(|d| d.found) {
         let ps = vec![("door".to_string(), d.index as f64)];
         findings.push(FindingOut {
@@ -1587,7 +1710,7 @@ pub fn analyze(
             groups: groups.len(),
         },
         findings,
-        confounded: Vec::new(),
+        confounded,
         constants,
         search: Vec::new(),
         limits: Vec::new(),
@@ -1614,6 +1737,7 @@ pub fn analyze(
         gyro: gyro_fit,
         doors: door_views,
         light,
+        height,
     };
     Ok((
         a,

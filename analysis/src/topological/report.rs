@@ -178,6 +178,13 @@ pub fn render(a: &TopologicalAnalysis) -> String {
             l.n, l.dropped, l.gain * 100.0, l.ci95[0] * 100.0, l.ci95[1] * 100.0
         );
     }
+    if let Some(hs) = &a.height {
+        let _ = writeln!(
+            s,
+            "Camera height of the runs against the map's ({} trusted steps, {} dropped): scene {:+.2} rows lower, {:+.3} m (95 % {:+.3} to {:+.3} m)",
+            hs.n, hs.dropped, hs.shift_px, hs.dz_m, hs.ci95[0], hs.ci95[1]
+        );
+    }
     for d in &a.doors {
         let _ = writeln!(
             s,
@@ -197,6 +204,15 @@ pub fn render(a: &TopologicalAnalysis) -> String {
         for f in &h.findings {
             let _ = writeln!(s, "  {}: {}\n    {}", f.effect, f.cause, f.evidence);
         }
+    }
+    for c in &h.confounded {
+        let _ = writeln!(
+            s,
+            "  confounded ({}): {}; to separate them: {}",
+            c.effects.join(", "),
+            c.reason,
+            c.separate_by
+        );
     }
     for r in &h.recordings {
         for k in &r.skipped {

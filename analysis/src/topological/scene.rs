@@ -13,6 +13,7 @@
 
 use serde::Serialize;
 
+use super::ima::Grey;
 use super::{Config, Outcome, StepRow, SweepRow};
 
 /// Views of a door against the other views at the same nodes.
@@ -40,6 +41,8 @@ pub struct DoorViews {
 pub const DOOR_DROP_MIN: f64 = 0.12;
 const DOOR_CI_MAX: f64 = -0.05;
 const DOOR_RANGE_M: f64 = 4.0;
+/// Views of a door, and other views at the same nodes, a comparison needs.
+pub const MIN_VIEWS: usize = 5;
 
 fn crosses(p: [f64; 2], q: [f64; 2], a: [f64; 2], b: [f64; 2]) -> bool {
     let d = |u: [f64; 2], v: [f64; 2], w: [f64; 2]| {
@@ -141,7 +144,7 @@ pub fn door_views(
             .map(|(r, _)| r)
             .collect();
         let other_m: Vec<f64> = other.iter().map(|r| r.0).collect();
-        if door_m.len() < 3 || other_m.len() < 3 {
+        if door_m.len() < MIN_VIEWS || other_m.len() < MIN_VIEWS {
             continue;
         }
         let (m1, s1) = mean_sd(&door_m);
@@ -190,4 +193,77 @@ mod tests {
         assert!(!sees(&walls, door, 4.0, 2.0, 0.79, 0.5));
         assert!(sees(&walls, door, 4.0, 3.0, 0.0, h));
     }
+
+    #[test]
+    fn a_scene_moved_down_two_rows_is_measured_at_two() {
+        let (w, h) = (40, 40);
+        let tex =
+            |r: i64, c: usize| ((r * 7 + (c as i64) * 13) % 17) as f32 * 10.0 + (r % 5) as f32;
+        let pano = Grey {
+            w: 100,
+            h,
+            px: (0..100 * h)
+                .map(|i| tex((i / 100) as i64, i % 100))
+                .collect(),
+        };
+        // The image at column 30, its content two rows lower than the panorama's.
+        let img = Grey {
+            w,
+            h,
+            px: (0..w * h)
+                .map(|i| tex((i / w) as i64 - 2, (i % w + 30) % 100))
+                .collect(),
+        };
+        let d = vertical_shift_px(&img, &pano, 30, 6).unwrap();
+        assert!((d - 2.0).abs() < 0.3, "{d}");
+        assert!(vertical_shift_px(&img, &pano, 30, 20).is_none());
+    }
+}
+
+/// How many rows the image's scene sits below the panorama's at column `col` (the image's
+/// left edge; wrapped), by normalized correlation of the central rows over shifts up to
+/// ±`max` rows with a parabolic refinement. `None` when the image is not `max` rows taller
+/// than twice `max` or a side has no contrast.
+pub fn vertical_shift_px(img: &Grey, pano: &Grey, col: usize, max: usize) -> Option<f64> {
+    let (w, h) = (img.w, img.h);
+    if pano.w == 0 || pano.h != h || h < 3 * max + 3 || w > pano.w {
+        return None;
+    }
+    let band = max..h - max;
+    let ncc = |dy: isize| -> Option<f64> {
+        let (mut sa, mut sb, mut saa, mut sbb, mut sab, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        for r in band.clone() {
+            // Image row r shows what the panorama shows at row r − dy.
+            let pr = (r as isize - dy) as usize;
+            for c in 0..w {
+                let a = f64::from(img.px[r * w + c]);
+                let b = f64::from(pano.px[pr * pano.w + (col + c) % pano.w]);
+                sa += a;
+                sb += b;
+                saa += a * a;
+                sbb += b * b;
+                sab += a * b;
+                n += 1.0;
+            }
+        }
+        let va = saa - sa * sa / n;
+        let vb = sbb - sb * sb / n;
+        (va > 1e-9 && vb > 1e-9).then(|| (sab - sa * sb / n) / (va * vb).sqrt())
+    };
+    let m = max as isize;
+    let scores: Vec<f64> = (-m..=m).map(|d| ncc(d).unwrap_or(f64::NAN)).collect();
+    let (i, _) = scores
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| v.is_finite())
+        .max_by(|a, b| a.1.total_cmp(b.1))?;
+    let mut d = i as f64 - max as f64;
+    if i > 0 && i + 1 < scores.len() {
+        let (a, b, c) = (scores[i - 1], scores[i], scores[i + 1]);
+        let den = a - 2.0 * b + c;
+        if den.abs() > 1e-12 && a.is_finite() && c.is_finite() {
+            d += (0.5 * (a - c) / den).clamp(-0.5, 0.5);
+        }
+    }
+    Some(d)
 }

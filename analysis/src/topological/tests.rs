@@ -302,7 +302,7 @@ fn hidden_gyro_scale_bias_and_drift_are_named_from_the_compass_readings() {
 #[test]
 fn a_hidden_door_change_is_named_from_the_views_that_see_it_and_a_clean_trial_names_none() {
     let mut rng = ChaCha8Rng::seed_from_u64(2005);
-    let runs = "map_nodes = [\"1\", \"2\", \"3\", \"4\", \"5\", \"6\", \"7\", \"8\", \"9\", \"10\"]\nruns = [{ route = \"lab_loop\" }, { route = \"spin\", node = \"4\" }, { route = \"spin\", node = \"10\" }]";
+    let runs = "map_nodes = [\"1\", \"2\", \"3\", \"4\", \"5\", \"6\", \"7\", \"8\", \"9\", \"10\"]\nruns = [{ route = \"lab_loop\" }, { route = \"spin\", node = \"4\" }, { route = \"spin\", node = \"10\", rounds = 2 }]";
     let doors = |a: &TopologicalAnalysis| -> Vec<f64> {
         a.header
             .findings
@@ -360,6 +360,38 @@ fn a_hidden_lighting_change_is_named_with_its_size() {
         assert!(
             (est - g).abs() < tol,
             "seed {seed}: hidden {g:.3}, found {est:.3}"
+        );
+    }
+}
+
+/// A camera mounted higher or lower for the runs than for the map (size and sign from a
+/// seeded RNG) is named from how far the scenes sit below their panoramas, with its size.
+#[test]
+fn a_hidden_camera_height_change_is_named_with_its_size() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2007);
+    for seed in 0..3u64 {
+        let mag: f64 = rng.gen_range(0.05..0.15);
+        let dz = if rng.gen_bool(0.5) { mag } else { -mag };
+        let (a, _) = analysed(&lab_round(
+            110 + seed,
+            vec![format!("camera_height_change:dz_m={dz:.4}")],
+        ));
+        let f: Vec<_> = a
+            .header
+            .findings
+            .iter()
+            .map(|f| f.effect.as_str())
+            .collect();
+        assert_eq!(
+            f,
+            vec!["camera_height_change"],
+            "seed {seed}: hidden {dz:.3}: {:?}",
+            a.height
+        );
+        let est = a.header.findings[0].parameters["dz_m"];
+        assert!(
+            (est - dz).abs() < 0.3 * dz.abs(),
+            "seed {seed}: hidden {dz:.3} m, found {est:.3} m"
         );
     }
 }
