@@ -987,7 +987,7 @@ fn height_stats(rows: &[StepRow], f_px: f64) -> Option<HeightStats> {
             )
         })
         .collect();
-    if all.len() < 5 || !(f_px > 0.0) {
+    if all.len() < 5 || f_px.is_nan() || f_px <= 0.0 {
         return None;
     }
     let mut v: Vec<f64> = all.iter().map(|x| x.1).collect();

@@ -177,49 +177,6 @@ pub fn door_views(
     out
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_door_is_seen_in_the_field_of_view_and_not_through_a_wall() {
-        let door = ([6.0, 2.6], [6.0, 3.4]);
-        let walls = vec![([5.0, 0.0], [5.0, 2.9])];
-        let h = 22.5f64.to_radians();
-        assert!(sees(&[], door, 4.0, 3.0, 0.0, h));
-        assert!(!sees(&[], door, 4.0, 3.0, std::f64::consts::PI, h));
-        assert!(!sees(&[], door, 1.0, 3.0, 0.0, h), "beyond 4 m");
-        // A wall between the camera and the door's middle hides it.
-        assert!(!sees(&walls, door, 4.0, 2.0, 0.79, 0.5));
-        assert!(sees(&walls, door, 4.0, 3.0, 0.0, h));
-    }
-
-    #[test]
-    fn a_scene_moved_down_two_rows_is_measured_at_two() {
-        let (w, h) = (40, 40);
-        let tex =
-            |r: i64, c: usize| ((r * 7 + (c as i64) * 13) % 17) as f32 * 10.0 + (r % 5) as f32;
-        let pano = Grey {
-            w: 100,
-            h,
-            px: (0..100 * h)
-                .map(|i| tex((i / 100) as i64, i % 100))
-                .collect(),
-        };
-        // The image at column 30, its content two rows lower than the panorama's.
-        let img = Grey {
-            w,
-            h,
-            px: (0..w * h)
-                .map(|i| tex((i / w) as i64 - 2, (i % w + 30) % 100))
-                .collect(),
-        };
-        let d = vertical_shift_px(&img, &pano, 30, 6).unwrap();
-        assert!((d - 2.0).abs() < 0.3, "{d}");
-        assert!(vertical_shift_px(&img, &pano, 30, 20).is_none());
-    }
-}
-
 /// How many rows the image's scene sits below the panorama's at column `col` (the image's
 /// left edge; wrapped), by normalized correlation of the central rows over shifts up to
 /// ±`max` rows with a parabolic refinement. `None` when the image is not `max` rows taller
@@ -266,4 +223,47 @@ pub fn vertical_shift_px(img: &Grey, pano: &Grey, col: usize, max: usize) -> Opt
         }
     }
     Some(d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_door_is_seen_in_the_field_of_view_and_not_through_a_wall() {
+        let door = ([6.0, 2.6], [6.0, 3.4]);
+        let walls = vec![([5.0, 0.0], [5.0, 2.9])];
+        let h = 22.5f64.to_radians();
+        assert!(sees(&[], door, 4.0, 3.0, 0.0, h));
+        assert!(!sees(&[], door, 4.0, 3.0, std::f64::consts::PI, h));
+        assert!(!sees(&[], door, 1.0, 3.0, 0.0, h), "beyond 4 m");
+        // A wall between the camera and the door's middle hides it.
+        assert!(!sees(&walls, door, 4.0, 2.0, 0.79, 0.5));
+        assert!(sees(&walls, door, 4.0, 3.0, 0.0, h));
+    }
+
+    #[test]
+    fn a_scene_moved_down_two_rows_is_measured_at_two() {
+        let (w, h) = (40, 40);
+        let tex =
+            |r: i64, c: usize| ((r * 7 + (c as i64) * 13) % 17) as f32 * 10.0 + (r % 5) as f32;
+        let pano = Grey {
+            w: 100,
+            h,
+            px: (0..100 * h)
+                .map(|i| tex((i / 100) as i64, i % 100))
+                .collect(),
+        };
+        // The image at column 30, its content two rows lower than the panorama's.
+        let img = Grey {
+            w,
+            h,
+            px: (0..w * h)
+                .map(|i| tex((i / w) as i64 - 2, (i % w + 30) % 100))
+                .collect(),
+        };
+        let d = vertical_shift_px(&img, &pano, 30, 6).unwrap();
+        assert!((d - 2.0).abs() < 0.3, "{d}");
+        assert!(vertical_shift_px(&img, &pano, 30, 20).is_none());
+    }
 }
