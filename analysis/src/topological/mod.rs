@@ -19,6 +19,7 @@ pub mod report;
 pub mod scene;
 #[cfg(all(test, feature = "vision"))]
 mod tests;
+pub mod tune;
 pub mod zoom;
 
 use std::collections::BTreeMap;
@@ -319,6 +320,8 @@ pub struct TopologicalAnalysis {
     /// Nodes whose update steps fail most (node id, steps there, wrong there) with zoom and
     /// Markov: where to look for a changed scene (a door, furniture, light).
     pub failures_by_node: Vec<(String, usize, usize)>,
+    /// The thresholds and zoom this trial's match distributions recommend.
+    pub recommended: tune::Recommended,
     /// The camera height of the runs against the map's (None: too few trusted steps).
     pub height: Option<HeightStats>,
     /// The light of the runs against the map's (None: too few trusted steps).
@@ -1681,6 +1684,53 @@ pub fn analyze(
             serde_json::json!({ "value": v, "ci95": [v, v], "valid_for": vf, "status": crate::domain::HYPOTHESIS, "evidence": "the setting the error counts were obtained with (the seed's value)" }),
         );
     }
+    let recommended = tune::recommend(&steps, &sweeps, &zoom_rows, s.epsilon_m);
+    let rec = |key: &str, v: Option<f64>, evidence: String| {
+        v.map(|v| {
+            (
+                format!("{name}.recommended.{key}"),
+                serde_json::json!({ "value": v, "ci95": [v, v], "valid_for": vf, "status": crate::domain::HYPOTHESIS, "evidence": evidence }),
+            )
+        })
+    };
+    let r = &recommended;
+    constants.extend(
+        [
+            rec(
+                "epsilon_m",
+                r.epsilon_m,
+                format!(
+                    "Youden's J over {} triggers, own node against the best wrong node: {:.0} % of own-node matches above it, {:.0} % of wrong-node ones",
+                    r.triggers,
+                    r.epsilon_m_tpr * 100.0,
+                    r.epsilon_m_fpr * 100.0
+                ),
+            ),
+            rec(
+                "epsilon_phi",
+                r.epsilon_phi,
+                format!(
+                    "the lowest threshold from ε_M up with ≥ 95 % of compass readings within ±10° ({:.0} % of {})",
+                    r.epsilon_phi_within_10deg * 100.0,
+                    r.compass_readings
+                ),
+            ),
+            rec(
+                "zoom_rho",
+                r.zoom_rho,
+                format!(
+                    "the largest zoom whose sweeps recognize over one unbroken interval above ε_M: {}",
+                    r.zoom_unbroken
+                        .iter()
+                        .map(|(rho, ok, n)| format!("ρ {rho}: {ok} of {n}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            ),
+        ]
+        .into_iter()
+        .flatten(),
+    );
     let recordings_used = trials
         .iter()
         .map(|t| RecordingUsed {
@@ -1738,6 +1788,7 @@ pub fn analyze(
         doors: door_views,
         light,
         height,
+        recommended,
     };
     Ok((
         a,

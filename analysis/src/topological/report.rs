@@ -178,6 +178,15 @@ pub fn render(a: &TopologicalAnalysis) -> String {
             l.n, l.dropped, l.gain * 100.0, l.ci95[0] * 100.0, l.ci95[1] * 100.0
         );
     }
+    let r = &a.recommended;
+    let opt = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.2}"));
+    let _ = writeln!(
+        s,
+        "Recommended by this trial: ε_M {} (own node above it {}, wrong nodes {}; {} triggers), ε_φ {} ({} of {} compass readings within ±10°), zoom ρ {} (unbroken sweeps: {})",
+        opt(r.epsilon_m), pct(r.epsilon_m_tpr), pct(r.epsilon_m_fpr), r.triggers,
+        opt(r.epsilon_phi), pct(r.epsilon_phi_within_10deg), r.compass_readings, opt(r.zoom_rho),
+        r.zoom_unbroken.iter().map(|(rho, ok, n)| format!("ρ {rho} {ok}/{n}")).collect::<Vec<_>>().join(", ")
+    );
     if let Some(hs) = &a.height {
         let _ = writeln!(
             s,

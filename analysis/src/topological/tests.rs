@@ -101,6 +101,13 @@ fn a_hidden_compass_offset_is_named_with_its_magnitude_and_a_clean_trial_shows_n
             a.header.findings,
             a.compass
         );
+        // The trial recommends an ε_M that tells own nodes from others better than chance.
+        let r = &a.recommended;
+        assert!(
+            r.epsilon_m.is_some_and(|e| (0.3..0.95).contains(&e))
+                && r.epsilon_m_tpr > r.epsilon_m_fpr + 0.3,
+            "{r:?}"
+        );
         // The compass reads the reference heading to within ±10° (fig. 12's band).
         assert!(
             a.compass.n >= 10 && a.compass.within_10deg > 0.9,
@@ -241,6 +248,8 @@ fn sweeps_put_the_zoom_peaks_where_the_extended_model_says_and_eq3_misses_them()
         // zoom than the far one (node 2, about 3.6 m).
         let w = |n: &str| z.sweeps.iter().find(|s| s.node == n).unwrap().zoom_width_m[0];
         assert!(w("7") < w("2"), "{} vs {}", w("7"), w("2"));
+        // Some zoom of RHOS recognizes every sweep over one unbroken interval.
+        assert!(a.recommended.zoom_rho.is_some(), "{:?}", a.recommended);
         // Every plain curve peaks at the node.
         for s in &z.sweeps {
             assert!(s.plain_peak_m.abs() < 0.15, "{s:?}");
