@@ -182,7 +182,7 @@ mod tests {
         let own: Vec<f64> = (0..20).map(|i| 0.7 + 0.01 * i as f64).collect();
         let other: Vec<f64> = (0..20).map(|i| 0.3 + 0.01 * i as f64).collect();
         let (t, tpr, fpr) = youden(&own, &other).unwrap();
-        assert!(t >= 0.49 && t < 0.7, "{t}");
+        assert!((0.49..0.7).contains(&t), "{t}");
         assert_eq!((tpr, fpr), (1.0, 0.0));
         assert!(youden(&own[..3], &other).is_none());
         let x = |v: &[f64]| -> Vec<(f64, f64)> {
