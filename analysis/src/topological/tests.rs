@@ -404,3 +404,38 @@ fn a_hidden_camera_height_change_is_named_with_its_size() {
         );
     }
 }
+
+/// The seed's tables 4 and 5 in simulation: off the node centres the zoom gives more update
+/// steps (table 4: 22 against 14), the Markov update fewer wrong ones (table 5), and every
+/// published row of those tables is set beside this trial's counts with an exact test.
+#[test]
+fn tables_4_and_5_zoom_widens_recognition_and_markov_removes_errors() {
+    let (a, _) = analysed(&scenario(
+        120,
+        vec!["occluders:people=2".into()],
+        &format!("{LAB}\nruns = [{{ route = \"lab_loop\" }}, {{ route = \"lab_loop\", rounds = 3, off_centre_m = 0.25 }}]"),
+    ));
+    let get = |zoom: bool, markov: bool| {
+        a.stats
+            .iter()
+            .find(|c| c.runs == "lab_loop, off centre" && c.config == Config { zoom, markov })
+            .unwrap_or_else(|| panic!("{:?}", a.stats))
+    };
+    assert!(
+        get(true, true).update_steps > get(false, true).update_steps,
+        "zoom {} vs no zoom {} update steps",
+        get(true, true).update_steps,
+        get(false, true).update_steps
+    );
+    assert!(
+        get(true, true).errors_total < get(true, false).errors_total,
+        "Markov {} vs none {} errors",
+        get(true, true).errors_total,
+        get(true, false).errors_total
+    );
+    for p in a.published.iter().filter(|p| p.table == 4 || p.table == 5) {
+        assert!(p.simulated.is_some(), "{p:?}");
+        assert!(p.p_value.is_some_and(|v| v > 0.0 && v <= 1.0), "{p:?}");
+    }
+    assert!(a.published.iter().any(|p| p.table == 6 && p.simulated.is_none()));
+}
