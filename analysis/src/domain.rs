@@ -1181,8 +1181,10 @@ mod tests {
             criteria: Default::default(),
             tables: BTreeMap::new(),
         };
+        // An odometry effect is the odometry's constant whichever domain found it; the
+        // domain declares its valid_for under that name.
         header.constants.insert(
-            "d.gyro_bias.bias_deg_per_s".into(),
+            "odometry.gyro_bias.bias_deg_per_s".into(),
             serde_json::json!({ "value": 0.01, "ci95": [0.0, 0.02], "valid_for": { "runs": 3 } }),
         );
         header.constants.insert(
@@ -1198,7 +1200,7 @@ mod tests {
             names,
             [
                 "d.mount_yaw.yaw_deg",
-                "d.gyro_bias.bias_deg_per_s",
+                "odometry.gyro_bias.bias_deg_per_s",
                 "camera.focal_error.scale_pct",
                 "d.extra.heading_bias_deg"
             ]

@@ -437,5 +437,8 @@ fn tables_4_and_5_zoom_widens_recognition_and_markov_removes_errors() {
         assert!(p.simulated.is_some(), "{p:?}");
         assert!(p.p_value.is_some_and(|v| v > 0.0 && v <= 1.0), "{p:?}");
     }
-    assert!(a.published.iter().any(|p| p.table == 6 && p.simulated.is_none()));
+    assert!(a
+        .published
+        .iter()
+        .any(|p| p.table == 6 && p.simulated.is_none()));
 }
