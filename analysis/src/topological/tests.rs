@@ -338,6 +338,25 @@ fn a_hidden_door_change_is_named_from_the_views_that_see_it_and_a_clean_trial_na
     }
 }
 
+/// One effect hidden in a lab round: the analysis names it and nothing else; its estimate.
+fn named_alone(seed: u64, effect: &str, key: &str, v: f64) -> f64 {
+    let (a, _) = analysed(&lab_round(seed, vec![format!("{effect}:{key}={v:.4}")]));
+    let f: Vec<_> = a
+        .header
+        .findings
+        .iter()
+        .map(|f| f.effect.as_str())
+        .collect();
+    assert_eq!(
+        f,
+        vec![effect],
+        "seed {seed}: hidden {effect} {v:.3}: light {:?}, height {:?}",
+        a.light,
+        a.height
+    );
+    a.header.findings[0].parameters[key]
+}
+
 /// A light change between mapping and runs (sign and size from a seeded RNG) is named from
 /// the images' grey levels against their nodes' snapshots, though the IMA itself is blind to
 /// it; the clean trials of the compass and door tests name none.
@@ -347,23 +366,7 @@ fn a_hidden_lighting_change_is_named_with_its_size() {
     for seed in 0..3u64 {
         let mag: f64 = rng.gen_range(0.1..0.3);
         let g = if rng.gen_bool(0.5) { mag } else { -mag };
-        let (a, _) = analysed(&lab_round(
-            100 + seed,
-            vec![format!("lighting_gain:gain={g:.4}")],
-        ));
-        let f: Vec<_> = a
-            .header
-            .findings
-            .iter()
-            .map(|f| f.effect.as_str())
-            .collect();
-        assert_eq!(
-            f,
-            vec!["lighting_gain"],
-            "seed {seed}: hidden {g:.3}: {:?}",
-            a.light
-        );
-        let est = a.header.findings[0].parameters["gain"];
+        let est = named_alone(100 + seed, "lighting_gain", "gain", g);
         // Bright scenes clip at 255: the ratio under-reads a brightening a little.
         let tol = if g > 0.0 { 0.25 } else { 0.1 } * g.abs();
         assert!(
@@ -381,23 +384,7 @@ fn a_hidden_camera_height_change_is_named_with_its_size() {
     for seed in 0..3u64 {
         let mag: f64 = rng.gen_range(0.05..0.15);
         let dz = if rng.gen_bool(0.5) { mag } else { -mag };
-        let (a, _) = analysed(&lab_round(
-            110 + seed,
-            vec![format!("camera_height_change:dz_m={dz:.4}")],
-        ));
-        let f: Vec<_> = a
-            .header
-            .findings
-            .iter()
-            .map(|f| f.effect.as_str())
-            .collect();
-        assert_eq!(
-            f,
-            vec!["camera_height_change"],
-            "seed {seed}: hidden {dz:.3}: {:?}",
-            a.height
-        );
-        let est = a.header.findings[0].parameters["dz_m"];
+        let est = named_alone(110 + seed, "camera_height_change", "dz_m", dz);
         assert!(
             (est - dz).abs() < 0.3 * dz.abs(),
             "seed {seed}: hidden {dz:.3} m, found {est:.3} m"
