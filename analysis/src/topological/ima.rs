@@ -444,7 +444,10 @@ impl Panorama {
             }
         }
         starts.resize(n_terms, row0 * stride);
-        let mut alpha = vec![0.0f64; n_terms];
+        // Every slot's weights first, then one pass over the panorama rows: each chunk of
+        // TERMS row segments is read once and applied to every slot while it is in cache
+        // (the same sums in the same order per slot as slot by slot).
+        let mut alphas = vec![0.0f64; slots * n_terms];
         for n in 0..slots {
             let x0 = n * w_slot;
             let pixel = |r: usize, k: usize| f64::from(new.px[r * new.w + x0 + k]);
@@ -467,16 +470,19 @@ impl Panorama {
             if zero_a[n] {
                 continue;
             }
+            let alpha = &mut alphas[n * n_terms..(n + 1) * n_terms];
             for r in 0..h {
                 for k in 0..w_slot {
                     alpha[r * w_slot + k] = pixel(r, k) - mean;
                 }
             }
-            let acc = &mut cross[n * w_ref..(n + 1) * w_ref];
-            for (al, st) in alpha.chunks_exact(TERMS).zip(starts.chunks_exact(TERMS)) {
+        }
+        for (chunk, st) in starts.chunks_exact(TERMS).enumerate() {
+            let rows: [&[f64]; TERMS] = std::array::from_fn(|i| &self.rm[st[i]..st[i] + w_ref]);
+            for n in (0..slots).filter(|n| !zero_a[*n]) {
+                let al = &alphas[n * n_terms + chunk * TERMS..n * n_terms + (chunk + 1) * TERMS];
                 let al: &[f64; TERMS] = al.try_into().expect("chunks_exact(TERMS)");
-                let rows: [&[f64]; TERMS] = std::array::from_fn(|i| &self.rm[st[i]..st[i] + w_ref]);
-                axpy_terms(acc, al, &rows);
+                axpy_terms(&mut cross[n * w_ref..(n + 1) * w_ref], al, &rows);
             }
         }
 
