@@ -28,6 +28,17 @@ pub struct GyroRow {
     pub error_rad: f64,
 }
 
+impl GyroRow {
+    /// The regressor of term `t`: 0 turned angle (rad), 1 time (s), 2 distance (m).
+    fn regressor(&self, t: usize) -> f64 {
+        match t {
+            0 => self.turned_rad,
+            1 => self.time_s,
+            _ => self.distance_m,
+        }
+    }
+}
+
 /// One effect's estimate.
 #[derive(Debug, Clone, Serialize)]
 pub struct GyroParam {
@@ -87,11 +98,7 @@ fn design(
             x[(i, j)] = 1.0;
         }
         for (c, t) in terms.iter().enumerate() {
-            x[(i, runs.len() + c)] = match t {
-                0 => r.turned_rad,
-                1 => r.time_s,
-                _ => r.distance_m,
-            };
+            x[(i, runs.len() + c)] = r.regressor(*t);
         }
         y[i] = r.error_rad;
     }
@@ -220,11 +227,9 @@ pub fn fit(all: &[GyroRow]) -> Option<GyroFit> {
 /// The training rows move a term's regressor far enough within some run to fit it:
 /// 90° of turn, 10 s, 1 m.
 fn spans(rows: &[&GyroRow], term: usize) -> bool {
-    let v = |g: &GyroRow| match term {
-        0 => g.turned_rad.to_degrees() / 90.0,
-        1 => g.time_s / 10.0,
-        _ => g.distance_m,
-    };
+    // One unit: 90° of turn, 10 s, 1 m.
+    let unit = [90f64.to_radians(), 10.0, 1.0][term.min(2)];
+    let v = |g: &GyroRow| g.regressor(term) / unit;
     runs_of(rows).iter().any(|r| {
         let (lo, hi) = rows
             .iter()
@@ -269,13 +274,7 @@ fn heldout(rows: &[&GyroRow], found: &[usize]) -> (f64, f64) {
             found
                 .iter()
                 .zip(&beta)
-                .map(|(t, b)| {
-                    b * match t {
-                        0 => g.turned_rad,
-                        1 => g.time_s,
-                        _ => g.distance_m,
-                    }
-                })
+                .map(|(t, b)| b * g.regressor(*t))
                 .sum()
         };
         let m0 = test.iter().map(|g| g.error_rad).sum::<f64>() / test.len() as f64;

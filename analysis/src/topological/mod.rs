@@ -961,6 +961,20 @@ pub struct LightStats {
     pub heldout_rms_after_pct: f64,
 }
 
+/// The items whose value lies within 4 robust SDs (1.4826 MAD) of the median, the cut at
+/// least `floor`.
+fn within_4_mad<T>(items: &[T], value: impl Fn(&T) -> f64, floor: f64) -> Vec<&T> {
+    let mut v: Vec<f64> = items.iter().map(&value).collect();
+    let med = crate::stats::median(&mut v);
+    let Some(sd) = crate::stats::robust_sd(v.into_iter(), floor / 4.0) else {
+        return items.iter().collect();
+    };
+    items
+        .iter()
+        .filter(|x| (value(x) - med).abs() <= 4.0 * sd)
+        .collect()
+}
+
 /// The largest vertical offset searched (IMA rows; 6 rows = 0.2 m at 3 m with f 87 px).
 pub const VERTICAL_MAX_PX: usize = 6;
 
@@ -993,13 +1007,7 @@ fn height_stats(rows: &[StepRow], f_px: f64) -> Option<HeightStats> {
     if all.len() < 5 || f_px.is_nan() || f_px <= 0.0 {
         return None;
     }
-    let mut v: Vec<f64> = all.iter().map(|x| x.1).collect();
-    v.sort_by(f64::total_cmp);
-    let med = v[v.len() / 2];
-    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
-    dev.sort_by(f64::total_cmp);
-    let cut = (4.0 * 1.4826 * dev[dev.len() / 2]).max(0.01);
-    let kept: Vec<&(f64, f64)> = all.iter().filter(|x| (x.1 - med).abs() <= cut).collect();
+    let kept = within_4_mad(&all, |x| x.1, 0.01);
     if kept.len() < 5 {
         return None;
     }
@@ -1031,13 +1039,7 @@ fn light_stats(rows: &[StepRow]) -> Option<LightStats> {
     if all.len() < 5 {
         return None;
     }
-    let mut v: Vec<f64> = all.iter().map(|x| x.2).collect();
-    v.sort_by(f64::total_cmp);
-    let med = v[v.len() / 2];
-    let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
-    dev.sort_by(f64::total_cmp);
-    let cut = (4.0 * 1.4826 * dev[dev.len() / 2]).max(0.02);
-    let kept: Vec<&(u32, usize, f64)> = all.iter().filter(|x| (x.2 - med).abs() <= cut).collect();
+    let kept = within_4_mad(&all, |x| x.2, 0.02);
     let logs: Vec<f64> = kept.iter().map(|x| x.2).collect();
     if logs.len() < 5 {
         return None;

@@ -76,13 +76,6 @@ pub fn sees(
     !walls.iter().any(|(a, b)| crosses([x, y], q, *a, *b))
 }
 
-fn mean_sd(v: &[f64]) -> (f64, f64) {
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let s = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
-    (m, s)
-}
-
 /// Every door's views against the others at the same nodes (trial `k`).
 pub fn door_views(
     k: usize,
@@ -147,8 +140,9 @@ pub fn door_views(
         if door_m.len() < MIN_VIEWS || other_m.len() < MIN_VIEWS {
             continue;
         }
-        let (m1, s1) = mean_sd(&door_m);
-        let (m2, s2) = mean_sd(&other_m);
+        let a = crate::stats::summary(&door_m);
+        let b = crate::stats::summary(&other_m);
+        let (m1, s1, m2, s2) = (a.mean, a.sd, b.mean, b.sd);
         let (n1, n2) = (door_m.len() as f64, other_m.len() as f64);
         let (v1, v2) = (s1 * s1 / n1, s2 * s2 / n2);
         let se = (v1 + v2).sqrt();

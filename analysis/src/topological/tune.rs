@@ -141,14 +141,11 @@ pub fn recommend(
                 pts.sort_by(|a, b| a.0.total_cmp(&b.0));
                 // A 5-sample running mean (about 10 cm at the sweeps' 2 cm spacing): one
                 // noisy image is not a gap.
-                let sm: Vec<(f64, f64)> = (0..pts.len())
-                    .map(|i| {
-                        let w = &pts[i.saturating_sub(2)..(i + 3).min(pts.len())];
-                        (
-                            pts[i].0,
-                            w.iter().map(|p| p.1).sum::<f64>() / w.len() as f64,
-                        )
-                    })
+                let m: Vec<f64> = pts.iter().map(|p| p.1).collect();
+                let sm: Vec<(f64, f64)> = pts
+                    .iter()
+                    .zip(super::zoom::running_mean(&m, 2))
+                    .map(|(p, v)| (p.0, v))
                     .collect();
                 unbroken(&sm, epsilon_m)
             })

@@ -176,6 +176,24 @@ pub fn effective_depth(
     (den > 0.0).then(|| (num / den, lo, hi))
 }
 
+/// The mean of the finite values within `half` samples either side of each (NaN where none).
+pub fn running_mean(m: &[f64], half: usize) -> Vec<f64> {
+    (0..m.len())
+        .map(|i| {
+            let w = &m[i.saturating_sub(half)..(i + half + 1).min(m.len())];
+            let (sum, k) = w
+                .iter()
+                .filter(|v| v.is_finite())
+                .fold((0.0, 0usize), |a, v| (a.0 + v, a.1 + 1));
+            if k == 0 {
+                f64::NAN
+            } else {
+                sum / k as f64
+            }
+        })
+        .collect()
+}
+
 /// The maximum of a curve sampled at sorted `x` (3-point running mean, parabolic refinement):
 /// (x at the maximum, value, whether it is the first or last sample).
 pub fn peak(x: &[f64], m: &[f64]) -> Option<(f64, f64, bool)> {
@@ -183,18 +201,7 @@ pub fn peak(x: &[f64], m: &[f64]) -> Option<(f64, f64, bool)> {
     if n == 0 {
         return None;
     }
-    let sm: Vec<f64> = (0..n)
-        .map(|i| {
-            let lo = i.saturating_sub(1);
-            let hi = (i + 1).min(n - 1);
-            let v: Vec<f64> = (lo..=hi).map(|k| m[k]).filter(|v| v.is_finite()).collect();
-            if v.is_empty() {
-                f64::NAN
-            } else {
-                v.iter().sum::<f64>() / v.len() as f64
-            }
-        })
-        .collect();
+    let sm = running_mean(&m[..n], 1);
     let (i, v) = sm
         .iter()
         .enumerate()
