@@ -409,11 +409,17 @@ pub fn unit_of(key: &str) -> &'static str {
 pub fn constants_of(domain: &str, header: &AnalysisHeader, inputs: usize) -> Vec<Constant> {
     let mut out: Vec<Constant> = Vec::new();
     for f in &header.findings {
+        let spec = crate::sim::effects::spec(&f.effect);
         for (key, value) in &f.parameters {
+            // What changed in the world (which door, how many people) is the report's, not a
+            // constant.
+            if spec.is_some_and(|s| s.params.iter().any(|p| p.key == key && !p.served)) {
+                continue;
+            }
             // An effect of a shared catalogue (the camera's, the odometry's) is that sensor's,
             // whichever domain saw it: a gyro scale found from the visual compass is the
             // odometry's constant.
-            let owner = match crate::sim::effects::spec(&f.effect) {
+            let owner = match spec {
                 Some(s)
                     if s.domain == crate::sim::effects::CAMERA
                         || s.domain == crate::sim::effects::ODOMETRY =>
@@ -1172,6 +1178,8 @@ mod tests {
                 finding("mount_yaw", "yaw_deg", 0.4),
                 finding("gyro_bias", "bias_deg_per_s", 0.01),
                 finding("focal_error", "scale_pct", -1.0),
+                // Which door changed is the report's, not a constant.
+                finding("door_state_change", "door", 1.0),
             ],
             confounded: vec![],
             constants: BTreeMap::new(),

@@ -55,6 +55,10 @@ pub struct Param {
     pub fit: Fit,
     /// Must be positive when given (a simulator input).
     pub positive: bool,
+    /// A calibration constant robots fetch when found. False for a parameter that names
+    /// what changed in the world (which door, which board, how many people): the finding
+    /// and the report say it, the constants do not serve it.
+    pub served: bool,
 }
 
 const fn sym(key: &'static str, unit: &'static str, limit: f64, scale: f64) -> Param {
@@ -68,6 +72,7 @@ const fn sym(key: &'static str, unit: &'static str, limit: f64, scale: f64) -> P
             hi: limit,
         },
         positive: false,
+        served: true,
     }
 }
 
@@ -363,8 +368,8 @@ pub const CATALOGUE: &[EffectSpec] = &[
         name: "warmup_drift",
         domain: LASER,
         params: &[
-            Param { key: "amplitude_m", unit: "m", fit: Fit::Bounded { initial: 0.005, scale: 0.05, lo: -0.1, hi: 0.1 }, positive: false },
-            Param { key: "time_constant_s", unit: "s", fit: Fit::TrialTime { initial: (1.0, 3.0), lo: (1.0, 20.0), hi: (3.0, 1.0) }, positive: true },
+            Param { key: "amplitude_m", unit: "m", fit: Fit::Bounded { initial: 0.005, scale: 0.05, lo: -0.1, hi: 0.1 }, positive: false, served: true },
+            Param { key: "time_constant_s", unit: "s", fit: Fit::TrialTime { initial: (1.0, 3.0), lo: (1.0, 20.0), hi: (3.0, 1.0) }, positive: true, served: true },
         ],
         summary: "r = r_true + amplitude_m * exp(-t/time_constant_s)",
         apply: |t, p| {
@@ -488,7 +493,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
     EffectSpec {
         name: "heading_bias_difference",
         domain: INITIAL_POSE,
-        params: &[Param { key: "laser_minus_vision_deg", unit: "deg", fit: Fit::Bounded { initial: 0.0, scale: 10.0, lo: -20.0, hi: 20.0 }, positive: false }],
+        params: &[Param { key: "laser_minus_vision_deg", unit: "deg", fit: Fit::Bounded { initial: 0.0, scale: 10.0, lo: -20.0, hi: 20.0 }, positive: false, served: true }],
         summary: "laser heading estimate = true + common + d/2, vision = true + common - d/2",
         apply: |t, p| t.initial_pose.laser_minus_vision_deg = p[0],
         cause: |v| {
@@ -504,7 +509,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
     EffectSpec {
         name: "common_heading_bias",
         domain: INITIAL_POSE,
-        params: &[Param { key: "bias_deg", unit: "deg", fit: Fit::Bounded { initial: 0.0, scale: 5.0, lo: -10.0, hi: 10.0 }, positive: false }],
+        params: &[Param { key: "bias_deg", unit: "deg", fit: Fit::Bounded { initial: 0.0, scale: 5.0, lo: -10.0, hi: 10.0 }, positive: false, served: true }],
         summary: "both heading estimates (and every drive) = true + bias_deg",
         apply: |t, p| t.initial_pose.common_deg = p[0],
         cause: |v| {
@@ -652,6 +657,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
                 unit: "",
                 fit: Fit::Bounded { initial: 1.0, scale: 1.0, lo: 0.0, hi: 1.0 },
                 positive: false,
+                served: true,
             },
             sym("dx_m", "m", 0.3, 0.01),
             sym("dy_m", "m", 0.3, 0.01),
@@ -679,6 +685,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
             unit: "px",
             fit: Fit::Bounded { initial: 0.0, scale: 0.1, lo: 0.0, hi: 5.0 },
             positive: false,
+            served: true,
         }],
         summary: "each inner corner of each image lands off its place by N(0, sigma_px) in each axis (print, flatness, detector)",
         apply: |t, p| t.vision_pose.corner_noise_px = p[0].abs(),
@@ -723,6 +730,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
             unit: "",
             fit: Fit::Bounded { initial: 0.0, scale: 1.0, lo: 0.0, hi: 1.0 },
             positive: false,
+            served: false,
         }],
         summary: "door `door` of the plan (index) is closed in the panoramas and open during the runs",
         apply: |t, p| {
@@ -744,6 +752,7 @@ pub const CATALOGUE: &[EffectSpec] = &[
             unit: "",
             fit: Fit::Bounded { initial: 0.0, scale: 1.0, lo: 0.0, hi: 20.0 },
             positive: false,
+            served: false,
         }],
         summary: "`people` people walk about the laboratory during the runs (not in the panoramas)",
         apply: |t, p| t.topological.people = p[0].round().max(0.0) as usize,
