@@ -14,15 +14,21 @@
 //! - Table 1's MATCH_SLOT starts as "no slot"; with the strict `>` the first slot wins a
 //!   column where all slots score alike (e.g. a black zone, where every slot scores 0.5).
 //!   The black rule at the first slot (paper's n = 1, a division by zero) adds nothing.
-//! - [`Panorama`] keeps the image row-major in f64 (minus its mean, for conditioning) with a
-//!   wrap-around copy of the first `w − 1` columns appended to every row, so the row segment
-//!   `[c, c + w)` is contiguous for every `c`. Region means and variances come from
-//!   per-column means and sums of squared deviations of the band (cached for the full
-//!   height), combined with the parallel-variance formula. The cross terms of one slot
-//!   against all `w` columns are accumulated as `cross[c] += Σ_i α_i · P[row_i][c + k_i]`
-//!   over the slot's mean-removed pixels `α_i`, eight per pass: element-wise over `c`, so
-//!   LLVM vectorizes it, all in f64 (agrees with [`ima_reference`] to ~1e-13). Any band
-//!   `(row0, h)` costs the same as the full height.
+//! - The cross terms of a slot against all `w` panorama columns, `cross[c] = Σ_{r,k} α[r][k] ·
+//!   P[row0 + r][(c + k) mod w]` over the slot's mean-removed pixels `α`, are computed through
+//!   spectra: per row, the slot's taps and the panorama row (extended periodically to an FFT
+//!   length L >= w + W_slot − 1, the smallest 2^a·3^b·5^c, so the circular correlation of
+//!   length L equals the wrap-around one for every column) are transformed, `Σ_r conj(A_r) ·
+//!   P_r` is summed over the rows and one inverse FFT gives all columns. [`Panorama`] keeps
+//!   its rows' half spectra (minus the image mean, for conditioning); a [`Query`] keeps an
+//!   image's slot spectra per FFT length, so an image compared with a whole map is
+//!   transformed once (panoramas of nearly the same width share L). Per comparison this is
+//!   N_s · H · (L/2 + 1) complex multiply-adds and N_s inverse FFTs instead of
+//!   N_s · W_slot · H · W multiply-adds (4.4× fewer at 72x58 against 576 columns), all in
+//!   f64 (agrees with [`ima_reference`] to ~1e-13); the accumulation runs with AVX2 + FMA
+//!   where the CPU has them (detected at run time), portable code otherwise. Region means
+//!   and variances come from per-column means and sums of squared deviations of the band
+//!   (cached per band), combined with the parallel-variance formula.
 //! - [`build_panorama`]: the panorama starts black (0) with every column marked "empty"; the
 //!   first snapshot is written at column 0. Each next snapshot is matched by table 1 with the
 //!   black rule against the panorama so far, where a region that touches an empty column
@@ -264,23 +270,6 @@ impl MatchTables {
     }
 }
 
-/// Terms per pass of [`axpy_terms`].
-const TERMS: usize = 8;
-
-/// `cross[c] += Σ_i alpha[i] · rows[i][c]` for every `c` in `0..cross.len()`: one pass over
-/// the accumulator for eight slot pixels. Element-wise over `c` (no reduction), so LLVM's
-/// loop vectorizer handles it; every `rows[i]` must hold at least `cross.len()` values.
-fn axpy_terms(cross: &mut [f64], alpha: &[f64; TERMS], rows: &[&[f64]; TERMS]) {
-    let n = cross.len();
-    let [p0, p1, p2, p3, p4, p5, p6, p7] = rows.map(|r| &r[..n]);
-    let [a0, a1, a2, a3, a4, a5, a6, a7] = *alpha;
-    for c in 0..n {
-        let s = ((a0 * p0[c] + a1 * p1[c]) + (a2 * p2[c] + a3 * p3[c]))
-            + ((a4 * p4[c] + a5 * p5[c]) + (a6 * p6[c] + a7 * p7[c]));
-        cross[c] += s;
-    }
-}
-
 /// Per-column mean and sum of squared deviations over rows `[row0, row0 + h)` of a
 /// row-major store with row stride `stride`; the first `w` columns.
 fn column_stats(
@@ -315,16 +304,454 @@ fn column_stats(
     (mean, ssd)
 }
 
+/// Slots up to this many columns wider than one column use a panorama's stored spectra;
+/// a wider slot (an image much wider than the seed's 72 columns) transforms the panorama's
+/// rows again at a longer length for that call.
+const FFT_MARGIN: usize = 16;
+
+/// The FFT length for a panorama of width `w` and slots of `w_slot` columns: the smallest
+/// 2^a·3^b·5^c that holds `w + w_slot − 1` samples, so the circular correlation of length L
+/// of a slot with the periodically extended row equals the wrap-around correlation of
+/// width `w` for every column. One length serves every panorama of nearly the same width, so
+/// an image's slot spectra are made once for the whole map.
+fn fft_len(w: usize, w_slot: usize) -> usize {
+    let need = (w + w_slot.max(1) - 1).max(2);
+    let mut best = usize::MAX;
+    let mut p2 = 1usize;
+    while p2 < 2 * need {
+        let mut p3 = p2;
+        while p3 < 2 * need {
+            let mut p5 = p3;
+            while p5 < 2 * need {
+                if p5 >= need && p5 < best {
+                    best = p5;
+                }
+                p5 *= 5;
+            }
+            p3 *= 3;
+        }
+        p2 *= 2;
+    }
+    best
+}
+
+thread_local! {
+    /// realfft plans by length (a planner per thread: plans are cached, so each length is
+    /// planned once per thread).
+    static FFT_PLANNER: std::cell::RefCell<realfft::RealFftPlanner<f64>> =
+        std::cell::RefCell::new(realfft::RealFftPlanner::new());
+}
+
+fn forward_plan(l: usize) -> std::sync::Arc<dyn realfft::RealToComplex<f64>> {
+    FFT_PLANNER.with(|p| p.borrow_mut().plan_fft_forward(l))
+}
+
+fn inverse_plan(l: usize) -> std::sync::Arc<dyn realfft::ComplexToReal<f64>> {
+    FFT_PLANNER.with(|p| p.borrow_mut().plan_fft_inverse(l))
+}
+
+/// Half spectra (`l / 2 + 1` frequencies, real and imaginary parts apart) of the rows of a
+/// row-major store of width `w`, each row extended periodically to length `l`.
+struct RowSpectra {
+    l: usize,
+    re: Vec<f64>,
+    im: Vec<f64>,
+}
+
+impl RowSpectra {
+    fn new(rows: &[f64], w: usize, h: usize, l: usize) -> RowSpectra {
+        let nf = l / 2 + 1;
+        let mut re = vec![0.0f64; h * nf];
+        let mut im = vec![0.0f64; h * nf];
+        let plan = forward_plan(l);
+        let mut input = plan.make_input_vec();
+        let mut output = plan.make_output_vec();
+        let mut scratch = plan.make_scratch_vec();
+        for r in 0..h {
+            let row = &rows[r * w..(r + 1) * w];
+            for (j, x) in input.iter_mut().enumerate() {
+                *x = row[j % w];
+            }
+            plan.process_with_scratch(&mut input, &mut output, &mut scratch)
+                .expect("realfft: buffers made by the plan");
+            for (f, z) in output.iter().enumerate() {
+                re[r * nf + f] = z.re;
+                im[r * nf + f] = z.im;
+            }
+        }
+        RowSpectra { l, re, im }
+    }
+}
+
+/// One image's slots for table 1: each slot's sum of squared deviations (in the reference's
+/// summation order, so the zero-variance test agrees exactly), and the half spectra, at one
+/// FFT length, of its mean-removed rows placed at sample 0.
+struct SlotSpectra {
+    w_slot: usize,
+    h: usize,
+    nf: usize,
+    ssd_a: Vec<f64>,
+    zero_a: Vec<bool>,
+    /// `[slot][row][frequency]`.
+    re: Vec<f64>,
+    im: Vec<f64>,
+}
+
+impl SlotSpectra {
+    /// `slots >= 1` and `new.w / slots >= 1` (checked by the caller).
+    fn new(new: &Grey, slots: usize, l: usize) -> SlotSpectra {
+        let (h, w_slot) = (new.h, new.w / slots);
+        let n_px = w_slot * h;
+        let npx = n_px as f64;
+        let nf = l / 2 + 1;
+        // e^{-2πi f k / L} for the slot's w_slot taps, from one table of L angles.
+        let base: Vec<(f64, f64)> = (0..l)
+            .map(|j| (std::f64::consts::TAU * j as f64 / l as f64).sin_cos())
+            .map(|(s, c)| (c, s))
+            .collect();
+        let mut tw_cos = vec![0.0f64; w_slot * nf];
+        let mut tw_sin = vec![0.0f64; w_slot * nf];
+        for k in 0..w_slot {
+            for f in 0..nf {
+                let (c, s) = base[(f * k) % l];
+                tw_cos[k * nf + f] = c;
+                tw_sin[k * nf + f] = -s;
+            }
+        }
+        let mut ssd_a = vec![0.0f64; slots];
+        let mut zero_a = vec![false; slots];
+        let mut re = vec![0.0f64; slots * h * nf];
+        let mut im = vec![0.0f64; slots * h * nf];
+        let mut alpha = vec![0.0f64; w_slot];
+        for n in 0..slots {
+            let x0 = n * w_slot;
+            let pixel = |r: usize, k: usize| f64::from(new.px[r * new.w + x0 + k]);
+            let mut sum = 0.0;
+            for k in 0..w_slot {
+                for r in 0..h {
+                    sum += pixel(r, k);
+                }
+            }
+            let mean = sum / npx;
+            let mut ss = 0.0;
+            for k in 0..w_slot {
+                for r in 0..h {
+                    let d = pixel(r, k) - mean;
+                    ss += d * d;
+                }
+            }
+            ssd_a[n] = ss;
+            zero_a[n] = is_zero_variance(ss, n_px);
+            if zero_a[n] {
+                continue;
+            }
+            let avx2 = use_avx2();
+            for r in 0..h {
+                let o = (n * h + r) * nf;
+                for (k, a) in alpha.iter_mut().enumerate() {
+                    *a = pixel(r, k) - mean;
+                }
+                let (ar, ai) = (&mut re[o..o + nf], &mut im[o..o + nf]);
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
+                    unsafe { taps_spectrum_avx2(ar, ai, &alpha, &tw_cos, &tw_sin) };
+                } else {
+                    taps_spectrum::<false>(ar, ai, &alpha, &tw_cos, &tw_sin);
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                {
+                    let _ = avx2;
+                    taps_spectrum::<false>(ar, ai, &alpha, &tw_cos, &tw_sin);
+                }
+            }
+        }
+        SlotSpectra {
+            w_slot,
+            h,
+            nf,
+            ssd_a,
+            zero_a,
+            re,
+            im,
+        }
+    }
+}
+
+/// `(ar, ai) += Σ_k alpha[k] · (tw_cos[k], tw_sin[k])`: the half spectrum of taps `alpha` at
+/// samples `0..alpha.len()` (`tw_*[k]`: row k of `alpha.len() × ar.len()` twiddles), four
+/// taps per pass over the frequencies.
+#[inline(always)]
+fn taps_spectrum<const FUSED: bool>(
+    ar: &mut [f64],
+    ai: &mut [f64],
+    alpha: &[f64],
+    tw_cos: &[f64],
+    tw_sin: &[f64],
+) {
+    let nf = ar.len();
+    let ai = &mut ai[..nf];
+    let madd = |x: f64, y: f64, acc: f64| {
+        if FUSED {
+            x.mul_add(y, acc)
+        } else {
+            x * y + acc
+        }
+    };
+    let tw = |k: usize| (&tw_cos[k * nf..(k + 1) * nf], &tw_sin[k * nf..(k + 1) * nf]);
+    let mut k = 0;
+    while k + 4 <= alpha.len() {
+        let t: [(&[f64], &[f64]); 4] = std::array::from_fn(|j| tw(k + j));
+        let al: [f64; 4] = std::array::from_fn(|j| alpha[k + j]);
+        for f in 0..nf {
+            let (mut sr, mut si) = (ar[f], ai[f]);
+            for j in 0..4 {
+                sr = madd(al[j], t[j].0[f], sr);
+                si = madd(al[j], t[j].1[f], si);
+            }
+            ar[f] = sr;
+            ai[f] = si;
+        }
+        k += 4;
+    }
+    for (k, &a) in alpha.iter().enumerate().skip(k) {
+        let (tc, ts) = tw(k);
+        for f in 0..nf {
+            ar[f] = madd(a, tc[f], ar[f]);
+            ai[f] = madd(a, ts[f], ai[f]);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn taps_spectrum_avx2(
+    ar: &mut [f64],
+    ai: &mut [f64],
+    alpha: &[f64],
+    tw_cos: &[f64],
+    tw_sin: &[f64],
+) {
+    taps_spectrum::<true>(ar, ai, alpha, tw_cos, tw_sin);
+}
+
+/// An image prepared for table 1 against many panoramas: its slot spectra are made once per
+/// (slot count, FFT length) and shared by every panorama that uses that length.
+pub struct Query {
+    img: Grey,
+    spectra: std::sync::Mutex<Vec<(usize, usize, std::sync::Arc<SlotSpectra>)>>,
+}
+
+impl std::fmt::Debug for Query {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Query").field("img", &self.img).finish()
+    }
+}
+
+impl Clone for Query {
+    fn clone(&self) -> Self {
+        Query::new(self.img.clone())
+    }
+}
+
+impl Query {
+    /// Panics when `img.px.len() != img.w * img.h`.
+    pub fn new(img: Grey) -> Query {
+        check_grey(&img, "Query::new");
+        Query {
+            img,
+            spectra: std::sync::Mutex::new(Vec::new()),
+        }
+    }
+
+    pub fn image(&self) -> &Grey {
+        &self.img
+    }
+
+    fn spectra(&self, slots: usize, l: usize) -> std::sync::Arc<SlotSpectra> {
+        let find = |v: &Vec<(usize, usize, std::sync::Arc<SlotSpectra>)>| {
+            v.iter()
+                .find(|(s, ll, _)| *s == slots && *ll == l)
+                .map(|(_, _, a)| a.clone())
+        };
+        if let Some(a) = find(&self.spectra.lock().unwrap_or_else(|e| e.into_inner())) {
+            return a;
+        }
+        // Made outside the lock (two threads may both make it; the first one kept wins).
+        let made = std::sync::Arc::new(SlotSpectra::new(&self.img, slots, l));
+        let mut v = self.spectra.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(a) = find(&v) {
+            return a;
+        }
+        v.push((slots, l, made.clone()));
+        made
+    }
+}
+
+/// `x += Σ_j conj(a_j) · p_j` over the frequencies, for R rows at once (the spectrum of the
+/// slot's correlation with the rows). Element-wise over frequencies, so LLVM vectorizes it.
+#[inline(always)]
+fn cmac_rows<const R: usize, const FUSED: bool>(
+    xr: &mut [f64],
+    xi: &mut [f64],
+    a: [(&[f64], &[f64]); R],
+    p: [(&[f64], &[f64]); R],
+) {
+    let n = xr.len();
+    let xi = &mut xi[..n];
+    let a = a.map(|(r, i)| (&r[..n], &i[..n]));
+    let p = p.map(|(r, i)| (&r[..n], &i[..n]));
+    let madd = |x: f64, y: f64, acc: f64| {
+        if FUSED {
+            x.mul_add(y, acc)
+        } else {
+            x * y + acc
+        }
+    };
+    for f in 0..n {
+        let (mut sr, mut si) = (xr[f], xi[f]);
+        for j in 0..R {
+            let (ar, ai) = (a[j].0[f], a[j].1[f]);
+            let (pr, pi) = (p[j].0[f], p[j].1[f]);
+            sr = madd(ar, pr, sr);
+            sr = madd(ai, pi, sr);
+            si = madd(ar, pi, si);
+            si = madd(-ai, pr, si);
+        }
+        xr[f] = sr;
+        xi[f] = si;
+    }
+}
+
+/// Rows per pass of [`cmac_rows`].
+const CMAC_ROWS: usize = 4;
+
+/// The spectrum of slot `n`'s correlation with panorama rows `[row0, row0 + q.h)`.
+#[inline(always)]
+fn slot_spectrum<const FUSED: bool>(
+    xr: &mut [f64],
+    xi: &mut [f64],
+    q: &SlotSpectra,
+    n: usize,
+    p: &RowSpectra,
+    row0: usize,
+) {
+    let nf = q.nf;
+    let a_row = |r: usize| {
+        let o = (n * q.h + r) * nf;
+        (&q.re[o..o + nf], &q.im[o..o + nf])
+    };
+    let p_row = |r: usize| {
+        let o = (row0 + r) * nf;
+        (&p.re[o..o + nf], &p.im[o..o + nf])
+    };
+    let full = q.h / CMAC_ROWS * CMAC_ROWS;
+    for r in (0..full).step_by(CMAC_ROWS) {
+        cmac_rows::<CMAC_ROWS, FUSED>(
+            xr,
+            xi,
+            std::array::from_fn(|j| a_row(r + j)),
+            std::array::from_fn(|j| p_row(r + j)),
+        );
+    }
+    for r in full..q.h {
+        cmac_rows::<1, FUSED>(xr, xi, [a_row(r)], [p_row(r)]);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn slot_spectrum_avx2(
+    xr: &mut [f64],
+    xi: &mut [f64],
+    q: &SlotSpectra,
+    n: usize,
+    p: &RowSpectra,
+    row0: usize,
+) {
+    slot_spectrum::<true>(xr, xi, q, n, p, row0);
+}
+
+/// Whether this CPU runs the AVX2 + FMA kernel (checked once).
+fn use_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *AVX2.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Cross terms `cross[n][c] = Σ_{r,k} α_n[r][k] · P[row0 + r][(c + k) mod w]` for every slot
+/// and panorama column, through the spectra: per slot, Σ_r conj(A_nr) · P_r, then one inverse
+/// FFT (divided by L). Zero-variance slots are left at 0. `portable`: the kernel without
+/// AVX2/FMA even where the CPU has them (the test of the two kernels).
+fn cross_terms(q: &SlotSpectra, p: &RowSpectra, row0: usize, w: usize, portable: bool) -> Vec<f64> {
+    let (nf, l) = (q.nf, p.l);
+    let slots = q.zero_a.len();
+    let mut cross = vec![0.0f64; slots * w];
+    let plan = inverse_plan(l);
+    let mut spectrum = plan.make_input_vec();
+    let mut out = plan.make_output_vec();
+    let mut scratch = plan.make_scratch_vec();
+    let mut xr = vec![0.0f64; nf];
+    let mut xi = vec![0.0f64; nf];
+    let avx2 = !portable && use_avx2();
+    for n in (0..slots).filter(|&n| !q.zero_a[n]) {
+        xr.fill(0.0);
+        xi.fill(0.0);
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
+            unsafe { slot_spectrum_avx2(&mut xr, &mut xi, q, n, p, row0) };
+        } else {
+            slot_spectrum::<false>(&mut xr, &mut xi, q, n, p, row0);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = avx2;
+            slot_spectrum::<false>(&mut xr, &mut xi, q, n, p, row0);
+        }
+        for (z, (&re, &im)) in spectrum.iter_mut().zip(xr.iter().zip(&xi)) {
+            *z = realfft::num_complex::Complex::new(re, im);
+        }
+        // The spectrum of a real signal: real at 0 and (even L) at L/2.
+        spectrum[0].im = 0.0;
+        if l % 2 == 0 {
+            spectrum[nf - 1].im = 0.0;
+        }
+        plan.process_with_scratch(&mut spectrum, &mut out, &mut scratch)
+            .expect("realfft: buffers made by the plan");
+        let scale = 1.0 / l as f64;
+        for (c, o) in cross[n * w..(n + 1) * w].iter_mut().zip(&out) {
+            *c = o * scale;
+        }
+    }
+    cross
+}
+
+/// Band column statistics: (row0, h) → per-column means and sums of squared deviations.
+type BandStats = std::sync::Arc<(Vec<f64>, Vec<f64>)>;
+
 /// A panorama prepared for fast matching against many images.
 pub struct Panorama {
     img: Grey,
-    /// Row-major, `(img.px − offset)` in f64, `stride = 2w − 1` columns per row: column
-    /// `w + k` repeats column `k` (wrap-around), so a row segment `[c, c + w)` is contiguous.
-    rm: Vec<f64>,
-    stride: usize,
+    /// Row-major, `img.px − offset` in f64 (`w` per row; the offset, the image mean, is for
+    /// conditioning and cancels in every NCC).
+    rows: Vec<f64>,
+    /// The rows' half spectra at `fft_len(w, FFT_MARGIN + 1)`.
+    spectra: RowSpectra,
     /// Full-height per-column means (of the offset values) and sums of squared deviations.
     col_mean: Vec<f64>,
     col_ssd: Vec<f64>,
+    /// Other bands' statistics, made on first use (the zoom-out's central rows).
+    bands: std::sync::Mutex<Vec<(usize, usize, BandStats)>>,
 }
 
 impl Panorama {
@@ -337,21 +764,24 @@ impl Panorama {
         } else {
             img.px.iter().map(|&p| f64::from(p)).sum::<f64>() / img.px.len() as f64
         };
-        let stride = (2 * w).saturating_sub(1);
-        let mut rm = vec![0.0f64; stride * h];
-        for r in 0..h {
-            let src = &img.px[r * w..(r + 1) * w];
-            for (col, dst) in rm[r * stride..(r + 1) * stride].iter_mut().enumerate() {
-                *dst = f64::from(src[col % w]) - offset;
+        let rows: Vec<f64> = img.px.iter().map(|&p| f64::from(p) - offset).collect();
+        let (col_mean, col_ssd) = column_stats(&rows, w, w, 0, h);
+        let spectra = if w == 0 {
+            RowSpectra {
+                l: 0,
+                re: Vec::new(),
+                im: Vec::new(),
             }
-        }
-        let (col_mean, col_ssd) = column_stats(&rm, stride, w, 0, h);
+        } else {
+            RowSpectra::new(&rows, w, h, fft_len(w, FFT_MARGIN + 1))
+        };
         Panorama {
             img,
-            rm,
-            stride,
+            rows,
+            spectra,
             col_mean,
             col_ssd,
+            bands: std::sync::Mutex::new(Vec::new()),
         }
     }
 
@@ -375,8 +805,14 @@ impl Panorama {
     /// false)`. Requires row0 + new.h <= height.
     ///
     /// Also requires `new.w / slots <= width` (both preconditions panic with a message).
+    /// Against many panoramas, [`Panorama::ima_query`] makes the image's spectra once.
     pub fn ima(&self, new: &Grey, row0: usize, slots: usize) -> ImaOutput {
-        match self.tables(new, row0, slots, None) {
+        self.ima_query(&Query::new(new.clone()), row0, slots)
+    }
+
+    /// [`Panorama::ima`] of a prepared image.
+    pub fn ima_query(&self, q: &Query, row0: usize, slots: usize) -> ImaOutput {
+        match self.tables(q, row0, slots, None, false) {
             Some(t) => {
                 let sums = t.sums(false);
                 t.best(&sums, |_| true)
@@ -385,17 +821,30 @@ impl Panorama {
         }
     }
 
+    /// Column statistics of rows `[row0, row0 + h)`.
+    fn band(&self, row0: usize, h: usize) -> BandStats {
+        let mut v = self.bands.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, _, b)) = v.iter().find(|(r, hh, _)| *r == row0 && *hh == h) {
+            return b.clone();
+        }
+        let b = std::sync::Arc::new(column_stats(&self.rows, self.img.w, self.img.w, row0, h));
+        v.push((row0, h, b.clone()));
+        b
+    }
+
     /// Table 1's first part against rows `[row0, row0 + new.h)`; `None` when degenerate.
     /// `empty`: per panorama column, "still black" (panorama building); a region touching
-    /// such a column counts as zero-variance (VAL = 0.5 for every slot).
+    /// such a column counts as zero-variance (VAL = 0.5 for every slot). `portable`: see
+    /// [`cross_terms`].
     fn tables(
         &self,
-        new: &Grey,
+        q: &Query,
         row0: usize,
         slots: usize,
         empty: Option<&[bool]>,
+        portable: bool,
     ) -> Option<MatchTables> {
-        check_grey(new, "Panorama::ima: new image");
+        let new = &q.img;
         let (w_ref, hh, h) = (self.img.w, self.img.h, new.h);
         assert!(
             row0 + h <= hh,
@@ -414,77 +863,29 @@ impl Panorama {
             "Panorama::ima: slot width {w_slot} exceeds the panorama width {w_ref}"
         );
         let n_px = w_slot * h;
-        let npx = n_px as f64;
-        let stride = self.stride;
 
-        // Band column statistics (cached for the full height).
+        // Band column statistics (cached).
         let band;
         let (col_mean, col_ssd): (&[f64], &[f64]) = if row0 == 0 && h == hh {
             (&self.col_mean, &self.col_ssd)
         } else {
-            band = column_stats(&self.rm, stride, w_ref, row0, h);
+            band = self.band(row0, h);
             (&band.0, &band.1)
         };
 
         // Cross terms, all slots × all columns: cross[n][c] = Σ_{r,k} (a − ā)[r][k] ·
-        // (P − offset)[row0 + r][c + k] = Σ (a − ā)(b − b̄), since Σ (a − ā) = 0. The slot's
-        // mean and sum of squared deviations use the reference's summation order, so the
-        // zero-variance test agrees exactly.
-        let mut cross = vec![0.0f64; slots * w_ref];
-        let mut ssd_a = vec![0.0f64; slots];
-        let mut zero_a = vec![false; slots];
-        // Terms in (row, column-in-slot) order, padded to a multiple of TERMS with zero
-        // weights (0 · finite = 0 exactly); `starts[t]`: where term t's panorama row segment
-        // begins (the same for every slot).
-        let n_terms = n_px.div_ceil(TERMS) * TERMS;
-        let mut starts = Vec::with_capacity(n_terms);
-        for r in 0..h {
-            for k in 0..w_slot {
-                starts.push((row0 + r) * stride + k);
-            }
-        }
-        starts.resize(n_terms, row0 * stride);
-        // Every slot's weights first, then one pass over the panorama rows: each chunk of
-        // TERMS row segments is read once and applied to every slot while it is in cache
-        // (the same sums in the same order per slot as slot by slot).
-        let mut alphas = vec![0.0f64; slots * n_terms];
-        for n in 0..slots {
-            let x0 = n * w_slot;
-            let pixel = |r: usize, k: usize| f64::from(new.px[r * new.w + x0 + k]);
-            let mut sum = 0.0;
-            for k in 0..w_slot {
-                for r in 0..h {
-                    sum += pixel(r, k);
-                }
-            }
-            let mean = sum / npx;
-            let mut ss = 0.0;
-            for k in 0..w_slot {
-                for r in 0..h {
-                    let d = pixel(r, k) - mean;
-                    ss += d * d;
-                }
-            }
-            ssd_a[n] = ss;
-            zero_a[n] = is_zero_variance(ss, n_px);
-            if zero_a[n] {
-                continue;
-            }
-            let alpha = &mut alphas[n * n_terms..(n + 1) * n_terms];
-            for r in 0..h {
-                for k in 0..w_slot {
-                    alpha[r * w_slot + k] = pixel(r, k) - mean;
-                }
-            }
-        }
-        for (chunk, st) in starts.chunks_exact(TERMS).enumerate() {
-            let rows: [&[f64]; TERMS] = std::array::from_fn(|i| &self.rm[st[i]..st[i] + w_ref]);
-            for n in (0..slots).filter(|n| !zero_a[*n]) {
-                let al = &alphas[n * n_terms + chunk * TERMS..n * n_terms + (chunk + 1) * TERMS];
-                let al: &[f64; TERMS] = al.try_into().expect("chunks_exact(TERMS)");
-                axpy_terms(&mut cross[n * w_ref..(n + 1) * w_ref], al, &rows);
-            }
-        }
+        // (P − offset)[row0 + r][c + k] = Σ (a − ā)(b − b̄), since Σ (a − ā) = 0.
+        let longer;
+        let spectra = if w_ref + w_slot - 1 <= self.spectra.l {
+            &self.spectra
+        } else {
+            longer = RowSpectra::new(&self.rows, w_ref, hh, fft_len(w_ref, w_slot));
+            &longer
+        };
+        let a = q.spectra(slots, spectra.l);
+        debug_assert_eq!((a.w_slot, a.h), (w_slot, h));
+        let cross = cross_terms(&a, spectra, row0, w_ref, portable);
+        let (ssd_a, zero_a) = (&a.ssd_a, &a.zero_a);
 
         let mut match_slot = vec![NO_SLOT; w_ref];
         let mut match_val = vec![0.0f64; w_ref];
@@ -539,21 +940,21 @@ impl Panorama {
     /// comparison's own result (the zoom-out's column put back for the unzoomed image).
     pub fn ima_zoomed(&self, z: &Zoomed, slots: usize) -> ZoomParts {
         let hh = self.img.h;
-        let new = &z.plain;
+        let new = z.plain.image();
         assert!(
             new.h <= hh,
             "Panorama::ima_zoom: the image ({} rows) is taller than the panorama ({hh} rows)",
             new.h
         );
         let row0 = (hh - new.h) / 2;
-        let plain = self.ima(new, row0, slots);
+        let plain = self.ima_query(&z.plain, row0, slots);
         let mut best = ZoomOutput {
             best_match: plain.best_match,
             col: plain.col,
             zoom: Zoom::None,
         };
         let zoom_in = z.zoom_in.as_ref().map(|zin| {
-            let r = self.ima(zin, row0, slots);
+            let r = self.ima_query(zin, row0, slots);
             if r.best_match > best.best_match {
                 best = ZoomOutput {
                     best_match: r.best_match,
@@ -566,11 +967,12 @@ impl Panorama {
         let zoom_out = z
             .zoom_out
             .as_ref()
-            .filter(|zout| zout.h <= hh && zout.w <= new.w)
+            .filter(|zout| zout.image().h <= hh && zout.image().w <= new.w)
             .map(|zout| {
-                let r = self.ima(zout, (hh - zout.h) / 2, slots);
+                let zw = zout.image().w;
+                let r = self.ima_query(zout, (hh - zout.image().h) / 2, slots);
                 let w_ref = self.img.w;
-                let shifted = r.col as f64 + zout.w as f64 / 2.0 - new.w as f64 / 2.0;
+                let shifted = r.col as f64 + zw as f64 / 2.0 - new.w as f64 / 2.0;
                 let col = (shifted.rem_euclid(w_ref as f64).round() as usize) % w_ref.max(1);
                 if r.best_match > best.best_match {
                     best = ZoomOutput {
@@ -594,12 +996,12 @@ impl Panorama {
 }
 
 /// A new image with its zoomed-in and zoomed-out versions (table 2), made once and compared
-/// with every panorama.
+/// with every panorama (each prepared as a [`Query`], so its spectra are made once too).
 #[derive(Debug, Clone)]
 pub struct Zoomed {
-    pub plain: Grey,
-    pub zoom_in: Option<Grey>,
-    pub zoom_out: Option<Grey>,
+    pub plain: Query,
+    pub zoom_in: Option<Query>,
+    pub zoom_out: Option<Query>,
 }
 
 impl Zoomed {
@@ -607,9 +1009,9 @@ impl Zoomed {
     pub fn new(new: &Grey, rho_in: f64) -> Zoomed {
         let on = rho_in.is_finite() && rho_in > 1.0;
         Zoomed {
-            plain: new.clone(),
-            zoom_in: on.then(|| zoom(new, rho_in)),
-            zoom_out: on.then(|| zoom(new, rho_out(rho_in))),
+            plain: Query::new(new.clone()),
+            zoom_in: on.then(|| Query::new(zoom(new, rho_in))),
+            zoom_out: on.then(|| Query::new(zoom(new, rho_out(rho_in)))),
         }
     }
 }
@@ -764,7 +1166,7 @@ pub fn build_panorama(
     for snap in &snapshots[1..] {
         let prepared = Panorama::new(pano);
         let empty: Vec<bool> = filled.iter().map(|&f| !f).collect();
-        let col = match prepared.tables(snap, 0, slots, Some(&empty)) {
+        let col = match prepared.tables(&Query::new(snap.clone()), 0, slots, Some(&empty), false) {
             Some(t) => {
                 let sums = t.sums(true);
                 let on_filled = t.best(&sums, |c| filled[c]);
@@ -1058,6 +1460,69 @@ mod tests {
     }
 
     #[test]
+    fn fft_length_is_the_smallest_smooth_length_that_holds_the_wrap() {
+        let smooth = |mut n: usize| {
+            for p in [2, 3, 5] {
+                while n.is_multiple_of(p) {
+                    n /= p;
+                }
+            }
+            n == 1
+        };
+        for (w, w_slot) in [(576, 9), (575, 17), (31, 10), (1, 1), (700, 60), (97, 1)] {
+            let l = fft_len(w, w_slot);
+            let need = w + w_slot - 1;
+            assert!(l >= need && smooth(l), "w {w}, slot {w_slot}: {l}");
+            assert!(
+                (need.max(2)..l).all(|m| !smooth(m)),
+                "w {w}, slot {w_slot}: {l} is not the smallest"
+            );
+        }
+    }
+
+    #[test]
+    fn one_query_against_panoramas_of_other_widths_and_wide_slots() {
+        let mut rng = ChaCha8Rng::seed_from_u64(16);
+        let new = smooth_image(&mut rng, 72, 30);
+        let q = Query::new(new.clone());
+        // 570 and 576 share an FFT length; 700 has its own; 9-column slots fit the stored
+        // spectra, 36-column slots (2 slots) need a longer transform.
+        for pw in [570, 576, 700] {
+            let pano = smooth_image(&mut rng, pw, 30);
+            let prepared = Panorama::new(pano.clone());
+            for slots in [8, 2] {
+                let fast = prepared.ima_query(&q, 0, slots);
+                let reference = ima_reference(&new, &pano, slots, false);
+                assert_same(fast, reference, &format!("{pw} columns, {slots} slots"));
+            }
+        }
+        let lengths: Vec<(usize, usize)> = q
+            .spectra
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(s, l, _)| (*s, *l))
+            .collect();
+        assert_eq!(lengths.len(), 4, "{lengths:?}"); // (8, 600), (2, ≥605), (8, 720), (2, ≥735)
+    }
+
+    #[test]
+    fn portable_and_vector_kernels_agree() {
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let pano = smooth_image(&mut rng, 576, 58);
+        let prepared = Panorama::new(pano.clone());
+        let mut new = cut(&pano, 200, 72, 0, 58);
+        add_noise(&mut rng, &mut new, 3.0);
+        let q = Query::new(new);
+        let a = prepared.tables(&q, 0, 8, None, true).unwrap();
+        let b = prepared.tables(&q, 0, 8, None, false).unwrap();
+        assert_eq!(a.match_slot, b.match_slot);
+        for (x, y) in a.match_val.iter().zip(&b.match_val) {
+            assert!((x - y).abs() < 1e-12, "{x} vs {y}");
+        }
+    }
+
+    #[test]
     fn degenerate_inputs_give_no_match() {
         let mut rng = ChaCha8Rng::seed_from_u64(15);
         let pano = smooth_image(&mut rng, 100, 10);
@@ -1095,7 +1560,7 @@ mod tests {
         assert!(without.best_match < 0.6 * with_rule.best_match);
         // The fast tables with the black rule agree with the reference.
         let t = Panorama::new(pano.clone())
-            .tables(&new, 0, 8, None)
+            .tables(&Query::new(new.clone()), 0, 8, None, false)
             .unwrap();
         let fast = t.best(&t.sums(true), |_| true);
         assert_same(fast, with_rule, "black rule");
