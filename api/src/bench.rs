@@ -31,6 +31,9 @@ pub enum BenchWhat {
     Analyze {
         #[arg(long)]
         json: bool,
+        /// Only this part (default: all of them).
+        #[arg(long, value_enum)]
+        only: Option<AnalyzePart>,
     },
     /// Detection limits and false-claim rate of the engine on each domain's standard design
     /// (`datasets/scenarios/demo_KIND.toml` without its effects), through the simulator.
@@ -50,10 +53,19 @@ pub enum BenchWhat {
     },
 }
 
+/// The parts of `bench analyze`.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum AnalyzePart {
+    Laser,
+    Camera,
+    Chessboard,
+    Topological,
+}
+
 pub fn run(what: BenchWhat) -> Result<ExitCode> {
     match what {
         BenchWhat::Record { seconds, json } => bench_record(seconds, json),
-        BenchWhat::Analyze { json } => bench_analyze(json),
+        BenchWhat::Analyze { json, only } => bench_analyze(json, only),
         BenchWhat::Power {
             domain,
             seeds,
@@ -133,11 +145,38 @@ fn bench_power(only: Option<&str>, seeds: u64, null_seeds: u64, write: bool) -> 
 
 /// Laser analysis throughput on the full DTU protocol (27 poses x 10 scans + 19 headings x
 /// 50 scans), with and without MCAP decoding, on one core and on all cores.
-fn bench_analyze(json: bool) -> Result<ExitCode> {
-    use fieldcal_analysis::laser::{self, extract, LaserOptions};
-    use fieldcal_analysis::sim::{simulate, Scenario};
+fn bench_analyze(json: bool, only: Option<AnalyzePart>) -> Result<ExitCode> {
     let dir = std::env::temp_dir().join(format!("fieldcal-bench-analyze-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
+    let want = |part: AnalyzePart| only.is_none_or(|o| o == part);
+    let rows = if want(AnalyzePart::Laser) {
+        bench_laser(&dir)?
+    } else {
+        Vec::new()
+    };
+    let camera = if want(AnalyzePart::Camera) {
+        bench_camera(&dir)?
+    } else {
+        Vec::new()
+    };
+    let boards = if want(AnalyzePart::Chessboard) {
+        bench_chessboard(&dir)?
+    } else {
+        Vec::new()
+    };
+    let topo = if want(AnalyzePart::Topological) {
+        bench_topological()?
+    } else {
+        Vec::new()
+    };
+    std::fs::remove_dir_all(&dir).ok();
+    print_analyze(json, &rows, &camera, &boards, &topo)
+}
+
+/// Laser analysis rows of `bench analyze` (a simulated DTU protocol written into `dir`).
+fn bench_laser(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
+    use fieldcal_analysis::laser::{self, extract, LaserOptions};
+    use fieldcal_analysis::sim::{simulate, Scenario};
     let path = dir.join("laser.mcap");
     let mut sc = Scenario::new(TrialKind::new(laser::KIND)?, 1);
     sc.effects = vec![
@@ -181,10 +220,16 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             "full_analysis_s": full_s, "full_analysis_scans_per_s": scans as f64 / full_s,
         }));
     }
-    let camera = bench_camera(&dir)?;
-    let boards = bench_chessboard(&dir)?;
-    let topo = bench_topological()?;
-    std::fs::remove_dir_all(&dir).ok();
+    Ok(rows)
+}
+
+fn print_analyze(
+    json: bool,
+    rows: &[serde_json::Value],
+    camera: &[serde_json::Value],
+    boards: &[serde_json::Value],
+    topo: &[serde_json::Value],
+) -> Result<ExitCode> {
     if json {
         println!(
             "{}",
@@ -193,13 +238,13 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
             )?
         );
     } else {
-        for r in &camera {
+        for r in camera {
             println!(
                 "camera marker, {} thread(s), {} images 1280x720 JPEG: decode + detect + pose, seed pipeline {:.1} images/s, improved {:.1} images/s, both {:.1} images/s",
                 r["threads"], r["images"], r["seed_images_per_s"].as_f64().unwrap_or(0.0), r["improved_images_per_s"].as_f64().unwrap_or(0.0), r["both_images_per_s"].as_f64().unwrap_or(0.0)
             );
         }
-        for r in &boards {
+        for r in boards {
             if let Some(range) = r["range"].as_array() {
                 for x in range {
                     println!(
@@ -216,13 +261,13 @@ fn bench_analyze(json: bool) -> Result<ExitCode> {
                 r["threads"], r["images"], r["images_per_s"].as_f64().unwrap_or(0.0)
             );
         }
-        for r in &topo {
+        for r in topo {
             println!(
                 "topological localization, {} thread(s), {} nodes (panoramas {} px wide, images 72x58): IMA with zoom against every panorama + Markov update {:.1} updates/s ({:.2} ms each; goals on one core: 200/s at 15 nodes, 5/s at 1000)",
                 r["threads"], r["nodes"], r["panorama_px"], r["updates_per_s"].as_f64().unwrap_or(0.0), r["ms_per_update"].as_f64().unwrap_or(0.0)
             );
         }
-        for r in &rows {
+        for r in rows {
             println!(
                 "laser analysis, {} thread(s): {} scans; decode {:.0} scans/s; beam table (ray casting, no decoding) {:.0} scans/s; full analysis incl. decoding, discovery, compensations, RANSAC {:.1} s = {:.0} scans/s",
                 r["threads"], r["scans"], r["decode_scans_per_s"].as_f64().unwrap_or(0.0), r["beam_table_scans_per_s"].as_f64().unwrap_or(0.0), r["full_analysis_s"].as_f64().unwrap_or(0.0), r["full_analysis_scans_per_s"].as_f64().unwrap_or(0.0)
@@ -354,10 +399,9 @@ fn bench_chessboard(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
 /// against every panorama and the Markov update of table 3.
 fn bench_topological() -> Result<Vec<serde_json::Value>> {
     use fieldcal_analysis::sim::floorplan::{bellotto_lab, render, Intrinsics, SceneState, View};
-    use fieldcal_analysis::topological::ima::{Grey, Panorama, Zoomed};
+    use fieldcal_analysis::topological::ima::{self, Grey, Panorama, Zoomed};
     use fieldcal_analysis::topological::markov::{self, Displacement, Localizer, Observation};
     use fieldcal_analysis::topological::{build, Settings};
-    use rayon::prelude::*;
     let s = Settings::default();
     let plan = bellotto_lab(3);
     let cam = Intrinsics {
@@ -431,11 +475,11 @@ fn bench_topological() -> Result<Vec<serde_json::Value>> {
             pool.install(|| {
                 for u in 0..updates {
                     let z = Zoomed::new(&images[u % images.len()], s.zoom_rho);
-                    let obs: Vec<Observation> = panos
-                        .par_iter()
+                    let obs: Vec<Observation> = ima::ima_zoomed_all(&panos, &z, s.slots)
+                        .into_iter()
                         .enumerate()
-                        .map(|(node, p)| {
-                            let b = p.ima_zoomed(&z, s.slots).best;
+                        .map(|(node, parts)| {
+                            let b = parts.best;
                             Observation {
                                 node,
                                 match_value: b.best_match,

@@ -26,9 +26,15 @@
 //!   N_s · H · (L/2 + 1) complex multiply-adds and N_s inverse FFTs instead of
 //!   N_s · W_slot · H · W multiply-adds (4.4× fewer at 72x58 against 576 columns), all in
 //!   f64 (agrees with [`ima_reference`] to ~1e-13); the accumulation runs with AVX2 + FMA
-//!   where the CPU has them (detected at run time), portable code otherwise. Region means
-//!   and variances come from per-column means and sums of squared deviations of the band
-//!   (cached per band), combined with the parallel-variance formula.
+//!   where the CPU has them (detected at run time), portable code otherwise. Both sides'
+//!   spectra are stored blocked by frequency (8 at a time, real parts then imaginary), so
+//!   the product reads each block's rows in order with four independent sums per frequency,
+//!   and [`ima_zoomed_all`] multiplies one block of an image's spectra (59 KB at 72x58) with
+//!   up to [`MAP_BATCH`] panoramas while it is in cache. Spectra buffers of dropped queries
+//!   are reused (fresh pages cost more than the arithmetic on some machines). Region sums of
+//!   squared deviations (and their inverse square roots) come from per-column means and sums
+//!   of squared deviations of the band by the parallel-variance formula, cached per
+//!   (band, slot width): they do not depend on the image.
 //! - [`build_panorama`]: the panorama starts black (0) with every column marked "empty"; the
 //!   first snapshot is written at column 0. Each next snapshot is matched by table 1 with the
 //!   black rule against the panorama so far, where a region that touches an empty column
@@ -240,10 +246,17 @@ impl MatchTables {
                 // i = (c + n · W_slot) mod W_ref, stepped (W_slot <= W_ref).
                 let mut i = c;
                 for n in 0..self.slots {
-                    if self.match_slot[i] == n {
-                        sum += self.match_val[i];
-                    } else if black_rule && self.match_val[i] == 0.5 && n > 0 {
-                        sum += sum / n as f64;
+                    if black_rule {
+                        if self.match_slot[i] == n {
+                            sum += self.match_val[i];
+                        } else if self.match_val[i] == 0.5 && n > 0 {
+                            sum += sum / n as f64;
+                        }
+                    } else {
+                        // Adding 0 leaves the sum as it is: a select, not a branch the
+                        // CPU mispredicts at every other column.
+                        let own = self.match_slot[i] == n;
+                        sum += if own { self.match_val[i] } else { 0.0 };
                     }
                     i = wrap(i + self.w_slot, w_ref);
                 }
@@ -350,19 +363,32 @@ fn inverse_plan(l: usize) -> std::sync::Arc<dyn realfft::ComplexToReal<f64>> {
     FFT_PLANNER.with(|p| p.borrow_mut().plan_fft_inverse(l))
 }
 
-/// Half spectra (`l / 2 + 1` frequencies, real and imaginary parts apart) of the rows of a
-/// row-major store of width `w`, each row extended periodically to length `l`.
+/// Frequencies per block of the spectra's blocked layout: a block holds BLOCK real parts
+/// then BLOCK imaginary parts, so one row's block is two AVX2 registers of each.
+const BLOCK: usize = 8;
+
+/// Values per block (real and imaginary parts).
+const BLOCK_VALUES: usize = 2 * BLOCK;
+
+/// Blocks of `nf` frequencies (the last one padded with zeros).
+fn blocks(nf: usize) -> usize {
+    nf.div_ceil(BLOCK)
+}
+
+/// Half spectra (`l / 2 + 1` frequencies) of the rows of a row-major store of width `w`,
+/// each row extended periodically to length `l`, blocked by frequency:
+/// `blk[(block · h + row) · BLOCK_VALUES ..]`, so the rows a comparison sums over lie
+/// together for each block of frequencies.
 struct RowSpectra {
     l: usize,
-    re: Vec<f64>,
-    im: Vec<f64>,
+    h: usize,
+    blk: Vec<f64>,
 }
 
 impl RowSpectra {
     fn new(rows: &[f64], w: usize, h: usize, l: usize) -> RowSpectra {
         let nf = l / 2 + 1;
-        let mut re = vec![0.0f64; h * nf];
-        let mut im = vec![0.0f64; h * nf];
+        let mut blk = vec![0.0f64; blocks(nf) * h * BLOCK_VALUES];
         let plan = forward_plan(l);
         let mut input = plan.make_input_vec();
         let mut output = plan.make_output_vec();
@@ -375,26 +401,63 @@ impl RowSpectra {
             plan.process_with_scratch(&mut input, &mut output, &mut scratch)
                 .expect("realfft: buffers made by the plan");
             for (f, z) in output.iter().enumerate() {
-                re[r * nf + f] = z.re;
-                im[r * nf + f] = z.im;
+                let o = ((f / BLOCK) * h + r) * BLOCK_VALUES + f % BLOCK;
+                blk[o] = z.re;
+                blk[o + BLOCK] = z.im;
             }
         }
-        RowSpectra { l, re, im }
+        RowSpectra { l, h, blk }
     }
 }
 
 /// One image's slots for table 1: each slot's sum of squared deviations (in the reference's
 /// summation order, so the zero-variance test agrees exactly), and the half spectra, at one
-/// FFT length, of its mean-removed rows placed at sample 0.
+/// FFT length, of its mean-removed rows placed at sample 0, blocked by frequency:
+/// `blk[((block · slots + slot) · h + row) · BLOCK_VALUES ..]`, the order
+/// [`spectra_product`] reads them in.
 struct SlotSpectra {
     w_slot: usize,
     h: usize,
     nf: usize,
     ssd_a: Vec<f64>,
     zero_a: Vec<bool>,
-    /// `[slot][row][frequency]`.
-    re: Vec<f64>,
-    im: Vec<f64>,
+    blk: Vec<f64>,
+}
+
+/// Spectra buffers of dropped [`SlotSpectra`], kept for the next ones: an image's spectra
+/// take megabytes, and on some machines touching fresh pages costs more than computing them
+/// (measured: 2.3 MB fresh per image, 1.0 ms of page faults against 0.5 ms of arithmetic).
+static SPARE_SPECTRA: std::sync::Mutex<Vec<Vec<f64>>> = std::sync::Mutex::new(Vec::new());
+
+/// At most this many spare buffers are kept (a localization step holds three images).
+const SPARE_SPECTRA_MAX: usize = 8;
+
+/// A zeroed buffer of `len` values, a spare one when there is one.
+fn spectra_buffer(len: usize) -> Vec<f64> {
+    let spare = SPARE_SPECTRA
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .pop();
+    match spare {
+        Some(mut b) => {
+            b.clear();
+            b.resize(len, 0.0);
+            b
+        }
+        None => vec![0.0f64; len],
+    }
+}
+
+impl Drop for SlotSpectra {
+    fn drop(&mut self) {
+        let b = std::mem::take(&mut self.blk);
+        if b.capacity() > 0 {
+            let mut spare = SPARE_SPECTRA.lock().unwrap_or_else(|e| e.into_inner());
+            if spare.len() < SPARE_SPECTRA_MAX {
+                spare.push(b);
+            }
+        }
+    }
 }
 
 impl SlotSpectra {
@@ -404,25 +467,27 @@ impl SlotSpectra {
         let n_px = w_slot * h;
         let npx = n_px as f64;
         let nf = l / 2 + 1;
-        // e^{-2πi f k / L} for the slot's w_slot taps, from one table of L angles.
+        let nb = blocks(nf);
+        // e^{-2πi f k / L} for the slot's w_slot taps, blocked as the spectra:
+        // tw[(block · w_slot + k) · BLOCK_VALUES ..], from one table of L angles.
         let base: Vec<(f64, f64)> = (0..l)
             .map(|j| (std::f64::consts::TAU * j as f64 / l as f64).sin_cos())
-            .map(|(s, c)| (c, s))
             .collect();
-        let mut tw_cos = vec![0.0f64; w_slot * nf];
-        let mut tw_sin = vec![0.0f64; w_slot * nf];
-        for k in 0..w_slot {
-            for f in 0..nf {
-                let (c, s) = base[(f * k) % l];
-                tw_cos[k * nf + f] = c;
-                tw_sin[k * nf + f] = -s;
+        let mut tw = vec![0.0f64; nb * w_slot * BLOCK_VALUES];
+        for b in 0..nb {
+            for k in 0..w_slot {
+                let o = (b * w_slot + k) * BLOCK_VALUES;
+                for i in (0..BLOCK).filter(|i| b * BLOCK + i < nf) {
+                    let (s, c) = base[((b * BLOCK + i) * k) % l];
+                    tw[o + i] = c;
+                    tw[o + BLOCK + i] = -s;
+                }
             }
         }
         let mut ssd_a = vec![0.0f64; slots];
         let mut zero_a = vec![false; slots];
-        let mut re = vec![0.0f64; slots * h * nf];
-        let mut im = vec![0.0f64; slots * h * nf];
-        let mut alpha = vec![0.0f64; w_slot];
+        // The mean-removed taps of every slot row: alpha[(n · h + r) · w_slot + k].
+        let mut alpha = vec![0.0f64; slots * h * w_slot];
         for n in 0..slots {
             let x0 = n * w_slot;
             let pixel = |r: usize, k: usize| f64::from(new.px[r * new.w + x0 + k]);
@@ -442,27 +507,33 @@ impl SlotSpectra {
             }
             ssd_a[n] = ss;
             zero_a[n] = is_zero_variance(ss, n_px);
-            if zero_a[n] {
-                continue;
-            }
-            let avx2 = use_avx2();
             for r in 0..h {
-                let o = (n * h + r) * nf;
-                for (k, a) in alpha.iter_mut().enumerate() {
-                    *a = pixel(r, k) - mean;
+                for k in 0..w_slot {
+                    alpha[(n * h + r) * w_slot + k] = pixel(r, k) - mean;
                 }
-                let (ar, ai) = (&mut re[o..o + nf], &mut im[o..o + nf]);
+            }
+        }
+        // Block by block (its twiddles stay in cache), every live slot row in the order the
+        // blocks are stored; zero-variance slots keep zero spectra.
+        let mut blk = spectra_buffer(nb * slots * h * BLOCK_VALUES);
+        let per_block = slots * h * BLOCK_VALUES;
+        let avx2 = use_avx2();
+        for (b, out) in blk.chunks_exact_mut(per_block).enumerate() {
+            let t = &tw[b * w_slot * BLOCK_VALUES..(b + 1) * w_slot * BLOCK_VALUES];
+            for n in (0..slots).filter(|&n| !zero_a[n]) {
+                let out = &mut out[n * h * BLOCK_VALUES..(n + 1) * h * BLOCK_VALUES];
+                let taps = &alpha[n * h * w_slot..(n + 1) * h * w_slot];
                 #[cfg(target_arch = "x86_64")]
                 if avx2 {
                     // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
-                    unsafe { taps_spectrum_avx2(ar, ai, &alpha, &tw_cos, &tw_sin) };
+                    unsafe { taps_spectra_avx2(out, taps, t) };
                 } else {
-                    taps_spectrum::<false>(ar, ai, &alpha, &tw_cos, &tw_sin);
+                    taps_spectra::<false>(out, taps, t);
                 }
                 #[cfg(not(target_arch = "x86_64"))]
                 {
                     let _ = avx2;
-                    taps_spectrum::<false>(ar, ai, &alpha, &tw_cos, &tw_sin);
+                    taps_spectra::<false>(out, taps, t);
                 }
             }
         }
@@ -472,67 +543,53 @@ impl SlotSpectra {
             nf,
             ssd_a,
             zero_a,
-            re,
-            im,
+            blk,
         }
     }
 }
 
-/// `(ar, ai) += Σ_k alpha[k] · (tw_cos[k], tw_sin[k])`: the half spectrum of taps `alpha` at
-/// samples `0..alpha.len()` (`tw_*[k]`: row k of `alpha.len() × ar.len()` twiddles), four
-/// taps per pass over the frequencies.
+/// `x · y + acc`, fused where the kernel is compiled for FMA.
 #[inline(always)]
-fn taps_spectrum<const FUSED: bool>(
-    ar: &mut [f64],
-    ai: &mut [f64],
-    alpha: &[f64],
-    tw_cos: &[f64],
-    tw_sin: &[f64],
-) {
-    let nf = ar.len();
-    let ai = &mut ai[..nf];
-    let madd = |x: f64, y: f64, acc: f64| {
-        if FUSED {
-            x.mul_add(y, acc)
-        } else {
-            x * y + acc
-        }
-    };
-    let tw = |k: usize| (&tw_cos[k * nf..(k + 1) * nf], &tw_sin[k * nf..(k + 1) * nf]);
-    let mut k = 0;
-    while k + 4 <= alpha.len() {
-        let t: [(&[f64], &[f64]); 4] = std::array::from_fn(|j| tw(k + j));
-        let al: [f64; 4] = std::array::from_fn(|j| alpha[k + j]);
-        for f in 0..nf {
-            let (mut sr, mut si) = (ar[f], ai[f]);
-            for j in 0..4 {
-                sr = madd(al[j], t[j].0[f], sr);
-                si = madd(al[j], t[j].1[f], si);
-            }
-            ar[f] = sr;
-            ai[f] = si;
-        }
-        k += 4;
+fn madd<const FUSED: bool>(x: f64, y: f64, acc: f64) -> f64 {
+    if FUSED {
+        x.mul_add(y, acc)
+    } else {
+        x * y + acc
     }
-    for (k, &a) in alpha.iter().enumerate().skip(k) {
-        let (tc, ts) = tw(k);
-        for f in 0..nf {
-            ar[f] = madd(a, tc[f], ar[f]);
-            ai[f] = madd(a, ts[f], ai[f]);
+}
+
+/// One block of the half spectra of several rows of taps (`alpha`: `out.len() /
+/// BLOCK_VALUES` rows of `tw.len() / BLOCK_VALUES` taps at samples 0, 1, …) from that block's
+/// twiddles `tw` (`[tap][BLOCK_VALUES]`), one row's block after the other into `out`. Even
+/// and odd taps sum apart (two dependency chains).
+#[inline(always)]
+fn taps_spectra<const FUSED: bool>(out: &mut [f64], alpha: &[f64], tw: &[f64]) {
+    let (t, _) = tw.as_chunks::<BLOCK_VALUES>();
+    let n_taps = t.len();
+    let (out, _) = out.as_chunks_mut::<BLOCK_VALUES>();
+    for (o, a) in out.iter_mut().zip(alpha.chunks_exact(n_taps)) {
+        let mut even = [0.0f64; BLOCK_VALUES];
+        let mut odd = [0.0f64; BLOCK_VALUES];
+        for (pair, taps) in a.chunks(2).zip(t.chunks(2)) {
+            for i in 0..BLOCK_VALUES {
+                even[i] = madd::<FUSED>(pair[0], taps[0][i], even[i]);
+            }
+            if let (Some(&x), Some(tap)) = (pair.get(1), taps.get(1)) {
+                for i in 0..BLOCK_VALUES {
+                    odd[i] = madd::<FUSED>(x, tap[i], odd[i]);
+                }
+            }
+        }
+        for (x, (e, d)) in o.iter_mut().zip(even.iter().zip(&odd)) {
+            *x = e + d;
         }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn taps_spectrum_avx2(
-    ar: &mut [f64],
-    ai: &mut [f64],
-    alpha: &[f64],
-    tw_cos: &[f64],
-    tw_sin: &[f64],
-) {
-    taps_spectrum::<true>(ar, ai, alpha, tw_cos, tw_sin);
+fn taps_spectra_avx2(out: &mut [f64], alpha: &[f64], tw: &[f64]) {
+    taps_spectra::<true>(out, alpha, tw);
 }
 
 /// An image prepared for table 1 against many panoramas: its slot spectra are made once per
@@ -588,88 +645,63 @@ impl Query {
     }
 }
 
-/// `x += Σ_j conj(a_j) · p_j` over the frequencies, for R rows at once (the spectrum of the
-/// slot's correlation with the rows). Element-wise over frequencies, so LLVM vectorizes it.
-#[inline(always)]
-fn cmac_rows<const R: usize, const FUSED: bool>(
-    xr: &mut [f64],
-    xi: &mut [f64],
-    a: [(&[f64], &[f64]); R],
-    p: [(&[f64], &[f64]); R],
-) {
-    let n = xr.len();
-    let xi = &mut xi[..n];
-    let a = a.map(|(r, i)| (&r[..n], &i[..n]));
-    let p = p.map(|(r, i)| (&r[..n], &i[..n]));
-    let madd = |x: f64, y: f64, acc: f64| {
-        if FUSED {
-            x.mul_add(y, acc)
-        } else {
-            x * y + acc
-        }
-    };
-    for f in 0..n {
-        let (mut sr, mut si) = (xr[f], xi[f]);
-        for j in 0..R {
-            let (ar, ai) = (a[j].0[f], a[j].1[f]);
-            let (pr, pi) = (p[j].0[f], p[j].1[f]);
-            sr = madd(ar, pr, sr);
-            sr = madd(ai, pi, sr);
-            si = madd(ar, pi, si);
-            si = madd(-ai, pr, si);
-        }
-        xr[f] = sr;
-        xi[f] = si;
-    }
-}
+/// Panoramas whose spectra products are made together, block by block of frequencies: an
+/// image's slot spectra of one block (N_s · H · BLOCK complex values, 59 KB at 72x58) stay
+/// in cache while that block of up to this many panoramas is multiplied with them, so the
+/// image's spectra are read from memory once per batch instead of once per panorama.
+pub const MAP_BATCH: usize = 8;
 
-/// Rows per pass of [`cmac_rows`].
-const CMAC_ROWS: usize = 4;
-
-/// The spectrum of slot `n`'s correlation with panorama rows `[row0, row0 + q.h)`.
+/// For each panorama `(p, row0)` of a batch, `spec[slot][f] = Σ_r conj(A_slot,r(f)) ·
+/// P_row0+r(f)` for every live slot: block by block of frequencies, each panorama's rows of
+/// the block against each slot's rows of that block (read in order), with four sums per
+/// frequency (re·re, im·im, re·im, im·re) so every register's chain is one multiply-add per
+/// row.
 #[inline(always)]
-fn slot_spectrum<const FUSED: bool>(
-    xr: &mut [f64],
-    xi: &mut [f64],
+fn spectra_product<const FUSED: bool>(
+    specs: &mut [Vec<realfft::num_complex::Complex<f64>>],
     q: &SlotSpectra,
-    n: usize,
-    p: &RowSpectra,
-    row0: usize,
+    ps: &[(&RowSpectra, usize)],
 ) {
-    let nf = q.nf;
-    let a_row = |r: usize| {
-        let o = (n * q.h + r) * nf;
-        (&q.re[o..o + nf], &q.im[o..o + nf])
-    };
-    let p_row = |r: usize| {
-        let o = (row0 + r) * nf;
-        (&p.re[o..o + nf], &p.im[o..o + nf])
-    };
-    let full = q.h / CMAC_ROWS * CMAC_ROWS;
-    for r in (0..full).step_by(CMAC_ROWS) {
-        cmac_rows::<CMAC_ROWS, FUSED>(
-            xr,
-            xi,
-            std::array::from_fn(|j| a_row(r + j)),
-            std::array::from_fn(|j| p_row(r + j)),
-        );
-    }
-    for r in full..q.h {
-        cmac_rows::<1, FUSED>(xr, xi, [a_row(r)], [p_row(r)]);
+    let (h, nf) = (q.h, q.nf);
+    let slots = q.zero_a.len();
+    let rows = h * BLOCK_VALUES;
+    for b in 0..blocks(nf) {
+        for (&(p, row0), spec) in ps.iter().zip(specs.iter_mut()) {
+            let o = (b * p.h + row0) * BLOCK_VALUES;
+            let (pb, _) = p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
+            for n in (0..slots).filter(|&n| !q.zero_a[n]) {
+                let o = (b * slots + n) * rows;
+                let (ab, _) = q.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
+                let mut rr = [0.0f64; BLOCK];
+                let mut ii = [0.0f64; BLOCK];
+                let mut ri = [0.0f64; BLOCK];
+                let mut ir = [0.0f64; BLOCK];
+                for (a, p) in ab.iter().zip(pb) {
+                    for i in 0..BLOCK {
+                        rr[i] = madd::<FUSED>(a[i], p[i], rr[i]);
+                        ii[i] = madd::<FUSED>(a[BLOCK + i], p[BLOCK + i], ii[i]);
+                        ri[i] = madd::<FUSED>(a[i], p[BLOCK + i], ri[i]);
+                        ir[i] = madd::<FUSED>(a[BLOCK + i], p[i], ir[i]);
+                    }
+                }
+                let f0 = b * BLOCK;
+                let out = &mut spec[n * nf + f0..n * nf + (f0 + BLOCK).min(nf)];
+                for (i, z) in out.iter_mut().enumerate() {
+                    *z = realfft::num_complex::Complex::new(rr[i] + ii[i], ri[i] - ir[i]);
+                }
+            }
+        }
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn slot_spectrum_avx2(
-    xr: &mut [f64],
-    xi: &mut [f64],
+fn spectra_product_avx2(
+    specs: &mut [Vec<realfft::num_complex::Complex<f64>>],
     q: &SlotSpectra,
-    n: usize,
-    p: &RowSpectra,
-    row0: usize,
+    ps: &[(&RowSpectra, usize)],
 ) {
-    slot_spectrum::<true>(xr, xi, q, n, p, row0);
+    spectra_product::<true>(specs, q, ps);
 }
 
 /// Whether this CPU runs the AVX2 + FMA kernel (checked once).
@@ -689,55 +721,101 @@ fn use_avx2() -> bool {
 }
 
 /// Cross terms `cross[n][c] = Σ_{r,k} α_n[r][k] · P[row0 + r][(c + k) mod w]` for every slot
-/// and panorama column, through the spectra: per slot, Σ_r conj(A_nr) · P_r, then one inverse
-/// FFT (divided by L). Zero-variance slots are left at 0. `portable`: the kernel without
-/// AVX2/FMA even where the CPU has them (the test of the two kernels).
-fn cross_terms(q: &SlotSpectra, p: &RowSpectra, row0: usize, w: usize, portable: bool) -> Vec<f64> {
-    let (nf, l) = (q.nf, p.l);
+/// and panorama column, for each panorama `(p, row0, w)` of a batch (all of one FFT length),
+/// through the spectra: per slot, Σ_r conj(A_nr) · P_r, then one inverse FFT (divided by L).
+/// Zero-variance slots are left at 0. `portable`: the kernel without AVX2/FMA even where the
+/// CPU has them (the test of the two kernels).
+fn cross_terms(
+    q: &SlotSpectra,
+    ps: &[(&RowSpectra, usize, usize)],
+    portable: bool,
+) -> Vec<Vec<f64>> {
+    let Some(&(first, ..)) = ps.first() else {
+        return Vec::new();
+    };
+    let (nf, l) = (q.nf, first.l);
+    debug_assert!(ps.iter().all(|(p, ..)| p.l == l));
     let slots = q.zero_a.len();
-    let mut cross = vec![0.0f64; slots * w];
+    let zero = realfft::num_complex::Complex::new(0.0f64, 0.0);
+    let mut specs = vec![vec![zero; slots * nf]; ps.len()];
+    let rows: Vec<(&RowSpectra, usize)> = ps.iter().map(|&(p, row0, _)| (p, row0)).collect();
+    let avx2 = !portable && use_avx2();
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
+        unsafe { spectra_product_avx2(&mut specs, q, &rows) };
+    } else {
+        spectra_product::<false>(&mut specs, q, &rows);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = avx2;
+        spectra_product::<false>(&mut specs, q, &rows);
+    }
     let plan = inverse_plan(l);
-    let mut spectrum = plan.make_input_vec();
     let mut out = plan.make_output_vec();
     let mut scratch = plan.make_scratch_vec();
-    let mut xr = vec![0.0f64; nf];
-    let mut xi = vec![0.0f64; nf];
-    let avx2 = !portable && use_avx2();
-    for n in (0..slots).filter(|&n| !q.zero_a[n]) {
-        xr.fill(0.0);
-        xi.fill(0.0);
-        #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
-            unsafe { slot_spectrum_avx2(&mut xr, &mut xi, q, n, p, row0) };
-        } else {
-            slot_spectrum::<false>(&mut xr, &mut xi, q, n, p, row0);
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = avx2;
-            slot_spectrum::<false>(&mut xr, &mut xi, q, n, p, row0);
-        }
-        for (z, (&re, &im)) in spectrum.iter_mut().zip(xr.iter().zip(&xi)) {
-            *z = realfft::num_complex::Complex::new(re, im);
-        }
-        // The spectrum of a real signal: real at 0 and (even L) at L/2.
-        spectrum[0].im = 0.0;
-        if l % 2 == 0 {
-            spectrum[nf - 1].im = 0.0;
-        }
-        plan.process_with_scratch(&mut spectrum, &mut out, &mut scratch)
-            .expect("realfft: buffers made by the plan");
-        let scale = 1.0 / l as f64;
-        for (c, o) in cross[n * w..(n + 1) * w].iter_mut().zip(&out) {
-            *c = o * scale;
-        }
-    }
-    cross
+    let scale = 1.0 / l as f64;
+    specs
+        .iter_mut()
+        .zip(ps)
+        .map(|(spec, &(_, _, w))| {
+            let mut cross = vec![0.0f64; slots * w];
+            for n in (0..slots).filter(|&n| !q.zero_a[n]) {
+                let spectrum = &mut spec[n * nf..(n + 1) * nf];
+                // The spectrum of a real signal: real at 0 and (even L) at L/2.
+                spectrum[0].im = 0.0;
+                if l % 2 == 0 {
+                    spectrum[nf - 1].im = 0.0;
+                }
+                plan.process_with_scratch(spectrum, &mut out, &mut scratch)
+                    .expect("realfft: buffers made by the plan");
+                for (c, o) in cross[n * w..(n + 1) * w].iter_mut().zip(&out) {
+                    *c = o * scale;
+                }
+            }
+            cross
+        })
+        .collect()
 }
 
-/// Band column statistics: (row0, h) → per-column means and sums of squared deviations.
-type BandStats = std::sync::Arc<(Vec<f64>, Vec<f64>)>;
+/// Per panorama column `c`, the region of `W_slot` columns from `c` (wrapping) over one band
+/// of rows: its sum of squared deviations and `1 / sqrt` of it. They do not depend on the
+/// image, so a panorama keeps them per (band, slot width).
+struct Regions {
+    ssd: Vec<f64>,
+    inv_sd: Vec<f64>,
+}
+
+/// Region statistics with their key: first row, rows, slot width.
+type RegionsKeyed = (usize, usize, usize, std::sync::Arc<Regions>);
+
+impl Regions {
+    /// From the band's per-column means and sums of squared deviations (`h` rows), by the
+    /// parallel-variance formula.
+    fn new(col_mean: &[f64], col_ssd: &[f64], h: usize, w_slot: usize) -> Regions {
+        let w = col_mean.len();
+        let hf = h as f64;
+        let ssd: Vec<f64> = (0..w)
+            .map(|c| {
+                let mut sum_mean = 0.0;
+                for k in 0..w_slot {
+                    sum_mean += col_mean[wrap(c + k, w)];
+                }
+                let region_mean = sum_mean / w_slot as f64;
+                let mut ssd = 0.0;
+                for k in 0..w_slot {
+                    let j = wrap(c + k, w);
+                    let d = col_mean[j] - region_mean;
+                    ssd += col_ssd[j] + hf * d * d;
+                }
+                ssd
+            })
+            .collect();
+        let inv_sd = ssd.iter().map(|s| 1.0 / s.sqrt()).collect();
+        Regions { ssd, inv_sd }
+    }
+}
 
 /// A panorama prepared for fast matching against many images.
 pub struct Panorama {
@@ -747,11 +825,8 @@ pub struct Panorama {
     rows: Vec<f64>,
     /// The rows' half spectra at `fft_len(w, FFT_MARGIN + 1)`.
     spectra: RowSpectra,
-    /// Full-height per-column means (of the offset values) and sums of squared deviations.
-    col_mean: Vec<f64>,
-    col_ssd: Vec<f64>,
-    /// Other bands' statistics, made on first use (the zoom-out's central rows).
-    bands: std::sync::Mutex<Vec<(usize, usize, BandStats)>>,
+    /// Region statistics per (first row, rows, slot width), made on first use.
+    regions: std::sync::Mutex<Vec<RegionsKeyed>>,
 }
 
 impl Panorama {
@@ -765,12 +840,11 @@ impl Panorama {
             img.px.iter().map(|&p| f64::from(p)).sum::<f64>() / img.px.len() as f64
         };
         let rows: Vec<f64> = img.px.iter().map(|&p| f64::from(p) - offset).collect();
-        let (col_mean, col_ssd) = column_stats(&rows, w, w, 0, h);
         let spectra = if w == 0 {
             RowSpectra {
                 l: 0,
-                re: Vec::new(),
-                im: Vec::new(),
+                h,
+                blk: Vec::new(),
             }
         } else {
             RowSpectra::new(&rows, w, h, fft_len(w, FFT_MARGIN + 1))
@@ -779,9 +853,7 @@ impl Panorama {
             img,
             rows,
             spectra,
-            col_mean,
-            col_ssd,
-            bands: std::sync::Mutex::new(Vec::new()),
+            regions: std::sync::Mutex::new(Vec::new()),
         }
     }
 
@@ -821,14 +893,19 @@ impl Panorama {
         }
     }
 
-    /// Column statistics of rows `[row0, row0 + h)`.
-    fn band(&self, row0: usize, h: usize) -> BandStats {
-        let mut v = self.bands.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some((_, _, b)) = v.iter().find(|(r, hh, _)| *r == row0 && *hh == h) {
+    /// Region statistics of rows `[row0, row0 + h)` for slots of `w_slot` columns (cached).
+    fn regions(&self, row0: usize, h: usize, w_slot: usize) -> std::sync::Arc<Regions> {
+        let mut v = self.regions.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((.., b)) = v
+            .iter()
+            .find(|(r, hh, ws, _)| (*r, *hh, *ws) == (row0, h, w_slot))
+        {
             return b.clone();
         }
-        let b = std::sync::Arc::new(column_stats(&self.rows, self.img.w, self.img.w, row0, h));
-        v.push((row0, h, b.clone()));
+        let w = self.img.w;
+        let (col_mean, col_ssd) = column_stats(&self.rows, w, w, row0, h);
+        let b = std::sync::Arc::new(Regions::new(&col_mean, &col_ssd, h, w_slot));
+        v.push((row0, h, w_slot, b.clone()));
         b
     }
 
@@ -844,85 +921,99 @@ impl Panorama {
         empty: Option<&[bool]>,
         portable: bool,
     ) -> Option<MatchTables> {
-        let new = &q.img;
-        let (w_ref, hh, h) = (self.img.w, self.img.h, new.h);
-        assert!(
-            row0 + h <= hh,
-            "Panorama::ima: rows {row0}..{} lie outside the panorama's {hh} rows",
-            row0 + h
-        );
-        if slots == 0 || w_ref == 0 || h == 0 {
-            return None;
-        }
-        let w_slot = new.w / slots;
-        if w_slot == 0 {
-            return None;
-        }
-        assert!(
-            w_slot <= w_ref,
-            "Panorama::ima: slot width {w_slot} exceeds the panorama width {w_ref}"
-        );
+        tables_all(&[(self, row0)], q, slots, empty, portable)
+            .pop()
+            .flatten()
+    }
+
+    /// MATCH_SLOT and MATCH_VAL from the cross terms of every slot (`cross[n][c]`).
+    fn match_tables(
+        &self,
+        a: &SlotSpectra,
+        cross: &[f64],
+        row0: usize,
+        slots: usize,
+        empty: Option<&[bool]>,
+    ) -> MatchTables {
+        let (w_ref, h, w_slot) = (self.img.w, a.h, a.w_slot);
         let n_px = w_slot * h;
-
-        // Band column statistics (cached).
-        let band;
-        let (col_mean, col_ssd): (&[f64], &[f64]) = if row0 == 0 && h == hh {
-            (&self.col_mean, &self.col_ssd)
-        } else {
-            band = self.band(row0, h);
-            (&band.0, &band.1)
-        };
-
-        // Cross terms, all slots × all columns: cross[n][c] = Σ_{r,k} (a − ā)[r][k] ·
-        // (P − offset)[row0 + r][c + k] = Σ (a − ā)(b − b̄), since Σ (a − ā) = 0.
-        let longer;
-        let spectra = if w_ref + w_slot - 1 <= self.spectra.l {
-            &self.spectra
-        } else {
-            longer = RowSpectra::new(&self.rows, w_ref, hh, fft_len(w_ref, w_slot));
-            &longer
-        };
-        let a = q.spectra(slots, spectra.l);
-        debug_assert_eq!((a.w_slot, a.h), (w_slot, h));
-        let cross = cross_terms(&a, spectra, row0, w_ref, portable);
-        let (ssd_a, zero_a) = (&a.ssd_a, &a.zero_a);
-
+        let regions = self.regions(row0, h, w_slot);
+        let zero_a = &a.zero_a;
+        let inv_sd_a: Vec<f64> = a.ssd_a.iter().map(|s| 1.0 / s.sqrt()).collect();
         let mut match_slot = vec![NO_SLOT; w_ref];
         let mut match_val = vec![0.0f64; w_ref];
-        let hf = h as f64;
         for c in 0..w_ref {
-            // Region statistics from the column statistics (parallel-variance formula).
-            let mut sum_mean = 0.0;
-            for k in 0..w_slot {
-                sum_mean += col_mean[wrap(c + k, w_ref)];
-            }
-            let region_mean = sum_mean / w_slot as f64;
-            let mut ssd_b = 0.0;
-            for k in 0..w_slot {
-                let j = wrap(c + k, w_ref);
-                let d = col_mean[j] - region_mean;
-                ssd_b += col_ssd[j] + hf * d * d;
-            }
             let touches_empty = empty.is_some_and(|e| (0..w_slot).any(|k| e[wrap(c + k, w_ref)]));
-            let zero_b = touches_empty || is_zero_variance(ssd_b, n_px);
+            let zero_b = touches_empty || is_zero_variance(regions.ssd[c], n_px);
+            let inv_sd_b = regions.inv_sd[c];
+            let (mut best_n, mut best_v) = (NO_SLOT, 0.0f64);
             for n in 0..slots {
                 let v = if zero_b || zero_a[n] {
                     0.5
                 } else {
-                    ncc_val(cross[n * w_ref + c], ssd_a[n], ssd_b)
+                    let ncc = (cross[n * w_ref + c] * inv_sd_a[n] * inv_sd_b).clamp(-1.0, 1.0);
+                    (1.0 + ncc) / 2.0
                 };
-                if v > match_val[c] {
-                    match_slot[c] = n;
-                    match_val[c] = v;
-                }
+                // Selects, not branches (the best slot changes unpredictably).
+                let better = v > best_v;
+                best_n = if better { n } else { best_n };
+                best_v = if better { v } else { best_v };
             }
+            match_slot[c] = best_n;
+            match_val[c] = best_v;
         }
-        Some(MatchTables {
+        MatchTables {
             match_slot,
             match_val,
             w_slot,
             slots,
-        })
+        }
+    }
+
+    /// Table 2's result from its comparisons: `zoom_out` with the shrunk image's column
+    /// (put back here for the unzoomed image). Ties keep the earlier comparison.
+    fn zoom_parts(
+        &self,
+        z: &Zoomed,
+        plain: ImaOutput,
+        zoom_in: Option<ImaOutput>,
+        zoom_out: Option<ImaOutput>,
+    ) -> ZoomParts {
+        let mut best = ZoomOutput {
+            best_match: plain.best_match,
+            col: plain.col,
+            zoom: Zoom::None,
+        };
+        if let Some(r) = zoom_in.filter(|r| r.best_match > best.best_match) {
+            best = ZoomOutput {
+                best_match: r.best_match,
+                col: r.col,
+                zoom: Zoom::In,
+            };
+        }
+        let zoom_out = zoom_out.zip(z.zoom_out.as_ref()).map(|(r, zout)| {
+            let (zw, w) = (zout.image().w, z.plain.image().w);
+            let w_ref = self.img.w;
+            let shifted = r.col as f64 + zw as f64 / 2.0 - w as f64 / 2.0;
+            let col = (shifted.rem_euclid(w_ref as f64).round() as usize) % w_ref.max(1);
+            ImaOutput {
+                best_match: r.best_match,
+                col,
+            }
+        });
+        if let Some(r) = zoom_out.filter(|r| r.best_match > best.best_match) {
+            best = ZoomOutput {
+                best_match: r.best_match,
+                col: r.col,
+                zoom: Zoom::Out,
+            };
+        }
+        ZoomParts {
+            plain,
+            zoom_in,
+            zoom_out,
+            best,
+        }
     }
 
     /// Table 2: plain, zoomed in by `rho_in`, zoomed out by `rho_out(rho_in)` (compared
@@ -938,61 +1029,157 @@ impl Panorama {
 
     /// Table 2 on an image zoomed once for every panorama ([`Zoomed`]), with each
     /// comparison's own result (the zoom-out's column put back for the unzoomed image).
+    /// Against a whole map, [`ima_zoomed_all`] shares the image's spectra between panoramas.
     pub fn ima_zoomed(&self, z: &Zoomed, slots: usize) -> ZoomParts {
-        let hh = self.img.h;
-        let new = z.plain.image();
+        zoomed_batch(&[self], z, slots)
+            .pop()
+            .expect("one result per panorama")
+    }
+}
+
+/// Table 1's first part of one prepared image against several panoramas `(panorama,
+/// row0)`, one result per panorama (`None` when degenerate; the preconditions of
+/// [`Panorama::ima`] panic as there). Panoramas of one FFT length are multiplied with the
+/// image's spectra [`MAP_BATCH`] at a time.
+fn tables_all(
+    panos: &[(&Panorama, usize)],
+    q: &Query,
+    slots: usize,
+    empty: Option<&[bool]>,
+    portable: bool,
+) -> Vec<Option<MatchTables>> {
+    let new = &q.img;
+    let h = new.h;
+    let w_slot = new.w.checked_div(slots).unwrap_or(0);
+    let mut live = Vec::new();
+    for (k, &(p, row0)) in panos.iter().enumerate() {
+        let (w_ref, hh) = (p.img.w, p.img.h);
         assert!(
-            new.h <= hh,
-            "Panorama::ima_zoom: the image ({} rows) is taller than the panorama ({hh} rows)",
-            new.h
+            row0 + h <= hh,
+            "Panorama::ima: rows {row0}..{} lie outside the panorama's {hh} rows",
+            row0 + h
         );
-        let row0 = (hh - new.h) / 2;
-        let plain = self.ima_query(&z.plain, row0, slots);
-        let mut best = ZoomOutput {
-            best_match: plain.best_match,
-            col: plain.col,
-            zoom: Zoom::None,
+        if slots == 0 || w_ref == 0 || h == 0 || w_slot == 0 {
+            continue;
+        }
+        assert!(
+            w_slot <= w_ref,
+            "Panorama::ima: slot width {w_slot} exceeds the panorama width {w_ref}"
+        );
+        live.push(k);
+    }
+    // Cross terms, all slots × all columns: cross[n][c] = Σ_{r,k} (a − ā)[r][k] ·
+    // (P − offset)[row0 + r][c + k] = Σ (a − ā)(b − b̄), since Σ (a − ā) = 0. A slot wider
+    // than the stored spectra allow transforms that panorama again at a longer length.
+    let fits = |p: &Panorama| p.img.w + w_slot - 1 <= p.spectra.l;
+    let longer: Vec<(usize, RowSpectra)> = live
+        .iter()
+        .filter(|&&k| !fits(panos[k].0))
+        .map(|&k| {
+            let p = panos[k].0;
+            let (w, hh) = (p.img.w, p.img.h);
+            (k, RowSpectra::new(&p.rows, w, hh, fft_len(w, w_slot)))
+        })
+        .collect();
+    let mut groups: Vec<(usize, Vec<(usize, &RowSpectra)>)> = Vec::new();
+    for &k in &live {
+        let p = panos[k].0;
+        let spectra = if fits(p) {
+            &p.spectra
+        } else {
+            &longer.iter().find(|(j, _)| *j == k).expect("made above").1
         };
-        let zoom_in = z.zoom_in.as_ref().map(|zin| {
-            let r = self.ima_query(zin, row0, slots);
-            if r.best_match > best.best_match {
-                best = ZoomOutput {
-                    best_match: r.best_match,
-                    col: r.col,
-                    zoom: Zoom::In,
-                };
-            }
-            r
-        });
-        let zoom_out = z
-            .zoom_out
-            .as_ref()
-            .filter(|zout| zout.image().h <= hh && zout.image().w <= new.w)
-            .map(|zout| {
-                let zw = zout.image().w;
-                let r = self.ima_query(zout, (hh - zout.image().h) / 2, slots);
-                let w_ref = self.img.w;
-                let shifted = r.col as f64 + zw as f64 / 2.0 - new.w as f64 / 2.0;
-                let col = (shifted.rem_euclid(w_ref as f64).round() as usize) % w_ref.max(1);
-                if r.best_match > best.best_match {
-                    best = ZoomOutput {
-                        best_match: r.best_match,
-                        col,
-                        zoom: Zoom::Out,
-                    };
-                }
-                ImaOutput {
-                    best_match: r.best_match,
-                    col,
-                }
-            });
-        ZoomParts {
-            plain,
-            zoom_in,
-            zoom_out,
-            best,
+        match groups.iter_mut().find(|(l, _)| *l == spectra.l) {
+            Some((_, g)) => g.push((k, spectra)),
+            None => groups.push((spectra.l, vec![(k, spectra)])),
         }
     }
+    let mut out: Vec<Option<MatchTables>> = (0..panos.len()).map(|_| None).collect();
+    for (l, members) in &groups {
+        let a = q.spectra(slots, *l);
+        debug_assert_eq!((a.w_slot, a.h), (w_slot, h));
+        for batch in members.chunks(MAP_BATCH) {
+            let ps: Vec<(&RowSpectra, usize, usize)> = batch
+                .iter()
+                .map(|&(k, sp)| (sp, panos[k].1, panos[k].0.img.w))
+                .collect();
+            let crosses = cross_terms(&a, &ps, portable);
+            for (&(k, _), cross) in batch.iter().zip(&crosses) {
+                let (p, row0) = panos[k];
+                out[k] = Some(p.match_tables(&a, cross, row0, slots, empty));
+            }
+        }
+    }
+    out
+}
+
+/// [`Panorama::ima_query`] against several panoramas `(panorama, row0)` at once.
+pub fn ima_query_all(panos: &[(&Panorama, usize)], q: &Query, slots: usize) -> Vec<ImaOutput> {
+    tables_all(panos, q, slots, None, false)
+        .into_iter()
+        .map(|t| match t {
+            Some(t) => {
+                let sums = t.sums(false);
+                t.best(&sums, |_| true)
+            }
+            None => NO_MATCH,
+        })
+        .collect()
+}
+
+/// [`Panorama::ima_zoomed`] against every panorama of a map, in parallel batches of up to
+/// [`MAP_BATCH`] panoramas (fewer when that leaves a thread idle): the same results, with
+/// each image's spectra read once per batch.
+pub fn ima_zoomed_all(panos: &[&Panorama], z: &Zoomed, slots: usize) -> Vec<ZoomParts> {
+    use rayon::prelude::*;
+    let per = panos
+        .len()
+        .div_ceil(rayon::current_num_threads().max(1))
+        .clamp(1, MAP_BATCH);
+    panos
+        .par_chunks(per)
+        .flat_map_iter(|batch| zoomed_batch(batch, z, slots))
+        .collect()
+}
+
+/// Table 2 against a batch of panoramas: the plain and zoomed-in images against each
+/// panorama's central `new.h` rows, the zoomed-out one against its central rows of the shrunk
+/// height (where it fits).
+fn zoomed_batch(panos: &[&Panorama], z: &Zoomed, slots: usize) -> Vec<ZoomParts> {
+    let new = z.plain.image();
+    for p in panos {
+        assert!(
+            new.h <= p.img.h,
+            "Panorama::ima_zoom: the image ({} rows) is taller than the panorama ({} rows)",
+            new.h,
+            p.img.h
+        );
+    }
+    let central = |h: usize| -> Vec<(&Panorama, usize)> {
+        panos.iter().map(|&p| (p, (p.img.h - h) / 2)).collect()
+    };
+    let rows = central(new.h);
+    let plain = ima_query_all(&rows, &z.plain, slots);
+    let zoom_in = z.zoom_in.as_ref().map(|q| ima_query_all(&rows, q, slots));
+    let mut zoom_out: Vec<Option<ImaOutput>> = vec![None; panos.len()];
+    if let Some(zout) = &z.zoom_out {
+        let (zw, zh) = (zout.image().w, zout.image().h);
+        let fit: Vec<usize> = (0..panos.len())
+            .filter(|&k| zh <= panos[k].img.h && zw <= new.w)
+            .collect();
+        let rows: Vec<(&Panorama, usize)> = fit
+            .iter()
+            .map(|&k| (panos[k], (panos[k].img.h - zh) / 2))
+            .collect();
+        for (&k, r) in fit.iter().zip(ima_query_all(&rows, zout, slots)) {
+            zoom_out[k] = Some(r);
+        }
+    }
+    panos
+        .iter()
+        .enumerate()
+        .map(|(k, p)| p.zoom_parts(z, plain[k], zoom_in.as_ref().map(|v| v[k]), zoom_out[k]))
+        .collect()
 }
 
 /// A new image with its zoomed-in and zoomed-out versions (table 2), made once and compared
@@ -1519,6 +1706,41 @@ mod tests {
         assert_eq!(a.match_slot, b.match_slot);
         for (x, y) in a.match_val.iter().zip(&b.match_val) {
             assert!((x - y).abs() < 1e-12, "{x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn a_map_in_batches_gives_each_panoramas_own_result() {
+        // More panoramas than one batch, of three FFT lengths (565 and 570 share one) and two
+        // heights, one narrower than a wide slot needs: each result is what that panorama
+        // alone gives, to the bit, and the plain comparison is table 1's.
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        let shapes = [(565, 58), (570, 58), (700, 64), (565, 64), (300, 58)];
+        let imgs: Vec<Grey> = (0..2 * MAP_BATCH + 3)
+            .map(|k| {
+                let (w, h) = shapes[k % shapes.len()];
+                smooth_image(&mut rng, w, h)
+            })
+            .collect();
+        let panos: Vec<Panorama> = imgs.iter().cloned().map(Panorama::new).collect();
+        let refs: Vec<&Panorama> = panos.iter().collect();
+        let mut new = cut(&imgs[3], 100, 72, 3, 58);
+        add_noise(&mut rng, &mut new, 3.0);
+        for (slots, rho) in [(8, 1.1), (2, 1.2)] {
+            let z = Zoomed::new(&new, rho);
+            let all = ima_zoomed_all(&refs, &z, slots);
+            assert_eq!(all.len(), panos.len());
+            for (k, (p, got)) in panos.iter().zip(&all).enumerate() {
+                assert_eq!(*got, p.ima_zoomed(&z, slots), "panorama {k}, {slots} slots");
+                let row0 = (p.height() - new.h) / 2;
+                let band = cut(p.image(), 0, p.width(), row0, new.h);
+                let reference = ima_reference(&new, &band, slots, false);
+                assert_same(
+                    got.plain,
+                    reference,
+                    &format!("panorama {k}, {slots} slots"),
+                );
+            }
         }
     }
 

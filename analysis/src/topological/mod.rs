@@ -457,11 +457,12 @@ fn heading_of(col: usize, w: usize) -> f64 {
 }
 
 fn look(img: &Grey, panos: &[Option<Panorama>], s: &Settings, true_node: usize) -> Looks {
-    use rayon::prelude::*;
     let z = ima::Zoomed::new(img, s.zoom_rho);
+    let present: Vec<&Panorama> = panos.iter().flatten().collect();
+    let mut found = ima::ima_zoomed_all(&present, &z, s.slots).into_iter();
     let parts: Vec<Option<ima::ZoomParts>> = panos
-        .par_iter()
-        .map(|p| p.as_ref().map(|p| p.ima_zoomed(&z, s.slots)))
+        .iter()
+        .map(|p| p.as_ref().and_then(|_| found.next()))
         .collect();
     let w = |k: usize| panos[k].as_ref().map_or(1, |p| p.width());
     let sweep = parts.get(true_node).copied().flatten().map(|p| {
