@@ -143,8 +143,7 @@ fn bench_power(only: Option<&str>, seeds: u64, null_seeds: u64, write: bool) -> 
     Ok(ExitCode::SUCCESS)
 }
 
-/// Laser analysis throughput on the full DTU protocol (27 poses x 10 scans + 19 headings x
-/// 50 scans), with and without MCAP decoding, on one core and on all cores.
+/// `bench analyze`: every part, or `only` one, then one table (or JSON) of them all.
 fn bench_analyze(json: bool, only: Option<AnalyzePart>) -> Result<ExitCode> {
     let dir = std::env::temp_dir().join(format!("fieldcal-bench-analyze-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -173,7 +172,9 @@ fn bench_analyze(json: bool, only: Option<AnalyzePart>) -> Result<ExitCode> {
     print_analyze(json, &rows, &camera, &boards, &topo)
 }
 
-/// Laser analysis rows of `bench analyze` (a simulated DTU protocol written into `dir`).
+/// Laser analysis throughput on the full DTU protocol (27 poses x 10 scans + 19 headings x
+/// 50 scans, simulated into `dir`), with and without MCAP decoding, on one core and on all
+/// cores.
 fn bench_laser(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
     use fieldcal_analysis::laser::{self, extract, LaserOptions};
     use fieldcal_analysis::sim::{simulate, Scenario};
