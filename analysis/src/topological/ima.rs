@@ -363,6 +363,34 @@ fn inverse_plan(l: usize) -> std::sync::Arc<dyn realfft::ComplexToReal<f64>> {
     FFT_PLANNER.with(|p| p.borrow_mut().plan_fft_inverse(l))
 }
 
+/// `$wide`: kernel `$f::<true>` (fused multiply-adds) compiled for AVX2 + FMA, for [`simd!`].
+macro_rules! avx2_kernel {
+    ($wide:ident = $f:ident($($a:ident: $t:ty),*)) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        fn $wide($($a: $t),*) {
+            $f::<true>($($a),*);
+        }
+    };
+}
+/// `$wide(args)` (see [`avx2_kernel!`]) where `$avx2` ([`use_avx2`]), else the portable
+/// `$f::<false>(args)`.
+macro_rules! simd {
+    ($avx2:expr, $wide:ident / $f:ident($($arg:expr),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        if $avx2 {
+            // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
+            unsafe { $wide($($arg),*) };
+        } else {
+            $f::<false>($($arg),*);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = $avx2;
+            $f::<false>($($arg),*);
+        }
+    }};
+}
 /// Frequencies per block of the spectra's blocked layout: a block holds BLOCK real parts
 /// then BLOCK imaginary parts, so one row's block is two AVX2 registers of each.
 const BLOCK: usize = 8;
@@ -523,18 +551,7 @@ impl SlotSpectra {
             for n in (0..slots).filter(|&n| !zero_a[n]) {
                 let out = &mut out[n * h * BLOCK_VALUES..(n + 1) * h * BLOCK_VALUES];
                 let taps = &alpha[n * h * w_slot..(n + 1) * h * w_slot];
-                #[cfg(target_arch = "x86_64")]
-                if avx2 {
-                    // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
-                    unsafe { taps_spectra_avx2(out, taps, t) };
-                } else {
-                    taps_spectra::<false>(out, taps, t);
-                }
-                #[cfg(not(target_arch = "x86_64"))]
-                {
-                    let _ = avx2;
-                    taps_spectra::<false>(out, taps, t);
-                }
+                simd!(avx2, taps_spectra_avx2 / taps_spectra(out, taps, t));
             }
         }
         SlotSpectra {
@@ -586,11 +603,7 @@ fn taps_spectra<const FUSED: bool>(out: &mut [f64], alpha: &[f64], tw: &[f64]) {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn taps_spectra_avx2(out: &mut [f64], alpha: &[f64], tw: &[f64]) {
-    taps_spectra::<true>(out, alpha, tw);
-}
+avx2_kernel!(taps_spectra_avx2 = taps_spectra(out: &mut [f64], alpha: &[f64], tw: &[f64]));
 
 /// An image prepared for table 1 against many panoramas: its slot spectra are made once per
 /// (slot count, FFT length) and shared by every panorama that uses that length.
@@ -694,15 +707,13 @@ fn spectra_product<const FUSED: bool>(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn spectra_product_avx2(
-    specs: &mut [Vec<realfft::num_complex::Complex<f64>>],
-    q: &SlotSpectra,
-    ps: &[(&RowSpectra, usize)],
-) {
-    spectra_product::<true>(specs, q, ps);
-}
+avx2_kernel!(
+    spectra_product_avx2 = spectra_product(
+        specs: &mut [Vec<realfft::num_complex::Complex<f64>>],
+        q: &SlotSpectra,
+        ps: &[(&RowSpectra, usize)]
+    )
+);
 
 /// Whether this CPU runs the AVX2 + FMA kernel (checked once).
 fn use_avx2() -> bool {
@@ -740,18 +751,10 @@ fn cross_terms(
     let mut specs = vec![vec![zero; slots * nf]; ps.len()];
     let rows: Vec<(&RowSpectra, usize)> = ps.iter().map(|&(p, row0, _)| (p, row0)).collect();
     let avx2 = !portable && use_avx2();
-    #[cfg(target_arch = "x86_64")]
-    if avx2 {
-        // SAFETY: use_avx2() checked that this CPU has AVX2 and FMA.
-        unsafe { spectra_product_avx2(&mut specs, q, &rows) };
-    } else {
-        spectra_product::<false>(&mut specs, q, &rows);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let _ = avx2;
-        spectra_product::<false>(&mut specs, q, &rows);
-    }
+    simd!(
+        avx2,
+        spectra_product_avx2 / spectra_product(&mut specs, q, &rows)
+    );
     let plan = inverse_plan(l);
     let mut out = plan.make_output_vec();
     let mut scratch = plan.make_scratch_vec();
@@ -1165,7 +1168,7 @@ fn zoomed_batch(panos: &[&Panorama], z: &Zoomed, slots: usize) -> Vec<ZoomParts>
     if let Some(zout) = &z.zoom_out {
         let (zw, zh) = (zout.image().w, zout.image().h);
         let fit: Vec<usize> = (0..panos.len())
-            .filter(|&k| zh <= panos[k].img.h && zw <= new.w)
+            .filter(|&k| zw <= new.w && zh <= panos[k].img.h)
             .collect();
         let rows: Vec<(&Panorama, usize)> = fit
             .iter()
