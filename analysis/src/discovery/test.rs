@@ -115,7 +115,7 @@ fn project_out(q0: &DMatrix<f64>, m: &DMatrix<f64>) -> DMatrix<f64> {
     if q0.ncols() == 0 {
         return m.clone();
     }
-    m - q0 * (q0.transpose() * m)
+    m - q0 * q0.tr_mul(m)
 }
 
 impl Linear {
@@ -207,10 +207,20 @@ impl Linear {
         if q.ncols() == 0 {
             return 0.0;
         }
-        (q.transpose() * e).norm_squared()
+        q.tr_mul(e).norm_squared()
     }
 
     /// Draw `replicates` null projections per member, seeded.
+    ///
+    /// A member's projection of a replicate `e` is linear in `e`:
+    /// `Q_kᵀ(e − Q₀Q₀ᵀe) = Q_kᵀe − (Q_kᵀQ₀)(Q₀ᵀe)`. With `B = [Q₀ | Q_1 | … | Q_m]ᵀ` (R rows),
+    /// every replicate needs only `Bᵀe`'s R numbers, and those come from R-sized sufficient
+    /// statistics instead of the n-row vector: for the wild cluster bootstrap
+    /// `e_i = r_i·v_{g(i)}`, so `Be = S v` with `S[:, g] = Σ_{i∈g} B[:, i]·r_i` (R × groups,
+    /// built once); for Gaussian noise `e_i = z_i·sd_i`, so `Be = (B·diag(sd)) z`. The random
+    /// numbers are drawn in the same order as the row-by-row construction
+    /// ([`Self::null_draws_by_rows`], which the tests compare with), so the replicates are the
+    /// same up to rounding.
     fn null_draws(
         &self,
         problem: &dyn Problem,
@@ -220,35 +230,107 @@ impl Linear {
         let n = self.resid.len();
         let groups = problem.groups();
         let n_groups = problem.n_groups();
+        let p0 = self.q0.ncols();
+        // Row offsets of Q₀ and of each member in B.
+        let mut offset = vec![p0];
+        for q in &self.members {
+            offset.push(offset.last().copied().unwrap_or(p0) + q.ncols());
+        }
+        let r_all = offset.last().copied().unwrap_or(p0);
+        let basis_cols = || {
+            (0..p0)
+                .map(|c| self.q0.column(c))
+                .chain(self.members.iter().flat_map(|q| q.column_iter()))
+        };
+        // Q_kᵀQ₀ per member (zero up to rounding: members are built with Q₀ projected out).
+        let cross: Vec<DMatrix<f64>> = self.members.iter().map(|q| q.tr_mul(&self.q0)).collect();
         let noise = problem.noise();
-        // Gaussian: variance per observation from the fitted (a_k, b_k).
-        let sd: Vec<f64> = match noise {
+        // The per-replicate map from its random numbers to Be.
+        let map: DMatrix<f64> = match noise {
+            Noise::WildCluster => {
+                let mut s = DMatrix::zeros(r_all, n_groups);
+                for (c, col) in basis_cols().enumerate() {
+                    for i in 0..n {
+                        s[(c, groups[i] as usize)] += col[i] * self.resid_w[i];
+                    }
+                }
+                s
+            }
+            Noise::Gaussian { .. } => {
+                let sd = self.gaussian_sd(problem);
+                let mut b = DMatrix::zeros(r_all, n);
+                for (c, col) in basis_cols().enumerate() {
+                    for i in 0..n {
+                        b[(c, i)] = col[i] * sd[i];
+                    }
+                }
+                b
+            }
+        };
+        (0..replicates)
+            .into_par_iter()
+            .map(|b| {
+                let mut rng = ChaCha8Rng::seed_from_u64(replicate_seed(seed, b));
+                let draws = match noise {
+                    Noise::WildCluster => DVector::from_iterator(
+                        n_groups,
+                        (0..n_groups).map(|_| WEBB[rng.gen_range(0..6)]),
+                    ),
+                    Noise::Gaussian { .. } => DVector::from_iterator(
+                        n,
+                        (0..n).map(|_| -> f64 { StandardNormal.sample(&mut rng) }),
+                    ),
+                };
+                let be = &map * draws;
+                let a = be.rows(0, p0);
+                self.members
+                    .iter()
+                    .enumerate()
+                    .map(|(k, q)| {
+                        let mut d = be.rows(offset[k], q.ncols()).into_owned();
+                        if p0 > 0 {
+                            d -= &cross[k] * a;
+                        }
+                        d
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Per observation, the Gaussian noise model's standard deviation fitted to the residuals.
+    fn gaussian_sd(&self, problem: &dyn Problem) -> Vec<f64> {
+        match problem.noise() {
             Noise::WildCluster => vec![],
             Noise::Gaussian { class, growth } => {
-                let w = problem.weights();
-                let fitted = fit_variance(&self.resid, w, class, growth);
-                (0..n)
+                let fitted = fit_variance(&self.resid, problem.weights(), class, growth);
+                (0..self.resid.len())
                     .map(|i| {
                         let (a, b) = fitted[class[i] as usize];
                         (a + b * growth[i].powi(2)).max(0.0).sqrt()
                     })
                     .collect()
             }
-        };
-        const WEBB: [f64; 6] = [
-            -1.224_744_871_391_589,
-            -1.0,
-            -std::f64::consts::FRAC_1_SQRT_2,
-            std::f64::consts::FRAC_1_SQRT_2,
-            1.0,
-            1.224_744_871_391_589,
-        ];
+        }
+    }
+
+    /// The null draws built row by row (the noise vector, then its projection): what
+    /// [`Self::null_draws`] computes from sufficient statistics; kept as its reference.
+    #[cfg(test)]
+    fn null_draws_by_rows(
+        &self,
+        problem: &dyn Problem,
+        replicates: usize,
+        seed: u64,
+    ) -> Vec<Vec<DVector<f64>>> {
+        let n = self.resid.len();
+        let groups = problem.groups();
+        let n_groups = problem.n_groups();
+        let noise = problem.noise();
+        let sd = self.gaussian_sd(problem);
         (0..replicates)
-            .into_par_iter()
             .map(|b| {
-                let mut rng = ChaCha8Rng::seed_from_u64(
-                    seed ^ (b as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
-                );
+                let mut rng = ChaCha8Rng::seed_from_u64(replicate_seed(seed, b));
                 let e = match noise {
                     Noise::WildCluster => {
                         let v: Vec<f64> =
@@ -267,11 +349,11 @@ impl Linear {
                     ),
                 };
                 let e0 = if self.q0.ncols() > 0 {
-                    &e - &self.q0 * (self.q0.transpose() * &e)
+                    &e - &self.q0 * self.q0.tr_mul(&e)
                 } else {
                     e
                 };
-                self.members.iter().map(|q| q.transpose() * &e0).collect()
+                self.members.iter().map(|q| q.tr_mul(&e0)).collect()
             })
             .collect()
     }
@@ -357,7 +439,7 @@ impl Linear {
         if q.ncols() == 0 || max <= 0.0 || mean <= 0.0 || null.draws.is_empty() {
             return None;
         }
-        let dir = q.transpose() * &self.first_dir[k];
+        let dir = q.tr_mul(&self.first_dir[k]);
         let power_at = |m: f64| {
             let shift = &dir * m;
             null.draws
@@ -380,6 +462,21 @@ impl Linear {
         }
         Some(hi)
     }
+}
+
+/// Webb's six-point weights of the wild cluster bootstrap.
+const WEBB: [f64; 6] = [
+    -1.224_744_871_391_589,
+    -1.0,
+    -std::f64::consts::FRAC_1_SQRT_2,
+    std::f64::consts::FRAC_1_SQRT_2,
+    1.0,
+    1.224_744_871_391_589,
+];
+
+/// The seed of replicate `b` of a test seeded with `seed`.
+fn replicate_seed(seed: u64, b: usize) -> u64 {
+    seed ^ (b as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
 /// The null draws of a test: per replicate and member, the noise projected on the member's
@@ -434,4 +531,117 @@ pub fn fit_variance(resid: &[f64], w: &[f64], class: &[u8], growth: &[f64]) -> V
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Candidate, ParamSpec, ProblemData};
+    use super::*;
+
+    /// Three linear candidates on grouped rows, with either noise model.
+    struct Lines {
+        y: Vec<f64>,
+        w: Vec<f64>,
+        g: Vec<u32>,
+        x: Vec<[f64; 3]>,
+        class: Vec<u8>,
+        growth: Vec<f64>,
+        gaussian: bool,
+        cands: Vec<Candidate>,
+    }
+
+    impl Lines {
+        fn new(gaussian: bool, seed: u64) -> Self {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let n = 300;
+            let x: Vec<[f64; 3]> = (0..n)
+                .map(|i| {
+                    let t = i as f64;
+                    [1.0, (t * 0.37).sin(), (t * 1.3).cos() * (t / 100.0)]
+                })
+                .collect();
+            Lines {
+                y: (0..n)
+                    .map(|i| {
+                        let z: f64 = StandardNormal.sample(&mut rng);
+                        0.5 * x[i][1] + z * 0.2
+                    })
+                    .collect(),
+                w: (0..n).map(|i| 1.0 + (i % 3) as f64).collect(),
+                g: (0..n as u32).map(|i| i / 15).collect(),
+                class: (0..n).map(|i| (i % 2) as u8).collect(),
+                growth: (0..n).map(|i| i as f64 / n as f64).collect(),
+                x,
+                gaussian,
+                cands: ["c0", "c1", "c2"]
+                    .iter()
+                    .map(|s| Candidate {
+                        name: s.to_string(),
+                        params: vec![ParamSpec::free("p", 1.0)],
+                    })
+                    .collect(),
+            }
+        }
+    }
+
+    impl Problem for Lines {
+        fn data(&self) -> ProblemData<'_> {
+            ProblemData {
+                observed: &self.y,
+                weights: &self.w,
+                groups: &self.g,
+                n_groups: 20,
+                candidates: &self.cands,
+            }
+        }
+        fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
+            for (i, o) in out.iter_mut().enumerate() {
+                *o = effects
+                    .iter()
+                    .zip(params)
+                    .map(|(&e, &p)| p * self.x[i][e])
+                    .sum();
+            }
+        }
+        fn noise(&self) -> Noise<'_> {
+            if self.gaussian {
+                Noise::Gaussian {
+                    class: &self.class,
+                    growth: &self.growth,
+                }
+            } else {
+                Noise::WildCluster
+            }
+        }
+    }
+
+    #[test]
+    fn null_draws_from_sufficient_statistics_equal_the_row_by_row_draws() {
+        for gaussian in [false, true] {
+            for (base, members) in [
+                (vec![], vec![vec![0], vec![1], vec![1, 2]]),
+                (vec![0], vec![vec![1], vec![2], vec![1, 2]]),
+            ] {
+                let p = Lines::new(gaussian, 7);
+                let fit = super::super::fit::fit_model(&p, &base, None);
+                let lin = Linear::new(&p, &base, &fit.params, &members, None);
+                let fast = lin.null_draws(&p, 50, 11);
+                let slow = lin.null_draws_by_rows(&p, 50, 11);
+                assert_eq!(fast.len(), slow.len());
+                let mut worst: f64 = 0.0;
+                for (f, s) in fast.iter().zip(&slow) {
+                    for (a, b) in f.iter().zip(s) {
+                        assert_eq!(a.len(), b.len());
+                        worst = worst.max((a - b).norm() / b.norm().max(1e-300));
+                    }
+                }
+                assert!(
+                    worst < 1e-12,
+                    "gaussian {gaussian}, base {base:?}: relative difference {worst:e}"
+                );
+                // The draws are not degenerate (a test of equal zeros would pass trivially).
+                assert!(slow.iter().flatten().all(|d| d.norm() > 0.0));
+            }
+        }
+    }
 }
