@@ -93,7 +93,11 @@ pub fn flex_features(theta: f64, expected_m: f64, incidence_rad: f64) -> [f64; F
         f[k] = p[k];
         f[5 + k] = p[k] * expected_m;
     }
-    f[10] = 1.0 / incidence_rad.min(85f64.to_radians()).cos() - 1.0;
+    f[10] = 1.0
+        / incidence_rad
+            .min(super::model::MAX_INCIDENCE_DEG.to_radians())
+            .cos()
+        - 1.0;
     f
 }
 
@@ -291,6 +295,8 @@ pub fn ransac_line(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut best: Option<(usize, [f64; 2], [f64; 2])> = None;
+    // Coordinates apart, so the consensus count of each hypothesis vectorizes.
+    let (xs, ys): (Vec<f64>, Vec<f64>) = pts.iter().map(|p| (p[0], p[1])).unzip();
     for _ in 0..200 {
         let a = pts[rng.gen_range(0..pts.len())];
         let b = pts[rng.gen_range(0..pts.len())];
@@ -300,10 +306,11 @@ pub fn ransac_line(
             continue;
         }
         let (ux, uy) = (dx / len, dy / len);
-        let inl = pts
+        let inl: usize = xs
             .iter()
-            .filter(|p| ((p[0] - a[0]) * uy - (p[1] - a[1]) * ux).abs() < threshold_m)
-            .count();
+            .zip(&ys)
+            .map(|(x, y)| usize::from(((x - a[0]) * uy - (y - a[1]) * ux).abs() < threshold_m))
+            .sum();
         if best.is_none_or(|(n, _, _)| inl > n) {
             best = Some((inl, a, [ux, uy]));
         }

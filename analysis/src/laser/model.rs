@@ -30,6 +30,9 @@ pub fn effects_from(
     (t.laser, geometric)
 }
 
+/// Incidence beyond which the model holds the incidence term constant.
+pub const MAX_INCIDENCE_DEG: f64 = 85.0;
+
 /// Rows = (pose, beam) means of the beam table; weight = number of scans averaged.
 pub struct LaserProblem {
     pub y: Vec<f64>,
@@ -45,6 +48,8 @@ pub struct LaserProblem {
     pub trial: Vec<u32>,
     pub expected: Vec<f64>,
     pub incidence: Vec<f64>,
+    /// `1/cos α − 1` of the expected incidence (α capped at [`MAX_INCIDENCE_DEG`]).
+    pub secant_minus_1: Vec<f64>,
     pub worlds: Vec<World>,
     pub cands: Vec<Candidate>,
 }
@@ -69,6 +74,7 @@ impl LaserProblem {
             trial: vec![],
             expected: vec![],
             incidence: vec![],
+            secant_minus_1: vec![],
             worlds: trials.iter().map(|t| World::new(&t.env)).collect(),
             cands: candidates(table.t_powered_s.iter().copied().fold(0.0, f64::max)),
         };
@@ -100,6 +106,11 @@ impl LaserProblem {
             p.y[r] /= p.w[r];
             p.t_s[r] /= p.w[r];
         }
+        p.secant_minus_1 = p
+            .incidence
+            .iter()
+            .map(|a| 1.0 / a.min(MAX_INCIDENCE_DEG.to_radians()).cos() - 1.0)
+            .collect();
         p
     }
 }
@@ -117,26 +128,28 @@ impl Problem for LaserProblem {
 
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let (fx, geometric) = effects_from(&self.cands, effects, params);
+        let cos_max = MAX_INCIDENCE_DEG.to_radians().cos();
         out.par_iter_mut()
             .enumerate()
             .with_min_len(1024)
             .for_each(|(i, o)| {
                 let theta = self.theta[i];
-                let (r_true, alpha) = if geometric {
+                let (r_true, secant_minus_1) = if geometric {
                     let origin = Point2::new(
                         self.x[i] + fx.reference_dx_m,
                         self.y0[i] + fx.reference_dy_m,
                     );
                     match self.worlds[self.trial[i] as usize]
-                        .cast(origin, self.yaw[i] + fx.true_beam_angle_rad(theta))
+                        .cast_cos(origin, self.yaw[i] + fx.true_beam_angle_rad(theta))
                     {
-                        Some(h) => (h.range_m, h.incidence_rad),
-                        None => (self.expected[i], self.incidence[i]),
+                        // min(α, 85°) through its cosine: cos is decreasing on [0, π/2].
+                        Some((range_m, cos_a)) => (range_m, 1.0 / cos_a.max(cos_max) - 1.0),
+                        None => (self.expected[i], self.secant_minus_1[i]),
                     }
                 } else {
-                    (self.expected[i], self.incidence[i])
+                    (self.expected[i], self.secant_minus_1[i])
                 };
-                *o = fx.range_m(r_true, theta, alpha.min(85f64.to_radians()), self.t_s[i]);
+                *o = fx.range_from_secant_m(r_true, theta, secant_minus_1, self.t_s[i]);
             });
     }
 

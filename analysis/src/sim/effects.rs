@@ -1008,8 +1008,25 @@ impl LaserEffects {
         alpha_rad: f64,
         t_powered_s: f64,
     ) -> f64 {
+        self.range_from_secant_m(
+            r_true_m,
+            theta_reported_rad,
+            1.0 / alpha_rad.cos() - 1.0,
+            t_powered_s,
+        )
+    }
+
+    /// [`Self::range_m`] with the incidence given as `1/cos α − 1` (precomputed per beam by
+    /// the estimator, which evaluates the model many times on the same geometry).
+    pub fn range_from_secant_m(
+        &self,
+        r_true_m: f64,
+        theta_reported_rad: f64,
+        secant_minus_1: f64,
+        t_powered_s: f64,
+    ) -> f64 {
         let mut r = r_true_m * (1.0 + self.range_scale_pct / 100.0) + self.range_offset_m;
-        r += self.incidence_bias_at_60deg_m * (1.0 / alpha_rad.cos() - 1.0);
+        r += self.incidence_bias_at_60deg_m * secant_minus_1;
         if theta_reported_rad > 0.0 {
             r += self.side_left_minus_right_m / 2.0;
         } else if theta_reported_rad < 0.0 {

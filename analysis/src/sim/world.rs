@@ -35,9 +35,26 @@ impl World {
 
     /// Nearest wall hit by the ray from `origin_in_map` along `heading_rad`, if any.
     pub fn cast(&self, origin_in_map: Point2<f64>, heading_rad: f64) -> Option<Hit> {
+        self.nearest(origin_in_map, heading_rad)
+            .map(|(range_m, wall, cos_incidence)| Hit {
+                range_m,
+                wall,
+                incidence_rad: cos_incidence.acos(),
+            })
+    }
+
+    /// [`Self::cast`]'s range and the cosine of its incidence (no `acos`: the laser model
+    /// needs only the cosine).
+    pub fn cast_cos(&self, origin_in_map: Point2<f64>, heading_rad: f64) -> Option<(f64, f64)> {
+        self.nearest(origin_in_map, heading_rad)
+            .map(|(range_m, _, cos_incidence)| (range_m, cos_incidence))
+    }
+
+    /// (range, wall index, |cos| of the incidence in [0, 1]) of the nearest hit.
+    fn nearest(&self, origin_in_map: Point2<f64>, heading_rad: f64) -> Option<(f64, usize, f64)> {
         let dir = Vector2::new(heading_rad.cos(), heading_rad.sin());
-        let mut best: Option<Hit> = None;
-        for (i, (a, d, n)) in self.walls.iter().enumerate() {
+        let mut best: Option<(f64, usize)> = None;
+        for (i, (a, d, _)) in self.walls.iter().enumerate() {
             // Solve origin + t * dir = a + u * d.
             let denom = dir.x * d.y - dir.y * d.x;
             if denom.abs() < 1e-12 {
@@ -46,16 +63,11 @@ impl World {
             let ao = a - origin_in_map;
             let t = (ao.x * d.y - ao.y * d.x) / denom;
             let u = (ao.x * dir.y - ao.y * dir.x) / denom;
-            if t > 1e-9 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b.range_m) {
-                let incidence_rad = dir.dot(n).abs().clamp(0.0, 1.0).acos();
-                best = Some(Hit {
-                    range_m: t,
-                    wall: i,
-                    incidence_rad,
-                });
+            if t > 1e-9 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b.0) {
+                best = Some((t, i));
             }
         }
-        best
+        best.map(|(t, i)| (t, i, dir.dot(&self.walls[i].2).abs().clamp(0.0, 1.0)))
     }
 }
 
