@@ -1,7 +1,10 @@
 //! The laser forward model for the discovery engine: the simulator's sensor model
 //! ([`LaserEffects`]) applied to every (pose, beam) row, with the catalogue as candidates.
 
-use nalgebra::Point2;
+use std::ops::Sub;
+use std::sync::{Arc, Mutex};
+
+use nalgebra::{Point2, Vector2};
 use rayon::prelude::*;
 
 use super::extract::{BeamTable, LaserTrial};
@@ -50,9 +53,26 @@ pub struct LaserProblem {
     pub incidence: Vec<f64>,
     /// `1/cos α − 1` of the expected incidence (α capped at [`MAX_INCIDENCE_DEG`]).
     pub secant_minus_1: Vec<f64>,
+    /// Unit direction of the reported beam in the map, (cos, sin)(yaw + θ).
+    dir_in_map: Vec<(f64, f64)>,
+    /// Index of the row's reported beam angle in `angles_rad` (the distinct θ values).
+    angle_slot: Vec<u32>,
+    angles_rad: Vec<f64>,
+    /// The last ray casts, by the geometric parameters they were cast with (the fits vary
+    /// the other parameters far more often, e.g. in every Jacobian column).
+    casts: Mutex<Vec<(GeometryKey, Casts)>>,
     pub worlds: Vec<World>,
     pub cands: Vec<Candidate>,
 }
+
+/// The parameters that move the beams: reference dx, dy, angular scale, mount yaw (bits).
+type GeometryKey = [u64; 4];
+
+/// Per row: (true range, `1/cos α − 1`) of one ray casting.
+type Casts = Arc<Vec<(f64, f64)>>;
+
+/// Ray casts kept per problem (one per geometry; a fit's folds run in parallel).
+const CASTS_KEPT: usize = 8;
 
 impl LaserProblem {
     /// Aggregate `table` into (group, beam) rows, keeping every `beam_stride`-th beam.
@@ -75,6 +95,10 @@ impl LaserProblem {
             expected: vec![],
             incidence: vec![],
             secant_minus_1: vec![],
+            dir_in_map: vec![],
+            angle_slot: vec![],
+            angles_rad: vec![],
+            casts: Mutex::new(Vec::new()),
             worlds: trials.iter().map(|t| World::new(&t.env)).collect(),
             cands: candidates(table.t_powered_s.iter().copied().fold(0.0, f64::max)),
         };
@@ -111,7 +135,78 @@ impl LaserProblem {
             .iter()
             .map(|a| 1.0 / a.min(MAX_INCIDENCE_DEG.to_radians()).cos() - 1.0)
             .collect();
+        p.dir_in_map = p
+            .yaw
+            .iter()
+            .zip(&p.theta)
+            .map(|(yaw, theta)| {
+                let (s, c) = (yaw + theta).sin_cos();
+                (c, s)
+            })
+            .collect();
+        let mut slot_of = std::collections::HashMap::new();
+        for &theta in &p.theta {
+            let next = slot_of.len() as u32;
+            let slot = *slot_of.entry(theta.to_bits()).or_insert_with(|| {
+                p.angles_rad.push(theta);
+                next
+            });
+            p.angle_slot.push(slot);
+        }
         p
+    }
+}
+
+impl LaserProblem {
+    /// (true range, `1/cos α − 1`) of every row with the beams moved by `fx`'s geometric
+    /// parameters: re-cast, or the cast already made for the same geometry.
+    fn casts_for(&self, fx: &LaserEffects) -> Casts {
+        let key: GeometryKey = [
+            fx.reference_dx_m.to_bits(),
+            fx.reference_dy_m.to_bits(),
+            fx.angular_scale_pct.to_bits(),
+            fx.mount_yaw_rad.to_bits(),
+        ];
+        let lock = || self.casts.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, c)) = lock().iter().find(|(k, _)| *k == key) {
+            return Arc::clone(c);
+        }
+        // The true direction is the reported one turned by θ·scale + mount yaw, so each
+        // distinct θ needs one sin/cos, not each row.
+        let turn: Vec<(f64, f64)> = self
+            .angles_rad
+            .iter()
+            .map(|&theta| {
+                let (s, c) = fx.true_beam_angle_rad(theta).sub(theta).sin_cos();
+                (c, s)
+            })
+            .collect();
+        let cos_max = MAX_INCIDENCE_DEG.to_radians().cos();
+        let casts: Vec<(f64, f64)> = (0..self.theta.len())
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|i| {
+                let (c0, s0) = self.dir_in_map[i];
+                let (c1, s1) = turn[self.angle_slot[i] as usize];
+                let dir = Vector2::new(c0 * c1 - s0 * s1, s0 * c1 + c0 * s1);
+                let origin = Point2::new(
+                    self.x[i] + fx.reference_dx_m,
+                    self.y0[i] + fx.reference_dy_m,
+                );
+                match self.worlds[self.trial[i] as usize].cast_dir_cos(origin, dir) {
+                    // min(α, 85°) through its cosine: cos is decreasing on [0, π/2].
+                    Some((range_m, cos_a)) => (range_m, 1.0 / cos_a.max(cos_max) - 1.0),
+                    None => (self.expected[i], self.secant_minus_1[i]),
+                }
+            })
+            .collect();
+        let casts = Arc::new(casts);
+        let mut kept = lock();
+        if kept.len() >= CASTS_KEPT {
+            kept.remove(0);
+        }
+        kept.push((key, Arc::clone(&casts)));
+        casts
     }
 }
 
@@ -128,29 +223,28 @@ impl Problem for LaserProblem {
 
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let (fx, geometric) = effects_from(&self.cands, effects, params);
-        let cos_max = MAX_INCIDENCE_DEG.to_radians().cos();
-        out.par_iter_mut()
-            .enumerate()
-            .with_min_len(1024)
-            .for_each(|(i, o)| {
-                let theta = self.theta[i];
-                let (r_true, secant_minus_1) = if geometric {
-                    let origin = Point2::new(
-                        self.x[i] + fx.reference_dx_m,
-                        self.y0[i] + fx.reference_dy_m,
+        if geometric {
+            let casts = self.casts_for(&fx);
+            out.par_iter_mut()
+                .enumerate()
+                .with_min_len(1024)
+                .for_each(|(i, o)| {
+                    let (r_true, secant_minus_1) = casts[i];
+                    *o = fx.range_from_secant_m(r_true, self.theta[i], secant_minus_1, self.t_s[i]);
+                });
+        } else {
+            out.par_iter_mut()
+                .enumerate()
+                .with_min_len(1024)
+                .for_each(|(i, o)| {
+                    *o = fx.range_from_secant_m(
+                        self.expected[i],
+                        self.theta[i],
+                        self.secant_minus_1[i],
+                        self.t_s[i],
                     );
-                    match self.worlds[self.trial[i] as usize]
-                        .cast_cos(origin, self.yaw[i] + fx.true_beam_angle_rad(theta))
-                    {
-                        // min(α, 85°) through its cosine: cos is decreasing on [0, π/2].
-                        Some((range_m, cos_a)) => (range_m, 1.0 / cos_a.max(cos_max) - 1.0),
-                        None => (self.expected[i], self.secant_minus_1[i]),
-                    }
-                } else {
-                    (self.expected[i], self.secant_minus_1[i])
-                };
-                *o = fx.range_from_secant_m(r_true, theta, secant_minus_1, self.t_s[i]);
-            });
+                });
+        }
     }
 
     fn separation_hint(&self, a: usize, b: usize) -> String {

@@ -43,16 +43,31 @@ impl World {
             })
     }
 
-    /// [`Self::cast`]'s range and the cosine of its incidence (no `acos`: the laser model
+    /// [`Self::cast`] along a unit direction, giving the range and the cosine of the
+    /// incidence (no trigonometry: the laser model rotates precomputed beam directions and
     /// needs only the cosine).
-    pub fn cast_cos(&self, origin_in_map: Point2<f64>, heading_rad: f64) -> Option<(f64, f64)> {
-        self.nearest(origin_in_map, heading_rad)
+    pub fn cast_dir_cos(
+        &self,
+        origin_in_map: Point2<f64>,
+        dir_in_map: Vector2<f64>,
+    ) -> Option<(f64, f64)> {
+        self.nearest_along(origin_in_map, dir_in_map)
             .map(|(range_m, _, cos_incidence)| (range_m, cos_incidence))
     }
 
     /// (range, wall index, |cos| of the incidence in [0, 1]) of the nearest hit.
     fn nearest(&self, origin_in_map: Point2<f64>, heading_rad: f64) -> Option<(f64, usize, f64)> {
-        let dir = Vector2::new(heading_rad.cos(), heading_rad.sin());
+        self.nearest_along(
+            origin_in_map,
+            Vector2::new(heading_rad.cos(), heading_rad.sin()),
+        )
+    }
+
+    fn nearest_along(
+        &self,
+        origin_in_map: Point2<f64>,
+        dir: Vector2<f64>,
+    ) -> Option<(f64, usize, f64)> {
         let mut best: Option<(f64, usize)> = None;
         for (i, (a, d, _)) in self.walls.iter().enumerate() {
             // Solve origin + t * dir = a + u * d.
@@ -61,9 +76,17 @@ impl World {
                 continue;
             }
             let ao = a - origin_in_map;
-            let t = (ao.x * d.y - ao.y * d.x) / denom;
+            let t_num = ao.x * d.y - ao.y * d.x;
+            // Walls behind the ray (t ≤ 0, the signs differ) need no division.
+            if t_num == 0.0 || (t_num > 0.0) != (denom > 0.0) {
+                continue;
+            }
+            let t = t_num / denom;
+            if t <= 1e-9 || best.is_some_and(|b| t >= b.0) {
+                continue;
+            }
             let u = (ao.x * dir.y - ao.y * dir.x) / denom;
-            if t > 1e-9 && (0.0..=1.0).contains(&u) && best.is_none_or(|b| t < b.0) {
+            if (0.0..=1.0).contains(&u) {
                 best = Some((t, i));
             }
         }
