@@ -105,20 +105,38 @@ fn analyze_json_names_the_hidden_laser_effects_and_writes_tables() {
         .as_str()
         .unwrap()
         .starts_with("not supported"));
-    // Tables: Parquet and CSV for each, plus findings.json.
-    for name in [
-        "laser_beams",
-        "laser_beam_offsets",
-        "laser_averaging",
-        "laser_wall_fits",
+    // Tables: Parquet for each, CSV beside the small ones (the per-beam table, 600k rows,
+    // and the 13k RANSAC fits are Parquet only unless --csv), plus findings.json.
+    for (name, small) in [
+        ("laser_beams", false),
+        ("laser_beam_offsets", true),
+        ("laser_averaging", true),
+        ("laser_wall_fits", false),
     ] {
         let pq = a["tables"][name].as_str().unwrap();
         let bytes = std::fs::read(pq).unwrap();
         assert_eq!(&bytes[..4], b"PAR1", "{pq}");
+        if !small {
+            assert!(
+                a["tables"][format!("{name}_csv")].is_null(),
+                "{}",
+                a["tables"]
+            );
+            assert!(!std::path::Path::new(pq).with_extension("csv").exists());
+            continue;
+        }
         let csv =
             std::fs::read_to_string(a["tables"][format!("{name}_csv")].as_str().unwrap()).unwrap();
         assert!(csv.lines().count() > 2, "{name}.csv is empty");
     }
+    // The bytes written are the group's files, as on disk.
+    let group_dir = out.join("dtu-field-1-laser_box");
+    let on_disk: u64 = std::fs::read_dir(&group_dir)
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().len())
+        .sum();
+    assert_eq!(a["bytes_written"].as_u64(), Some(on_disk));
+    assert!(err.contains("written to"), "{err}");
     let header =
         std::fs::read_to_string(a["tables"]["laser_beam_offsets_csv"].as_str().unwrap()).unwrap();
     assert!(

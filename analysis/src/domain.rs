@@ -795,28 +795,85 @@ pub struct GroupAnalysis {
     pub section: ReportSection,
     /// Table name → Parquet path (`NAME_csv` → CSV path, `report` → report.txt).
     pub table_paths: BTreeMap<String, String>,
+    /// Bytes of the group's files: tables, report.txt, findings.json.
+    pub bytes_written: u64,
 }
 
-/// Write named tables as Parquet and CSV into `dir`; returns `name → parquet path` and
-/// `name_csv → csv path`.
-pub fn write_tables(tables: &mut [NamedTable], dir: &Path) -> Result<BTreeMap<String, String>> {
+/// `1234567` → `1.2 MB` (decimal units, as `ls -lh --si` prints them).
+pub fn human_bytes(b: u64) -> String {
+    let b = b as f64;
+    if b >= 1e9 {
+        format!("{:.2} GB", b / 1e9)
+    } else if b >= 1e6 {
+        format!("{:.1} MB", b / 1e6)
+    } else if b >= 1e3 {
+        format!("{:.1} kB", b / 1e3)
+    } else {
+        format!("{b} B")
+    }
+}
+
+/// Tables with more rows than this are written as Parquet only, unless CSV is asked for
+/// ([`CsvTables::All`], `fieldcal analyze --csv`): a laser trial's per-beam table is 82 MB of
+/// CSV beside 3.5 MB of Parquet.
+pub const CSV_MAX_ROWS: usize = 10_000;
+
+/// Which tables get a CSV copy beside their Parquet file.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum CsvTables {
+    /// Tables of at most [`CSV_MAX_ROWS`] rows (the default).
+    #[default]
+    Small,
+    /// Every table.
+    All,
+}
+
+/// What [`write_tables`] wrote: `name → parquet path`, `name_csv → csv path` (for the tables
+/// with a CSV copy), and the bytes written.
+pub struct WrittenTables {
+    pub paths: BTreeMap<String, String>,
+    pub bytes: u64,
+}
+
+/// Write named tables into `dir`: each as Parquet, and as CSV as `csv` says.
+pub fn write_tables(
+    tables: &mut [NamedTable],
+    dir: &Path,
+    csv: CsvTables,
+) -> Result<WrittenTables> {
     let err = |p: &Path, e: &dyn std::fmt::Display| AnalysisError::Table {
         path: p.display().to_string(),
         reason: e.to_string(),
     };
     std::fs::create_dir_all(dir).map_err(|e| err(dir, &e))?;
-    let mut out = BTreeMap::new();
+    let size = |p: &Path| {
+        std::fs::metadata(p)
+            .map(|m| m.len())
+            .map_err(|e| err(p, &e))
+    };
+    let mut out = WrittenTables {
+        paths: BTreeMap::new(),
+        bytes: 0,
+    };
     for t in tables {
         let pq = dir.join(format!("{}.parquet", t.name));
         ParquetWriter::new(std::fs::File::create(&pq).map_err(|e| err(&pq, &e))?)
             .finish(&mut t.df)
             .map_err(|e| err(&pq, &e))?;
-        let csv = dir.join(format!("{}.csv", t.name));
-        CsvWriter::new(std::fs::File::create(&csv).map_err(|e| err(&csv, &e))?)
-            .finish(&mut t.df)
-            .map_err(|e| err(&csv, &e))?;
-        out.insert(t.name.clone(), pq.display().to_string());
-        out.insert(format!("{}_csv", t.name), csv.display().to_string());
+        out.bytes += size(&pq)?;
+        out.paths.insert(t.name.clone(), pq.display().to_string());
+        let csv_path = dir.join(format!("{}.csv", t.name));
+        if csv == CsvTables::All || t.df.height() <= CSV_MAX_ROWS {
+            CsvWriter::new(std::fs::File::create(&csv_path).map_err(|e| err(&csv_path, &e))?)
+                .finish(&mut t.df)
+                .map_err(|e| err(&csv_path, &e))?;
+            out.bytes += size(&csv_path)?;
+            out.paths
+                .insert(format!("{}_csv", t.name), csv_path.display().to_string());
+        } else if csv_path.exists() {
+            // A CSV of an earlier `--csv` run would be stale beside the new Parquet file.
+            std::fs::remove_file(&csv_path).map_err(|e| err(&csv_path, &e))?;
+        }
     }
     Ok(out)
 }
@@ -830,6 +887,7 @@ pub fn run_group(
     robot: &str,
     input: Input<'_>,
     out: &Path,
+    csv: CsvTables,
 ) -> Result<GroupAnalysis> {
     let started = Instant::now();
     let (_, domain) = reg.domain_of(kind)?;
@@ -885,21 +943,19 @@ pub fn run_group(
         })
         .collect();
     let dir = out.join(name.trim_start_matches('.'));
-    let mut table_paths = write_tables(&mut r.tables, &dir)?;
+    let written = write_tables(&mut r.tables, &dir, csv)?;
+    let mut table_paths = written.paths;
     table_paths.insert(
         "report".into(),
         dir.join("report.txt").display().to_string(),
     );
-    eprintln!(
-        "  done in {:.1} s{}; tables in {}",
-        started.elapsed().as_secs_f64(),
-        if r.summary.is_empty() {
-            String::new()
-        } else {
-            format!(" ({})", r.summary)
-        },
-        dir.display()
-    );
+    let io = |p: &Path, e: std::io::Error| AnalysisError::Table {
+        path: p.display().to_string(),
+        reason: e.to_string(),
+    };
+    let report = dir.join("report.txt");
+    std::fs::write(&report, &r.text).map_err(|e| io(&report, e))?;
+    let findings = dir.join("findings.json");
     let mut document = r.document;
     if let Some(obj) = document.as_object_mut() {
         obj.insert(
@@ -911,18 +967,25 @@ pub fn run_group(
             serde_json::to_value(&r.section).unwrap_or_default(),
         );
     }
-    let io = |p: &Path, e: std::io::Error| AnalysisError::Table {
-        path: p.display().to_string(),
-        reason: e.to_string(),
-    };
-    let findings = dir.join("findings.json");
-    std::fs::write(
-        &findings,
-        serde_json::to_vec_pretty(&document).unwrap_or_default(),
-    )
-    .map_err(|e| io(&findings, e))?;
-    let report = dir.join("report.txt");
-    std::fs::write(&report, &r.text).map_err(|e| io(&report, e))?;
+    let json = serde_json::to_vec_pretty(&document).unwrap_or_default();
+    std::fs::write(&findings, &json).map_err(|e| io(&findings, e))?;
+    // This group's files: tables, report.txt and findings.json. The `--json` document and
+    // the service's copy carry the number; findings.json, written before it is known, not.
+    let bytes_written = written.bytes + r.text.len() as u64 + json.len() as u64;
+    if let Some(obj) = document.as_object_mut() {
+        obj.insert("bytes_written".into(), bytes_written.into());
+    }
+    eprintln!(
+        "  done in {:.1} s{}; {} written to {}",
+        started.elapsed().as_secs_f64(),
+        if r.summary.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", r.summary)
+        },
+        human_bytes(bytes_written),
+        dir.display()
+    );
     let constants = constants_of(domain.name(), &r.header, input.len());
     Ok(GroupAnalysis {
         domain: domain.name(),
@@ -934,6 +997,7 @@ pub fn run_group(
         constants,
         section: r.section,
         table_paths,
+        bytes_written,
     })
 }
 
@@ -999,6 +1063,62 @@ pub fn group_inputs(reg: &Registry, files: &[PathBuf], given: Option<&Given>) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn large_tables_are_parquet_only_unless_csv_is_asked_for() {
+        let dir = tempfile::tempdir().unwrap();
+        let table = |name: &str, rows: usize| NamedTable {
+            name: name.into(),
+            df: df!(
+                "beam" => (0..rows as u32).collect::<Vec<u32>>(),
+                "range_m" => (0..rows).map(|i| i as f64 * 0.25).collect::<Vec<f64>>(),
+            )
+            .unwrap(),
+        };
+        let mut tables = vec![table("small", 3), table("large", CSV_MAX_ROWS + 1)];
+        let files = |d: &Path| {
+            let mut v: Vec<String> = std::fs::read_dir(d)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            v.sort();
+            v
+        };
+        let on_disk = |d: &Path| -> u64 {
+            std::fs::read_dir(d)
+                .unwrap()
+                .map(|e| e.unwrap().metadata().unwrap().len())
+                .sum()
+        };
+        let all = write_tables(&mut tables, dir.path(), CsvTables::All).unwrap();
+        assert_eq!(
+            files(dir.path()),
+            ["large.csv", "large.parquet", "small.csv", "small.parquet"]
+        );
+        assert_eq!(all.bytes, on_disk(dir.path()));
+        let small = write_tables(&mut tables, dir.path(), CsvTables::Small).unwrap();
+        // The large table's CSV of the earlier run is gone, not left stale.
+        assert_eq!(
+            files(dir.path()),
+            ["large.parquet", "small.csv", "small.parquet"]
+        );
+        assert!(!small.paths.contains_key("large_csv") && small.paths.contains_key("small_csv"));
+        assert_eq!(small.bytes, on_disk(dir.path()));
+        assert!(
+            small.bytes * 3 < all.bytes,
+            "{} vs {}",
+            small.bytes,
+            all.bytes
+        );
+        // Served from Parquet: the same rows, and the same CSV as the file it replaces.
+        let mut back = Table::read_written(&dir.path().join("large.parquet")).unwrap();
+        assert_eq!(back.df.height(), CSV_MAX_ROWS + 1);
+        let rows = back.to_json_rows();
+        assert_eq!(rows[4]["range_m"].as_f64(), Some(1.0));
+        let mut csv = Vec::new();
+        CsvWriter::new(&mut csv).finish(&mut tables[1].df).unwrap();
+        assert_eq!(back.to_csv_bytes().unwrap(), csv);
+    }
 
     fn workspace() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -51,6 +51,37 @@ impl Table {
         Table::from_csv_bytes(&origin, &bytes)
     }
 
+    /// Read a table an analysis wrote (`domain::write_tables`): from its CSV copy when there
+    /// is one, else from its Parquet file (large tables have no CSV copy by default).
+    pub fn read_written(parquet: &Path) -> Result<Table> {
+        let csv = parquet.with_extension("csv");
+        if csv.exists() {
+            return Table::read_any(&csv);
+        }
+        let origin = parquet.display().to_string();
+        let bad = |reason: String| AnalysisError::Data {
+            origin: origin.clone(),
+            reason,
+        };
+        let file = std::fs::File::open(parquet).map_err(|e| bad(format!("cannot read: {e}")))?;
+        let df = ParquetReader::new(file)
+            .finish()
+            .map_err(|e| bad(format!("not a readable Parquet table: {e}")))?;
+        Ok(Table { origin, df })
+    }
+
+    /// The table as CSV (header and rows), as `write_tables` writes it.
+    pub fn to_csv_bytes(&mut self) -> Result<Vec<u8>> {
+        let mut out = Vec::new();
+        CsvWriter::new(&mut out)
+            .finish(&mut self.df)
+            .map_err(|e| AnalysisError::Data {
+                origin: self.origin.clone(),
+                reason: format!("cannot write as CSV: {e}"),
+            })?;
+        Ok(out)
+    }
+
     /// Parse CSV bytes (the one CSV path: files, uploads and the fuzz target); `origin` names
     /// the table in errors.
     pub fn from_csv_bytes(origin: &str, bytes: &[u8]) -> Result<Table> {

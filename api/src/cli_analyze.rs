@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Result;
-use fieldcal_analysis::domain::{group_inputs, run_group, GroupAnalysis, Input, Registry};
+use fieldcal_analysis::domain::{
+    group_inputs, human_bytes, run_group, CsvTables, GroupAnalysis, Input, Registry,
+};
 use fieldcal_ingest::recording::Given;
 
 pub fn analyze(
@@ -14,6 +16,7 @@ pub fn analyze(
     given: Option<&Given>,
     out: &Path,
     json: bool,
+    csv: CsvTables,
 ) -> Result<ExitCode> {
     let groups = group_inputs(reg, files, given)?;
     let mut done: Vec<GroupAnalysis> = Vec::new();
@@ -24,10 +27,27 @@ pub fn analyze(
             reg.table_robot(kind),
             Input::Tables(tables),
             out,
+            csv,
         )?);
     }
     for ((kind, robot), paths) in &groups.recordings {
-        done.push(run_group(reg, kind, robot, Input::Recordings(paths), out)?);
+        done.push(run_group(
+            reg,
+            kind,
+            robot,
+            Input::Recordings(paths),
+            out,
+            csv,
+        )?);
+    }
+    if done.len() > 1 {
+        let total: u64 = done.iter().map(|g| g.bytes_written).sum();
+        eprintln!(
+            "{} group(s) analysed; {} written to {}",
+            done.len(),
+            human_bytes(total),
+            out.display()
+        );
     }
     if json {
         let analyses: Vec<&serde_json::Value> = done.iter().map(|g| &g.document).collect();

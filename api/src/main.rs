@@ -12,7 +12,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use fieldcal_analysis::domain::Registry;
+use fieldcal_analysis::domain::{CsvTables, Registry};
 use fieldcal_analysis::sim::Scenario;
 use fieldcal_ingest::inspect::{self, Inspection};
 use fieldcal_ingest::trial::TrialKind;
@@ -69,12 +69,16 @@ enum Command {
         files: Vec<PathBuf>,
         #[command(flatten)]
         given: GivenArgs,
-        /// Directory for the tables (Parquet and CSV) and findings.json.
+        /// Directory for the tables (Parquet, and CSV for tables of at most 10,000 rows)
+        /// and findings.json.
         #[arg(long, default_value = "out/analysis")]
         out: PathBuf,
         /// Print one JSON document `{"analyses": [...]}` on standard output.
         #[arg(long)]
         json: bool,
+        /// Write every table as CSV too, the large ones included (e.g. the per-beam table).
+        #[arg(long)]
+        csv: bool,
     },
     /// Serve the HTTP API and report, run queued jobs and the scheduled reanalysis.
     Serve {
@@ -220,9 +224,15 @@ fn main() -> ExitCode {
             given,
             out,
             json,
-        } => given
-            .given(&reg)
-            .and_then(|g| cli_analyze::analyze(&reg, &files, g.as_ref(), &out, json)),
+            csv,
+        } => given.given(&reg).and_then(|g| {
+            let csv = if csv {
+                CsvTables::All
+            } else {
+                CsvTables::Small
+            };
+            cli_analyze::analyze(&reg, &files, g.as_ref(), &out, json, csv)
+        }),
         Command::Serve {
             svc,
             listen,

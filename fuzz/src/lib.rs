@@ -215,5 +215,6 @@ pub fn upload_validation(data: &[u8]) {
         "fuzz_robot",
         Input::Recordings(&recs),
         &dir.path().join("out"),
+        fieldcal_analysis::domain::CsvTables::Small,
     );
 }

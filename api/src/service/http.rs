@@ -827,19 +827,29 @@ async fn get_table(
     };
     let format = q.format.as_deref().unwrap_or("csv");
     match format {
-        "csv" => Ok((
-            [(header::CONTENT_TYPE, "text/csv; charset=utf-8")],
-            tokio::fs::read(&t.4).await?,
-        )
-            .into_response()),
+        "csv" => {
+            // Large tables are stored as Parquet only: their CSV is made on request.
+            let body = if tokio::fs::try_exists(&t.4).await.unwrap_or(false) {
+                tokio::fs::read(&t.4).await?
+            } else {
+                let pq = t.3.clone();
+                tokio::task::spawn_blocking(move || {
+                    fieldcal_analysis::measured::Table::read_written(&pq)?.to_csv_bytes()
+                })
+                .await
+                .map_err(anyhow::Error::from)?
+                .map_err(anyhow::Error::from)?
+            };
+            Ok(([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], body).into_response())
+        }
         "parquet" => Ok((
             [(header::CONTENT_TYPE, "application/vnd.apache.parquet")],
             tokio::fs::read(&t.3).await?,
         )
             .into_response()),
         "json" => {
-            let csv = t.4.clone();
-            let rows = tokio::task::spawn_blocking(move || json_rows(&csv))
+            let pq = t.3.clone();
+            let rows = tokio::task::spawn_blocking(move || json_rows(&pq))
                 .await
                 .map_err(anyhow::Error::from)?
                 .map_err(anyhow::Error::from)?;
@@ -858,9 +868,9 @@ async fn get_table(
 
 /// A stored table's rows as JSON objects; a table without rows is `[]` (issue 10: it was a 500).
 fn json_rows(
-    csv: &std::path::Path,
+    parquet: &std::path::Path,
 ) -> fieldcal_analysis::Result<Vec<serde_json::Map<String, serde_json::Value>>> {
-    fieldcal_analysis::measured::Table::read_any(csv).map(|t| t.to_json_rows())
+    fieldcal_analysis::measured::Table::read_written(parquet).map(|t| t.to_json_rows())
 }
 
 #[cfg(test)]
@@ -868,10 +878,12 @@ fn json_rows(
 fn an_empty_table_is_an_empty_json_array() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("t.csv");
+    // A stored table is named by its Parquet path; its CSV copy is read when there is one.
+    let pq = dir.path().join("t.parquet");
     std::fs::write(&p, "a,b\n").unwrap();
-    assert_eq!(json_rows(&p).unwrap().len(), 0);
+    assert_eq!(json_rows(&pq).unwrap().len(), 0);
     std::fs::write(&p, "a,b\n1,x\n").unwrap();
-    let rows = json_rows(&p).unwrap();
+    let rows = json_rows(&pq).unwrap();
     assert_eq!(
         (rows.len(), rows[0]["a"].as_f64(), rows[0]["b"].as_str()),
         (1, Some(1.0), Some("x"))

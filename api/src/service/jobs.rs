@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, Result};
-use fieldcal_analysis::domain::{recording_kind, run_group, GroupAnalysis, Input, Registry};
+use fieldcal_analysis::domain::{
+    recording_kind, run_group, CsvTables, GroupAnalysis, Input, Registry,
+};
 use fieldcal_analysis::measured::Table;
 use fieldcal_ingest::inspect::inspect_recording;
 use fieldcal_ingest::recording::{Given, Recording};
@@ -605,7 +607,7 @@ pub async fn run_job(
                                 .map(|t| (PathBuf::from(i.table_name.as_deref().unwrap_or("")), t))
                         })
                         .collect::<fieldcal_analysis::Result<Vec<_>>>()?;
-                    run_group(&reg, &k, &r, Input::Tables(&tables), &o)
+                    run_group(&reg, &k, &r, Input::Tables(&tables), &o, CsvTables::Small)
                 } else {
                     let paths: Vec<Recording> = inputs
                         .into_iter()
@@ -614,7 +616,14 @@ pub async fn run_job(
                             given: i.given,
                         })
                         .collect();
-                    run_group(&reg, &k, &r, Input::Recordings(&paths), &o)
+                    run_group(
+                        &reg,
+                        &k,
+                        &r,
+                        Input::Recordings(&paths),
+                        &o,
+                        CsvTables::Small,
+                    )
                 }
             })
             .await

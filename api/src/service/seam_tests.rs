@@ -8,7 +8,8 @@ use std::sync::Arc;
 
 use fieldcal_analysis::discovery::Criteria;
 use fieldcal_analysis::domain::{
-    run_group, Domain, DomainResult, Input, Plot, Registry, ReportSection, Series, Simulation,
+    run_group, CsvTables, Domain, DomainResult, Input, Plot, Registry, ReportSection, Series,
+    Simulation,
 };
 use fieldcal_analysis::report::{AnalysisHeader, Baseline, FindingOut, RecordingUsed};
 use fieldcal_analysis::sim::effects::{param, EffectSpec};
@@ -320,6 +321,7 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         "toy-1",
         Input::Recordings(&[Recording::file(&rec)]),
         &out,
+        CsvTables::Small,
     )
     .unwrap();
     assert_eq!(g.domain, "toy");
@@ -348,6 +350,7 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         "toy-1",
         Input::Recordings(&[Recording::file(&null)]),
         &dir.path().join("null"),
+        CsvTables::Small,
     )
     .unwrap();
     assert!(g0.constants.is_empty(), "{:?}", g0.constants);
