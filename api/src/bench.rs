@@ -148,23 +148,38 @@ fn bench_analyze(json: bool, only: Option<AnalyzePart>) -> Result<ExitCode> {
     let dir = std::env::temp_dir().join(format!("fieldcal-bench-analyze-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let want = |part: AnalyzePart| only.is_none_or(|o| o == part);
+    // Each part with the peak resident set it reached (its rows carry `peak_rss_mb`).
+    let measured = |rows: Result<Vec<serde_json::Value>>| -> Result<Vec<serde_json::Value>> {
+        let mut rows = rows?;
+        let peak = peak_rss_mb();
+        for r in &mut rows {
+            if let Some(o) = r.as_object_mut() {
+                o.insert("peak_rss_mb".into(), peak.into());
+            }
+        }
+        Ok(rows)
+    };
     let rows = if want(AnalyzePart::Laser) {
-        bench_laser(&dir)?
+        reset_peak_rss();
+        measured(bench_laser(&dir))?
     } else {
         Vec::new()
     };
     let camera = if want(AnalyzePart::Camera) {
-        bench_camera(&dir)?
+        reset_peak_rss();
+        measured(bench_camera(&dir))?
     } else {
         Vec::new()
     };
     let boards = if want(AnalyzePart::Chessboard) {
-        bench_chessboard(&dir)?
+        reset_peak_rss();
+        measured(bench_chessboard(&dir))?
     } else {
         Vec::new()
     };
     let topo = if want(AnalyzePart::Topological) {
-        bench_topological()?
+        reset_peak_rss();
+        measured(bench_topological())?
     } else {
         Vec::new()
     };
@@ -273,6 +288,16 @@ fn print_analyze(
                 "laser analysis, {} thread(s): {} scans; decode {:.0} scans/s; beam table (ray casting, no decoding) {:.0} scans/s; full analysis incl. decoding, discovery, compensations, RANSAC {:.1} s = {:.0} scans/s",
                 r["threads"], r["scans"], r["decode_scans_per_s"].as_f64().unwrap_or(0.0), r["beam_table_scans_per_s"].as_f64().unwrap_or(0.0), r["full_analysis_s"].as_f64().unwrap_or(0.0), r["full_analysis_scans_per_s"].as_f64().unwrap_or(0.0)
             );
+        }
+        for (part, rows) in [
+            ("camera marker", camera),
+            ("chessboard start pose", boards),
+            ("topological localization", topo),
+            ("laser analysis", rows),
+        ] {
+            if let Some(peak) = rows.first().and_then(|r| r["peak_rss_mb"].as_f64()) {
+                println!("{part}: peak resident set {peak:.0} MB");
+            }
         }
     }
     Ok(ExitCode::SUCCESS)
@@ -524,7 +549,12 @@ fn camera_png(frame: u32) -> Vec<u8> {
             noise ^= noise << 5;
             let base = ((x + frame * 7) / 3 + y / 4) as u8;
             let n = (noise & 0x0f) as u8;
-            px.extend_from_slice(&[base.wrapping_add(n), base / 2 + n, 255 - base + n / 2]);
+            // Wrapping, as the release build always computed it (same frames, same numbers).
+            px.extend_from_slice(&[
+                base.wrapping_add(n),
+                base / 2 + n,
+                (255 - base).wrapping_add(n / 2),
+            ]);
         }
     }
     let mut out = Vec::new();
@@ -539,6 +569,29 @@ fn camera_png(frame: u32) -> Vec<u8> {
             .expect("png data");
     }
     out
+}
+
+/// Resets this process's resident-set high-water mark (Linux `clear_refs` 5), so that
+/// [`peak_rss_mb`] measures the benchmark that follows; returns the resident set now, MB.
+fn reset_peak_rss() -> f64 {
+    std::fs::write("/proc/self/clear_refs", "5").ok();
+    proc_status_mb("VmRSS:")
+}
+
+/// The resident-set high-water mark since the last [`reset_peak_rss`], MB (`VmHWM`).
+fn peak_rss_mb() -> f64 {
+    proc_status_mb("VmHWM:")
+}
+
+fn proc_status_mb(key: &str) -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            let line = s.lines().find(|l| l.starts_with(key))?;
+            let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+            Some(kb / 1024.0)
+        })
+        .unwrap_or(f64::NAN)
 }
 
 fn cpu_seconds() -> f64 {
@@ -619,6 +672,8 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
         "bench",
         std::time::SystemTime::now(),
     ));
+    // The input is held in memory; the recorder's own use is the peak above it.
+    let rss_input_mb = reset_peak_rss();
     let cpu0 = cpu_seconds();
     let start = Instant::now();
     let status = record::record(
@@ -633,6 +688,7 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
     )?;
     let wall = start.elapsed().as_secs_f64();
     let cpu = cpu_seconds() - cpu0;
+    let peak_mb = peak_rss_mb();
     let file_bytes = std::fs::metadata(&out)?.len();
     std::fs::remove_dir_all(&dir).ok();
     let result = serde_json::json!({
@@ -646,12 +702,14 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
         "payload_mb_per_s": payload as f64 / 1e6 / wall,
         "cpu_s_per_recorded_s": cpu / seconds,
         "realtime_factor": seconds / wall,
+        "peak_rss_mb": peak_mb,
+        "recorder_rss_mb": peak_mb - rss_input_mb,
     });
     if json {
         println!("{}", serde_json::to_string_pretty(&result)?);
     } else {
         println!(
-            "recorder: {} messages ({:.1} MB payload, {seconds:.0} s of data) in {wall:.2} s → {:.0} msg/s, {:.1} MB/s, {:.3} CPU-s per recorded second ({:.0}x real time); file {:.1} MB, dropped {}",
+            "recorder: {} messages ({:.1} MB payload, {seconds:.0} s of data) in {wall:.2} s → {:.0} msg/s, {:.1} MB/s, {:.3} CPU-s per recorded second ({:.0}x real time); file {:.1} MB, dropped {}; peak resident set {peak_mb:.0} MB, {:.0} MB of it above the input held in memory",
             n_items,
             payload as f64 / 1e6,
             n_items as f64 / wall,
@@ -659,7 +717,8 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
             cpu / seconds,
             seconds / wall,
             file_bytes as f64 / 1e6,
-            status.dropped()
+            status.dropped(),
+            peak_mb - rss_input_mb
         );
     }
     Ok(ExitCode::SUCCESS)
