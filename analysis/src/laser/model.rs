@@ -1,7 +1,6 @@
 //! The laser forward model for the discovery engine: the simulator's sensor model
 //! ([`LaserEffects`]) applied to every (pose, beam) row, with the catalogue as candidates.
 
-use std::ops::Sub;
 use std::sync::{Arc, Mutex};
 
 use nalgebra::{Point2, Vector2};
@@ -177,7 +176,7 @@ impl LaserProblem {
             .angles_rad
             .iter()
             .map(|&theta| {
-                let (s, c) = fx.true_beam_angle_rad(theta).sub(theta).sin_cos();
+                let (s, c) = (fx.true_beam_angle_rad(theta) - theta).sin_cos();
                 (c, s)
             })
             .collect();
