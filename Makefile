@@ -15,6 +15,14 @@ APT_PACKAGES := build-essential pkg-config ca-certificates python3 python3-venv 
   libopencv-dev clang libclang-dev
 DEMO := out/demo
 BIN := target/debug/fieldcal
+# Clippy runs inside the one build: clippy-driver compiles the workspace's own crates (the
+# dependencies are compiled by plain rustc), so the lints cost no second, check-only build of
+# every dependency (10 of CI's minutes). Warnings are errors, as CI checks them; a toolchain
+# newer than the one the code was linted with may bring new lints: `make demo CLIPPY_FLAGS=`
+# keeps them warnings.
+CLIPPY_FLAGS ?= -D warnings
+CLIPPY_DRIVER = $(shell rustup which clippy-driver 2>/dev/null || command -v clippy-driver)
+BUILD_ENV = RUSTC_WORKSPACE_WRAPPER=$(CLIPPY_DRIVER) CLIPPY_ARGS="$(subst $() ,__CLIPPY_HACKERY__,$(strip $(CLIPPY_FLAGS)))__CLIPPY_HACKERY__"
 
 .PHONY: setup system-packages toolchain python-env build demo test lint bench bench-api clean fuzz fuzz-seeds soak
 
@@ -41,7 +49,7 @@ $(VENV)/.installed: Makefile
 	@touch $@
 
 build: setup
-	$(CARGO) build --workspace --all-targets
+	$(BUILD_ENV) $(CARGO) build --workspace --all-targets
 
 # A simulated trial day: record a laser-box, an odometry, a two-sphere marker, a chessboard
 # start-pose and a topological localization trial (each with hidden effects), inspect them, analyse them blind, ingest them and the published DTU and Capra tables into
@@ -66,12 +74,13 @@ demo: build
 
 test: build
 	pg_url=$$(.ci/postgres.sh); \
-	FIELDCAL_TEST_PG_URL=$$pg_url FIELDCAL_PYTHON=$(CURDIR)/$(VENV)/bin/python FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace
+	FIELDCAL_TEST_PG_URL=$$pg_url FIELDCAL_PYTHON=$(CURDIR)/$(VENV)/bin/python FIELDCAL_BIN=$(CURDIR)/$(BIN) $(BUILD_ENV) $(CARGO) test --workspace
 
-# Formatting and lints, as CI checks them (warnings are errors).
+# Formatting and lints, as CI checks them (warnings are errors): rustfmt, then the build with
+# clippy's lints (see BUILD_ENV).
 lint: setup
 	$(CARGO) fmt --all --check
-	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(BUILD_ENV) $(CARGO) build --workspace --all-targets
 
 bench: build
 	$(CARGO) run --release -p fieldcal -- bench record --seconds 60
@@ -106,7 +115,7 @@ fuzz-seeds: build
 # The kill storms at full size: the recorder SIGKILLed 200 times under TCP load and the
 # service 50 times during uploads and jobs (make test runs 30 and 10).
 soak: build
-	FIELDCAL_KILLS=200 FIELDCAL_SERVICE_KILLS=50 FIELDCAL_BIN=$(CURDIR)/$(BIN) $(CARGO) test --workspace --test integration -- --nocapture sigkill_storm sigkill_during_uploads
+	FIELDCAL_KILLS=200 FIELDCAL_SERVICE_KILLS=50 FIELDCAL_BIN=$(CURDIR)/$(BIN) $(BUILD_ENV) $(CARGO) test --workspace --test integration -- --nocapture sigkill_storm sigkill_during_uploads
 
 # The API under load (wrk, installed if missing): 200 clients on calibration GETs with and
 # without If-None-Match and 20 concurrent uploads, BENCH_SECONDS each, on SQLite and
