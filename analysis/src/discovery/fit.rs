@@ -33,6 +33,34 @@ fn to_external(spec: &ParamSpec, u: f64) -> f64 {
     }
 }
 
+/// d external / d internal at `u`.
+fn external_per_internal(spec: &ParamSpec, u: f64) -> f64 {
+    match spec.bounds {
+        Some((lo, hi)) => {
+            let s = sigmoid(u);
+            (hi - lo) * s * (1.0 - s)
+        }
+        None => spec.scale,
+    }
+}
+
+/// The columns of the prediction Jacobian (catalogue units) that `problem` gives in closed
+/// form at `params`: column `k` at `[k·n..(k+1)·n]`, and which columns it gave. Nothing is
+/// allocated when the model has no parameters.
+pub(crate) fn known_columns(
+    problem: &dyn Problem,
+    effects: &[usize],
+    params: &[f64],
+) -> (Vec<f64>, Vec<bool>) {
+    let mut known = vec![false; params.len()];
+    if params.is_empty() {
+        return (vec![], known);
+    }
+    let mut jac = vec![0.0; problem.observed().len() * params.len()];
+    problem.jacobian(effects, params, &mut jac, &mut known);
+    (jac, known)
+}
+
 fn to_internal(spec: &ParamSpec, p: f64) -> f64 {
     match spec.bounds {
         Some((lo, hi)) => {
@@ -91,10 +119,21 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Lm<'_> {
         r.iter().all(|v| v.is_finite()).then_some(r)
     }
     fn jacobian(&self) -> Option<DMatrix<f64>> {
-        // Central differences in internal units (parameters are O(1) there).
+        // The problem's closed-form columns, chained to internal units; the others by central
+        // differences in internal units (parameters are O(1) there).
+        let (jac, known) = known_columns(self.problem, self.effects, &self.external(&self.u));
+        let n = self.problem.observed().len();
         let h = 1e-4;
         let mut j = DMatrix::zeros(self.rows.len(), self.u.len());
         for k in 0..self.u.len() {
+            if known[k] {
+                let d = external_per_internal(self.specs[k], self.u[k]);
+                let col = &jac[k * n..(k + 1) * n];
+                for (r, (&i, &sw)) in self.rows.iter().zip(&self.sqrt_w).enumerate() {
+                    j[(r, k)] = sw * col[i] * d;
+                }
+                continue;
+            }
             let mut up = self.u.clone();
             let mut dn = self.u.clone();
             up[k] += h;
@@ -158,8 +197,17 @@ fn robust_covariance(lm: &Lm<'_>, params: &[f64], r: &DVector<f64>) -> (Vec<f64>
     if k == 0 {
         return (vec![], DMatrix::zeros(0, 0));
     }
+    let (jac, known) = known_columns(lm.problem, lm.effects, params);
+    let n = lm.problem.observed().len();
     let mut j = DMatrix::zeros(lm.rows.len(), k);
     for c in 0..k {
+        if known[c] {
+            let col = &jac[c * n..(c + 1) * n];
+            for (r, (&i, &sw)) in lm.rows.iter().zip(&lm.sqrt_w).enumerate() {
+                j[(r, c)] = sw * col[i];
+            }
+            continue;
+        }
         let spec = lm.specs[c];
         let h = 1e-3 * spec.scale.max(1e-12);
         let eval = |delta: f64| {
@@ -203,6 +251,8 @@ mod tests {
         w: Vec<f64>,
         g: Vec<u32>,
         cands: Vec<Candidate>,
+        /// Give the Jacobian in closed form (else the fit takes central differences).
+        closed_form: bool,
     }
 
     impl Problem for Line {
@@ -225,6 +275,24 @@ mod tests {
                         params[k] * self.x[i]
                     };
                 }
+            }
+        }
+        fn jacobian(
+            &self,
+            effects: &[usize],
+            _params: &[f64],
+            jac: &mut [f64],
+            known: &mut [bool],
+        ) {
+            if !self.closed_form {
+                return;
+            }
+            let n = self.y.len();
+            for (k, &e) in effects.iter().enumerate() {
+                for i in 0..n {
+                    jac[k * n + i] = if e == 0 { 1.0 } else { self.x[i] };
+                }
+                known[k] = true;
             }
         }
     }
@@ -252,6 +320,7 @@ mod tests {
                         params: vec![ParamSpec::free("b", 1.0)],
                     },
                 ],
+                closed_form: false,
             };
             for g in 0..20u32 {
                 let shift = 0.3 * n01.sample(&mut rng);
@@ -264,6 +333,21 @@ mod tests {
                 }
             }
             let fit = fit_model(&p, &[0, 1], None);
+            // The closed-form Jacobian leads to the same fit and the same intervals.
+            p.closed_form = true;
+            let closed = fit_model(&p, &[0, 1], None);
+            for (a, b) in fit
+                .params
+                .iter()
+                .chain(&fit.se)
+                .zip(closed.params.iter().chain(&closed.se))
+            {
+                assert!(
+                    (a - b).abs() <= 1e-7 * a.abs().max(1e-3),
+                    "{fit:?} vs {closed:?}"
+                );
+            }
+            p.closed_form = false;
             assert!((fit.params[1] - 0.5).abs() < 0.05, "{:?}", fit.params);
             // The intercept's interval must account for the group shifts (0.3/sqrt(20) ≈ 0.07).
             assert!(fit.se[0] > 0.04, "se {:?} ignores the clustering", fit.se);

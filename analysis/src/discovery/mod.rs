@@ -102,6 +102,14 @@ pub trait Problem: Sync {
     /// Predict every observation under the model made of `effects` (indices into
     /// `candidates()`), whose parameters are concatenated in that order in `params`.
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]);
+    /// Derivatives of every prediction with respect to the model's parameters (catalogue
+    /// units) at `params`, for the columns the model knows in closed form: column `k` goes to
+    /// `jac[k·n..(k+1)·n]` (n = `observed().len()`) and sets `known[k]`. The fit takes the
+    /// columns left unknown by central differences of [`Problem::predict`]; the default
+    /// knows none. One pass through the model that gives every column costs about one
+    /// `predict`, where central differences cost two per parameter.
+    fn jacobian(&self, _effects: &[usize], _params: &[f64], _jac: &mut [f64], _known: &mut [bool]) {
+    }
     /// True when candidate `general` contains candidate `special` as a special case (e.g. one
     /// scale per direction contains one scale for both): never a confound, the simpler wins.
     fn nests(&self, _general: usize, _special: usize) -> bool {

@@ -78,8 +78,15 @@ fn jacobian(
         .collect();
     let n = problem.observed().len();
     let mut j = DMatrix::zeros(n, params.len());
+    let (jac, known) = super::fit::known_columns(problem, effects, params);
     let (mut plus, mut minus) = (vec![0.0; n], vec![0.0; n]);
     for (k, spec) in specs.iter().enumerate() {
+        if known[k] {
+            for i in 0..n {
+                j[(i, k)] = sqrt_w[i] * jac[k * n + i];
+            }
+            continue;
+        }
         let h = (spec.scale.abs() * 1e-3).max(1e-9);
         let mut p = params.to_vec();
         p[k] += h;
