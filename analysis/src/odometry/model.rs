@@ -52,6 +52,108 @@ pub fn integrate(run: &Run, fx: &OdometryEffects) -> (f64, f64, f64) {
     (x, y, yaw)
 }
 
+/// [`integrate`]'s end pose and its derivatives by the effect terms, in one pass.
+///
+/// The heading at step k's midpoint is `mid_k = a·(G_k − b·T_k) + h·f·S_k`, with `a` the
+/// inverse gyro scale, `b` the gyro bias, `h` the heading drift, `f` the true/odometric
+/// distance ratio and G, T, S the gyro angle, time and odometric distance up to the midpoint;
+/// `x = ±f·Σ ds_k cos mid_k`, `y = ±f·Σ ds_k sin mid_k`. So the sums of `ds cos`, `ds sin`
+/// and their products with G, T, S give every derivative.
+#[derive(Debug, Clone, Copy, Default)]
+struct RunSums {
+    /// Σ ds cos mid, Σ ds sin mid.
+    c0: f64,
+    s0: f64,
+    /// Σ ds sin mid · (G, T, S) and Σ ds cos mid · (G, T, S) at the midpoint.
+    sg: f64,
+    st: f64,
+    ss: f64,
+    cg: f64,
+    ct: f64,
+    cs: f64,
+    /// G, T, S over the whole run.
+    g: f64,
+    t: f64,
+    s: f64,
+}
+
+/// The derivatives of one run's predictions by one parameter, through the derivatives of the
+/// effect terms (`d` holds them, field by field).
+fn run_derivatives(
+    run: &Run,
+    fx: &OdometryEffects,
+    d: &OdometryEffects,
+    sums: &RunSums,
+    f: f64,
+) -> (f64, f64, f64) {
+    let forward = run.direction == Direction::Forward;
+    let sign = if forward { 1.0 } else { -1.0 };
+    let d_odo = sums.s;
+    let scale = fx.scale(forward);
+    let (dir, d_dir) = if forward {
+        (fx.forward_scale_pct, d.forward_scale_pct)
+    } else {
+        (fx.backward_scale_pct, d.backward_scale_pct)
+    };
+    let d_scale = d.distance_scale_pct / 100.0 * (1.0 + dir / 100.0)
+        + (1.0 + fx.distance_scale_pct / 100.0) * d_dir / 100.0;
+    let true_m = fx.true_distance_m(d_odo, forward);
+    let df = if d_odo > 0.0 && true_m > 0.0 {
+        (-d.start_stop_offset_m / scale - true_m * d_scale / scale) / d_odo
+    } else {
+        0.0
+    };
+    let a = 1.0 / (1.0 + fx.gyro_scale_pct / 100.0);
+    let da = -a * a * d.gyro_scale_pct / 100.0;
+    let b = fx.gyro_bias_rad_per_s;
+    let db = d.gyro_bias_rad_per_s;
+    let dhf = d.heading_drift_rad_per_m * f + fx.heading_drift_rad_per_m * df;
+    let dmid = |g: f64, t: f64, s: f64| da * (g - b * t) - a * db * t + dhf * s;
+    let dx = sign * (df * sums.c0 - f * dmid(sums.sg, sums.st, sums.ss));
+    let dy = sign * (df * sums.s0 + f * dmid(sums.cg, sums.ct, sums.cs));
+    (dx, dy, dmid(sums.g, sums.t, sums.s))
+}
+
+/// The sums of [`RunSums`] along the same steps and headings as [`integrate`].
+fn run_sums(run: &Run, fx: &OdometryEffects) -> (RunSums, f64) {
+    let forward = run.direction == Direction::Forward;
+    let d_odo: f64 = run.steps.iter().map(|s| s.ds_m).sum();
+    let f = if d_odo > 0.0 {
+        fx.true_distance_m(d_odo, forward) / d_odo
+    } else {
+        0.0
+    };
+    let mut m = RunSums::default();
+    let mut yaw = 0.0;
+    for s in &run.steps {
+        let ds = s.ds_m * f;
+        let dth = fx.true_heading_change_rad(s.gyro_rad_per_s, s.dt_s, ds);
+        let mid = yaw + 0.5 * dth;
+        let (gm, tm, sm) = (
+            m.g + 0.5 * s.gyro_rad_per_s * s.dt_s,
+            m.t + 0.5 * s.dt_s,
+            m.s + 0.5 * s.ds_m,
+        );
+        let (sin, cos) = mid.sin_cos();
+        let (dc, dsn) = (s.ds_m * cos, s.ds_m * sin);
+        m.c0 += dc;
+        m.s0 += dsn;
+        m.sg += dsn * gm;
+        m.st += dsn * tm;
+        m.ss += dsn * sm;
+        m.cg += dc * gm;
+        m.ct += dc * tm;
+        m.cs += dc * sm;
+        m.g += s.gyro_rad_per_s * s.dt_s;
+        m.t += s.dt_s;
+        m.s += s.ds_m;
+        yaw += dth;
+    }
+    // The distance is summed as `integrate` sums it.
+    m.s = d_odo;
+    (m, f)
+}
+
 /// Which quantity a row observes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RowKind {
@@ -142,6 +244,61 @@ impl Problem for OdometryProblem {
                 }
                 RowKind::RestGyro => fx.gyro_bias_rad_per_s * REST_ROW_S,
             };
+        }
+    }
+    /// Every column in closed form (see [`RunSums`]); the effect terms' own derivatives by
+    /// central differences of the catalogue's (linear) terms, which integrate nothing.
+    fn jacobian(&self, effects: &[usize], params: &[f64], jac: &mut [f64], known: &mut [bool]) {
+        let fx = effects_from(&self.cands, effects, params);
+        let specs: Vec<&crate::discovery::ParamSpec> = effects
+            .iter()
+            .flat_map(|&e| self.cands[e].params.iter())
+            .collect();
+        let terms: Vec<OdometryEffects> = specs
+            .iter()
+            .enumerate()
+            .map(|(k, spec)| {
+                let h = (spec.scale.abs() * 1e-3).max(1e-9);
+                let mut p = params.to_vec();
+                p[k] = params[k] + h;
+                let up = effects_from(&self.cands, effects, &p);
+                p[k] = params[k] - h;
+                let dn = effects_from(&self.cands, effects, &p);
+                let q = |u: f64, d: f64| (u - d) / (2.0 * h);
+                OdometryEffects {
+                    distance_scale_pct: q(up.distance_scale_pct, dn.distance_scale_pct),
+                    forward_scale_pct: q(up.forward_scale_pct, dn.forward_scale_pct),
+                    backward_scale_pct: q(up.backward_scale_pct, dn.backward_scale_pct),
+                    start_stop_offset_m: q(up.start_stop_offset_m, dn.start_stop_offset_m),
+                    heading_drift_rad_per_m: q(
+                        up.heading_drift_rad_per_m,
+                        dn.heading_drift_rad_per_m,
+                    ),
+                    gyro_bias_rad_per_s: q(up.gyro_bias_rad_per_s, dn.gyro_bias_rad_per_s),
+                    gyro_scale_pct: q(up.gyro_scale_pct, dn.gyro_scale_pct),
+                }
+            })
+            .collect();
+        let n = self.y.len();
+        let sums: Vec<(RunSums, f64)> = self.runs.iter().map(|r| run_sums(r, &fx)).collect();
+        for (k, d) in terms.iter().enumerate() {
+            let ends: Vec<(f64, f64, f64)> = self
+                .runs
+                .iter()
+                .zip(&sums)
+                .map(|(r, (m, f))| run_derivatives(r, &fx, d, m, *f))
+                .collect();
+            let col = &mut jac[k * n..(k + 1) * n];
+            for (o, (run, kind)) in col.iter_mut().zip(&self.rows) {
+                let (dx, dy, dyaw) = ends[*run];
+                *o = match kind {
+                    RowKind::EndX => dx,
+                    RowKind::EndY => dy,
+                    RowKind::Heading => dyaw,
+                    RowKind::RestGyro => d.gyro_bias_rad_per_s * REST_ROW_S,
+                };
+            }
+            known[k] = true;
         }
     }
     fn nests(&self, general: usize, special: usize) -> bool {

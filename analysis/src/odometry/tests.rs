@@ -452,3 +452,63 @@ fn long_straight_runs_find_a_scale_and_an_offset_together() {
         "intervals covered {covered} of {total}"
     );
 }
+
+/// The model's closed-form Jacobian equals central differences of its predictions, for every
+/// candidate together at a random point (each effect on), on straight runs both ways and
+/// squares both ways: a wrong term in any column fails it.
+#[test]
+fn closed_form_jacobian_matches_central_differences() {
+    use crate::discovery::Problem;
+    use crate::odometry::model::OdometryProblem;
+    let mut sc = Scenario::new(TrialKind::new(crate::odometry::KIND).unwrap(), 5);
+    sc.odometry.runs = plan();
+    sc.effects = vec!["gyro_bias:bias_deg_per_s=0.02".into()];
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("odo.mcap");
+    write_items(&path, simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
+    let rec = fieldcal_ingest::recording::Recording::file(path);
+    let runs = super::extract::load(&rec, 0).unwrap().2;
+    let p = OdometryProblem::new(runs);
+    let n = p.observed().len();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let all: Vec<usize> = (0..p.candidates().len()).collect();
+    let specs: Vec<_> = all
+        .iter()
+        .flat_map(|&e| p.candidates()[e].params.iter())
+        .collect();
+    // Each parameter at a random fifth of its range, either sign.
+    let params: Vec<f64> = specs
+        .iter()
+        .map(|s| s.scale * rng.gen_range(-0.4..0.4))
+        .collect();
+    let mut jac = vec![0.0; n * params.len()];
+    let mut known = vec![false; params.len()];
+    p.jacobian(&all, &params, &mut jac, &mut known);
+    assert!(known.iter().all(|&k| k), "{known:?}");
+    let (mut up, mut dn) = (vec![0.0; n], vec![0.0; n]);
+    let mut worst = 0.0f64;
+    for (k, spec) in specs.iter().enumerate() {
+        let h = spec.scale * 1e-4;
+        let mut q = params.clone();
+        q[k] = params[k] + h;
+        p.predict(&all, &q, &mut up);
+        q[k] = params[k] - h;
+        p.predict(&all, &q, &mut dn);
+        let fd: Vec<f64> = (0..n).map(|i| (up[i] - dn[i]) / (2.0 * h)).collect();
+        let col = &jac[k * n..(k + 1) * n];
+        let size = fd.iter().map(|v| v.abs()).fold(0.0, f64::max);
+        assert!(size > 0.0, "{}: predictions do not move", spec.key);
+        for i in 0..n {
+            let err = (col[i] - fd[i]).abs() / size;
+            worst = worst.max(err);
+            assert!(
+                err < 1e-6,
+                "{} row {i}: closed form {} vs differences {}",
+                spec.key,
+                col[i],
+                fd[i]
+            );
+        }
+    }
+    assert!(worst.is_finite());
+}
