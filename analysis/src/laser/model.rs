@@ -246,6 +246,75 @@ impl Problem for LaserProblem {
         }
     }
 
+    /// The columns of parameters that do not move the beams, in closed form: the range model
+    /// is linear in offset, scale, incidence and side terms, and its warm-up term is
+    /// differentiated as written. Mount yaw, angular scale and the reference offset move the
+    /// beams (a re-cast): left to central differences.
+    fn jacobian(&self, effects: &[usize], params: &[f64], jac: &mut [f64], known: &mut [bool]) {
+        let (fx, geometric) = effects_from(&self.cands, effects, params);
+        let specs: Vec<&crate::discovery::ParamSpec> = effects
+            .iter()
+            .flat_map(|&e| self.cands[e].params.iter())
+            .collect();
+        let n = self.y.len();
+        let casts = geometric.then(|| self.casts_for(&fx));
+        for (k, spec) in specs.iter().enumerate() {
+            // The terms' derivatives by this parameter (the catalogue's terms are cheap).
+            let h = (spec.scale.abs() * 1e-3).max(1e-9);
+            let mut p = params.to_vec();
+            p[k] = params[k] + h;
+            let up = effects_from(&self.cands, effects, &p).0;
+            p[k] = params[k] - h;
+            let dn = effects_from(&self.cands, effects, &p).0;
+            let q = |u: f64, d: f64| (u - d) / (2.0 * h);
+            let moves_beams = [
+                (up.reference_dx_m, dn.reference_dx_m),
+                (up.reference_dy_m, dn.reference_dy_m),
+                (up.angular_scale_pct, dn.angular_scale_pct),
+                (up.mount_yaw_rad, dn.mount_yaw_rad),
+            ]
+            .iter()
+            .any(|(u, d)| u != d);
+            if moves_beams {
+                continue;
+            }
+            let d_scale = q(up.range_scale_pct, dn.range_scale_pct) / 100.0;
+            let d_offset = q(up.range_offset_m, dn.range_offset_m);
+            let d_incidence = q(up.incidence_bias_at_60deg_m, dn.incidence_bias_at_60deg_m);
+            let d_half_side = q(up.side_left_minus_right_m, dn.side_left_minus_right_m) / 2.0;
+            let d_amplitude = q(up.warmup_amplitude_m, dn.warmup_amplitude_m);
+            let d_tau = q(up.warmup_time_constant_s, dn.warmup_time_constant_s);
+            let warm = d_amplitude != 0.0 || (d_tau != 0.0 && fx.warmup_amplitude_m != 0.0);
+            let (amplitude, tau) = (fx.warmup_amplitude_m, fx.warmup_time_constant_s);
+            jac[k * n..(k + 1) * n]
+                .par_iter_mut()
+                .enumerate()
+                .with_min_len(1024)
+                .for_each(|(i, o)| {
+                    let (r_true, secant_minus_1) = match &casts {
+                        Some(c) => c[i],
+                        None => (self.expected[i], self.secant_minus_1[i]),
+                    };
+                    let theta = self.theta[i];
+                    let side = if theta > 0.0 {
+                        d_half_side
+                    } else if theta < 0.0 {
+                        -d_half_side
+                    } else {
+                        0.0
+                    };
+                    let mut d = r_true * d_scale + d_offset + d_incidence * secant_minus_1 + side;
+                    if warm {
+                        let t = self.t_s[i];
+                        let e = (-t / tau).exp();
+                        d += d_amplitude * e + amplitude * e * t / (tau * tau) * d_tau;
+                    }
+                    *o = d;
+                });
+            known[k] = true;
+        }
+    }
+
     fn separation_hint(&self, a: usize, b: usize) -> String {
         let (na, nb) = (self.cands[a].name.as_str(), self.cands[b].name.as_str());
         effects::separation_hint(na, nb).map_or_else(

@@ -246,3 +246,84 @@ fn a_design_that_cannot_separate_two_effects_says_so() {
         a.header.design_advice
     );
 }
+
+/// The closed-form columns equal central differences of the predictions, with every
+/// candidate on at a random point (so the non-geometric columns are taken on re-cast beams);
+/// the beam-moving parameters are left to the fit's differences. A wrong term fails it.
+#[test]
+fn closed_form_jacobian_matches_central_differences() {
+    use crate::discovery::Problem;
+    let mut sc = scenario(3, vec![]);
+    sc.laser.scans_per_pose = 2;
+    sc.laser.sweep_scans_per_heading = 2;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("trial.mcap");
+    write_items(&path, simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
+    let trials =
+        vec![super::extract::load(&fieldcal_ingest::recording::Recording::file(path)).unwrap()];
+    let table = super::extract::beam_table(&trials);
+    let p = super::model::LaserProblem::new(&trials, &table, 8);
+    let n = p.observed().len();
+    let all: Vec<usize> = (0..p.candidates().len()).collect();
+    let specs: Vec<_> = all
+        .iter()
+        .flat_map(|&e| p.candidates()[e].params.iter())
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let params: Vec<f64> = specs
+        .iter()
+        .map(|s| match s.bounds {
+            // The warm-up time constant: inside its bounds.
+            Some((lo, hi)) if lo > 0.0 => rng.gen_range(lo + 0.2 * (hi - lo)..hi - 0.2 * (hi - lo)),
+            _ => s.scale * rng.gen_range(-0.4..0.4),
+        })
+        .collect();
+    let mut jac = vec![0.0; n * params.len()];
+    let mut known = vec![false; params.len()];
+    p.jacobian(&all, &params, &mut jac, &mut known);
+    let mut checked = 0;
+    let (mut up, mut dn) = (vec![0.0; n], vec![0.0; n]);
+    for (k, spec) in specs.iter().enumerate() {
+        let cand = all
+            .iter()
+            .scan(0, |seen, &e| {
+                *seen += p.candidates()[e].params.len();
+                Some((e, *seen))
+            })
+            .find(|(_, seen)| *seen > k)
+            .map(|(e, _)| p.candidates()[e].name.clone())
+            .unwrap();
+        let moves = matches!(
+            cand.as_str(),
+            "mount_yaw" | "angular_scale" | "reference_pose_offset"
+        );
+        assert_eq!(known[k], !moves, "{cand}.{}", spec.key);
+        if !known[k] {
+            continue;
+        }
+        let h = spec.scale * 1e-4;
+        let mut q = params.clone();
+        q[k] = params[k] + h;
+        p.predict(&all, &q, &mut up);
+        q[k] = params[k] - h;
+        p.predict(&all, &q, &mut dn);
+        let size = (0..n)
+            .map(|i| ((up[i] - dn[i]) / (2.0 * h)).abs())
+            .fold(0.0, f64::max);
+        assert!(size > 0.0, "{cand}.{}: predictions do not move", spec.key);
+        for i in 0..n {
+            let fd = (up[i] - dn[i]) / (2.0 * h);
+            let col = jac[k * n + i];
+            assert!(
+                (col - fd).abs() <= 1e-6 * size,
+                "{cand}.{} row {i}: closed form {col} vs differences {fd}",
+                spec.key
+            );
+        }
+        checked += 1;
+    }
+    assert_eq!(
+        checked, 6,
+        "offset, scale, incidence, side, warm-up amplitude and time constant"
+    );
+}
