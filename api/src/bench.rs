@@ -35,6 +35,19 @@ pub enum BenchWhat {
         #[arg(long, value_enum)]
         only: Option<AnalyzePart>,
     },
+    /// The nightly reanalysis of one robot's trial day: the demo's laser-box, odometry,
+    /// marker, chessboard start-pose and topological trials (simulated first, timed apart),
+    /// analysed as the nightly job does; goal under 60 s on 2 cores.
+    Day {
+        /// Rayon threads (default: every core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Directory of the day's scenarios (`demo_KIND.toml`).
+        #[arg(long, default_value = "datasets/scenarios")]
+        scenarios: std::path::PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Detection limits and false-claim rate of the engine on each domain's standard design
     /// (`datasets/scenarios/demo_KIND.toml` without its effects), through the simulator.
     Power {
@@ -66,6 +79,11 @@ pub fn run(what: BenchWhat) -> Result<ExitCode> {
     match what {
         BenchWhat::Record { seconds, json } => bench_record(seconds, json),
         BenchWhat::Analyze { json, only } => bench_analyze(json, only),
+        BenchWhat::Day {
+            threads,
+            scenarios,
+            json,
+        } => crate::bench_day::bench_day(&scenarios, threads, json),
         BenchWhat::Power {
             domain,
             seeds,
@@ -573,13 +591,13 @@ fn camera_png(frame: u32) -> Vec<u8> {
 
 /// Resets this process's resident-set high-water mark (Linux `clear_refs` 5), so that
 /// [`peak_rss_mb`] measures the benchmark that follows; returns the resident set now, MB.
-fn reset_peak_rss() -> f64 {
+pub(crate) fn reset_peak_rss() -> f64 {
     std::fs::write("/proc/self/clear_refs", "5").ok();
     proc_status_mb("VmRSS:")
 }
 
 /// The resident-set high-water mark since the last [`reset_peak_rss`], MB (`VmHWM`).
-fn peak_rss_mb() -> f64 {
+pub(crate) fn peak_rss_mb() -> f64 {
     proc_status_mb("VmHWM:")
 }
 
@@ -594,7 +612,7 @@ fn proc_status_mb(key: &str) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn cpu_seconds() -> f64 {
+pub(crate) fn cpu_seconds() -> f64 {
     // utime + stime of this process, from /proc (clock ticks, 100 per second on Linux).
     std::fs::read_to_string("/proc/self/stat")
         .ok()

@@ -2,6 +2,7 @@
 //! service (store, HTTP API, jobs, nightly reanalysis, report); benchmarks.
 
 mod bench;
+mod bench_day;
 mod cli_analyze;
 mod cli_record;
 mod service;
