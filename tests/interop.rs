@@ -11,8 +11,8 @@ use fieldcal_tests::*;
 
 /// One message of every type, with values that exercise alignment, strings, sequences,
 /// fixed arrays, NaN and bytes.
-fn every_type_recording() -> Vec<u8> {
-    let mut w = TrialWriter::new(Cursor::new(Vec::new()), &WriterOptions::default()).unwrap();
+fn every_type_recording(options: &WriterOptions) -> Vec<u8> {
+    let mut w = TrialWriter::new(Cursor::new(Vec::new()), options).unwrap();
     let h = |t: u64, f: &str| Header::new(1_765_000_000_000_000_000 + t, f);
     for i in 0..3u64 {
         w.write(
@@ -140,9 +140,27 @@ fn every_type_recording() -> Vec<u8> {
 
 #[test]
 fn python_mcap_ros2_decodes_every_message_fieldcal_writes_with_the_same_values() {
+    // Every chunk compression the recorder writes: the default (images stored, the rest zstd),
+    // lz4 images, and each compression for every topic.
+    for settings in [
+        &[][..],
+        &["/camera/image/compressed=lz4"][..],
+        &["*=none"][..],
+        &["*=lz4"][..],
+        &["*=zstd"][..],
+    ] {
+        let mut options = WriterOptions::default();
+        for s in settings {
+            options.set_compression(s).unwrap();
+        }
+        python_decodes_every_type(&options, &format!("{settings:?}"));
+    }
+}
+
+fn python_decodes_every_type(options: &WriterOptions, what: &str) {
     let dir = tempdir();
     let path = dir.path().join("every_type.mcap");
-    std::fs::write(&path, every_type_recording()).unwrap();
+    std::fs::write(&path, every_type_recording(options)).unwrap();
     let theirs = python_decode(&path, false);
     let mut ours = Vec::new();
     read_file(&path, |m| {
@@ -153,22 +171,31 @@ fn python_mcap_ros2_decodes_every_message_fieldcal_writes_with_the_same_values()
         ))
     })
     .unwrap();
-    let their_msgs = theirs["messages"].as_array().unwrap();
-    assert_eq!(their_msgs.len(), ours.len(), "message count");
-    assert_eq!(ours.len(), 24);
-    for (mine, their) in ours.iter().zip(their_msgs) {
-        assert_eq!(mine.0, their["topic"].as_str().unwrap());
-        assert_eq!(mine.1, their["log_time"].as_u64().unwrap());
+    // Chunks of different compressions overlap in time: compare in (log time, topic) order.
+    ours.sort_by(|a, b| (a.1, &a.0).cmp(&(b.1, &b.0)));
+    let mut their_msgs = theirs["messages"].as_array().unwrap().clone();
+    their_msgs.sort_by(|a, b| {
+        (a["log_time"].as_u64(), a["topic"].as_str())
+            .cmp(&(b["log_time"].as_u64(), b["topic"].as_str()))
+    });
+    assert_eq!(their_msgs.len(), ours.len(), "{what}: message count");
+    assert_eq!(ours.len(), 24, "{what}");
+    for (mine, their) in ours.iter().zip(&their_msgs) {
+        assert_eq!(mine.0, their["topic"].as_str().unwrap(), "{what}");
+        assert_eq!(mine.1, their["log_time"].as_u64().unwrap(), "{what}");
         assert_eq!(
             mine.2, their["value"],
-            "topic {}: fieldcal and mcap-ros2-support disagree",
+            "{what}: topic {}: fieldcal and mcap-ros2-support disagree",
             mine.0
         );
     }
     // Every type name the trial format uses was declared as rosbag2 does.
     for (topic, t) in theirs["topics"].as_object().unwrap() {
-        assert_eq!(t["count"], 3, "{topic}");
-        assert!(t["type"].as_str().unwrap().contains("/msg/"), "{topic}");
+        assert_eq!(t["count"], 3, "{what}: {topic}");
+        assert!(
+            t["type"].as_str().unwrap().contains("/msg/"),
+            "{what}: {topic}"
+        );
     }
 }
 

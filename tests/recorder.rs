@@ -533,3 +533,92 @@ fn a_file_size_limit_stops_the_recorder_with_the_cause_and_a_readable_file() {
     assert!(n > 1000, "only {n} messages kept of a {size}-byte file");
     eprintln!("file-size limit {limit_kib} KiB: recorder stopped at {size} bytes with {n} messages readable");
 }
+
+/// Per chunk record of an MCAP file, in file order: its `compression` field and the topics
+/// of the message indexes that follow it (read with std only, not with fieldcal's reader).
+fn chunks_by_compression(bytes: &[u8]) -> Vec<(String, Vec<String>)> {
+    let u16_at = |p: usize| u16::from_le_bytes(bytes[p..p + 2].try_into().unwrap());
+    let u32_at = |p: usize| u32::from_le_bytes(bytes[p..p + 4].try_into().unwrap()) as usize;
+    let u64_at = |p: usize| u64::from_le_bytes(bytes[p..p + 8].try_into().unwrap()) as usize;
+    let mut topics = std::collections::HashMap::new();
+    let mut chunks: Vec<(String, Vec<String>)> = Vec::new();
+    let mut pos = 8;
+    while bytes[pos] != 0x0F {
+        let body = pos + 9;
+        match bytes[pos] {
+            // Channel: id u16, schema id u16, topic string.
+            0x04 => {
+                let n = u32_at(body + 4);
+                let topic = String::from_utf8(bytes[body + 8..body + 8 + n].to_vec()).unwrap();
+                topics.insert(u16_at(body), topic);
+            }
+            // Chunk: start, end, uncompressed size (u64 each), CRC u32, compression string.
+            0x06 => {
+                let n = u32_at(body + 28);
+                let name = String::from_utf8(bytes[body + 32..body + 32 + n].to_vec()).unwrap();
+                chunks.push((name, Vec::new()));
+            }
+            // Message index: channel id u16 first.
+            0x07 => chunks
+                .last_mut()
+                .unwrap()
+                .1
+                .push(topics[&u16_at(body)].clone()),
+            _ => {}
+        }
+        pos = body + u64_at(pos + 1);
+    }
+    chunks
+}
+
+#[test]
+fn record_compression_flag_sets_each_topics_chunk_compression_and_the_file_stays_clean() {
+    let dir = tempdir();
+    let scenario = dir.path().join("short.toml");
+    std::fs::write(&scenario, "kind = \"odometry_runs\"\nseed = 3\nrobot = \"compress-test\"\n[odometry]\nruns = [{ path = \"straight\", direction = \"forward\", length_m = 4.0, repeats = 2 }]\n").unwrap();
+    let out = dir.path().join("compressed.mcap");
+    let (code, _, err) = run_fieldcal(&[
+        "record",
+        "--source",
+        &format!("sim:{}", scenario.display()),
+        "--out",
+        out.to_str().unwrap(),
+        "--speed",
+        "0",
+        "--compression",
+        "/odom=lz4",
+        "--compression",
+        "/imu=none",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let chunks = chunks_by_compression(&std::fs::read(&out).unwrap());
+    let mut seen = std::collections::BTreeSet::new();
+    for (compression, topics) in &chunks {
+        for t in topics {
+            let want = match t.as_str() {
+                "/odom" => "lz4",
+                "/imu" => "",
+                _ => "zstd",
+            };
+            assert_eq!(compression, want, "chunk holding {t}: {chunks:?}");
+            seen.insert(compression.clone());
+        }
+    }
+    assert_eq!(seen.len(), 3, "{chunks:?}");
+    let (code, stdout, err) = run_fieldcal(&["inspect", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "inspect finds problems: {stdout}{err}");
+    // The independent decoder finds every message, topic by topic.
+    let theirs = python_decode(&out, true);
+    let mut ours: std::collections::BTreeMap<String, u64> = Default::default();
+    let contents = read_file(&out, |m| {
+        *ours.entry(m.channel.topic.clone()).or_default() += 1
+    })
+    .unwrap();
+    assert_eq!(contents.report.mode, ReadMode::Indexed);
+    assert!(ours["/odom"] > 100 && ours["/imu"] > 100, "{ours:?}");
+    let theirs = theirs["topics"].as_object().unwrap();
+    assert_eq!(theirs.len(), ours.len());
+    for (topic, n) in &ours {
+        assert_eq!(theirs[topic]["count"].as_u64(), Some(*n), "{topic}");
+    }
+}

@@ -47,6 +47,11 @@ pub struct RecordArgs {
     /// Queue length between source and writer (backpressure beyond it, then counted drops).
     #[arg(long, default_value_t = 4096)]
     queue: usize,
+    /// Chunk compression of a topic, TOPIC=none|lz4|zstd (repeatable; `*=METHOD` for every
+    /// topic not named). Default: none for sensor_msgs/msg/CompressedImage topics (JPEG and PNG
+    /// bytes do not compress again), zstd for every other topic.
+    #[arg(long = "compression", value_name = "TOPIC=METHOD")]
+    compression: Vec<String>,
     /// With a tcp source: stop when a bridge sends its end-of-stream frame.
     #[arg(long)]
     once: bool,
@@ -63,6 +68,9 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     let mut opts = RecorderOptions::new(&args.out);
     opts.flush_interval = Duration::from_millis(args.flush_interval_ms);
     opts.queue_capacity = args.queue;
+    for setting in &args.compression {
+        opts.writer.set_compression(setting)?;
+    }
     opts.split_bytes = args.split_size_mb.map(|mb| (mb * 1e6) as u64);
     opts.split_duration = args.split_duration_s.map(Duration::from_secs_f64);
     let mut sim_outcome = None;

@@ -39,6 +39,8 @@ pub enum IngestError {
     Event(String),
     #[error("frame error: {0}")]
     Frame(#[from] crate::frame::FrameError),
+    #[error("chunk compression `{0}`: expected TOPIC=none, TOPIC=lz4 or TOPIC=zstd (`*` for every topic)")]
+    UnknownCompression(String),
     #[error("recorder: {0}")]
     Recorder(String),
 }

@@ -953,10 +953,7 @@ mod tests {
                 recording_with(
                     n,
                     n,
-                    &WriterOptions {
-                        zstd: false,
-                        ..WriterOptions::default()
-                    },
+                    &WriterOptions::uniform(crate::write::ChunkCompression::None),
                 ),
             ),
             (
@@ -964,10 +961,7 @@ mod tests {
                 with_lz4_chunks(&recording_with(
                     n,
                     n,
-                    &WriterOptions {
-                        zstd: false,
-                        ..WriterOptions::default()
-                    },
+                    &WriterOptions::uniform(crate::write::ChunkCompression::None),
                 )),
             ),
         ] {

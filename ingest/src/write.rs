@@ -1,10 +1,19 @@
 //! Writing trial recordings: MCAP with profile `ros2`, `ros2msg` schemas, `cdr` messages,
-//! zstd chunks, message indexes and a summary.
+//! chunks compressed per topic (zstd, lz4 or none), message indexes and a summary.
+//!
+//! The records are laid out here rather than by `mcap::Writer`, whose one compression per file
+//! would spend the recorder's CPU on JPEG and PNG bytes that no compressor shrinks. Each
+//! compression has its own open chunk; a chunk is closed when it reaches the target size and
+//! on every [`TrialWriter::flush`], so chunks of different compressions may overlap in time
+//! (MCAP allows it: the chunk and message indexes say where each message is). Schema and
+//! channel records are written outside chunks when a topic is first used, before any chunk
+//! that holds its messages.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::Path;
+use std::str::FromStr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
@@ -13,21 +22,123 @@ use crate::schema;
 use crate::trial::{Environment, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
 use crate::{IngestError, Result};
 
+/// How the records of a chunk are compressed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ChunkCompression {
+    /// Stored as they are: for payloads that are already compressed (JPEG, PNG).
+    None,
+    /// lz4 frame format: fast, modest ratio.
+    Lz4,
+    /// zstd (level 3): scans, odometry, IMU and other structured messages.
+    Zstd,
+}
+
+impl ChunkCompression {
+    const ALL: [ChunkCompression; 3] = [
+        ChunkCompression::None,
+        ChunkCompression::Lz4,
+        ChunkCompression::Zstd,
+    ];
+
+    /// The chunk record's `compression` field.
+    pub fn mcap_name(self) -> &'static str {
+        match self {
+            ChunkCompression::None => "",
+            ChunkCompression::Lz4 => "lz4",
+            ChunkCompression::Zstd => "zstd",
+        }
+    }
+
+    /// The name on the command line (`none`, `lz4`, `zstd`).
+    pub fn name(self) -> &'static str {
+        match self {
+            ChunkCompression::None => "none",
+            ChunkCompression::Lz4 => "lz4",
+            ChunkCompression::Zstd => "zstd",
+        }
+    }
+
+    fn slot(self) -> usize {
+        self as usize
+    }
+}
+
+impl FromStr for ChunkCompression {
+    type Err = IngestError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "none" => Ok(ChunkCompression::None),
+            "lz4" => Ok(ChunkCompression::Lz4),
+            "zstd" => Ok(ChunkCompression::Zstd),
+            other => Err(IngestError::UnknownCompression(other.to_string())),
+        }
+    }
+}
+
+/// Message types whose payload is already compressed: chunks of their topics are stored
+/// uncompressed by default.
+pub const PRECOMPRESSED_TYPES: &[&str] = &["sensor_msgs/msg/CompressedImage"];
+
 /// Chunking and compression of a recording.
 #[derive(Debug, Clone)]
 pub struct WriterOptions {
     /// Target uncompressed chunk size; chunks are also closed on every [`TrialWriter::flush`].
     pub chunk_size_bytes: u64,
-    /// zstd compression of chunks (on by default).
-    pub zstd: bool,
+    /// Compression of a topic's chunks, by topic name; wins over the two defaults below.
+    pub topic_compression: BTreeMap<String, ChunkCompression>,
+    /// Topics of a [`PRECOMPRESSED_TYPES`] type not named in `topic_compression` (default none).
+    pub precompressed_compression: ChunkCompression,
+    /// Every other topic (default zstd).
+    pub default_compression: ChunkCompression,
 }
 
 impl Default for WriterOptions {
     fn default() -> Self {
         WriterOptions {
             chunk_size_bytes: 4 * 1024 * 1024,
-            zstd: true,
+            topic_compression: BTreeMap::new(),
+            precompressed_compression: ChunkCompression::None,
+            default_compression: ChunkCompression::Zstd,
         }
+    }
+}
+
+impl WriterOptions {
+    /// The compression of the chunks that hold `topic`'s messages of type `type_name`.
+    pub fn compression_for(&self, topic: &str, type_name: &str) -> ChunkCompression {
+        if let Some(c) = self.topic_compression.get(topic) {
+            *c
+        } else if PRECOMPRESSED_TYPES.contains(&type_name) {
+            self.precompressed_compression
+        } else {
+            self.default_compression
+        }
+    }
+
+    /// Every chunk compressed the same way (`--compression` of old: one compression per file).
+    pub fn uniform(compression: ChunkCompression) -> Self {
+        WriterOptions {
+            precompressed_compression: compression,
+            default_compression: compression,
+            ..WriterOptions::default()
+        }
+    }
+
+    /// Apply one `TOPIC=none|lz4|zstd` setting; `*=METHOD` sets both defaults.
+    pub fn set_compression(&mut self, setting: &str) -> Result<()> {
+        let (topic, method) = setting
+            .rsplit_once('=')
+            .ok_or_else(|| IngestError::UnknownCompression(setting.to_string()))?;
+        let c: ChunkCompression = method.parse()?;
+        if topic == "*" {
+            self.precompressed_compression = c;
+            self.default_compression = c;
+        } else if topic.is_empty() {
+            return Err(IngestError::UnknownCompression(setting.to_string()));
+        } else {
+            self.topic_compression.insert(topic.to_string(), c);
+        }
+        Ok(())
     }
 }
 
@@ -54,11 +165,112 @@ impl<W: Seek> Seek for Counting<W> {
     }
 }
 
+/// MCAP opcodes and the little-endian field encodings of the specification.
+mod rec {
+    pub const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    pub const HEADER: u8 = 0x01;
+    pub const FOOTER: u8 = 0x02;
+    pub const SCHEMA: u8 = 0x03;
+    pub const CHANNEL: u8 = 0x04;
+    pub const MESSAGE: u8 = 0x05;
+    pub const CHUNK: u8 = 0x06;
+    pub const MESSAGE_INDEX: u8 = 0x07;
+    pub const CHUNK_INDEX: u8 = 0x08;
+    pub const ATTACHMENT: u8 = 0x09;
+    pub const ATTACHMENT_INDEX: u8 = 0x0A;
+    pub const STATISTICS: u8 = 0x0B;
+    pub const METADATA: u8 = 0x0C;
+    pub const METADATA_INDEX: u8 = 0x0D;
+    pub const SUMMARY_OFFSET: u8 = 0x0E;
+    pub const DATA_END: u8 = 0x0F;
+
+    pub fn u16(b: &mut Vec<u8>, v: u16) {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn u32(b: &mut Vec<u8>, v: u32) {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn u64(b: &mut Vec<u8>, v: u64) {
+        b.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn string(b: &mut Vec<u8>, s: &str) {
+        u32(b, s.len() as u32);
+        b.extend_from_slice(s.as_bytes());
+    }
+    /// `map<string, string>`: byte length, then the entries in key order.
+    pub fn string_map(b: &mut Vec<u8>, m: &std::collections::BTreeMap<String, String>) {
+        let len: usize = m.iter().map(|(k, v)| 8 + k.len() + v.len()).sum();
+        u32(b, len as u32);
+        for (k, v) in m {
+            string(b, k);
+            string(b, v);
+        }
+    }
+    /// A whole record: opcode, body length, body.
+    pub fn record(op: u8, body: &[u8]) -> Vec<u8> {
+        let mut b = Vec::with_capacity(9 + body.len());
+        b.push(op);
+        u64(&mut b, body.len() as u64);
+        b.extend_from_slice(body);
+        b
+    }
+}
+
+/// The records of one chunk being filled, uncompressed.
+#[derive(Default)]
+struct OpenChunk {
+    records: Vec<u8>,
+    /// Smallest and largest message log time.
+    bounds_ns: Option<(u64, u64)>,
+    /// Per channel: (log time, offset of the message record in `records`).
+    index: BTreeMap<u16, Vec<(u64, u64)>>,
+}
+
+struct ChunkIndexEntry {
+    bounds_ns: (u64, u64),
+    offset: u64,
+    length: u64,
+    message_index_offsets: BTreeMap<u16, u64>,
+    message_index_length: u64,
+    compression: ChunkCompression,
+    compressed_size: u64,
+    uncompressed_size: u64,
+}
+
+struct AttachmentIndexEntry {
+    offset: u64,
+    length: u64,
+    log_time_ns: u64,
+    create_time_ns: u64,
+    data_size: u64,
+    name: String,
+    media_type: String,
+}
+
 /// Writes one trial recording. Channels are registered on first use of a topic.
 pub struct TrialWriter<W: Write + Seek> {
-    inner: mcap::Writer<Counting<W>>,
+    out: Counting<W>,
+    /// File offset of the next byte.
+    position: u64,
+    /// CRC of the data section so far (from the magic on).
+    data_crc: crc32fast::Hasher,
+    options: WriterOptions,
     channels: HashMap<String, (u16, String)>,
+    /// Per channel id: schema id, topic, compression.
+    channel_records: BTreeMap<u16, (u16, String, ChunkCompression)>,
+    /// Per schema id: name, definition; and type name → schema id.
+    schema_records: BTreeMap<u16, (String, String)>,
+    schema_ids: HashMap<String, u16>,
     sequences: HashMap<u16, u32>,
+    channel_message_counts: BTreeMap<u16, u64>,
+    bounds_ns: Option<(u64, u64)>,
+    /// One open chunk per compression ([`ChunkCompression::slot`]).
+    open: [OpenChunk; 3],
+    chunk_indexes: Vec<ChunkIndexEntry>,
+    attachment_indexes: Vec<AttachmentIndexEntry>,
+    metadata_indexes: Vec<(u64, u64, String)>,
+    zstd: Option<zstd::bulk::Compressor<'static>>,
+    compressed: Vec<u8>,
     messages: u64,
     bytes: Arc<AtomicU64>,
 }
@@ -74,27 +286,44 @@ impl TrialWriter<BufWriter<File>> {
 impl<W: Write + Seek> TrialWriter<W> {
     pub fn new(w: W, options: &WriterOptions) -> Result<Self> {
         let bytes = Arc::new(AtomicU64::new(0));
-        let compression = if options.zstd {
-            Some(mcap::Compression::Zstd)
-        } else {
-            None
-        };
-        let inner = mcap::WriteOptions::new()
-            .profile("ros2")
-            .library(concat!("fieldcal ", env!("CARGO_PKG_VERSION")))
-            .compression(compression)
-            .chunk_size(Some(options.chunk_size_bytes))
-            .create(Counting {
+        let mut tw = TrialWriter {
+            out: Counting {
                 inner: w,
                 bytes: bytes.clone(),
-            })?;
-        Ok(TrialWriter {
-            inner,
+            },
+            position: 0,
+            data_crc: crc32fast::Hasher::new(),
+            options: options.clone(),
             channels: HashMap::new(),
+            channel_records: BTreeMap::new(),
+            schema_records: BTreeMap::new(),
+            schema_ids: HashMap::new(),
             sequences: HashMap::new(),
+            channel_message_counts: BTreeMap::new(),
+            bounds_ns: None,
+            open: Default::default(),
+            chunk_indexes: Vec::new(),
+            attachment_indexes: Vec::new(),
+            metadata_indexes: Vec::new(),
+            zstd: None,
+            compressed: Vec::new(),
             messages: 0,
             bytes,
-        })
+        };
+        tw.put(rec::MAGIC)?;
+        let mut body = Vec::new();
+        rec::string(&mut body, "ros2");
+        rec::string(&mut body, concat!("fieldcal ", env!("CARGO_PKG_VERSION")));
+        tw.put(&rec::record(rec::HEADER, &body))?;
+        Ok(tw)
+    }
+
+    /// Append bytes of the data section.
+    fn put(&mut self, bytes: &[u8]) -> Result<()> {
+        self.out.write_all(bytes)?;
+        self.data_crc.update(bytes);
+        self.position += bytes.len() as u64;
+        Ok(())
     }
 
     /// Write the `fieldcal.trial` Metadata record.
@@ -104,11 +333,13 @@ impl<W: Write + Seek> TrialWriter<W> {
 
     /// Write any Metadata record.
     pub fn write_metadata(&mut self, name: &str, map: BTreeMap<String, String>) -> Result<()> {
-        self.inner.write_metadata(&mcap::records::Metadata {
-            name: name.to_string(),
-            metadata: map,
-        })?;
-        Ok(())
+        let mut body = Vec::new();
+        rec::string(&mut body, name);
+        rec::string_map(&mut body, &map);
+        let record = rec::record(rec::METADATA, &body);
+        self.metadata_indexes
+            .push((self.position, record.len() as u64, name.to_string()));
+        self.put(&record)
     }
 
     /// Attach `environment.json`.
@@ -130,14 +361,26 @@ impl<W: Write + Seek> TrialWriter<W> {
         log_time_ns: u64,
     ) -> Result<()> {
         // create_time = log_time keeps simulated recordings byte-for-byte reproducible.
-        self.inner.attach(&mcap::Attachment {
-            log_time: log_time_ns,
-            create_time: log_time_ns,
+        let mut body = Vec::with_capacity(data.len() + 64);
+        rec::u64(&mut body, log_time_ns);
+        rec::u64(&mut body, log_time_ns);
+        rec::string(&mut body, name);
+        rec::string(&mut body, media_type);
+        rec::u64(&mut body, data.len() as u64);
+        body.extend_from_slice(data);
+        let crc = crc32fast::hash(&body);
+        rec::u32(&mut body, crc);
+        let record = rec::record(rec::ATTACHMENT, &body);
+        self.attachment_indexes.push(AttachmentIndexEntry {
+            offset: self.position,
+            length: record.len() as u64,
+            log_time_ns,
+            create_time_ns: log_time_ns,
+            data_size: data.len() as u64,
             name: name.to_string(),
             media_type: media_type.to_string(),
-            data: std::borrow::Cow::Borrowed(data),
-        })?;
-        Ok(())
+        });
+        self.put(&record)
     }
 
     /// Channel id for `topic`, registering schema and channel on first use. A topic keeps the
@@ -151,22 +394,33 @@ impl<W: Write + Seek> TrialWriter<W> {
             }
             return Ok(*id);
         }
-        let text = schema::full_definition(type_name).ok_or_else(|| IngestError::UnknownType {
-            topic: topic.to_string(),
-            type_name: type_name.to_string(),
-        })?;
-        let schema_id = self
-            .inner
-            .add_schema(type_name, "ros2msg", text.as_bytes())?;
-        let id = self
-            .inner
-            .add_channel(schema_id, topic, "cdr", &BTreeMap::new())?;
+        let schema_id = match self.schema_ids.get(type_name) {
+            Some(id) => *id,
+            None => {
+                let text =
+                    schema::full_definition(type_name).ok_or_else(|| IngestError::UnknownType {
+                        topic: topic.to_string(),
+                        type_name: type_name.to_string(),
+                    })?;
+                let id = self.schema_records.len() as u16 + 1;
+                self.put(&schema_record(id, type_name, &text))?;
+                self.schema_records
+                    .insert(id, (type_name.to_string(), text.to_string()));
+                self.schema_ids.insert(type_name.to_string(), id);
+                id
+            }
+        };
+        let id = self.channel_records.len() as u16 + 1;
+        self.put(&channel_record(id, schema_id, topic))?;
+        let compression = self.options.compression_for(topic, type_name);
+        self.channel_records
+            .insert(id, (schema_id, topic.to_string(), compression));
         self.channels
             .insert(topic.to_string(), (id, type_name.to_string()));
         Ok(id)
     }
 
-    /// Write already-serialised CDR bytes.
+    /// Write already-serialised CDR bytes into the open chunk of the channel's compression.
     pub fn write_raw(
         &mut self,
         channel_id: u16,
@@ -174,16 +428,37 @@ impl<W: Write + Seek> TrialWriter<W> {
         publish_time_ns: u64,
         data: &[u8],
     ) -> Result<()> {
+        let Some((_, _, compression)) = self.channel_records.get(&channel_id) else {
+            return Err(IngestError::Recorder(format!(
+                "channel {channel_id} was never registered"
+            )));
+        };
+        let slot = compression.slot();
         let seq = self.sequences.entry(channel_id).or_insert(0);
         *seq = seq.wrapping_add(1);
-        let header = mcap::records::MessageHeader {
-            channel_id,
-            sequence: *seq,
-            log_time: log_time_ns,
-            publish_time: publish_time_ns,
-        };
-        self.inner.write_to_known_channel(&header, data)?;
+        let chunk = &mut self.open[slot];
+        let offset = chunk.records.len() as u64;
+        let records = &mut chunk.records;
+        records.reserve(9 + 22 + data.len());
+        records.push(rec::MESSAGE);
+        rec::u64(records, 22 + data.len() as u64);
+        rec::u16(records, channel_id);
+        rec::u32(records, *seq);
+        rec::u64(records, log_time_ns);
+        rec::u64(records, publish_time_ns);
+        records.extend_from_slice(data);
+        chunk
+            .index
+            .entry(channel_id)
+            .or_default()
+            .push((log_time_ns, offset));
+        chunk.bounds_ns = Some(widen(chunk.bounds_ns, log_time_ns));
+        self.bounds_ns = Some(widen(self.bounds_ns, log_time_ns));
+        *self.channel_message_counts.entry(channel_id).or_insert(0) += 1;
         self.messages += 1;
+        if self.open[slot].records.len() as u64 >= self.options.chunk_size_bytes {
+            self.close_chunk(slot)?;
+        }
         Ok(())
     }
 
@@ -194,10 +469,115 @@ impl<W: Write + Seek> TrialWriter<W> {
         self.write_raw(id, log_time_ns, log_time_ns, &msg.to_cdr())
     }
 
-    /// Close the open chunk and hand everything to the OS: after this returns, a SIGKILL of
-    /// the process loses nothing written so far.
+    /// Compress and write the open chunk of `slot` (if it holds anything), then its message
+    /// indexes.
+    fn close_chunk(&mut self, slot: usize) -> Result<()> {
+        if self.open[slot].records.is_empty() {
+            return Ok(());
+        }
+        let chunk = std::mem::take(&mut self.open[slot]);
+        let compression = ChunkCompression::ALL[slot];
+        let uncompressed_crc = crc32fast::hash(&chunk.records);
+        match compression {
+            ChunkCompression::None => {}
+            ChunkCompression::Zstd => {
+                if self.zstd.is_none() {
+                    self.zstd = Some(zstd::bulk::Compressor::new(0)?);
+                }
+                let z = self.zstd.as_mut().expect("set just above");
+                self.compressed.clear();
+                self.compressed
+                    .reserve(zstd::compress_bound(chunk.records.len()));
+                z.compress_to_buffer(&chunk.records, &mut self.compressed)?;
+            }
+            ChunkCompression::Lz4 => {
+                self.compressed.clear();
+                let mut enc = lz4::EncoderBuilder::new()
+                    // The chunk has its own CRC; no block checksums (as the mcap crate writes).
+                    .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
+                    .build(std::mem::take(&mut self.compressed))?;
+                enc.write_all(&chunk.records)?;
+                let (buf, done) = enc.finish();
+                done?;
+                self.compressed = buf;
+            }
+        }
+        let data: &[u8] = if compression == ChunkCompression::None {
+            &chunk.records
+        } else {
+            &self.compressed
+        };
+        let bounds_ns = chunk.bounds_ns.unwrap_or((0, 0));
+        let name = compression.mcap_name();
+        let mut head = Vec::with_capacity(9 + 48 + name.len());
+        let body_len = 8 + 8 + 8 + 4 + 4 + name.len() as u64 + 8 + data.len() as u64;
+        head.push(rec::CHUNK);
+        rec::u64(&mut head, body_len);
+        rec::u64(&mut head, bounds_ns.0);
+        rec::u64(&mut head, bounds_ns.1);
+        rec::u64(&mut head, chunk.records.len() as u64);
+        rec::u32(&mut head, uncompressed_crc);
+        rec::string(&mut head, name);
+        rec::u64(&mut head, data.len() as u64);
+        let offset = self.position;
+        let compressed_size = data.len() as u64;
+        // The data section CRC over the (possibly large) data without a second pass when the
+        // data is the records themselves.
+        self.out.write_all(&head)?;
+        self.data_crc.update(&head);
+        self.out.write_all(data)?;
+        if compression == ChunkCompression::None {
+            self.data_crc
+                .combine(&crc32fast::Hasher::new_with_initial_len(
+                    uncompressed_crc,
+                    compressed_size,
+                ));
+        } else {
+            self.data_crc.update(data);
+        }
+        self.position += head.len() as u64 + compressed_size;
+        let length = head.len() as u64 + compressed_size;
+        let mut message_index_offsets = BTreeMap::new();
+        let index_start = self.position;
+        for (channel_id, entries) in &chunk.index {
+            let mut body = Vec::with_capacity(6 + 16 * entries.len());
+            rec::u16(&mut body, *channel_id);
+            rec::u32(&mut body, (16 * entries.len()) as u32);
+            for (log_time_ns, at) in entries {
+                rec::u64(&mut body, *log_time_ns);
+                rec::u64(&mut body, *at);
+            }
+            message_index_offsets.insert(*channel_id, self.position);
+            self.put(&rec::record(rec::MESSAGE_INDEX, &body))?;
+        }
+        self.chunk_indexes.push(ChunkIndexEntry {
+            bounds_ns,
+            offset,
+            length,
+            message_index_offsets,
+            message_index_length: self.position - index_start,
+            compression,
+            compressed_size,
+            uncompressed_size: chunk.records.len() as u64,
+        });
+        // Keep the buffer's allocation for the next chunk of this compression.
+        let mut records = chunk.records;
+        records.clear();
+        self.open[slot].records = records;
+        Ok(())
+    }
+
+    /// Close every open chunk (the oldest first) and hand everything to the OS: after this
+    /// returns, a SIGKILL of the process loses nothing written so far.
     pub fn flush(&mut self) -> Result<()> {
-        self.inner.flush()?;
+        let mut slots: Vec<usize> = (0..self.open.len())
+            .filter(|s| !self.open[*s].records.is_empty())
+            .collect();
+        slots.sort_by_key(|s| self.open[*s].bounds_ns);
+        for slot in slots {
+            self.close_chunk(slot)?;
+        }
+        self.out.flush()?;
         Ok(())
     }
 
@@ -217,11 +597,152 @@ impl<W: Write + Seek> TrialWriter<W> {
 
     /// Write summary, footer and end magic, and return the sink.
     pub fn finish(mut self) -> Result<W> {
-        self.inner.finish()?;
-        let mut counting = self.inner.into_inner();
-        counting.flush()?;
-        Ok(counting.inner)
+        self.flush()?;
+        let crc = self.data_crc.clone().finalize();
+        let mut body = Vec::new();
+        rec::u32(&mut body, crc);
+        self.put(&rec::record(rec::DATA_END, &body))?;
+        let summary_start = self.position;
+        let mut summary = Vec::new();
+        let mut offsets = Vec::new();
+        let mut group = |summary: &mut Vec<u8>, op: u8, records: Vec<Vec<u8>>| {
+            if records.is_empty() {
+                return;
+            }
+            let start = summary_start + summary.len() as u64;
+            for r in records {
+                summary.extend_from_slice(&r);
+            }
+            offsets.push((op, start, summary_start + summary.len() as u64 - start));
+        };
+        let schemas = self
+            .schema_records
+            .iter()
+            .map(|(id, (name, text))| schema_record(*id, name, text))
+            .collect();
+        group(&mut summary, rec::SCHEMA, schemas);
+        let channels = self
+            .channel_records
+            .iter()
+            .map(|(id, (schema_id, topic, _))| channel_record(*id, *schema_id, topic))
+            .collect();
+        group(&mut summary, rec::CHANNEL, channels);
+        let mut stats = Vec::new();
+        let bounds_ns = self.bounds_ns.unwrap_or((0, 0));
+        rec::u64(&mut stats, self.messages);
+        rec::u16(&mut stats, self.schema_records.len() as u16);
+        rec::u32(&mut stats, self.channel_records.len() as u32);
+        rec::u32(&mut stats, self.attachment_indexes.len() as u32);
+        rec::u32(&mut stats, self.metadata_indexes.len() as u32);
+        rec::u32(&mut stats, self.chunk_indexes.len() as u32);
+        rec::u64(&mut stats, bounds_ns.0);
+        rec::u64(&mut stats, bounds_ns.1);
+        rec::u32(&mut stats, (10 * self.channel_message_counts.len()) as u32);
+        for (id, n) in &self.channel_message_counts {
+            rec::u16(&mut stats, *id);
+            rec::u64(&mut stats, *n);
+        }
+        group(
+            &mut summary,
+            rec::STATISTICS,
+            vec![rec::record(rec::STATISTICS, &stats)],
+        );
+        let chunks = self
+            .chunk_indexes
+            .iter()
+            .map(|c| {
+                let mut b = Vec::new();
+                rec::u64(&mut b, c.bounds_ns.0);
+                rec::u64(&mut b, c.bounds_ns.1);
+                rec::u64(&mut b, c.offset);
+                rec::u64(&mut b, c.length);
+                rec::u32(&mut b, (10 * c.message_index_offsets.len()) as u32);
+                for (id, at) in &c.message_index_offsets {
+                    rec::u16(&mut b, *id);
+                    rec::u64(&mut b, *at);
+                }
+                rec::u64(&mut b, c.message_index_length);
+                rec::string(&mut b, c.compression.mcap_name());
+                rec::u64(&mut b, c.compressed_size);
+                rec::u64(&mut b, c.uncompressed_size);
+                rec::record(rec::CHUNK_INDEX, &b)
+            })
+            .collect();
+        group(&mut summary, rec::CHUNK_INDEX, chunks);
+        let attachments = self
+            .attachment_indexes
+            .iter()
+            .map(|a| {
+                let mut b = Vec::new();
+                rec::u64(&mut b, a.offset);
+                rec::u64(&mut b, a.length);
+                rec::u64(&mut b, a.log_time_ns);
+                rec::u64(&mut b, a.create_time_ns);
+                rec::u64(&mut b, a.data_size);
+                rec::string(&mut b, &a.name);
+                rec::string(&mut b, &a.media_type);
+                rec::record(rec::ATTACHMENT_INDEX, &b)
+            })
+            .collect();
+        group(&mut summary, rec::ATTACHMENT_INDEX, attachments);
+        let metadata = self
+            .metadata_indexes
+            .iter()
+            .map(|(offset, length, name)| {
+                let mut b = Vec::new();
+                rec::u64(&mut b, *offset);
+                rec::u64(&mut b, *length);
+                rec::string(&mut b, name);
+                rec::record(rec::METADATA_INDEX, &b)
+            })
+            .collect();
+        group(&mut summary, rec::METADATA_INDEX, metadata);
+        let summary_offset_start = summary_start + summary.len() as u64;
+        for (op, start, length) in offsets {
+            let mut b = Vec::new();
+            b.push(op);
+            rec::u64(&mut b, start);
+            rec::u64(&mut b, length);
+            summary.extend_from_slice(&rec::record(rec::SUMMARY_OFFSET, &b));
+        }
+        // Footer: the summary CRC covers the summary section and the footer up to the CRC.
+        summary.push(rec::FOOTER);
+        rec::u64(&mut summary, 8 + 8 + 4);
+        rec::u64(&mut summary, summary_start);
+        rec::u64(&mut summary, summary_offset_start);
+        let crc = crc32fast::hash(&summary);
+        rec::u32(&mut summary, crc);
+        summary.extend_from_slice(rec::MAGIC);
+        self.put(&summary)?;
+        self.out.flush()?;
+        Ok(self.out.inner)
     }
+}
+
+fn widen(bounds: Option<(u64, u64)>, t: u64) -> (u64, u64) {
+    match bounds {
+        None => (t, t),
+        Some((a, b)) => (a.min(t), b.max(t)),
+    }
+}
+
+fn schema_record(id: u16, name: &str, text: &str) -> Vec<u8> {
+    let mut body = Vec::with_capacity(text.len() + name.len() + 32);
+    rec::u16(&mut body, id);
+    rec::string(&mut body, name);
+    rec::string(&mut body, "ros2msg");
+    rec::string(&mut body, text);
+    rec::record(rec::SCHEMA, &body)
+}
+
+fn channel_record(id: u16, schema_id: u16, topic: &str) -> Vec<u8> {
+    let mut body = Vec::new();
+    rec::u16(&mut body, id);
+    rec::u16(&mut body, schema_id);
+    rec::string(&mut body, topic);
+    rec::string(&mut body, "cdr");
+    rec::u32(&mut body, 0); // no channel metadata
+    rec::record(rec::CHANNEL, &body)
 }
 
 /// Counts of a finished write.
@@ -263,4 +784,219 @@ pub fn write_items(
         messages,
         bytes: bytes_counter.load(Ordering::Relaxed),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msgs::{CompressedImage, Header, LaserScan, Odometry};
+    use crate::read::{read_bytes, ReadMode};
+    use std::collections::BTreeSet;
+    use std::io::Cursor;
+
+    const IMAGE: &str = "/camera/image/compressed";
+
+    /// (topic, log time, publish time, bytes) of every message, in a canonical order.
+    type Messages = Vec<(String, u64, u64, Vec<u8>)>;
+
+    /// A rig interleaving 60 KB pseudo-random "JPEG" frames with scans and odometry over
+    /// several chunks (64 KiB target) and flushes; returns the file and what was written.
+    fn rig(options: &WriterOptions) -> (Vec<u8>, Messages) {
+        let options = WriterOptions {
+            chunk_size_bytes: 64 * 1024,
+            ..options.clone()
+        };
+        let mut w = TrialWriter::new(Cursor::new(Vec::new()), &options).unwrap();
+        w.write_metadata("m", BTreeMap::from([("k".into(), "v".into())]))
+            .unwrap();
+        let mut sent = Vec::new();
+        let mut x = 0x1234_5678u32;
+        for k in 0..120u64 {
+            let t = 1_000_000_000 + k * 10_000_000;
+            let mut odom = Odometry {
+                header: Header::new(t, "odom"),
+                ..Default::default()
+            };
+            odom.pose.pose.position.x = k as f64;
+            let mut put = |w: &mut TrialWriter<_>, topic: &str, ty: &str, data: Vec<u8>| {
+                let id = w.channel(topic, ty).unwrap();
+                w.write_raw(id, t, t + 1, &data).unwrap();
+                sent.push((topic.to_string(), t, t + 1, data));
+            };
+            put(&mut w, "/odom", Odometry::TYPE_NAME, odom.to_cdr());
+            if k % 3 == 0 {
+                let scan = LaserScan {
+                    header: Header::new(t, "laser"),
+                    ranges: (0..512).map(|i| (i + k) as f32 * 1e-2).collect(),
+                    ..Default::default()
+                };
+                put(&mut w, "/scan", LaserScan::TYPE_NAME, scan.to_cdr());
+                let data = (0..60_000)
+                    .map(|_| {
+                        x ^= x << 13;
+                        x ^= x >> 17;
+                        x ^= x << 5;
+                        x as u8
+                    })
+                    .collect();
+                let img = CompressedImage {
+                    header: Header::new(t, "camera"),
+                    format: "jpeg".into(),
+                    data,
+                };
+                put(&mut w, IMAGE, CompressedImage::TYPE_NAME, img.to_cdr());
+            }
+            if k % 50 == 49 {
+                w.flush().unwrap();
+            }
+        }
+        w.attach("a.txt", "text/plain", b"attached", 5).unwrap();
+        let bytes = w.finish().unwrap().into_inner();
+        sent.sort();
+        (bytes, sent)
+    }
+
+    fn read_back(bytes: &[u8]) -> (Messages, crate::read::Contents) {
+        let mut got = Vec::new();
+        let contents = read_bytes(bytes, |m| {
+            got.push((
+                m.channel.topic.clone(),
+                m.log_time_ns,
+                m.publish_time_ns,
+                m.data.to_vec(),
+            ))
+        })
+        .unwrap();
+        got.sort();
+        (got, contents)
+    }
+
+    /// Per chunk record in the data section: its `compression` field and the topics its
+    /// message indexes name.
+    fn chunk_compressions(bytes: &[u8]) -> Vec<(String, BTreeSet<String>)> {
+        let summary = mcap::Summary::read(bytes).unwrap().unwrap();
+        let topic = |id: u16| summary.channels[&id].topic.clone();
+        let mut chunks: Vec<(String, BTreeSet<String>)> = Vec::new();
+        let mut pos = rec::MAGIC.len();
+        loop {
+            let op = bytes[pos];
+            let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+            let body = &bytes[pos + 9..pos + 9 + len];
+            match mcap::parse_record(op, body).unwrap() {
+                mcap::records::Record::Chunk { header, .. } => {
+                    chunks.push((header.compression, BTreeSet::new()))
+                }
+                mcap::records::Record::MessageIndex(mi) => {
+                    chunks.last_mut().unwrap().1.insert(topic(mi.channel_id));
+                }
+                mcap::records::Record::DataEnd(_) => break,
+                _ => {}
+            }
+            pos += 9 + len;
+        }
+        // The summary's chunk indexes say the same, chunk by chunk.
+        let indexed: Vec<String> = summary
+            .chunk_indexes
+            .iter()
+            .map(|c| c.compression.clone())
+            .collect();
+        let recorded: Vec<String> = chunks.iter().map(|c| c.0.clone()).collect();
+        assert_eq!(indexed, recorded);
+        chunks
+    }
+
+    fn options(settings: &[&str]) -> WriterOptions {
+        let mut o = WriterOptions::default();
+        for s in settings {
+            o.set_compression(s).unwrap();
+        }
+        o
+    }
+
+    #[test]
+    fn every_message_reads_back_byte_for_byte_with_compression_per_topic() {
+        for settings in [
+            &[][..],
+            &["/camera/image/compressed=lz4"][..],
+            &["*=none"][..],
+            &["*=lz4", "/scan=zstd"][..],
+        ] {
+            let (bytes, sent) = rig(&options(settings));
+            let (got, contents) = read_back(&bytes);
+            assert_eq!(contents.report.mode, ReadMode::Indexed, "{settings:?}");
+            assert!(
+                contents.report.is_intact(),
+                "{settings:?}: {:?}",
+                contents.report
+            );
+            assert_eq!(got.len(), 200, "{settings:?}");
+            assert!(got == sent, "{settings:?}: messages differ");
+            assert_eq!(contents.metadata_named("m").unwrap()["k"], "v");
+            assert_eq!(
+                contents.attachment_named("a.txt").unwrap().data,
+                b"attached"
+            );
+            // Without its summary (a recorder killed after a flush) the linear scan finds the
+            // same messages: schemas and channels precede the chunks that use them.
+            let cut = &bytes[..last_chunk_end(&bytes)];
+            let (linear, contents) = read_back(cut);
+            assert_eq!(contents.report.mode, ReadMode::Linear, "{settings:?}");
+            assert!(linear == sent, "{settings:?}: linear read differs");
+        }
+    }
+
+    /// The offset just past the last message index before DataEnd (a file cut there is one
+    /// whose writer was killed after its last flush).
+    fn last_chunk_end(bytes: &[u8]) -> usize {
+        let mut pos = rec::MAGIC.len();
+        loop {
+            let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+            if bytes[pos] == rec::DATA_END {
+                return pos;
+            }
+            pos += 9 + len;
+        }
+    }
+
+    #[test]
+    fn chunk_records_carry_the_compression_configured_for_their_topics() {
+        let expect = |settings: &[&str], image: &str, scan: &str| {
+            let (bytes, _) = rig(&options(settings));
+            let chunks = chunk_compressions(&bytes);
+            assert!(chunks.len() >= 3, "{settings:?}: {chunks:?}");
+            for (compression, topics) in &chunks {
+                assert!(!topics.is_empty(), "{settings:?}: a chunk without messages");
+                for t in topics {
+                    let want = if t == IMAGE { image } else { scan };
+                    assert_eq!(compression, want, "{settings:?}: chunk holding {t}");
+                }
+            }
+            let seen: BTreeSet<&str> = chunks.iter().map(|c| c.0.as_str()).collect();
+            assert_eq!(seen, BTreeSet::from([image, scan]), "{settings:?}");
+        };
+        // Default: JPEG bytes stored as they are, everything else zstd.
+        expect(&[], "", "zstd");
+        expect(&["/camera/image/compressed=lz4"], "lz4", "zstd");
+        expect(&["*=lz4", "/camera/image/compressed=none"], "", "lz4");
+    }
+
+    #[test]
+    fn compression_settings_parse_or_say_what_is_expected() {
+        let o = options(&["/a=lz4", "*=none"]);
+        assert_eq!(o.compression_for("/a", "x/msg/Y"), ChunkCompression::Lz4);
+        assert_eq!(o.compression_for("/b", "x/msg/Y"), ChunkCompression::None);
+        let d = WriterOptions::default();
+        assert_eq!(
+            d.compression_for(IMAGE, "sensor_msgs/msg/CompressedImage"),
+            ChunkCompression::None
+        );
+        assert_eq!(
+            d.compression_for("/scan", "sensor_msgs/msg/LaserScan"),
+            ChunkCompression::Zstd
+        );
+        for bad in ["/a", "/a=gzip", "=zstd", "/a=ZSTD"] {
+            let e = WriterOptions::default().set_compression(bad).unwrap_err();
+            assert!(e.to_string().contains("expected TOPIC=none"), "{bad}: {e}");
+        }
+    }
 }
