@@ -13,12 +13,23 @@ use fieldcal_ingest::trial::{topics, TrialKind, TrialMetadata};
 
 #[derive(Subcommand)]
 pub enum BenchWhat {
-    /// Recorder throughput: 512-beam scans at 10 Hz, odometry and gyro at 100 Hz,
-    /// 640x480 PNG at 10 Hz, recorded as fast as the machine allows.
+    /// Recorder throughput: 512-beam scans at 10 Hz, odometry and gyro at 100 Hz and a camera
+    /// (by default 1920x1080 JPEG at 30 Hz), recorded as fast as the machine allows through
+    /// `record::record`, against this disk's sequential write rate measured in the same run.
     Record {
         /// Seconds of sensor data to record.
         #[arg(long, default_value_t = 60.0)]
         seconds: f64,
+        /// The camera stream: 1920x1080 JPEG at 30 Hz, or 640x480 PNG at 10 Hz.
+        #[arg(long, value_enum, default_value_t = BenchCamera::Jpeg1080)]
+        camera: BenchCamera,
+        /// Chunk compression of a topic, TOPIC=none|lz4|zstd (repeatable, `*=METHOD` for every
+        /// topic not named), as `fieldcal record --compression`.
+        #[arg(long = "compression", value_name = "TOPIC=METHOD")]
+        compression: Vec<String>,
+        /// Directory to record into (and to measure the disk in); default the temp directory.
+        #[arg(long)]
+        dir: Option<std::path::PathBuf>,
         /// Print the result as JSON.
         #[arg(long)]
         json: bool,
@@ -53,6 +64,15 @@ pub enum BenchWhat {
     },
 }
 
+/// The camera stream of `bench record`.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchCamera {
+    /// 1920x1080 JPEG at 30 Hz (16 distinct frames of 200-400 KB).
+    Jpeg1080,
+    /// 640x480 PNG at 10 Hz.
+    Png480,
+}
+
 /// The parts of `bench analyze`.
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum AnalyzePart {
@@ -64,7 +84,13 @@ pub enum AnalyzePart {
 
 pub fn run(what: BenchWhat) -> Result<ExitCode> {
     match what {
-        BenchWhat::Record { seconds, json } => bench_record(seconds, json),
+        BenchWhat::Record {
+            seconds,
+            camera,
+            compression,
+            dir,
+            json,
+        } => bench_record(seconds, camera, &compression, dir, json),
         BenchWhat::Analyze { json, only } => bench_analyze(json, only),
         BenchWhat::Power {
             domain,
@@ -606,14 +632,59 @@ fn cpu_seconds() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
-    let frames: Vec<Vec<u8>> = (0..4).map(camera_png).collect();
+/// A 1920x1080 JPEG that costs what a camera frame costs: shading, texture and sensor noise,
+/// at the highest quality (from 90 down) that keeps it within 400 KB.
+fn camera_jpeg(frame: u32) -> Vec<u8> {
+    let (w, h) = (1920u32, 1080u32);
+    let mut px = Vec::with_capacity((w * h * 3) as usize);
+    let mut noise = 0x2545F491u32.wrapping_mul(frame + 1);
+    for y in 0..h {
+        for x in 0..w {
+            noise ^= noise << 13;
+            noise ^= noise >> 17;
+            noise ^= noise << 5;
+            let n = (noise & 0x1f) as u8;
+            let base = (((x + frame * 11) / 5 + y / 3) % 200) as u8;
+            let stripe = if ((x / 24) + (y / 24) + frame).is_multiple_of(2) {
+                40
+            } else {
+                0
+            };
+            px.extend_from_slice(&[
+                base.wrapping_add(n).wrapping_add(stripe),
+                (base / 2).wrapping_add(n),
+                (200 - base).wrapping_add(n / 2),
+            ]);
+        }
+    }
+    let mut quality = 90u8;
+    loop {
+        let mut out = Vec::new();
+        // Encoding a fixed, valid RGB buffer into a Vec cannot fail.
+        jpeg_encoder::Encoder::new(&mut out, quality)
+            .encode(&px, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
+            .expect("jpeg encoding");
+        if out.len() <= 400_000 || quality <= 30 {
+            return out;
+        }
+        quality -= 10;
+    }
+}
+
+/// The rig of `bench record`, generated lazily in stamp order (the input is not held in
+/// memory): odometry and gyro at 100 Hz, 512-beam scans at 10 Hz, the camera at its rate.
+fn rig_items(
+    seconds: f64,
+    frames: Vec<Vec<u8>>,
+    format: &'static str,
+    camera_hz: u64,
+) -> impl Iterator<Item = Item> + Send {
     let t0 = 1_767_600_000_000_000_000u64;
     let steps = (seconds * 100.0) as u64;
-    let mut items = Vec::with_capacity(steps as usize * 3);
-    let mut ranges = vec![1.5f32; 512];
-    for k in 0..steps {
+    let mut next_frame = 0u64;
+    (0..steps).flat_map(move |k| {
         let ts = t0 + k * 10_000_000;
+        let mut items = Vec::with_capacity(5);
         let mut odom = Odometry {
             header: Header::new(ts, "odom"),
             child_frame_id: "base_link".into(),
@@ -628,9 +699,9 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
         items.push(env(topics::ODOM, ts, &odom));
         items.push(env(topics::IMU, ts, &imu));
         if k % 10 == 0 {
-            for (i, r) in ranges.iter_mut().enumerate() {
-                *r = 1.0 + ((i as u64 * 31 + k) % 997) as f32 * 1e-3;
-            }
+            let ranges = (0..512u64)
+                .map(|i| 1.0 + ((i * 31 + k) % 997) as f32 * 1e-3)
+                .collect();
             let scan = LaserScan {
                 header: Header::new(ts, "laser"),
                 angle_min: -std::f32::consts::FRAC_PI_2,
@@ -639,86 +710,165 @@ fn bench_record(seconds: f64, json: bool) -> Result<ExitCode> {
                 scan_time: 0.1,
                 range_min: 0.02,
                 range_max: 5.6,
-                ranges: ranges.clone(),
+                ranges,
                 ..Default::default()
             };
             items.push(env(topics::SCAN, ts, &scan));
+        }
+        // Every camera frame stamped inside this 10 ms step.
+        while next_frame * 1_000_000_000 / camera_hz < (k + 1) * 10_000_000 {
+            let stamp = t0 + next_frame * 1_000_000_000 / camera_hz;
             let img = CompressedImage {
-                header: Header::new(ts, "camera"),
-                format: "png".into(),
-                data: frames[(k / 10) as usize % frames.len()].clone(),
+                header: Header::new(stamp, "camera"),
+                format: format.into(),
+                data: frames[next_frame as usize % frames.len()].clone(),
             };
-            items.push(env(topics::IMAGE, ts, &img));
+            items.push(env(topics::IMAGE, stamp, &img));
+            next_frame += 1;
+        }
+        items
+    })
+}
+
+/// This disk's sequential write rate in `dir`, MB/s: `bytes` pseudo-random bytes through a
+/// 1 MiB buffer in 1 MiB writes, handed to the OS every 500 ms (the recorder's default flush
+/// interval) and synced at the end, as the benchmark syncs the recording; and the seconds of
+/// that sync.
+fn disk_write_mb_per_s(dir: &std::path::Path, bytes: u64) -> Result<(f64, f64)> {
+    use std::io::Write;
+    let mut block = vec![0u8; 1 << 20];
+    let mut x = 0x9E3779B97F4A7C15u64;
+    for b in block.chunks_mut(8) {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        b.copy_from_slice(&x.to_le_bytes()[..b.len()]);
+    }
+    let path = dir.join("disk-rate.bin");
+    let start = Instant::now();
+    let file = std::fs::File::create(&path)?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+    let mut written = 0u64;
+    let mut last_flush = Instant::now();
+    while written < bytes {
+        let n = (bytes - written).min(block.len() as u64) as usize;
+        w.write_all(&block[..n])?;
+        written += n as u64;
+        if last_flush.elapsed() >= std::time::Duration::from_millis(500) {
+            w.flush()?;
+            last_flush = Instant::now();
         }
     }
-    let n_items = items.len();
-    let payload: u64 = items
-        .iter()
-        .map(|i| {
-            if let Item::Message(e) = i {
-                e.data.len() as u64
-            } else {
-                0
-            }
-        })
-        .sum();
-    let dir = std::env::temp_dir().join(format!("fieldcal-bench-{}", std::process::id()));
+    let file = w.into_inner().map_err(|e| e.into_error())?;
+    let write_s = start.elapsed().as_secs_f64();
+    file.sync_all()?;
+    let secs = start.elapsed().as_secs_f64();
+    std::fs::remove_file(&path).ok();
+    Ok((bytes as f64 / 1e6 / secs, secs - write_s))
+}
+
+fn bench_record(
+    seconds: f64,
+    camera: BenchCamera,
+    compression: &[String],
+    dir: Option<std::path::PathBuf>,
+    json: bool,
+) -> Result<ExitCode> {
+    let (frames, format, camera_hz, camera_name) = match camera {
+        BenchCamera::Jpeg1080 => (
+            // 16 distinct frames (5.8 MB): more than a 4 MiB chunk holds, so zstd finds no
+            // repeated frame inside a chunk (a camera never sends the same frame twice).
+            (0..16).map(camera_jpeg).collect::<Vec<_>>(),
+            "jpeg",
+            30,
+            "1920x1080 JPEG at 30 Hz",
+        ),
+        BenchCamera::Png480 => (
+            (0..4).map(camera_png).collect(),
+            "png",
+            10,
+            "640x480 PNG at 10 Hz",
+        ),
+    };
+    let frame_kb: Vec<f64> = frames.iter().map(|f| f.len() as f64 / 1e3).collect();
+    let dir = dir
+        .unwrap_or_else(std::env::temp_dir)
+        .join(format!("fieldcal-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let out = dir.join("bench.mcap");
     let mut opts = RecorderOptions::new(&out);
+    for setting in compression {
+        opts.writer.set_compression(setting)?;
+    }
     opts.metadata = Some(TrialMetadata::new(
         TrialKind::new(fieldcal_analysis::odometry::KIND)?,
         "bench",
         "bench",
         std::time::SystemTime::now(),
     ));
-    // The input is held in memory; the recorder's own use is the peak above it.
-    let rss_input_mb = reset_peak_rss();
+    let rss_before_mb = reset_peak_rss();
     let cpu0 = cpu_seconds();
     let start = Instant::now();
     let status = record::record(
         Box::new(ItemSource {
             name: "bench".into(),
-            items: items.into_iter(),
+            items: rig_items(seconds, frames, format, camera_hz),
             speed: 0.0,
         }),
         &opts,
         Arc::new(AtomicBool::new(false)),
         |_| {},
     )?;
+    let record_s = start.elapsed().as_secs_f64();
+    // To the disk, as the reference write below.
+    std::fs::File::open(&out)?.sync_all()?;
     let wall = start.elapsed().as_secs_f64();
     let cpu = cpu_seconds() - cpu0;
     let peak_mb = peak_rss_mb();
     let file_bytes = std::fs::metadata(&out)?.len();
+    std::fs::remove_file(&out).ok();
+    let (disk_mb_per_s, disk_sync_s) = disk_write_mb_per_s(&dir, file_bytes)?;
     std::fs::remove_dir_all(&dir).ok();
+    let messages = status.written();
+    let payload: u64 = status.topics.values().map(|t| t.bytes).sum();
+    let written_mb_per_s = file_bytes as f64 / 1e6 / wall;
     let result = serde_json::json!({
+        "camera": camera_name,
+        "camera_frame_kb": frame_kb,
+        "compression": compression,
         "recorded_seconds": seconds,
-        "messages": n_items,
+        "messages": messages,
         "dropped": status.dropped(),
         "payload_mb": payload as f64 / 1e6,
         "file_mb": file_bytes as f64 / 1e6,
         "wall_s": wall,
-        "messages_per_s": n_items as f64 / wall,
+        "sync_s": wall - record_s,
+        "messages_per_s": messages as f64 / wall,
         "payload_mb_per_s": payload as f64 / 1e6 / wall,
+        "written_mb_per_s": written_mb_per_s,
+        "disk_write_mb_per_s": disk_mb_per_s,
+        "disk_sync_s": disk_sync_s,
+        "disk_ratio": written_mb_per_s / disk_mb_per_s,
         "cpu_s_per_recorded_s": cpu / seconds,
         "realtime_factor": seconds / wall,
         "peak_rss_mb": peak_mb,
-        "recorder_rss_mb": peak_mb - rss_input_mb,
+        "recorder_rss_mb": peak_mb - rss_before_mb,
     });
     if json {
         println!("{}", serde_json::to_string_pretty(&result)?);
     } else {
         println!(
-            "recorder: {} messages ({:.1} MB payload, {seconds:.0} s of data) in {wall:.2} s → {:.0} msg/s, {:.1} MB/s, {:.3} CPU-s per recorded second ({:.0}x real time); file {:.1} MB, dropped {}; peak resident set {peak_mb:.0} MB, {:.0} MB of it above the input held in memory",
-            n_items,
+            "recorder ({camera_name}, frames {} KB): {} messages ({:.1} MB payload, {seconds:.0} s of data) in {wall:.2} s → {:.0} msg/s; file {:.1} MB written at {written_mb_per_s:.1} MB/s = {:.0} % of this disk's {disk_mb_per_s:.1} MB/s sequential write (same bytes, same flushes, synced); {:.3} CPU-s per recorded second ({:.1}x real time); dropped {}; peak resident set {peak_mb:.0} MB, {:.0} MB above the start",
+            frame_kb.iter().map(|k| format!("{k:.0}")).collect::<Vec<_>>().join("/"),
+            messages,
             payload as f64 / 1e6,
-            n_items as f64 / wall,
-            payload as f64 / 1e6 / wall,
+            messages as f64 / wall,
+            file_bytes as f64 / 1e6,
+            100.0 * written_mb_per_s / disk_mb_per_s,
             cpu / seconds,
             seconds / wall,
-            file_bytes as f64 / 1e6,
             status.dropped(),
-            peak_mb - rss_input_mb
+            peak_mb - rss_before_mb
         );
     }
     Ok(ExitCode::SUCCESS)
