@@ -226,6 +226,41 @@ struct OpenChunk {
     index: BTreeMap<u16, Vec<(u64, u64)>>,
 }
 
+/// The uncompressed chunk being written straight to the file, one copy from the message to
+/// the OS: a placeholder header first (length `u64::MAX`, as a chunk cut by a crash reads),
+/// patched when the chunk closes.
+struct StreamedChunk {
+    /// File offset of the chunk's opcode.
+    offset: u64,
+    records_len: u64,
+    /// CRC of the records so far.
+    crc: crc32fast::Hasher,
+    bounds_ns: Option<(u64, u64)>,
+    index: BTreeMap<u16, Vec<(u64, u64)>>,
+}
+
+/// Chunk record up to its records: opcode, length, start, end, uncompressed size, CRC, empty
+/// compression name, records length.
+const STREAMED_HEAD_LEN: u64 = 9 + 8 + 8 + 8 + 4 + 4 + 8;
+
+fn uncompressed_chunk_head(
+    bounds_ns: (u64, u64),
+    records_len: u64,
+    crc: u32,
+    record_len: u64,
+) -> Vec<u8> {
+    let mut head = Vec::with_capacity(STREAMED_HEAD_LEN as usize);
+    head.push(rec::CHUNK);
+    rec::u64(&mut head, record_len);
+    rec::u64(&mut head, bounds_ns.0);
+    rec::u64(&mut head, bounds_ns.1);
+    rec::u64(&mut head, records_len);
+    rec::u32(&mut head, crc);
+    rec::string(&mut head, "");
+    rec::u64(&mut head, records_len);
+    head
+}
+
 struct ChunkIndexEntry {
     bounds_ns: (u64, u64),
     offset: u64,
@@ -264,8 +299,10 @@ pub struct TrialWriter<W: Write + Seek> {
     sequences: HashMap<u16, u32>,
     channel_message_counts: BTreeMap<u16, u64>,
     bounds_ns: Option<(u64, u64)>,
-    /// One open chunk per compression ([`ChunkCompression::slot`]).
+    /// One open chunk per compression ([`ChunkCompression::slot`]); uncompressed chunks are
+    /// streamed instead (`streamed`), so the `None` slot stays empty.
     open: [OpenChunk; 3],
+    streamed: Option<StreamedChunk>,
     chunk_indexes: Vec<ChunkIndexEntry>,
     attachment_indexes: Vec<AttachmentIndexEntry>,
     metadata_indexes: Vec<(u64, u64, String)>,
@@ -279,7 +316,9 @@ impl TrialWriter<BufWriter<File>> {
     /// Create (truncate) `path` and write the MCAP header.
     pub fn create(path: &Path, options: &WriterOptions) -> Result<Self> {
         let file = File::create(path).map_err(|e| IngestError::io(path, e))?;
-        TrialWriter::new(BufWriter::with_capacity(1 << 20, file), options)
+        // Payloads of 128 KiB and more (camera frames, compressed chunks) pass the buffer and
+        // go to the OS straight from the message: one copy.
+        TrialWriter::new(BufWriter::with_capacity(128 << 10, file), options)
     }
 }
 
@@ -302,6 +341,7 @@ impl<W: Write + Seek> TrialWriter<W> {
             channel_message_counts: BTreeMap::new(),
             bounds_ns: None,
             open: Default::default(),
+            streamed: None,
             chunk_indexes: Vec::new(),
             attachment_indexes: Vec::new(),
             metadata_indexes: Vec::new(),
@@ -318,8 +358,10 @@ impl<W: Write + Seek> TrialWriter<W> {
         Ok(tw)
     }
 
-    /// Append bytes of the data section.
+    /// Append bytes of the data section (after closing a streamed chunk: nothing else may
+    /// land inside it).
     fn put(&mut self, bytes: &[u8]) -> Result<()> {
+        self.close_streamed()?;
         self.out.write_all(bytes)?;
         self.data_crc.update(bytes);
         self.position += bytes.len() as u64;
@@ -337,6 +379,8 @@ impl<W: Write + Seek> TrialWriter<W> {
         rec::string(&mut body, name);
         rec::string_map(&mut body, &map);
         let record = rec::record(rec::METADATA, &body);
+        // Its offset is known once a streamed chunk before it is closed.
+        self.close_streamed()?;
         self.metadata_indexes
             .push((self.position, record.len() as u64, name.to_string()));
         self.put(&record)
@@ -371,6 +415,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         let crc = crc32fast::hash(&body);
         rec::u32(&mut body, crc);
         let record = rec::record(rec::ATTACHMENT, &body);
+        self.close_streamed()?;
         self.attachment_indexes.push(AttachmentIndexEntry {
             offset: self.position,
             length: record.len() as u64,
@@ -436,6 +481,13 @@ impl<W: Write + Seek> TrialWriter<W> {
         let slot = compression.slot();
         let seq = self.sequences.entry(channel_id).or_insert(0);
         *seq = seq.wrapping_add(1);
+        let seq = *seq;
+        self.bounds_ns = Some(widen(self.bounds_ns, log_time_ns));
+        *self.channel_message_counts.entry(channel_id).or_insert(0) += 1;
+        self.messages += 1;
+        if *compression == ChunkCompression::None {
+            return self.stream_message(channel_id, seq, log_time_ns, publish_time_ns, data);
+        }
         let chunk = &mut self.open[slot];
         let offset = chunk.records.len() as u64;
         let records = &mut chunk.records;
@@ -443,7 +495,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         records.push(rec::MESSAGE);
         rec::u64(records, 22 + data.len() as u64);
         rec::u16(records, channel_id);
-        rec::u32(records, *seq);
+        rec::u32(records, seq);
         rec::u64(records, log_time_ns);
         rec::u64(records, publish_time_ns);
         records.extend_from_slice(data);
@@ -453,9 +505,6 @@ impl<W: Write + Seek> TrialWriter<W> {
             .or_default()
             .push((log_time_ns, offset));
         chunk.bounds_ns = Some(widen(chunk.bounds_ns, log_time_ns));
-        self.bounds_ns = Some(widen(self.bounds_ns, log_time_ns));
-        *self.channel_message_counts.entry(channel_id).or_insert(0) += 1;
-        self.messages += 1;
         if self.open[slot].records.len() as u64 >= self.options.chunk_size_bytes {
             self.close_chunk(slot)?;
         }
@@ -469,12 +518,121 @@ impl<W: Write + Seek> TrialWriter<W> {
         self.write_raw(id, log_time_ns, log_time_ns, &msg.to_cdr())
     }
 
+    /// One message record into the streamed uncompressed chunk, opened here when none is.
+    fn stream_message(
+        &mut self,
+        channel_id: u16,
+        sequence: u32,
+        log_time_ns: u64,
+        publish_time_ns: u64,
+        data: &[u8],
+    ) -> Result<()> {
+        if self.streamed.is_none() {
+            let head = uncompressed_chunk_head((0, 0), u64::MAX, 0, u64::MAX);
+            // Not in the data section CRC yet: the patched header is, at close.
+            self.out.write_all(&head)?;
+            self.streamed = Some(StreamedChunk {
+                offset: self.position,
+                records_len: 0,
+                crc: crc32fast::Hasher::new(),
+                bounds_ns: None,
+                index: BTreeMap::new(),
+            });
+            self.position += head.len() as u64;
+        }
+        let chunk = self.streamed.as_mut().expect("opened above");
+        let mut head = Vec::with_capacity(31);
+        head.push(rec::MESSAGE);
+        rec::u64(&mut head, 22 + data.len() as u64);
+        rec::u16(&mut head, channel_id);
+        rec::u32(&mut head, sequence);
+        rec::u64(&mut head, log_time_ns);
+        rec::u64(&mut head, publish_time_ns);
+        self.out.write_all(&head)?;
+        self.out.write_all(data)?;
+        chunk.crc.update(&head);
+        chunk.crc.update(data);
+        chunk
+            .index
+            .entry(channel_id)
+            .or_default()
+            .push((log_time_ns, chunk.records_len));
+        chunk.bounds_ns = Some(widen(chunk.bounds_ns, log_time_ns));
+        let written = (head.len() + data.len()) as u64;
+        chunk.records_len += written;
+        self.position += written;
+        if chunk.records_len >= self.options.chunk_size_bytes {
+            self.close_streamed()?;
+        }
+        Ok(())
+    }
+
+    /// Patch the streamed chunk's header, then write its message indexes.
+    fn close_streamed(&mut self) -> Result<()> {
+        let Some(chunk) = self.streamed.take() else {
+            return Ok(());
+        };
+        let crc = chunk.crc.clone().finalize();
+        let bounds_ns = chunk.bounds_ns.unwrap_or((0, 0));
+        let length = STREAMED_HEAD_LEN + chunk.records_len;
+        let head = uncompressed_chunk_head(bounds_ns, chunk.records_len, crc, length - 9);
+        // The patch overwrites bytes already counted: past the counter, to the inner writer.
+        self.out.inner.seek(SeekFrom::Start(chunk.offset))?;
+        self.out.inner.write_all(&head)?;
+        self.out.inner.seek(SeekFrom::End(0))?;
+        self.data_crc.update(&head);
+        self.data_crc
+            .combine(&crc32fast::Hasher::new_with_initial_len(
+                crc,
+                chunk.records_len,
+            ));
+        self.write_message_indexes(
+            ChunkIndexEntry {
+                bounds_ns,
+                offset: chunk.offset,
+                length,
+                message_index_offsets: BTreeMap::new(),
+                message_index_length: 0,
+                compression: ChunkCompression::None,
+                compressed_size: chunk.records_len,
+                uncompressed_size: chunk.records_len,
+            },
+            &chunk.index,
+        )
+    }
+
+    /// The message indexes of a chunk just written, and its chunk index entry.
+    fn write_message_indexes(
+        &mut self,
+        mut entry: ChunkIndexEntry,
+        index: &BTreeMap<u16, Vec<(u64, u64)>>,
+    ) -> Result<()> {
+        let index_start = self.position;
+        for (channel_id, entries) in index {
+            let mut body = Vec::with_capacity(6 + 16 * entries.len());
+            rec::u16(&mut body, *channel_id);
+            rec::u32(&mut body, (16 * entries.len()) as u32);
+            for (log_time_ns, at) in entries {
+                rec::u64(&mut body, *log_time_ns);
+                rec::u64(&mut body, *at);
+            }
+            entry
+                .message_index_offsets
+                .insert(*channel_id, self.position);
+            self.put(&rec::record(rec::MESSAGE_INDEX, &body))?;
+        }
+        entry.message_index_length = self.position - index_start;
+        self.chunk_indexes.push(entry);
+        Ok(())
+    }
+
     /// Compress and write the open chunk of `slot` (if it holds anything), then its message
     /// indexes.
     fn close_chunk(&mut self, slot: usize) -> Result<()> {
         if self.open[slot].records.is_empty() {
             return Ok(());
         }
+        self.close_streamed()?;
         let chunk = std::mem::take(&mut self.open[slot]);
         let compression = ChunkCompression::ALL[slot];
         let uncompressed_crc = crc32fast::hash(&chunk.records);
@@ -537,29 +695,19 @@ impl<W: Write + Seek> TrialWriter<W> {
         }
         self.position += head.len() as u64 + compressed_size;
         let length = head.len() as u64 + compressed_size;
-        let mut message_index_offsets = BTreeMap::new();
-        let index_start = self.position;
-        for (channel_id, entries) in &chunk.index {
-            let mut body = Vec::with_capacity(6 + 16 * entries.len());
-            rec::u16(&mut body, *channel_id);
-            rec::u32(&mut body, (16 * entries.len()) as u32);
-            for (log_time_ns, at) in entries {
-                rec::u64(&mut body, *log_time_ns);
-                rec::u64(&mut body, *at);
-            }
-            message_index_offsets.insert(*channel_id, self.position);
-            self.put(&rec::record(rec::MESSAGE_INDEX, &body))?;
-        }
-        self.chunk_indexes.push(ChunkIndexEntry {
-            bounds_ns,
-            offset,
-            length,
-            message_index_offsets,
-            message_index_length: self.position - index_start,
-            compression,
-            compressed_size,
-            uncompressed_size: chunk.records.len() as u64,
-        });
+        self.write_message_indexes(
+            ChunkIndexEntry {
+                bounds_ns,
+                offset,
+                length,
+                message_index_offsets: BTreeMap::new(),
+                message_index_length: 0,
+                compression,
+                compressed_size,
+                uncompressed_size: chunk.records.len() as u64,
+            },
+            &chunk.index,
+        )?;
         // Keep the buffer's allocation for the next chunk of this compression.
         let mut records = chunk.records;
         records.clear();
@@ -577,6 +725,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         for slot in slots {
             self.close_chunk(slot)?;
         }
+        self.close_streamed()?;
         self.out.flush()?;
         Ok(())
     }
