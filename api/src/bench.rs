@@ -682,6 +682,28 @@ fn rig_items(
     let t0 = 1_767_600_000_000_000_000u64;
     let steps = (seconds * 100.0) as u64;
     let mut next_frame = 0u64;
+    let frames: Vec<Vec<u8>> = frames
+        .into_iter()
+        .map(|data| {
+            CompressedImage {
+                header: Header::new(t0, "camera"),
+                format: format.into(),
+                data,
+            }
+            .to_cdr()
+        })
+        .collect();
+    // The stamp patch below writes where CDR puts header.stamp.
+    let probe = |stamp: u64| CompressedImage {
+        header: Header::new(stamp, "camera"),
+        format: format.into(),
+        data: Vec::new(),
+    };
+    let mut patched = probe(t0).to_cdr();
+    let later = t0 + 1_033_333_333;
+    patched[4..8].copy_from_slice(&((later / 1_000_000_000) as i32).to_le_bytes());
+    patched[8..12].copy_from_slice(&((later % 1_000_000_000) as u32).to_le_bytes());
+    assert_eq!(patched, probe(later).to_cdr(), "CDR layout of header.stamp");
     (0..steps).flat_map(move |k| {
         let ts = t0 + k * 10_000_000;
         let mut items = Vec::with_capacity(5);
@@ -715,22 +737,28 @@ fn rig_items(
             };
             items.push(env(topics::SCAN, ts, &scan));
         }
-        // Every camera frame stamped inside this 10 ms step.
+        // Every camera frame stamped inside this 10 ms step: the frame's CDR encoded once,
+        // copied once with its stamp set, as a bridge hands the recorder received bytes.
         while next_frame * 1_000_000_000 / camera_hz < (k + 1) * 10_000_000 {
             let stamp = t0 + next_frame * 1_000_000_000 / camera_hz;
-            let img = CompressedImage {
-                header: Header::new(stamp, "camera"),
-                format: format.into(),
-                data: frames[next_frame as usize % frames.len()].clone(),
-            };
-            items.push(env(topics::IMAGE, stamp, &img));
+            let mut data = frames[next_frame as usize % frames.len()].clone();
+            // After the 4-byte encapsulation header: header.stamp.sec (i32), .nanosec (u32).
+            data[4..8].copy_from_slice(&((stamp / 1_000_000_000) as i32).to_le_bytes());
+            data[8..12].copy_from_slice(&((stamp % 1_000_000_000) as u32).to_le_bytes());
+            items.push(Item::Message(Envelope {
+                topic: topics::IMAGE.into(),
+                type_name: CompressedImage::TYPE_NAME.into(),
+                stamp_ns: stamp,
+                data,
+            }));
             next_frame += 1;
         }
         items
     })
 }
 
-/// This disk's sequential write rate in `dir`, MB/s: `bytes` pseudo-random bytes through a
+/// This disk's sequential write rate in `dir`, MB/s (measured before and after the recording;
+/// the faster counts): `bytes` pseudo-random bytes through a
 /// 1 MiB buffer in 1 MiB writes, handed to the OS every 500 ms (the recorder's default flush
 /// interval) and synced at the end, as the benchmark syncs the recording; and the seconds of
 /// that sync.
@@ -806,6 +834,14 @@ fn bench_record(
         "bench",
         std::time::SystemTime::now(),
     ));
+    // The disk before the recording, as many bytes as the rig's payload.
+    let expected_bytes: u64 = rig_items(seconds, frames.clone(), format, camera_hz)
+        .map(|item| match item {
+            Item::Message(e) => e.data.len() as u64,
+            _ => 0,
+        })
+        .sum();
+    let before = disk_write_mb_per_s(&dir, expected_bytes)?;
     let rss_before_mb = reset_peak_rss();
     let cpu0 = cpu_seconds();
     let start = Instant::now();
@@ -827,7 +863,10 @@ fn bench_record(
     let peak_mb = peak_rss_mb();
     let file_bytes = std::fs::metadata(&out)?.len();
     std::fs::remove_file(&out).ok();
-    let (disk_mb_per_s, disk_sync_s) = disk_write_mb_per_s(&dir, file_bytes)?;
+    // The disk once more after the recording (the first was before it, with the expected
+    // size): the faster of the two, so the ratio errs against the recorder.
+    let after = disk_write_mb_per_s(&dir, file_bytes)?;
+    let (disk_mb_per_s, disk_sync_s) = if after.0 > before.0 { after } else { before };
     std::fs::remove_dir_all(&dir).ok();
     let messages = status.written();
     let payload: u64 = status.topics.values().map(|t| t.bytes).sum();
