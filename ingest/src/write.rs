@@ -730,7 +730,8 @@ impl<W: Write + Seek> TrialWriter<W> {
         Ok(())
     }
 
-    /// Bytes handed to the underlying writer so far (a chunk counts once it is closed).
+    /// Bytes handed to the underlying writer so far (a compressed chunk counts once it is
+    /// closed, an uncompressed one message by message).
     pub fn bytes_written(&self) -> u64 {
         self.bytes.load(Ordering::Relaxed)
     }
