@@ -134,6 +134,29 @@ pub trait Problem: Sync {
     }
 }
 
+/// Central differences of `problem`'s predictions by parameter `k` with step `h`: what the
+/// domains' closed-form [`Problem::jacobian`] columns are tested against.
+#[cfg(test)]
+pub(crate) fn central_difference(
+    problem: &dyn Problem,
+    effects: &[usize],
+    params: &[f64],
+    k: usize,
+    h: f64,
+) -> Vec<f64> {
+    let n = problem.observed().len();
+    let (mut up, mut dn) = (vec![0.0; n], vec![0.0; n]);
+    let mut q = params.to_vec();
+    q[k] = params[k] + h;
+    problem.predict(effects, &q, &mut up);
+    q[k] = params[k] - h;
+    problem.predict(effects, &q, &mut dn);
+    up.iter()
+        .zip(&dn)
+        .map(|(u, d)| (u - d) / (2.0 * h))
+        .collect()
+}
+
 /// The decision rule's settings; the defaults are what the findings report states
 /// (`docs/discovery.md`).
 #[derive(Debug, Clone, Serialize)]

@@ -282,7 +282,6 @@ fn closed_form_jacobian_matches_central_differences() {
     let mut known = vec![false; params.len()];
     p.jacobian(&all, &params, &mut jac, &mut known);
     let mut checked = 0;
-    let (mut up, mut dn) = (vec![0.0; n], vec![0.0; n]);
     for (k, spec) in specs.iter().enumerate() {
         let cand = all
             .iter()
@@ -301,18 +300,10 @@ fn closed_form_jacobian_matches_central_differences() {
         if !known[k] {
             continue;
         }
-        let h = spec.scale * 1e-4;
-        let mut q = params.clone();
-        q[k] = params[k] + h;
-        p.predict(&all, &q, &mut up);
-        q[k] = params[k] - h;
-        p.predict(&all, &q, &mut dn);
-        let size = (0..n)
-            .map(|i| ((up[i] - dn[i]) / (2.0 * h)).abs())
-            .fold(0.0, f64::max);
+        let fd = crate::discovery::central_difference(&p, &all, &params, k, spec.scale * 1e-4);
+        let size = fd.iter().map(|v| v.abs()).fold(0.0, f64::max);
         assert!(size > 0.0, "{cand}.{}: predictions do not move", spec.key);
-        for i in 0..n {
-            let fd = (up[i] - dn[i]) / (2.0 * h);
+        for (i, fd) in fd.iter().enumerate() {
             let col = jac[k * n + i];
             assert!(
                 (col - fd).abs() <= 1e-6 * size,

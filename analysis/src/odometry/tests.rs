@@ -485,22 +485,13 @@ fn closed_form_jacobian_matches_central_differences() {
     let mut known = vec![false; params.len()];
     p.jacobian(&all, &params, &mut jac, &mut known);
     assert!(known.iter().all(|&k| k), "{known:?}");
-    let (mut up, mut dn) = (vec![0.0; n], vec![0.0; n]);
-    let mut worst = 0.0f64;
     for (k, spec) in specs.iter().enumerate() {
-        let h = spec.scale * 1e-4;
-        let mut q = params.clone();
-        q[k] = params[k] + h;
-        p.predict(&all, &q, &mut up);
-        q[k] = params[k] - h;
-        p.predict(&all, &q, &mut dn);
-        let fd: Vec<f64> = (0..n).map(|i| (up[i] - dn[i]) / (2.0 * h)).collect();
+        let fd = crate::discovery::central_difference(&p, &all, &params, k, spec.scale * 1e-4);
         let col = &jac[k * n..(k + 1) * n];
         let size = fd.iter().map(|v| v.abs()).fold(0.0, f64::max);
         assert!(size > 0.0, "{}: predictions do not move", spec.key);
         for i in 0..n {
             let err = (col[i] - fd[i]).abs() / size;
-            worst = worst.max(err);
             assert!(
                 err < 1e-6,
                 "{} row {i}: closed form {} vs differences {}",
@@ -510,5 +501,4 @@ fn closed_form_jacobian_matches_central_differences() {
             );
         }
     }
-    assert!(worst.is_finite());
 }
