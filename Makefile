@@ -17,7 +17,7 @@ DEMO := out/demo
 BIN := target/debug/fieldcal
 # Clippy runs inside the one build: clippy-driver compiles the workspace's own crates (the
 # dependencies are compiled by plain rustc), so the lints cost no second, check-only build of
-# every dependency (10 of CI's minutes). Warnings are errors, as CI checks them; a toolchain
+# every dependency (2.5 minutes of a clean CI build). Warnings are errors, as CI checks them; a toolchain
 # newer than the one the code was linted with may bring new lints: `make demo CLIPPY_FLAGS=`
 # keeps them warnings.
 CLIPPY_FLAGS ?= -D warnings
@@ -80,7 +80,7 @@ test: build
 # clippy's lints (see BUILD_ENV).
 lint: setup
 	$(CARGO) fmt --all --check
-	$(BUILD_ENV) $(CARGO) build --workspace --all-targets
+	@$(MAKE) --no-print-directory build
 
 bench: build
 	$(CARGO) run --release -p fieldcal -- bench record --seconds 60

@@ -715,8 +715,9 @@ impl<W: Write + Seek> TrialWriter<W> {
         Ok(())
     }
 
-    /// Close every open chunk (the oldest first) and hand everything to the OS: after this
-    /// returns, a SIGKILL of the process loses nothing written so far.
+    /// Close every open chunk (a streamed uncompressed one first, as writing any other record
+    /// closes it; then the compressed ones, the oldest first) and hand everything to the OS:
+    /// after this returns, a SIGKILL of the process loses nothing written so far.
     pub fn flush(&mut self) -> Result<()> {
         let mut slots: Vec<usize> = (0..self.open.len())
             .filter(|s| !self.open[*s].records.is_empty())

@@ -252,20 +252,11 @@ impl Problem for LaserProblem {
     /// beams (a re-cast): left to central differences.
     fn jacobian(&self, effects: &[usize], params: &[f64], jac: &mut [f64], known: &mut [bool]) {
         let (fx, geometric) = effects_from(&self.cands, effects, params);
-        let specs: Vec<&crate::discovery::ParamSpec> = effects
-            .iter()
-            .flat_map(|&e| self.cands[e].params.iter())
-            .collect();
         let n = self.y.len();
         let casts = geometric.then(|| self.casts_for(&fx));
-        for (k, spec) in specs.iter().enumerate() {
-            // The terms' derivatives by this parameter (the catalogue's terms are cheap).
-            let h = (spec.scale.abs() * 1e-3).max(1e-9);
-            let mut p = params.to_vec();
-            p[k] = params[k] + h;
-            let up = effects_from(&self.cands, effects, &p).0;
-            p[k] = params[k] - h;
-            let dn = effects_from(&self.cands, effects, &p).0;
+        for k in 0..params.len() {
+            let (dn, up, h) = effects::terms_around(&self.cands, effects, params, k);
+            let (dn, up) = (dn.laser, up.laser);
             let q = |u: f64, d: f64| (u - d) / (2.0 * h);
             let moves_beams = [
                 (up.reference_dx_m, dn.reference_dx_m),

@@ -250,20 +250,10 @@ impl Problem for OdometryProblem {
     /// central differences of the catalogue's (linear) terms, which integrate nothing.
     fn jacobian(&self, effects: &[usize], params: &[f64], jac: &mut [f64], known: &mut [bool]) {
         let fx = effects_from(&self.cands, effects, params);
-        let specs: Vec<&crate::discovery::ParamSpec> = effects
-            .iter()
-            .flat_map(|&e| self.cands[e].params.iter())
-            .collect();
-        let terms: Vec<OdometryEffects> = specs
-            .iter()
-            .enumerate()
-            .map(|(k, spec)| {
-                let h = (spec.scale.abs() * 1e-3).max(1e-9);
-                let mut p = params.to_vec();
-                p[k] = params[k] + h;
-                let up = effects_from(&self.cands, effects, &p);
-                p[k] = params[k] - h;
-                let dn = effects_from(&self.cands, effects, &p);
+        let terms: Vec<OdometryEffects> = (0..params.len())
+            .map(|k| {
+                let (dn, up, h) = effects::terms_around(&self.cands, effects, params, k);
+                let (dn, up) = (dn.odometry, up.odometry);
                 let q = |u: f64, d: f64| (u - d) / (2.0 * h);
                 OdometryEffects {
                     distance_scale_pct: q(up.distance_scale_pct, dn.distance_scale_pct),

@@ -820,6 +820,29 @@ pub fn effect_strings(cands: &[Candidate], effects: &[usize], params: &[f64]) ->
     out
 }
 
+/// The terms of a model with its `k`-th parameter moved down and up by `h` (a thousandth of
+/// its scale) and that `h`: the catalogue's terms are cheap and linear, so `(up − down)/2h` is
+/// their derivative, what a domain's closed-form Jacobian chains through.
+pub fn terms_around(
+    cands: &[Candidate],
+    effects: &[usize],
+    params: &[f64],
+    k: usize,
+) -> (Terms, Terms, f64) {
+    let spec = effects
+        .iter()
+        .flat_map(|&e| cands[e].params.iter())
+        .nth(k)
+        .expect("k indexes the model's parameters");
+    let h = (spec.scale.abs() * 1e-3).max(1e-9);
+    let mut p = params.to_vec();
+    p[k] = params[k] - h;
+    let down = terms_of(cands, effects, &p).0;
+    p[k] = params[k] + h;
+    let up = terms_of(cands, effects, &p).0;
+    (down, up, h)
+}
+
 /// Terms of a model: candidate indices into `cands` and their concatenated parameters, each
 /// applied through its catalogue entry. Also says whether any term is geometric.
 pub fn terms_of(cands: &[Candidate], effects: &[usize], params: &[f64]) -> (Terms, bool) {
