@@ -59,6 +59,18 @@ pub enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
+    /// The bridge: `publish` -> TCP -> `record --once` replaying a laser-scan recording,
+    /// against the Python `mcap` writer copying the same file, in one run (goal 3x its rate).
+    Replay {
+        /// Laser scans in the recording (512 beams at 10 Hz).
+        #[arg(long, default_value_t = 27_000)]
+        scans: u64,
+        /// Runs of each side (the best counts).
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Detection limits and false-claim rate of the engine on each domain's standard design
     /// (`datasets/scenarios/demo_KIND.toml` without its effects), through the simulator.
     Power {
@@ -110,6 +122,9 @@ pub fn run(what: BenchWhat) -> Result<ExitCode> {
             scenarios,
             json,
         } => crate::bench_day::bench_day(&scenarios, threads, json),
+        BenchWhat::Replay { scans, runs, json } => {
+            crate::bench_replay::bench_replay(scans, runs, json)
+        }
         BenchWhat::Power {
             domain,
             seeds,

@@ -8,6 +8,12 @@
 //! (MCAP allows it: the chunk and message indexes say where each message is). Schema and
 //! channel records are written outside chunks when a topic is first used, before any chunk
 //! that holds its messages.
+//!
+//! A closed zstd or lz4 chunk is compressed on a thread of its own (up to
+//! `COMPRESS_THREADS` at once) while the next chunks fill; every write of a record first
+//! waits for those and writes them, oldest first, so the file holds records in the order they
+//! were closed and every offset is taken when its record is written. A flush waits for them
+//! too: after it returns, the chunks closed so far are with the OS.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -261,6 +267,64 @@ fn uncompressed_chunk_head(
     head
 }
 
+/// Chunks compressed at once, each on its own thread, while the next ones fill: two keep both
+/// cores of a small field computer busy when scans arrive faster than one core compresses.
+const COMPRESS_THREADS: usize = 2;
+
+/// A closed chunk on its compression thread.
+struct PendingChunk {
+    compression: ChunkCompression,
+    worker: std::thread::JoinHandle<Result<CompressedChunk>>,
+}
+
+/// What the compression thread hands back: the chunk (its records buffer for reuse), the CRC
+/// of its records, the compressed bytes (empty for [`ChunkCompression::None`]) and the zstd
+/// context for the next chunk.
+struct CompressedChunk {
+    chunk: OpenChunk,
+    uncompressed_crc: u32,
+    data: Vec<u8>,
+    zstd: Option<zstd::bulk::Compressor<'static>>,
+}
+
+/// CRC and compression of one closed chunk (on the compression thread), into `out`.
+fn compress_chunk(
+    chunk: OpenChunk,
+    compression: ChunkCompression,
+    mut out: Vec<u8>,
+    mut zstd: Option<zstd::bulk::Compressor<'static>>,
+) -> Result<CompressedChunk> {
+    let uncompressed_crc = crc32fast::hash(&chunk.records);
+    out.clear();
+    match compression {
+        ChunkCompression::None => {}
+        ChunkCompression::Zstd => {
+            if zstd.is_none() {
+                zstd = Some(zstd::bulk::Compressor::new(0)?);
+            }
+            let z = zstd.as_mut().expect("set just above");
+            out.reserve(zstd::compress_bound(chunk.records.len()));
+            z.compress_to_buffer(&chunk.records, &mut out)?;
+        }
+        ChunkCompression::Lz4 => {
+            let mut enc = lz4::EncoderBuilder::new()
+                // The chunk has its own CRC; no block checksums (as the mcap crate writes).
+                .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
+                .build(out)?;
+            enc.write_all(&chunk.records)?;
+            let (buf, done) = enc.finish();
+            done?;
+            out = buf;
+        }
+    }
+    Ok(CompressedChunk {
+        chunk,
+        uncompressed_crc,
+        data: out,
+        zstd,
+    })
+}
+
 struct ChunkIndexEntry {
     bounds_ns: (u64, u64),
     offset: u64,
@@ -306,8 +370,14 @@ pub struct TrialWriter<W: Write + Seek> {
     chunk_indexes: Vec<ChunkIndexEntry>,
     attachment_indexes: Vec<AttachmentIndexEntry>,
     metadata_indexes: Vec<(u64, u64, String)>,
-    zstd: Option<zstd::bulk::Compressor<'static>>,
-    compressed: Vec<u8>,
+    /// Chunks closed and being compressed on worker threads, oldest first (written by
+    /// `drain`).
+    pending: std::collections::VecDeque<PendingChunk>,
+    /// Per compression, the records buffer of a chunk already written, for the next one.
+    spare_records: [Vec<u8>; 3],
+    /// zstd contexts and output buffers of chunks already written, for the next ones.
+    spare_zstd: Vec<zstd::bulk::Compressor<'static>>,
+    spare_compressed: Vec<Vec<u8>>,
     messages: u64,
     bytes: Arc<AtomicU64>,
 }
@@ -345,8 +415,10 @@ impl<W: Write + Seek> TrialWriter<W> {
             chunk_indexes: Vec::new(),
             attachment_indexes: Vec::new(),
             metadata_indexes: Vec::new(),
-            zstd: None,
-            compressed: Vec::new(),
+            pending: std::collections::VecDeque::new(),
+            spare_records: Default::default(),
+            spare_zstd: Vec::new(),
+            spare_compressed: Vec::new(),
             messages: 0,
             bytes,
         };
@@ -358,10 +430,17 @@ impl<W: Write + Seek> TrialWriter<W> {
         Ok(tw)
     }
 
+    /// Close a streamed chunk and write a compressed one still on its thread: after this,
+    /// `position` is where the next record lands.
+    fn settle(&mut self) -> Result<()> {
+        self.close_streamed()?;
+        self.drain()
+    }
+
     /// Append bytes of the data section (after closing a streamed chunk: nothing else may
     /// land inside it).
     fn put(&mut self, bytes: &[u8]) -> Result<()> {
-        self.close_streamed()?;
+        self.settle()?;
         self.out.write_all(bytes)?;
         self.data_crc.update(bytes);
         self.position += bytes.len() as u64;
@@ -379,8 +458,9 @@ impl<W: Write + Seek> TrialWriter<W> {
         rec::string(&mut body, name);
         rec::string_map(&mut body, &map);
         let record = rec::record(rec::METADATA, &body);
-        // Its offset is known once a streamed chunk before it is closed.
-        self.close_streamed()?;
+        // Its offset is known once a streamed chunk before it is closed and a compressed one
+        // written.
+        self.settle()?;
         self.metadata_indexes
             .push((self.position, record.len() as u64, name.to_string()));
         self.put(&record)
@@ -415,7 +495,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         let crc = crc32fast::hash(&body);
         rec::u32(&mut body, crc);
         let record = rec::record(rec::ATTACHMENT, &body);
-        self.close_streamed()?;
+        self.settle()?;
         self.attachment_indexes.push(AttachmentIndexEntry {
             offset: self.position,
             length: record.len() as u64,
@@ -528,6 +608,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         data: &[u8],
     ) -> Result<()> {
         if self.streamed.is_none() {
+            self.drain()?;
             let head = uncompressed_chunk_head((0, 0), u64::MAX, 0, u64::MAX);
             // Not in the data section CRC yet: the patched header is, at close.
             self.out.write_all(&head)?;
@@ -626,44 +707,66 @@ impl<W: Write + Seek> TrialWriter<W> {
         Ok(())
     }
 
-    /// Compress and write the open chunk of `slot` (if it holds anything), then its message
-    /// indexes.
+    /// Close the open chunk of `slot` (if it holds anything): it is compressed on a worker
+    /// thread while the next chunks fill, and written (with its message indexes) by
+    /// [`TrialWriter::drain`] before anything else reaches the file.
     fn close_chunk(&mut self, slot: usize) -> Result<()> {
         if self.open[slot].records.is_empty() {
             return Ok(());
         }
         self.close_streamed()?;
-        let chunk = std::mem::take(&mut self.open[slot]);
+        self.drain()?;
+        // The next chunk of this compression fills the buffer of the one before the last.
+        let spare = OpenChunk {
+            records: std::mem::take(&mut self.spare_records[slot]),
+            ..OpenChunk::default()
+        };
+        let chunk = std::mem::replace(&mut self.open[slot], spare);
         let compression = ChunkCompression::ALL[slot];
-        let uncompressed_crc = crc32fast::hash(&chunk.records);
-        match compression {
-            ChunkCompression::None => {}
-            ChunkCompression::Zstd => {
-                if self.zstd.is_none() {
-                    self.zstd = Some(zstd::bulk::Compressor::new(0)?);
-                }
-                let z = self.zstd.as_mut().expect("set just above");
-                self.compressed.clear();
-                self.compressed
-                    .reserve(zstd::compress_bound(chunk.records.len()));
-                z.compress_to_buffer(&chunk.records, &mut self.compressed)?;
-            }
-            ChunkCompression::Lz4 => {
-                self.compressed.clear();
-                let mut enc = lz4::EncoderBuilder::new()
-                    // The chunk has its own CRC; no block checksums (as the mcap crate writes).
-                    .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
-                    .build(std::mem::take(&mut self.compressed))?;
-                enc.write_all(&chunk.records)?;
-                let (buf, done) = enc.finish();
-                done?;
-                self.compressed = buf;
-            }
+        // At most COMPRESS_THREADS chunks in flight: the oldest is written first.
+        if self.pending.len() >= COMPRESS_THREADS {
+            self.drain_oldest()?;
         }
+        let out = self.spare_compressed.pop().unwrap_or_default();
+        let zstd = self.spare_zstd.pop();
+        let worker = std::thread::Builder::new()
+            .name("fieldcal-compress".into())
+            .spawn(move || compress_chunk(chunk, compression, out, zstd))?;
+        self.pending.push_back(PendingChunk {
+            compression,
+            worker,
+        });
+        Ok(())
+    }
+
+    /// Wait for every chunk being compressed and write them in the order they were closed.
+    /// Every write of a record calls this first, so records reach the file in that order.
+    fn drain(&mut self) -> Result<()> {
+        while !self.pending.is_empty() {
+            self.drain_oldest()?;
+        }
+        Ok(())
+    }
+
+    /// Wait for the oldest chunk being compressed (if any) and write it, then its message
+    /// indexes.
+    fn drain_oldest(&mut self) -> Result<()> {
+        let Some(pending) = self.pending.pop_front() else {
+            return Ok(());
+        };
+        let compression = pending.compression;
+        let done = pending
+            .worker
+            .join()
+            .map_err(|_| IngestError::Recorder("the chunk compression thread panicked".into()))??;
+        if let Some(z) = done.zstd {
+            self.spare_zstd.push(z);
+        }
+        let chunk = done.chunk;
         let data: &[u8] = if compression == ChunkCompression::None {
             &chunk.records
         } else {
-            &self.compressed
+            &done.data
         };
         let bounds_ns = chunk.bounds_ns.unwrap_or((0, 0));
         let name = compression.mcap_name();
@@ -674,7 +777,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         rec::u64(&mut head, bounds_ns.0);
         rec::u64(&mut head, bounds_ns.1);
         rec::u64(&mut head, chunk.records.len() as u64);
-        rec::u32(&mut head, uncompressed_crc);
+        rec::u32(&mut head, done.uncompressed_crc);
         rec::string(&mut head, name);
         rec::u64(&mut head, data.len() as u64);
         let offset = self.position;
@@ -687,7 +790,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         if compression == ChunkCompression::None {
             self.data_crc
                 .combine(&crc32fast::Hasher::new_with_initial_len(
-                    uncompressed_crc,
+                    done.uncompressed_crc,
                     compressed_size,
                 ));
         } else {
@@ -695,6 +798,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         }
         self.position += head.len() as u64 + compressed_size;
         let length = head.len() as u64 + compressed_size;
+        self.spare_compressed.push(done.data);
         self.write_message_indexes(
             ChunkIndexEntry {
                 bounds_ns,
@@ -708,10 +812,10 @@ impl<W: Write + Seek> TrialWriter<W> {
             },
             &chunk.index,
         )?;
-        // Keep the buffer's allocation for the next chunk of this compression.
+        // Keep the buffer's allocation for the chunk after the one filling now.
         let mut records = chunk.records;
         records.clear();
-        self.open[slot].records = records;
+        self.spare_records[compression.slot()] = records;
         Ok(())
     }
 
@@ -727,12 +831,13 @@ impl<W: Write + Seek> TrialWriter<W> {
             self.close_chunk(slot)?;
         }
         self.close_streamed()?;
+        self.drain()?;
         self.out.flush()?;
         Ok(())
     }
 
     /// Bytes handed to the underlying writer so far (a compressed chunk counts once it is
-    /// closed, an uncompressed one message by message).
+    /// compressed and written, an uncompressed one message by message).
     pub fn bytes_written(&self) -> u64 {
         self.bytes.load(Ordering::Relaxed)
     }
