@@ -163,6 +163,10 @@ impl Contents {
 
 /// Memory-map `path` and read it. The map is read-only; a file being appended to by a running
 /// recorder is read up to its length at the time of the call.
+///
+/// Each chunk's pages are handed back (`MADV_DONTNEED`) once its messages have been visited,
+/// so the resident memory of a read is about one chunk (plus its decompressed copy and what
+/// `visit` keeps), not the file's size.
 pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
     let len = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
@@ -175,7 +179,19 @@ pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
     // program truncating the file while we read it would fault, which we accept as for any
     // memory-mapped reader (the mcap tools do the same).
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| IngestError::io(path, e))?;
-    read_bytes(&map, visit).map_err(|e| match e {
+    let release = |offset: usize, len: usize| {
+        #[cfg(unix)]
+        // SAFETY: the map is a shared read-only mapping of a file: dropping its pages only
+        // means a later access reads them from the page cache (or the file) again; nothing
+        // is lost or zeroed (that happens to private mappings only). Called after the
+        // chunk's messages were visited: no slice of it is in use.
+        unsafe {
+            let _ = map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, len);
+        }
+        #[cfg(not(unix))]
+        let _ = (offset, len);
+    };
+    read_bytes_releasing(&map, visit, Some(&release)).map_err(|e| match e {
         IngestError::NotMcap { .. } => IngestError::NotMcap {
             path: path.to_path_buf(),
         },
@@ -190,12 +206,23 @@ pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
 /// Read a whole recording from memory. Fails only when the bytes are not MCAP at all; any
 /// damage after the start magic is reported in [`ReadReport::damage`].
 pub fn read_bytes(buf: &[u8], visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
+    read_bytes_releasing(buf, visit, None)
+}
+
+/// [`read_bytes`], calling `release(offset, length)` for each chunk record once its messages
+/// have been visited.
+fn read_bytes_releasing<'b>(
+    buf: &'b [u8],
+    visit: impl FnMut(RawMessage<'_>),
+    release: Option<&'b dyn Fn(usize, usize)>,
+) -> Result<Contents> {
     if buf.len() < MAGIC.len() || &buf[..MAGIC.len()] != MAGIC {
         return Err(IngestError::NotMcap {
             path: Default::default(),
         });
     }
     let mut reader = Reader::new(buf, visit);
+    reader.release = release;
     match summary_crc_ok(buf).then(|| mcap::Summary::read(buf)) {
         Some(Ok(Some(summary))) if summary_usable(&summary) => {
             match index_outside_file(&summary, buf.len()) {
@@ -299,6 +326,8 @@ struct Reader<'b, F> {
     contents: Contents,
     /// Reused decompression buffer.
     scratch: Vec<u8>,
+    /// Called with (offset, length) of each chunk record once its messages are handed out.
+    release: Option<&'b dyn Fn(usize, usize)>,
 }
 
 fn le_u64(b: &[u8]) -> u64 {
@@ -329,6 +358,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 },
             },
             scratch: Vec::new(),
+            release: None,
         }
     }
 
@@ -637,9 +667,17 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         format!("{messages} complete messages salvaged from its {} bytes without a CRC check (RawMessage::verified = false), the rest lost{how}", data.len())
     }
 
+    /// [`Reader::chunk_records`], then the chunk's bytes are released (see [`read_file`]).
+    fn chunk(&mut self, pos: usize, body: &'b [u8]) {
+        self.chunk_records(pos, body);
+        if let Some(release) = self.release {
+            release(pos, body.len() + 9);
+        }
+    }
+
     /// Decompress and check a whole chunk, then hand out its records. `pos` is the offset of
     /// the chunk record, `body` its body.
-    fn chunk(&mut self, pos: usize, body: &'b [u8]) {
+    fn chunk_records(&mut self, pos: usize, body: &'b [u8]) {
         let (header, data) = match mcap::parse_record(op::CHUNK, body) {
             Ok(Record::Chunk { header, data }) => (header, data),
             Ok(_) => unreachable!("parse_record(CHUNK) yields a chunk"),
@@ -941,6 +979,57 @@ mod tests {
             d.reason
         );
         (unverified, c)
+    }
+
+    fn resident_file_mb() -> f64 {
+        let status = std::fs::read_to_string("/proc/self/status").unwrap();
+        let line = status.lines().find(|l| l.starts_with("RssFile:")).unwrap();
+        line.split_whitespace()
+            .nth(1)
+            .unwrap()
+            .parse::<f64>()
+            .unwrap()
+            / 1024.0
+    }
+
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn a_file_is_read_with_about_one_chunk_of_it_resident() {
+        use crate::msgs::{CompressedImage, Header};
+        // 48 MB of camera frames in 4 MiB uncompressed chunks (the mapped pages are the
+        // messages themselves: no decompressed copy).
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("big.mcap");
+        let mut w = TrialWriter::create(&path, &WriterOptions::default()).unwrap();
+        let frames = 192u64;
+        for i in 0..frames {
+            let img = CompressedImage {
+                header: Header::new(1000 + i, "camera"),
+                format: "jpeg".into(),
+                data: vec![(i % 251) as u8; 256 << 10],
+            };
+            w.write("/camera/image/compressed", 1000 + i, &img).unwrap();
+        }
+        w.finish().unwrap();
+        let file_mb = std::fs::metadata(&path).unwrap().len() as f64 / 1e6;
+        let before = resident_file_mb();
+        let mut peak: f64 = 0.0;
+        let mut seen = 0u64;
+        let contents = read_file(&path, |m| {
+            assert_eq!(m.data[m.data.len() - 1], (seen % 251) as u8);
+            seen += 1;
+            peak = peak.max(resident_file_mb() - before);
+        })
+        .unwrap();
+        assert!(contents.report.is_intact(), "{:?}", contents.report);
+        assert_eq!(seen, frames);
+        assert!(file_mb > 48.0, "{file_mb} MB");
+        // One 4 MiB chunk plus the kernel's fault-around, far below the file's 48 MB (without
+        // the release every page read stays mapped: the peak is the file's size).
+        assert!(
+            peak < 12.0,
+            "{peak:.1} MB of the {file_mb:.1} MB file resident at once"
+        );
     }
 
     #[test]
