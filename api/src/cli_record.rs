@@ -47,6 +47,10 @@ pub struct RecordArgs {
     /// Queue length between source and writer (backpressure beyond it, then counted drops).
     #[arg(long, default_value_t = 4096)]
     queue: usize,
+    /// Payload MiB the queue holds at most (camera frames reach it long before 4096
+    /// items); backpressure beyond it as beyond `--queue`.
+    #[arg(long, default_value_t = 256)]
+    queue_mb: u64,
     /// Chunk compression of a topic, TOPIC=none|lz4|zstd (repeatable; `*=METHOD` for every
     /// topic not named). Default: none for sensor_msgs/msg/CompressedImage topics (JPEG and PNG
     /// bytes do not compress again), zstd for every other topic.
@@ -68,6 +72,7 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     let mut opts = RecorderOptions::new(&args.out);
     opts.flush_interval = Duration::from_millis(args.flush_interval_ms);
     opts.queue_capacity = args.queue;
+    opts.queue_bytes = args.queue_mb.max(1) << 20;
     for setting in &args.compression {
         opts.writer.set_compression(setting)?;
     }

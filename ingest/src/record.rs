@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::net::{TcpListener, TcpStream, ToSocketAddrs};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
@@ -113,6 +113,18 @@ pub struct Sink {
     tx: Sender<(u64, Item)>,
     status: Arc<Mutex<Status>>,
     block_timeout: Duration,
+    /// Payload bytes in the queue, and the most it may hold (see [`RecorderOptions`]).
+    queued_bytes: Arc<AtomicU64>,
+    queue_bytes: u64,
+}
+
+/// Payload bytes of an item, as counted against [`RecorderOptions::queue_bytes`].
+fn payload_bytes(item: &Item) -> u64 {
+    match item {
+        Item::Message(e) => e.data.len() as u64,
+        Item::Attachment { data, .. } => data.len() as u64,
+        Item::Metadata { .. } => 0,
+    }
 }
 
 fn now_ns() -> u64 {
@@ -138,14 +150,41 @@ impl Sink {
             Item::Message(e) => Some(e.topic.clone()),
             _ => None,
         };
-        match self.tx.send_timeout((now_ns(), item), self.block_timeout) {
+        let drop_it = |st: &Mutex<Status>| {
+            let mut st = st.lock().expect("status lock");
+            if let Some(topic) = &topic {
+                st.topics.entry(topic.clone()).or_default().dropped += 1;
+            }
+            false
+        };
+        // The byte budget first: an item waits (up to the block timeout) until the writer
+        // has taken enough bytes out; one item is always let into an empty queue, however
+        // large.
+        let deadline = Instant::now() + self.block_timeout;
+        let bytes = payload_bytes(&item);
+        loop {
+            let queued = self.queued_bytes.load(Ordering::Acquire);
+            if queued == 0 || queued.saturating_add(bytes) <= self.queue_bytes {
+                if self
+                    .queued_bytes
+                    .compare_exchange(queued, queued + bytes, Ordering::AcqRel, Ordering::Acquire)
+                    .is_ok()
+                {
+                    break;
+                }
+                continue;
+            }
+            if Instant::now() >= deadline {
+                return drop_it(&self.status);
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let wait = deadline.saturating_duration_since(Instant::now());
+        match self.tx.send_timeout((now_ns(), item), wait) {
             Ok(()) => true,
             Err(SendTimeoutError::Timeout(_)) | Err(SendTimeoutError::Disconnected(_)) => {
-                let mut st = self.status.lock().expect("status lock");
-                if let Some(topic) = topic {
-                    st.topics.entry(topic).or_default().dropped += 1;
-                }
-                false
+                self.queued_bytes.fetch_sub(bytes, Ordering::AcqRel);
+                drop_it(&self.status)
             }
         }
     }
@@ -163,7 +202,11 @@ impl Sink {
 pub struct RecorderOptions {
     pub out: PathBuf,
     pub writer: WriterOptions,
+    /// Items the queue between source and writer holds at most.
     pub queue_capacity: usize,
+    /// Payload bytes the queue holds at most (camera frames fill memory long before 4096
+    /// items do); a source blocks beyond either bound, up to `block_timeout`, then drops.
+    pub queue_bytes: u64,
     pub block_timeout: Duration,
     /// At most 1 s (crash safety).
     pub flush_interval: Duration,
@@ -179,6 +222,7 @@ impl RecorderOptions {
             out: out.into(),
             writer: WriterOptions::default(),
             queue_capacity: 4096,
+            queue_bytes: 256 << 20,
             block_timeout: Duration::from_millis(200),
             flush_interval: Duration::from_millis(500),
             split_bytes: None,
@@ -225,10 +269,13 @@ pub fn record(
     }
     let (tx, rx) = bounded::<(u64, Item)>(opts.queue_capacity.max(1));
     let status = Arc::new(Mutex::new(Status::default()));
+    let queued_bytes = Arc::new(AtomicU64::new(0));
     let sink = Sink {
         tx,
         status: status.clone(),
         block_timeout: opts.block_timeout,
+        queued_bytes: queued_bytes.clone(),
+        queue_bytes: opts.queue_bytes,
     };
     let started = Instant::now();
     let mut out = Output {
@@ -256,7 +303,15 @@ pub fn record(
         })
         .map_err(|e| IngestError::Recorder(format!("cannot start source thread: {e}")))?;
 
-    let result = drain(&rx, opts, &mut out, &status, started, &mut on_status);
+    let result = drain(
+        &rx,
+        &queued_bytes,
+        opts,
+        &mut out,
+        &status,
+        started,
+        &mut on_status,
+    );
     // Whatever happened, stop the source and close the file cleanly.
     stop.store(true, Ordering::SeqCst);
     while rx.try_recv().is_ok() {}
@@ -341,6 +396,7 @@ fn write_item(
 
 fn drain(
     rx: &Receiver<(u64, Item)>,
+    queued_bytes: &AtomicU64,
     opts: &RecorderOptions,
     out: &mut Output,
     status: &Mutex<Status>,
@@ -356,6 +412,7 @@ fn drain(
             .max(Duration::from_millis(1));
         match rx.recv_timeout(wait) {
             Ok((log_time_ns, item)) => {
+                queued_bytes.fetch_sub(payload_bytes(&item), Ordering::AcqRel);
                 let w = out.writer.as_mut().expect("a part is open while draining");
                 match &item {
                     Item::Message(e) => {
@@ -597,5 +654,67 @@ impl<I: Iterator<Item = Item> + Send> Source for ItemSource<I> {
             sink.send(item);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(bytes: usize) -> Item {
+        Item::Message(Envelope {
+            topic: "/camera/image/compressed".into(),
+            type_name: "sensor_msgs/msg/CompressedImage".into(),
+            stamp_ns: 0,
+            data: vec![0; bytes],
+        })
+    }
+
+    /// What `drain` does with an item it takes: the bytes leave the budget.
+    fn take(rx: &Receiver<(u64, Item)>, queued: &AtomicU64) -> u64 {
+        let (_, item) = rx.recv().unwrap();
+        let bytes = payload_bytes(&item);
+        queued.fetch_sub(bytes, Ordering::AcqRel);
+        bytes
+    }
+
+    #[test]
+    fn the_queue_holds_at_most_its_byte_budget_then_blocks_then_drops() {
+        let (tx, rx) = bounded(4096);
+        let queued = Arc::new(AtomicU64::new(0));
+        let sink = Sink {
+            tx,
+            status: Arc::new(Mutex::new(Status::default())),
+            block_timeout: Duration::from_millis(20),
+            queued_bytes: queued.clone(),
+            queue_bytes: 1000,
+        };
+        // An empty queue takes any item, even one above the budget.
+        assert!(sink.send(frame(1500)));
+        assert_eq!(take(&rx, &queued), 1500);
+        assert!(sink.send(frame(600)));
+        // 600 + 600 > 1000: the source waits out its timeout, the frame is dropped and counted.
+        assert!(!sink.send(frame(600)));
+        assert!(sink.send(frame(400)));
+        assert_eq!(queued.load(Ordering::Acquire), 1000);
+        let status = sink.status.lock().unwrap().clone();
+        let t = &status.topics["/camera/image/compressed"];
+        assert_eq!((t.received, t.dropped), (4, 1));
+        // A writer taking a frame out while the source waits lets the next one in.
+        let slow = Sink {
+            block_timeout: Duration::from_secs(5),
+            ..sink.clone()
+        };
+        let taker = {
+            let queued = queued.clone();
+            std::thread::spawn(move || {
+                std::thread::sleep(Duration::from_millis(30));
+                // The receiver goes back with the count: dropping it would close the queue.
+                (take(&rx, &queued), rx)
+            })
+        };
+        assert!(slow.send(frame(500)));
+        assert_eq!(taker.join().unwrap().0, 600);
+        assert_eq!(queued.load(Ordering::Acquire), 900);
     }
 }

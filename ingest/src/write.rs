@@ -527,7 +527,7 @@ impl<W: Write + Seek> TrialWriter<W> {
                         topic: topic.to_string(),
                         type_name: type_name.to_string(),
                     })?;
-                let id = self.schema_records.len() as u16 + 1;
+                let id = next_id(self.schema_records.len(), "schemas", topic)?;
                 self.put(&schema_record(id, type_name, &text))?;
                 self.schema_records
                     .insert(id, (type_name.to_string(), text.to_string()));
@@ -535,7 +535,7 @@ impl<W: Write + Seek> TrialWriter<W> {
                 id
             }
         };
-        let id = self.channel_records.len() as u16 + 1;
+        let id = next_id(self.channel_records.len(), "channels", topic)?;
         self.put(&channel_record(id, schema_id, topic))?;
         let compression = self.options.compression_for(topic, type_name);
         self.channel_records
@@ -975,6 +975,16 @@ impl<W: Write + Seek> TrialWriter<W> {
     }
 }
 
+/// The id after `count` schemas or channels (ids start at 1; MCAP's are u16): a recording
+/// with all 65535 in use refuses `topic`'s messages instead of wrapping to an id in use.
+fn next_id(count: usize, what: &str, topic: &str) -> Result<u16> {
+    u16::try_from(count + 1).map_err(|_| {
+        IngestError::Recorder(format!(
+            "topic {topic}: this recording already holds {count} {what}, the most MCAP ids allow"
+        ))
+    })
+}
+
 fn widen(bounds: Option<(u64, u64)>, t: u64) -> (u64, u64) {
     match bounds {
         None => (t, t),
@@ -1234,6 +1244,19 @@ mod tests {
         expect(&[], "", "zstd");
         expect(&["/camera/image/compressed=lz4"], "lz4", "zstd");
         expect(&["*=lz4", "/camera/image/compressed=none"], "", "lz4");
+    }
+
+    #[test]
+    fn ids_stop_at_u16_max_with_the_topic_named() {
+        assert_eq!(next_id(0, "channels", "/a").unwrap(), 1);
+        assert_eq!(next_id(65534, "channels", "/a").unwrap(), 65535);
+        let e = next_id(65535, "channels", "/scan_65536")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/scan_65536") && e.contains("65535 channels"),
+            "{e}"
+        );
     }
 
     #[test]
