@@ -451,32 +451,65 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         }
         let mut chunks = summary.chunk_indexes.clone();
         chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
-        for idx in chunks {
-            let start = idx.chunk_start_offset as usize;
-            match self.record_at(start) {
-                Some((op::CHUNK, body)) => self.chunk(start, body),
-                _ => self.damage(
-                    start,
-                    idx.chunk_length as usize,
-                    "chunk index points at no chunk record".into(),
-                    Some((idx.message_start_time, idx.message_end_time)),
-                ),
+        // Chunks are decompressed and checked on a second thread, one ahead of the one whose
+        // messages are handed out here (the visitor stays on this thread).
+        let buf = self.buf;
+        let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<ChunkJob<'b>>(1);
+        let (spare_tx, spare_rx) = std::sync::mpsc::channel::<Vec<u8>>();
+        std::thread::scope(|scope| {
+            scope.spawn(move || {
+                for idx in chunks {
+                    let start = idx.chunk_start_offset as usize;
+                    let job = match record_at(buf, start) {
+                        Some((op::CHUNK, body)) => {
+                            let scratch = spare_rx.try_recv().unwrap_or_default();
+                            ChunkJob::Chunk {
+                                start,
+                                body,
+                                prepared: prepare_chunk(body, scratch),
+                            }
+                        }
+                        _ => ChunkJob::Missing {
+                            start,
+                            length: idx.chunk_length as usize,
+                            range: (idx.message_start_time, idx.message_end_time),
+                        },
+                    };
+                    if ready_tx.send(job).is_err() {
+                        return;
+                    }
+                }
+            });
+            for job in ready_rx {
+                match job {
+                    ChunkJob::Chunk {
+                        start,
+                        body,
+                        prepared,
+                    } => {
+                        let _ = spare_tx.send(self.hand_out(start, body, prepared));
+                        if let Some(release) = self.release {
+                            release(start, body.len() + 9);
+                        }
+                    }
+                    ChunkJob::Missing {
+                        start,
+                        length,
+                        range,
+                    } => self.damage(
+                        start,
+                        length,
+                        "chunk index points at no chunk record".into(),
+                        Some(range),
+                    ),
+                }
             }
-        }
+        });
     }
 
     /// The (opcode, body) of the record starting at `pos`, if it fits in the file.
     fn record_at(&self, pos: usize) -> Option<(u8, &'b [u8])> {
-        let buf = self.buf;
-        if pos.checked_add(9)? > buf.len() {
-            return None;
-        }
-        let len = le_u64(&buf[pos + 1..]);
-        let end = (pos as u64 + 9).checked_add(len)?;
-        if end > buf.len() as u64 {
-            return None;
-        }
-        Some((buf[pos], &buf[pos + 9..end as usize]))
+        record_at(self.buf, pos)
     }
 
     fn linear(&mut self) {
@@ -678,50 +711,33 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
     /// Decompress and check a whole chunk, then hand out its records. `pos` is the offset of
     /// the chunk record, `body` its body.
     fn chunk_records(&mut self, pos: usize, body: &'b [u8]) {
-        let (header, data) = match mcap::parse_record(op::CHUNK, body) {
-            Ok(Record::Chunk { header, data }) => (header, data),
-            Ok(_) => unreachable!("parse_record(CHUNK) yields a chunk"),
-            Err(e) => {
-                return self.damage(
-                    pos,
-                    body.len() + 9,
-                    format!("chunk header does not parse: {e}"),
-                    None,
-                )
-            }
-        };
-        let range = Some((header.message_start_time, header.message_end_time));
-        let data: &[u8] = &data;
-        if header.uncompressed_size > uncompressed_bound(data.len()) {
-            return self.damage(
-                pos,
-                body.len() + 9,
-                format!(
-                    "chunk claims {} uncompressed bytes for {} compressed (at most {} believed)",
-                    header.uncompressed_size,
-                    data.len(),
-                    uncompressed_bound(data.len())
-                ),
+        let scratch = std::mem::take(&mut self.scratch);
+        let prepared = prepare_chunk(body, scratch);
+        self.scratch = self.hand_out(pos, body, prepared);
+    }
+
+    /// Hand out the records of a chunk [`prepare_chunk`] checked (or report why it could not);
+    /// returns the decompression buffer for reuse.
+    fn hand_out(&mut self, pos: usize, body: &'b [u8], prepared: Prepared<'b>) -> Vec<u8> {
+        let (records, range, scratch) = match prepared {
+            Prepared::Ready {
+                records,
                 range,
-            );
-        }
-        let mut scratch = std::mem::take(&mut self.scratch);
-        let records: &[u8] = if header.compression.is_empty() {
-            data
-        } else {
-            let size = header.uncompressed_size as usize;
-            match decompress_chunk(&header.compression, data, size, &mut scratch) {
-                Ok(()) => &scratch[..],
-                Err(reason) => {
-                    self.scratch = scratch;
-                    return self.damage(pos, body.len() + 9, reason, range);
-                }
+                scratch,
+            } => (records, range, scratch),
+            Prepared::Damaged {
+                reason,
+                range,
+                scratch,
+            } => {
+                self.damage(pos, body.len() + 9, reason, range);
+                return scratch;
             }
         };
-        if header.uncompressed_crc != 0 && crc32fast::hash(records) != header.uncompressed_crc {
-            self.scratch = scratch;
-            return self.damage(pos, body.len() + 9, "chunk CRC mismatch".into(), range);
-        }
+        let records: &[u8] = match &records {
+            ChunkRecords::Stored(r) => r,
+            ChunkRecords::Decompressed => &scratch,
+        };
         // Frame and parse every inner record before handing any out.
         let (parsed, p) = inner_records(records);
         if p != records.len() {
@@ -730,15 +746,126 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 records.len()
             );
             drop(parsed);
-            self.scratch = scratch;
-            return self.damage(pos, body.len() + 9, reason, range);
+            self.damage(pos, body.len() + 9, reason, range);
+            return scratch;
         }
         self.contents.report.chunks_read += 1;
         for r in parsed {
             self.inner_record(r);
         }
-        self.scratch = scratch;
+        scratch
     }
+}
+
+/// Where a checked chunk's records are: in the file (stored uncompressed) or in the
+/// decompression buffer that comes with them.
+enum ChunkRecords<'b> {
+    Stored(&'b [u8]),
+    Decompressed,
+}
+
+/// A chunk after [`prepare_chunk`]: its records, decompressed and CRC-checked, or why they
+/// cannot be used. The decompression buffer travels along for reuse.
+enum Prepared<'b> {
+    Ready {
+        records: ChunkRecords<'b>,
+        range: Option<(u64, u64)>,
+        scratch: Vec<u8>,
+    },
+    Damaged {
+        reason: String,
+        range: Option<(u64, u64)>,
+        scratch: Vec<u8>,
+    },
+}
+
+/// What the decompression thread of an indexed read hands over, chunk by chunk.
+enum ChunkJob<'b> {
+    Chunk {
+        start: usize,
+        body: &'b [u8],
+        prepared: Prepared<'b>,
+    },
+    Missing {
+        start: usize,
+        length: usize,
+        range: (u64, u64),
+    },
+}
+
+/// Parse, decompress (into `scratch`) and CRC-check one chunk record's body. Pure: indexed
+/// reads run it on a second thread, a chunk ahead of the one being handed out.
+fn prepare_chunk(body: &[u8], mut scratch: Vec<u8>) -> Prepared<'_> {
+    let (header, data) = match mcap::parse_record(op::CHUNK, body) {
+        Ok(Record::Chunk { header, data }) => (header, data),
+        Ok(_) => unreachable!("parse_record(CHUNK) yields a chunk"),
+        Err(e) => {
+            return Prepared::Damaged {
+                reason: format!("chunk header does not parse: {e}"),
+                range: None,
+                scratch,
+            }
+        }
+    };
+    let range = Some((header.message_start_time, header.message_end_time));
+    let damaged = |reason: String, scratch: Vec<u8>| Prepared::Damaged {
+        reason,
+        range,
+        scratch,
+    };
+    if header.uncompressed_size > uncompressed_bound(data.len()) {
+        return damaged(
+            format!(
+                "chunk claims {} uncompressed bytes for {} compressed (at most {} believed)",
+                header.uncompressed_size,
+                data.len(),
+                uncompressed_bound(data.len())
+            ),
+            scratch,
+        );
+    }
+    // Stored records are used where they lie in the file (the mcap crate borrows a chunk's
+    // data from the buffer it parses; a copy it owned would go through `scratch`).
+    let records = match (header.compression.is_empty(), data) {
+        (true, std::borrow::Cow::Borrowed(d)) => ChunkRecords::Stored(d),
+        (true, std::borrow::Cow::Owned(d)) => {
+            scratch.clear();
+            scratch.extend_from_slice(&d);
+            ChunkRecords::Decompressed
+        }
+        (false, d) => {
+            let size = header.uncompressed_size as usize;
+            if let Err(reason) = decompress_chunk(&header.compression, &d, size, &mut scratch) {
+                return damaged(reason, scratch);
+            }
+            ChunkRecords::Decompressed
+        }
+    };
+    let bytes: &[u8] = match &records {
+        ChunkRecords::Stored(d) => d,
+        ChunkRecords::Decompressed => &scratch,
+    };
+    if header.uncompressed_crc != 0 && crc32fast::hash(bytes) != header.uncompressed_crc {
+        return damaged("chunk CRC mismatch".into(), scratch);
+    }
+    Prepared::Ready {
+        records,
+        range,
+        scratch,
+    }
+}
+
+/// The (opcode, body) of the record starting at `pos` of `buf`, if it fits.
+fn record_at(buf: &[u8], pos: usize) -> Option<(u8, &[u8])> {
+    if pos.checked_add(9)? > buf.len() {
+        return None;
+    }
+    let len = le_u64(&buf[pos + 1..]);
+    let end = (pos as u64 + 9).checked_add(len)?;
+    if end > buf.len() as u64 {
+        return None;
+    }
+    Some((buf[pos], &buf[pos + 9..end as usize]))
 }
 
 /// The records framed in a chunk's decompressed bytes, in order, up to the first that is
