@@ -757,18 +757,7 @@ fn rig_items(
             let ranges = (0..512u64)
                 .map(|i| 1.0 + ((i * 31 + k) % 997) as f32 * 1e-3)
                 .collect();
-            let scan = LaserScan {
-                header: Header::new(ts, "laser"),
-                angle_min: -std::f32::consts::FRAC_PI_2,
-                angle_max: 1.5647,
-                angle_increment: 0.006137,
-                scan_time: 0.1,
-                range_min: 0.02,
-                range_max: 5.6,
-                ranges,
-                ..Default::default()
-            };
-            items.push(env(topics::SCAN, ts, &scan));
+            items.push(env(topics::SCAN, ts, &bench_scan(ts, ranges)));
         }
         // Every camera frame stamped inside this 10 ms step: the frame's CDR encoded once,
         // copied once with its stamp set, as a bridge hands the recorder received bytes.
@@ -944,6 +933,21 @@ fn bench_record(
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The benchmarks' laser scan: 512 beams over 180 degrees at 10 Hz (the DTU rig's scanner).
+pub(crate) fn bench_scan(ts: u64, ranges: Vec<f32>) -> LaserScan {
+    LaserScan {
+        header: Header::new(ts, "laser"),
+        angle_min: -std::f32::consts::FRAC_PI_2,
+        angle_max: 1.5647,
+        angle_increment: 0.006137,
+        scan_time: 0.1,
+        range_min: 0.02,
+        range_max: 5.6,
+        ranges,
+        ..Default::default()
+    }
 }
 
 fn env<M: RosMessage>(topic: &str, ts: u64, m: &M) -> Item {

@@ -15,7 +15,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use fieldcal_ingest::msgs::{Header, LaserScan, RosMessage};
+use fieldcal_ingest::msgs::{LaserScan, RosMessage};
 use fieldcal_ingest::record::{self, Envelope, Item, ItemSource, RecorderOptions};
 use fieldcal_ingest::trial::{topics, TrialKind, TrialMetadata};
 
@@ -70,22 +70,11 @@ fn scan_items(scans: u64) -> impl Iterator<Item = Item> + Send {
                 2.0 / angle.cos().abs().max(0.3) + (noise % 16) as f32 * 1e-3
             })
             .collect();
-        let scan = LaserScan {
-            header: Header::new(ts, "laser"),
-            angle_min: -std::f32::consts::FRAC_PI_2,
-            angle_max: 1.5647,
-            angle_increment: 0.006137,
-            scan_time: 0.1,
-            range_min: 0.02,
-            range_max: 5.6,
-            ranges,
-            ..Default::default()
-        };
         Item::Message(Envelope {
             topic: topics::SCAN.into(),
             type_name: LaserScan::TYPE_NAME.into(),
             stamp_ns: ts,
-            data: scan.to_cdr(),
+            data: crate::bench::bench_scan(ts, ranges).to_cdr(),
         })
     })
 }
