@@ -9,11 +9,11 @@
 //! channel records are written outside chunks when a topic is first used, before any chunk
 //! that holds its messages.
 //!
-//! A closed zstd or lz4 chunk is compressed on a thread of its own (up to
-//! `COMPRESS_THREADS` at once) while the next chunks fill; every write of a record first
-//! waits for those and writes them, oldest first, so the file holds records in the order they
-//! were closed and every offset is taken when its record is written. A flush waits for them
-//! too: after it returns, the chunks closed so far are with the OS.
+//! A closed zstd or lz4 chunk is compressed on a thread of its own while the next chunk
+//! fills (one at a time: closing the next one waits for it); every write of a record first
+//! waits for it and writes it, so the file holds records in the order they were closed and
+//! every offset is taken when its record is written. A flush waits for it too: after it
+//! returns, the chunks closed so far are with the OS.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -267,10 +267,6 @@ fn uncompressed_chunk_head(
     head
 }
 
-/// Chunks compressed at once, each on its own thread, while the next ones fill: two keep both
-/// cores of a small field computer busy when scans arrive faster than one core compresses.
-const COMPRESS_THREADS: usize = 2;
-
 /// A closed chunk on its compression thread.
 struct PendingChunk {
     compression: ChunkCompression,
@@ -370,14 +366,13 @@ pub struct TrialWriter<W: Write + Seek> {
     chunk_indexes: Vec<ChunkIndexEntry>,
     attachment_indexes: Vec<AttachmentIndexEntry>,
     metadata_indexes: Vec<(u64, u64, String)>,
-    /// Chunks closed and being compressed on worker threads, oldest first (written by
-    /// `drain`).
-    pending: std::collections::VecDeque<PendingChunk>,
+    /// The chunk closed last, being compressed on its thread (written by `drain`).
+    pending: Option<PendingChunk>,
     /// Per compression, the records buffer of a chunk already written, for the next one.
     spare_records: [Vec<u8>; 3],
-    /// zstd contexts and output buffers of chunks already written, for the next ones.
-    spare_zstd: Vec<zstd::bulk::Compressor<'static>>,
-    spare_compressed: Vec<Vec<u8>>,
+    /// The zstd context and output buffer of the chunk written last, for the next one.
+    zstd: Option<zstd::bulk::Compressor<'static>>,
+    compressed: Vec<u8>,
     messages: u64,
     bytes: Arc<AtomicU64>,
 }
@@ -415,10 +410,10 @@ impl<W: Write + Seek> TrialWriter<W> {
             chunk_indexes: Vec::new(),
             attachment_indexes: Vec::new(),
             metadata_indexes: Vec::new(),
-            pending: std::collections::VecDeque::new(),
+            pending: None,
             spare_records: Default::default(),
-            spare_zstd: Vec::new(),
-            spare_compressed: Vec::new(),
+            zstd: None,
+            compressed: Vec::new(),
             messages: 0,
             bytes,
         };
@@ -708,7 +703,7 @@ impl<W: Write + Seek> TrialWriter<W> {
     }
 
     /// Close the open chunk of `slot` (if it holds anything): it is compressed on a worker
-    /// thread while the next chunks fill, and written (with its message indexes) by
+    /// thread while the next chunk fills, and written (with its message indexes) by
     /// [`TrialWriter::drain`] before anything else reaches the file.
     fn close_chunk(&mut self, slot: usize) -> Result<()> {
         if self.open[slot].records.is_empty() {
@@ -723,35 +718,23 @@ impl<W: Write + Seek> TrialWriter<W> {
         };
         let chunk = std::mem::replace(&mut self.open[slot], spare);
         let compression = ChunkCompression::ALL[slot];
-        // At most COMPRESS_THREADS chunks in flight: the oldest is written first.
-        if self.pending.len() >= COMPRESS_THREADS {
-            self.drain_oldest()?;
-        }
-        let out = self.spare_compressed.pop().unwrap_or_default();
-        let zstd = self.spare_zstd.pop();
+        let out = std::mem::take(&mut self.compressed);
+        let zstd = self.zstd.take();
         let worker = std::thread::Builder::new()
             .name("fieldcal-compress".into())
             .spawn(move || compress_chunk(chunk, compression, out, zstd))?;
-        self.pending.push_back(PendingChunk {
+        self.pending = Some(PendingChunk {
             compression,
             worker,
         });
         Ok(())
     }
 
-    /// Wait for every chunk being compressed and write them in the order they were closed.
-    /// Every write of a record calls this first, so records reach the file in that order.
+    /// Wait for the chunk being compressed (if any) and write it, then its message indexes.
+    /// Every write of a record calls this first, so records reach the file in the order their
+    /// chunks were closed.
     fn drain(&mut self) -> Result<()> {
-        while !self.pending.is_empty() {
-            self.drain_oldest()?;
-        }
-        Ok(())
-    }
-
-    /// Wait for the oldest chunk being compressed (if any) and write it, then its message
-    /// indexes.
-    fn drain_oldest(&mut self) -> Result<()> {
-        let Some(pending) = self.pending.pop_front() else {
+        let Some(pending) = self.pending.take() else {
             return Ok(());
         };
         let compression = pending.compression;
@@ -759,8 +742,8 @@ impl<W: Write + Seek> TrialWriter<W> {
             .worker
             .join()
             .map_err(|_| IngestError::Recorder("the chunk compression thread panicked".into()))??;
-        if let Some(z) = done.zstd {
-            self.spare_zstd.push(z);
+        if done.zstd.is_some() {
+            self.zstd = done.zstd;
         }
         let chunk = done.chunk;
         let data: &[u8] = if compression == ChunkCompression::None {
@@ -798,7 +781,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         }
         self.position += head.len() as u64 + compressed_size;
         let length = head.len() as u64 + compressed_size;
-        self.spare_compressed.push(done.data);
+        self.compressed = done.data;
         self.write_message_indexes(
             ChunkIndexEntry {
                 bounds_ns,
