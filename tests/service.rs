@@ -735,10 +735,24 @@ fn small_trials(
     run: &str,
     extra: &str,
 ) -> Vec<Vec<u8>> {
+    let runs = format!("{{ path = \"straight\", direction = \"forward\", {run} }}");
+    trials_with(dir, n, prefix, "", &runs, extra)
+}
+
+/// [`small_trials`] with `head` (top-level scenario keys, e.g. `effects = [...]`) and `runs`
+/// (the inline tables of the runs array).
+fn trials_with(
+    dir: &std::path::Path,
+    n: usize,
+    prefix: &str,
+    head: &str,
+    runs: &str,
+    extra: &str,
+) -> Vec<Vec<u8>> {
     (0..n)
         .map(|i| {
             let toml = dir.join(format!("{prefix}{i}.toml"));
-            std::fs::write(&toml, format!("kind = \"odometry_runs\"\nseed = {i}\nrobot = \"{prefix}-{}\"\ntrial_id = \"t{i}\"\n[odometry]\n{extra}runs = [{{ path = \"straight\", direction = \"forward\", {run} }}]\n", i % 3)).unwrap();
+            std::fs::write(&toml, format!("kind = \"odometry_runs\"\nseed = {i}\nrobot = \"{prefix}-{}\"\ntrial_id = \"t{i}\"\n{head}[odometry]\n{extra}runs = [{runs}]\n", i % 3)).unwrap();
             let out = dir.join(format!("{prefix}{i}.mcap"));
             let (code, _, err) = run_fieldcal(&["record", "--source", &format!("sim:{}", toml.display()), "--speed", "0", "--out", out.to_str().unwrap()]);
             assert_eq!(code, 0, "{err}");
@@ -1156,4 +1170,237 @@ fn a_store_that_cannot_grow_refuses_uploads_with_507_and_stays_consistent() {
     assert_eq!(upload(&s, &files[29]).status, 201);
     assert_eq!(rows_match_files(&s, &data), stored + 1);
     eprintln!("store at its file-size limit: {stored} uploads stored, {refused} refused with 507, rows and files agree");
+}
+
+/// A `fieldcal worker --drain` process on a shared store, its stderr collected.
+struct Worker {
+    child: std::process::Child,
+    log: std::sync::Arc<std::sync::Mutex<String>>,
+}
+
+impl Worker {
+    fn start(data: &std::path::Path, database_url: &str, lease: &str) -> Worker {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(fieldcal_bin())
+            .args(["worker", "--drain", "--lease", lease, "--data"])
+            .arg(data)
+            .env("DATABASE_URL", database_url)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("starting fieldcal worker");
+        let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let (err, l) = (child.stderr.take().unwrap(), log.clone());
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(err).lines().map_while(Result::ok) {
+                let mut l = l.lock().unwrap();
+                l.push_str(&line);
+                l.push('\n');
+            }
+        });
+        Worker { child, log }
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Three worker processes on one PostgreSQL store and an API process without a worker; 30
+/// jobs (3 robots), one worker SIGKILLed while it analyses: every job ends done exactly
+/// once, the killed job's lease runs out and another worker finishes it, no job writes a
+/// constant version twice, progress shows through the API process, and a cancelled job is
+/// never run.
+#[test]
+fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
+    use std::collections::{BTreeMap, BTreeSet};
+    let db = PgDatabase::new();
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    // A distance scale hidden in every trial, so every job re-estimates a constant.
+    let files = trials_with(
+        dir.path(),
+        6,
+        "fleet",
+        "effects = [\"distance_scale:scale_pct=3\"]\n",
+        "{ path = \"straight\", direction = \"forward\", length_m = 3.0, repeats = 2 }, \
+         { path = \"straight\", direction = \"forward\", length_m = 7.0, repeats = 2 }",
+        "",
+    );
+    let api = Server::start_with(&data, Some(&db.url), &["--no-worker"]);
+    for f in &files {
+        assert_eq!(upload(&api, f).status, 201);
+    }
+    let cancelled = post_job(&api, r#"{"all": true}"#).json()["job"]["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let r = api.request(
+        "DELETE",
+        &format!("/v1/jobs/{cancelled}"),
+        Some(TEST_TOKEN),
+        None,
+        &[],
+    );
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.bytes));
+    assert_eq!(r.json()["job"]["status"], "cancelled");
+    let jobs: Vec<String> = (0..30)
+        .map(|i| {
+            let r = post_job(&api, &format!(r#"{{"robot": "fleet-{}"}}"#, i % 3));
+            assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.bytes));
+            r.json()["job"]["id"].as_str().unwrap().to_string()
+        })
+        .collect();
+    let lease = "3s";
+    let mut workers: Vec<Option<Worker>> = (0..3)
+        .map(|_| Some(Worker::start(&data, &db.url, lease)))
+        .collect();
+    // Kill the worker of a job seen analysing through the API process: stopped first
+    // (SIGSTOP), then killed only if the job is still its, so the kill lands mid-job.
+    let signal = |sig: &str, pid: u32| {
+        let st = std::process::Command::new("kill")
+            .args([sig, &pid.to_string()])
+            .status()
+            .unwrap();
+        assert!(st.success(), "kill {sig} {pid}");
+    };
+    let t0 = Instant::now();
+    let (victim_job, victim_pid, progress_seen) = loop {
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no job was seen running"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+        let js = api.get("/v1/jobs").json()["jobs"]
+            .as_array()
+            .unwrap()
+            .clone();
+        let Some(j) = js.iter().find(|j| {
+            j["status"] == "running" && j["stage"].as_str().unwrap_or("").starts_with("analysing")
+        }) else {
+            continue;
+        };
+        let id = j["id"].as_str().unwrap().to_string();
+        let worker = j["worker"].as_str().unwrap().to_string();
+        let pid: u32 = worker.split(':').nth(1).unwrap().parse().unwrap();
+        signal("-STOP", pid);
+        let now = api.get(&format!("/v1/jobs/{id}")).json()["job"].clone();
+        if now["status"] == "running" && now["worker"] == worker.as_str() {
+            break (id, pid, now["progress"].as_f64().unwrap());
+        }
+        signal("-CONT", pid);
+    };
+    assert!(
+        progress_seen > 0.0 && progress_seen < 1.0,
+        "progress {progress_seen} of a running job"
+    );
+    let k = workers
+        .iter()
+        .position(|w| w.as_ref().unwrap().child.id() == victim_pid)
+        .expect("the job's worker is one of ours");
+    let mut victim = workers[k].take().unwrap();
+    victim.child.kill().unwrap(); // SIGKILL
+    victim.child.wait().unwrap();
+    // The others drain the queue, the killed job included once its lease has run out.
+    for w in workers.iter_mut().flatten() {
+        let t = Instant::now();
+        loop {
+            if let Some(st) = w.child.try_wait().unwrap() {
+                assert!(st.success(), "worker: {st}\n{}", w.log.lock().unwrap());
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(300),
+                "a worker did not drain: {}",
+                w.log.lock().unwrap()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+    let all: BTreeMap<String, serde_json::Value> = api.get("/v1/jobs").json()["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| (j["id"].as_str().unwrap().to_string(), j.clone()))
+        .collect();
+    let logs: Vec<String> = workers
+        .iter()
+        .flatten()
+        .map(|w| w.log.lock().unwrap().clone())
+        .chain([victim.log.lock().unwrap().clone()])
+        .collect();
+    assert_eq!(all[&cancelled]["status"], "cancelled");
+    assert!(
+        logs.iter()
+            .all(|l| !l.contains(&format!("job {cancelled}:"))),
+        "the cancelled job ran"
+    );
+    for id in &jobs {
+        let j = &all[id];
+        assert_eq!(j["status"], "done", "job {id}: {j}");
+        let finished: usize = logs
+            .iter()
+            .map(|l| l.matches(&format!("job {id}: finished")).count())
+            .sum();
+        assert_eq!(finished, 1, "job {id} finished {finished} times");
+        if *id == victim_job {
+            assert_eq!(j["attempts"], 2, "{j}");
+            let by: u32 = j["worker"]
+                .as_str()
+                .unwrap()
+                .split(':')
+                .nth(1)
+                .unwrap()
+                .parse()
+                .unwrap();
+            assert_ne!(by, victim_pid, "the killed worker finished its job");
+        } else {
+            assert_eq!(j["attempts"], 1, "job {id} ran twice: {j}");
+        }
+    }
+    // Every constant version was written by one job, once; every job re-estimated each
+    // constant of its robot once.
+    let mut versions = 0;
+    for robot in ["fleet-0", "fleet-1", "fleet-2"] {
+        let cal = api.get(&format!("/v1/robots/{robot}/calibration")).json();
+        let names: Vec<String> = cal["constants"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["name"].as_str().unwrap().to_string())
+            .collect();
+        assert!(!names.is_empty(), "{robot}: no constants");
+        for name in names {
+            let h = api
+                .get(&format!("/v1/robots/{robot}/calibration/{name}/history"))
+                .json();
+            let by_job: Vec<String> = h["versions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v["provenance"]["job_id"].as_str().unwrap().to_string())
+                .collect();
+            let distinct: BTreeSet<&String> = by_job.iter().collect();
+            assert_eq!(distinct.len(), by_job.len(), "{robot} {name}: {by_job:?}");
+            versions += by_job.len();
+            let drift_jobs: Vec<&str> = h["drift"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d["job_id"].as_str().unwrap())
+                .collect();
+            assert_eq!(drift_jobs.len(), 10, "{robot} {name}: {drift_jobs:?}");
+        }
+    }
+    let retaken = logs
+        .iter()
+        .any(|l| l.contains(&format!("job {victim_job}: started (attempt 2)")));
+    assert!(retaken, "no worker took over {victim_job}: {logs:?}");
+    eprintln!(
+        "3 workers, 30 jobs, worker {victim_pid} SIGKILLed during {victim_job} (progress {progress_seen:.2}); lease {lease}; {:.1} s in all; every job done once, {versions} constant versions, none twice",
+        t0.elapsed().as_secs_f64()
+    );
 }

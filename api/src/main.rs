@@ -96,6 +96,22 @@ enum Command {
         /// Upload size limit in MiB (default 4096).
         #[arg(long)]
         max_upload_mb: Option<u64>,
+        /// Serve the API only: run no jobs here (`fieldcal worker` processes run them).
+        #[arg(long)]
+        no_worker: bool,
+    },
+    /// Run jobs from the store shared with `serve` (PostgreSQL: any number of workers on any
+    /// machines; each claimed job is leased, and given back if its worker dies).
+    Worker {
+        #[command(flatten)]
+        svc: ServiceArgs,
+        /// How long a claimed job is held without renewal (default 30s; renewed every third).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        lease: Option<std::time::Duration>,
+        /// Stop when no job is queued or running anywhere (a job whose worker died is waited
+        /// for until its lease runs out, then run).
+        #[arg(long)]
+        drain: bool,
     },
     /// Store local recordings as an upload would (validated, by content hash).
     Ingest {
@@ -162,7 +178,7 @@ impl GivenArgs {
 #[derive(clap::Args)]
 struct ServiceArgs {
     /// Service config (TOML: listen, data_dir, database_url, schedule, max_upload_mb, token,
-    /// header_read_timeout, body_timeout).
+    /// header_read_timeout, body_timeout, worker, lease).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Data directory (recordings, tables, the SQLite store, the token); default fieldcal-data.
@@ -240,6 +256,7 @@ fn main() -> ExitCode {
             listen,
             schedule,
             max_upload_mb,
+            no_worker,
         } => svc.config().and_then(|mut c| {
             if let Some(l) = listen {
                 c.listen = l;
@@ -250,7 +267,16 @@ fn main() -> ExitCode {
             if let Some(m) = max_upload_mb {
                 c.max_upload_mb = m;
             }
+            if no_worker {
+                c.worker = false;
+            }
             service::serve(c, reg.clone())
+        }),
+        Command::Worker { svc, lease, drain } => svc.config().and_then(|mut c| {
+            if let Some(l) = lease {
+                c.lease = l;
+            }
+            service::work(c, reg.clone(), drain)
         }),
         Command::Ingest { svc, files, given } => given.given(&reg).and_then(|g| {
             svc.config()

@@ -311,7 +311,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         )
         .route("/v1/recordings/{id}", get(get_recording))
         .route("/v1/jobs", post(create_job).get(list_jobs))
-        .route("/v1/jobs/{id}", get(get_job))
+        .route("/v1/jobs/{id}", get(get_job).delete(cancel_job))
         .route("/v1/robots/{robot}/calibration", get(calibration))
         .route("/v1/robots/{robot}/calibration/{name}", get(calibration_at))
         .route(
@@ -651,6 +651,31 @@ async fn get_job(State(s): S, UrlPath(id): UrlPath<String>) -> ApiResult<Json<se
             ApiError::new(StatusCode::NOT_FOUND, format!("no job {id}"), Some("id"))
         })?;
     Ok(Json(serde_json::json!({ "job": j })))
+}
+
+async fn cancel_job(
+    State(s): S,
+    headers: HeaderMap,
+    UrlPath(id): UrlPath<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    authorize(&s, &headers)?;
+    checked_name(&id, "id")?;
+    match s.store.cancel_job(&id).await? {
+        None => Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no job {id}"),
+            Some("id"),
+        )),
+        Some((j, true)) => Ok(Json(serde_json::json!({ "job": j }))),
+        Some((j, false)) => Err(ApiError::new(
+            StatusCode::CONFLICT,
+            format!(
+                "job {id} has already ended ({}); nothing to cancel",
+                j.status
+            ),
+            Some("id"),
+        )),
+    }
 }
 
 /// A JSON response with a strong ETag over its bytes; 304 when the client has it.

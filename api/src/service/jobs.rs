@@ -4,7 +4,9 @@
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::{Context, Result};
 use fieldcal_analysis::domain::{
@@ -16,7 +18,7 @@ use fieldcal_ingest::recording::{Given, Recording};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
-use super::store::{now, RecordingRow, Store};
+use super::store::{is_lease_lost, now, Lease, LeaseLost, RecordingRow, Store};
 
 /// Why a recording was refused (becomes a 4xx with `field`).
 #[derive(Debug, Clone, Serialize)]
@@ -469,35 +471,84 @@ pub const MAX_ATTEMPTS: i64 = 3;
 /// Progress sink: the store, and optionally a terminal progress bar.
 pub type Progress = Arc<dyn Fn(f64, &str) + Send + Sync>;
 
-/// Run one claimed job to the end. Recordings that cannot be read, and groups whose
-/// analysis fails, are reported in the result; the others are analysed and stored.
+/// Run one claimed job to the end, renewing its lease while it works. Recordings that cannot
+/// be read, and groups whose analysis fails, are reported in the result; the others are
+/// analysed and stored. When the worker loses the job (cancelled, or its lease ran out and
+/// another worker took it over) it stops before the next group and returns [`LeaseLost`]
+/// (its writes are refused from that moment on anyway).
 pub async fn run_job(
     store: &Store,
     reg: &Arc<Registry>,
     data_dir: &Path,
-    job: &super::store::JobRow,
+    lease: &Lease,
     progress: Option<Progress>,
 ) -> Result<()> {
+    let lost = Arc::new(AtomicBool::new(false));
+    let heartbeat = {
+        let (store, lease, lost) = (store.clone(), lease.clone(), lost.clone());
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(lease.duration / 3).await;
+                match store.renew(&lease).await {
+                    Ok(true) => {}
+                    Ok(false) => {
+                        lost.store(true, Ordering::SeqCst);
+                        return;
+                    }
+                    // A database hiccup: try again at the next beat (the lease has two more).
+                    Err(e) => eprintln!("job {}: renewing the lease: {e:#}", lease.job),
+                }
+            }
+        })
+    };
+    let outcome = run_leased(store, reg, data_dir, lease, progress, &lost).await;
+    heartbeat.abort();
+    outcome
+}
+
+async fn run_leased(
+    store: &Store,
+    reg: &Arc<Registry>,
+    data_dir: &Path,
+    lease: &Lease,
+    progress: Option<Progress>,
+    lost: &AtomicBool,
+) -> Result<()> {
+    let still_held = || -> Result<()> {
+        if lost.load(Ordering::SeqCst) {
+            Err(LeaseLost {
+                job: lease.job.clone(),
+                worker: lease.worker.clone(),
+            }
+            .into())
+        } else {
+            Ok(())
+        }
+    };
     let report = |p: f64, stage: String| {
         let store = store.clone();
-        let id = job.id.clone();
+        let lease = lease.clone();
         let progress = progress.clone();
         async move {
             if let Some(cb) = &progress {
                 cb(p, &stage);
             }
-            let _ = store.job_progress(&id, p, &stage).await;
+            let _ = store.job_progress(&lease, p, &stage).await;
         }
     };
-    if job.attempts > MAX_ATTEMPTS {
+    let job = store
+        .job(&lease.job)
+        .await?
+        .with_context(|| format!("job {} vanished", lease.job))?;
+    if lease.attempt > MAX_ATTEMPTS {
         store
             .finish_job(
-                &job.id,
+                lease,
                 "failed",
                 &serde_json::json!({}),
                 Some(&format!(
-                    "gave up after {} attempts (the service stopped during each)",
-                    job.attempts - 1
+                    "gave up after {} attempts (its worker stopped during each)",
+                    lease.attempt - 1
                 )),
             )
             .await?;
@@ -589,6 +640,7 @@ pub async fn run_job(
     let mut results = Vec::new();
     let mut analysed = 0;
     for (i, ((kind, robot), recs)) in work.iter().enumerate() {
+        still_held()?;
         report(
             0.05 + 0.9 * i as f64 / n,
             format!("analysing {kind} of {robot} ({} input(s))", recs.len()),
@@ -638,8 +690,8 @@ pub async fn run_job(
             Ok(g) => {
                 let tables: BTreeMap<String, String> =
                     g.table_paths.iter().map(|(k, p)| (k.clone(), Path::new(p).strip_prefix(data_dir).map(|x| x.display().to_string()).unwrap_or_else(|_| p.to_string()))).collect();
-                store.insert_analysis(&job.id, robot, kind, &g.document, &serde_json::to_value(&tables)?).await?;
-                let versions = offer_constants(store, job, &g, &ids).await?;
+                store.insert_analysis(lease, robot, kind, &g.document, &serde_json::to_value(&tables)?).await?;
+                let versions = offer_constants(store, lease, &g, &ids).await?;
                 analysed += 1;
                 results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "analysed", "findings": g.header.findings.len(), "constants": versions }));
             }
@@ -651,17 +703,13 @@ pub async fn run_job(
     if !superseded.is_empty() {
         result["superseded_tables"] = superseded.into();
     }
+    still_held()?;
     if analysed == 0 && !(work.is_empty() && failed_recordings.is_empty()) {
         store
-            .finish_job(
-                &job.id,
-                "failed",
-                &result,
-                Some("no group could be analysed"),
-            )
+            .finish_job(lease, "failed", &result, Some("no group could be analysed"))
             .await?;
     } else {
-        store.finish_job(&job.id, "done", &result, None).await?;
+        store.finish_job(lease, "done", &result, None).await?;
     }
     if let Some(cb) = &progress {
         cb(1.0, "done");
@@ -673,55 +721,108 @@ pub async fn run_job(
 /// rule) to the store as versions with drift.
 async fn offer_constants(
     store: &Store,
-    job: &super::store::JobRow,
+    lease: &Lease,
     g: &GroupAnalysis,
     ids: &[&String],
 ) -> Result<Vec<serde_json::Value>> {
     let mut out = Vec::new();
     for c in &g.constants {
-        let provenance = serde_json::json!({ "recordings": ids, "engine_version": g.header.engine_version, "parameters": g.header.criteria, "job_id": job.id, "kind": g.kind });
+        let provenance = serde_json::json!({ "recordings": ids, "engine_version": g.header.engine_version, "parameters": g.header.criteria, "job_id": lease.job, "kind": g.kind });
         let version = store
-            .offer_constant(&g.robot, c, &provenance, &job.id)
+            .offer_constant(lease, &g.robot, c, &provenance)
             .await?;
         out.push(serde_json::json!({ "name": c.name, "value": c.value, "ci95": c.ci95, "unit": c.unit, "new_version": version }));
     }
     Ok(out)
 }
 
-/// The background worker: claims queued jobs one at a time until `stop` is set.
+/// How a worker takes jobs.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    /// This worker's name (`host:pid:nonce`, see [`super::store::worker_name`]).
+    pub name: String,
+    /// How long a claimed job is held without a renewal; renewed every third of it.
+    pub lease: Duration,
+    /// How often an idle worker looks for jobs (jobs queued by this process wake it at once).
+    pub poll: Duration,
+    /// Stop when no job is queued or running anywhere (`fieldcal worker --drain`).
+    pub drain: bool,
+}
+
+impl WorkerOptions {
+    pub fn new(lease: Duration) -> Self {
+        WorkerOptions {
+            name: super::store::worker_name(),
+            lease,
+            poll: Duration::from_secs(1),
+            drain: false,
+        }
+    }
+}
+
+/// The default lease of a claimed job.
+pub const DEFAULT_LEASE: Duration = Duration::from_secs(30);
+
+/// Before a worker starts: give back at once the jobs of this machine's workers that died
+/// (see [`Store::release_dead_local`]), and say so.
+pub async fn release_dead_local(store: &Store, worker: &str) -> Result<()> {
+    let n = store.release_dead_local(worker).await?;
+    if n > 0 {
+        eprintln!("{n} job(s) were running in a worker of this machine that has stopped; they will be retried");
+    }
+    Ok(())
+}
+
+/// A worker: claims jobs one at a time (queued ones, and those whose worker's lease ran
+/// out) until the queue is empty (`drain`) or forever. Returns the number of jobs it ran.
 pub async fn worker(
     store: Store,
     reg: Arc<Registry>,
     data_dir: PathBuf,
     wake: Arc<tokio::sync::Notify>,
-) {
+    opts: WorkerOptions,
+) -> usize {
+    let mut ran = 0;
     loop {
-        match store.claim_job().await {
-            Ok(Some(job)) => {
-                eprintln!("job {}: started (attempt {})", job.id, job.attempts);
-                if let Err(e) = run_job(&store, &reg, &data_dir, &job, None).await {
-                    eprintln!("job {}: failed: {e:#}", job.id);
-                    let _ = store
-                        .finish_job(
-                            &job.id,
-                            "failed",
-                            &serde_json::json!({}),
-                            Some("internal error; see the service log"),
-                        )
-                        .await;
-                } else {
-                    eprintln!("job {}: finished", job.id);
+        match store.claim_job(&opts.name, opts.lease).await {
+            Ok(Some(lease)) => {
+                ran += 1;
+                eprintln!(
+                    "job {}: started (attempt {}) by {}",
+                    lease.job, lease.attempt, opts.name
+                );
+                match run_job(&store, &reg, &data_dir, &lease, None).await {
+                    Ok(()) => eprintln!("job {}: finished", lease.job),
+                    Err(e) if is_lease_lost(&e) => {
+                        eprintln!("job {}: stopped: {e}", lease.job)
+                    }
+                    Err(e) => {
+                        eprintln!("job {}: failed: {e:#}", lease.job);
+                        let _ = store
+                            .finish_job(
+                                &lease,
+                                "failed",
+                                &serde_json::json!({}),
+                                Some("internal error; see the worker's log"),
+                            )
+                            .await;
+                    }
                 }
             }
             Ok(None) => {
+                // Drained when nothing is queued nor running anywhere: a job held by a worker
+                // that died comes back when its lease runs out.
+                if opts.drain && store.unfinished_jobs().await.unwrap_or(1) == 0 {
+                    return ran;
+                }
                 tokio::select! {
                     _ = wake.notified() => {}
-                    _ = tokio::time::sleep(std::time::Duration::from_secs(2)) => {}
+                    _ = tokio::time::sleep(opts.poll) => {}
                 }
             }
             Err(e) => {
                 eprintln!("job queue: {e:#}");
-                tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+                tokio::time::sleep(Duration::from_secs(2)).await;
             }
         }
     }

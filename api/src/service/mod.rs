@@ -41,6 +41,12 @@ pub struct Config {
     /// pieces of an upload's body; a 408 after it.
     #[serde(deserialize_with = "duration_text")]
     pub body_timeout: Duration,
+    /// Whether `serve` runs a worker (false: API only, `fieldcal worker` processes run jobs).
+    pub worker: bool,
+    /// How long a worker holds a claimed job without renewing it (`"30s"`): a worker that
+    /// dies gives its job back to the others after at most this long.
+    #[serde(deserialize_with = "duration_text")]
+    pub lease: Duration,
 }
 
 /// The shortest token `serve` accepts when one is configured.
@@ -72,6 +78,8 @@ impl std::fmt::Debug for Config {
             .field("token", &self.token.as_ref().map(|_| "(configured)"))
             .field("header_read_timeout", &self.header_read_timeout)
             .field("body_timeout", &self.body_timeout)
+            .field("worker", &self.worker)
+            .field("lease", &self.lease)
             .finish()
     }
 }
@@ -87,6 +95,8 @@ impl Default for Config {
             token: None,
             header_read_timeout: Duration::from_secs(30),
             body_timeout: Duration::from_secs(60),
+            worker: true,
+            lease: jobs::DEFAULT_LEASE,
         }
     }
 }
@@ -136,6 +146,7 @@ impl Config {
         for (key, d) in [
             ("header_read_timeout", self.header_read_timeout),
             ("body_timeout", self.body_timeout),
+            ("lease", self.lease),
         ] {
             if d.is_zero() {
                 bail!("{key} is zero; give a duration like \"10s\"");
@@ -244,6 +255,9 @@ fn startup_message(cfg: &Config, addr: std::net::SocketAddr, backend: &str) -> S
     if !cfg.schedule.trim().is_empty() {
         m += &format!("  reanalysis:  `{}` (UTC)\n", cfg.schedule);
     }
+    if !cfg.worker {
+        m += "  jobs:        no worker here (--no-worker): `fieldcal worker` processes run them\n";
+    }
     m
 }
 
@@ -266,19 +280,18 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
                 cfg.data_dir.join("incoming").display()
             );
         }
-        let requeued = store.requeue_interrupted().await?;
-        if requeued > 0 {
-            eprintln!(
-                "{requeued} job(s) were running when the service stopped; they will be retried"
-            );
-        }
         let wake = Arc::new(tokio::sync::Notify::new());
-        tokio::spawn(jobs::worker(
-            store.clone(),
-            reg.clone(),
-            cfg.data_dir.clone(),
-            wake.clone(),
-        ));
+        if cfg.worker {
+            let opts = jobs::WorkerOptions::new(cfg.lease);
+            jobs::release_dead_local(&store, &opts.name).await?;
+            tokio::spawn(jobs::worker(
+                store.clone(),
+                reg.clone(),
+                cfg.data_dir.clone(),
+                wake.clone(),
+                opts,
+            ));
+        }
         if !cfg.schedule.trim().is_empty() {
             let schedule = cron::Schedule::from_str(&cfg.schedule).with_context(|| {
                 format!(
@@ -323,22 +336,59 @@ async fn nightly(store: Store, schedule: cron::Schedule, wake: Arc<tokio::sync::
         };
         let wait = (next - chrono::Utc::now()).to_std().unwrap_or_default();
         tokio::time::sleep(wait).await;
-        let id = jobs::new_job_id();
-        match store
-            .create_job(
-                &id,
-                &serde_json::json!({ "all": true, "reason": "scheduled reanalysis" }),
-            )
-            .await
-        {
-            Ok(()) => {
-                eprintln!("scheduled reanalysis: job {id}");
+        match enqueue_scheduled(&store, next).await {
+            Ok(ids) if ids.is_empty() => {
+                eprintln!("scheduled reanalysis: nothing new since the last run (or another API process enqueued it)")
+            }
+            Ok(ids) => {
+                eprintln!(
+                    "scheduled reanalysis: {} job(s), {}",
+                    ids.len(),
+                    ids.join(", ")
+                );
                 wake.notify_one();
             }
             Err(e) => eprintln!("scheduled reanalysis: {e:#}"),
         }
         tokio::time::sleep(std::time::Duration::from_secs(1)).await;
     }
+}
+
+/// The scheduled reanalysis at `at`: one job per robot that has recordings uploaded since
+/// its last finished run (a job of that robot or of everything), or whose last run was made
+/// by another engine version. Job ids name the scheduled time and the robot, so any number of
+/// API processes with the same schedule enqueue each job once. Returns the new jobs' ids.
+pub async fn enqueue_scheduled(
+    store: &Store,
+    at: chrono::DateTime<chrono::Utc>,
+) -> Result<Vec<String>> {
+    let engine = env!("CARGO_PKG_VERSION");
+    let last = store.last_runs().await?;
+    let stamp = at.format("%Y%m%dT%H%M%SZ");
+    let mut ids = Vec::new();
+    for (robot, newest_upload) in store.robots_last_upload().await? {
+        let ran = [last.get(&robot), last.get("")]
+            .into_iter()
+            .flatten()
+            .max_by(|a, b| a.0.cmp(&b.0));
+        if let Some((ran_at, ran_engine)) = ran {
+            if newest_upload <= *ran_at && ran_engine.as_deref() == Some(engine) {
+                continue;
+            }
+        }
+        // Job ids are names the API accepts (at most 200 characters).
+        let tag = if robot.len() <= 150 {
+            robot.clone()
+        } else {
+            jobs::hex(&<sha2::Sha256 as sha2::Digest>::digest(robot.as_bytes()))[..16].to_string()
+        };
+        let id = format!("nightly-{stamp}-{tag}");
+        let req = serde_json::json!({ "robot": robot, "reason": "scheduled reanalysis", "engine_version": engine });
+        if store.create_job_once(&id, &req).await? {
+            ids.push(id);
+        }
+    }
+    Ok(ids)
 }
 
 fn bar(len: u64, what: &str) -> indicatif::ProgressBar {
@@ -415,7 +465,13 @@ pub fn reanalyze(
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
         if store.recordings(robot.as_deref()).await?.is_empty() {
-            bail!("nothing to reanalyse: no recordings{} in the store", robot.as_ref().map(|r| format!(" of {r}")).unwrap_or_default());
+            bail!(
+                "nothing to reanalyse: no recordings{} in the store",
+                robot
+                    .as_ref()
+                    .map(|r| format!(" of {r}"))
+                    .unwrap_or_default()
+            );
         }
         let id = jobs::new_job_id();
         let req = match &robot {
@@ -423,23 +479,81 @@ pub fn reanalyze(
             None => serde_json::json!({ "all": true, "reason": "fieldcal reanalyze" }),
         };
         store.create_job(&id, &req).await?;
-        // Claim exactly this job (a running service may be draining the queue as well).
-        sqlx::query("UPDATE jobs SET status = 'running', attempts = attempts + 1, updated_at = $1 WHERE id = $2 AND status = 'queued'").bind(store::now()).bind(&id).execute(&store.pool).await?;
-        let job = store.job(&id).await?.context("job vanished")?;
+        // Claim exactly this job (workers may be draining the queue as well).
+        let lease = store
+            .claim_this_job(&id, &store::worker_name(), cfg.lease)
+            .await?
+            .context("a worker took the new job first; follow it with GET /v1/jobs/ID")?;
         let pb = bar(1000, "reanalysing");
         let p = pb.clone();
         let progress: jobs::Progress = Arc::new(move |f, stage| {
             p.set_position((f * 1000.0) as u64);
             p.set_message(stage.to_string());
         });
-        jobs::run_job(&store, &reg, &cfg.data_dir, &job, Some(progress)).await?;
+        jobs::run_job(&store, &reg, &cfg.data_dir, &lease, Some(progress)).await?;
         pb.finish_and_clear();
         let job = store.job(&id).await?.context("job vanished")?;
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "job": job }))?);
-        Ok(if job.status == "done" { std::process::ExitCode::SUCCESS } else { std::process::ExitCode::from(1) })
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({ "job": job }))?
+        );
+        Ok(if job.status == "done" {
+            std::process::ExitCode::SUCCESS
+        } else {
+            std::process::ExitCode::from(1)
+        })
     })
 }
 
+/// `fieldcal worker`: run jobs from the store (shared with `serve` and other workers) until
+/// Ctrl-C or SIGTERM, or until the queue is empty (`drain`). A job it holds when it is
+/// stopped is given back at once.
+pub fn work(cfg: Config, reg: Arc<Registry>, drain: bool) -> Result<std::process::ExitCode> {
+    runtime()?.block_on(async move {
+        if cfg.lease.is_zero() {
+            bail!("lease is zero; give a duration like \"30s\"");
+        }
+        let store = cfg.store().await?;
+        let mut opts = jobs::WorkerOptions::new(cfg.lease);
+        opts.drain = drain;
+        let name = opts.name.clone();
+        jobs::release_dead_local(&store, &name).await?;
+        eprintln!(
+            "fieldcal worker {name} ({} store, data in {}, lease {})",
+            store.backend,
+            cfg.data_dir.display(),
+            humantime::format_duration(cfg.lease)
+        );
+        let run = jobs::worker(
+            store.clone(),
+            reg,
+            cfg.data_dir.clone(),
+            Arc::new(tokio::sync::Notify::new()),
+            opts,
+        );
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        tokio::select! {
+            ran = run => {
+                eprintln!("worker {name}: the queue is empty; ran {ran} job(s)");
+            }
+            _ = tokio::signal::ctrl_c() => { give_back(&store, &name).await; }
+            _ = term.recv() => { give_back(&store, &name).await; }
+        }
+        Ok(std::process::ExitCode::SUCCESS)
+    })
+}
+
+/// A stopped worker's job goes back to the queue now, not when its lease runs out.
+async fn give_back(store: &Store, worker: &str) {
+    match store.give_back(worker).await {
+        Ok(0) => eprintln!("worker {worker}: stopping"),
+        Ok(n) => eprintln!("worker {worker}: stopping; gave back {n} running job(s)"),
+        Err(e) => eprintln!("worker {worker}: stopping; giving back its job: {e:#}"),
+    }
+}
+
+#[cfg(test)]
+mod lease_tests;
 #[cfg(test)]
 mod seam_tests;
 #[cfg(test)]

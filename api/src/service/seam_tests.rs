@@ -228,8 +228,13 @@ async fn run_all_job(
         .create_job(&id, &serde_json::json!({ "all": true }))
         .await
         .unwrap();
-    let job = store.claim_job().await.unwrap().expect("queued");
-    super::jobs::run_job(store, reg, data, &job, None)
+    let lease = store
+        .claim_job("test:1:a", super::jobs::DEFAULT_LEASE)
+        .await
+        .unwrap()
+        .expect("queued");
+    assert_eq!(lease.job, id);
+    super::jobs::run_job(store, reg, data, &lease, None)
         .await
         .unwrap();
     let job = store.job(&id).await.unwrap().unwrap();

@@ -592,7 +592,13 @@ async fn names_that_try_traversal_or_sql_injection_are_a_400_and_touch_nothing()
 /// the column lists and the shared prefix (values go through `.bind`).
 #[test]
 fn the_store_builds_sql_only_from_constants() {
-    let allowed = ["RECORDING_COLS", "JOB_COLS", "CONSTANT_COLS", "sql"];
+    let allowed = [
+        "RECORDING_COLS",
+        "JOB_COLS",
+        "CONSTANT_COLS",
+        "CLAIMABLE",
+        "sql",
+    ];
     let mut seen = 0;
     for (file, src) in [
         ("store.rs", include_str!("store.rs")),

@@ -54,6 +54,63 @@ pub struct JobRow {
     pub error: Option<String>,
     pub created_at: String,
     pub updated_at: String,
+    /// The worker holding (or that last held) the job: `host:pid:nonce`.
+    pub worker: Option<String>,
+    /// Until when that worker holds a running job (it renews the lease while it works).
+    pub lease_until: Option<String>,
+}
+
+/// A worker's hold on one running job: the fencing token (worker, attempt) that every write
+/// of the job checks inside its transaction, so a worker whose lease ran out (and was taken
+/// over) or whose job was cancelled writes nothing more.
+#[derive(Debug, Clone)]
+pub struct Lease {
+    pub job: String,
+    pub worker: String,
+    pub attempt: i64,
+    pub duration: std::time::Duration,
+}
+
+/// A write refused because the writer no longer holds the job's lease.
+#[derive(Debug, thiserror::Error)]
+#[error("job {job}: worker {worker} no longer holds the job (cancelled, or its lease ran out and another worker took it over)")]
+pub struct LeaseLost {
+    pub job: String,
+    pub worker: String,
+}
+
+/// Whether an error is (or wraps) [`LeaseLost`].
+pub fn is_lease_lost(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<LeaseLost>().is_some()
+}
+
+/// This process's worker name: `host:pid:nonce` (the nonce tells apart two workers of one
+/// process, and a pid reused later).
+pub fn worker_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .ok()
+        .filter(|h| !h.is_empty() && !h.contains(':'))
+        .unwrap_or_else(|| "localhost".into());
+    format!(
+        "{host}:{}:{}",
+        std::process::id(),
+        &super::jobs::random_id()[..6]
+    )
+}
+
+/// Whether process `pid` of this host is gone (no such process, or a zombie).
+fn process_gone(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .is_some_and(|(_, rest)| rest.trim_start().starts_with('Z')),
+        Err(_) => true,
+    }
+}
+
+fn later(d: std::time::Duration) -> String {
+    canonical_time(std::time::SystemTime::now() + d)
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -104,6 +161,8 @@ fn job(r: &AnyRow) -> Result<JobRow> {
         error: r.try_get("error")?,
         created_at: r.try_get("created_at")?,
         updated_at: r.try_get("updated_at")?,
+        worker: r.try_get("worker")?,
+        lease_until: r.try_get("lease_until")?,
     })
 }
 
@@ -125,8 +184,11 @@ fn constant(r: &AnyRow) -> Result<ConstantRow> {
 
 const RECORDING_COLS: &str =
     "id, robot, kind, trial_id, start_ns, end_ns, size_bytes, status, path, uploaded_at";
-const JOB_COLS: &str =
-    "id, request, status, progress, stage, attempts, result, error, created_at, updated_at";
+const JOB_COLS: &str = "id, request, status, progress, stage, attempts, result, error, created_at, updated_at, worker, lease_until";
+/// A job a worker may claim at time `$1`: queued, or running on a lease that has run out
+/// (none: a job that was running when the lease columns came, or was given back).
+const CLAIMABLE: &str =
+    "(status = 'queued' OR (status = 'running' AND (lease_until IS NULL OR lease_until < $1)))";
 const CONSTANT_COLS: &str =
     "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit, status, evidence";
 
@@ -283,74 +345,234 @@ impl Store {
         rows.iter().map(job).collect()
     }
 
-    /// After a restart: jobs that were running are queued again (and will be retried).
-    pub async fn requeue_interrupted(&self) -> Result<u64> {
-        let r = sqlx::query("UPDATE jobs SET status = 'queued', stage = 'requeued after a restart', updated_at = $1 WHERE status = 'running'").bind(now()).execute(&self.pool).await?;
-        Ok(r.rows_affected())
+    /// Insert a job unless one with this id exists (the schedule names its jobs by the
+    /// scheduled time, so many API processes enqueue each scheduled job once). True when new.
+    pub async fn create_job_once(&self, id: &str, request: &serde_json::Value) -> Result<bool> {
+        let t = now();
+        let r = sqlx::query("INSERT INTO jobs (id, request, status, progress, stage, attempts, created_at, updated_at) VALUES ($1, $2, 'queued', 0, 'queued', 0, $3, $3) ON CONFLICT (id) DO NOTHING")
+            .bind(id)
+            .bind(request.to_string())
+            .bind(&t)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() == 1)
     }
 
-    /// Claim the oldest queued job (atomically: only one worker wins it).
-    pub async fn claim_job(&self) -> Result<Option<JobRow>> {
-        loop {
-            let Some(r) = sqlx::query(
-                "SELECT id FROM jobs WHERE status = 'queued' ORDER BY created_at, id LIMIT 1",
-            )
-            .fetch_optional(&self.pool)
-            .await?
+    /// Give back at once the jobs held by workers of `host` whose process is gone (a service
+    /// or worker that died and was restarted on the same machine): their leases end now
+    /// instead of when they run out. Workers on other machines are only known dead by their
+    /// leases. Returns the number of jobs given back.
+    pub async fn release_dead_local(&self, own: &str) -> Result<u64> {
+        let host = own.split(':').next().unwrap_or_default();
+        let rows = sqlx::query("SELECT id, worker FROM jobs WHERE status = 'running'")
+            .fetch_all(&self.pool)
+            .await?;
+        let mut n = 0;
+        for r in &rows {
+            let (id, worker): (String, Option<String>) = (r.try_get("id")?, r.try_get("worker")?);
+            let Some(worker) = worker else { continue };
+            let mut parts = worker.split(':');
+            let (Some(h), Some(pid)) = (parts.next(), parts.next().and_then(|p| p.parse().ok()))
             else {
-                return Ok(None);
+                continue;
             };
-            let id: String = r.try_get("id")?;
-            let done = sqlx::query("UPDATE jobs SET status = 'running', attempts = attempts + 1, stage = 'starting', updated_at = $1 WHERE id = $2 AND status = 'queued'").bind(now()).bind(&id).execute(&self.pool).await?;
-            if done.rows_affected() == 1 {
-                return self.job(&id).await;
+            if h == host && worker != own && process_gone(pid) {
+                n += sqlx::query("UPDATE jobs SET lease_until = NULL, stage = 'its worker stopped; waiting for a worker' WHERE id = $1 AND worker = $2 AND status = 'running'")
+                    .bind(&id)
+                    .bind(&worker)
+                    .execute(&self.pool)
+                    .await?
+                    .rows_affected();
             }
+        }
+        Ok(n)
+    }
+
+    /// Claim the oldest job that is queued or whose lease has run out, for `worker`, with a
+    /// lease of `duration`. Atomic: one worker wins each job (PostgreSQL: `FOR UPDATE SKIP
+    /// LOCKED`, so workers do not wait on each other; SQLite: a compare-and-set on the
+    /// attempt count).
+    pub async fn claim_job(
+        &self,
+        worker: &str,
+        duration: std::time::Duration,
+    ) -> Result<Option<Lease>> {
+        let t = now();
+        let until = later(duration);
+        let claimed: Option<(String, i64)> = if self.backend == "postgres" {
+            let r = sqlx::query(&format!("UPDATE jobs SET updated_at = $1, status = 'running', attempts = attempts + 1, stage = 'starting', worker = $2, lease_until = $3 \
+                 WHERE id = (SELECT id FROM jobs WHERE {CLAIMABLE} ORDER BY created_at, id LIMIT 1 FOR UPDATE SKIP LOCKED) RETURNING id, attempts"))
+                .bind(&t)
+                .bind(worker)
+                .bind(&until)
+                .fetch_optional(&self.pool)
+                .await?;
+            r.map(|r| Ok::<_, sqlx::Error>((r.try_get("id")?, r.try_get("attempts")?)))
+                .transpose()?
+        } else {
+            loop {
+                let Some(r) = sqlx::query(&format!(
+                    "SELECT id, attempts FROM jobs WHERE {CLAIMABLE} ORDER BY created_at, id LIMIT 1"
+                ))
+                .bind(&t)
+                .fetch_optional(&self.pool)
+                .await?
+                else {
+                    break None;
+                };
+                let (id, seen): (String, i64) = (r.try_get("id")?, r.try_get("attempts")?);
+                let done = sqlx::query(&format!("UPDATE jobs SET updated_at = $1, status = 'running', attempts = attempts + 1, stage = 'starting', worker = $2, lease_until = $3 WHERE id = $4 AND attempts = $5 AND {CLAIMABLE}"))
+                    .bind(&t)
+                    .bind(worker)
+                    .bind(&until)
+                    .bind(&id)
+                    .bind(seen)
+                    .execute(&self.pool)
+                    .await?;
+                if done.rows_affected() == 1 {
+                    break Some((id, seen + 1));
+                }
+            }
+        };
+        Ok(claimed.map(|(job, attempt)| Lease {
+            job,
+            worker: worker.to_string(),
+            attempt,
+            duration,
+        }))
+    }
+
+    /// Claim one given queued job (`fieldcal reanalyze` runs the job it created).
+    pub async fn claim_this_job(
+        &self,
+        id: &str,
+        worker: &str,
+        duration: std::time::Duration,
+    ) -> Result<Option<Lease>> {
+        let r = sqlx::query("UPDATE jobs SET status = 'running', attempts = attempts + 1, stage = 'starting', worker = $1, lease_until = $2, updated_at = $3 WHERE id = $4 AND status = 'queued'")
+            .bind(worker)
+            .bind(later(duration))
+            .bind(now())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        if r.rows_affected() == 0 {
+            return Ok(None);
+        }
+        let job = self.job(id).await?.context("the job vanished")?;
+        Ok(Some(Lease {
+            job: id.to_string(),
+            worker: worker.to_string(),
+            attempt: job.attempts,
+            duration,
+        }))
+    }
+
+    /// Extend the lease by its duration from now; false when the worker no longer holds
+    /// the job (cancelled, or taken over after its lease ran out).
+    pub async fn renew(&self, lease: &Lease) -> Result<bool> {
+        let r = sqlx::query("UPDATE jobs SET lease_until = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND status = 'running'")
+            .bind(later(lease.duration))
+            .bind(&lease.job)
+            .bind(&lease.worker)
+            .bind(lease.attempt)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() == 1)
+    }
+
+    /// The fence, as the first statement of a job's write transaction: fails with
+    /// [`LeaseLost`] unless `lease` still holds the job. On both backends the update locks
+    /// the job's row until the transaction ends, so writes of one job never interleave.
+    async fn fence(tx: &mut sqlx::Transaction<'_, sqlx::Any>, lease: &Lease) -> Result<()> {
+        let r = sqlx::query("UPDATE jobs SET updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND status = 'running'")
+            .bind(now())
+            .bind(&lease.job)
+            .bind(&lease.worker)
+            .bind(lease.attempt)
+            .execute(&mut **tx)
+            .await?;
+        if r.rows_affected() == 1 {
+            Ok(())
+        } else {
+            Err(LeaseLost {
+                job: lease.job.clone(),
+                worker: lease.worker.clone(),
+            }
+            .into())
         }
     }
 
-    pub async fn job_progress(&self, id: &str, progress: f64, stage: &str) -> Result<()> {
-        sqlx::query("UPDATE jobs SET progress = $1, stage = $2, updated_at = $3 WHERE id = $4")
+    pub async fn job_progress(&self, lease: &Lease, progress: f64, stage: &str) -> Result<()> {
+        sqlx::query("UPDATE jobs SET progress = $1, stage = $2, updated_at = $3 WHERE id = $4 AND worker = $5 AND attempts = $6 AND status = 'running'")
             .bind(progress)
             .bind(stage)
             .bind(now())
-            .bind(id)
+            .bind(&lease.job)
+            .bind(&lease.worker)
+            .bind(lease.attempt)
             .execute(&self.pool)
             .await?;
         Ok(())
     }
 
+    /// End a job held by `lease` (fails with [`LeaseLost`] when it is no longer held).
     pub async fn finish_job(
         &self,
-        id: &str,
+        lease: &Lease,
         status: &str,
         result: &serde_json::Value,
         error: Option<&str>,
     ) -> Result<()> {
-        sqlx::query("UPDATE jobs SET status = $1, progress = 1, stage = $2, result = $3, error = $4, updated_at = $5 WHERE id = $6")
+        let r = sqlx::query("UPDATE jobs SET status = $1, progress = 1, stage = $2, result = $3, error = $4, updated_at = $5, lease_until = NULL WHERE id = $6 AND worker = $7 AND attempts = $8 AND status = 'running'")
             .bind(status)
             .bind(status)
             .bind(result.to_string())
             .bind(error)
             .bind(now())
-            .bind(id)
+            .bind(&lease.job)
+            .bind(&lease.worker)
+            .bind(lease.attempt)
             .persistent(false)
             .execute(&self.pool)
             .await?;
-        Ok(())
+        if r.rows_affected() == 1 {
+            Ok(())
+        } else {
+            Err(LeaseLost {
+                job: lease.job.clone(),
+                worker: lease.worker.clone(),
+            }
+            .into())
+        }
+    }
+
+    /// Cancel a queued or running job. `Ok(None)`: no such job; `Ok(Some((job, false)))`:
+    /// it had already ended. A running job's worker stops at its next step, and writes
+    /// nothing more (every write of a job checks that it is still running).
+    pub async fn cancel_job(&self, id: &str) -> Result<Option<(JobRow, bool)>> {
+        let r = sqlx::query("UPDATE jobs SET status = 'cancelled', stage = 'cancelled', lease_until = NULL, updated_at = $1 WHERE id = $2 AND status IN ('queued', 'running')")
+            .bind(now())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(self.job(id).await?.map(|j| (j, r.rows_affected() == 1)))
     }
 
     /// Store one analysis document with its findings; returns its id.
     pub async fn insert_analysis(
         &self,
-        job_id: &str,
+        lease: &Lease,
         robot: &str,
         kind: &str,
         doc: &serde_json::Value,
         tables: &serde_json::Value,
     ) -> Result<String> {
+        let job_id = lease.job.as_str();
         let id = format!("{job_id}-{robot}-{kind}");
         let t = now();
         let mut tx = self.pool.begin().await?;
+        Self::fence(&mut tx, lease).await?;
         sqlx::query("DELETE FROM findings WHERE analysis_id = $1")
             .bind(&id)
             .execute(&mut *tx)
@@ -482,24 +704,65 @@ impl Store {
     }
 
     /// Record a re-estimate; write a new version only when it moved beyond the interval of
-    /// the version in force (or there is none). Returns the new version, if any.
+    /// the version in force (or there is none). Returns the new version, if any. Once per job
+    /// and constant: when an earlier attempt of the job (a worker that died after offering
+    /// it) already offered this constant, that offer stands and its version is returned.
     pub async fn offer_constant(
         &self,
+        lease: &Lease,
         robot: &str,
         c: &Constant,
         provenance: &serde_json::Value,
-        job_id: &str,
+    ) -> Result<Option<i64>> {
+        // Two jobs offering the same constant at once may both read version k and both
+        // write k + 1 (PostgreSQL, read committed): the second fails on the key and looks again.
+        let mut tries = 0;
+        loop {
+            match self.offer_constant_once(lease, robot, c, provenance).await {
+                Err(e) if tries < 8 && is_unique_violation(&e) => tries += 1,
+                r => return r,
+            }
+        }
+    }
+
+    async fn offer_constant_once(
+        &self,
+        lease: &Lease,
+        robot: &str,
+        c: &Constant,
+        provenance: &serde_json::Value,
     ) -> Result<Option<i64>> {
         let (name, value, ci95, valid_for) = (c.name.as_str(), c.value, c.ci95, &c.valid_for);
+        let job_id = lease.job.as_str();
         let t = now();
-        let current = self.constant_at(robot, name, None).await?;
+        let mut tx = self.pool.begin().await?;
+        Self::fence(&mut tx, lease).await?;
+        if let Some(r) = sqlx::query(
+            "SELECT new_version FROM drift WHERE robot = $1 AND name = $2 AND job_id = $3",
+        )
+        .bind(robot)
+        .bind(name)
+        .bind(job_id)
+        .fetch_optional(&mut *tx)
+        .await?
+        {
+            tx.commit().await?;
+            return Ok(r.try_get("new_version")?);
+        }
+        let current = sqlx::query(&format!("SELECT {CONSTANT_COLS} FROM constant_versions WHERE robot = $1 AND name = $2 ORDER BY version DESC LIMIT 1"))
+            .bind(robot)
+            .bind(name)
+            .fetch_optional(&mut *tx)
+            .await?
+            .as_ref()
+            .map(constant)
+            .transpose()?;
         // A new version when the value leaves the interval in force, or its status changes
         // (a hypothesis confirmed as a finding, or a finding no longer supported).
         let moved = current
             .as_ref()
             .is_none_or(|k| value < k.ci95[0] || value > k.ci95[1] || k.status != c.status);
         let new_version = moved.then(|| current.as_ref().map_or(1, |c| c.version + 1));
-        let mut tx = self.pool.begin().await?;
         if let Some(v) = new_version {
             sqlx::query("INSERT INTO constant_versions (robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit, status, evidence) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)")
                 .bind(robot)
@@ -517,12 +780,6 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
-        sqlx::query("DELETE FROM drift WHERE robot = $1 AND name = $2 AND job_id = $3")
-            .bind(robot)
-            .bind(name)
-            .bind(job_id)
-            .execute(&mut *tx)
-            .await?;
         sqlx::query("INSERT INTO drift (robot, name, job_id, previous_version, previous_value, new_value, new_ci95_low, new_ci95_high, moved, new_version, at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)")
             .bind(robot)
             .bind(name)
@@ -542,12 +799,69 @@ impl Store {
         Ok(new_version)
     }
 
+    /// The last finished run of each robot: robot → (creation time, engine version) of the
+    /// newest `done` job of that robot; the key `""` holds the newest job of everything.
+    pub async fn last_runs(
+        &self,
+    ) -> Result<std::collections::HashMap<String, (String, Option<String>)>> {
+        let rows = sqlx::query(
+            "SELECT request, created_at FROM jobs WHERE status = 'done' ORDER BY created_at",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        let mut last = std::collections::HashMap::new();
+        for r in &rows {
+            let req = json(&r.try_get::<String, _>("request")?);
+            let key = match (req["robot"].as_str(), req["all"].as_bool()) {
+                (Some(robot), _) => robot.to_string(),
+                (None, Some(true)) => String::new(),
+                _ => continue,
+            };
+            let engine = req["engine_version"].as_str().map(str::to_string);
+            last.insert(key, (r.try_get("created_at")?, engine));
+        }
+        Ok(last)
+    }
+
+    /// How many jobs are queued or running.
+    pub async fn unfinished_jobs(&self) -> Result<i64> {
+        let r = sqlx::query("SELECT COUNT(*) AS n FROM jobs WHERE status IN ('queued', 'running')")
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(r.try_get("n")?)
+    }
+
+    /// A stopping worker's running jobs go back to the queue at once.
+    pub async fn give_back(&self, worker: &str) -> Result<u64> {
+        let r = sqlx::query("UPDATE jobs SET lease_until = NULL, stage = 'given back by its worker (stopped)' WHERE worker = $1 AND status = 'running'")
+            .bind(worker)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected())
+    }
+
+    /// Robots with recordings, each with the upload time of its newest recording.
+    pub async fn robots_last_upload(&self) -> Result<Vec<(String, String)>> {
+        let rows = sqlx::query(
+            "SELECT robot, MAX(uploaded_at) AS newest FROM recordings GROUP BY robot ORDER BY robot",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|r| Ok((r.try_get("robot")?, r.try_get("newest")?)))
+            .collect()
+    }
+
     pub async fn robots(&self) -> Result<Vec<String>> {
         let rows = sqlx::query("SELECT DISTINCT robot FROM recordings ORDER BY robot")
             .fetch_all(&self.pool)
             .await?;
         rows.iter().map(|r| Ok(r.try_get("robot")?)).collect()
     }
+}
+
+fn is_unique_violation(e: &anyhow::Error) -> bool {
+    matches!(e.downcast_ref::<sqlx::Error>(), Some(sqlx::Error::Database(d)) if d.is_unique_violation())
 }
 
 pub(crate) fn redact(url: &str) -> String {

@@ -1,0 +1,366 @@
+//! The job queue shared by many workers (issue 16): claims, leases and their expiry, the
+//! fence on every write of a job, cancellation, constants offered once per job, and the
+//! per-robot scheduled run. Each test runs on SQLite and on PostgreSQL (the server `make
+//! test` starts; `FIELDCAL_TEST_PG_URL`), whose claim takes another path (`FOR UPDATE SKIP
+//! LOCKED`).
+
+use std::time::Duration;
+
+use fieldcal_analysis::domain::Constant;
+
+use super::store::{is_lease_lost, RecordingRow, Store};
+
+const LONG: Duration = Duration::from_secs(60);
+
+/// A fresh database of each backend, dropped (PostgreSQL) when the guard goes.
+struct Backends {
+    _dir: tempfile::TempDir,
+    stores: Vec<Store>,
+    pg: Option<(String, String)>,
+}
+
+async fn backends() -> Backends {
+    let dir = tempfile::tempdir().unwrap();
+    let mut stores = vec![Store::open(None, dir.path()).await.unwrap()];
+    let admin = std::env::var("FIELDCAL_TEST_PG_URL").expect(
+        "FIELDCAL_TEST_PG_URL is not set: `make test` (and .ci/run) start a local PostgreSQL server and set it",
+    );
+    let name = format!(
+        "fieldcal_lease_{}_{}",
+        std::process::id(),
+        super::jobs::random_id()
+    );
+    sqlx::any::install_default_drivers();
+    let pool = sqlx::AnyPool::connect(&admin).await.unwrap();
+    sqlx::query(&format!("CREATE DATABASE {name}"))
+        .execute(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    let url = format!("{}/{name}", &admin[..admin.rfind('/').unwrap()]);
+    stores.push(Store::open(Some(&url), dir.path()).await.unwrap());
+    Backends {
+        _dir: dir,
+        stores,
+        pg: Some((admin, name)),
+    }
+}
+
+impl Backends {
+    async fn drop_pg(self) {
+        for s in &self.stores {
+            s.pool.close().await;
+        }
+        if let Some((admin, name)) = &self.pg {
+            let pool = sqlx::AnyPool::connect(admin).await.unwrap();
+            let _ = sqlx::query(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)"))
+                .execute(&pool)
+                .await;
+        }
+    }
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+fn constant(value: f64) -> Constant {
+    Constant {
+        name: "toy.bias.offset_m".into(),
+        value,
+        ci95: [value - 0.01, value + 0.01],
+        unit: "m".into(),
+        valid_for: serde_json::json!({}),
+        status: "finding".into(),
+        evidence: String::new(),
+    }
+}
+
+#[test]
+fn a_job_is_held_by_one_worker_until_its_lease_runs_out_and_the_old_holder_can_write_nothing() {
+    rt().block_on(async {
+        let b = backends().await;
+        for store in &b.stores {
+            let be = store.backend;
+            store
+                .create_job("job-a", &serde_json::json!({ "all": true }))
+                .await
+                .unwrap();
+            let short = Duration::from_millis(300);
+            let a = store
+                .claim_job("h:1:a", short)
+                .await
+                .unwrap()
+                .expect("queued");
+            assert_eq!((a.job.as_str(), a.attempt), ("job-a", 1), "{be}");
+            assert!(
+                store.claim_job("h:2:b", LONG).await.unwrap().is_none(),
+                "{be}: a held job was claimed twice"
+            );
+            assert!(store.renew(&a).await.unwrap(), "{be}");
+            // The holder writes while it holds the job.
+            assert_eq!(
+                store
+                    .offer_constant(&a, "r1", &constant(1.0), &serde_json::json!({}))
+                    .await
+                    .unwrap(),
+                Some(1),
+                "{be}"
+            );
+            tokio::time::sleep(short + Duration::from_millis(100)).await;
+            let b2 = store
+                .claim_job("h:2:b", LONG)
+                .await
+                .unwrap()
+                .expect("the lease ran out");
+            assert_eq!((b2.job.as_str(), b2.attempt), ("job-a", 2), "{be}");
+            // The old holder is fenced off: no renewal, no write, no end.
+            assert!(!store.renew(&a).await.unwrap(), "{be}");
+            let e = store
+                .offer_constant(&a, "r1", &constant(5.0), &serde_json::json!({}))
+                .await
+                .unwrap_err();
+            assert!(is_lease_lost(&e), "{be}: {e:#}");
+            let e = store
+                .insert_analysis(
+                    &a,
+                    "r1",
+                    "toy",
+                    &serde_json::json!({}),
+                    &serde_json::json!({}),
+                )
+                .await
+                .unwrap_err();
+            assert!(is_lease_lost(&e), "{be}: {e:#}");
+            let e = store
+                .finish_job(&a, "done", &serde_json::json!({}), None)
+                .await
+                .unwrap_err();
+            assert!(is_lease_lost(&e), "{be}: {e:#}");
+            // The new holder re-offers the constant the first attempt offered: that offer
+            // stands (once per job), even with another value.
+            assert_eq!(
+                store
+                    .offer_constant(&b2, "r1", &constant(9.0), &serde_json::json!({}))
+                    .await
+                    .unwrap(),
+                Some(1),
+                "{be}"
+            );
+            let history = store
+                .constant_history("r1", "toy.bias.offset_m")
+                .await
+                .unwrap();
+            assert_eq!(history.len(), 1, "{be}: {history:?}");
+            assert_eq!(history[0].value, 1.0, "{be}");
+            store
+                .finish_job(&b2, "done", &serde_json::json!({}), None)
+                .await
+                .unwrap();
+            let j = store.job("job-a").await.unwrap().unwrap();
+            assert_eq!(
+                (j.status.as_str(), j.attempts, j.worker.as_deref()),
+                ("done", 2, Some("h:2:b")),
+                "{be}"
+            );
+            // A later job of the same constant moves it (outside the interval): version 2.
+            store
+                .create_job("job-b", &serde_json::json!({ "all": true }))
+                .await
+                .unwrap();
+            let c = store.claim_job("h:1:c", LONG).await.unwrap().unwrap();
+            assert_eq!(
+                store
+                    .offer_constant(&c, "r1", &constant(2.0), &serde_json::json!({}))
+                    .await
+                    .unwrap(),
+                Some(2),
+                "{be}"
+            );
+        }
+        b.drop_pg().await;
+    });
+}
+
+#[test]
+fn a_cancelled_job_is_not_claimed_and_its_worker_writes_nothing_more() {
+    rt().block_on(async {
+        let b = backends().await;
+        for store in &b.stores {
+            let be = store.backend;
+            for id in ["job-1", "job-2", "job-3"] {
+                store
+                    .create_job(id, &serde_json::json!({ "all": true }))
+                    .await
+                    .unwrap();
+            }
+            let (j, changed) = store.cancel_job("job-1").await.unwrap().unwrap();
+            assert!(changed && j.status == "cancelled", "{be}: {j:?}");
+            let running = store.claim_job("h:1:a", LONG).await.unwrap().unwrap();
+            assert_eq!(running.job, "job-2", "{be}: the cancelled job was claimed");
+            let (j, changed) = store.cancel_job("job-2").await.unwrap().unwrap();
+            assert!(changed && j.status == "cancelled", "{be}: {j:?}");
+            assert!(!store.renew(&running).await.unwrap(), "{be}");
+            store
+                .job_progress(&running, 0.5, "still going")
+                .await
+                .unwrap();
+            assert_eq!(
+                store.job("job-2").await.unwrap().unwrap().stage,
+                "cancelled",
+                "{be}: a cancelled job's progress was overwritten"
+            );
+            let e = store
+                .finish_job(&running, "done", &serde_json::json!({}), None)
+                .await
+                .unwrap_err();
+            assert!(is_lease_lost(&e), "{be}");
+            assert_eq!(
+                store.job("job-2").await.unwrap().unwrap().status,
+                "cancelled",
+                "{be}"
+            );
+            // An ended job is not cancelled again; an unknown one is not there.
+            let (j, changed) = store.cancel_job("job-1").await.unwrap().unwrap();
+            assert!(!changed && j.status == "cancelled", "{be}");
+            assert!(
+                store.cancel_job("job-none").await.unwrap().is_none(),
+                "{be}"
+            );
+            let next = store.claim_job("h:1:a", LONG).await.unwrap().unwrap();
+            assert_eq!(next.job, "job-3", "{be}");
+            assert!(
+                store.claim_job("h:1:a", LONG).await.unwrap().is_none(),
+                "{be}"
+            );
+        }
+        b.drop_pg().await;
+    });
+}
+
+#[test]
+fn jobs_of_a_stopped_worker_of_this_machine_are_given_back_at_once_and_others_keep_their_lease() {
+    rt().block_on(async {
+        let b = backends().await;
+        for store in &b.stores {
+            let be = store.backend;
+            let me = super::store::worker_name();
+            let host = me.split(':').next().unwrap().to_string();
+            // No process has pid 4194304 (above the kernel's largest pid).
+            let dead_here = format!("{host}:4194304:dead");
+            let alive_here = format!("{host}:{}:alive", std::process::id());
+            let elsewhere = "another-machine:1:x".to_string();
+            for (id, w) in [
+                ("j-dead", &dead_here),
+                ("j-alive", &alive_here),
+                ("j-far", &elsewhere),
+            ] {
+                store
+                    .create_job(id, &serde_json::json!({ "all": true }))
+                    .await
+                    .unwrap();
+                let l = store.claim_job(w, LONG).await.unwrap().unwrap();
+                assert_eq!(l.job, id, "{be}");
+            }
+            assert_eq!(store.release_dead_local(&me).await.unwrap(), 1, "{be}");
+            let l = store
+                .claim_job(&me, LONG)
+                .await
+                .unwrap()
+                .expect("given back");
+            assert_eq!((l.job.as_str(), l.attempt), ("j-dead", 2), "{be}");
+            assert!(store.claim_job(&me, LONG).await.unwrap().is_none(), "{be}");
+            // A worker that stops gives its job back itself.
+            assert_eq!(store.give_back(&elsewhere).await.unwrap(), 1, "{be}");
+            let l = store
+                .claim_job(&me, LONG)
+                .await
+                .unwrap()
+                .expect("given back");
+            assert_eq!(l.job, "j-far", "{be}");
+        }
+        b.drop_pg().await;
+    });
+}
+
+fn recording(id: &str, robot: &str, at: &str) -> RecordingRow {
+    RecordingRow {
+        id: id.into(),
+        robot: robot.into(),
+        kind: "odometry_runs".into(),
+        trial_id: id.into(),
+        start_ns: None,
+        end_ns: None,
+        size_bytes: 1,
+        status: "valid".into(),
+        path: format!("recordings/{id}.mcap"),
+        uploaded_at: at.into(),
+    }
+}
+
+#[test]
+fn the_schedule_enqueues_one_job_per_robot_with_new_recordings_once_however_many_processes_run_it()
+{
+    use chrono::TimeZone;
+    rt().block_on(async {
+        let b = backends().await;
+        for store in &b.stores {
+            let be = store.backend;
+            let none = serde_json::json!({});
+            for (id, robot) in [("a1", "alpha"), ("b1", "beta"), ("c1", "gamma")] {
+                let t = super::store::now();
+                assert!(store
+                    .insert_recording(&recording(id, robot, &t), &none)
+                    .await
+                    .unwrap());
+            }
+            let night1 = chrono::Utc.with_ymd_and_hms(2026, 12, 18, 2, 0, 0).unwrap();
+            let mut ids = super::enqueue_scheduled(store, night1).await.unwrap();
+            ids.sort();
+            assert_eq!(
+                ids,
+                [
+                    "nightly-20261218T020000Z-alpha",
+                    "nightly-20261218T020000Z-beta",
+                    "nightly-20261218T020000Z-gamma"
+                ],
+                "{be}"
+            );
+            // A second API process with the same schedule enqueues nothing more.
+            assert!(
+                super::enqueue_scheduled(store, night1)
+                    .await
+                    .unwrap()
+                    .is_empty(),
+                "{be}"
+            );
+            // The jobs run.
+            while let Some(l) = store.claim_job("h:1:a", LONG).await.unwrap() {
+                store.finish_job(&l, "done", &none, None).await.unwrap();
+            }
+            // Next night: only the robot with a new recording.
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            let t = super::store::now();
+            assert!(store
+                .insert_recording(&recording("b2", "beta", &t), &none)
+                .await
+                .unwrap());
+            let night2 = chrono::Utc.with_ymd_and_hms(2026, 12, 19, 2, 0, 0).unwrap();
+            assert_eq!(
+                super::enqueue_scheduled(store, night2).await.unwrap(),
+                ["nightly-20261219T020000Z-beta"],
+                "{be}"
+            );
+            let j = store
+                .job("nightly-20261219T020000Z-beta")
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!(j.request["robot"], "beta", "{be}");
+        }
+        b.drop_pg().await;
+    });
+}
