@@ -24,7 +24,7 @@ CLIPPY_FLAGS ?= -D warnings
 CLIPPY_DRIVER = $(shell rustup which clippy-driver 2>/dev/null || command -v clippy-driver)
 BUILD_ENV = RUSTC_WORKSPACE_WRAPPER=$(CLIPPY_DRIVER) CLIPPY_ARGS="$(subst $() ,__CLIPPY_HACKERY__,$(strip $(CLIPPY_FLAGS)))__CLIPPY_HACKERY__"
 
-.PHONY: setup system-packages toolchain python-env build demo test lint bench bench-api clean fuzz fuzz-seeds soak
+.PHONY: setup system-packages toolchain python-env build demo test lint bench bench-api bench-fleet clean fuzz fuzz-seeds soak
 
 setup: system-packages toolchain python-env
 
@@ -125,6 +125,14 @@ bench-api: build
 	@for p in wrk curl; do dpkg -s $$p >/dev/null 2>&1 || { SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
 	  $$SUDO apt-get install -y -qq $$p; }; done
 	pg_url=$$(.ci/postgres.sh); FIELDCAL_TEST_PG_URL=$$pg_url .ci/bench-api.sh $(BIN) $(BENCH_SECONDS)
+
+# The fleet nightly (issue 16): FLEET_ROBOTS robot-days on one local PostgreSQL store (started
+# here, as for `make test`), reanalysed by 1, 2 and 4 `fieldcal worker` processes; the release
+# build, as `make bench`.
+FLEET_ROBOTS ?= 4
+bench-fleet: setup
+	$(CARGO) build --release -p fieldcal
+	pg_url=$$(.ci/postgres.sh); target/release/fieldcal bench fleet --robots $(FLEET_ROBOTS) --workers 1,2,4 --database-url $$pg_url
 
 clean:
 	rm -rf target $(VENV) out

@@ -71,6 +71,26 @@ pub enum BenchWhat {
         #[arg(long)]
         json: bool,
     },
+    /// The scheduled reanalysis of a simulated fleet (every robot a trial day, as `bench
+    /// day`) on one PostgreSQL store by 1, 2, 4… `fieldcal worker` processes: wall time,
+    /// scaling, CPU per robot-day, database rows written.
+    Fleet {
+        /// Robots, each with the demo's trial day.
+        #[arg(long, default_value_t = 4)]
+        robots: usize,
+        /// Worker counts to run, one after another (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
+        workers: Vec<usize>,
+        /// An admin URL of the PostgreSQL server (the benchmark creates and drops its own
+        /// databases); default FIELDCAL_TEST_PG_URL, then DATABASE_URL.
+        #[arg(long)]
+        database_url: Option<String>,
+        /// Directory of the day's scenarios (`demo_KIND.toml`).
+        #[arg(long, default_value = "datasets/scenarios")]
+        scenarios: std::path::PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Detection limits and false-claim rate of the engine on each domain's standard design
     /// (`datasets/scenarios/demo_KIND.toml` without its effects), through the simulator.
     Power {
@@ -122,6 +142,13 @@ pub fn run(what: BenchWhat) -> Result<ExitCode> {
             scenarios,
             json,
         } => crate::bench_day::bench_day(&scenarios, threads, json),
+        BenchWhat::Fleet {
+            robots,
+            workers,
+            database_url,
+            scenarios,
+            json,
+        } => crate::bench_fleet::bench_fleet(robots, &workers, database_url, &scenarios, json),
         BenchWhat::Replay { scans, runs, json } => {
             crate::bench_replay::bench_replay(scans, runs, json)
         }
@@ -651,6 +678,19 @@ fn proc_status_mb(key: &str) -> f64 {
             Some(kb / 1024.0)
         })
         .unwrap_or(f64::NAN)
+}
+
+/// User + system CPU seconds of the children waited for so far (`getrusage`).
+pub(crate) fn children_cpu_seconds() -> f64 {
+    // SAFETY: getrusage writes one rusage struct into the zeroed value we pass.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut usage) };
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 / 1e6;
+    if rc == 0 {
+        secs(usage.ru_utime) + secs(usage.ru_stime)
+    } else {
+        f64::NAN
+    }
 }
 
 pub(crate) fn cpu_seconds() -> f64 {

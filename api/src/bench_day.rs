@@ -41,21 +41,21 @@ fn day(scenarios: &Path, threads: usize, json: bool) -> Result<ExitCode> {
     result
 }
 
-fn measure(
+/// Simulate the day's trials into `dir` (as `NAME.mcap`, or `ROBOT-NAME.mcap` for
+/// `robot = Some((name, seed offset))`: that robot's day, its seeds moved by the offset).
+/// Kinds without a domain in this build are left out, with a line on stderr.
+pub(crate) fn simulate_day(
     reg: &Registry,
     scenarios: &Path,
     dir: &Path,
-    threads: usize,
-    json: bool,
-) -> Result<ExitCode> {
-    // Simulating the day is not part of the nightly run: timed apart.
-    let started = Instant::now();
+    robot: Option<(&str, u64)>,
+) -> Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = Vec::new();
     for name in DAY {
         let path = scenarios.join(format!("{name}.toml"));
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading the day's scenario {}", path.display()))?;
-        let sc = Scenario::from_toml(&text, &path.display().to_string())?;
+        let mut sc = Scenario::from_toml(&text, &path.display().to_string())?;
         if reg.domain_of(sc.kind.as_str()).is_err() {
             eprintln!(
                 "{}: trial kind {} has no domain in this build, left out of the day",
@@ -64,7 +64,15 @@ fn measure(
             );
             continue;
         }
-        let out = dir.join(format!("{name}.mcap"));
+        let file = match robot {
+            Some((r, offset)) => {
+                sc.robot = r.to_string();
+                sc.seed = sc.seed.wrapping_add(offset);
+                format!("{r}-{name}.mcap")
+            }
+            None => format!("{name}.mcap"),
+        };
+        let out = dir.join(file);
         let summary =
             fieldcal_ingest::write::write_items(&out, reg.simulate(&sc)?, &Default::default())?;
         eprintln!(
@@ -74,6 +82,19 @@ fn measure(
         );
         files.push(out);
     }
+    Ok(files)
+}
+
+fn measure(
+    reg: &Registry,
+    scenarios: &Path,
+    dir: &Path,
+    threads: usize,
+    json: bool,
+) -> Result<ExitCode> {
+    // Simulating the day is not part of the nightly run: timed apart.
+    let started = Instant::now();
+    let files = simulate_day(reg, scenarios, dir, None)?;
     let simulate_s = started.elapsed().as_secs_f64();
     let recorded: u64 = files
         .iter()

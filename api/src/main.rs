@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_day;
+mod bench_fleet;
 mod bench_replay;
 mod cli_analyze;
 mod cli_record;

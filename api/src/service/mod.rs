@@ -261,7 +261,7 @@ fn startup_message(cfg: &Config, addr: std::net::SocketAddr, backend: &str) -> S
     m
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime> {
+pub(crate) fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?)
