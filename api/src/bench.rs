@@ -680,6 +680,12 @@ fn proc_status_mb(key: &str) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// A benchmark's `--json` output: the result document on stdout.
+pub(crate) fn print_json(result: &serde_json::Value) -> Result<ExitCode> {
+    println!("{}", serde_json::to_string_pretty(result)?);
+    Ok(ExitCode::SUCCESS)
+}
+
 /// User + system CPU seconds of the children waited for so far (`getrusage`).
 pub(crate) fn children_cpu_seconds() -> f64 {
     // SAFETY: getrusage writes one rusage struct into the zeroed value we pass.

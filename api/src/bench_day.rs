@@ -142,8 +142,7 @@ fn measure(
         "groups": rows,
     });
     if json {
-        println!("{}", serde_json::to_string_pretty(&result)?);
-        return Ok(ExitCode::SUCCESS);
+        return crate::bench::print_json(&result);
     }
     for r in &rows {
         println!(

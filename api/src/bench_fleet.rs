@@ -121,8 +121,7 @@ fn run(
         "runs": rows,
     });
     if json {
-        println!("{}", serde_json::to_string_pretty(&result)?);
-        return Ok(ExitCode::SUCCESS);
+        return crate::bench::print_json(&result);
     }
     println!(
         "fleet nightly: {robots} robot(s) × a trial day ({} recordings, {:.1} MB) on one PostgreSQL store, {cores} core(s)",

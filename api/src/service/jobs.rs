@@ -18,7 +18,7 @@ use fieldcal_ingest::recording::{Given, Recording};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
-use super::store::{is_lease_lost, now, Lease, LeaseLost, RecordingRow, Store};
+use super::store::{is_lease_lost, now, Lease, RecordingRow, Store};
 
 /// Why a recording was refused (becomes a 4xx with `field`).
 #[derive(Debug, Clone, Serialize)]
@@ -474,8 +474,8 @@ pub type Progress = Arc<dyn Fn(f64, &str) + Send + Sync>;
 /// Run one claimed job to the end, renewing its lease while it works. Recordings that cannot
 /// be read, and groups whose analysis fails, are reported in the result; the others are
 /// analysed and stored. When the worker loses the job (cancelled, or its lease ran out and
-/// another worker took it over) it stops before the next group and returns [`LeaseLost`]
-/// (its writes are refused from that moment on anyway).
+/// another worker took it over) it stops before the next group and returns
+/// [`LeaseLost`](super::store::LeaseLost) (its writes are refused from then on anyway).
 pub async fn run_job(
     store: &Store,
     reg: &Arc<Registry>,
@@ -516,11 +516,7 @@ async fn run_leased(
 ) -> Result<()> {
     let still_held = || -> Result<()> {
         if lost.load(Ordering::SeqCst) {
-            Err(LeaseLost {
-                job: lease.job.clone(),
-                worker: lease.worker.clone(),
-            }
-            .into())
+            Err(lease.lost().into())
         } else {
             Ok(())
         }

@@ -253,6 +253,7 @@ fn jobs_of_a_stopped_worker_of_this_machine_are_given_back_at_once_and_others_ke
             let dead_here = format!("{host}:4194304:dead");
             let alive_here = format!("{host}:{}:alive", std::process::id());
             let elsewhere = "another-machine:1:x".to_string();
+            let mut leases = Vec::new();
             for (id, w) in [
                 ("j-dead", &dead_here),
                 ("j-alive", &alive_here),
@@ -264,6 +265,7 @@ fn jobs_of_a_stopped_worker_of_this_machine_are_given_back_at_once_and_others_ke
                     .unwrap();
                 let l = store.claim_job(w, LONG).await.unwrap().unwrap();
                 assert_eq!(l.job, id, "{be}");
+                leases.push(l);
             }
             assert_eq!(store.release_dead_local(&me).await.unwrap(), 1, "{be}");
             let l = store
@@ -275,6 +277,10 @@ fn jobs_of_a_stopped_worker_of_this_machine_are_given_back_at_once_and_others_ke
             assert!(store.claim_job(&me, LONG).await.unwrap().is_none(), "{be}");
             // A worker that stops gives its job back itself.
             assert_eq!(store.give_back(&elsewhere).await.unwrap(), 1, "{be}");
+            assert!(
+                !store.renew(&leases[2]).await.unwrap(),
+                "{be}: a job given back was renewed by its old worker"
+            );
             let l = store
                 .claim_job(&me, LONG)
                 .await

@@ -539,7 +539,10 @@ pub fn work(cfg: Config, reg: Arc<Registry>, drain: bool) -> Result<std::process
             _ = tokio::signal::ctrl_c() => { give_back(&store, &name).await; }
             _ = term.recv() => { give_back(&store, &name).await; }
         }
-        Ok(std::process::ExitCode::SUCCESS)
+        // Now, not after the analysis running on a blocking thread has ended: the job is back
+        // in the queue and nothing of it is written any more (an open transaction is rolled
+        // back when the connection closes).
+        std::process::exit(0)
     })
 }
 

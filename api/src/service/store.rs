@@ -71,6 +71,25 @@ pub struct Lease {
     pub duration: std::time::Duration,
 }
 
+impl Lease {
+    /// The error of a write this lease no longer may make.
+    pub fn lost(&self) -> LeaseLost {
+        LeaseLost {
+            job: self.job.clone(),
+            worker: self.worker.clone(),
+        }
+    }
+
+    /// Ok when the fenced statement changed the job's row (the lease still holds it).
+    fn held(&self, rows_affected: u64) -> Result<()> {
+        if rows_affected == 1 {
+            Ok(())
+        } else {
+            Err(self.lost().into())
+        }
+    }
+}
+
 /// A write refused because the writer no longer holds the job's lease.
 #[derive(Debug, thiserror::Error)]
 #[error("job {job}: worker {worker} no longer holds the job (cancelled, or its lease ran out and another worker took it over)")]
@@ -471,7 +490,8 @@ impl Store {
     /// Extend the lease by its duration from now; false when the worker no longer holds
     /// the job (cancelled, or taken over after its lease ran out).
     pub async fn renew(&self, lease: &Lease) -> Result<bool> {
-        let r = sqlx::query("UPDATE jobs SET lease_until = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND status = 'running'")
+        // A job given back (lease NULL) stays given back.
+        let r = sqlx::query("UPDATE jobs SET lease_until = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND status = 'running' AND lease_until IS NOT NULL")
             .bind(later(lease.duration))
             .bind(&lease.job)
             .bind(&lease.worker)
@@ -492,15 +512,7 @@ impl Store {
             .bind(lease.attempt)
             .execute(&mut **tx)
             .await?;
-        if r.rows_affected() == 1 {
-            Ok(())
-        } else {
-            Err(LeaseLost {
-                job: lease.job.clone(),
-                worker: lease.worker.clone(),
-            }
-            .into())
-        }
+        lease.held(r.rows_affected())
     }
 
     pub async fn job_progress(&self, lease: &Lease, progress: f64, stage: &str) -> Result<()> {
@@ -536,15 +548,7 @@ impl Store {
             .persistent(false)
             .execute(&self.pool)
             .await?;
-        if r.rows_affected() == 1 {
-            Ok(())
-        } else {
-            Err(LeaseLost {
-                job: lease.job.clone(),
-                worker: lease.worker.clone(),
-            }
-            .into())
-        }
+        lease.held(r.rows_affected())
     }
 
     /// Cancel a queued or running job. `Ok(None)`: no such job; `Ok(Some((job, false)))`:
