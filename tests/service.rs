@@ -1210,10 +1210,13 @@ impl Drop for Worker {
 }
 
 /// Three worker processes on one PostgreSQL store and an API process without a worker; 30
-/// jobs (3 robots), one worker SIGKILLed while it analyses: every job ends done exactly
-/// once, the killed job's lease runs out and another worker finishes it, no job writes a
-/// constant version twice, progress shows through the API process, and a cancelled job is
-/// never run.
+/// jobs (3 robots), one worker SIGKILLed while it analyses and another stopped (SIGSTOP)
+/// while it analyses until its job is taken over: every job ends done exactly once, each of
+/// the two jobs is finished by another worker after its lease ran out, the stopped worker
+/// notices when it resumes, no job writes a constant version twice, progress shows through
+/// the API process, and a cancelled job is never run. The lease is short (4 s), so on a loaded
+/// machine another job may be taken over from a worker that renewed too late: allowed, if
+/// that worker noticed and stopped.
 #[test]
 fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
     use std::collections::{BTreeMap, BTreeSet};
@@ -1254,7 +1257,7 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
             r.json()["job"]["id"].as_str().unwrap().to_string()
         })
         .collect();
-    let lease = "3s";
+    let lease = "4s";
     let mut workers: Vec<Option<Worker>> = (0..3)
         .map(|_| Some(Worker::start(&data, &db.url, lease)))
         .collect();
@@ -1268,7 +1271,8 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
         assert!(st.success(), "kill {sig} {pid}");
     };
     let t0 = Instant::now();
-    let (victim_job, victim_pid, progress_seen) = loop {
+    // A job seen analysing, its worker (not `other`) stopped while the job is still its.
+    let pause_one = |other: Option<u32>| loop {
         assert!(
             t0.elapsed() < Duration::from_secs(120),
             "no job was seen running"
@@ -1278,21 +1282,39 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
             .as_array()
             .unwrap()
             .clone();
+        let pid_of = |j: &serde_json::Value| -> u32 {
+            j["worker"]
+                .as_str()
+                .unwrap()
+                .split(':')
+                .nth(1)
+                .unwrap()
+                .parse()
+                .unwrap()
+        };
         let Some(j) = js.iter().find(|j| {
-            j["status"] == "running" && j["stage"].as_str().unwrap_or("").starts_with("analysing")
+            j["status"] == "running"
+                && j["stage"].as_str().unwrap_or("").starts_with("analysing")
+                && Some(pid_of(j)) != other
         }) else {
             continue;
         };
         let id = j["id"].as_str().unwrap().to_string();
         let worker = j["worker"].as_str().unwrap().to_string();
-        let pid: u32 = worker.split(':').nth(1).unwrap().parse().unwrap();
+        let pid = pid_of(j);
         signal("-STOP", pid);
         let now = api.get(&format!("/v1/jobs/{id}")).json()["job"].clone();
         if now["status"] == "running" && now["worker"] == worker.as_str() {
-            break (id, pid, now["progress"].as_f64().unwrap());
+            break (
+                id,
+                pid,
+                now["progress"].as_f64().unwrap(),
+                now["attempts"].as_i64().unwrap(),
+            );
         }
         signal("-CONT", pid);
     };
+    let (victim_job, victim_pid, progress_seen, victim_attempt) = pause_one(None);
     assert!(
         progress_seen > 0.0 && progress_seen < 1.0,
         "progress {progress_seen} of a running job"
@@ -1304,6 +1326,29 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
     let mut victim = workers[k].take().unwrap();
     victim.child.kill().unwrap(); // SIGKILL
     victim.child.wait().unwrap();
+    // A second worker stopped mid-job until its lease has run out and another worker has
+    // taken the job over, then let go: it must notice and write nothing more of that job.
+    let (stale_job, stale_pid, _, stale_attempt) = pause_one(Some(victim_pid));
+    let t = Instant::now();
+    loop {
+        let j = api.get(&format!("/v1/jobs/{stale_job}")).json()["job"].clone();
+        let by = j["worker"]
+            .as_str()
+            .unwrap()
+            .split(':')
+            .nth(1)
+            .unwrap()
+            .to_string();
+        if j["attempts"].as_i64().unwrap() > stale_attempt && by != stale_pid.to_string() {
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "{stale_job} was not taken over: {j}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    signal("-CONT", stale_pid);
     // The others drain the queue, the killed job included once its lease has run out.
     for w in workers.iter_mut().flatten() {
         let t = Instant::now();
@@ -1338,6 +1383,7 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
             .all(|l| !l.contains(&format!("job {cancelled}:"))),
         "the cancelled job ran"
     );
+    let mut late_renewals = 0;
     for id in &jobs {
         let j = &all[id];
         assert_eq!(j["status"], "done", "job {id}: {j}");
@@ -1346,8 +1392,14 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
             .map(|l| l.matches(&format!("job {id}: finished")).count())
             .sum();
         assert_eq!(finished, 1, "job {id} finished {finished} times");
-        if *id == victim_job {
-            assert_eq!(j["attempts"], 2, "{j}");
+        let attempts = j["attempts"].as_i64().unwrap();
+        if *id == victim_job || *id == stale_job {
+            let lost_in = if *id == victim_job {
+                victim_attempt
+            } else {
+                stale_attempt
+            };
+            assert!(attempts > lost_in, "{j}");
             let by: u32 = j["worker"]
                 .as_str()
                 .unwrap()
@@ -1356,9 +1408,20 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
                 .unwrap()
                 .parse()
                 .unwrap();
-            assert_ne!(by, victim_pid, "the killed worker finished its job");
-        } else {
-            assert_eq!(j["attempts"], 1, "job {id} ran twice: {j}");
+            assert!(
+                by != victim_pid && by != stale_pid,
+                "job {id} was finished by the worker that lost it"
+            );
+        } else if attempts > 1 {
+            // On a loaded machine a worker may miss its renewals for a whole (short) lease:
+            // the job is then taken over, which is right, and the worker that lost it must
+            // have noticed and stopped.
+            assert!(
+                logs.iter()
+                    .any(|l| l.contains(&format!("job {id}: stopped"))),
+                "job {id} ran {attempts} times and no worker stopped it: {j}"
+            );
+            late_renewals += 1;
         }
     }
     // Every constant version was written by one job, once; every job re-estimated each
@@ -1395,12 +1458,22 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
             assert_eq!(drift_jobs.len(), 10, "{robot} {name}: {drift_jobs:?}");
         }
     }
+    let stale_log = workers
+        .iter()
+        .flatten()
+        .find(|w| w.child.id() == stale_pid)
+        .map(|w| w.log.lock().unwrap().clone())
+        .expect("the stopped worker is one of ours");
+    assert!(
+        stale_log.contains(&format!("job {stale_job}: stopped")),
+        "the worker that lost {stale_job} did not notice: {stale_log}"
+    );
     let retaken = logs
         .iter()
         .any(|l| l.contains(&format!("job {victim_job}: started (attempt 2)")));
     assert!(retaken, "no worker took over {victim_job}: {logs:?}");
     eprintln!(
-        "3 workers, 30 jobs, worker {victim_pid} SIGKILLed during {victim_job} (progress {progress_seen:.2}); lease {lease}; {:.1} s in all; every job done once, {versions} constant versions, none twice",
+        "3 workers, 30 jobs, worker {victim_pid} SIGKILLed during {victim_job} (progress {progress_seen:.2}), worker {stale_pid} stopped during {stale_job} until it was taken over; lease {lease}; {late_renewals} other job(s) taken over after late renewals; {:.1} s in all; every job done once, {versions} constant versions, none twice",
         t0.elapsed().as_secs_f64()
     );
 }

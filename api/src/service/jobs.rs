@@ -501,9 +501,18 @@ pub async fn run_job(
             }
         })
     };
-    let outcome = run_leased(store, reg, data_dir, lease, progress, &lost).await;
-    heartbeat.abort();
-    outcome
+    // Stopped however `run_leased` ends, a panic or a dropped future included: a heartbeat
+    // that outlived its job would hold it forever.
+    let _stop = AbortOnDrop(heartbeat);
+    run_leased(store, reg, data_dir, lease, progress, &lost).await
+}
+
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 async fn run_leased(
@@ -632,7 +641,14 @@ async fn run_leased(
     let work: Vec<((String, String), Vec<JobInput>)> =
         table_groups.into_iter().chain(groups).collect();
     let n = work.len().max(1) as f64;
-    let out = data_dir.join("analyses").join(&job.id);
+    // Each attempt writes its tables into a folder of its own: a worker that lost the job
+    // (paused past its lease, or cancelled) may still finish the group it was analysing, but
+    // never over the files of the attempt that took over; only the fenced analysis row says
+    // which folder counts.
+    let out = data_dir
+        .join("analyses")
+        .join(&job.id)
+        .join(format!("attempt-{}", lease.attempt));
     let mut results = Vec::new();
     let mut analysed = 0;
     for (i, ((kind, robot), recs)) in work.iter().enumerate() {
@@ -694,8 +710,7 @@ async fn run_leased(
             Err(e) => results.push(serde_json::json!({ "robot": robot, "kind": kind, "recordings": ids, "status": "failed", "error": format!("{e:#}") })),
         }
     }
-    let mut result =
-        serde_json::json!({ "groups": results, "failed_recordings": failed_recordings });
+    let mut result = serde_json::json!({ "groups": results, "failed_recordings": failed_recordings, "engine_version": env!("CARGO_PKG_VERSION") });
     if !superseded.is_empty() {
         result["superseded_tables"] = superseded.into();
     }
@@ -725,7 +740,7 @@ async fn offer_constants(
     for c in &g.constants {
         let provenance = serde_json::json!({ "recordings": ids, "engine_version": g.header.engine_version, "parameters": g.header.criteria, "job_id": lease.job, "kind": g.kind });
         let version = store
-            .offer_constant(lease, &g.robot, c, &provenance)
+            .offer_constant(lease, (&g.kind, &g.robot), c, &provenance)
             .await?;
         out.push(serde_json::json!({ "name": c.name, "value": c.value, "ci95": c.ci95, "unit": c.unit, "new_version": version }));
     }
@@ -735,7 +750,7 @@ async fn offer_constants(
 /// How a worker takes jobs.
 #[derive(Debug, Clone)]
 pub struct WorkerOptions {
-    /// This worker's name (`host:pid:nonce`, see [`super::store::worker_name`]).
+    /// This worker's name (`host~pidns:pid:nonce`, see [`super::store::worker_name`]).
     pub name: String,
     /// How long a claimed job is held without a renewal; renewed every third of it.
     pub lease: Duration,
@@ -791,6 +806,14 @@ pub async fn worker(
                     Ok(()) => eprintln!("job {}: finished", lease.job),
                     Err(e) if is_lease_lost(&e) => {
                         eprintln!("job {}: stopped: {e}", lease.job)
+                    }
+                    // A worker that lost its job may see another error first (PostgreSQL
+                    // ends a transaction it sat in past the lease, see `Store::open`).
+                    Err(e) if matches!(store.renew(&lease).await, Ok(false)) => {
+                        eprintln!(
+                            "job {}: stopped (no longer this worker's): {e:#}",
+                            lease.job
+                        )
                     }
                     Err(e) => {
                         eprintln!("job {}: failed: {e:#}", lease.job);

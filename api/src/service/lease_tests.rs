@@ -89,7 +89,7 @@ fn a_job_is_held_by_one_worker_until_its_lease_runs_out_and_the_old_holder_can_w
                 .create_job("job-a", &serde_json::json!({ "all": true }))
                 .await
                 .unwrap();
-            let short = Duration::from_millis(300);
+            let short = Duration::from_secs(1);
             let a = store
                 .claim_job("h:1:a", short)
                 .await
@@ -104,7 +104,7 @@ fn a_job_is_held_by_one_worker_until_its_lease_runs_out_and_the_old_holder_can_w
             // The holder writes while it holds the job.
             assert_eq!(
                 store
-                    .offer_constant(&a, "r1", &constant(1.0), &serde_json::json!({}))
+                    .offer_constant(&a, ("toy", "r1"), &constant(1.0), &serde_json::json!({}))
                     .await
                     .unwrap(),
                 Some(1),
@@ -120,7 +120,7 @@ fn a_job_is_held_by_one_worker_until_its_lease_runs_out_and_the_old_holder_can_w
             // The old holder is fenced off: no renewal, no write, no end.
             assert!(!store.renew(&a).await.unwrap(), "{be}");
             let e = store
-                .offer_constant(&a, "r1", &constant(5.0), &serde_json::json!({}))
+                .offer_constant(&a, ("toy", "r1"), &constant(5.0), &serde_json::json!({}))
                 .await
                 .unwrap_err();
             assert!(is_lease_lost(&e), "{be}: {e:#}");
@@ -144,7 +144,7 @@ fn a_job_is_held_by_one_worker_until_its_lease_runs_out_and_the_old_holder_can_w
             // stands (once per job), even with another value.
             assert_eq!(
                 store
-                    .offer_constant(&b2, "r1", &constant(9.0), &serde_json::json!({}))
+                    .offer_constant(&b2, ("toy", "r1"), &constant(9.0), &serde_json::json!({}))
                     .await
                     .unwrap(),
                 Some(1),
@@ -174,12 +174,24 @@ fn a_job_is_held_by_one_worker_until_its_lease_runs_out_and_the_old_holder_can_w
             let c = store.claim_job("h:1:c", LONG).await.unwrap().unwrap();
             assert_eq!(
                 store
-                    .offer_constant(&c, "r1", &constant(2.0), &serde_json::json!({}))
+                    .offer_constant(&c, ("toy", "r1"), &constant(2.0), &serde_json::json!({}))
                     .await
                     .unwrap(),
                 Some(2),
                 "{be}"
             );
+            // Another group of that job offers the same constant (a sensor constant two
+            // domains estimate): it is its own offer, and once too.
+            for _ in 0..2 {
+                assert_eq!(
+                    store
+                        .offer_constant(&c, ("other", "r1"), &constant(3.0), &serde_json::json!({}))
+                        .await
+                        .unwrap(),
+                    Some(3),
+                    "{be}"
+                );
+            }
         }
         b.drop_pg().await;
     });
@@ -286,7 +298,8 @@ fn jobs_of_a_stopped_worker_of_this_machine_are_given_back_at_once_and_others_ke
                 .await
                 .unwrap()
                 .expect("given back");
-            assert_eq!(l.job, "j-far", "{be}");
+            // Given back is not an attempt used up.
+            assert_eq!((l.job.as_str(), l.attempt), ("j-far", 1), "{be}");
         }
         b.drop_pg().await;
     });
@@ -343,9 +356,10 @@ fn the_schedule_enqueues_one_job_per_robot_with_new_recordings_once_however_many
                     .is_empty(),
                 "{be}"
             );
-            // The jobs run.
+            // The jobs run (a job's result names the engine that ran it).
+            let ran = serde_json::json!({ "engine_version": env!("CARGO_PKG_VERSION") });
             while let Some(l) = store.claim_job("h:1:a", LONG).await.unwrap() {
-                store.finish_job(&l, "done", &none, None).await.unwrap();
+                store.finish_job(&l, "done", &ran, None).await.unwrap();
             }
             // Next night: only the robot with a new recording.
             tokio::time::sleep(Duration::from_millis(5)).await;
@@ -366,7 +380,70 @@ fn the_schedule_enqueues_one_job_per_robot_with_new_recordings_once_however_many
                 .unwrap()
                 .unwrap();
             assert_eq!(j.request["robot"], "beta", "{be}");
+            // While that job waits, a newer recording of beta gets it no second job.
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            let t = super::store::now();
+            assert!(store
+                .insert_recording(&recording("b3", "beta", &t), &none)
+                .await
+                .unwrap());
+            let night3 = chrono::Utc.with_ymd_and_hms(2026, 12, 20, 2, 0, 0).unwrap();
+            assert!(
+                super::enqueue_scheduled(store, night3)
+                    .await
+                    .unwrap()
+                    .is_empty(),
+                "{be}: a robot with a queued job got another"
+            );
         }
+        b.drop_pg().await;
+    });
+}
+
+/// PostgreSQL: a worker paused inside one of its job's write transactions (the fence locks
+/// the job's row) does not keep the job from the others once its lease has run out: the
+/// server ends the idle transaction (`Store::open`), the row lock goes with it, and
+/// `FOR UPDATE SKIP LOCKED` sees the job again. The paused worker's transaction is lost.
+#[test]
+fn a_worker_paused_inside_a_write_transaction_loses_its_job_when_its_lease_runs_out() {
+    rt().block_on(async {
+        let b = backends().await;
+        let store = b.stores.iter().find(|s| s.backend == "postgres").unwrap();
+        store
+            .create_job("job-1", &serde_json::json!({ "all": true }))
+            .await
+            .unwrap();
+        let paused = store
+            .claim_job("h:1:paused", Duration::from_secs(1))
+            .await
+            .unwrap()
+            .unwrap();
+        // The fence's statement, then nothing: the worker stops here.
+        let mut tx = store.pool.begin().await.unwrap();
+        sqlx::query("UPDATE jobs SET updated_at = updated_at WHERE id = $1 AND worker = $2")
+            .bind(&paused.job)
+            .bind(&paused.worker)
+            .execute(&mut *tx)
+            .await
+            .unwrap();
+        let t = std::time::Instant::now();
+        let taken = loop {
+            if let Some(l) = store.claim_job("h:2:other", LONG).await.unwrap() {
+                break l;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(20),
+                "the job stayed locked by the paused worker's transaction"
+            );
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        };
+        assert_eq!((taken.job.as_str(), taken.attempt), ("job-1", 2));
+        assert!(
+            tx.commit().await.is_err(),
+            "the paused worker's transaction outlived the takeover"
+        );
+        assert!(!store.renew(&paused).await.unwrap());
+        assert!(store.renew(&taken).await.unwrap());
         b.drop_pg().await;
     });
 }

@@ -281,8 +281,10 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
             );
         }
         let wake = Arc::new(tokio::sync::Notify::new());
-        if cfg.worker {
-            let opts = jobs::WorkerOptions::new(cfg.lease);
+        let worker_name = cfg.worker.then(store::worker_name);
+        if let Some(name) = &worker_name {
+            let mut opts = jobs::WorkerOptions::new(cfg.lease);
+            opts.name = name.clone();
             jobs::release_dead_local(&store, &opts.name).await?;
             tokio::spawn(jobs::worker(
                 store.clone(),
@@ -320,11 +322,26 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
             http::router(state),
             cfg.header_read_timeout,
             async {
-                let _ = tokio::signal::ctrl_c().await;
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                    Ok(mut term) => {
+                        tokio::select! {
+                            _ = tokio::signal::ctrl_c() => {}
+                            _ = term.recv() => {}
+                        }
+                    }
+                    Err(_) => {
+                        let _ = tokio::signal::ctrl_c().await;
+                    }
+                }
                 eprintln!("stopping");
             },
         )
         .await?;
+        if let Some(name) = &worker_name {
+            give_back(&store, name).await;
+            // Now, not after an analysis on a blocking thread has ended (see `work`).
+            std::process::exit(0);
+        }
         Ok(std::process::ExitCode::SUCCESS)
     })
 }
@@ -356,7 +373,7 @@ async fn nightly(store: Store, schedule: cron::Schedule, wake: Arc<tokio::sync::
 
 /// The scheduled reanalysis at `at`: one job per robot that has recordings uploaded since
 /// its last finished run (a job of that robot or of everything), or whose last run was made
-/// by another engine version. Job ids name the scheduled time and the robot, so any number of
+/// by another engine version, unless a job of it (or of everything) is still queued or running. Job ids name the scheduled time and the robot, so any number of
 /// API processes with the same schedule enqueue each job once. Returns the new jobs' ids.
 pub async fn enqueue_scheduled(
     store: &Store,
@@ -364,9 +381,18 @@ pub async fn enqueue_scheduled(
 ) -> Result<Vec<String>> {
     let engine = env!("CARGO_PKG_VERSION");
     let last = store.last_runs().await?;
+    // A robot whose job is still queued or running gets none more (two jobs of one robot
+    // would race to be its newest analysis); the next night takes what it missed.
+    let busy = store.robots_with_unfinished_jobs().await?;
+    if busy.contains("") {
+        return Ok(Vec::new());
+    }
     let stamp = at.format("%Y%m%dT%H%M%SZ");
     let mut ids = Vec::new();
     for (robot, newest_upload) in store.robots_last_upload().await? {
+        if busy.contains(&robot) {
+            continue;
+        }
         let ran = [last.get(&robot), last.get("")]
             .into_iter()
             .flatten()
@@ -383,7 +409,7 @@ pub async fn enqueue_scheduled(
             jobs::hex(&<sha2::Sha256 as sha2::Digest>::digest(robot.as_bytes()))[..16].to_string()
         };
         let id = format!("nightly-{stamp}-{tag}");
-        let req = serde_json::json!({ "robot": robot, "reason": "scheduled reanalysis", "engine_version": engine });
+        let req = serde_json::json!({ "robot": robot, "reason": "scheduled reanalysis" });
         if store.create_job_once(&id, &req).await? {
             ids.push(id);
         }

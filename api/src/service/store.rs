@@ -54,7 +54,7 @@ pub struct JobRow {
     pub error: Option<String>,
     pub created_at: String,
     pub updated_at: String,
-    /// The worker holding (or that last held) the job: `host:pid:nonce`.
+    /// The worker holding (or that last held) the job: `host~pidns:pid:nonce`.
     pub worker: Option<String>,
     /// Until when that worker holds a running job (it renews the lease while it works).
     pub lease_until: Option<String>,
@@ -103,16 +103,26 @@ pub fn is_lease_lost(e: &anyhow::Error) -> bool {
     e.downcast_ref::<LeaseLost>().is_some()
 }
 
-/// This process's worker name: `host:pid:nonce` (the nonce tells apart two workers of one
-/// process, and a pid reused later).
+/// This process's worker name: `host~pidns:pid:nonce` (the pid namespace's inode beside the
+/// host name; the nonce tells apart two workers of one process, and a pid reused later).
 pub fn worker_name() -> String {
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|h| h.trim().to_string())
         .ok()
         .filter(|h| !h.is_empty() && !h.contains(':'))
         .unwrap_or_else(|| "localhost".into());
+    // Two containers may share a host name but not a pid namespace: both are in the name,
+    // so a worker never takes another namespace's pid for its own.
+    let ns: String = std::fs::read_link("/proc/self/ns/pid")
+        .map(|l| {
+            l.to_string_lossy()
+                .chars()
+                .filter(char::is_ascii_digit)
+                .collect()
+        })
+        .unwrap_or_default();
     format!(
-        "{host}:{}:{}",
+        "{host}~{ns}:{}:{}",
         std::process::id(),
         &super::jobs::random_id()[..6]
     )
@@ -208,6 +218,10 @@ const JOB_COLS: &str = "id, request, status, progress, stage, attempts, result, 
 /// (none: a job that was running when the lease columns came, or was given back).
 const CLAIMABLE: &str =
     "(status = 'queued' OR (status = 'running' AND (lease_until IS NULL OR lease_until < $1)))";
+/// How long PostgreSQL lets a connection sit idle inside a transaction before it ends it (ms);
+/// below the shortest lease in use (the default is 30 s), so a paused worker's locks never
+/// outlive its lease by much.
+const IDLE_IN_TRANSACTION_MS: u64 = 3_000;
 const CONSTANT_COLS: &str =
     "robot, name, version, value, ci95_low, ci95_high, valid_from, valid_for, provenance, unit, status, evidence";
 
@@ -251,6 +265,17 @@ impl Store {
                     if sqlite {
                         conn.execute("PRAGMA busy_timeout = 10000").await?;
                         conn.execute("PRAGMA foreign_keys = ON").await?;
+                    } else {
+                        // A job's write transaction locks its row (the fence) until it ends;
+                        // a worker paused inside one (SIGSTOP, a suspended VM) would keep that
+                        // lock, and `FOR UPDATE SKIP LOCKED` would never hand the job to
+                        // another worker. The server ends such a transaction after
+                        // IDLE_IN_TRANSACTION; fieldcal's transactions hold no work between
+                        // their statements, so none of them comes near it.
+                        conn.execute(
+                            format!("SET idle_in_transaction_session_timeout = {IDLE_IN_TRANSACTION_MS}").as_str(),
+                        )
+                        .await?;
                     }
                     Ok(())
                 })
@@ -708,13 +733,14 @@ impl Store {
     }
 
     /// Record a re-estimate; write a new version only when it moved beyond the interval of
-    /// the version in force (or there is none). Returns the new version, if any. Once per job
-    /// and constant: when an earlier attempt of the job (a worker that died after offering
-    /// it) already offered this constant, that offer stands and its version is returned.
+    /// the version in force (or there is none). Returns the new version, if any. Once per job,
+    /// group (kind, robot) and constant: when an earlier attempt of the job (a worker that
+    /// died after offering it) already offered this group's constant, that offer stands and
+    /// its version is returned.
     pub async fn offer_constant(
         &self,
         lease: &Lease,
-        robot: &str,
+        group: (&str, &str),
         c: &Constant,
         provenance: &serde_json::Value,
     ) -> Result<Option<i64>> {
@@ -722,7 +748,7 @@ impl Store {
         // write k + 1 (PostgreSQL, read committed): the second fails on the key and looks again.
         let mut tries = 0;
         loop {
-            match self.offer_constant_once(lease, robot, c, provenance).await {
+            match self.offer_constant_once(lease, group, c, provenance).await {
                 Err(e) if tries < 8 && is_unique_violation(&e) => tries += 1,
                 r => return r,
             }
@@ -732,7 +758,7 @@ impl Store {
     async fn offer_constant_once(
         &self,
         lease: &Lease,
-        robot: &str,
+        (kind, robot): (&str, &str),
         c: &Constant,
         provenance: &serde_json::Value,
     ) -> Result<Option<i64>> {
@@ -742,11 +768,12 @@ impl Store {
         let mut tx = self.pool.begin().await?;
         Self::fence(&mut tx, lease).await?;
         if let Some(r) = sqlx::query(
-            "SELECT new_version FROM drift WHERE robot = $1 AND name = $2 AND job_id = $3",
+            "SELECT new_version FROM job_offers WHERE job_id = $1 AND kind = $2 AND robot = $3 AND name = $4",
         )
+        .bind(job_id)
+        .bind(kind)
         .bind(robot)
         .bind(name)
-        .bind(job_id)
         .fetch_optional(&mut *tx)
         .await?
         {
@@ -784,6 +811,22 @@ impl Store {
                 .execute(&mut *tx)
                 .await?;
         }
+        // One drift row per job and constant: the job's last group's re-estimate.
+        sqlx::query("DELETE FROM drift WHERE robot = $1 AND name = $2 AND job_id = $3")
+            .bind(robot)
+            .bind(name)
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("INSERT INTO job_offers (job_id, kind, robot, name, new_version) VALUES ($1, $2, $3, $4, $5)")
+            .bind(job_id)
+            .bind(kind)
+            .bind(robot)
+            .bind(name)
+            .bind(new_version)
+            .persistent(false)
+            .execute(&mut *tx)
+            .await?;
         sqlx::query("INSERT INTO drift (robot, name, job_id, previous_version, previous_value, new_value, new_ci95_low, new_ci95_high, moved, new_version, at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)")
             .bind(robot)
             .bind(name)
@@ -803,13 +846,14 @@ impl Store {
         Ok(new_version)
     }
 
-    /// The last finished run of each robot: robot → (creation time, engine version) of the
-    /// newest `done` job of that robot; the key `""` holds the newest job of everything.
+    /// The last finished run of each robot: robot → (creation time, engine version that ran
+    /// it) of the newest `done` job of that robot; the key `""` holds the newest job of
+    /// everything.
     pub async fn last_runs(
         &self,
     ) -> Result<std::collections::HashMap<String, (String, Option<String>)>> {
         let rows = sqlx::query(
-            "SELECT request, created_at FROM jobs WHERE status = 'done' ORDER BY created_at",
+            "SELECT request, result, created_at FROM jobs WHERE status = 'done' ORDER BY created_at",
         )
         .fetch_all(&self.pool)
         .await?;
@@ -821,10 +865,31 @@ impl Store {
                 (None, Some(true)) => String::new(),
                 _ => continue,
             };
-            let engine = req["engine_version"].as_str().map(str::to_string);
+            let result = json(
+                &r.try_get::<Option<String>, _>("result")?
+                    .unwrap_or_default(),
+            );
+            let engine = result["engine_version"].as_str().map(str::to_string);
             last.insert(key, (r.try_get("created_at")?, engine));
         }
         Ok(last)
+    }
+
+    /// The robots with a queued or running job of theirs (`""`: a job of everything is).
+    pub async fn robots_with_unfinished_jobs(&self) -> Result<std::collections::HashSet<String>> {
+        let rows = sqlx::query("SELECT request FROM jobs WHERE status IN ('queued', 'running')")
+            .fetch_all(&self.pool)
+            .await?;
+        let mut out = std::collections::HashSet::new();
+        for r in &rows {
+            let req = json(&r.try_get::<String, _>("request")?);
+            match (req["robot"].as_str(), req["all"].as_bool()) {
+                (Some(robot), _) => out.insert(robot.to_string()),
+                (None, Some(true)) => out.insert(String::new()),
+                _ => false,
+            };
+        }
+        Ok(out)
     }
 
     /// How many jobs are queued or running.
@@ -837,7 +902,9 @@ impl Store {
 
     /// A stopping worker's running jobs go back to the queue at once.
     pub async fn give_back(&self, worker: &str) -> Result<u64> {
-        let r = sqlx::query("UPDATE jobs SET lease_until = NULL, stage = 'given back by its worker (stopped)' WHERE worker = $1 AND status = 'running'")
+        // Not counted as an attempt (the fencing token stays unique: the next holder is
+        // another worker).
+        let r = sqlx::query("UPDATE jobs SET lease_until = NULL, attempts = attempts - 1, stage = 'given back by its worker (stopped)' WHERE worker = $1 AND status = 'running'")
             .bind(worker)
             .execute(&self.pool)
             .await?;
