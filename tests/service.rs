@@ -1209,6 +1209,15 @@ impl Drop for Worker {
     }
 }
 
+/// The process id in a job's worker name (`host~pidns:pid:nonce`).
+fn worker_pid(job: &serde_json::Value) -> u32 {
+    let name = job["worker"].as_str().expect("a worker name");
+    name.split(':')
+        .nth(1)
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("worker name {name}"))
+}
+
 /// Three worker processes on one PostgreSQL store and an API process without a worker; 30
 /// jobs (3 robots), one worker SIGKILLed while it analyses and another stopped (SIGSTOP)
 /// while it analyses until its job is taken over: every job ends done exactly once, each of
@@ -1282,26 +1291,16 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
             .as_array()
             .unwrap()
             .clone();
-        let pid_of = |j: &serde_json::Value| -> u32 {
-            j["worker"]
-                .as_str()
-                .unwrap()
-                .split(':')
-                .nth(1)
-                .unwrap()
-                .parse()
-                .unwrap()
-        };
         let Some(j) = js.iter().find(|j| {
             j["status"] == "running"
                 && j["stage"].as_str().unwrap_or("").starts_with("analysing")
-                && Some(pid_of(j)) != other
+                && Some(worker_pid(j)) != other
         }) else {
             continue;
         };
         let id = j["id"].as_str().unwrap().to_string();
         let worker = j["worker"].as_str().unwrap().to_string();
-        let pid = pid_of(j);
+        let pid = worker_pid(j);
         signal("-STOP", pid);
         let now = api.get(&format!("/v1/jobs/{id}")).json()["job"].clone();
         if now["status"] == "running" && now["worker"] == worker.as_str() {
@@ -1332,14 +1331,7 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
     let t = Instant::now();
     loop {
         let j = api.get(&format!("/v1/jobs/{stale_job}")).json()["job"].clone();
-        let by = j["worker"]
-            .as_str()
-            .unwrap()
-            .split(':')
-            .nth(1)
-            .unwrap()
-            .to_string();
-        if j["attempts"].as_i64().unwrap() > stale_attempt && by != stale_pid.to_string() {
+        if j["attempts"].as_i64().unwrap() > stale_attempt && worker_pid(&j) != stale_pid {
             break;
         }
         assert!(
@@ -1400,14 +1392,7 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
                 stale_attempt
             };
             assert!(attempts > lost_in, "{j}");
-            let by: u32 = j["worker"]
-                .as_str()
-                .unwrap()
-                .split(':')
-                .nth(1)
-                .unwrap()
-                .parse()
-                .unwrap();
+            let by = worker_pid(j);
             assert!(
                 by != victim_pid && by != stale_pid,
                 "job {id} was finished by the worker that lost it"
