@@ -322,17 +322,7 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
             http::router(state),
             cfg.header_read_timeout,
             async {
-                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                    Ok(mut term) => {
-                        tokio::select! {
-                            _ = tokio::signal::ctrl_c() => {}
-                            _ = term.recv() => {}
-                        }
-                    }
-                    Err(_) => {
-                        let _ = tokio::signal::ctrl_c().await;
-                    }
-                }
+                stop_requested().await;
                 eprintln!("stopping");
             },
         )
@@ -373,8 +363,9 @@ async fn nightly(store: Store, schedule: cron::Schedule, wake: Arc<tokio::sync::
 
 /// The scheduled reanalysis at `at`: one job per robot that has recordings uploaded since
 /// its last finished run (a job of that robot or of everything), or whose last run was made
-/// by another engine version, unless a job of it (or of everything) is still queued or running. Job ids name the scheduled time and the robot, so any number of
-/// API processes with the same schedule enqueue each job once. Returns the new jobs' ids.
+/// by another engine version, unless a job of it (or of everything) is still queued or
+/// running. Job ids name the scheduled time and the robot, so any number of API processes
+/// with the same schedule enqueue each job once. Returns the new jobs' ids.
 pub async fn enqueue_scheduled(
     store: &Store,
     at: chrono::DateTime<chrono::Utc>,
@@ -557,19 +548,32 @@ pub fn work(cfg: Config, reg: Arc<Registry>, drain: bool) -> Result<std::process
             Arc::new(tokio::sync::Notify::new()),
             opts,
         );
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
         tokio::select! {
             ran = run => {
                 eprintln!("worker {name}: the queue is empty; ran {ran} job(s)");
             }
-            _ = tokio::signal::ctrl_c() => { give_back(&store, &name).await; }
-            _ = term.recv() => { give_back(&store, &name).await; }
+            _ = stop_requested() => { give_back(&store, &name).await; }
         }
         // Now, not after the analysis running on a blocking thread has ended: the job is back
         // in the queue and nothing of it is written any more (an open transaction is rolled
         // back when the connection closes).
         std::process::exit(0)
     })
+}
+
+/// Returns at Ctrl-C or SIGTERM (at Ctrl-C only where SIGTERM cannot be handled).
+async fn stop_requested() {
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+        }
+        Err(_) => {
+            let _ = tokio::signal::ctrl_c().await;
+        }
+    }
 }
 
 /// A stopped worker's job goes back to the queue now, not when its lease runs out.

@@ -103,6 +103,16 @@ pub fn is_lease_lost(e: &anyhow::Error) -> bool {
     e.downcast_ref::<LeaseLost>().is_some()
 }
 
+/// Whose recordings a job's request covers: its robot, `""` for everything (`{"all": true}`),
+/// None for a request of named recordings.
+fn request_scope(req: &serde_json::Value) -> Option<String> {
+    match (req["robot"].as_str(), req["all"].as_bool()) {
+        (Some(robot), _) => Some(robot.to_string()),
+        (None, Some(true)) => Some(String::new()),
+        _ => None,
+    }
+}
+
 /// This process's worker name: `host~pidns:pid:nonce` (the pid namespace's inode beside the
 /// host name; the nonce tells apart two workers of one process, and a pid reused later).
 pub fn worker_name() -> String {
@@ -859,11 +869,8 @@ impl Store {
         .await?;
         let mut last = std::collections::HashMap::new();
         for r in &rows {
-            let req = json(&r.try_get::<String, _>("request")?);
-            let key = match (req["robot"].as_str(), req["all"].as_bool()) {
-                (Some(robot), _) => robot.to_string(),
-                (None, Some(true)) => String::new(),
-                _ => continue,
+            let Some(key) = request_scope(&json(&r.try_get::<String, _>("request")?)) else {
+                continue;
             };
             let result = json(
                 &r.try_get::<Option<String>, _>("result")?
@@ -882,12 +889,7 @@ impl Store {
             .await?;
         let mut out = std::collections::HashSet::new();
         for r in &rows {
-            let req = json(&r.try_get::<String, _>("request")?);
-            match (req["robot"].as_str(), req["all"].as_bool()) {
-                (Some(robot), _) => out.insert(robot.to_string()),
-                (None, Some(true)) => out.insert(String::new()),
-                _ => false,
-            };
+            out.extend(request_scope(&json(&r.try_get::<String, _>("request")?)));
         }
         Ok(out)
     }
