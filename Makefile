@@ -7,7 +7,7 @@ SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
 CARGO ?= cargo
 VENV := .venv
-PY_PACKAGES := mcap-ros2-support==0.6.0 mcap==1.6.0 schemathesis==4.32.5
+PY_PACKAGES := mcap-ros2-support==0.6.0 mcap==1.6.0 schemathesis==4.32.5 moto[server]==5.2.7
 # Debian packages the build and the tests need (checked one by one, installed if missing).
 # libopencv-dev, clang and libclang-dev: the `opencv` crate's bindings to Debian's OpenCV 4.6
 # (the camera domains; `cargo build -p fieldcal --no-default-features` builds without them).

@@ -7,17 +7,7 @@ use fieldcal_tests::*;
 fn analyze_json_names_the_hidden_laser_effects_and_writes_tables() {
     let dir = tempdir();
     let rec = dir.path().join("laser.mcap");
-    let scenario = workspace_root().join("datasets/scenarios/demo_laser_box.toml");
-    let (code, _, err) = run_fieldcal(&[
-        "record",
-        "--source",
-        &format!("sim:{}", scenario.display()),
-        "--speed",
-        "0",
-        "--out",
-        rec.to_str().unwrap(),
-    ]);
-    assert_eq!(code, 0, "{err}");
+    record_demo("laser_box", &rec);
     let out = dir.path().join("analysis");
     let (code, stdout, err) = run_fieldcal(&[
         "analyze",

@@ -1462,3 +1462,157 @@ fn three_workers_on_postgresql_one_killed_mid_job_every_job_done_once() {
         t0.elapsed().as_secs_f64()
     );
 }
+
+/// Recordings in S3-compatible object storage: a real S3 server (moto's, on loopback) behind
+/// `FIELDCAL_STORAGE=s3://…`. A camera trial large enough for a multipart upload is stored as
+/// one object and no local copy; the same bytes again are deduplicated by their hash; a
+/// refused upload (cut mid-way, past its first part) leaves no object, no row and no spool;
+/// the analysis reads the object by ranged requests (the summary, then its chunks), each byte
+/// about once; and a service killed and started again loses nothing it had committed.
+#[test]
+fn recordings_in_s3_are_stored_once_read_by_ranges_and_kept_across_a_restart() {
+    let s3 = S3Server::start("fieldcal-test");
+    let env = s3.env("fleet");
+    let dir = tempdir();
+    let data = dir.path().join("data");
+    let marker = dir.path().join("marker.mcap");
+    record_demo("marker_sphere", &marker);
+    let marker = std::fs::read(&marker).unwrap();
+    assert!(
+        marker.len() > 9 << 20,
+        "{} bytes: too small for a multipart upload",
+        marker.len()
+    );
+    let odometry = dir.path().join("odometry.mcap");
+    simulate("odometry_runs", 6, &[], &odometry);
+    let odometry = std::fs::read(&odometry).unwrap();
+    let s = Server::start_env(&data, None, &env);
+    assert!(
+        s.log
+            .lock()
+            .unwrap()
+            .contains("recordings:  s3://fieldcal-test/fleet"),
+        "{}",
+        s.log.lock().unwrap()
+    );
+    let objects = || s3.list("fleet/recordings/");
+    // Stored as one object (in parts), nothing of it on the local disk.
+    let r = upload(&s, &marker);
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.bytes));
+    let row = r.json()["recording"].clone();
+    let key = format!("fleet/{}", row["path"].as_str().unwrap());
+    assert_eq!(objects(), vec![(key.clone(), marker.len() as u64)]);
+    assert!(
+        s3.requests("?uploads", 200) >= 1,
+        "no multipart upload: {}",
+        s3.log.lock().unwrap()
+    );
+    assert!(!data.join("recordings").exists());
+    // The same bytes again: the stored one, no second object.
+    let r = upload(&s, &marker);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.bytes));
+    assert_eq!(r.json()["recording"]["id"], row["id"]);
+    // Cut after its first part: refused, and its multipart upload aborted.
+    let r = upload(&s, &marker[..9 << 20]);
+    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.bytes));
+    let r = upload(&s, &odometry);
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.bytes));
+    let odometry_robot = r.json()["recording"]["robot"].as_str().unwrap().to_string();
+    let t0 = Instant::now();
+    while s3.requests("uploadId=", 204) < 1 && t0.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(
+        s3.requests("uploadId=", 204) >= 1,
+        "the refused upload's parts were not aborted: {}",
+        s3.log.lock().unwrap()
+    );
+    let keys: Vec<String> = objects().into_iter().map(|(k, _)| k).collect();
+    assert_eq!(keys.len(), 2, "{keys:?}");
+    assert_eq!(
+        std::fs::read_dir(data.join("incoming")).unwrap().count(),
+        0,
+        "a spool was left"
+    );
+    // The analysis reads the object by ranges.
+    let ranged_before = s3.requests(&key, 206);
+    let r = post_job(&s, r#"{"robot": "capra-1"}"#);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.bytes));
+    let job = wait_job(&s, r.json()["job"]["id"].as_str().unwrap(), 600);
+    assert_eq!(job["status"], "done", "{job}");
+    // The kind comes from the summary alone; the marker domain then reads the images twice
+    // by design (an index, then detection streamed in batches, so memory stays bounded).
+    let reads = &job["result"]["object_store_reads"];
+    let read = reads["bytes"].as_u64().unwrap();
+    assert!(
+        read > 3 * marker.len() as u64 / 2 && read < 2 * marker.len() as u64 + (1 << 20),
+        "{reads}: not the recording read twice and the summary once"
+    );
+    let ranged = s3.requests(&key, 206) - ranged_before;
+    assert!(
+        ranged >= 4,
+        "{ranged} ranged reads of {key}: {}",
+        s3.log.lock().unwrap()
+    );
+    let served = |s: &Server, robot: &str| {
+        let mut names: Vec<String> = s.get(&format!("/v1/robots/{robot}/calibration")).json()
+            ["constants"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["name"].as_str().unwrap().to_string())
+            .collect();
+        names.sort();
+        names
+    };
+    let marker_constants = served(&s, "capra-1");
+    assert!(!marker_constants.is_empty());
+    let rows = s.get("/v1/recordings").json()["recordings"].clone();
+    // Killed and started again: every committed recording and constant is still there, and
+    // the next job reads from the store as before.
+    s.kill();
+    // The analyses' tables are in the object store too: with this machine's copies gone, the
+    // API still serves them (as an API process on another machine would).
+    std::fs::remove_dir_all(data.join("analyses")).unwrap();
+    let s = Server::start_env(&data, None, &env);
+    assert_eq!(s.get("/v1/recordings").json()["recordings"], rows);
+    assert_eq!(served(&s, "capra-1"), marker_constants);
+    let listed = s.get("/v1/tables").json()["tables"].clone();
+    let table = listed
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["robot"] == "capra-1")
+        .unwrap_or_else(|| panic!("no table of capra-1: {listed}"));
+    let name = table["name"].as_str().unwrap();
+    for format in ["parquet", "csv"] {
+        let r = s.get(&format!("/v1/tables/{name}?robot=capra-1&format={format}"));
+        assert_eq!(
+            r.status,
+            200,
+            "{format}: {}",
+            String::from_utf8_lossy(&r.bytes)
+        );
+        assert!(r.bytes.len() > 8, "{format}");
+    }
+    assert!(
+        !data.join("analyses").exists(),
+        "served from the cache, not the worker's folder"
+    );
+    assert!(data.join("cache/analyses").exists());
+    assert_eq!(objects().len(), 2);
+    let r = post_job(&s, &format!(r#"{{"robot": "{odometry_robot}"}}"#));
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.bytes));
+    let job = wait_job(&s, r.json()["job"]["id"].as_str().unwrap(), 600);
+    assert_eq!(job["status"], "done", "{job}");
+    // One pass of the odometry domain: its chunks once (the message indexes between them are
+    // not read), plus the summary.
+    let read = job["result"]["object_store_reads"]["bytes"]
+        .as_u64()
+        .unwrap();
+    let size = odometry.len() as u64;
+    assert!(
+        read > size / 2 && read < size + (256 << 10),
+        "{read} bytes read of {size}"
+    );
+}

@@ -764,7 +764,7 @@ impl Registry {
 /// Kind and robot of a recording, from its metadata or what was given for it (messages are not
 /// decoded). A file with neither is an error saying what to give.
 pub fn recording_kind(rec: &Recording) -> Result<(String, String)> {
-    let contents = rec.read(|_| {})?;
+    let contents = rec.read_summary()?;
     let origin = rec.path.display().to_string();
     let md = contents.metadata_named(METADATA_NAME).ok_or_else(|| AnalysisError::Data {
         origin: origin.clone(),
@@ -1044,6 +1044,7 @@ pub fn group_inputs(reg: &Registry, files: &[PathBuf], given: Option<&Given>) ->
             Some(g) if !Recording::has_own_metadata(f)? => Recording {
                 path: f.clone(),
                 given: Some(g.clone()),
+                source: None,
             },
             _ => Recording::file(f),
         };

@@ -3,8 +3,10 @@
 //!
 //! Every robot records the demo's trial day (`bench day`'s five trials, its seeds moved per
 //! robot); the recordings are ingested once per worker count into a fresh database (timed
-//! apart), the schedule queues one job per robot ([`crate::service::enqueue_scheduled`]),
-//! and W worker processes drain the queue. Timed: from starting the workers to the last
+//! apart), the schedule queues one job per analysis group ([`crate::service::enqueue_scheduled`]:
+//! five a robot-day), and W worker processes drain the queue. With `FIELDCAL_STORAGE` set
+//! (an S3 endpoint in the `AWS_*` variables), the recordings go to that object store and the
+//! workers read them from it. Timed: from starting the workers to the last
 //! one's exit; CPU is the workers' (user + system, `getrusage` of the children).
 
 use std::path::Path;
@@ -141,6 +143,18 @@ fn run(
             r["ingest_s"].as_f64().unwrap_or(f64::NAN),
         );
     }
+    if let Some(r) = rows
+        .last()
+        .filter(|r| r["object_store_requests"].as_u64() > Some(0))
+    {
+        println!(
+            "recordings in {}: the jobs read {:.1} MB in {} ranged requests ({:.1} MB recorded)",
+            r["storage"].as_str().unwrap_or("?"),
+            r["object_store_mb_read"].as_f64().unwrap_or(f64::NAN),
+            r["object_store_requests"],
+            recorded as f64 / 1e6
+        );
+    }
     let mb_per_robot = recorded as f64 / 1e6 / robots as f64;
     let rows_per_robot = rows
         .last()
@@ -181,9 +195,11 @@ async fn one_run(
     w: usize,
 ) -> Result<serde_json::Value> {
     let store = Store::open(Some(url), data).await?;
+    // The workers read FIELDCAL_STORAGE too: with it set, the fleet reads from that store.
+    let storage = service::storage::Storage::from_env(data)?;
     let t = Instant::now();
     for f in files {
-        if let Err(r) = service::jobs::admit_local(&store, reg, data, f, None).await? {
+        if let Err(r) = service::jobs::admit_local(&store, reg, &storage, f, None).await? {
             bail!("{}: refused: {r}", f.display());
         }
     }
@@ -211,13 +227,20 @@ async fn one_run(
     }
     let wall_s = t.elapsed().as_secs_f64();
     let cpu_s = crate::bench::children_cpu_seconds() - cpu0;
-    let mut done = 0;
+    let (mut done, mut object_bytes, mut object_requests) = (0, 0u64, 0u64);
     for id in &jobs {
         let j = store.job(id).await?.context("a job vanished")?;
         if j.status != "done" {
             bail!("job {id} ended {}: {:?}", j.status, j.error);
         }
         done += 1;
+        let reads = j
+            .result
+            .as_ref()
+            .map(|r| r["object_store_reads"].clone())
+            .unwrap_or_default();
+        object_bytes += reads["bytes"].as_u64().unwrap_or(0);
+        object_requests += reads["requests"].as_u64().unwrap_or(0);
     }
     let mut rows_written = 0i64;
     for table in ["analyses", "findings", "drift", "constant_versions", "jobs"] {
@@ -234,5 +257,8 @@ async fn one_run(
         "cpu_s": cpu_s,
         "ingest_s": ingest_s,
         "rows_written": rows_written,
+        "storage": storage.describe(),
+        "object_store_mb_read": object_bytes as f64 / 1e6,
+        "object_store_requests": object_requests,
     }))
 }

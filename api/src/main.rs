@@ -386,6 +386,7 @@ fn inspect_files(
                 Recording {
                     path: f.clone(),
                     given: Some(g.clone()),
+                    source: None,
                 }
             }
             _ => Recording::file(f),

@@ -168,6 +168,21 @@ impl Contents {
 /// so the resident memory of a read is about one chunk (plus its decompressed copy and what
 /// `visit` keeps), not the file's size.
 pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
+    read_file_with(path, true, visit)
+}
+
+/// [`read_file`] without the messages: channels, metadata, attachments and the report, from
+/// the summary when the file has a usable one (no chunk is decompressed then), else from a
+/// linear scan of the whole file.
+pub fn read_file_summary(path: &Path) -> Result<Contents> {
+    read_file_with(path, false, |_| {})
+}
+
+fn read_file_with(
+    path: &Path,
+    messages: bool,
+    visit: impl FnMut(RawMessage<'_>),
+) -> Result<Contents> {
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
     let len = file.metadata().map_err(|e| IngestError::io(path, e))?.len();
     if len == 0 {
@@ -191,7 +206,7 @@ pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
         #[cfg(not(unix))]
         let _ = (offset, len);
     };
-    read_bytes_releasing(&map, visit, Some(&release)).map_err(|e| match e {
+    read_bytes_releasing(&map, messages, visit, Some(&release)).map_err(|e| match e {
         IngestError::NotMcap { .. } => IngestError::NotMcap {
             path: path.to_path_buf(),
         },
@@ -206,13 +221,14 @@ pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
 /// Read a whole recording from memory. Fails only when the bytes are not MCAP at all; any
 /// damage after the start magic is reported in [`ReadReport::damage`].
 pub fn read_bytes(buf: &[u8], visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
-    read_bytes_releasing(buf, visit, None)
+    read_bytes_releasing(buf, true, visit, None)
 }
 
 /// [`read_bytes`], calling `release(offset, length)` for each chunk record once its messages
 /// have been visited.
 fn read_bytes_releasing<'b>(
     buf: &'b [u8],
+    messages: bool,
     visit: impl FnMut(RawMessage<'_>),
     release: Option<&'b dyn Fn(usize, usize)>,
 ) -> Result<Contents> {
@@ -223,6 +239,7 @@ fn read_bytes_releasing<'b>(
     }
     let mut reader = Reader::new(buf, visit);
     reader.release = release;
+    reader.messages = messages;
     match summary_crc_ok(buf).then(|| mcap::Summary::read(buf)) {
         Some(Ok(Some(summary))) if summary_usable(&summary) => {
             match index_outside_file(&summary, buf.len()) {
@@ -255,6 +272,14 @@ fn span(offset: u64, length: u64, file_len: usize) -> Option<std::ops::Range<usi
         return None;
     }
     Some(usize::try_from(offset).ok()?..usize::try_from(end).ok()?)
+}
+
+/// [`index_outside_file`] for a file whose length may not fit a `usize`.
+fn index_outside_file_len(summary: &mcap::Summary, file_len: u64) -> Option<String> {
+    match usize::try_from(file_len) {
+        Ok(n) => index_outside_file(summary, n),
+        Err(_) => Some(format!("a file of {file_len} bytes")),
+    }
 }
 
 /// The first chunk, metadata or attachment index of `summary` that points outside the file,
@@ -294,23 +319,38 @@ fn summary_section(buf: &[u8]) -> (usize, usize) {
     (start, f.saturating_sub(start))
 }
 
+/// Footer record: op u8 | len u64 | summary_start u64 | summary_offset_start u64 | crc u32.
+const FOOTER: usize = 1 + 8 + 8 + 8 + 4;
+
 /// Footer present and its summary CRC (when written) matches: the index can be trusted.
 fn summary_crc_ok(buf: &[u8]) -> bool {
-    // Footer record: op u8 | len u64 | summary_start u64 | summary_offset_start u64 | crc u32.
-    const FOOTER: usize = 1 + 8 + 8 + 8 + 4;
-    if buf.len() < MAGIC.len() * 2 + FOOTER || &buf[buf.len() - MAGIC.len()..] != MAGIC {
-        return false;
+    summary_crc_ok_at(buf, 0, buf.len() as u64) == Some(true)
+}
+
+/// [`summary_crc_ok`] on the last bytes of a file: `win` holds the file's bytes from offset
+/// `at` to its end (`file_len`). `None` when the summary starts before `at` (read more).
+fn summary_crc_ok_at(win: &[u8], at: u64, file_len: u64) -> Option<bool> {
+    if file_len < (MAGIC.len() * 2 + FOOTER) as u64
+        || win.len() < MAGIC.len() + FOOTER
+        || &win[win.len() - MAGIC.len()..] != MAGIC
+    {
+        return Some(false);
     }
-    let f = buf.len() - MAGIC.len() - FOOTER;
-    if buf[f] != op::FOOTER {
-        return false;
+    let f = win.len() - MAGIC.len() - FOOTER;
+    if win[f] != op::FOOTER {
+        return Some(false);
     }
-    let summary_start = le_u64(&buf[f + 9..]) as usize;
-    let crc = u32::from_le_bytes(buf[f + 25..f + 29].try_into().expect("4 bytes"));
-    if summary_start == 0 || summary_start > f {
-        return summary_start == 0; // no summary section: nothing to trust or distrust
+    let footer_at = at + f as u64;
+    let summary_start = le_u64(&win[f + 9..]);
+    let crc = u32::from_le_bytes(win[f + 25..f + 29].try_into().expect("4 bytes"));
+    if summary_start == 0 || summary_start > footer_at {
+        return Some(summary_start == 0); // no summary section: nothing to trust or distrust
     }
-    crc == 0 || crc32fast::hash(&buf[summary_start..f + 25]) == crc
+    if summary_start < at {
+        return None;
+    }
+    let from = (summary_start - at) as usize;
+    Some(crc == 0 || crc32fast::hash(&win[from..f + 25]) == crc)
 }
 
 /// A summary we can read messages through: it indexes chunks, or the file has no messages.
@@ -328,6 +368,8 @@ struct Reader<'b, F> {
     scratch: Vec<u8>,
     /// Called with (offset, length) of each chunk record once its messages are handed out.
     release: Option<&'b dyn Fn(usize, usize)>,
+    /// Hand out messages; `false`: an indexed read takes only what the summary points at.
+    messages: bool,
 }
 
 fn le_u64(b: &[u8]) -> u64 {
@@ -359,6 +401,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             },
             scratch: Vec::new(),
             release: None,
+            messages: true,
         }
     }
 
@@ -385,23 +428,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
             self.contents.report.profile = h.profile;
             self.contents.report.library = h.library;
         }
-        for ch in summary.channels.values() {
-            let (type_name, schema_encoding) = ch
-                .schema
-                .as_ref()
-                .map(|s| (s.name.clone(), s.encoding.clone()))
-                .unwrap_or_default();
-            self.contents.channels.insert(
-                ch.id,
-                ChannelInfo {
-                    id: ch.id,
-                    topic: ch.topic.clone(),
-                    type_name,
-                    schema_encoding,
-                    message_encoding: ch.message_encoding.clone(),
-                },
-            );
-        }
+        self.channels_from(summary);
         // read_bytes has checked every index against the file; check again here anyway, since
         // mcap::read::{metadata, attachment} panic on an index that does not fit.
         for idx in &summary.metadata_indexes {
@@ -414,15 +441,8 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 );
                 continue;
             }
-            match mcap::read::metadata(self.buf, idx) {
-                Ok(m) => self.contents.metadata.push((m.name, m.metadata)),
-                Err(e) => self.damage(
-                    idx.offset as usize,
-                    idx.length as usize,
-                    format!("metadata `{}`: {e}", idx.name),
-                    None,
-                ),
-            }
+            let read = mcap::read::metadata(self.buf, idx);
+            self.take_metadata(idx, read);
         }
         for idx in &summary.attachment_indexes {
             if span(idx.offset, idx.length, self.buf.len()).is_none() {
@@ -434,23 +454,13 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 );
                 continue;
             }
-            match mcap::read::attachment(self.buf, idx) {
-                Ok(a) => self.contents.attachments.push(AttachmentData {
-                    name: a.name,
-                    media_type: a.media_type,
-                    log_time_ns: a.log_time,
-                    data: a.data.into_owned(),
-                }),
-                Err(e) => self.damage(
-                    idx.offset as usize,
-                    idx.length as usize,
-                    format!("attachment `{}`: {e}", idx.name),
-                    None,
-                ),
-            }
+            let read = mcap::read::attachment(self.buf, idx);
+            self.take_attachment(idx, read);
         }
-        let mut chunks = summary.chunk_indexes.clone();
-        chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
+        if !self.messages {
+            return;
+        }
+        let chunks = sorted_chunks(summary);
         // Chunks are decompressed and checked on a second thread, one ahead of the one whose
         // messages are handed out here (the visitor stays on this thread).
         let buf = self.buf;
@@ -487,7 +497,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                         body,
                         prepared,
                     } => {
-                        let _ = spare_tx.send(self.hand_out(start, body, prepared));
+                        let _ = spare_tx.send(self.hand_out(start, body.len(), prepared));
                         if let Some(release) = self.release {
                             release(start, body.len() + 9);
                         }
@@ -496,15 +506,77 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                         start,
                         length,
                         range,
-                    } => self.damage(
-                        start,
-                        length,
-                        "chunk index points at no chunk record".into(),
-                        Some(range),
-                    ),
+                    } => self.missing_chunk(start, length, range),
                 }
             }
         });
+    }
+
+    fn missing_chunk(&mut self, start: usize, length: usize, range: (u64, u64)) {
+        self.damage(
+            start,
+            length,
+            "chunk index points at no chunk record".into(),
+            Some(range),
+        )
+    }
+
+    fn take_metadata(
+        &mut self,
+        idx: &mcap::records::MetadataIndex,
+        read: mcap::McapResult<mcap::records::Metadata>,
+    ) {
+        match read {
+            Ok(m) => self.contents.metadata.push((m.name, m.metadata)),
+            Err(e) => self.damage(
+                idx.offset as usize,
+                idx.length as usize,
+                format!("metadata `{}`: {e}", idx.name),
+                None,
+            ),
+        }
+    }
+
+    fn take_attachment(
+        &mut self,
+        idx: &mcap::records::AttachmentIndex,
+        read: mcap::McapResult<mcap::Attachment<'_>>,
+    ) {
+        match read {
+            Ok(a) => self.contents.attachments.push(AttachmentData {
+                name: a.name,
+                media_type: a.media_type,
+                log_time_ns: a.log_time,
+                data: a.data.into_owned(),
+            }),
+            Err(e) => self.damage(
+                idx.offset as usize,
+                idx.length as usize,
+                format!("attachment `{}`: {e}", idx.name),
+                None,
+            ),
+        }
+    }
+
+    /// The channels (with their schemas' names) the summary declares.
+    fn channels_from(&mut self, summary: &mcap::Summary) {
+        for ch in summary.channels.values() {
+            let (type_name, schema_encoding) = ch
+                .schema
+                .as_ref()
+                .map(|s| (s.name.clone(), s.encoding.clone()))
+                .unwrap_or_default();
+            self.contents.channels.insert(
+                ch.id,
+                ChannelInfo {
+                    id: ch.id,
+                    topic: ch.topic.clone(),
+                    type_name,
+                    schema_encoding,
+                    message_encoding: ch.message_encoding.clone(),
+                },
+            );
+        }
     }
 
     /// The (opcode, body) of the record starting at `pos`, if it fits in the file.
@@ -713,12 +785,12 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
     fn chunk_records(&mut self, pos: usize, body: &'b [u8]) {
         let scratch = std::mem::take(&mut self.scratch);
         let prepared = prepare_chunk(body, scratch);
-        self.scratch = self.hand_out(pos, body, prepared);
+        self.scratch = self.hand_out(pos, body.len(), prepared);
     }
 
     /// Hand out the records of a chunk [`prepare_chunk`] checked (or report why it could not);
     /// returns the decompression buffer for reuse.
-    fn hand_out(&mut self, pos: usize, body: &'b [u8], prepared: Prepared<'b>) -> Vec<u8> {
+    fn hand_out(&mut self, pos: usize, body_len: usize, prepared: Prepared<'_>) -> Vec<u8> {
         let (records, range, scratch) = match prepared {
             Prepared::Ready {
                 records,
@@ -730,7 +802,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 range,
                 scratch,
             } => {
-                self.damage(pos, body.len() + 9, reason, range);
+                self.damage(pos, body_len + 9, reason, range);
                 return scratch;
             }
         };
@@ -746,7 +818,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 records.len()
             );
             drop(parsed);
-            self.damage(pos, body.len() + 9, reason, range);
+            self.damage(pos, body_len + 9, reason, range);
             return scratch;
         }
         self.contents.report.chunks_read += 1;
@@ -755,6 +827,14 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
         }
         scratch
     }
+}
+
+/// The summary's chunks in the order their messages are handed out: by first message time,
+/// then by place in the file.
+fn sorted_chunks(summary: &mcap::Summary) -> Vec<mcap::records::ChunkIndex> {
+    let mut chunks = summary.chunk_indexes.clone();
+    chunks.sort_by_key(|c| (c.message_start_time, c.chunk_start_offset));
+    chunks
 }
 
 /// Where a checked chunk's records are: in the file (stored uncompressed) or in the
@@ -969,6 +1049,199 @@ fn decompress_stream(
 
 fn zstd_decompress(src: &[u8], dst: &mut [u8]) -> std::io::Result<usize> {
     zstd::bulk::decompress_to_buffer(src, dst)
+}
+
+/// A recording read by byte ranges, as from an object store: its length, and any range of it.
+/// [`read_ranged`] reads through one; the service implements it over S3.
+pub trait RangeSource: Send + Sync {
+    /// Where the recording is, for messages (`s3://bucket/key`).
+    fn name(&self) -> String;
+    /// The recording's length in bytes.
+    fn size_bytes(&self) -> std::io::Result<u64>;
+    /// `len` bytes from `offset` (the range lies inside the recording).
+    fn read_range(&self, offset: u64, len: u64) -> std::io::Result<Vec<u8>>;
+}
+
+/// The last bytes of a recording fetched first by [`read_ranged`]: the footer and, in one
+/// request for most recordings, the whole summary.
+const RANGED_TAIL: u64 = 64 << 10;
+/// The first bytes fetched: the magic and the header record.
+const RANGED_HEAD: u64 = 4 << 10;
+
+/// Read a recording through `src` as [`read_file`] reads a file, with the same results, but
+/// by ranges: the footer and summary first (one request from the end, a second if the summary
+/// is larger), then the records the summary points at: metadata, attachments and, when
+/// `messages`, each chunk, fetched on a second thread one ahead of the one being handed out.
+/// At most two chunks are held at a time. `messages = false` fetches no chunk at all.
+///
+/// A recording whose summary cannot be used (no footer, a CRC mismatch, an index that points
+/// outside it) is fetched whole and read linearly, as [`read_bytes`] does; the service only
+/// stores intact recordings, so that is the exception.
+pub fn read_ranged(
+    src: &dyn RangeSource,
+    messages: bool,
+    visit: impl FnMut(RawMessage<'_>),
+) -> Result<Contents> {
+    let name = std::path::PathBuf::from(src.name());
+    let io = |e: std::io::Error| IngestError::io(&name, e);
+    let not_mcap = || IngestError::NotMcap { path: name.clone() };
+    let len = src.size_bytes().map_err(io)?;
+    if len < MAGIC.len() as u64 {
+        return Err(not_mcap());
+    }
+    let head = src.read_range(0, len.min(RANGED_HEAD)).map_err(io)?;
+    if &head[..MAGIC.len()] != MAGIC {
+        return Err(not_mcap());
+    }
+    let mut at = len.saturating_sub(RANGED_TAIL);
+    let mut tail = src.read_range(at, len - at).map_err(io)?;
+    let mut crc_ok = summary_crc_ok_at(&tail, at, len);
+    if crc_ok.is_none() {
+        // The summary starts before the tail: fetch the rest of it.
+        let f = tail.len() - MAGIC.len() - FOOTER;
+        let summary_start = le_u64(&tail[f + 9..]);
+        let mut more = src
+            .read_range(summary_start, at - summary_start)
+            .map_err(io)?;
+        more.extend_from_slice(&tail);
+        (tail, at) = (more, summary_start);
+        crc_ok = summary_crc_ok_at(&tail, at, len);
+    }
+    let summary = match crc_ok {
+        Some(true) => summary_in_window(&tail, at, len),
+        _ => None,
+    };
+    let summary = summary.filter(|s| summary_usable(s) && index_outside_file_len(s, len).is_none());
+    let Some(summary) = summary else {
+        let all = src.read_range(0, len).map_err(io)?;
+        return read_bytes_releasing(&all, messages, visit, None).map_err(|e| match e {
+            IngestError::NotMcap { .. } => not_mcap(),
+            IngestError::McapWrite(source) => IngestError::Mcap {
+                path: name.clone(),
+                source,
+            },
+            other => other,
+        });
+    };
+    drop(tail);
+    let mut reader = Reader::new(&[], visit);
+    reader.contents.report.mode = ReadMode::Indexed;
+    reader.contents.report.complete = true;
+    reader.contents.report.file_bytes = len;
+    // The header record: (opcode, body), from the first bytes, or fetched when it is longer.
+    let header = match record_at(&head, MAGIC.len()) {
+        Some((opcode, body)) => Some((opcode, body.to_vec())),
+        None if head.len() >= MAGIC.len() + 9 => {
+            let claimed = le_u64(&head[MAGIC.len() + 1..]);
+            let from = MAGIC.len() as u64 + 9;
+            match from.checked_add(claimed).is_some_and(|end| end <= len) {
+                true => Some((
+                    head[MAGIC.len()],
+                    src.read_range(from, claimed).map_err(io)?,
+                )),
+                false => None,
+            }
+        }
+        None => None,
+    };
+    if let Some((opcode, body)) = &header {
+        if let Ok(Record::Header(h)) = mcap::parse_record(*opcode, body) {
+            reader.contents.report.profile = h.profile;
+            reader.contents.report.library = h.library;
+        }
+    }
+    reader.channels_from(&summary);
+    for idx in &summary.metadata_indexes {
+        let bytes = src.read_range(idx.offset, idx.length).map_err(io)?;
+        let here = mcap::records::MetadataIndex {
+            offset: 0,
+            ..idx.clone()
+        };
+        let read = mcap::read::metadata(&bytes, &here);
+        reader.take_metadata(idx, read);
+    }
+    for idx in &summary.attachment_indexes {
+        let bytes = src.read_range(idx.offset, idx.length).map_err(io)?;
+        let here = mcap::records::AttachmentIndex {
+            offset: 0,
+            ..idx.clone()
+        };
+        let read = mcap::read::attachment(&bytes, &here);
+        reader.take_attachment(idx, read);
+    }
+    if !messages {
+        return Ok(reader.finish());
+    }
+    let chunks = sorted_chunks(&summary);
+    let (ready_tx, ready_rx) =
+        std::sync::mpsc::sync_channel::<(mcap::records::ChunkIndex, std::io::Result<Vec<u8>>)>(1);
+    let failed = std::thread::scope(|scope| {
+        scope.spawn(move || {
+            for idx in chunks {
+                let bytes = src.read_range(idx.chunk_start_offset, idx.chunk_length);
+                let stop = bytes.is_err();
+                if ready_tx.send((idx, bytes)).is_err() || stop {
+                    return;
+                }
+            }
+        });
+        for (idx, bytes) in ready_rx {
+            let start = idx.chunk_start_offset as usize;
+            let bytes = match bytes {
+                Ok(b) => b,
+                Err(e) => return Some(e),
+            };
+            match record_at(&bytes, 0) {
+                Some((op::CHUNK, body)) => {
+                    let scratch = std::mem::take(&mut reader.scratch);
+                    let prepared = prepare_chunk(body, scratch);
+                    reader.scratch = reader.hand_out(start, body.len(), prepared);
+                }
+                _ => reader.missing_chunk(
+                    start,
+                    idx.chunk_length as usize,
+                    (idx.message_start_time, idx.message_end_time),
+                ),
+            }
+        }
+        None
+    });
+    match failed {
+        Some(e) => Err(io(e)),
+        None => Ok(reader.finish()),
+    }
+}
+
+/// The summary of a file of `file_len` bytes whose last bytes, from offset `at`, are `win`;
+/// `None` when it does not parse or needs bytes before `at`.
+fn summary_in_window(win: &[u8], at: u64, file_len: u64) -> Option<mcap::Summary> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    let mut pos = file_len;
+    let mut summary_reader =
+        SummaryReader::new_with_options(SummaryReaderOptions::default().with_file_size(file_len));
+    while let Some(event) = summary_reader.next_event() {
+        match event.ok()? {
+            SummaryReadEvent::ReadRequest(n) => {
+                let from = usize::try_from(pos.checked_sub(at)?).ok()?;
+                let have = win.len().saturating_sub(from).min(n);
+                summary_reader.insert(n)[..have].copy_from_slice(&win[from..from + have]);
+                summary_reader.notify_read(have);
+                pos += have as u64;
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                pos = match to {
+                    std::io::SeekFrom::Start(p) => p,
+                    std::io::SeekFrom::End(d) => file_len.checked_add_signed(d)?,
+                    std::io::SeekFrom::Current(d) => pos.checked_add_signed(d)?,
+                };
+                if pos < at {
+                    return None;
+                }
+                summary_reader.notify_seeked(pos);
+            }
+        }
+    }
+    summary_reader.finish()
 }
 
 #[cfg(test)]
@@ -1202,6 +1475,157 @@ mod tests {
                 "{name}"
             );
         }
+    }
+
+    /// An in-memory [`RangeSource`] that counts the requests and the bytes they asked for.
+    struct Counted {
+        bytes: Vec<u8>,
+        requests: std::sync::atomic::AtomicU64,
+        fetched: std::sync::atomic::AtomicU64,
+        /// Fail the request after this many (a connection lost mid-read).
+        fail_after: u64,
+    }
+
+    impl Counted {
+        fn new(bytes: Vec<u8>) -> Self {
+            Counted {
+                bytes,
+                requests: 0.into(),
+                fetched: 0.into(),
+                fail_after: u64::MAX,
+            }
+        }
+        fn fetched(&self) -> u64 {
+            self.fetched.load(std::sync::atomic::Ordering::Relaxed)
+        }
+    }
+
+    impl RangeSource for Counted {
+        fn name(&self) -> String {
+            "mem://test.mcap".into()
+        }
+        fn size_bytes(&self) -> std::io::Result<u64> {
+            Ok(self.bytes.len() as u64)
+        }
+        fn read_range(&self, offset: u64, len: u64) -> std::io::Result<Vec<u8>> {
+            use std::sync::atomic::Ordering::Relaxed;
+            if self.requests.fetch_add(1, Relaxed) >= self.fail_after {
+                return Err(std::io::Error::other("connection reset"));
+            }
+            self.fetched.fetch_add(len, Relaxed);
+            Ok(self.bytes[offset as usize..(offset + len) as usize].to_vec())
+        }
+    }
+
+    /// What a read found, comparable: messages (topic, log time, payload) and the rest.
+    fn everything(
+        read: impl FnOnce(&mut dyn FnMut(RawMessage<'_>)) -> Contents,
+    ) -> (Vec<(String, u64, Vec<u8>)>, String) {
+        let mut msgs = Vec::new();
+        let c = read(&mut |m: RawMessage<'_>| {
+            msgs.push((m.channel.topic.clone(), m.log_time_ns, m.data.to_vec()))
+        });
+        (
+            msgs,
+            format!(
+                "{:?} {:?} {:?} {:?}",
+                c.channels, c.metadata, c.attachments, c.report
+            ),
+        )
+    }
+
+    #[test]
+    fn a_ranged_read_gives_what_a_file_read_gives_and_fetches_the_summary_first() {
+        // Few chunks, and many (a summary larger than the first tail request), compressed and not.
+        let cases = [
+            (400, 40, WriterOptions::default()),
+            (12_000, 1, WriterOptions::default()),
+            (
+                300,
+                30,
+                WriterOptions {
+                    default_compression: crate::write::ChunkCompression::None,
+                    ..WriterOptions::default()
+                },
+            ),
+        ];
+        for (n, per_chunk, opts) in cases {
+            let bytes = recording_with(n, per_chunk, &opts);
+            let src = Counted::new(bytes.clone());
+            let want = everything(|v| read_bytes(&bytes, v).unwrap());
+            let got = everything(|v| read_ranged(&src, true, v).unwrap());
+            assert_eq!(got.0.len() as u64, n + 1);
+            assert_eq!(got, want, "{n} messages, {per_chunk} a chunk");
+            // Everything was fetched once: no byte twice but the head and the tail.
+            assert!(
+                src.fetched() <= bytes.len() as u64 + RANGED_HEAD + RANGED_TAIL,
+                "{} of {}",
+                src.fetched(),
+                bytes.len()
+            );
+            // Without messages: the head, the tail (and the rest of a long summary), metadata
+            // and attachments; no chunk.
+            let summary_only = Counted::new(bytes.clone());
+            let c = read_ranged(&summary_only, false, |_| panic!("no message")).unwrap();
+            let file = read_bytes_releasing(&bytes, false, |_| {}, None).unwrap();
+            assert_eq!(
+                format!("{:?} {:?}", c.metadata, c.channels),
+                format!("{:?} {:?}", file.metadata, file.channels)
+            );
+            assert!(c.metadata_named(crate::trial::METADATA_NAME).is_some());
+            let summary_len = {
+                let (start, len) = summary_section(&bytes);
+                (bytes.len() - start).min(len + 64)
+            };
+            let bound = RANGED_HEAD + RANGED_TAIL.max(summary_len as u64 + 64) + 16_384;
+            assert!(
+                summary_only.fetched() <= bound,
+                "{n}: {} bytes fetched, bound {bound}",
+                summary_only.fetched()
+            );
+            if per_chunk == 1 {
+                assert!(
+                    summary_len as u64 > RANGED_TAIL,
+                    "the long summary case must need a second request"
+                );
+                // Nothing of a chunk was fetched: the records outside the chunks and no more.
+                let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+                let chunk_bytes: u64 = summary.chunk_indexes.iter().map(|c| c.chunk_length).sum();
+                assert!(
+                    summary_only.fetched() <= bytes.len() as u64 - chunk_bytes + RANGED_HEAD,
+                    "{} fetched; {} outside the chunks",
+                    summary_only.fetched(),
+                    bytes.len() as u64 - chunk_bytes
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_ranged_read_of_a_damaged_recording_reads_it_whole_and_a_lost_connection_is_an_error() {
+        let bytes = recording(200, 20);
+        let cut = bytes[..bytes.len() * 2 / 3].to_vec();
+        let src = Counted::new(cut.clone());
+        let want = everything(|v| read_bytes(&cut, v).unwrap());
+        let got = everything(|v| read_ranged(&src, true, v).unwrap());
+        assert_eq!(got, want);
+        assert!(got.1.contains("Linear"), "{}", got.1);
+        // A request that fails mid-read fails the read, naming the recording: no silent gap.
+        let mut src = Counted::new(bytes.clone());
+        src.fail_after = 6;
+        let err = read_ranged(&src, true, |_| {}).unwrap_err().to_string();
+        assert!(
+            err.contains("mem://test.mcap") && err.contains("connection reset"),
+            "{err}"
+        );
+        // Not MCAP at all.
+        let err = read_ranged(
+            &Counted::new(b"PAR1 not an mcap file".to_vec()),
+            true,
+            |_| {},
+        )
+        .unwrap_err();
+        assert!(matches!(err, IngestError::NotMcap { .. }), "{err}");
     }
 
     #[test]

@@ -8,7 +8,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::read::{read_file, AttachmentData, Contents, RawMessage};
+use std::sync::Arc;
+
+use crate::read::{
+    read_file, read_file_summary, read_ranged, AttachmentData, Contents, RangeSource, RawMessage,
+};
 use crate::trial::{Environment, TrialKind, TrialMetadata, ENVIRONMENT_ATTACHMENT, METADATA_NAME};
 use crate::{IngestError, Result};
 
@@ -58,10 +62,32 @@ impl Given {
 }
 
 /// A recording file, with what was given for it.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Clone)]
 pub struct Recording {
+    /// The file; for a recording read by ranges ([`Recording::source`]), where it is
+    /// (`s3://bucket/key`), for messages only.
     pub path: PathBuf,
     pub given: Option<Given>,
+    /// Read by ranges through this (an object store) instead of from `path`.
+    pub source: Option<Arc<dyn RangeSource>>,
+}
+
+impl std::fmt::Debug for Recording {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recording")
+            .field("path", &self.path)
+            .field("given", &self.given)
+            .field("ranged", &self.source.is_some())
+            .finish()
+    }
+}
+
+impl PartialEq for Recording {
+    fn eq(&self, other: &Self) -> bool {
+        self.path == other.path
+            && self.given == other.given
+            && self.source.is_some() == other.source.is_some()
+    }
 }
 
 impl Recording {
@@ -69,14 +95,42 @@ impl Recording {
         Recording {
             path: path.into(),
             given: None,
+            source: None,
         }
     }
 
-    /// Read the file (as [`read_file`]) and complete it with what was given: the trial metadata
-    /// and the environment attachment. A file that has its own trial metadata and is also
-    /// given some is an error naming the file: which one is right is not ours to guess.
+    /// A recording read by ranges through `source` (named by its [`RangeSource::name`]).
+    pub fn ranged(source: Arc<dyn RangeSource>, given: Option<Given>) -> Self {
+        Recording {
+            path: PathBuf::from(source.name()),
+            given,
+            source: Some(source),
+        }
+    }
+
+    /// Read the file (as [`read_file`], or [`read_ranged`] for a recording read by ranges) and
+    /// complete it with what was given: the trial metadata and the environment attachment. A
+    /// file that has its own trial metadata and is also given some is an error naming the
+    /// file: which one is right is not ours to guess.
     pub fn read(&self, visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
-        let mut contents = read_file(&self.path, visit)?;
+        let contents = match &self.source {
+            Some(src) => read_ranged(src.as_ref(), true, visit)?,
+            None => read_file(&self.path, visit)?,
+        };
+        self.complete(contents)
+    }
+
+    /// [`Recording::read`] without the messages: what the summary points at (metadata,
+    /// attachments, channels), so no chunk is read when the recording has a usable summary.
+    pub fn read_summary(&self) -> Result<Contents> {
+        let contents = match &self.source {
+            Some(src) => read_ranged(src.as_ref(), false, |_| {})?,
+            None => read_file_summary(&self.path)?,
+        };
+        self.complete(contents)
+    }
+
+    fn complete(&self, mut contents: Contents) -> Result<Contents> {
         if let Some(g) = &self.given {
             if let Some(own) = contents.metadata_named(METADATA_NAME) {
                 return Err(IngestError::Metadata {
@@ -104,7 +158,7 @@ impl Recording {
 
     /// Does the file itself carry fieldcal's trial metadata? (Reads no messages.)
     pub fn has_own_metadata(path: &Path) -> Result<bool> {
-        Ok(read_file(path, |_| {})?
+        Ok(read_file_summary(path)?
             .metadata_named(METADATA_NAME)
             .is_some())
     }
@@ -136,6 +190,7 @@ mod tests {
         let c = Recording {
             path: plain.clone(),
             given: Some(given.clone()),
+            source: None,
         }
         .read(|_| n += 1)
         .unwrap();
@@ -162,6 +217,7 @@ mod tests {
         let err = Recording {
             path: trial.clone(),
             given: Some(given),
+            source: None,
         }
         .read(|_| {})
         .unwrap_err()

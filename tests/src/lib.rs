@@ -144,13 +144,18 @@ impl Server {
 
     /// [`Server::start`] with extra `serve` flags.
     pub fn start_with(data: &Path, database_url: Option<&str>, extra: &[&str]) -> Server {
-        Self::spawn(data, database_url, extra, None)
+        Self::spawn(data, database_url, extra, None, &[])
+    }
+
+    /// [`Server::start`] with extra environment variables (e.g. [`S3Server::env`]).
+    pub fn start_env(data: &Path, database_url: Option<&str>, env: &[(String, String)]) -> Server {
+        Self::spawn(data, database_url, &[], None, env)
     }
 
     /// [`Server::start`] under a file-size limit (`ulimit -f`, KiB): no file it writes may grow
     /// beyond it, as on a full disk.
     pub fn start_with_file_size_limit(data: &Path, limit_kib: u64) -> Server {
-        Self::spawn(data, None, &[], Some(limit_kib))
+        Self::spawn(data, None, &[], Some(limit_kib), &[])
     }
 
     fn spawn(
@@ -158,6 +163,7 @@ impl Server {
         database_url: Option<&str>,
         extra: &[&str],
         file_size_limit_kib: Option<u64>,
+        env: &[(String, String)],
     ) -> Server {
         use std::io::BufRead;
         let mut cmd = match file_size_limit_kib {
@@ -185,6 +191,8 @@ impl Server {
         if let Some(u) = database_url {
             cmd.env("DATABASE_URL", u);
         }
+        cmd.env_remove("FIELDCAL_STORAGE");
+        cmd.envs(env.iter().map(|(k, v)| (k, v)));
         cmd.stderr(std::process::Stdio::piped())
             .stdout(std::process::Stdio::null());
         let mut child = cmd.spawn().expect("starting fieldcal serve");
@@ -298,6 +306,22 @@ impl Reply {
 }
 
 /// Simulate a trial with `fieldcal simulate` into `out`.
+/// Record the demo scenario `datasets/scenarios/demo_NAME.toml` with `fieldcal record` into
+/// `out`, as `make demo` does.
+pub fn record_demo(name: &str, out: &Path) {
+    let scenario = workspace_root().join(format!("datasets/scenarios/demo_{name}.toml"));
+    let (code, _, err) = run_fieldcal(&[
+        "record",
+        "--source",
+        &format!("sim:{}", scenario.display()),
+        "--speed",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+}
+
 pub fn simulate(kind: &str, seed: u64, effects: &[&str], out: &Path) {
     let mut args = vec!["simulate", kind, "--seed"];
     let seed = seed.to_string();
@@ -311,4 +335,131 @@ pub fn simulate(kind: &str, seed: u64, effects: &[&str], out: &Path) {
     args.push(&o);
     let (code, _, err) = run_fieldcal(&args);
     assert_eq!(code, 0, "{err}");
+}
+
+/// A real S3-compatible server on a free loopback port: moto's server mode (`moto[server]`,
+/// which `make test` installs into `.venv`), with one empty bucket. Stopped when dropped.
+/// Its request log (one line a request, with the status: 206 for a ranged read) is kept.
+pub struct S3Server {
+    child: std::process::Child,
+    pub endpoint: String,
+    pub bucket: String,
+    pub log: std::sync::Arc<std::sync::Mutex<String>>,
+}
+
+impl S3Server {
+    pub fn start(bucket: &str) -> S3Server {
+        use std::io::BufRead;
+        let bin = python().with_file_name("moto_server");
+        assert!(
+            bin.exists(),
+            "{} not found: the object-storage tests need moto[server]; `make test` installs it",
+            bin.display()
+        );
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let mut child = Command::new(&bin)
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("starting moto_server");
+        let stderr = child.stderr.take().expect("piped");
+        let log = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+        let l = log.clone();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
+                let mut log = l.lock().unwrap();
+                log.push_str(&line);
+                log.push('\n');
+            }
+        });
+        let endpoint = format!("http://127.0.0.1:{port}");
+        let t0 = std::time::Instant::now();
+        while ureq::get(&endpoint)
+            .call()
+            .is_err_and(|e| matches!(e, ureq::Error::Transport(_)))
+        {
+            assert!(
+                t0.elapsed() < std::time::Duration::from_secs(60),
+                "moto_server did not start: {}",
+                log.lock().unwrap()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let s = S3Server {
+            child,
+            endpoint,
+            bucket: bucket.to_string(),
+            log,
+        };
+        ureq::put(&format!("{}/{bucket}", s.endpoint))
+            .call()
+            .unwrap_or_else(|e| panic!("creating bucket {bucket}: {e}"));
+        s
+    }
+
+    /// The environment that points `fieldcal` at this server, recordings under `prefix`.
+    pub fn env(&self, prefix: &str) -> Vec<(String, String)> {
+        [
+            ("FIELDCAL_STORAGE", format!("s3://{}/{prefix}", self.bucket)),
+            ("AWS_ENDPOINT_URL", self.endpoint.clone()),
+            ("AWS_ALLOW_HTTP", "true".into()),
+            ("AWS_DEFAULT_REGION", "us-east-1".into()),
+            ("AWS_ACCESS_KEY_ID", "fieldcal-test".into()),
+            ("AWS_SECRET_ACCESS_KEY", "fieldcal-test-secret".into()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+    }
+
+    /// The keys of the objects under `prefix`, with their sizes, as the server lists them.
+    pub fn list(&self, prefix: &str) -> Vec<(String, u64)> {
+        let xml = ureq::get(&format!("{}/{}", self.endpoint, self.bucket))
+            .query("list-type", "2")
+            .query("prefix", prefix)
+            .call()
+            .expect("listing the bucket")
+            .into_string()
+            .expect("XML");
+        let field = |item: &str, tag: &str| {
+            let open = format!("<{tag}>");
+            let from = item.find(&open)? + open.len();
+            Some(item[from..from + item[from..].find('<')?].to_string())
+        };
+        xml.split("<Contents>")
+            .skip(1)
+            .map(|item| {
+                let key = field(item, "Key").expect("Key");
+                let size = field(item, "Size")
+                    .and_then(|s| s.parse().ok())
+                    .expect("Size");
+                (key, size)
+            })
+            .collect()
+    }
+
+    /// Requests the server answered with `status` whose line holds `what`.
+    pub fn requests(&self, what: &str, status: u16) -> usize {
+        let needle = format!("\" {status} ");
+        self.log
+            .lock()
+            .unwrap()
+            .lines()
+            .filter(|l| l.contains(what) && l.contains(&needle))
+            .count()
+    }
+}
+
+impl Drop for S3Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }

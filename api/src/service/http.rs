@@ -1,7 +1,6 @@
 //! The HTTP API (axum). Errors are JSON `{"error": …, "field": …}`; 5xx bodies carry no
 //! internals (the log has them, under the same id).
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -15,7 +14,6 @@ use futures_util::StreamExt;
 use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
-use tokio::io::AsyncWriteExt;
 
 use super::jobs::{self, hex, new_job_id, random_id};
 use super::store::{canonical_time, Store};
@@ -24,7 +22,8 @@ pub struct AppState {
     pub store: Store,
     /// The analysis domains: inspect rules for uploads, report sections.
     pub registry: Arc<fieldcal_analysis::domain::Registry>,
-    pub data_dir: PathBuf,
+    /// Where recordings and tables are kept (and the data directory).
+    pub storage: super::storage::Storage,
     pub token: String,
     pub max_upload_bytes: u64,
     /// A JSON body must arrive within it, and an upload may not pause longer (408).
@@ -383,11 +382,14 @@ async fn upload(
             ));
         }
     }
-    let incoming = s.data_dir.join("incoming");
-    tokio::fs::create_dir_all(&incoming).await?;
-    let tmp = incoming.join(format!("{}.part", random_id()));
-    let mut file = tokio::fs::File::create(&tmp).await?;
-    let mut hasher = Sha256::new();
+    // Spooled and hashed, and sent on to an object store as it arrives; dropped (a refusal,
+    // an error, a client gone) it leaves nothing.
+    let (folder, ext) = if is_csv {
+        ("tables", "csv")
+    } else {
+        ("recordings", "mcap")
+    };
+    let mut upload = s.storage.begin(folder, ext).await?;
     let mut size = 0u64;
     let mut stream = body.into_data_stream();
     let outcome: ApiResult<()> = async {
@@ -414,34 +416,26 @@ async fn upload(
                     Some("body"),
                 ));
             }
-            hasher.update(&chunk);
-            file.write_all(&chunk).await?;
+            upload.write(&chunk).await?;
         }
-        file.flush().await?;
-        file.sync_all().await?;
         Ok(())
     }
     .await;
-    drop(file);
-    if let Err(e) = outcome {
-        let _ = tokio::fs::remove_file(&tmp).await;
-        return Err(e);
-    }
+    outcome?;
+    let (hash, size) = upload.finish().await?;
     if size == 0 {
-        let _ = tokio::fs::remove_file(&tmp).await;
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
             "the body is empty; send the MCAP file as the request body",
             Some("body"),
         ));
     }
-    let hash = hex(&hasher.finalize());
     let admitted = if is_csv {
         jobs::admit_table(
             &s.store,
             &s.registry,
-            &s.data_dir,
-            &tmp,
+            &s.storage,
+            upload,
             &hash,
             size,
             q.name.as_deref().unwrap_or(""),
@@ -452,8 +446,8 @@ async fn upload(
         jobs::admit(
             &s.store,
             &s.registry,
-            &s.data_dir,
-            &tmp,
+            &s.storage,
+            upload,
             &hash,
             size,
             given.as_ref(),
@@ -563,12 +557,33 @@ async fn create_job(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Re
     let obj = v.as_object().ok_or_else(|| ApiError::new(StatusCode::BAD_REQUEST, "the body must be an object: {\"recordings\": [ids]}, {\"robot\": name} or {\"all\": true}", Some("body")))?;
     if let Some(k) = obj
         .keys()
-        .find(|k| !["recordings", "robot", "all"].contains(&k.as_str()))
+        .find(|k| !["recordings", "robot", "kind", "all"].contains(&k.as_str()))
     {
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
-            format!("unknown field `{k}`; known: recordings, robot, all"),
+            format!("unknown field `{k}`; known: recordings, robot (with kind), all"),
             Some(k),
+        ));
+    }
+    let what: Vec<&str> = ["recordings", "robot", "all"]
+        .into_iter()
+        .filter(|k| obj.contains_key(*k))
+        .collect();
+    if what.len() > 1 {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!(
+                "give one of recordings, robot and all, not {}",
+                what.join(" and ")
+            ),
+            Some(what[1]),
+        ));
+    }
+    if obj.contains_key("kind") && !obj.contains_key("robot") {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "`kind` selects one analysis group of a robot: give it with `robot`",
+            Some("kind"),
         ));
     }
     let request = if let Some(ids) = obj.get("recordings") {
@@ -607,14 +622,36 @@ async fn create_job(State(s): S, headers: HeaderMap, body: Body) -> ApiResult<Re
             )
         })?;
         checked_name(robot, "robot")?;
-        if s.store.recordings(Some(robot)).await?.is_empty() {
+        let rows = s.store.recordings(Some(robot)).await?;
+        if rows.is_empty() {
             return Err(ApiError::new(
                 StatusCode::UNPROCESSABLE_ENTITY,
                 format!("no recordings of robot {robot}"),
                 Some("robot"),
             ));
         }
-        serde_json::json!({ "robot": robot })
+        match obj.get("kind") {
+            None => serde_json::json!({ "robot": robot }),
+            Some(kind) => {
+                let kind = kind.as_str().ok_or_else(|| {
+                    ApiError::new(StatusCode::BAD_REQUEST, "`kind` is a string", Some("kind"))
+                })?;
+                if !rows.iter().any(|r| r.kind == kind) {
+                    let mut have: Vec<&str> = rows.iter().map(|r| r.kind.as_str()).collect();
+                    have.sort();
+                    have.dedup();
+                    return Err(ApiError::new(
+                        StatusCode::UNPROCESSABLE_ENTITY,
+                        format!(
+                            "robot {robot} has no recordings of kind `{kind}` (it has {})",
+                            have.join(", ")
+                        ),
+                        Some("kind"),
+                    ));
+                }
+                serde_json::json!({ "robot": robot, "kind": kind })
+            }
+        }
     } else if obj.get("all") == Some(&serde_json::Value::Bool(true)) {
         serde_json::json!({ "all": true })
     } else {
@@ -782,8 +819,9 @@ async fn calibration_history(
     ))
 }
 
-/// Tables of the newest analyses: name → (robot, kind, parquet path, csv path).
-async fn tables(s: &AppState) -> ApiResult<Vec<(String, String, String, PathBuf, PathBuf)>> {
+/// Tables of the newest analyses: name → (robot, kind, parquet path, csv path), the paths
+/// relative to the storage ([`super::storage::Storage::local_copy`] gives a file).
+async fn tables(s: &AppState) -> ApiResult<Vec<(String, String, String, String, String)>> {
     let mut out = Vec::new();
     for (robot, kind, _doc, tables) in s.store.latest_analyses().await? {
         for (name, p) in tables.as_object().into_iter().flatten() {
@@ -791,13 +829,12 @@ async fn tables(s: &AppState) -> ApiResult<Vec<(String, String, String, PathBuf,
             if !p.ends_with(".parquet") {
                 continue;
             }
-            let pq = s.data_dir.join(p);
             out.push((
                 name.clone(),
                 robot.clone(),
                 kind.clone(),
-                pq.clone(),
-                pq.with_extension("csv"),
+                p.to_string(),
+                format!("{}.csv", p.trim_end_matches(".parquet")),
             ));
         }
     }
@@ -851,13 +888,18 @@ async fn get_table(
         }
     };
     let format = q.format.as_deref().unwrap_or("csv");
+    let csv = match s.storage.local_copy(&t.4).await {
+        Ok(p) if tokio::fs::try_exists(&p).await.unwrap_or(false) => Some(p),
+        _ => None,
+    };
+    let pq = s.storage.local_copy(&t.3).await?;
     match format {
         "csv" => {
             // Large tables are stored as Parquet only: their CSV is made on request.
-            let body = if tokio::fs::try_exists(&t.4).await.unwrap_or(false) {
-                tokio::fs::read(&t.4).await?
+            let body = if let Some(csv) = csv {
+                tokio::fs::read(&csv).await?
             } else {
-                let pq = t.3.clone();
+                let pq = pq.clone();
                 tokio::task::spawn_blocking(move || {
                     fieldcal_analysis::measured::Table::read_written(&pq)?.to_csv_bytes()
                 })
@@ -869,11 +911,10 @@ async fn get_table(
         }
         "parquet" => Ok((
             [(header::CONTENT_TYPE, "application/vnd.apache.parquet")],
-            tokio::fs::read(&t.3).await?,
+            tokio::fs::read(&pq).await?,
         )
             .into_response()),
         "json" => {
-            let pq = t.3.clone();
             let rows = tokio::task::spawn_blocking(move || json_rows(&pq))
                 .await
                 .map_err(anyhow::Error::from)?
@@ -947,7 +988,10 @@ pub async fn build_report(s: &AppState) -> ApiResult<String> {
         let section: Option<ReportSection> =
             serde_json::from_value(doc["report_section"].clone()).ok();
         let text = match tables["report"].as_str() {
-            Some(p) => tokio::fs::read_to_string(s.data_dir.join(p)).await.ok(),
+            Some(p) => match s.storage.local_copy(p).await {
+                Ok(path) => tokio::fs::read_to_string(path).await.ok(),
+                Err(_) => None,
+            },
             None => None,
         };
         sections.push(domain_section(&robot, section.as_ref(), text.as_deref()));

@@ -2,7 +2,6 @@
 //! recovery, per-group failure isolation, constant versions with drift).
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -16,8 +15,8 @@ use fieldcal_analysis::measured::Table;
 use fieldcal_ingest::inspect::inspect_recording;
 use fieldcal_ingest::recording::{Given, Recording};
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 
+use super::storage::{Storage, Upload};
 use super::store::{is_lease_lost, now, Lease, RecordingRow, Store};
 
 /// Why a recording was refused (becomes a 4xx with `field`).
@@ -38,72 +37,18 @@ impl std::fmt::Display for Rejection {
     }
 }
 
-pub fn sha256_file(path: &Path) -> Result<String> {
-    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(hex(&h.finalize()))
-}
-
 pub fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
-/// A temporary upload under `incoming/`: removed when dropped unless it was moved into place
-/// ([`TempUpload::keep`]), so no error path leaves a `.part` file behind.
-struct TempUpload<'a> {
-    path: &'a Path,
-    armed: bool,
-}
-
-impl<'a> TempUpload<'a> {
-    fn new(path: &'a Path) -> Self {
-        TempUpload { path, armed: true }
-    }
-    /// Move the upload to `dest` and disarm the guard.
-    fn keep_as(mut self, dest: &Path) -> Result<()> {
-        std::fs::create_dir_all(dest.parent().expect("has a parent"))?;
-        std::fs::rename(self.path, dest)
-            .with_context(|| format!("moving the upload to {}", dest.display()))?;
-        self.armed = false;
-        Ok(())
-    }
-}
-
-impl Drop for TempUpload<'_> {
-    fn drop(&mut self) {
-        if self.armed {
-            let _ = std::fs::remove_file(self.path);
-        }
-    }
-}
-
-/// Remove uploads left in `incoming/` by a service that stopped while receiving them.
-pub fn sweep_incoming(data_dir: &Path) -> usize {
-    let Ok(dir) = std::fs::read_dir(data_dir.join("incoming")) else {
-        return 0;
-    };
-    dir.filter_map(|e| e.ok())
-        .filter(|e| e.path().extension().is_some_and(|x| x == "part"))
-        .filter(|e| std::fs::remove_file(e.path()).is_ok())
-        .count()
-}
-
-/// Validate a file already written to `tmp` (under the data directory) and admit it as
-/// `recordings/HASH.mcap`. Returns the row and whether it was new. On any rejection the
-/// temporary file is removed and nothing is stored.
+/// Validate a received upload (its spool) and admit it as a recording (see [`Storage`]).
+/// Returns the row and whether it was new. On any rejection the upload is dropped: nothing is
+/// stored, in the data directory or the object store.
 pub async fn admit(
     store: &Store,
     reg: &Registry,
-    data_dir: &Path,
-    tmp: &Path,
+    storage: &Storage,
+    upload: Upload,
     hash: &str,
     size: u64,
     given: Option<&Given>,
@@ -115,7 +60,8 @@ pub async fn admit(
             field,
         }))
     };
-    let guard = TempUpload::new(tmp);
+    let tmp = upload.spool().to_path_buf();
+    let tmp = tmp.as_path();
     if let Some(existing) = store.recording(hash).await? {
         if let Some(g) = given {
             let same = [
@@ -137,6 +83,7 @@ pub async fn admit(
     let rec = Recording {
         path: tmp.to_path_buf(),
         given: given.cloned(),
+        source: None,
     };
     let rules = reg.inspect_rules();
     let inspection = tokio::task::spawn_blocking(move || inspect_recording(&rec, &rules))
@@ -209,9 +156,7 @@ pub async fn admit(
     if !fieldcal_ingest::trial::is_safe_name(robot) {
         return reject(422, format!("robot `{robot}` is not a name fieldcal stores (letters, digits, `.`, `_`, `-`; 1 to 200, not starting with `.`)"), Some("fieldcal.trial.robot".into()));
     }
-    let rel = format!("recordings/{hash}.mcap");
-    let dest = data_dir.join(&rel);
-    guard.keep_as(&dest)?;
+    let rel = storage.commit(upload, hash).await?;
     let row = RecordingRow {
         id: hash.to_string(),
         robot: robot.clone(),
@@ -234,30 +179,35 @@ pub async fn admit(
     if let (Some(g), Some(obj)) = (given, validation.as_object_mut()) {
         obj.insert("given".into(), serde_json::to_value(g)?);
     }
-    record_row(store, row, &validation, &dest).await
+    record_row(store, row, &validation, storage).await
 }
 
-/// Record the row of a file already moved to `dest`. A concurrent upload of the same bytes
+/// Record the row of a file already committed to storage (at `row.path`). A concurrent upload of the same bytes
 /// may have won (then its row is returned, not new); if recording fails and no row exists,
 /// the file is removed, so there is never a file without its row.
 async fn record_row(
     store: &Store,
     row: RecordingRow,
     validation: &serde_json::Value,
-    dest: &Path,
+    storage: &Storage,
 ) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
     match store.insert_recording(&row, validation).await {
         Ok(true) => Ok(Ok((row, true))),
-        Ok(false) => Ok(Ok((
-            store
+        Ok(false) => {
+            let winner = store
                 .recording(&row.id)
                 .await?
-                .context("the row of a stored recording vanished")?,
-            false,
-        ))),
+                .context("the row of a stored recording vanished")?;
+            // In an object store the loser of a race has a copy of its own under another key.
+            if winner.path != row.path {
+                storage.remove(&row.path).await;
+            }
+            Ok(Ok((winner, false)))
+        }
         Err(e) => {
-            if store.recording(&row.id).await.ok().flatten().is_none() {
-                let _ = std::fs::remove_file(dest);
+            let winner = store.recording(&row.id).await.ok().flatten();
+            if winner.is_none_or(|w| w.path != row.path) {
+                storage.remove(&row.path).await;
             }
             Err(e)
         }
@@ -268,7 +218,7 @@ async fn record_row(
 /// (kept in the row's validation document).
 pub async fn stored_recording(
     store: &Store,
-    data_dir: &Path,
+    storage: &Storage,
     row: &RecordingRow,
 ) -> Result<Recording> {
     let given = match store
@@ -281,43 +231,50 @@ pub async fn stored_recording(
         })?),
         None => None,
     };
-    Ok(Recording {
-        path: data_dir.join(&row.path),
-        given,
-    })
+    Ok(storage.recording(&row.path, given))
 }
 
-/// Admit a local file (the `fieldcal ingest` path): copied under the data directory first.
+/// Admit a local file (the `fieldcal ingest` path): copied to storage as an upload is.
 /// A published CSV table is admitted as a table (see [`admit_table`]), under its file name.
 pub async fn admit_local(
     store: &Store,
     reg: &Registry,
-    data_dir: &Path,
+    storage: &Storage,
     file: &Path,
     given: Option<&Given>,
 ) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
-    let incoming = data_dir.join("incoming");
-    std::fs::create_dir_all(&incoming)?;
-    let tmp = incoming.join(format!("{}.part", random_id()));
-    let copied = std::fs::copy(file, &tmp)
-        .with_context(|| format!("copying {}", file.display()))
-        .and_then(|size| Ok((size, sha256_file(&tmp)?)));
-    let (size, hash) = match copied {
-        Ok(x) => x,
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(e);
-        }
-    };
-    if file
+    let is_csv = file
         .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("csv"))
-    {
+        .is_some_and(|e| e.eq_ignore_ascii_case("csv"));
+    let (folder, ext) = if is_csv {
+        ("tables", "csv")
+    } else {
+        ("recordings", "mcap")
+    };
+    let mut upload = storage.begin(folder, ext).await?;
+    let mut src = tokio::fs::File::open(file)
+        .await
+        .with_context(|| format!("opening {}", file.display()))?;
+    let mut buf = vec![0u8; 4 << 20];
+    loop {
+        use tokio::io::AsyncReadExt;
+        let n = src
+            .read(&mut buf)
+            .await
+            .with_context(|| format!("reading {}", file.display()))?;
+        if n == 0 {
+            break;
+        }
+        upload.write(&buf[..n]).await?;
+    }
+    let (hash, size) = upload.finish().await?;
+    let tmp = upload.spool().to_path_buf();
+    if is_csv {
         let name = file
             .file_name()
             .map(|n| n.to_string_lossy().to_string())
             .unwrap_or_default();
-        return admit_table(store, reg, data_dir, &tmp, &hash, size, &name, None).await;
+        return admit_table(store, reg, storage, upload, &hash, size, &name, None).await;
     }
     // Given metadata applies to the files that have none of their own.
     let given = given.filter(|_| Recording::has_own_metadata(file).is_ok_and(|own| !own));
@@ -328,12 +285,12 @@ pub async fn admit_local(
             .replace(&tmp.display().to_string(), &file.display().to_string());
         r
     };
-    Ok(admit(store, reg, data_dir, &tmp, &hash, size, given)
+    Ok(admit(store, reg, storage, upload, &hash, size, given)
         .await?
         .map_err(named))
 }
 
-/// Validate a CSV table already written to `tmp` and admit it as `tables/HASH.csv`: its
+/// Validate a received CSV table (its spool) and admit it under `tables/`: its
 /// columns must match a table spec of the registry and its rows must read (a bad cell is a
 /// 422 naming the column and the row). `name` is the table's file name (a single-estimator
 /// initial-pose table says its estimator there); `robot` defaults to the published tables'.
@@ -341,8 +298,8 @@ pub async fn admit_local(
 pub async fn admit_table(
     store: &Store,
     reg: &Registry,
-    data_dir: &Path,
-    tmp: &Path,
+    storage: &Storage,
+    upload: Upload,
     hash: &str,
     size: u64,
     name: &str,
@@ -355,7 +312,8 @@ pub async fn admit_table(
             field: Some(field.to_string()),
         }))
     };
-    let guard = TempUpload::new(tmp);
+    let tmp = upload.spool().to_path_buf();
+    let tmp = tmp.as_path();
     if let Some(existing) = store.recording(hash).await? {
         return Ok(Ok((existing, false)));
     }
@@ -407,9 +365,7 @@ pub async fn admit_table(
             "body",
         );
     }
-    let rel = format!("tables/{hash}.csv");
-    let dest = data_dir.join(&rel);
-    guard.keep_as(&dest)?;
+    let rel = storage.commit(upload, hash).await?;
     let row = RecordingRow {
         id: hash.to_string(),
         robot: robot.to_string(),
@@ -429,7 +385,7 @@ pub async fn admit_table(
         .map(|c| c.to_string())
         .collect();
     let validation = serde_json::json!({ "table": name, "kind": spec.kind, "rows": table.df.height(), "columns": columns });
-    record_row(store, row, &validation, &dest).await
+    record_row(store, row, &validation, storage).await
 }
 
 /// An error about a temporary file, told about the table instead.
@@ -457,11 +413,12 @@ pub fn new_job_id() -> String {
 /// One input of a job: a stored recording, or a stored table (with its file name).
 #[derive(Clone)]
 struct JobInput {
+    /// A table: its local copy. A recording: where it is (for messages).
     path: PathBuf,
+    /// A recording, as the analyses read it.
+    recording: Option<Recording>,
     id: String,
     table_name: Option<String>,
-    /// Metadata given at upload for a plain rosbag2 recording.
-    given: Option<Given>,
     uploaded_at: String,
 }
 
@@ -479,7 +436,7 @@ pub type Progress = Arc<dyn Fn(f64, &str) + Send + Sync>;
 pub async fn run_job(
     store: &Store,
     reg: &Arc<Registry>,
-    data_dir: &Path,
+    storage: &Storage,
     lease: &Lease,
     progress: Option<Progress>,
 ) -> Result<()> {
@@ -504,7 +461,7 @@ pub async fn run_job(
     // Stopped however `run_leased` ends, a panic or a dropped future included: a heartbeat
     // that outlived its job would hold it forever.
     let _stop = AbortOnDrop(heartbeat);
-    run_leased(store, reg, data_dir, lease, progress, &lost).await
+    run_leased(store, reg, storage, lease, progress, &lost).await
 }
 
 struct AbortOnDrop(tokio::task::JoinHandle<()>);
@@ -518,7 +475,7 @@ impl Drop for AbortOnDrop {
 async fn run_leased(
     store: &Store,
     reg: &Arc<Registry>,
-    data_dir: &Path,
+    storage: &Storage,
     lease: &Lease,
     progress: Option<Progress>,
     lost: &AtomicBool,
@@ -569,23 +526,36 @@ async fn run_leased(
         }
         v
     } else if let Some(robot) = req["robot"].as_str() {
-        store.recordings(Some(robot)).await?
+        let rows = store.recordings(Some(robot)).await?;
+        // A job of one group: the robot's recordings (or tables) of one kind.
+        match req["kind"].as_str() {
+            Some(kind) => rows.into_iter().filter(|r| r.kind == kind).collect(),
+            None => rows,
+        }
     } else {
         store.recordings(None).await?
     };
     report(0.02, format!("checking {} recording(s)", rows.len())).await;
+    let reads_before = storage.stats();
     let mut failed_recordings = Vec::new();
     // (kind, robot) → inputs; published tables first, then recordings (as `fieldcal analyze`).
     let mut table_groups: BTreeMap<(String, String), Vec<JobInput>> = BTreeMap::new();
     let mut groups: BTreeMap<(String, String), Vec<JobInput>> = BTreeMap::new();
     for r in &rows {
-        let path = data_dir.join(&r.path);
         if r.path.ends_with(".csv") {
+            let path = match storage.local_copy(&r.path).await {
+                Ok(p) => p,
+                Err(e) => {
+                    failed_recordings
+                        .push(serde_json::json!({ "id": r.id, "error": format!("{e:#}") }));
+                    continue;
+                }
+            };
             let input = JobInput {
                 path,
+                recording: None,
                 id: r.id.clone(),
                 table_name: Some(r.trial_id.clone()),
-                given: None,
                 uploaded_at: r.uploaded_at.clone(),
             };
             table_groups
@@ -594,7 +564,7 @@ async fn run_leased(
                 .push(input);
             continue;
         }
-        let rec = match stored_recording(store, data_dir, r).await {
+        let rec = match stored_recording(store, storage, r).await {
             Ok(rec) => rec,
             Err(e) => {
                 failed_recordings
@@ -602,7 +572,7 @@ async fn run_leased(
                 continue;
             }
         };
-        let given = rec.given.clone();
+        let (path, input) = (rec.path.clone(), rec.clone());
         let kind = tokio::task::spawn_blocking(move || recording_kind(&rec))
             .await
             .unwrap_or_else(|e| {
@@ -614,9 +584,9 @@ async fn run_leased(
         match kind {
             Ok((kind, robot)) => groups.entry((kind, robot)).or_default().push(JobInput {
                 path,
+                recording: Some(input),
                 id: r.id.clone(),
                 table_name: None,
-                given,
                 uploaded_at: r.uploaded_at.clone(),
             }),
             Err(e) => {
@@ -645,6 +615,7 @@ async fn run_leased(
     // (paused past its lease, or cancelled) may still finish the group it was analysing, but
     // never over the files of the attempt that took over; only the fenced analysis row says
     // which folder counts.
+    let data_dir = storage.data_dir();
     let out = data_dir
         .join("analyses")
         .join(&job.id)
@@ -673,13 +644,8 @@ async fn run_leased(
                         .collect::<fieldcal_analysis::Result<Vec<_>>>()?;
                     run_group(&reg, &k, &r, Input::Tables(&tables), &o, CsvTables::Small)
                 } else {
-                    let paths: Vec<Recording> = inputs
-                        .into_iter()
-                        .map(|i| Recording {
-                            path: i.path,
-                            given: i.given,
-                        })
-                        .collect();
+                    let paths: Vec<Recording> =
+                        inputs.into_iter().filter_map(|i| i.recording).collect();
                     run_group(
                         &reg,
                         &k,
@@ -702,6 +668,8 @@ async fn run_leased(
             Ok(g) => {
                 let tables: BTreeMap<String, String> =
                     g.table_paths.iter().map(|(k, p)| (k.clone(), Path::new(p).strip_prefix(data_dir).map(|x| x.display().to_string()).unwrap_or_else(|_| p.to_string()))).collect();
+                // With an object store the tables go there too: any API process serves them.
+                storage.publish_files(tables.values().map(String::as_str)).await?;
                 store.insert_analysis(lease, robot, kind, &g.document, &serde_json::to_value(&tables)?).await?;
                 let versions = offer_constants(store, lease, &g, &ids).await?;
                 analysed += 1;
@@ -711,6 +679,11 @@ async fn run_leased(
         }
     }
     let mut result = serde_json::json!({ "groups": results, "failed_recordings": failed_recordings, "engine_version": env!("CARGO_PKG_VERSION") });
+    if storage.is_object_store() {
+        // What reading the recordings cost (this process's reads while the job ran).
+        let (requests, bytes) = storage.stats();
+        result["object_store_reads"] = serde_json::json!({ "requests": requests - reads_before.0, "bytes": bytes - reads_before.1, "recording_bytes": rows.iter().filter(|r| !r.path.ends_with(".csv")).map(|r| r.size_bytes).sum::<i64>() });
+    }
     if !superseded.is_empty() {
         result["superseded_tables"] = superseded.into();
     }
@@ -789,7 +762,7 @@ pub async fn release_dead_local(store: &Store, worker: &str) -> Result<()> {
 pub async fn worker(
     store: Store,
     reg: Arc<Registry>,
-    data_dir: PathBuf,
+    storage: Storage,
     wake: Arc<tokio::sync::Notify>,
     opts: WorkerOptions,
 ) -> usize {
@@ -802,7 +775,7 @@ pub async fn worker(
                     "job {}: started (attempt {}) by {}",
                     lease.job, lease.attempt, opts.name
                 );
-                match run_job(&store, &reg, &data_dir, &lease, None).await {
+                match run_job(&store, &reg, &storage, &lease, None).await {
                     Ok(()) => eprintln!("job {}: finished", lease.job),
                     Err(e) if is_lease_lost(&e) => {
                         eprintln!("job {}: stopped: {e}", lease.job)

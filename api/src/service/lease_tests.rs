@@ -306,10 +306,14 @@ fn jobs_of_a_stopped_worker_of_this_machine_are_given_back_at_once_and_others_ke
 }
 
 fn recording(id: &str, robot: &str, at: &str) -> RecordingRow {
+    recording_of(id, robot, "odometry_runs", at)
+}
+
+fn recording_of(id: &str, robot: &str, kind: &str, at: &str) -> RecordingRow {
     RecordingRow {
         id: id.into(),
         robot: robot.into(),
-        kind: "odometry_runs".into(),
+        kind: kind.into(),
         trial_id: id.into(),
         start_ns: None,
         end_ns: None,
@@ -321,7 +325,7 @@ fn recording(id: &str, robot: &str, at: &str) -> RecordingRow {
 }
 
 #[test]
-fn the_schedule_enqueues_one_job_per_robot_with_new_recordings_once_however_many_processes_run_it()
+fn the_schedule_enqueues_one_job_per_group_with_new_recordings_once_however_many_processes_run_it()
 {
     use chrono::TimeZone;
     rt().block_on(async {
@@ -329,23 +333,40 @@ fn the_schedule_enqueues_one_job_per_robot_with_new_recordings_once_however_many
         for store in &b.stores {
             let be = store.backend;
             let none = serde_json::json!({});
-            for (id, robot) in [("a1", "alpha"), ("b1", "beta"), ("c1", "gamma")] {
+            for (id, robot, kind) in [
+                ("a1", "alpha", "odometry_runs"),
+                ("a2", "alpha", "laser_box"),
+                ("b1", "beta", "odometry_runs"),
+                ("c1", "gamma", "odometry_runs"),
+            ] {
                 let t = super::store::now();
                 assert!(store
-                    .insert_recording(&recording(id, robot, &t), &none)
+                    .insert_recording(&recording_of(id, robot, kind, &t), &none)
                     .await
                     .unwrap());
             }
             let night1 = chrono::Utc.with_ymd_and_hms(2026, 12, 18, 2, 0, 0).unwrap();
             let mut ids = super::enqueue_scheduled(store, night1).await.unwrap();
             ids.sort();
+            // One job per group: alpha's two kinds are two jobs, for two workers at once.
             assert_eq!(
                 ids,
                 [
-                    "nightly-20261218T020000Z-alpha",
-                    "nightly-20261218T020000Z-beta",
-                    "nightly-20261218T020000Z-gamma"
+                    "nightly-20261218T020000Z-alpha-laser_box",
+                    "nightly-20261218T020000Z-alpha-odometry_runs",
+                    "nightly-20261218T020000Z-beta-odometry_runs",
+                    "nightly-20261218T020000Z-gamma-odometry_runs"
                 ],
+                "{be}"
+            );
+            let j = store
+                .job("nightly-20261218T020000Z-alpha-laser_box")
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!(
+                (j.request["robot"].as_str(), j.request["kind"].as_str()),
+                (Some("alpha"), Some("laser_box")),
                 "{be}"
             );
             // A second API process with the same schedule enqueues nothing more.
@@ -361,21 +382,30 @@ fn the_schedule_enqueues_one_job_per_robot_with_new_recordings_once_however_many
             while let Some(l) = store.claim_job("h:1:a", LONG).await.unwrap() {
                 store.finish_job(&l, "done", &ran, None).await.unwrap();
             }
-            // Next night: only the robot with a new recording.
+            // Next night: only the groups with a new recording (alpha's laser, not its odometry).
             tokio::time::sleep(Duration::from_millis(5)).await;
             let t = super::store::now();
             assert!(store
                 .insert_recording(&recording("b2", "beta", &t), &none)
                 .await
                 .unwrap());
+            assert!(store
+                .insert_recording(&recording_of("a3", "alpha", "laser_box", &t), &none)
+                .await
+                .unwrap());
             let night2 = chrono::Utc.with_ymd_and_hms(2026, 12, 19, 2, 0, 0).unwrap();
+            let mut ids = super::enqueue_scheduled(store, night2).await.unwrap();
+            ids.sort();
             assert_eq!(
-                super::enqueue_scheduled(store, night2).await.unwrap(),
-                ["nightly-20261219T020000Z-beta"],
+                ids,
+                [
+                    "nightly-20261219T020000Z-alpha-laser_box",
+                    "nightly-20261219T020000Z-beta-odometry_runs"
+                ],
                 "{be}"
             );
             let j = store
-                .job("nightly-20261219T020000Z-beta")
+                .job("nightly-20261219T020000Z-beta-odometry_runs")
                 .await
                 .unwrap()
                 .unwrap();
@@ -387,13 +417,22 @@ fn the_schedule_enqueues_one_job_per_robot_with_new_recordings_once_however_many
                 .insert_recording(&recording("b3", "beta", &t), &none)
                 .await
                 .unwrap());
+            // Nor does a group whose robot has a job of all its groups queued.
+            assert!(store
+                .insert_recording(&recording("c2", "gamma", &t), &none)
+                .await
+                .unwrap());
+            store
+                .create_job("manual-gamma", &serde_json::json!({ "robot": "gamma" }))
+                .await
+                .unwrap();
             let night3 = chrono::Utc.with_ymd_and_hms(2026, 12, 20, 2, 0, 0).unwrap();
             assert!(
                 super::enqueue_scheduled(store, night3)
                     .await
                     .unwrap()
                     .is_empty(),
-                "{be}: a robot with a queued job got another"
+                "{be}: a group with a queued job got another"
             );
         }
         b.drop_pg().await;

@@ -4,6 +4,7 @@ pub mod http;
 pub mod jobs;
 pub mod openapi;
 pub mod report;
+pub mod storage;
 pub mod store;
 
 use fieldcal_analysis::domain::Registry;
@@ -47,6 +48,10 @@ pub struct Config {
     /// dies gives its job back to the others after at most this long.
     #[serde(deserialize_with = "duration_text")]
     pub lease: Duration,
+    /// Where recordings and tables are kept: `s3://BUCKET/PREFIX` (an S3-compatible object
+    /// store; `AWS_*` variables give endpoint, region and credentials), or none for the data
+    /// directory. `FIELDCAL_STORAGE` overrides it.
+    pub storage: Option<String>,
 }
 
 /// The shortest token `serve` accepts when one is configured.
@@ -80,6 +85,7 @@ impl std::fmt::Debug for Config {
             .field("body_timeout", &self.body_timeout)
             .field("worker", &self.worker)
             .field("lease", &self.lease)
+            .field("storage", &self.storage)
             .finish()
     }
 }
@@ -97,6 +103,7 @@ impl Default for Config {
             body_timeout: Duration::from_secs(60),
             worker: true,
             lease: jobs::DEFAULT_LEASE,
+            storage: None,
         }
     }
 }
@@ -124,6 +131,11 @@ impl Config {
         if let Ok(url) = std::env::var("DATABASE_URL") {
             if !url.is_empty() {
                 c.database_url = Some(url);
+            }
+        }
+        if let Ok(url) = std::env::var(storage::STORAGE_ENV) {
+            if !url.is_empty() {
+                c.storage = Some(url);
             }
         }
         if let Ok(t) = std::env::var("FIELDCAL_TOKEN") {
@@ -172,6 +184,11 @@ impl Config {
 
     pub async fn store(&self) -> Result<Store> {
         Store::open(self.database_url.as_deref(), &self.data_dir).await
+    }
+
+    /// Where recordings are kept (see [`storage::Storage`]).
+    pub fn storage(&self) -> Result<storage::Storage> {
+        storage::Storage::open(&self.data_dir, self.storage.as_deref())
     }
 
     /// The configured token, else the one saved in the data directory, else a new one
@@ -240,11 +257,19 @@ fn token_notice(path: &Path) -> String {
 }
 
 /// The lines `serve` prints when it listens (the token's source, never its value).
-fn startup_message(cfg: &Config, addr: std::net::SocketAddr, backend: &str) -> String {
+fn startup_message(
+    cfg: &Config,
+    addr: std::net::SocketAddr,
+    backend: &str,
+    storage: &storage::Storage,
+) -> String {
     let mut m = format!(
         "fieldcal service on http://{addr} ({backend} store, data in {})\n",
         cfg.data_dir.display()
     );
+    if storage.is_object_store() {
+        m += &format!("  recordings:  {}\n", storage.describe());
+    }
     m += &format!("  report:      http://{addr}/report\n");
     m += &format!("  API:         http://{addr}/v1/openapi.json\n");
     m += &format!("  calibration: http://{addr}/v1/robots/ROBOT/calibration\n");
@@ -272,8 +297,10 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
     runtime()?.block_on(async move {
         cfg.check_serve().await?;
         let store = cfg.store().await?;
+        let storage = cfg.storage()?;
+        storage.check().await?;
         let token = cfg.token()?;
-        let swept = jobs::sweep_incoming(&cfg.data_dir);
+        let swept = storage.sweep_incoming();
         if swept > 0 {
             eprintln!(
                 "removed {swept} unfinished upload(s) from {}",
@@ -289,7 +316,7 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
             tokio::spawn(jobs::worker(
                 store.clone(),
                 reg.clone(),
-                cfg.data_dir.clone(),
+                storage.clone(),
                 wake.clone(),
                 opts,
             ));
@@ -306,7 +333,7 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
         let state = Arc::new(http::AppState {
             store: store.clone(),
             registry: reg,
-            data_dir: cfg.data_dir.clone(),
+            storage: storage.clone(),
             token,
             max_upload_bytes: cfg.max_upload_mb * 1024 * 1024,
             body_timeout: cfg.body_timeout,
@@ -316,7 +343,7 @@ pub fn serve(cfg: Config, reg: Arc<Registry>) -> Result<std::process::ExitCode> 
             .await
             .with_context(|| format!("listening on {}", cfg.listen))?;
         let addr = listener.local_addr()?;
-        eprint!("{}", startup_message(&cfg, addr, store.backend));
+        eprint!("{}", startup_message(&cfg, addr, store.backend, &storage));
         http::serve(
             listener,
             http::router(state),
@@ -361,30 +388,35 @@ async fn nightly(store: Store, schedule: cron::Schedule, wake: Arc<tokio::sync::
     }
 }
 
-/// The scheduled reanalysis at `at`: one job per robot that has recordings uploaded since
-/// its last finished run (a job of that robot or of everything), or whose last run was made
-/// by another engine version, unless a job of it (or of everything) is still queued or
-/// running. Job ids name the scheduled time and the robot, so any number of API processes
-/// with the same schedule enqueue each job once. Returns the new jobs' ids.
+/// The scheduled reanalysis at `at`: one job per analysis group, a robot's recordings (or
+/// tables) of one kind, that has uploads since its last finished run (a job of that group, of
+/// its robot, or of everything), or whose last run was made by another engine version, unless
+/// a job that covers it is still queued or running. A robot's groups are jobs of their own so
+/// that workers take them in parallel. Job ids name the scheduled time, the robot and the
+/// kind, so any number of API processes with the same schedule enqueue each job once. Returns
+/// the new jobs' ids.
 pub async fn enqueue_scheduled(
     store: &Store,
     at: chrono::DateTime<chrono::Utc>,
 ) -> Result<Vec<String>> {
     let engine = env!("CARGO_PKG_VERSION");
     let last = store.last_runs().await?;
-    // A robot whose job is still queued or running gets none more (two jobs of one robot
+    // A group whose job is still queued or running gets none more (two jobs of one group
     // would race to be its newest analysis); the next night takes what it missed.
-    let busy = store.robots_with_unfinished_jobs().await?;
-    if busy.contains("") {
+    let busy = store.scopes_with_unfinished_jobs().await?;
+    let all = (String::new(), String::new());
+    if busy.contains(&all) {
         return Ok(Vec::new());
     }
     let stamp = at.format("%Y%m%dT%H%M%SZ");
     let mut ids = Vec::new();
-    for (robot, newest_upload) in store.robots_last_upload().await? {
-        if busy.contains(&robot) {
+    for ((robot, kind), newest_upload) in store.groups_last_upload().await? {
+        let robot_scope = (robot.clone(), String::new());
+        let scope = (robot.clone(), kind.clone());
+        if busy.contains(&robot_scope) || busy.contains(&scope) {
             continue;
         }
-        let ran = [last.get(&robot), last.get("")]
+        let ran = [last.get(&scope), last.get(&robot_scope), last.get(&all)]
             .into_iter()
             .flatten()
             .max_by(|a, b| a.0.cmp(&b.0));
@@ -393,14 +425,15 @@ pub async fn enqueue_scheduled(
                 continue;
             }
         }
-        // Job ids are names the API accepts (at most 200 characters).
-        let tag = if robot.len() <= 150 {
+        // Job ids are names the API accepts (at most 200 characters; a kind has at most 64).
+        let tag = if robot.len() <= 100 {
             robot.clone()
         } else {
             jobs::hex(&<sha2::Sha256 as sha2::Digest>::digest(robot.as_bytes()))[..16].to_string()
         };
-        let id = format!("nightly-{stamp}-{tag}");
-        let req = serde_json::json!({ "robot": robot, "reason": "scheduled reanalysis" });
+        let id = format!("nightly-{stamp}-{tag}-{kind}");
+        let req =
+            serde_json::json!({ "robot": robot, "kind": kind, "reason": "scheduled reanalysis" });
         if store.create_job_once(&id, &req).await? {
             ids.push(id);
         }
@@ -440,11 +473,13 @@ pub fn ingest(
 ) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
         let store = cfg.store().await?;
+        let storage = cfg.storage()?;
+        storage.check().await?;
         let pb = bar(files.len() as u64, "ingesting");
         let mut refused = 0;
         for f in files {
             pb.set_message(f.display().to_string());
-            match jobs::admit_local(&store, reg, &cfg.data_dir, f, given).await? {
+            match jobs::admit_local(&store, reg, &storage, f, given).await? {
                 Ok((row, new)) => say(
                     &pb,
                     format!(
@@ -507,7 +542,7 @@ pub fn reanalyze(
             p.set_position((f * 1000.0) as u64);
             p.set_message(stage.to_string());
         });
-        jobs::run_job(&store, &reg, &cfg.data_dir, &lease, Some(progress)).await?;
+        jobs::run_job(&store, &reg, &cfg.storage()?, &lease, Some(progress)).await?;
         pb.finish_and_clear();
         let job = store.job(&id).await?.context("job vanished")?;
         println!(
@@ -531,20 +566,23 @@ pub fn work(cfg: Config, reg: Arc<Registry>, drain: bool) -> Result<std::process
             bail!("lease is zero; give a duration like \"30s\"");
         }
         let store = cfg.store().await?;
+        let storage = cfg.storage()?;
+        storage.check().await?;
         let mut opts = jobs::WorkerOptions::new(cfg.lease);
         opts.drain = drain;
         let name = opts.name.clone();
         jobs::release_dead_local(&store, &name).await?;
         eprintln!(
-            "fieldcal worker {name} ({} store, data in {}, lease {})",
+            "fieldcal worker {name} ({} store, data in {}, recordings in {}, lease {})",
             store.backend,
             cfg.data_dir.display(),
+            storage.describe(),
             humantime::format_duration(cfg.lease)
         );
         let run = jobs::worker(
             store.clone(),
             reg,
-            cfg.data_dir.clone(),
+            storage,
             Arc::new(tokio::sync::Notify::new()),
             opts,
         );

@@ -3,6 +3,7 @@
 //! the CLI and the service use: simulate, inspect, `run_group`, admission and a job, the
 //! constants store and the report builder. Nothing outside this file knows it.
 
+use super::storage::Storage;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -234,7 +235,7 @@ async fn run_all_job(
         .unwrap()
         .expect("queued");
     assert_eq!(lease.job, id);
-    super::jobs::run_job(store, reg, data, &lease, None)
+    super::jobs::run_job(store, reg, &Storage::local(data), &lease, None)
         .await
         .unwrap();
     let job = store.job(&id).await.unwrap().unwrap();
@@ -247,7 +248,7 @@ async fn report(store: &super::store::Store, reg: &Arc<Registry>, data: &Path) -
     let state = super::http::AppState {
         store: store.clone(),
         registry: reg.clone(),
-        data_dir: data.to_path_buf(),
+        storage: Storage::local(data),
         token: "t".into(),
         max_upload_bytes: 1 << 20,
         body_timeout: std::time::Duration::from_secs(30),
@@ -368,14 +369,15 @@ fn a_toy_domain_goes_through_every_entry_point_with_one_registration() {
         let data = dir.path().join("data");
         std::fs::create_dir_all(&data).unwrap();
         let store = super::store::Store::open(None, &data).await.unwrap();
-        let refused = super::jobs::admit_local(&store, &builtin, &data, &rec, None)
-            .await
-            .unwrap();
+        let refused =
+            super::jobs::admit_local(&store, &builtin, &Storage::local(&data), &rec, None)
+                .await
+                .unwrap();
         assert!(
             refused.is_err(),
             "the built-in registry admitted an unknown kind"
         );
-        let (row, new) = super::jobs::admit_local(&store, &reg, &data, &rec, None)
+        let (row, new) = super::jobs::admit_local(&store, &reg, &Storage::local(&data), &rec, None)
             .await
             .unwrap()
             .expect("admitted");
@@ -430,7 +432,7 @@ fn published_tables_are_admitted_analysed_and_served() {
         .unwrap();
     rt.block_on(async {
         let store = super::store::Store::open(None, &data).await.unwrap();
-        let rej = super::jobs::admit_local(&store, &reg, &data, &bad, None)
+        let rej = super::jobs::admit_local(&store, &reg, &Storage::local(&data), &bad, None)
             .await
             .unwrap()
             .expect_err("a bad cell is refused");
@@ -442,7 +444,7 @@ fn published_tables_are_admitted_analysed_and_served() {
         );
         let unknown = dir.path().join("unknown_table.csv");
         std::fs::write(&unknown, "lap,split_s\n1,62.5\n2,61.9\n").unwrap();
-        let rej = super::jobs::admit_local(&store, &reg, &data, &unknown, None)
+        let rej = super::jobs::admit_local(&store, &reg, &Storage::local(&data), &unknown, None)
             .await
             .unwrap()
             .expect_err("unknown table");
@@ -471,7 +473,7 @@ fn published_tables_are_admitted_analysed_and_served() {
             "capra_repeatability.csv",
             "capra_illumination.csv",
         ] {
-            let (row, new) = super::jobs::admit_local(&store, &reg, &data, &measured.join(f), None)
+            let (row, new) = super::jobs::admit_local(&store, &reg, &Storage::local(&data), &measured.join(f), None)
                 .await
                 .unwrap()
                 .expect("admitted");
@@ -481,13 +483,15 @@ fn published_tables_are_admitted_analysed_and_served() {
             );
         }
         // A robot name that would leave the data directory is refused; nothing stays behind.
-        let tmp = data.join("incoming/evil.part");
-        std::fs::copy(measured.join("dtu_odometry_straight.csv"), &tmp).unwrap();
+        let storage = Storage::local(&data);
+        let mut upload = storage.begin("tables", "csv").await.unwrap();
+        let bytes = std::fs::read(measured.join("dtu_odometry_straight.csv")).unwrap();
+        upload.write(&bytes).await.unwrap();
         let rej = super::jobs::admit_table(
             &store,
             &reg,
-            &data,
-            &tmp,
+            &storage,
+            upload,
             "0badc0de",
             10,
             "x.csv",
@@ -502,7 +506,11 @@ fn published_tables_are_admitted_analysed_and_served() {
             "{}",
             rej.message
         );
-        assert!(!tmp.exists(), "the refused upload was left in incoming/");
+        assert_eq!(
+            std::fs::read_dir(data.join("incoming")).unwrap().count(),
+            0,
+            "the refused upload was left in incoming/"
+        );
         // A second straight-run table (other bytes, same rows): the newest is analysed, the
         // older one is named as superseded.
         let newer = dir.path().join("dtu_odometry_straight_again.csv");
@@ -513,7 +521,7 @@ fn published_tables_are_admitted_analysed_and_served() {
                 .replacen("of the mean", "of the mean (again)", 1),
         )
         .unwrap();
-        let (second, _) = super::jobs::admit_local(&store, &reg, &data, &newer, None)
+        let (second, _) = super::jobs::admit_local(&store, &reg, &Storage::local(&data), &newer, None)
             .await
             .unwrap()
             .expect("admitted");
@@ -614,7 +622,7 @@ fn a_chessboard_trial_is_served_as_camera_and_vision_pose_constants() {
         .unwrap();
     rt.block_on(async {
         let store = super::store::Store::open(None, &data).await.unwrap();
-        super::jobs::admit_local(&store, &reg, &data, &path, None)
+        super::jobs::admit_local(&store, &reg, &Storage::local(&data), &path, None)
             .await
             .unwrap()
             .expect("admitted");
@@ -663,7 +671,7 @@ fn a_topological_trial_is_served_as_topological_constants() {
         .unwrap();
     rt.block_on(async {
         let store = super::store::Store::open(None, &data).await.unwrap();
-        super::jobs::admit_local(&store, &reg, &data, &path, None)
+        super::jobs::admit_local(&store, &reg, &Storage::local(&data), &path, None)
             .await
             .unwrap()
             .expect("admitted");

@@ -32,7 +32,7 @@ async fn start(header_read_timeout: Duration, body_timeout: Duration) -> Running
     let state = Arc::new(AppState {
         store,
         registry: Arc::new(Registry::builtin()),
-        data_dir: data.clone(),
+        storage: super::storage::Storage::local(&data),
         token: TOKEN.into(),
         max_upload_bytes: 1 << 20,
         body_timeout,
@@ -315,7 +315,12 @@ fn no_token_is_printed_or_formatted() {
     );
     // The startup lines say where the token comes from, never what it is.
     let addr: SocketAddr = "127.0.0.1:8080".parse().unwrap();
-    let banner = super::startup_message(&cfg, addr, "sqlite");
+    let banner = super::startup_message(
+        &cfg,
+        addr,
+        "sqlite",
+        &super::storage::Storage::local(&cfg.data_dir),
+    );
     assert!(
         !banner.contains(&token) && banner.contains(&path.display().to_string()),
         "{banner}"
@@ -329,7 +334,12 @@ fn no_token_is_printed_or_formatted() {
         database_url: Some("postgres://calib:db-secret-pw@db.example/fieldcal".into()),
         ..cfg.clone()
     };
-    let banner = super::startup_message(&configured, addr, "postgres");
+    let banner = super::startup_message(
+        &configured,
+        addr,
+        "postgres",
+        &super::storage::Storage::local(&configured.data_dir),
+    );
     assert!(
         !banner.contains(TOKEN) && banner.contains("configured"),
         "{banner}"

@@ -103,15 +103,22 @@ pub fn is_lease_lost(e: &anyhow::Error) -> bool {
     e.downcast_ref::<LeaseLost>().is_some()
 }
 
-/// Whose recordings a job's request covers: its robot, `""` for everything (`{"all": true}`),
-/// None for a request of named recordings.
-fn request_scope(req: &serde_json::Value) -> Option<String> {
+/// Whose recordings a job's request covers: its robot and kind (`""`: every kind of it), or
+/// `("", "")` for everything (`{"all": true}`); None for a request of named recordings.
+fn request_scope(req: &serde_json::Value) -> Option<Scope> {
     match (req["robot"].as_str(), req["all"].as_bool()) {
-        (Some(robot), _) => Some(robot.to_string()),
-        (None, Some(true)) => Some(String::new()),
+        (Some(robot), _) => Some((
+            robot.to_string(),
+            req["kind"].as_str().unwrap_or("").to_string(),
+        )),
+        (None, Some(true)) => Some(Default::default()),
         _ => None,
     }
 }
+
+/// What a job analyses, as the schedule sees it: (robot, kind); `""` for every robot or
+/// every kind.
+pub type Scope = (String, String);
 
 /// This process's worker name: `host~pidns:pid:nonce` (the pid namespace's inode beside the
 /// host name; the nonce tells apart two workers of one process, and a pid reused later).
@@ -861,7 +868,7 @@ impl Store {
     /// everything.
     pub async fn last_runs(
         &self,
-    ) -> Result<std::collections::HashMap<String, (String, Option<String>)>> {
+    ) -> Result<std::collections::HashMap<Scope, (String, Option<String>)>> {
         let rows = sqlx::query(
             "SELECT request, result, created_at FROM jobs WHERE status = 'done' ORDER BY created_at",
         )
@@ -882,8 +889,8 @@ impl Store {
         Ok(last)
     }
 
-    /// The robots with a queued or running job of theirs (`""`: a job of everything is).
-    pub async fn robots_with_unfinished_jobs(&self) -> Result<std::collections::HashSet<String>> {
+    /// The scopes of the queued and running jobs (`("", "")`: a job of everything).
+    pub async fn scopes_with_unfinished_jobs(&self) -> Result<std::collections::HashSet<Scope>> {
         let rows = sqlx::query("SELECT request FROM jobs WHERE status IN ('queued', 'running')")
             .fetch_all(&self.pool)
             .await?;
@@ -914,14 +921,20 @@ impl Store {
     }
 
     /// Robots with recordings, each with the upload time of its newest recording.
-    pub async fn robots_last_upload(&self) -> Result<Vec<(String, String)>> {
+    /// Each (robot, kind) with recordings or tables, and its newest upload's time.
+    pub async fn groups_last_upload(&self) -> Result<Vec<(Scope, String)>> {
         let rows = sqlx::query(
-            "SELECT robot, MAX(uploaded_at) AS newest FROM recordings GROUP BY robot ORDER BY robot",
+            "SELECT robot, kind, MAX(uploaded_at) AS newest FROM recordings GROUP BY robot, kind ORDER BY robot, kind",
         )
         .fetch_all(&self.pool)
         .await?;
         rows.iter()
-            .map(|r| Ok((r.try_get("robot")?, r.try_get("newest")?)))
+            .map(|r| {
+                Ok((
+                    (r.try_get("robot")?, r.try_get("kind")?),
+                    r.try_get("newest")?,
+                ))
+            })
             .collect()
     }
 
