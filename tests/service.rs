@@ -1512,21 +1512,26 @@ fn recordings_in_s3_are_stored_once_read_by_ranges_and_kept_across_a_restart() {
     let r = upload(&s, &marker);
     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.bytes));
     assert_eq!(r.json()["recording"]["id"], row["id"]);
-    // Cut after its first part: refused, and its multipart upload aborted.
+    // (Its multipart upload, begun while it streamed in, is aborted.)
+    let aborted = |n: usize| {
+        let t0 = Instant::now();
+        while s3.requests("uploadId=", 204) < n && t0.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        s3.requests("uploadId=", 204) >= n
+    };
+    assert!(aborted(1), "{}", s3.log.lock().unwrap());
+    // Cut after its first part: refused, and its multipart upload aborted too.
     let r = upload(&s, &marker[..9 << 20]);
     assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.bytes));
-    let r = upload(&s, &odometry);
-    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.bytes));
-    let odometry_robot = r.json()["recording"]["robot"].as_str().unwrap().to_string();
-    let t0 = Instant::now();
-    while s3.requests("uploadId=", 204) < 1 && t0.elapsed() < Duration::from_secs(10) {
-        std::thread::sleep(Duration::from_millis(100));
-    }
     assert!(
-        s3.requests("uploadId=", 204) >= 1,
+        aborted(2),
         "the refused upload's parts were not aborted: {}",
         s3.log.lock().unwrap()
     );
+    let r = upload(&s, &odometry);
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.bytes));
+    let odometry_robot = r.json()["recording"]["robot"].as_str().unwrap().to_string();
     let keys: Vec<String> = objects().into_iter().map(|(k, _)| k).collect();
     assert_eq!(keys.len(), 2, "{keys:?}");
     assert_eq!(

@@ -1071,12 +1071,13 @@ const RANGED_HEAD: u64 = 4 << 10;
 /// Read a recording through `src` as [`read_file`] reads a file, with the same results, but
 /// by ranges: the footer and summary first (one request from the end, a second if the summary
 /// is larger), then the records the summary points at: metadata, attachments and, when
-/// `messages`, each chunk, fetched on a second thread one ahead of the one being handed out.
-/// At most two chunks are held at a time. `messages = false` fetches no chunk at all.
+/// `messages`, each chunk, fetched on a second thread ahead of the one being handed out.
+/// At most three chunks are held at a time (handed out, waiting, being fetched).
+/// `messages = false` fetches no chunk at all.
 ///
-/// A recording whose summary cannot be used (no footer, a CRC mismatch, an index that points
-/// outside it) is fetched whole and read linearly, as [`read_bytes`] does; the service only
-/// stores intact recordings, so that is the exception.
+/// A recording whose summary cannot be used (no footer or no summary, a CRC mismatch, an index
+/// that points outside it, no chunk index) is copied whole to a temporary file and read from
+/// there as [`read_file`] reads it.
 pub fn read_ranged(
     src: &dyn RangeSource,
     messages: bool,
@@ -1113,15 +1114,7 @@ pub fn read_ranged(
     };
     let summary = summary.filter(|s| summary_usable(s) && index_outside_file_len(s, len).is_none());
     let Some(summary) = summary else {
-        let all = src.read_range(0, len).map_err(io)?;
-        return read_bytes_releasing(&all, messages, visit, None).map_err(|e| match e {
-            IngestError::NotMcap { .. } => not_mcap(),
-            IngestError::McapWrite(source) => IngestError::Mcap {
-                path: name.clone(),
-                source,
-            },
-            other => other,
-        });
+        return read_whole(src, &name, len, messages, visit);
     };
     drop(tail);
     let mut reader = Reader::new(&[], visit);
@@ -1134,11 +1127,11 @@ pub fn read_ranged(
         None if head.len() >= MAGIC.len() + 9 => {
             let claimed = le_u64(&head[MAGIC.len() + 1..]);
             let from = MAGIC.len() as u64 + 9;
-            match from.checked_add(claimed).is_some_and(|end| end <= len) {
-                true => Some((
-                    head[MAGIC.len()],
-                    src.read_range(from, claimed).map_err(io)?,
-                )),
+            // A header record (a profile and a library name) is small; anything else is not
+            // fetched.
+            let header = head[MAGIC.len()] == op::HEADER && claimed <= 1 << 20;
+            match header && from.checked_add(claimed).is_some_and(|end| end <= len) {
+                true => Some((op::HEADER, src.read_range(from, claimed).map_err(io)?)),
                 false => None,
             }
         }
@@ -1187,10 +1180,28 @@ pub fn read_ranged(
         });
         for (idx, bytes) in ready_rx {
             let start = idx.chunk_start_offset as usize;
-            let bytes = match bytes {
+            let mut bytes = match bytes {
                 Ok(b) => b,
                 Err(e) => return Some(e),
             };
+            // A chunk record longer than its index says (a writer's mistake the file read
+            // tolerates): fetch the rest, so both reads agree.
+            if bytes.len() >= 9 && bytes[0] == op::CHUNK {
+                let need = le_u64(&bytes[1..]).checked_add(9);
+                let have = bytes.len() as u64;
+                if let Some(need) = need.filter(|&n| {
+                    n > have
+                        && idx
+                            .chunk_start_offset
+                            .checked_add(n)
+                            .is_some_and(|end| end <= len)
+                }) {
+                    match src.read_range(idx.chunk_start_offset + have, need - have) {
+                        Ok(more) => bytes.extend_from_slice(&more),
+                        Err(e) => return Some(e),
+                    }
+                }
+            }
             match record_at(&bytes, 0) {
                 Some((op::CHUNK, body)) => {
                     let scratch = std::mem::take(&mut reader.scratch);
@@ -1210,6 +1221,56 @@ pub fn read_ranged(
         Some(e) => Err(io(e)),
         None => Ok(reader.finish()),
     }
+}
+
+/// A recording whose summary cannot be used, read as a file: copied by ranges (8 MiB at a
+/// time) to a temporary file, which is memory-mapped and scanned like any other, so memory
+/// stays bounded by a chunk; removed afterwards.
+fn read_whole(
+    src: &dyn RangeSource,
+    name: &Path,
+    len: u64,
+    messages: bool,
+    visit: impl FnMut(RawMessage<'_>),
+) -> Result<Contents> {
+    use std::io::Write;
+    static COPIES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    struct Removed(std::path::PathBuf);
+    impl Drop for Removed {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.0);
+        }
+    }
+    let n = COPIES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = Removed(
+        std::env::temp_dir().join(format!("fieldcal-ranged-{}-{n}.mcap", std::process::id())),
+    );
+    let io = |e: std::io::Error| IngestError::io(name, e);
+    let local = |e: std::io::Error| IngestError::io(&tmp.0, e);
+    let mut file = std::io::BufWriter::new(std::fs::File::create(&tmp.0).map_err(local)?);
+    let mut at = 0;
+    while at < len {
+        let n = (len - at).min(8 << 20);
+        file.write_all(&src.read_range(at, n).map_err(io)?)
+            .map_err(local)?;
+        at += n;
+    }
+    file.flush().map_err(local)?;
+    drop(file);
+    read_file_with(&tmp.0, messages, visit).map_err(|e| match e {
+        IngestError::NotMcap { .. } => IngestError::NotMcap {
+            path: name.to_path_buf(),
+        },
+        IngestError::Mcap { source, .. } => IngestError::Mcap {
+            path: name.to_path_buf(),
+            source,
+        },
+        IngestError::Io { source, .. } => IngestError::Io {
+            path: name.to_path_buf(),
+            source,
+        },
+        other => other,
+    })
 }
 
 /// The summary of a file of `file_len` bytes whose last bytes, from offset `at`, are `win`;

@@ -305,7 +305,6 @@ impl Reply {
     }
 }
 
-/// Simulate a trial with `fieldcal simulate` into `out`.
 /// Record the demo scenario `datasets/scenarios/demo_NAME.toml` with `fieldcal record` into
 /// `out`, as `make demo` does.
 pub fn record_demo(name: &str, out: &Path) {
@@ -322,6 +321,7 @@ pub fn record_demo(name: &str, out: &Path) {
     assert_eq!(code, 0, "{err}");
 }
 
+/// Simulate a trial with `fieldcal simulate` into `out`.
 pub fn simulate(kind: &str, seed: u64, effects: &[&str], out: &Path) {
     let mut args = vec!["simulate", kind, "--seed"];
     let seed = seed.to_string();

@@ -888,11 +888,17 @@ async fn get_table(
         }
     };
     let format = q.format.as_deref().unwrap_or("csv");
-    let csv = match s.storage.local_copy(&t.4).await {
-        Ok(p) if tokio::fs::try_exists(&p).await.unwrap_or(false) => Some(p),
+    let csv = match format {
+        "csv" => match s.storage.local_copy(&t.4).await {
+            Ok(p) if tokio::fs::try_exists(&p).await.unwrap_or(false) => Some(p),
+            _ => None,
+        },
         _ => None,
     };
-    let pq = s.storage.local_copy(&t.3).await?;
+    let pq = match (format, &csv) {
+        ("csv", Some(_)) => Default::default(),
+        _ => s.storage.local_copy(&t.3).await?,
+    };
     match format {
         "csv" => {
             // Large tables are stored as Parquet only: their CSV is made on request.

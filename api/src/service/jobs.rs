@@ -156,7 +156,12 @@ pub async fn admit(
     if !fieldcal_ingest::trial::is_safe_name(robot) {
         return reject(422, format!("robot `{robot}` is not a name fieldcal stores (letters, digits, `.`, `_`, `-`; 1 to 200, not starting with `.`)"), Some("fieldcal.trial.robot".into()));
     }
-    let rel = storage.commit(upload, hash).await?;
+    let mut validation = serde_json::to_value(&inspection)?;
+    // What was given for a plain rosbag2 file is stored with the row (the file's bytes stay
+    // as uploaded), so the two cannot disagree.
+    if let (Some(g), Some(obj)) = (given, validation.as_object_mut()) {
+        obj.insert("given".into(), serde_json::to_value(g)?);
+    }
     let row = RecordingRow {
         id: hash.to_string(),
         robot: robot.clone(),
@@ -170,16 +175,29 @@ pub async fn admit(
         } else {
             "valid_with_warnings".into()
         },
-        path: rel,
+        path: String::new(),
         uploaded_at: now(),
     };
-    let mut validation = serde_json::to_value(&inspection)?;
-    // What was given for a plain rosbag2 file is stored with the row (the file's bytes stay
-    // as uploaded), so the two cannot disagree.
-    if let (Some(g), Some(obj)) = (given, validation.as_object_mut()) {
-        obj.insert("given".into(), serde_json::to_value(g)?);
-    }
-    record_row(store, row, &validation, storage).await
+    commit_and_record(store, storage, upload, row, validation).await
+}
+
+/// Commit a validated upload to storage and record its row, on a task of its own: a client
+/// that goes away (the request's future dropped) between the two cannot leave a stored file
+/// without its row.
+async fn commit_and_record(
+    store: &Store,
+    storage: &Storage,
+    upload: Upload,
+    mut row: RecordingRow,
+    validation: serde_json::Value,
+) -> Result<std::result::Result<(RecordingRow, bool), Rejection>> {
+    let (store, storage) = (store.clone(), storage.clone());
+    tokio::spawn(async move {
+        row.path = storage.commit(upload, &row.id).await?;
+        record_row(&store, row, &validation, &storage).await
+    })
+    .await
+    .context("storing the upload stopped")?
 }
 
 /// Record the row of a file already committed to storage (at `row.path`). A concurrent upload of the same bytes
@@ -365,7 +383,6 @@ pub async fn admit_table(
             "body",
         );
     }
-    let rel = storage.commit(upload, hash).await?;
     let row = RecordingRow {
         id: hash.to_string(),
         robot: robot.to_string(),
@@ -375,7 +392,7 @@ pub async fn admit_table(
         end_ns: None,
         size_bytes: size as i64,
         status: "valid".into(),
-        path: rel,
+        path: String::new(),
         uploaded_at: now(),
     };
     let columns: Vec<String> = table
@@ -385,7 +402,7 @@ pub async fn admit_table(
         .map(|c| c.to_string())
         .collect();
     let validation = serde_json::json!({ "table": name, "kind": spec.kind, "rows": table.df.height(), "columns": columns });
-    record_row(store, row, &validation, storage).await
+    commit_and_record(store, storage, upload, row, validation).await
 }
 
 /// An error about a temporary file, told about the table instead.

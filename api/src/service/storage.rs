@@ -195,8 +195,9 @@ impl Storage {
                 Ok(rel)
             }
             Some((mut writer, rel)) => {
+                // A failed completion aborts its multipart upload itself (and the writer,
+                // shut down, may not be aborted again).
                 if let Err(e) = writer.shutdown().await {
-                    let _ = writer.abort().await;
                     return Err(anyhow::Error::new(e).context(format!(
                         "completing the upload of {} to {}",
                         rel,

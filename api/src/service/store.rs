@@ -920,7 +920,6 @@ impl Store {
         Ok(r.rows_affected())
     }
 
-    /// Robots with recordings, each with the upload time of its newest recording.
     /// Each (robot, kind) with recordings or tables, and its newest upload's time.
     pub async fn groups_last_upload(&self) -> Result<Vec<(Scope, String)>> {
         let rows = sqlx::query(
