@@ -179,10 +179,12 @@ impl GivenArgs {
 #[derive(clap::Args)]
 struct ServiceArgs {
     /// Service config (TOML: listen, data_dir, database_url, schedule, max_upload_mb, token,
-    /// header_read_timeout, body_timeout, worker, lease).
+    /// header_read_timeout, body_timeout, worker, lease, storage).
     #[arg(long)]
     config: Option<PathBuf>,
     /// Data directory (recordings, tables, the SQLite store, the token); default fieldcal-data.
+    /// FIELDCAL_STORAGE=s3://BUCKET/PREFIX (AWS_* variables for endpoint and keys) keeps
+    /// recordings and tables in an S3-compatible object store instead.
     #[arg(long)]
     data: Option<PathBuf>,
     /// Store URL (sqlite://… or postgres://…); also DATABASE_URL.
