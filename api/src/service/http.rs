@@ -888,24 +888,20 @@ async fn get_table(
         }
     };
     let format = q.format.as_deref().unwrap_or("csv");
-    let csv = match format {
-        "csv" => match s.storage.local_copy(&t.4).await {
-            Ok(p) if tokio::fs::try_exists(&p).await.unwrap_or(false) => Some(p),
-            _ => None,
-        },
-        _ => None,
-    };
-    let pq = match (format, &csv) {
-        ("csv", Some(_)) => Default::default(),
-        _ => s.storage.local_copy(&t.3).await?,
-    };
+    // The stored files, resolved (from an object store: copied to the cache) only for the
+    // format asked for.
+    let parquet = || s.storage.local_copy(&t.3);
     match format {
         "csv" => {
             // Large tables are stored as Parquet only: their CSV is made on request.
+            let csv = match s.storage.local_copy(&t.4).await {
+                Ok(p) if tokio::fs::try_exists(&p).await.unwrap_or(false) => Some(p),
+                _ => None,
+            };
             let body = if let Some(csv) = csv {
                 tokio::fs::read(&csv).await?
             } else {
-                let pq = pq.clone();
+                let pq = parquet().await?;
                 tokio::task::spawn_blocking(move || {
                     fieldcal_analysis::measured::Table::read_written(&pq)?.to_csv_bytes()
                 })
@@ -917,10 +913,11 @@ async fn get_table(
         }
         "parquet" => Ok((
             [(header::CONTENT_TYPE, "application/vnd.apache.parquet")],
-            tokio::fs::read(&pq).await?,
+            tokio::fs::read(parquet().await?).await?,
         )
             .into_response()),
         "json" => {
+            let pq = parquet().await?;
             let rows = tokio::task::spawn_blocking(move || json_rows(&pq))
                 .await
                 .map_err(anyhow::Error::from)?
