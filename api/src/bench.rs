@@ -45,6 +45,9 @@ pub enum BenchWhat {
         /// Only this part (default: all of them).
         #[arg(long, value_enum)]
         only: Option<AnalyzePart>,
+        /// Map sizes of the topological localization part (nodes, comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "8,15,100,1000")]
+        nodes: Vec<usize>,
     },
     /// The nightly reanalysis of one robot's trial day: the demo's laser-box, odometry,
     /// marker, chessboard start-pose and topological trials (simulated first, timed apart),
@@ -136,7 +139,7 @@ pub fn run(what: BenchWhat) -> Result<ExitCode> {
             dir,
             json,
         } => bench_record(seconds, camera, &compression, dir, json),
-        BenchWhat::Analyze { json, only } => bench_analyze(json, only),
+        BenchWhat::Analyze { json, only, nodes } => bench_analyze(json, only, &nodes),
         BenchWhat::Day {
             threads,
             scenarios,
@@ -230,7 +233,7 @@ fn bench_power(only: Option<&str>, seeds: u64, null_seeds: u64, write: bool) -> 
 }
 
 /// `bench analyze`: every part, or `only` one, then one table (or JSON) of them all.
-fn bench_analyze(json: bool, only: Option<AnalyzePart>) -> Result<ExitCode> {
+fn bench_analyze(json: bool, only: Option<AnalyzePart>, nodes: &[usize]) -> Result<ExitCode> {
     let dir = std::env::temp_dir().join(format!("fieldcal-bench-analyze-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let want = |part: AnalyzePart| only.is_none_or(|o| o == part);
@@ -265,7 +268,7 @@ fn bench_analyze(json: bool, only: Option<AnalyzePart>) -> Result<ExitCode> {
     };
     let topo = if want(AnalyzePart::Topological) {
         reset_peak_rss();
-        measured(bench_topological())?
+        measured(bench_topological(nodes))?
     } else {
         Vec::new()
     };
@@ -365,7 +368,7 @@ fn print_analyze(
         }
         for r in topo {
             println!(
-                "topological localization, {} thread(s), {} nodes (panoramas {} px wide, images 72x58): IMA with zoom against every panorama + Markov update {:.1} updates/s ({:.2} ms each; goals on one core: 200/s at 15 nodes, 5/s at 1000)",
+                "topological localization, {} thread(s), {} nodes (panoramas {} px wide, images 72x58): IMA with zoom against every panorama + Markov update {:.1} updates/s, best of 3 runs ({:.2} ms each; goals on one core: 200/s at 15 nodes, 5/s at 1000)",
                 r["threads"], r["nodes"], r["panorama_px"], r["updates_per_s"].as_f64().unwrap_or(0.0), r["ms_per_update"].as_f64().unwrap_or(0.0)
             );
         }
@@ -509,7 +512,7 @@ fn bench_chessboard(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
 /// repeated to 8, 15, 100 and 1000 nodes (the cost does not depend on their content), run
 /// images rendered beside the nodes; per update the table-2 IMA (plain, zoom in, zoom out)
 /// against every panorama and the Markov update of table 3.
-fn bench_topological() -> Result<Vec<serde_json::Value>> {
+fn bench_topological(map_sizes: &[usize]) -> Result<Vec<serde_json::Value>> {
     use fieldcal_analysis::sim::floorplan::{bellotto_lab, render, Intrinsics, SceneState, View};
     use fieldcal_analysis::topological::ima::{self, Grey, Panorama, Zoomed};
     use fieldcal_analysis::topological::markov::{self, Displacement, Localizer, Observation};
@@ -567,7 +570,7 @@ fn bench_topological() -> Result<Vec<serde_json::Value>> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()?;
-        for nodes in [8usize, 15, 100, 1000] {
+        for &nodes in map_sizes.iter().filter(|&&n| n > 0) {
             let panos: Vec<&Panorama> = (0..nodes).map(|k| &real[k % real.len()]).collect();
             let map: Vec<markov::Node> = (0..nodes)
                 .map(|k| markov::Node {
@@ -581,34 +584,40 @@ fn bench_topological() -> Result<Vec<serde_json::Value>> {
                 epsilon_phi: s.epsilon_phi,
                 markov: true,
             };
-            let mut loc = Localizer::new(map, params, 0, 0.0);
             let updates = (2000 / nodes).clamp(3, 60);
-            let t = Instant::now();
-            pool.install(|| {
-                for u in 0..updates {
-                    let z = Zoomed::new(&images[u % images.len()], s.zoom_rho);
-                    let obs: Vec<Observation> = ima::ima_zoomed_all(&panos, &z, s.slots)
-                        .into_iter()
-                        .enumerate()
-                        .map(|(node, parts)| {
-                            let b = parts.best;
-                            Observation {
-                                node,
-                                match_value: b.best_match,
-                                heading_rad: -(b.col as f64) / width as f64 * std::f64::consts::TAU,
-                            }
-                        })
-                        .collect();
-                    let a = Displacement {
-                        forward_m: 0.5,
-                        left_m: 0.0,
-                        dyaw_rad: 0.0,
-                        odometry_heading_rad: 0.0,
-                    };
-                    std::hint::black_box(loc.update(&a, &obs));
-                }
-            });
-            let dt = t.elapsed().as_secs_f64();
+            // The best of three runs of `updates` updates, each from a fresh localizer: this
+            // machine's speed varies by tens of per cent within seconds.
+            let mut dt = f64::INFINITY;
+            for _run in 0..3 {
+                let mut loc = Localizer::new(map.clone(), params, 0, 0.0);
+                let t = Instant::now();
+                pool.install(|| {
+                    for u in 0..updates {
+                        let z = Zoomed::new(&images[u % images.len()], s.zoom_rho);
+                        let obs: Vec<Observation> = ima::ima_zoomed_all(&panos, &z, s.slots)
+                            .into_iter()
+                            .enumerate()
+                            .map(|(node, parts)| {
+                                let b = parts.best;
+                                Observation {
+                                    node,
+                                    match_value: b.best_match,
+                                    heading_rad: -(b.col as f64) / width as f64
+                                        * std::f64::consts::TAU,
+                                }
+                            })
+                            .collect();
+                        let a = Displacement {
+                            forward_m: 0.5,
+                            left_m: 0.0,
+                            dyaw_rad: 0.0,
+                            odometry_heading_rad: 0.0,
+                        };
+                        std::hint::black_box(loc.update(&a, &obs));
+                    }
+                });
+                dt = dt.min(t.elapsed().as_secs_f64());
+            }
             rows.push(serde_json::json!({
                 "threads": threads, "nodes": nodes, "panorama_px": width, "updates": updates,
                 "updates_per_s": updates as f64 / dt, "ms_per_update": dt * 1e3 / updates as f64,

@@ -240,29 +240,48 @@ impl MatchTables {
     /// Table 1's second part: SUM per column `c` (not yet divided by N_s).
     fn sums(&self, black_rule: bool) -> Vec<f64> {
         let w_ref = self.match_val.len();
+        if !black_rule {
+            return self.plain_sums();
+        }
         (0..w_ref)
             .map(|c| {
                 let mut sum = 0.0;
                 // i = (c + n · W_slot) mod W_ref, stepped (W_slot <= W_ref).
                 let mut i = c;
                 for n in 0..self.slots {
-                    if black_rule {
-                        if self.match_slot[i] == n {
-                            sum += self.match_val[i];
-                        } else if self.match_val[i] == 0.5 && n > 0 {
-                            sum += sum / n as f64;
-                        }
-                    } else {
-                        // Adding 0 leaves the sum as it is: a select, not a branch the
-                        // CPU mispredicts at every other column.
-                        let own = self.match_slot[i] == n;
-                        sum += if own { self.match_val[i] } else { 0.0 };
+                    if self.match_slot[i] == n {
+                        sum += self.match_val[i];
+                    } else if self.match_val[i] == 0.5 && n > 0 {
+                        sum += sum / n as f64;
                     }
                     i = wrap(i + self.w_slot, w_ref);
                 }
                 sum
             })
             .collect()
+    }
+
+    /// [`MatchTables::sums`] without the black rule, slot by slot over every column: each
+    /// column's SUM adds its slots' values in slot order as table 1 does (the same sums, bit
+    /// for bit), and each slot's pass reads the tables in two contiguous runs (column `c`
+    /// reads `(c + n · W_slot) mod W_ref`), which vectorizes.
+    fn plain_sums(&self) -> Vec<f64> {
+        let w_ref = self.match_val.len();
+        let mut sums = vec![0.0f64; w_ref];
+        let mut shift = 0;
+        for n in 0..self.slots {
+            let (head, tail) = sums.split_at_mut(w_ref - shift);
+            let add = |out: &mut [f64], slot: &[usize], val: &[f64]| {
+                for ((o, &s), &v) in out.iter_mut().zip(slot).zip(val) {
+                    // Adding 0 leaves the sum as it is: a select, not a branch.
+                    *o += if s == n { v } else { 0.0 };
+                }
+            };
+            add(head, &self.match_slot[shift..], &self.match_val[shift..]);
+            add(tail, &self.match_slot[..shift], &self.match_val[..shift]);
+            shift = wrap(shift + self.w_slot, w_ref);
+        }
+        sums
     }
 
     /// The first column with the largest SUM among `allowed` ones (strict `>` from 0, as in
@@ -317,10 +336,12 @@ fn column_stats(
     (mean, ssd)
 }
 
-/// Slots up to this many columns wider than one column use a panorama's stored spectra;
-/// a wider slot (an image much wider than the seed's 72 columns) transforms the panorama's
-/// rows again at a longer length for that call.
-const FFT_MARGIN: usize = 16;
+/// The slot width a panorama's row spectra are made for when it is prepared: the seed's
+/// 72-column image in 8 slots. Its FFT length also serves narrower slots (a zoomed-out
+/// image's); a wider slot's length is made on first use and kept ([`Panorama::row_spectra`]).
+/// The length is the smallest that holds the wrap, because the product's cost grows with
+/// it (565 columns: 576 for 9-column slots, where a margin for 17-column slots took 600).
+const PLANNED_SLOT_W: usize = 9;
 
 /// The FFT length for a panorama of width `w` and slots of `w_slot` columns: the smallest
 /// 2^a·3^b·5^c that holds `w + w_slot − 1` samples, so the circular correlation of length L
@@ -368,6 +389,7 @@ macro_rules! avx2_kernel {
     ($wide:ident = $f:ident($($a:ident: $t:ty),*)) => {
         #[cfg(target_arch = "x86_64")]
         #[target_feature(enable = "avx2,fma")]
+        #[allow(clippy::too_many_arguments)] // the kernel's own arguments
         fn $wide($($a: $t),*) {
             $f::<true>($($a),*);
         }
@@ -394,6 +416,10 @@ macro_rules! simd {
 /// Frequencies per block of the spectra's blocked layout: a block holds BLOCK real parts
 /// then BLOCK imaginary parts, so one row's block is two AVX2 registers of each.
 const BLOCK: usize = 8;
+
+/// A last block holding at most this many frequencies is summed lane by lane
+/// ([`spectra_product`]): cheaper than a padded block of BLOCK lanes.
+const SCALAR_TAIL: usize = 2;
 
 /// Values per block (real and imaginary parts).
 const BLOCK_VALUES: usize = 2 * BLOCK;
@@ -671,15 +697,45 @@ pub const MAP_BATCH: usize = 8;
 /// row.
 #[inline(always)]
 fn spectra_product<const FUSED: bool>(
-    specs: &mut [Vec<realfft::num_complex::Complex<f64>>],
+    specs: &mut [realfft::num_complex::Complex<f64>],
     q: &SlotSpectra,
     ps: &[(&RowSpectra, usize)],
 ) {
     let (h, nf) = (q.h, q.nf);
     let slots = q.zero_a.len();
     let rows = h * BLOCK_VALUES;
-    for b in 0..blocks(nf) {
-        for (&(p, row0), spec) in ps.iter().zip(specs.iter_mut()) {
+    // A last block of at most SCALAR_TAIL frequencies (576 = 2^6·9 columns: 289 = 36·8 + 1,
+    // the Nyquist frequency alone) is summed lane by lane, not as a padded block.
+    let tail = nf % BLOCK;
+    let vector_blocks = if (1..=SCALAR_TAIL).contains(&tail) {
+        nf / BLOCK
+    } else {
+        blocks(nf)
+    };
+    for b in vector_blocks..blocks(nf) {
+        for (&(p, row0), spec) in ps.iter().zip(specs.chunks_exact_mut(slots * nf)) {
+            let o = (b * p.h + row0) * BLOCK_VALUES;
+            let (pb, _) = p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
+            for n in (0..slots).filter(|&n| !q.zero_a[n]) {
+                let o = (b * slots + n) * rows;
+                let (ab, _) = q.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
+                for i in 0..tail {
+                    // The block's sums for lane i, in the same order.
+                    let (mut rr, mut ii, mut ri, mut ir) = (0.0, 0.0, 0.0, 0.0);
+                    for (a, p) in ab.iter().zip(pb) {
+                        rr = madd::<FUSED>(a[i], p[i], rr);
+                        ii = madd::<FUSED>(a[BLOCK + i], p[BLOCK + i], ii);
+                        ri = madd::<FUSED>(a[i], p[BLOCK + i], ri);
+                        ir = madd::<FUSED>(a[BLOCK + i], p[i], ir);
+                    }
+                    spec[n * nf + b * BLOCK + i] =
+                        realfft::num_complex::Complex::new(rr + ii, ri - ir);
+                }
+            }
+        }
+    }
+    for b in 0..vector_blocks {
+        for (&(p, row0), spec) in ps.iter().zip(specs.chunks_exact_mut(slots * nf)) {
             let o = (b * p.h + row0) * BLOCK_VALUES;
             let (pb, _) = p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
             for n in (0..slots).filter(|&n| !q.zero_a[n]) {
@@ -709,7 +765,7 @@ fn spectra_product<const FUSED: bool>(
 
 avx2_kernel!(
     spectra_product_avx2 = spectra_product(
-        specs: &mut [Vec<realfft::num_complex::Complex<f64>>],
+        specs: &mut [realfft::num_complex::Complex<f64>],
         q: &SlotSpectra,
         ps: &[(&RowSpectra, usize)]
     )
@@ -731,24 +787,37 @@ fn use_avx2() -> bool {
     }
 }
 
+thread_local! {
+    /// [`cross_terms`]' buffer of a batch's spectra products, kept per thread for the next
+    /// call (every value read is written first, so it needs no zeroing; allocating and
+    /// zeroing it per panorama cost 6 % of a localization update).
+    static PRODUCT_SCRATCH: std::cell::RefCell<Vec<realfft::num_complex::Complex<f64>>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// Cross terms `cross[n][c] = Σ_{r,k} α_n[r][k] · P[row0 + r][(c + k) mod w]` for every slot
 /// and panorama column, for each panorama `(p, row0, w)` of a batch (all of one FFT length),
-/// through the spectra: per slot, Σ_r conj(A_nr) · P_r, then one inverse FFT (divided by L).
-/// Zero-variance slots are left at 0. `portable`: the kernel without AVX2/FMA even where the
-/// CPU has them (the test of the two kernels).
+/// through the spectra: per slot, Σ_r conj(A_nr) · P_r, then one inverse FFT.
+/// `each(k, n, cross)` gets them panorama by panorama, slot by slot in order: `L ·
+/// cross[n][c]` (not yet divided by the FFT length `L`) for `c < w`, `None` for a
+/// zero-variance slot. `portable`: the kernel without AVX2/FMA even where the CPU has them
+/// (the test of the two kernels).
 fn cross_terms(
     q: &SlotSpectra,
     ps: &[(&RowSpectra, usize, usize)],
     portable: bool,
-) -> Vec<Vec<f64>> {
+    mut each: impl FnMut(usize, usize, Option<&[f64]>),
+) {
     let Some(&(first, ..)) = ps.first() else {
-        return Vec::new();
+        return;
     };
     let (nf, l) = (q.nf, first.l);
     debug_assert!(ps.iter().all(|(p, ..)| p.l == l));
     let slots = q.zero_a.len();
     let zero = realfft::num_complex::Complex::new(0.0f64, 0.0);
-    let mut specs = vec![vec![zero; slots * nf]; ps.len()];
+    let mut specs = PRODUCT_SCRATCH.with(|s| s.take());
+    // Every live slot's spectrum is written by the product; the others are never read.
+    specs.resize(ps.len() * slots * nf, zero);
     let rows: Vec<(&RowSpectra, usize)> = ps.iter().map(|&(p, row0, _)| (p, row0)).collect();
     let avx2 = !portable && use_avx2();
     simd!(
@@ -757,37 +826,34 @@ fn cross_terms(
     );
     let plan = inverse_plan(l);
     let mut out = plan.make_output_vec();
-    let mut scratch = plan.make_scratch_vec();
-    let scale = 1.0 / l as f64;
-    specs
-        .iter_mut()
-        .zip(ps)
-        .map(|(spec, &(_, _, w))| {
-            let mut cross = vec![0.0f64; slots * w];
-            for n in (0..slots).filter(|&n| !q.zero_a[n]) {
-                let spectrum = &mut spec[n * nf..(n + 1) * nf];
-                // The spectrum of a real signal: real at 0 and (even L) at L/2.
-                spectrum[0].im = 0.0;
-                if l % 2 == 0 {
-                    spectrum[nf - 1].im = 0.0;
-                }
-                plan.process_with_scratch(spectrum, &mut out, &mut scratch)
-                    .expect("realfft: buffers made by the plan");
-                for (c, o) in cross[n * w..(n + 1) * w].iter_mut().zip(&out) {
-                    *c = o * scale;
-                }
+    let mut fft_scratch = plan.make_scratch_vec();
+    for (k, (spec, &(_, _, w))) in specs.chunks_exact_mut(slots * nf).zip(ps).enumerate() {
+        for n in 0..slots {
+            if q.zero_a[n] {
+                each(k, n, None);
+                continue;
             }
-            cross
-        })
-        .collect()
+            let spectrum = &mut spec[n * nf..(n + 1) * nf];
+            // The spectrum of a real signal: real at 0 and (even L) at L/2.
+            spectrum[0].im = 0.0;
+            if l % 2 == 0 {
+                spectrum[nf - 1].im = 0.0;
+            }
+            plan.process_with_scratch(spectrum, &mut out, &mut fft_scratch)
+                .expect("realfft: buffers made by the plan");
+            each(k, n, Some(&out[..w]));
+        }
+    }
+    PRODUCT_SCRATCH.with(|s| s.replace(specs));
 }
 
 /// Per panorama column `c`, the region of `W_slot` columns from `c` (wrapping) over one band
-/// of rows: its sum of squared deviations and `1 / sqrt` of it. They do not depend on the
-/// image, so a panorama keeps them per (band, slot width).
+/// of rows: `1 / sqrt` of its sum of squared deviations, and whether it is zero-variance
+/// ([`is_zero_variance`] over the region's pixels). They do not depend on the image, so a
+/// panorama keeps them per (band, slot width).
 struct Regions {
-    ssd: Vec<f64>,
     inv_sd: Vec<f64>,
+    zero: Vec<bool>,
 }
 
 /// Region statistics with their key: first row, rows, slot width.
@@ -816,9 +882,99 @@ impl Regions {
             })
             .collect();
         let inv_sd = ssd.iter().map(|s| 1.0 / s.sqrt()).collect();
-        Regions { ssd, inv_sd }
+        let zero = ssd
+            .iter()
+            .map(|&s| is_zero_variance(s, w_slot * h))
+            .collect();
+        Regions { inv_sd, zero }
     }
 }
+
+/// Table 1's first part of one image against one panorama, slot by slot: each column's
+/// MATCH_SLOT and MATCH_VAL start at (no slot, 0) and see the slots in order with a strict
+/// `>`, as in table 1.
+struct SlotPasses {
+    regions: std::sync::Arc<Regions>,
+    /// Zero-variance columns including those whose region touches a still-black column
+    /// (panorama building); `None`: `regions.zero`.
+    touched: Option<Vec<bool>>,
+    tables: MatchTables,
+}
+
+impl SlotPasses {
+    /// Slot `n`'s pass: `scaled` = `s · cross[n][c]` for every column, `inv_sd_n` = `1 / (s ·
+    /// √ssd_n)` (so the NCC is `scaled · inv_sd_n · 1/√ssd_b`); `None` for a zero-variance
+    /// slot, whose VAL is 0.5 everywhere.
+    fn pass(&mut self, n: usize, scaled: Option<&[f64]>, inv_sd_n: f64, avx2: bool) {
+        let w_ref = self.tables.match_val.len();
+        let zero_b = self.touched.as_deref().unwrap_or(&self.regions.zero);
+        let (slot, val) = (
+            &mut self.tables.match_slot[..],
+            &mut self.tables.match_val[..],
+        );
+        match scaled {
+            Some(row) => {
+                let (row, inv_sd_b, zero_b) = (
+                    &row[..w_ref],
+                    &self.regions.inv_sd[..w_ref],
+                    &zero_b[..w_ref],
+                );
+                simd!(
+                    avx2,
+                    slot_pass_avx2 / slot_pass(n, row, inv_sd_n, inv_sd_b, zero_b, slot, val)
+                );
+            }
+            None => {
+                for (s, v) in slot.iter_mut().zip(val.iter_mut()) {
+                    let better = 0.5 > *v;
+                    *s = if better { n } else { *s };
+                    *v = if better { 0.5 } else { *v };
+                }
+            }
+        }
+    }
+}
+
+/// One live slot's pass of table 1's first part over every column: VAL of slot `n` (cross
+/// terms `row` times `s`, `1/(s·√ssd)` of the slot, `1/√ssd` and zero-variance flags of each
+/// column's region) replaces MATCH_VAL and MATCH_SLOT where it is strictly larger. VAL is
+/// (row · inv_sd_n) · inv_sd_b, clamped and rescaled, with no fused operation, so both kernels
+/// give the same bits.
+#[inline(always)]
+fn slot_pass<const FUSED: bool>(
+    n: usize,
+    row: &[f64],
+    inv_sd_n: f64,
+    inv_sd_b: &[f64],
+    zero_b: &[bool],
+    slot: &mut [usize],
+    val: &mut [f64],
+) {
+    let columns = slot.iter_mut().zip(val.iter_mut());
+    let inputs = row.iter().zip(inv_sd_b).zip(zero_b);
+    for ((s, v), ((&x, &ib), &zb)) in columns.zip(inputs) {
+        // Computed for every column, then selected: a conditional computation would be
+        // vectorized with masked loads, which are slow on some CPUs (AMD Zen).
+        let ncc = (x * inv_sd_n * ib).clamp(-1.0, 1.0);
+        let value = if zb { 0.5 } else { (1.0 + ncc) / 2.0 };
+        // Selects, not branches (the best slot changes unpredictably).
+        let better = value > *v;
+        *s = if better { n } else { *s };
+        *v = if better { value } else { *v };
+    }
+}
+
+avx2_kernel!(
+    slot_pass_avx2 = slot_pass(
+        n: usize,
+        row: &[f64],
+        inv_sd_n: f64,
+        inv_sd_b: &[f64],
+        zero_b: &[bool],
+        slot: &mut [usize],
+        val: &mut [f64]
+    )
+);
 
 /// A panorama prepared for fast matching against many images.
 pub struct Panorama {
@@ -826,8 +982,9 @@ pub struct Panorama {
     /// Row-major, `img.px − offset` in f64 (`w` per row; the offset, the image mean, is for
     /// conditioning and cancels in every NCC).
     rows: Vec<f64>,
-    /// The rows' half spectra at `fft_len(w, FFT_MARGIN + 1)`.
-    spectra: RowSpectra,
+    /// The rows' half spectra, at `fft_len(w, PLANNED_SLOT_W)` and at any longer length a
+    /// wider slot needed, shortest first.
+    spectra: std::sync::Mutex<Vec<std::sync::Arc<RowSpectra>>>,
     /// Region statistics per (first row, rows, slot width), made on first use.
     regions: std::sync::Mutex<Vec<RegionsKeyed>>,
 }
@@ -844,18 +1001,15 @@ impl Panorama {
         };
         let rows: Vec<f64> = img.px.iter().map(|&p| f64::from(p) - offset).collect();
         let spectra = if w == 0 {
-            RowSpectra {
-                l: 0,
-                h,
-                blk: Vec::new(),
-            }
+            Vec::new()
         } else {
-            RowSpectra::new(&rows, w, h, fft_len(w, FFT_MARGIN + 1))
+            let l = fft_len(w, PLANNED_SLOT_W);
+            vec![std::sync::Arc::new(RowSpectra::new(&rows, w, h, l))]
         };
         Panorama {
             img,
             rows,
-            spectra,
+            spectra: std::sync::Mutex::new(spectra),
             regions: std::sync::Mutex::new(Vec::new()),
         }
     }
@@ -896,6 +1050,27 @@ impl Panorama {
         }
     }
 
+    /// The rows' half spectra at the shortest kept FFT length that holds the wrap of
+    /// `w_slot`-column slots; a length made for this slot width and kept when none does.
+    /// Requires `1 <= w_slot <= width`.
+    fn row_spectra(&self, w_slot: usize) -> std::sync::Arc<RowSpectra> {
+        let w = self.img.w;
+        let need = w + w_slot - 1;
+        let mut kept = self.spectra.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(sp) = kept.iter().find(|sp| sp.l >= need) {
+            return sp.clone();
+        }
+        let made = std::sync::Arc::new(RowSpectra::new(
+            &self.rows,
+            w,
+            self.img.h,
+            fft_len(w, w_slot),
+        ));
+        kept.push(made.clone());
+        kept.sort_by_key(|sp| sp.l);
+        made
+    }
+
     /// Region statistics of rows `[row0, row0 + h)` for slots of `w_slot` columns (cached).
     fn regions(&self, row0: usize, h: usize, w_slot: usize) -> std::sync::Arc<Regions> {
         let mut v = self.regions.lock().unwrap_or_else(|e| e.into_inner());
@@ -929,47 +1104,31 @@ impl Panorama {
             .flatten()
     }
 
-    /// MATCH_SLOT and MATCH_VAL from the cross terms of every slot (`cross[n][c]`).
-    fn match_tables(
+    /// Table 1's first part against rows `[row0, row0 + a.h)`, to be given the cross terms
+    /// of every slot in order ([`SlotPasses::pass`]). `empty`: see [`Panorama::tables`].
+    fn slot_passes(
         &self,
         a: &SlotSpectra,
-        cross: &[f64],
         row0: usize,
         slots: usize,
         empty: Option<&[bool]>,
-    ) -> MatchTables {
-        let (w_ref, h, w_slot) = (self.img.w, a.h, a.w_slot);
-        let n_px = w_slot * h;
-        let regions = self.regions(row0, h, w_slot);
-        let zero_a = &a.zero_a;
-        let inv_sd_a: Vec<f64> = a.ssd_a.iter().map(|s| 1.0 / s.sqrt()).collect();
-        let mut match_slot = vec![NO_SLOT; w_ref];
-        let mut match_val = vec![0.0f64; w_ref];
-        for c in 0..w_ref {
-            let touches_empty = empty.is_some_and(|e| (0..w_slot).any(|k| e[wrap(c + k, w_ref)]));
-            let zero_b = touches_empty || is_zero_variance(regions.ssd[c], n_px);
-            let inv_sd_b = regions.inv_sd[c];
-            let (mut best_n, mut best_v) = (NO_SLOT, 0.0f64);
-            for n in 0..slots {
-                let v = if zero_b || zero_a[n] {
-                    0.5
-                } else {
-                    let ncc = (cross[n * w_ref + c] * inv_sd_a[n] * inv_sd_b).clamp(-1.0, 1.0);
-                    (1.0 + ncc) / 2.0
-                };
-                // Selects, not branches (the best slot changes unpredictably).
-                let better = v > best_v;
-                best_n = if better { n } else { best_n };
-                best_v = if better { v } else { best_v };
-            }
-            match_slot[c] = best_n;
-            match_val[c] = best_v;
-        }
-        MatchTables {
-            match_slot,
-            match_val,
-            w_slot,
-            slots,
+    ) -> SlotPasses {
+        let (w_ref, w_slot) = (self.img.w, a.w_slot);
+        let regions = self.regions(row0, a.h, w_slot);
+        let touched = empty.map(|e| {
+            (0..w_ref)
+                .map(|c| regions.zero[c] || (0..w_slot).any(|k| e[wrap(c + k, w_ref)]))
+                .collect()
+        });
+        SlotPasses {
+            regions,
+            touched,
+            tables: MatchTables {
+                match_slot: vec![NO_SLOT; w_ref],
+                match_val: vec![0.0f64; w_ref],
+                w_slot,
+                slots,
+            },
         }
     }
 
@@ -1073,25 +1232,10 @@ fn tables_all(
     }
     // Cross terms, all slots × all columns: cross[n][c] = Σ_{r,k} (a − ā)[r][k] ·
     // (P − offset)[row0 + r][c + k] = Σ (a − ā)(b − b̄), since Σ (a − ā) = 0. A slot wider
-    // than the stored spectra allow transforms that panorama again at a longer length.
-    let fits = |p: &Panorama| p.img.w + w_slot - 1 <= p.spectra.l;
-    let longer: Vec<(usize, RowSpectra)> = live
-        .iter()
-        .filter(|&&k| !fits(panos[k].0))
-        .map(|&k| {
-            let p = panos[k].0;
-            let (w, hh) = (p.img.w, p.img.h);
-            (k, RowSpectra::new(&p.rows, w, hh, fft_len(w, w_slot)))
-        })
-        .collect();
-    let mut groups: Vec<(usize, Vec<(usize, &RowSpectra)>)> = Vec::new();
+    // than the kept spectra allow makes that panorama's spectra at a longer length once.
+    let mut groups: Vec<LengthGroup> = Vec::new();
     for &k in &live {
-        let p = panos[k].0;
-        let spectra = if fits(p) {
-            &p.spectra
-        } else {
-            &longer.iter().find(|(j, _)| *j == k).expect("made above").1
-        };
+        let spectra = panos[k].0.row_spectra(w_slot);
         match groups.iter_mut().find(|(l, _)| *l == spectra.l) {
             Some((_, g)) => g.push((k, spectra)),
             None => groups.push((spectra.l, vec![(k, spectra)])),
@@ -1101,20 +1245,35 @@ fn tables_all(
     for (l, members) in &groups {
         let a = q.spectra(slots, *l);
         debug_assert_eq!((a.w_slot, a.h), (w_slot, h));
+        // The inverse FFT's 1/L goes with the slot's 1/√ssd.
+        let inv_sd_a: Vec<f64> = a
+            .ssd_a
+            .iter()
+            .map(|s| 1.0 / (*l as f64 * s.sqrt()))
+            .collect();
+        let avx2 = !portable && use_avx2();
         for batch in members.chunks(MAP_BATCH) {
             let ps: Vec<(&RowSpectra, usize, usize)> = batch
                 .iter()
-                .map(|&(k, sp)| (sp, panos[k].1, panos[k].0.img.w))
+                .map(|(k, sp)| (&**sp, panos[*k].1, panos[*k].0.img.w))
                 .collect();
-            let crosses = cross_terms(&a, &ps, portable);
-            for (&(k, _), cross) in batch.iter().zip(&crosses) {
-                let (p, row0) = panos[k];
-                out[k] = Some(p.match_tables(&a, cross, row0, slots, empty));
+            let mut passes: Vec<SlotPasses> = batch
+                .iter()
+                .map(|&(k, _)| panos[k].0.slot_passes(&a, panos[k].1, slots, empty))
+                .collect();
+            cross_terms(&a, &ps, portable, |j, n, raw| {
+                passes[j].pass(n, raw, inv_sd_a[n], avx2);
+            });
+            for (&(k, _), done) in batch.iter().zip(passes) {
+                out[k] = Some(done.tables);
             }
         }
     }
     out
 }
+
+/// Panoramas (their index, their row spectra) of one FFT length.
+type LengthGroup = (usize, Vec<(usize, std::sync::Arc<RowSpectra>)>);
 
 /// [`Panorama::ima_query`] against several panoramas `(panorama, row0)` at once.
 pub fn ima_query_all(panos: &[(&Panorama, usize)], q: &Query, slots: usize) -> Vec<ImaOutput> {
@@ -1694,6 +1853,40 @@ mod tests {
             .map(|(s, l, _)| (*s, *l))
             .collect();
         assert_eq!(lengths.len(), 4, "{lengths:?}"); // (8, 600), (2, ≥605), (8, 720), (2, ≥735)
+    }
+
+    #[test]
+    fn last_frequencies_summed_alone_and_wider_slots_agree_with_the_reference() {
+        let mut rng = ChaCha8Rng::seed_from_u64(23);
+        // (panorama width, FFT length for 9-column slots, frequencies in its last block):
+        // 1 and 2 are summed lane by lane, 5 as a padded block.
+        for (pw, l, tail) in [(565, 576, 1), (442, 450, 2), (576, 600, 5)] {
+            assert_eq!(fft_len(pw, 9), l);
+            assert_eq!((l / 2 + 1) % BLOCK, tail);
+            let pano = smooth_image(&mut rng, pw, 58);
+            let prepared = Panorama::new(pano.clone());
+            let mut new = cut(&pano, pw / 3, 72, 0, 58);
+            add_noise(&mut rng, &mut new, 3.0);
+            let q = Query::new(new.clone());
+            for slots in [8, 2, 4] {
+                let reference = ima_reference(&new, &pano, slots, false);
+                for portable in [true, false] {
+                    let t = prepared.tables(&q, 0, slots, None, portable).unwrap();
+                    let fast = t.best(&t.sums(false), |_| true);
+                    assert_same(fast, reference, &format!("{pw} columns, {slots} slots"));
+                }
+            }
+            // 36-column slots (2 slots) needed a longer length, made once and kept; it also
+            // serves the 18-column slots (4 slots).
+            let kept: Vec<usize> = prepared
+                .spectra
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|sp| sp.l)
+                .collect();
+            assert_eq!(kept, vec![l, fft_len(pw, 36)], "{pw} columns");
+        }
     }
 
     #[test]
