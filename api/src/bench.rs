@@ -508,8 +508,10 @@ fn bench_chessboard(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
     Ok(rows)
 }
 
-/// Localization updates/s against map size: the 15 rendered panoramas of seed 003's plan
-/// repeated to 8, 15, 100 and 1000 nodes (the cost does not depend on their content), run
+/// Localization updates/s against map size (8, 15, 100 and 1000 nodes by default): the 15
+/// rendered panoramas of seed 003's plan, and for larger maps each further node a rendered
+/// panorama turned by its own number of columns (a distinct panorama per node, so the
+/// spectra a real map streams from memory are not served from cache), run
 /// images rendered beside the nodes; per update the table-2 IMA (plain, zoom in, zoom out)
 /// against every panorama and the Markov update of table 3.
 fn bench_topological(map_sizes: &[usize]) -> Result<Vec<serde_json::Value>> {
@@ -571,7 +573,22 @@ fn bench_topological(map_sizes: &[usize]) -> Result<Vec<serde_json::Value>> {
             .num_threads(threads)
             .build()?;
         for &nodes in map_sizes.iter().filter(|&&n| n > 0) {
-            let panos: Vec<&Panorama> = (0..nodes).map(|k| &real[k % real.len()]).collect();
+            // Every node its own panorama, as in a real map (the spectra of 1000 nodes, 0.3 GB,
+            // do not stay in cache as 15 repeated ones would): beyond the rendered ones, a
+            // rendered panorama turned by a node-dependent number of columns.
+            let distinct: Vec<Panorama> = (real.len()..nodes)
+                .map(|k| {
+                    let p = real[k % real.len()].image();
+                    let turn = (k * 37) % p.w;
+                    let mut px = Vec::with_capacity(p.px.len());
+                    for row in p.px.chunks(p.w) {
+                        px.extend_from_slice(&row[turn..]);
+                        px.extend_from_slice(&row[..turn]);
+                    }
+                    Panorama::new(Grey { w: p.w, h: p.h, px })
+                })
+                .collect();
+            let panos: Vec<&Panorama> = real.iter().chain(&distinct).take(nodes).collect();
             let map: Vec<markov::Node> = (0..nodes)
                 .map(|k| markov::Node {
                     id: k.to_string(),

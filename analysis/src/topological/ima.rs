@@ -20,9 +20,11 @@
 //!   length L >= w + W_slot − 1, the smallest 2^a·3^b·5^c, so the circular correlation of
 //!   length L equals the wrap-around one for every column) are transformed, `Σ_r conj(A_r) ·
 //!   P_r` is summed over the rows and one inverse FFT gives all columns. [`Panorama`] keeps
-//!   its rows' half spectra (minus the image mean, for conditioning); a [`Query`] keeps an
-//!   image's slot spectra per FFT length, so an image compared with a whole map is
-//!   transformed once (panoramas of nearly the same width share L). Per comparison this is
+//!   its rows' half spectra (minus the image mean, for conditioning) at the length for the
+//!   seed's 9-column slots (565 columns: 576), and at a longer one made on first use for a
+//!   wider slot; a [`Query`] keeps an image's slot spectra per FFT length, so an image
+//!   compared with a whole map is transformed once (panoramas of nearly the same width share
+//!   L). Per comparison this is
 //!   N_s · H · (L/2 + 1) complex multiply-adds and N_s inverse FFTs instead of
 //!   N_s · W_slot · H · W multiply-adds (4.4× fewer at 72x58 against 576 columns), all in
 //!   f64 (agrees with [`ima_reference`] to ~1e-13); the accumulation runs with AVX2 + FMA
@@ -30,8 +32,13 @@
 //!   spectra are stored blocked by frequency (8 at a time, real parts then imaginary), so
 //!   the product reads each block's rows in order with four independent sums per frequency,
 //!   and [`ima_zoomed_all`] multiplies one block of an image's spectra (59 KB at 72x58) with
-//!   up to [`MAP_BATCH`] panoramas while it is in cache. Spectra buffers of dropped queries
-//!   are reused (fresh pages cost more than the arithmetic on some machines). Region sums of
+//!   up to [`MAP_BATCH`] panoramas while it is in cache, asking for the next panorama's
+//!   block ahead (a large map's spectra come from memory); a last block of one or two
+//!   frequencies (576's Nyquist) is summed lane by lane instead of as a padded block. Each
+//!   inverse FFT's output goes straight into that slot's pass over every column (VAL, then
+//!   MATCH_SLOT and MATCH_VAL by selects, vectorized), with 1/L folded into the slot's
+//!   1/√ssd. Spectra buffers of dropped queries and the product buffer are reused (fresh
+//!   pages cost more than the arithmetic on some machines). Region sums of
 //!   squared deviations (and their inverse square roots) come from per-column means and sums
 //!   of squared deviations of the band by the parallel-variance formula, cached per
 //!   (band, slot width): they do not depend on the image.
@@ -734,18 +741,44 @@ fn spectra_product<const FUSED: bool>(
             }
         }
     }
+    // The rows of panorama `j`'s block `b`, the order the loop below reads them in.
+    let chunk = |b: usize, j: usize| -> &[[f64; BLOCK_VALUES]] {
+        let (p, row0) = ps[j];
+        let o = (b * p.h + row0) * BLOCK_VALUES;
+        p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>().0
+    };
+    let first_live = (0..slots).find(|&n| !q.zero_a[n]);
     for b in 0..vector_blocks {
-        for (&(p, row0), spec) in ps.iter().zip(specs.chunks_exact_mut(slots * nf)) {
-            let o = (b * p.h + row0) * BLOCK_VALUES;
-            let (pb, _) = p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
+        for (j, spec) in specs
+            .chunks_exact_mut(slots * nf)
+            .take(ps.len())
+            .enumerate()
+        {
+            let pb = chunk(b, j);
+            // The next chunk is asked for while this one is multiplied with the first slot:
+            // a map larger than the caches streams its spectra from memory, 7.4 KB per
+            // panorama and block at 72x58, and the next one is 275 KB away.
+            let next = if j + 1 < ps.len() {
+                Some(chunk(b, j + 1))
+            } else if b + 1 < vector_blocks {
+                Some(chunk(b + 1, 0))
+            } else {
+                None
+            };
             for n in (0..slots).filter(|&n| !q.zero_a[n]) {
                 let o = (b * slots + n) * rows;
                 let (ab, _) = q.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
+                let ahead = next.filter(|_| Some(n) == first_live);
                 let mut rr = [0.0f64; BLOCK];
                 let mut ii = [0.0f64; BLOCK];
                 let mut ri = [0.0f64; BLOCK];
                 let mut ir = [0.0f64; BLOCK];
-                for (a, p) in ab.iter().zip(pb) {
+                for (r, (a, p)) in ab.iter().zip(pb).enumerate() {
+                    if let Some(row) = ahead.and_then(|c| c.get(r)) {
+                        // A block row is two cache lines (real parts, imaginary parts).
+                        prefetch(&row[0]);
+                        prefetch(&row[BLOCK]);
+                    }
                     for i in 0..BLOCK {
                         rr[i] = madd::<FUSED>(a[i], p[i], rr[i]);
                         ii[i] = madd::<FUSED>(a[BLOCK + i], p[BLOCK + i], ii[i]);
@@ -761,6 +794,22 @@ fn spectra_product<const FUSED: bool>(
             }
         }
     }
+}
+
+/// Asks the CPU to bring the cache line holding `x` into its caches (a hint: no effect on
+/// any value; nothing where the CPU has no such instruction).
+#[inline(always)]
+fn prefetch(x: &f64) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: the pointer comes from a reference; a prefetch reads nothing the program sees
+    // and never faults.
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+            (x as *const f64).cast(),
+        );
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = x;
 }
 
 avx2_kernel!(
