@@ -567,27 +567,29 @@ fn bench_topological(map_sizes: &[usize]) -> Result<Vec<serde_json::Value>> {
         .enumerate()
         .map(|(k, n)| grey(n.x_m + 0.2, n.y_m - 0.1, k as f64 * 0.7))
         .collect();
+    // Every node its own panorama, as in a real map (the spectra of 1000 nodes, 0.3 GB, do
+    // not stay in cache as 15 repeated ones would): beyond the rendered ones, a rendered
+    // panorama turned by a node-dependent number of columns. Made once for every map size
+    // and thread count.
+    let largest = map_sizes.iter().copied().max().unwrap_or(0);
+    let distinct: Vec<Panorama> = (real.len()..largest)
+        .map(|k| {
+            let p = real[k % real.len()].image();
+            let turn = (k * 37) % p.w;
+            let mut px = Vec::with_capacity(p.px.len());
+            for row in p.px.chunks(p.w) {
+                px.extend_from_slice(&row[turn..]);
+                px.extend_from_slice(&row[..turn]);
+            }
+            Panorama::new(Grey { w: p.w, h: p.h, px })
+        })
+        .collect();
     let mut rows = Vec::new();
     for threads in [1, rayon::current_num_threads()] {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()?;
         for &nodes in map_sizes.iter().filter(|&&n| n > 0) {
-            // Every node its own panorama, as in a real map (the spectra of 1000 nodes, 0.3 GB,
-            // do not stay in cache as 15 repeated ones would): beyond the rendered ones, a
-            // rendered panorama turned by a node-dependent number of columns.
-            let distinct: Vec<Panorama> = (real.len()..nodes)
-                .map(|k| {
-                    let p = real[k % real.len()].image();
-                    let turn = (k * 37) % p.w;
-                    let mut px = Vec::with_capacity(p.px.len());
-                    for row in p.px.chunks(p.w) {
-                        px.extend_from_slice(&row[turn..]);
-                        px.extend_from_slice(&row[..turn]);
-                    }
-                    Panorama::new(Grey { w: p.w, h: p.h, px })
-                })
-                .collect();
             let panos: Vec<&Panorama> = real.iter().chain(&distinct).take(nodes).collect();
             let map: Vec<markov::Node> = (0..nodes)
                 .map(|k| markov::Node {

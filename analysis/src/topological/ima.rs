@@ -719,10 +719,19 @@ fn spectra_product<const FUSED: bool>(
     } else {
         blocks(nf)
     };
+    // The rows of panorama `j`'s block `b`, the order the loops below read them in.
+    let chunk = |b: usize, j: usize| -> &[[f64; BLOCK_VALUES]] {
+        let (p, row0) = ps[j];
+        let o = (b * p.h + row0) * BLOCK_VALUES;
+        p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>().0
+    };
     for b in vector_blocks..blocks(nf) {
-        for (&(p, row0), spec) in ps.iter().zip(specs.chunks_exact_mut(slots * nf)) {
-            let o = (b * p.h + row0) * BLOCK_VALUES;
-            let (pb, _) = p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
+        for (j, spec) in specs
+            .chunks_exact_mut(slots * nf)
+            .take(ps.len())
+            .enumerate()
+        {
+            let pb = chunk(b, j);
             for n in (0..slots).filter(|&n| !q.zero_a[n]) {
                 let o = (b * slots + n) * rows;
                 let (ab, _) = q.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
@@ -741,12 +750,6 @@ fn spectra_product<const FUSED: bool>(
             }
         }
     }
-    // The rows of panorama `j`'s block `b`, the order the loop below reads them in.
-    let chunk = |b: usize, j: usize| -> &[[f64; BLOCK_VALUES]] {
-        let (p, row0) = ps[j];
-        let o = (b * p.h + row0) * BLOCK_VALUES;
-        p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>().0
-    };
     let first_live = (0..slots).find(|&n| !q.zero_a[n]);
     for b in 0..vector_blocks {
         for (j, spec) in specs
