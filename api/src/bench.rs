@@ -303,13 +303,20 @@ fn bench_laser(dir: &std::path::Path) -> Result<Vec<serde_json::Value>> {
             let t = Instant::now();
             let table = extract::beam_table(std::slice::from_ref(&trial));
             let extract_s = t.elapsed().as_secs_f64();
-            let t = Instant::now();
             let recs: Vec<_> = paths
                 .iter()
                 .map(fieldcal_ingest::recording::Recording::file)
                 .collect();
-            let (a, _) = laser::analyze(&recs, &LaserOptions::default())?;
-            let full_s = t.elapsed().as_secs_f64();
+            // Best of three: this machine's speed drifts between runs.
+            let mut full_s = f64::INFINITY;
+            let mut analysis = None;
+            for _ in 0..3 {
+                let t = Instant::now();
+                let (a, _) = laser::analyze(&recs, &LaserOptions::default())?;
+                full_s = full_s.min(t.elapsed().as_secs_f64());
+                analysis = Some(a);
+            }
+            let a = analysis.expect("three runs");
             Ok((
                 decode_s,
                 extract_s,
@@ -374,7 +381,7 @@ fn print_analyze(
         }
         for r in rows {
             println!(
-                "laser analysis, {} thread(s): {} scans; decode {:.0} scans/s; beam table (ray casting, no decoding) {:.0} scans/s; full analysis incl. decoding, discovery, compensations, RANSAC {:.1} s = {:.0} scans/s",
+                "laser analysis, {} thread(s): {} scans; decode {:.0} scans/s; beam table (ray casting, no decoding) {:.0} scans/s; full analysis incl. decoding, discovery, compensations, RANSAC (best of 3) {:.2} s = {:.0} scans/s",
                 r["threads"], r["scans"], r["decode_scans_per_s"].as_f64().unwrap_or(0.0), r["beam_table_scans_per_s"].as_f64().unwrap_or(0.0), r["full_analysis_s"].as_f64().unwrap_or(0.0), r["full_analysis_scans_per_s"].as_f64().unwrap_or(0.0)
             );
         }

@@ -282,6 +282,9 @@ pub struct WallFit {
     pub offset_error_m: f64,
 }
 
+/// Points a RANSAC hypothesis counts between checks that it can still win.
+const RANSAC_BLOCK: usize = 32;
+
 /// RANSAC with a documented seed: 200 hypotheses from point pairs drawn by ChaCha8 seeded
 /// with `seed`; inlier threshold `threshold_m`; the consensus set is refined by total least
 /// squares. Returns (point on line, unit direction, inliers).
@@ -306,11 +309,22 @@ pub fn ransac_line(
             continue;
         }
         let (ux, uy) = (dx / len, dy / len);
-        let inl: usize = xs
-            .iter()
-            .zip(&ys)
-            .map(|(x, y)| usize::from(((x - a[0]) * uy - (y - a[1]) * ux).abs() < threshold_m))
-            .sum();
+        // Counted in blocks; a hypothesis that can no longer beat the best (a strict `>`)
+        // stops early, which changes no result.
+        let mut inl = 0usize;
+        let mut left = pts.len();
+        let beaten = |inl: usize, left: usize| best.is_some_and(|(n, _, _)| inl + left <= n);
+        for (bx, by) in xs.chunks(RANSAC_BLOCK).zip(ys.chunks(RANSAC_BLOCK)) {
+            inl += bx
+                .iter()
+                .zip(by)
+                .map(|(x, y)| usize::from(((x - a[0]) * uy - (y - a[1]) * ux).abs() < threshold_m))
+                .sum::<usize>();
+            left -= bx.len();
+            if beaten(inl, left) {
+                break;
+            }
+        }
         if best.is_none_or(|(n, _, _)| inl > n) {
             best = Some((inl, a, [ux, uy]));
         }

@@ -9,7 +9,7 @@ use fieldcal_ingest::trial::{pair_segments, topics, within, Environment, TrialEv
 use nalgebra::{Isometry2, Point2, Vector2};
 use rayon::prelude::*;
 
-use crate::sim::world::World;
+use crate::sim::world::{Hit, World};
 use crate::{AnalysisError, Result};
 
 /// One scan as recorded.
@@ -209,6 +209,25 @@ impl BeamTable {
     pub fn is_empty(&self) -> bool {
         self.range_m.is_empty()
     }
+    fn reserve(&mut self, rows: usize) {
+        macro_rules! res { ($($f:ident),*) => { $( self.$f.reserve(rows); )* } }
+        res!(
+            trial,
+            group,
+            segment,
+            scan,
+            beam,
+            angle_rad,
+            range_m,
+            expected_m,
+            wall,
+            incidence_rad,
+            t_powered_s,
+            laser_x_m,
+            laser_y_m,
+            laser_yaw_rad
+        );
+    }
     fn extend(&mut self, o: BeamTable) {
         macro_rules! ext { ($($f:ident),*) => { $( self.$f.extend(o.$f); )* } }
         ext!(
@@ -249,14 +268,33 @@ pub fn beam_table(trials: &[LaserTrial]) -> BeamTable {
             let origin = Point2::from(map_from_laser.translation.vector);
             let yaw = map_from_laser.rotation.angle();
             let mut out = BeamTable::default();
+            out.reserve(seg.scans.iter().map(|s| s.ranges_m.len()).sum());
+            // The segment has one reference pose, so a beam angle has one expected hit:
+            // cast once per beam, again only if a scan's beam angles differ.
+            let mut hits: Vec<Option<Hit>> = Vec::new();
+            let mut hits_for = None;
             for (k, scan) in seg.scans.iter().enumerate() {
                 let t_s = scan.stamp_ns.saturating_sub(trial.powered_at_ns) as f64 * 1e-9;
+                let angles = (
+                    scan.angle_min_rad.to_bits(),
+                    scan.angle_increment_rad.to_bits(),
+                    scan.ranges_m.len(),
+                );
+                if hits_for != Some(angles) {
+                    hits = (0..scan.ranges_m.len())
+                        .map(|i| {
+                            let theta = scan.angle_min_rad + i as f64 * scan.angle_increment_rad;
+                            worlds[ti].cast(origin, yaw + theta)
+                        })
+                        .collect();
+                    hits_for = Some(angles);
+                }
                 for (i, &r) in scan.ranges_m.iter().enumerate() {
                     if !(r.is_finite() && r >= scan.range_min_m && r <= scan.range_max_m) {
                         continue;
                     }
                     let theta = scan.angle_min_rad + i as f64 * scan.angle_increment_rad;
-                    let Some(hit) = worlds[ti].cast(origin, yaw + theta) else {
+                    let Some(hit) = hits[i] else {
                         continue;
                     };
                     out.trial.push(ti as u32);
@@ -282,6 +320,7 @@ pub fn beam_table(trials: &[LaserTrial]) -> BeamTable {
         groups,
         ..Default::default()
     };
+    table.reserve(parts.iter().map(BeamTable::len).sum());
     for p in parts {
         table.extend(p);
     }

@@ -67,8 +67,19 @@ pub struct LaserProblem {
 /// The parameters that move the beams: reference dx, dy, angular scale, mount yaw (bits).
 type GeometryKey = [u64; 4];
 
-/// Per row: (true range, `1/cos α − 1`) of one ray casting.
-type Casts = Arc<Vec<(f64, f64)>>;
+/// One row's ray cast: the true range, `1/cos α − 1` (α capped at [`MAX_INCIDENCE_DEG`])
+/// and their derivatives by the beam's heading and origin in the map, the hit wall held.
+#[derive(Debug, Clone, Copy)]
+struct Cast {
+    range_m: f64,
+    secant_minus_1: f64,
+    d_range_d_heading: f64,
+    d_range_d_x: f64,
+    d_range_d_y: f64,
+    d_secant_d_heading: f64,
+}
+
+type Casts = Arc<Vec<Cast>>;
 
 /// Ray casts kept per problem (one per geometry; a fit's folds run in parallel).
 const CASTS_KEPT: usize = 8;
@@ -181,7 +192,7 @@ impl LaserProblem {
             })
             .collect();
         let cos_max = MAX_INCIDENCE_DEG.to_radians().cos();
-        let casts: Vec<(f64, f64)> = (0..self.theta.len())
+        let casts: Vec<Cast> = (0..self.theta.len())
             .into_par_iter()
             .with_min_len(1024)
             .map(|i| {
@@ -192,10 +203,34 @@ impl LaserProblem {
                     self.x[i] + fx.reference_dx_m,
                     self.y0[i] + fx.reference_dy_m,
                 );
-                match self.worlds[self.trial[i] as usize].cast_dir_cos(origin, dir) {
-                    // min(α, 85°) through its cosine: cos is decreasing on [0, π/2].
-                    Some((range_m, cos_a)) => (range_m, 1.0 / cos_a.max(cos_max) - 1.0),
-                    None => (self.expected[i], self.secant_minus_1[i]),
+                let world = &self.worlds[self.trial[i] as usize];
+                match world.cast_dir_cos_with_derivatives(origin, dir) {
+                    // min(α, 85°) through its cosine: cos is decreasing on [0, π/2], and
+                    // the secant is constant beyond the cap.
+                    Some(hit) => {
+                        let cos_a = hit.cos_incidence.max(cos_max);
+                        let d_secant_d_heading = if hit.cos_incidence > cos_max {
+                            -hit.d_cos_d_heading / (cos_a * cos_a)
+                        } else {
+                            0.0
+                        };
+                        Cast {
+                            range_m: hit.range_m,
+                            secant_minus_1: 1.0 / cos_a - 1.0,
+                            d_range_d_heading: hit.d_range_d_heading,
+                            d_range_d_x: hit.d_range_d_origin.x,
+                            d_range_d_y: hit.d_range_d_origin.y,
+                            d_secant_d_heading,
+                        }
+                    }
+                    None => Cast {
+                        range_m: self.expected[i],
+                        secant_minus_1: self.secant_minus_1[i],
+                        d_range_d_heading: 0.0,
+                        d_range_d_x: 0.0,
+                        d_range_d_y: 0.0,
+                        d_secant_d_heading: 0.0,
+                    },
                 }
             })
             .collect();
@@ -228,8 +263,13 @@ impl Problem for LaserProblem {
                 .enumerate()
                 .with_min_len(1024)
                 .for_each(|(i, o)| {
-                    let (r_true, secant_minus_1) = casts[i];
-                    *o = fx.range_from_secant_m(r_true, self.theta[i], secant_minus_1, self.t_s[i]);
+                    let c = &casts[i];
+                    *o = fx.range_from_secant_m(
+                        c.range_m,
+                        self.theta[i],
+                        c.secant_minus_1,
+                        self.t_s[i],
+                    );
                 });
         } else {
             out.par_iter_mut()
@@ -246,27 +286,30 @@ impl Problem for LaserProblem {
         }
     }
 
-    /// The columns of parameters that do not move the beams, in closed form: the range model
-    /// is linear in offset, scale, incidence and side terms, and its warm-up term is
-    /// differentiated as written. Mount yaw, angular scale and the reference offset move the
-    /// beams (a re-cast): left to central differences.
+    /// Every column in closed form. The range model is linear in offset, scale, incidence
+    /// and side terms, and its warm-up term is differentiated as written. Mount yaw, angular
+    /// scale and the reference offset move the beams: their columns come from the ray's
+    /// derivatives by heading and origin ([`World::cast_dir_cos_with_derivatives`]), the hit
+    /// wall held (a beam a step would move across a corner has no derivative there).
     fn jacobian(&self, effects: &[usize], params: &[f64], jac: &mut [f64], known: &mut [bool]) {
         let (fx, geometric) = effects_from(&self.cands, effects, params);
         let n = self.y.len();
         let casts = geometric.then(|| self.casts_for(&fx));
+        let range_factor = 1.0 + fx.range_scale_pct / 100.0;
+        // The warm-up's exp(−t/τ) of every row, once for all columns.
+        let mut warm_decay: Vec<f64> = Vec::new();
         for k in 0..params.len() {
             let (dn, up, h) = effects::terms_around(&self.cands, effects, params, k);
             let (dn, up) = (dn.laser, up.laser);
             let q = |u: f64, d: f64| (u - d) / (2.0 * h);
-            let moves_beams = [
-                (up.reference_dx_m, dn.reference_dx_m),
-                (up.reference_dy_m, dn.reference_dy_m),
-                (up.angular_scale_pct, dn.angular_scale_pct),
-                (up.mount_yaw_rad, dn.mount_yaw_rad),
-            ]
-            .iter()
-            .any(|(u, d)| u != d);
-            if moves_beams {
+            // The true heading is θ·(1 + scale/100) + mount yaw.
+            let d_heading_per_theta = q(up.angular_scale_pct, dn.angular_scale_pct) / 100.0;
+            let d_yaw = q(up.mount_yaw_rad, dn.mount_yaw_rad);
+            let d_x = q(up.reference_dx_m, dn.reference_dx_m);
+            let d_y = q(up.reference_dy_m, dn.reference_dy_m);
+            let moves_beams =
+                d_heading_per_theta != 0.0 || d_yaw != 0.0 || d_x != 0.0 || d_y != 0.0;
+            if moves_beams && casts.is_none() {
                 continue;
             }
             let d_scale = q(up.range_scale_pct, dn.range_scale_pct) / 100.0;
@@ -277,13 +320,17 @@ impl Problem for LaserProblem {
             let d_tau = q(up.warmup_time_constant_s, dn.warmup_time_constant_s);
             let warm = d_amplitude != 0.0 || (d_tau != 0.0 && fx.warmup_amplitude_m != 0.0);
             let (amplitude, tau) = (fx.warmup_amplitude_m, fx.warmup_time_constant_s);
+            if warm && warm_decay.is_empty() {
+                warm_decay = self.t_s.iter().map(|t| (-t / tau).exp()).collect();
+            }
+            let warm_decay = &warm_decay;
             jac[k * n..(k + 1) * n]
                 .par_iter_mut()
                 .enumerate()
                 .with_min_len(1024)
                 .for_each(|(i, o)| {
                     let (r_true, secant_minus_1) = match &casts {
-                        Some(c) => c[i],
+                        Some(c) => (c[i].range_m, c[i].secant_minus_1),
                         None => (self.expected[i], self.secant_minus_1[i]),
                     };
                     let theta = self.theta[i];
@@ -297,8 +344,19 @@ impl Problem for LaserProblem {
                     let mut d = r_true * d_scale + d_offset + d_incidence * secant_minus_1 + side;
                     if warm {
                         let t = self.t_s[i];
-                        let e = (-t / tau).exp();
+                        let e = warm_decay[i];
                         d += d_amplitude * e + amplitude * e * t / (tau * tau) * d_tau;
+                    }
+                    if moves_beams {
+                        if let Some(c) = &casts {
+                            let c = &c[i];
+                            let d_heading = theta * d_heading_per_theta + d_yaw;
+                            let d_range = c.d_range_d_heading * d_heading
+                                + c.d_range_d_x * d_x
+                                + c.d_range_d_y * d_y;
+                            d += range_factor * d_range
+                                + fx.incidence_bias_at_60deg_m * c.d_secant_d_heading * d_heading;
+                        }
                     }
                     *o = d;
                 });

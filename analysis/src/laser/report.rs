@@ -1,6 +1,6 @@
 //! Laser findings and tables: the JSON-ready [`LaserAnalysis`] and the Parquet/CSV tables.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use polars::prelude::*;
@@ -88,13 +88,21 @@ pub(super) fn assemble(
         flexible_vs_fixed_z: z,
     };
     // Per (group, beam) held-out offsets for RANSAC.
-    let idx: HashMap<(u32, u32), usize> = (0..full.y.len())
-        .map(|i| ((full.g[i], full.beam[i]), i))
-        .collect();
+    // A dense (group, beam) → offset table per compensation: RANSAC reads one per point.
+    let n_beams = full.beam.iter().map(|&b| b as usize + 1).max().unwrap_or(0);
     let lookup = |v: &Vec<f64>| {
-        let v = v.clone();
-        let idx = idx.clone();
-        move |g: u32, b: u32| idx.get(&(g, b)).map(|&i| v[i]).unwrap_or(0.0)
+        let mut dense = vec![0.0; full.n_groups * n_beams];
+        for (i, &o) in v.iter().enumerate() {
+            dense[full.g[i] as usize * n_beams + full.beam[i] as usize] = o;
+        }
+        move |g: u32, b: u32| {
+            let at = g as usize * n_beams + b as usize;
+            if (b as usize) < n_beams {
+                dense.get(at).copied().unwrap_or(0.0)
+            } else {
+                0.0
+            }
+        }
     };
     let mut wall_fits: Vec<WallFit> = Vec::new();
     let mut ransac = Vec::new();

@@ -248,8 +248,9 @@ fn a_design_that_cannot_separate_two_effects_says_so() {
 }
 
 /// The closed-form columns equal central differences of the predictions, with every
-/// candidate on at a random point (so the non-geometric columns are taken on re-cast beams);
-/// the beam-moving parameters are left to the fit's differences. A wrong term fails it.
+/// candidate on at a random point (so the non-geometric columns are taken on re-cast beams),
+/// the beam-moving ones included (rows whose beam a step moves across a corner are left out,
+/// and must be few). A wrong term fails it.
 #[test]
 fn closed_form_jacobian_matches_central_differences() {
     use crate::discovery::Problem;
@@ -292,18 +293,20 @@ fn closed_form_jacobian_matches_central_differences() {
             .find(|(_, seen)| *seen > k)
             .map(|(e, _)| p.candidates()[e].name.clone())
             .unwrap();
-        let moves = matches!(
-            cand.as_str(),
-            "mount_yaw" | "angular_scale" | "reference_pose_offset"
-        );
-        assert_eq!(known[k], !moves, "{cand}.{}", spec.key);
-        if !known[k] {
-            continue;
-        }
-        let fd = crate::discovery::central_difference(&p, &all, &params, k, spec.scale * 1e-4);
+        assert!(known[k], "{cand}.{}: not in closed form", spec.key);
+        let step = spec.scale * 1e-4;
+        let fd = crate::discovery::central_difference(&p, &all, &params, k, step);
         let size = fd.iter().map(|v| v.abs()).fold(0.0, f64::max);
         assert!(size > 0.0, "{cand}.{}: predictions do not move", spec.key);
-        for (i, fd) in fd.iter().enumerate() {
+        // A beam that the step moves across a corner hits another wall: its differences
+        // grow as the step shrinks, and it has no derivative to compare.
+        let fine = crate::discovery::central_difference(&p, &all, &params, k, step / 10.0);
+        let mut corners = 0;
+        for (i, (fd, fine)) in fd.iter().zip(&fine).enumerate() {
+            if (fd - fine).abs() > 1e-3 * size {
+                corners += 1;
+                continue;
+            }
             let col = jac[k * n + i];
             assert!(
                 (col - fd).abs() <= 1e-6 * size,
@@ -311,10 +314,17 @@ fn closed_form_jacobian_matches_central_differences() {
                 spec.key
             );
         }
+        assert!(
+            corners * 200 <= n,
+            "{cand}.{}: {corners} of {n} rows without a derivative",
+            spec.key
+        );
         checked += 1;
     }
+    assert_eq!(checked, specs.len());
     assert_eq!(
-        checked, 6,
-        "offset, scale, incidence, side, warm-up amplitude and time constant"
+        checked, 10,
+        "offset, scale, incidence, side, warm-up amplitude and time constant, mount yaw, \
+         angular scale, reference dx and dy"
     );
 }

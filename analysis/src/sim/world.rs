@@ -12,6 +12,17 @@ pub struct Hit {
     pub incidence_rad: f64,
 }
 
+/// A hit of [`World::cast_dir_cos_with_derivatives`]: range, |cos| of the incidence and
+/// their derivatives by the ray's heading (radians, counter-clockwise) and origin (map).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RayHit {
+    pub range_m: f64,
+    pub cos_incidence: f64,
+    pub d_range_d_heading: f64,
+    pub d_range_d_origin: Vector2<f64>,
+    pub d_cos_d_heading: f64,
+}
+
 /// Wall segments, each stored as (a, b - a, unit normal).
 #[derive(Debug, Clone)]
 pub struct World {
@@ -53,6 +64,29 @@ impl World {
     ) -> Option<(f64, f64)> {
         self.nearest_along(origin_in_map, dir_in_map)
             .map(|(range_m, _, cos_incidence)| (range_m, cos_incidence))
+    }
+
+    /// [`Self::cast_dir_cos`] with the hit's derivatives by the ray's heading and origin
+    /// (the same wall held: exact except where a small turn or shift would move the hit
+    /// across a corner).
+    pub fn cast_dir_cos_with_derivatives(
+        &self,
+        origin_in_map: Point2<f64>,
+        dir_in_map: Vector2<f64>,
+    ) -> Option<RayHit> {
+        let (range_m, wall, cos_incidence) = self.nearest_along(origin_in_map, dir_in_map)?;
+        let (_, d, n) = &self.walls[wall];
+        // range = ((a − o) × d) / (dir × d); turning dir by dφ changes dir × d by −dir·d dφ.
+        let denom = dir_in_map.x * d.y - dir_in_map.y * d.x;
+        let along_normal = dir_in_map.dot(n);
+        let dir_turned = Vector2::new(-dir_in_map.y, dir_in_map.x);
+        Some(RayHit {
+            range_m,
+            cos_incidence,
+            d_range_d_heading: range_m * dir_in_map.dot(d) / denom,
+            d_range_d_origin: Vector2::new(-d.y / denom, d.x / denom),
+            d_cos_d_heading: along_normal.signum() * dir_turned.dot(n),
+        })
     }
 
     /// (range, wall index, |cos| of the incidence in [0, 1]) of the nearest hit.
@@ -120,5 +154,71 @@ mod tests {
                 && (h.incidence_rad - std::f64::consts::FRAC_PI_4).abs() < 1e-2
         );
         assert!(w.cast(Point2::new(5.0, 5.0), 0.0).is_none());
+    }
+
+    /// The closed-form derivatives against central differences of the cast itself, at
+    /// random origins and headings inside a rotated box (off the corners).
+    #[test]
+    fn ray_derivatives_match_central_differences() {
+        use rand::{Rng, SeedableRng};
+        let mut env = Environment::square_box(2.0);
+        let turn = 0.3f64;
+        for w in &mut env.walls {
+            for p in [&mut w.a, &mut w.b] {
+                *p = [
+                    p[0] * turn.cos() - p[1] * turn.sin(),
+                    p[0] * turn.sin() + p[1] * turn.cos(),
+                ];
+            }
+        }
+        let world = World::new(&env);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let centre = Point2::new(turn.cos() - turn.sin(), turn.sin() + turn.cos());
+        let mut checked = 0;
+        while checked < 200 {
+            let o = centre + Vector2::new(rng.gen_range(-0.6..0.6), rng.gen_range(-0.6..0.6));
+            let phi: f64 = rng.gen_range(-3.1..3.1);
+            let at = |o: Point2<f64>, phi: f64| {
+                world
+                    .cast_dir_cos(o, Vector2::new(phi.cos(), phi.sin()))
+                    .unwrap()
+            };
+            let hit = world
+                .cast_dir_cos_with_derivatives(o, Vector2::new(phi.cos(), phi.sin()))
+                .unwrap();
+            let h = 1e-6;
+            let (up, dn) = (at(o, phi + h), at(o, phi - h));
+            let (xu, xd) = (
+                at(o + Vector2::new(h, 0.0), phi),
+                at(o - Vector2::new(h, 0.0), phi),
+            );
+            let (yu, yd) = (
+                at(o + Vector2::new(0.0, h), phi),
+                at(o - Vector2::new(0.0, h), phi),
+            );
+            let fd = [
+                (up.0 - dn.0) / (2.0 * h),
+                (xu.0 - xd.0) / (2.0 * h),
+                (yu.0 - yd.0) / (2.0 * h),
+                (up.1 - dn.1) / (2.0 * h),
+            ];
+            // A corner within the step: the hit changes wall, differences are meaningless.
+            if fd.iter().any(|v| v.abs() > 1e3) {
+                continue;
+            }
+            let closed = [
+                hit.d_range_d_heading,
+                hit.d_range_d_origin.x,
+                hit.d_range_d_origin.y,
+                hit.d_cos_d_heading,
+            ];
+            for (c, f) in closed.iter().zip(&fd) {
+                assert!(
+                    (c - f).abs() < 1e-5 * (1.0 + f.abs()),
+                    "{o} {phi}: {closed:?} vs {fd:?}"
+                );
+            }
+            checked += 1;
+        }
     }
 }
