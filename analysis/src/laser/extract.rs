@@ -179,6 +179,28 @@ pub fn load(rec: &Recording) -> Result<LaserTrial> {
     })
 }
 
+/// Apply the macro `$apply` to the column names of [`BeamTable`] (all of equal length).
+macro_rules! beam_columns {
+    ($apply:ident) => {
+        $apply!(
+            trial,
+            group,
+            segment,
+            scan,
+            beam,
+            angle_rad,
+            range_m,
+            expected_m,
+            wall,
+            incidence_rad,
+            t_powered_s,
+            laser_x_m,
+            laser_y_m,
+            laser_yaw_rad
+        )
+    };
+}
+
 /// The tidy beam table, one row per valid beam (column vectors of equal length).
 #[derive(Debug, Clone, Default)]
 pub struct BeamTable {
@@ -210,42 +232,12 @@ impl BeamTable {
         self.range_m.is_empty()
     }
     fn reserve(&mut self, rows: usize) {
-        macro_rules! res { ($($f:ident),*) => { $( self.$f.reserve(rows); )* } }
-        res!(
-            trial,
-            group,
-            segment,
-            scan,
-            beam,
-            angle_rad,
-            range_m,
-            expected_m,
-            wall,
-            incidence_rad,
-            t_powered_s,
-            laser_x_m,
-            laser_y_m,
-            laser_yaw_rad
-        );
+        macro_rules! reserve { ($($f:ident),*) => { $( self.$f.reserve(rows); )* } }
+        beam_columns!(reserve);
     }
     fn extend(&mut self, o: BeamTable) {
         macro_rules! ext { ($($f:ident),*) => { $( self.$f.extend(o.$f); )* } }
-        ext!(
-            trial,
-            group,
-            segment,
-            scan,
-            beam,
-            angle_rad,
-            range_m,
-            expected_m,
-            wall,
-            incidence_rad,
-            t_powered_s,
-            laser_x_m,
-            laser_y_m,
-            laser_yaw_rad
-        );
+        beam_columns!(ext);
     }
 }
 
