@@ -157,68 +157,98 @@ mod tests {
     }
 
     /// The closed-form derivatives against central differences of the cast itself, at
-    /// random origins and headings inside a rotated box (off the corners).
+    /// random origins and headings inside a rotated box: as built (walls counter-clockwise),
+    /// with every wall reversed (the normals and the denominators change sign), and with a
+    /// free-standing wall across the middle that rays hit from either side.
     #[test]
     fn ray_derivatives_match_central_differences() {
+        use fieldcal_ingest::trial::Wall;
         use rand::{Rng, SeedableRng};
-        let mut env = Environment::square_box(2.0);
         let turn = 0.3f64;
-        for w in &mut env.walls {
-            for p in [&mut w.a, &mut w.b] {
-                *p = [
-                    p[0] * turn.cos() - p[1] * turn.sin(),
-                    p[0] * turn.sin() + p[1] * turn.cos(),
-                ];
-            }
+        let rotate = |p: [f64; 2]| {
+            [
+                p[0] * turn.cos() - p[1] * turn.sin(),
+                p[0] * turn.sin() + p[1] * turn.cos(),
+            ]
+        };
+        let mut built = Environment::square_box(2.0);
+        for w in &mut built.walls {
+            (w.a, w.b) = (rotate(w.a), rotate(w.b));
         }
-        let world = World::new(&env);
+        let mut reversed = built.clone();
+        for w in &mut reversed.walls {
+            std::mem::swap(&mut w.a, &mut w.b);
+        }
+        let mut divided = built.clone();
+        divided.walls.push(Wall {
+            id: "middle".into(),
+            a: rotate([0.4, 1.0]),
+            b: rotate([1.6, 1.0]),
+        });
+        let centre = Point2::from(rotate([1.0, 1.0]));
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let centre = Point2::new(turn.cos() - turn.sin(), turn.sin() + turn.cos());
-        let mut checked = 0;
-        while checked < 200 {
-            let o = centre + Vector2::new(rng.gen_range(-0.6..0.6), rng.gen_range(-0.6..0.6));
-            let phi: f64 = rng.gen_range(-3.1..3.1);
-            let at = |o: Point2<f64>, phi: f64| {
-                world
-                    .cast_dir_cos(o, Vector2::new(phi.cos(), phi.sin()))
-                    .unwrap()
-            };
-            let hit = world
-                .cast_dir_cos_with_derivatives(o, Vector2::new(phi.cos(), phi.sin()))
-                .unwrap();
-            let h = 1e-6;
-            let (up, dn) = (at(o, phi + h), at(o, phi - h));
-            let (xu, xd) = (
-                at(o + Vector2::new(h, 0.0), phi),
-                at(o - Vector2::new(h, 0.0), phi),
-            );
-            let (yu, yd) = (
-                at(o + Vector2::new(0.0, h), phi),
-                at(o - Vector2::new(0.0, h), phi),
-            );
-            let fd = [
-                (up.0 - dn.0) / (2.0 * h),
-                (xu.0 - xd.0) / (2.0 * h),
-                (yu.0 - yd.0) / (2.0 * h),
-                (up.1 - dn.1) / (2.0 * h),
-            ];
-            // A corner within the step: the hit changes wall, differences are meaningless.
-            if fd.iter().any(|v| v.abs() > 1e3) {
-                continue;
-            }
-            let closed = [
-                hit.d_range_d_heading,
-                hit.d_range_d_origin.x,
-                hit.d_range_d_origin.y,
-                hit.d_cos_d_heading,
-            ];
-            for (c, f) in closed.iter().zip(&fd) {
-                assert!(
-                    (c - f).abs() < 1e-5 * (1.0 + f.abs()),
-                    "{o} {phi}: {closed:?} vs {fd:?}"
+        // Per world: whether rays met their wall along and against its normal.
+        let mut sides = Vec::new();
+        for env in [built, reversed, divided] {
+            let world = World::new(&env);
+            let (mut checked, mut signs) = (0, [false; 2]);
+            while checked < 200 {
+                let o = centre + Vector2::new(rng.gen_range(-0.6..0.6), rng.gen_range(-0.6..0.6));
+                let phi: f64 = rng.gen_range(-3.1..3.1);
+                let dir = Vector2::new(phi.cos(), phi.sin());
+                let at = |o: Point2<f64>, phi: f64| {
+                    world
+                        .cast_dir_cos(o, Vector2::new(phi.cos(), phi.sin()))
+                        .unwrap()
+                };
+                let Some(hit) = world.cast_dir_cos_with_derivatives(o, dir) else {
+                    continue;
+                };
+                let h = 1e-6;
+                let (up, dn) = (at(o, phi + h), at(o, phi - h));
+                let (xu, xd) = (
+                    at(o + Vector2::new(h, 0.0), phi),
+                    at(o - Vector2::new(h, 0.0), phi),
                 );
+                let (yu, yd) = (
+                    at(o + Vector2::new(0.0, h), phi),
+                    at(o - Vector2::new(0.0, h), phi),
+                );
+                let fd = [
+                    (up.0 - dn.0) / (2.0 * h),
+                    (xu.0 - xd.0) / (2.0 * h),
+                    (yu.0 - yd.0) / (2.0 * h),
+                    (up.1 - dn.1) / (2.0 * h),
+                ];
+                // A wall's end within the step: the hit changes wall, no derivative there.
+                if fd.iter().any(|v| v.abs() > 1e3) {
+                    continue;
+                }
+                let closed = [
+                    hit.d_range_d_heading,
+                    hit.d_range_d_origin.x,
+                    hit.d_range_d_origin.y,
+                    hit.d_cos_d_heading,
+                ];
+                for (c, f) in closed.iter().zip(&fd) {
+                    assert!(
+                        (c - f).abs() < 1e-5 * (1.0 + f.abs()),
+                        "{o} {phi}: {closed:?} vs {fd:?}"
+                    );
+                }
+                // Which side of its wall the ray came from.
+                let (range, wall, _) = world.nearest_along(o, dir).unwrap();
+                signs[usize::from(dir.dot(&world.walls[wall].2) > 0.0)] = true;
+                assert_eq!(range, hit.range_m);
+                checked += 1;
             }
-            checked += 1;
+            sides.push(signs);
         }
+        assert_eq!(
+            sides,
+            [[true, false], [false, true], [true, true]],
+            "inside the box rays meet the walls against their normals, reversed along them, \
+             and the middle wall from both sides"
+        );
     }
 }
