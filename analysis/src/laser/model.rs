@@ -168,8 +168,9 @@ impl LaserProblem {
 }
 
 impl LaserProblem {
-    /// (true range, `1/cos α − 1`) of every row with the beams moved by `fx`'s geometric
-    /// parameters: re-cast, or the cast already made for the same geometry.
+    /// The [`Cast`] of every row (true range, `1/cos α − 1` and their derivatives) with the
+    /// beams moved by `fx`'s geometric parameters: re-cast, or the cast already made for the
+    /// same geometry.
     fn casts_for(&self, fx: &LaserEffects) -> Casts {
         let key: GeometryKey = [
             fx.reference_dx_m.to_bits(),
@@ -290,7 +291,8 @@ impl Problem for LaserProblem {
     /// and side terms, and its warm-up term is differentiated as written. Mount yaw, angular
     /// scale and the reference offset move the beams: their columns come from the ray's
     /// derivatives by heading and origin ([`World::cast_dir_cos_with_derivatives`]), the hit
-    /// wall held (a beam a step would move across a corner has no derivative there).
+    /// wall held (a beam that a small change would move off its wall's end, onto another wall,
+    /// has no derivative there).
     fn jacobian(&self, effects: &[usize], params: &[f64], jac: &mut [f64], known: &mut [bool]) {
         let (fx, geometric) = effects_from(&self.cands, effects, params);
         let n = self.y.len();

@@ -67,8 +67,8 @@ impl World {
     }
 
     /// [`Self::cast_dir_cos`] with the hit's derivatives by the ray's heading and origin
-    /// (the same wall held: exact except where a small turn or shift would move the hit
-    /// across a corner).
+    /// (the same wall held: exact except where a small turn or shift would move the hit off
+    /// the wall's end or behind another wall).
     pub fn cast_dir_cos_with_derivatives(
         &self,
         origin_in_map: Point2<f64>,
