@@ -201,15 +201,26 @@ impl Server {
         let (tx, rx) = std::sync::mpsc::channel();
         let l = log.clone();
         std::thread::spawn(move || {
+            // The service counts as started once its whole banner is in the log (it ends with
+            // the write-token line): a test may read any banner line right after the start.
+            let mut base = None;
             for line in std::io::BufReader::new(stderr)
                 .lines()
                 .map_while(Result::ok)
             {
-                if let Some(rest) = line.strip_prefix("fieldcal service on ") {
-                    let _ = tx.send(rest.split_whitespace().next().unwrap_or("").to_string());
+                {
+                    let mut log = l.lock().unwrap_or_else(|e| e.into_inner());
+                    log.push_str(&line);
+                    log.push('\n');
                 }
-                l.lock().unwrap().push_str(&line);
-                l.lock().unwrap().push('\n');
+                if let Some(rest) = line.strip_prefix("fieldcal service on ") {
+                    base = Some(rest.split_whitespace().next().unwrap_or("").to_string());
+                }
+                if line.starts_with("  write token:") {
+                    if let Some(b) = base.take() {
+                        let _ = tx.send(b);
+                    }
+                }
             }
         });
         let base = rx
