@@ -331,8 +331,9 @@ impl Problem for LaserProblem {
                 .enumerate()
                 .with_min_len(1024)
                 .for_each(|(i, o)| {
-                    let (r_true, secant_minus_1) = match &casts {
-                        Some(c) => (c[i].range_m, c[i].secant_minus_1),
+                    let cast = casts.as_ref().map(|c| &c[i]);
+                    let (r_true, secant_minus_1) = match cast {
+                        Some(c) => (c.range_m, c.secant_minus_1),
                         None => (self.expected[i], self.secant_minus_1[i]),
                     };
                     let theta = self.theta[i];
@@ -349,16 +350,14 @@ impl Problem for LaserProblem {
                         let e = warm_decay[i];
                         d += d_amplitude * e + amplitude * e * t / (tau * tau) * d_tau;
                     }
-                    if moves_beams {
-                        if let Some(c) = &casts {
-                            let c = &c[i];
-                            let d_heading = theta * d_heading_per_theta + d_yaw;
-                            let d_range = c.d_range_d_heading * d_heading
-                                + c.d_range_d_x * d_x
-                                + c.d_range_d_y * d_y;
-                            d += range_factor * d_range
-                                + fx.incidence_bias_at_60deg_m * c.d_secant_d_heading * d_heading;
-                        }
+                    // (A beam-moving column always has casts: see the `continue` above.)
+                    if let Some(c) = cast.filter(|_| moves_beams) {
+                        let d_heading = theta * d_heading_per_theta + d_yaw;
+                        let d_range = c.d_range_d_heading * d_heading
+                            + c.d_range_d_x * d_x
+                            + c.d_range_d_y * d_y;
+                        d += range_factor * d_range
+                            + fx.incidence_bias_at_60deg_m * c.d_secant_d_heading * d_heading;
                     }
                     *o = d;
                 });
