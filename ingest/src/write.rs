@@ -9,11 +9,14 @@
 //! channel records are written outside chunks when a topic is first used, before any chunk
 //! that holds its messages.
 //!
-//! A closed zstd or lz4 chunk is compressed on a thread of its own while the next chunk
-//! fills (one at a time: closing the next one waits for it); every write of a record first
-//! waits for it and writes it, so the file holds records in the order they were closed and
-//! every offset is taken when its record is written. A flush waits for it too: after it
-//! returns, the chunks closed so far are with the OS.
+//! A closed zstd or lz4 chunk is compressed on a thread of its own while the next chunks
+//! fill. Up to [`WriterOptions::compression_threads`] chunks are compressed at once (closing
+//! one more first writes the oldest, waiting for it if need be), so a stream faster than one
+//! core compresses spreads over the cores. Finished chunks are written in the order they were
+//! closed, and every write of another record first waits for all of them, so the file holds
+//! records in the order they were closed and every offset is taken when its record is
+//! written. A flush waits for them too: after it returns, the chunks closed so far are with
+//! the OS.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -96,6 +99,18 @@ pub struct WriterOptions {
     pub precompressed_compression: ChunkCompression,
     /// Every other topic (default zstd).
     pub default_compression: ChunkCompression,
+    /// Closed chunks compressed at once, each on a thread of its own (at least 1). Default: the
+    /// cores available, at most 4. Only a stream faster than one core compresses has more than
+    /// one chunk in flight; each holds a chunk's records and its compressed bytes.
+    pub compression_threads: usize,
+}
+
+/// The default of [`WriterOptions::compression_threads`]: the cores available, 1 to 4.
+pub fn default_compression_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .clamp(1, 4)
 }
 
 impl Default for WriterOptions {
@@ -105,6 +120,7 @@ impl Default for WriterOptions {
             topic_compression: BTreeMap::new(),
             precompressed_compression: ChunkCompression::None,
             default_compression: ChunkCompression::Zstd,
+            compression_threads: default_compression_threads(),
         }
     }
 }
@@ -366,13 +382,14 @@ pub struct TrialWriter<W: Write + Seek> {
     chunk_indexes: Vec<ChunkIndexEntry>,
     attachment_indexes: Vec<AttachmentIndexEntry>,
     metadata_indexes: Vec<(u64, u64, String)>,
-    /// The chunk closed last, being compressed on its thread (written by `drain`).
-    pending: Option<PendingChunk>,
-    /// Per compression, the records buffer of a chunk already written, for the next one.
-    spare_records: [Vec<u8>; 3],
-    /// The zstd context and output buffer of the chunk written last, for the next one.
-    zstd: Option<zstd::bulk::Compressor<'static>>,
-    compressed: Vec<u8>,
+    /// Chunks closed and being compressed on their threads, the oldest first (written by
+    /// `drain` and `drain_oldest`).
+    pending: std::collections::VecDeque<PendingChunk>,
+    /// Per compression, records buffers of chunks already written, for the next ones.
+    spare_records: [Vec<Vec<u8>>; 3],
+    /// zstd contexts and output buffers of chunks already written, for the next ones.
+    zstd: Vec<zstd::bulk::Compressor<'static>>,
+    compressed: Vec<Vec<u8>>,
     messages: u64,
     bytes: Arc<AtomicU64>,
 }
@@ -410,9 +427,9 @@ impl<W: Write + Seek> TrialWriter<W> {
             chunk_indexes: Vec::new(),
             attachment_indexes: Vec::new(),
             metadata_indexes: Vec::new(),
-            pending: None,
+            pending: Default::default(),
             spare_records: Default::default(),
-            zstd: None,
+            zstd: Vec::new(),
             compressed: Vec::new(),
             messages: 0,
             bytes,
@@ -436,6 +453,12 @@ impl<W: Write + Seek> TrialWriter<W> {
     /// land inside it).
     fn put(&mut self, bytes: &[u8]) -> Result<()> {
         self.settle()?;
+        self.put_settled(bytes)
+    }
+
+    /// [`TrialWriter::put`] without settling first: for the message indexes that follow the
+    /// chunk just written (settling there would write the next chunk in flight between them).
+    fn put_settled(&mut self, bytes: &[u8]) -> Result<()> {
         self.out.write_all(bytes)?;
         self.data_crc.update(bytes);
         self.position += bytes.len() as u64;
@@ -695,7 +718,7 @@ impl<W: Write + Seek> TrialWriter<W> {
             entry
                 .message_index_offsets
                 .insert(*channel_id, self.position);
-            self.put(&rec::record(rec::MESSAGE_INDEX, &body))?;
+            self.put_settled(&rec::record(rec::MESSAGE_INDEX, &body))?;
         }
         entry.message_index_length = self.position - index_start;
         self.chunk_indexes.push(entry);
@@ -703,38 +726,55 @@ impl<W: Write + Seek> TrialWriter<W> {
     }
 
     /// Close the open chunk of `slot` (if it holds anything): it is compressed on a worker
-    /// thread while the next chunk fills, and written (with its message indexes) by
-    /// [`TrialWriter::drain`] before anything else reaches the file.
+    /// thread while the next chunks fill, and written (with its message indexes) by
+    /// [`TrialWriter::drain`] or [`TrialWriter::drain_oldest`] before anything else reaches
+    /// the file. With [`WriterOptions::compression_threads`] chunks in flight already, the
+    /// oldest is written first.
     fn close_chunk(&mut self, slot: usize) -> Result<()> {
         if self.open[slot].records.is_empty() {
             return Ok(());
         }
         self.close_streamed()?;
-        self.drain()?;
-        // The next chunk of this compression fills the buffer of the one before the last.
+        // Chunks already compressed are written now, in order; then room for this one.
+        while self.pending.front().is_some_and(|p| p.worker.is_finished()) {
+            self.drain_oldest()?;
+        }
+        while self.pending.len() >= self.options.compression_threads.max(1) {
+            self.drain_oldest()?;
+        }
+        // The next chunk of this compression fills the buffer of one already written.
         let spare = OpenChunk {
-            records: std::mem::take(&mut self.spare_records[slot]),
+            records: self.spare_records[slot].pop().unwrap_or_default(),
             ..OpenChunk::default()
         };
         let chunk = std::mem::replace(&mut self.open[slot], spare);
         let compression = ChunkCompression::ALL[slot];
-        let out = std::mem::take(&mut self.compressed);
-        let zstd = self.zstd.take();
+        let out = self.compressed.pop().unwrap_or_default();
+        let zstd = self.zstd.pop();
         let worker = std::thread::Builder::new()
             .name("fieldcal-compress".into())
             .spawn(move || compress_chunk(chunk, compression, out, zstd))?;
-        self.pending = Some(PendingChunk {
+        self.pending.push_back(PendingChunk {
             compression,
             worker,
         });
         Ok(())
     }
 
-    /// Wait for the chunk being compressed (if any) and write it, then its message indexes.
-    /// Every write of a record calls this first, so records reach the file in the order their
-    /// chunks were closed.
+    /// Wait for every chunk being compressed and write them, the oldest first. Every write of
+    /// another record calls this first, so records reach the file in the order their chunks
+    /// were closed.
     fn drain(&mut self) -> Result<()> {
-        let Some(pending) = self.pending.take() else {
+        while !self.pending.is_empty() {
+            self.drain_oldest()?;
+        }
+        Ok(())
+    }
+
+    /// Wait for the oldest chunk being compressed (if any) and write it, then its message
+    /// indexes.
+    fn drain_oldest(&mut self) -> Result<()> {
+        let Some(pending) = self.pending.pop_front() else {
             return Ok(());
         };
         let compression = pending.compression;
@@ -742,8 +782,8 @@ impl<W: Write + Seek> TrialWriter<W> {
             .worker
             .join()
             .map_err(|_| IngestError::Recorder("the chunk compression thread panicked".into()))??;
-        if done.zstd.is_some() {
-            self.zstd = done.zstd;
+        if let Some(z) = done.zstd {
+            self.zstd.push(z);
         }
         let chunk = done.chunk;
         let data: &[u8] = if compression == ChunkCompression::None {
@@ -781,7 +821,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         }
         self.position += head.len() as u64 + compressed_size;
         let length = head.len() as u64 + compressed_size;
-        self.compressed = done.data;
+        self.compressed.push(done.data);
         self.write_message_indexes(
             ChunkIndexEntry {
                 bounds_ns,
@@ -798,7 +838,7 @@ impl<W: Write + Seek> TrialWriter<W> {
         // Keep the buffer's allocation for the chunk after the one filling now.
         let mut records = chunk.records;
         records.clear();
-        self.spare_records[compression.slot()] = records;
+        self.spare_records[compression.slot()].push(records);
         Ok(())
     }
 
@@ -1160,6 +1200,67 @@ mod tests {
             o.set_compression(s).unwrap();
         }
         o
+    }
+
+    /// Scans (zstd) and odometry (lz4) only, in 16 KiB chunks: no streamed chunk or other
+    /// record drains the chunks in flight, so up to `compression_threads` are compressed at once.
+    fn scans_only(compression_threads: usize) -> Vec<u8> {
+        let mut options = WriterOptions {
+            chunk_size_bytes: 16 * 1024,
+            compression_threads,
+            ..WriterOptions::default()
+        };
+        options.set_compression("/odom=lz4").unwrap();
+        let mut w = TrialWriter::new(Cursor::new(Vec::new()), &options).unwrap();
+        for k in 0..600u64 {
+            let t = 1_000_000_000 + k * 10_000_000;
+            let scan = LaserScan {
+                header: Header::new(t, "laser"),
+                ranges: (0..512)
+                    .map(|i| ((i * 7 + k * 3) % 97) as f32 * 1e-2)
+                    .collect(),
+                ..Default::default()
+            };
+            w.write("/scan", t, &scan).unwrap();
+            let mut odom = Odometry {
+                header: Header::new(t, "odom"),
+                ..Default::default()
+            };
+            odom.pose.pose.position.x = k as f64;
+            w.write("/odom", t, &odom).unwrap();
+        }
+        w.finish().unwrap().into_inner()
+    }
+
+    #[test]
+    fn chunks_compressed_at_once_give_the_same_file_as_one_at_a_time() {
+        // The file depends only on what was written, not on how many chunks were in flight:
+        // chunks are written in the order they were closed, whatever order they finish in.
+        let one = scans_only(1);
+        assert!(chunk_compressions(&one).len() > 100);
+        for n in [2, 3, 8] {
+            let other = scans_only(n);
+            let first = one.iter().zip(&other).position(|(a, b)| a != b);
+            assert!(
+                other == one,
+                "{n} compression threads: the file differs (lengths {} and {}, first at {first:?})",
+                one.len(),
+                other.len()
+            );
+        }
+        let (rig_one, sent) = rig(&WriterOptions {
+            compression_threads: 1,
+            ..WriterOptions::default()
+        });
+        let (rig_four, _) = rig(&WriterOptions {
+            compression_threads: 4,
+            ..WriterOptions::default()
+        });
+        assert!(
+            rig_four == rig_one,
+            "the camera rig's file differs with 4 threads"
+        );
+        assert_eq!(read_back(&rig_four).0, sent);
     }
 
     #[test]
