@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use fieldcal_analysis::sim::Scenario;
-use fieldcal_ingest::frame::{encode, Frame};
-use fieldcal_ingest::read::read_file;
+use fieldcal_ingest::frame::{encode, encode_message_into, Frame};
+use fieldcal_ingest::read::{read_file_in_log_time_order, read_file_summary};
 use fieldcal_ingest::record::{self, ItemSource, RecorderOptions, Source, Status, TcpSource};
 use fieldcal_ingest::trial::{TrialKind, TrialMetadata};
 
@@ -56,6 +56,10 @@ pub struct RecordArgs {
     /// bytes do not compress again), zstd for every other topic.
     #[arg(long = "compression", value_name = "TOPIC=METHOD")]
     compression: Vec<String>,
+    /// Closed chunks compressed at once, each on a thread (more than one only when the
+    /// stream is faster than one core compresses). Default: the cores available, at most 4.
+    #[arg(long, value_name = "N")]
+    compression_threads: Option<usize>,
     /// With a tcp source: stop when a bridge sends its end-of-stream frame.
     #[arg(long)]
     once: bool,
@@ -75,6 +79,12 @@ pub fn record(args: RecordArgs) -> Result<ExitCode> {
     opts.queue_bytes = args.queue_mb.max(1) << 20;
     for setting in &args.compression {
         opts.writer.set_compression(setting)?;
+    }
+    if let Some(n) = args.compression_threads {
+        if n == 0 {
+            bail!("--compression-threads must be at least 1");
+        }
+        opts.writer.compression_threads = n;
     }
     opts.split_bytes = args.split_size_mb.map(|mb| (mb * 1e6) as u64);
     opts.split_duration = args.split_duration_s.map(Duration::from_secs_f64);
@@ -242,28 +252,9 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
     let Some(addr) = args.to.strip_prefix("tcp:") else {
         bail!("--to `{}`: expected tcp:HOST:PORT", args.to)
     };
-    // Messages are replayed in log-time order; the whole recording is held in memory.
-    let mut messages: Vec<(u64, Frame)> = Vec::new();
-    let contents = read_file(&args.file, |m| {
-        let stamp = m.stamp_ns();
-        messages.push((
-            m.log_time_ns,
-            Frame::Message {
-                topic: m.channel.topic.clone(),
-                type_name: m.channel.type_name.clone(),
-                stamp_ns: stamp,
-                data: m.data.to_vec(),
-            },
-        ));
-    })
-    .with_context(|| format!("reading {}", args.file.display()))?;
-    if !contents.report.damage.is_empty() {
-        eprintln!(
-            "warning: {} is damaged; publishing what was recovered",
-            args.file.display()
-        );
-    }
-    messages.sort_by_key(|(t, _)| *t);
+    // Metadata and attachments go first, from the summary (no chunk is read for them).
+    let summary = read_file_summary(&args.file)
+        .with_context(|| format!("reading {}", args.file.display()))?;
     let deadline = Instant::now() + Duration::from_secs(10);
     let stream = loop {
         match TcpStream::connect(addr) {
@@ -276,37 +267,72 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
         }
     };
     stream.set_nodelay(true).ok();
-    let mut w = std::io::BufWriter::new(stream);
-    for (name, map) in &contents.metadata {
+    let mut w = std::io::BufWriter::with_capacity(256 << 10, stream);
+    for (name, map) in &summary.metadata {
         w.write_all(&encode(&Frame::Metadata {
             name: name.clone(),
             map: map.clone(),
         }))?;
     }
-    for a in &contents.attachments {
+    for a in &summary.attachments {
         w.write_all(&encode(&Frame::Attachment {
             name: a.name.clone(),
             media_type: a.media_type.clone(),
             data: a.data.clone(),
         }))?;
     }
+    drop(summary);
+    // Then the messages in log-time order, each sent as it is read: a recording with a summary
+    // is held about one chunk at a time, not whole (read_file_in_log_time_order).
     let start = Instant::now();
-    let t0 = messages.first().map(|(t, _)| *t).unwrap_or(0);
-    let n = messages.len();
-    for (t, frame) in messages {
+    let mut first_ns = None;
+    let mut frame = Vec::with_capacity(64 << 10);
+    let mut sent = 0u64;
+    let mut failed: Option<std::io::Error> = None;
+    let contents = read_file_in_log_time_order(&args.file, |m| {
+        if failed.is_some() {
+            return;
+        }
+        let t0 = *first_ns.get_or_insert(m.log_time_ns);
         if args.speed > 0.0 {
-            let due = Duration::from_secs_f64((t - t0) as f64 * 1e-9 / args.speed);
+            let due = Duration::from_secs_f64(
+                m.log_time_ns.saturating_sub(t0) as f64 * 1e-9 / args.speed,
+            );
             if let Some(wait) = due.checked_sub(start.elapsed()) {
-                w.flush()?;
+                if let Err(e) = w.flush() {
+                    failed = Some(e);
+                    return;
+                }
                 std::thread::sleep(wait);
             }
         }
-        w.write_all(&encode(&frame))?;
+        frame.clear();
+        encode_message_into(
+            &mut frame,
+            &m.channel.topic,
+            &m.channel.type_name,
+            m.stamp_ns(),
+            m.data,
+        );
+        match w.write_all(&frame) {
+            Ok(()) => sent += 1,
+            Err(e) => failed = Some(e),
+        }
+    })
+    .with_context(|| format!("reading {}", args.file.display()))?;
+    if let Some(e) = failed {
+        bail!("sending to tcp:{addr} after {sent} messages: {e}");
+    }
+    if !contents.report.damage.is_empty() {
+        eprintln!(
+            "warning: {} is damaged; published what was recovered",
+            args.file.display()
+        );
     }
     w.write_all(&encode(&Frame::End))?;
     w.flush()?;
     eprintln!(
-        "published {n} messages from {} to tcp:{addr} in {:.2} s",
+        "published {sent} messages from {} to tcp:{addr} in {:.2} s",
         args.file.display(),
         start.elapsed().as_secs_f64()
     );

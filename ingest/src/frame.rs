@@ -60,46 +60,77 @@ pub enum FrameError {
 
 /// Encode one frame.
 pub fn encode(frame: &Frame) -> Vec<u8> {
-    let mut body = Vec::new();
-    let kind = match frame {
+    let mut out = Vec::new();
+    match frame {
         Frame::Message {
             topic,
             type_name,
             stamp_ns,
             data,
-        } => {
-            put_str16(&mut body, topic);
-            put_str16(&mut body, type_name);
-            body.extend_from_slice(&stamp_ns.to_le_bytes());
-            put_bytes32(&mut body, data);
-            1
-        }
+        } => encode_message_into(&mut out, topic, type_name, *stamp_ns, data),
         Frame::Metadata { name, map } => {
+            let mut body = Vec::new();
             put_str16(&mut body, name);
             // A map of strings always serialises.
             put_bytes32(&mut body, &serde_json::to_vec(map).expect("string map"));
-            2
+            frame_into(&mut out, 2, &body);
         }
         Frame::Attachment {
             name,
             media_type,
             data,
         } => {
+            let mut body = Vec::new();
             put_str16(&mut body, name);
             put_str16(&mut body, media_type);
             put_bytes32(&mut body, data);
-            3
+            frame_into(&mut out, 3, &body);
         }
-        Frame::End => 4,
-    };
-    let mut out = Vec::with_capacity(HEAD + body.len() + 4);
+        Frame::End => frame_into(&mut out, 4, &[]),
+    }
+    out
+}
+
+/// Append a message frame to `out` from borrowed parts ([`encode`] of a [`Frame::Message`]
+/// without the owned frame or a second copy of `data`).
+pub fn encode_message_into(
+    out: &mut Vec<u8>,
+    topic: &str,
+    type_name: &str,
+    stamp_ns: u64,
+    data: &[u8],
+) {
+    let at = out.len();
+    out.extend_from_slice(MAGIC);
+    out.push(1);
+    out.extend_from_slice(&[0; 4]);
+    let body_at = out.len();
+    put_str16(out, topic);
+    put_str16(out, type_name);
+    out.extend_from_slice(&stamp_ns.to_le_bytes());
+    put_bytes32(out, data);
+    finish_frame(out, at, body_at);
+}
+
+/// Append a frame of `kind` with `body` to `out`.
+fn frame_into(out: &mut Vec<u8>, kind: u8, body: &[u8]) {
+    let at = out.len();
+    out.reserve(HEAD + body.len() + 4);
     out.extend_from_slice(MAGIC);
     out.push(kind);
-    out.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    out.extend_from_slice(&body);
-    let crc = crc32fast::hash(&out[4..]);
+    out.extend_from_slice(&[0; 4]);
+    let body_at = out.len();
+    out.extend_from_slice(body);
+    finish_frame(out, at, body_at);
+}
+
+/// Patch the body length of the frame starting at `at` (body from `body_at` to the end) and
+/// append its CRC.
+fn finish_frame(out: &mut Vec<u8>, at: usize, body_at: usize) {
+    let len = (out.len() - body_at) as u32;
+    out[at + 5..at + 9].copy_from_slice(&len.to_le_bytes());
+    let crc = crc32fast::hash(&out[at + 4..]);
     out.extend_from_slice(&crc.to_le_bytes());
-    out
 }
 
 fn put_str16(out: &mut Vec<u8>, s: &str) {

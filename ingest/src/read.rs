@@ -128,7 +128,15 @@ pub struct ReadReport {
     pub unverified_messages: u64,
     /// Messages whose channel was never declared in what could be read.
     pub messages_without_channel: u64,
+    /// A read in log-time order ([`read_file_in_log_time_order`]): the most messages held at
+    /// once, waiting for their turn (0 for every other read, and then not serialised).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub held_peak_messages: u64,
     pub damage: Vec<Damage>,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 impl ReadReport {
@@ -168,19 +176,37 @@ impl Contents {
 /// so the resident memory of a read is about one chunk (plus its decompressed copy and what
 /// `visit` keeps), not the file's size.
 pub fn read_file(path: &Path, visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
-    read_file_with(path, true, visit)
+    read_file_with(path, true, false, visit)
+}
+
+/// [`read_file`], handing the messages out in log-time order (equal times in the order of
+/// their chunks' first message times, then in file order).
+///
+/// A recording with a usable summary is merged chunk by chunk: messages are held until no
+/// chunk still to come can hold an earlier one (by the chunk index's start times), so the
+/// memory held is about the chunks whose time ranges overlap (one, for a recording of one
+/// compression), not the file. A recording read linearly (no usable summary: a cut or
+/// damaged file) has no chunk times to go by, so its messages are all held and handed out
+/// at the end. A chunk whose messages lie before the start time its index claims is handed
+/// out late, not lost.
+pub fn read_file_in_log_time_order(
+    path: &Path,
+    visit: impl FnMut(RawMessage<'_>),
+) -> Result<Contents> {
+    read_file_with(path, true, true, visit)
 }
 
 /// [`read_file`] without the messages: channels, metadata, attachments and the report, from
 /// the summary when the file has a usable one (no chunk is decompressed then), else from a
 /// linear scan of the whole file.
 pub fn read_file_summary(path: &Path) -> Result<Contents> {
-    read_file_with(path, false, |_| {})
+    read_file_with(path, false, false, |_| {})
 }
 
 fn read_file_with(
     path: &Path,
     messages: bool,
+    ordered: bool,
     visit: impl FnMut(RawMessage<'_>),
 ) -> Result<Contents> {
     let file = std::fs::File::open(path).map_err(|e| IngestError::io(path, e))?;
@@ -206,7 +232,7 @@ fn read_file_with(
         #[cfg(not(unix))]
         let _ = (offset, len);
     };
-    read_bytes_releasing(&map, messages, visit, Some(&release)).map_err(|e| match e {
+    read_bytes_releasing(&map, messages, ordered, visit, Some(&release)).map_err(|e| match e {
         IngestError::NotMcap { .. } => IngestError::NotMcap {
             path: path.to_path_buf(),
         },
@@ -221,7 +247,7 @@ fn read_file_with(
 /// Read a whole recording from memory. Fails only when the bytes are not MCAP at all; any
 /// damage after the start magic is reported in [`ReadReport::damage`].
 pub fn read_bytes(buf: &[u8], visit: impl FnMut(RawMessage<'_>)) -> Result<Contents> {
-    read_bytes_releasing(buf, true, visit, None)
+    read_bytes_releasing(buf, true, false, visit, None)
 }
 
 /// [`read_bytes`], calling `release(offset, length)` for each chunk record once its messages
@@ -229,6 +255,7 @@ pub fn read_bytes(buf: &[u8], visit: impl FnMut(RawMessage<'_>)) -> Result<Conte
 fn read_bytes_releasing<'b>(
     buf: &'b [u8],
     messages: bool,
+    ordered: bool,
     visit: impl FnMut(RawMessage<'_>),
     release: Option<&'b dyn Fn(usize, usize)>,
 ) -> Result<Contents> {
@@ -240,6 +267,9 @@ fn read_bytes_releasing<'b>(
     let mut reader = Reader::new(buf, visit);
     reader.release = release;
     reader.messages = messages;
+    if ordered {
+        reader.held = Some(std::collections::BinaryHeap::new());
+    }
     match summary_crc_ok(buf).then(|| mcap::Summary::read(buf)) {
         Some(Ok(Some(summary))) if summary_usable(&summary) => {
             match index_outside_file(&summary, buf.len()) {
@@ -261,6 +291,7 @@ fn read_bytes_releasing<'b>(
         }
         _ => reader.linear(),
     }
+    reader.hand_out_held(u64::MAX);
     Ok(reader.finish())
 }
 
@@ -370,6 +401,49 @@ struct Reader<'b, F> {
     release: Option<&'b dyn Fn(usize, usize)>,
     /// Hand out messages; `false`: an indexed read takes only what the summary points at.
     messages: bool,
+    /// Messages held to be handed out in log-time order ([`read_file_in_log_time_order`]);
+    /// `None`: each is handed out as it is read.
+    held: Option<std::collections::BinaryHeap<Held>>,
+    /// Messages held so far (the tie-break that keeps equal log times in read order).
+    held_count: u64,
+}
+
+/// A message copied out of its chunk, waiting for its turn in log-time order.
+struct Held {
+    log_time_ns: u64,
+    order: u64,
+    channel_id: u16,
+    sequence: u32,
+    publish_time_ns: u64,
+    verified: bool,
+    data: Vec<u8>,
+}
+
+impl Held {
+    fn key(&self) -> (u64, u64) {
+        (self.log_time_ns, self.order)
+    }
+}
+
+impl PartialEq for Held {
+    fn eq(&self, other: &Self) -> bool {
+        self.key() == other.key()
+    }
+}
+
+impl Eq for Held {}
+
+impl PartialOrd for Held {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Held {
+    /// Reversed, so that `BinaryHeap` (a max-heap) pops the earliest message first.
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        other.key().cmp(&self.key())
+    }
 }
 
 fn le_u64(b: &[u8]) -> u64 {
@@ -396,12 +470,36 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                     messages_read: 0,
                     unverified_messages: 0,
                     messages_without_channel: 0,
+                    held_peak_messages: 0,
                     damage: Vec::new(),
                 },
             },
             scratch: Vec::new(),
             release: None,
             messages: true,
+            held: None,
+            held_count: 0,
+        }
+    }
+
+    /// Hand out the held messages logged at or before `upto_ns`, the earliest first.
+    fn hand_out_held(&mut self, upto_ns: u64) {
+        let Some(held) = self.held.as_mut() else {
+            return;
+        };
+        while held.peek().is_some_and(|h| h.log_time_ns <= upto_ns) {
+            let h = held.pop().expect("peeked");
+            // Held only when its channel was known; channels are never removed.
+            if let Some(channel) = self.contents.channels.get(&h.channel_id) {
+                (self.visit)(RawMessage {
+                    channel,
+                    sequence: h.sequence,
+                    log_time_ns: h.log_time_ns,
+                    publish_time_ns: h.publish_time_ns,
+                    data: &h.data,
+                    verified: h.verified,
+                });
+            }
         }
     }
 
@@ -475,6 +573,7 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                             let scratch = spare_rx.try_recv().unwrap_or_default();
                             ChunkJob::Chunk {
                                 start,
+                                first_ns: idx.message_start_time,
                                 body,
                                 prepared: prepare_chunk(body, scratch),
                             }
@@ -494,9 +593,13 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
                 match job {
                     ChunkJob::Chunk {
                         start,
+                        first_ns,
                         body,
                         prepared,
                     } => {
+                        // No chunk from here on holds a message logged before `first_ns`, and
+                        // this one's messages at `first_ns` were read after those held.
+                        self.hand_out_held(first_ns);
                         let _ = spare_tx.send(self.hand_out(start, body.len(), prepared));
                         if let Some(release) = self.release {
                             release(start, body.len() + 9);
@@ -712,6 +815,24 @@ impl<'b, F: FnMut(RawMessage<'_>)> Reader<'b, F> {
 
     fn emit(&mut self, header: mcap::records::MessageHeader, data: &[u8], verified: bool) {
         match self.contents.channels.get(&header.channel_id) {
+            Some(_) if self.held.is_some() => {
+                self.contents.report.messages_read += 1;
+                self.contents.report.unverified_messages += u64::from(!verified);
+                let order = self.held_count;
+                self.held_count += 1;
+                let held = self.held.as_mut().expect("checked");
+                held.push(Held {
+                    log_time_ns: header.log_time,
+                    order,
+                    channel_id: header.channel_id,
+                    sequence: header.sequence,
+                    publish_time_ns: header.publish_time,
+                    verified,
+                    data: data.to_vec(),
+                });
+                let peak = &mut self.contents.report.held_peak_messages;
+                *peak = (*peak).max(held.len() as u64);
+            }
             Some(channel) => {
                 self.contents.report.messages_read += 1;
                 self.contents.report.unverified_messages += u64::from(!verified);
@@ -863,6 +984,8 @@ enum Prepared<'b> {
 enum ChunkJob<'b> {
     Chunk {
         start: usize,
+        /// The chunk index's first message time.
+        first_ns: u64,
         body: &'b [u8],
         prepared: Prepared<'b>,
     },
@@ -1257,7 +1380,7 @@ fn read_whole(
     }
     file.flush().map_err(local)?;
     drop(file);
-    read_file_with(&tmp.0, messages, visit).map_err(|e| match e {
+    read_file_with(&tmp.0, messages, false, visit).map_err(|e| match e {
         IngestError::NotMcap { .. } => IngestError::NotMcap {
             path: name.to_path_buf(),
         },
@@ -1508,6 +1631,129 @@ mod tests {
         );
     }
 
+    /// Every message of a read as (topic, log time, payload), in the order handed out.
+    type Handed = Vec<(String, u64, Vec<u8>)>;
+
+    fn handed(bytes: &[u8], ordered: bool) -> (Handed, Contents) {
+        let mut out = Vec::new();
+        let c = read_bytes_releasing(
+            bytes,
+            true,
+            ordered,
+            |m| out.push((m.channel.topic.clone(), m.log_time_ns, m.data.to_vec())),
+            None,
+        )
+        .unwrap();
+        (out, c)
+    }
+
+    /// What a log-time-ordered read must give: the plain read's messages, stably sorted by
+    /// log time (equal times keep the order they were read in).
+    fn stably_sorted(mut v: Handed) -> Handed {
+        v.sort_by_key(|(_, t, _)| *t);
+        v
+    }
+
+    #[test]
+    fn a_log_time_ordered_read_merges_overlapping_chunks_and_holds_about_one_chunk() {
+        use crate::msgs::{CompressedImage, Header};
+        // Three compressions (zstd odometry, lz4 odometry, camera frames stored as they are)
+        // in small chunks, so chunks of different compressions overlap in time, and log times
+        // jittered by a seeded generator, so messages inside a chunk are out of order too.
+        let mut options = WriterOptions {
+            chunk_size_bytes: 4096,
+            ..WriterOptions::default()
+        };
+        options.set_compression("/odom_lz4=lz4").unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mixed.mcap");
+        let mut w = TrialWriter::create(&path, &options).unwrap();
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut jitter = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state % 40
+        };
+        for i in 0..1500u64 {
+            let t = 1_000_000 + 10 * i;
+            let mut o = Odometry::default();
+            o.pose.pose.position.x = i as f64;
+            w.write("/odom", t + jitter(), &o).unwrap();
+            if i % 3 == 0 {
+                w.write("/odom_lz4", t + jitter(), &o).unwrap();
+            }
+            if i % 5 == 0 {
+                let img = CompressedImage {
+                    header: Header::new(t, "camera"),
+                    format: "jpeg".into(),
+                    data: vec![(i % 251) as u8; 300],
+                };
+                w.write("/camera/image/compressed", t + jitter(), &img)
+                    .unwrap();
+            }
+        }
+        w.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+
+        let (plain, plain_c) = handed(&bytes, false);
+        assert_eq!(plain_c.report.mode, ReadMode::Indexed);
+        assert!(
+            plain_c.report.chunks_read > 30,
+            "{}",
+            plain_c.report.chunks_read
+        );
+        assert_eq!(plain.len(), 1500 + 500 + 300);
+        let expected = stably_sorted(plain.clone());
+        assert_ne!(
+            plain, expected,
+            "the recording must need reordering for this test"
+        );
+
+        // The public file read and the in-memory one agree, and give the plain read's
+        // messages in log-time order.
+        let mut ordered = Vec::new();
+        let c = read_file_in_log_time_order(&path, |m| {
+            ordered.push((m.channel.topic.clone(), m.log_time_ns, m.data.to_vec()))
+        })
+        .unwrap();
+        assert!(c.report.is_intact(), "{:?}", c.report);
+        assert_eq!(c.report.messages_read, plain.len() as u64);
+        assert_eq!(ordered, expected);
+        assert_eq!(handed(&bytes, true).0, expected);
+        // Held: the chunks overlapping in time, far from the whole recording.
+        let peak = c.report.held_peak_messages;
+        assert!(
+            peak > 0 && peak < 300,
+            "{peak} of {} messages held at once",
+            plain.len()
+        );
+        assert_eq!(plain_c.report.held_peak_messages, 0);
+
+        // Read linearly (no footer, so no summary): everything is held, then handed out in
+        // log-time order all the same.
+        let cut = &bytes[..bytes.len() - 8];
+        let (plain_cut, _) = handed(cut, false);
+        let (ordered_cut, c) = handed(cut, true);
+        assert_eq!(c.report.mode, ReadMode::Linear);
+        assert_eq!(plain_cut.len(), plain.len());
+        assert_eq!(ordered_cut, stably_sorted(plain_cut));
+        assert_eq!(c.report.held_peak_messages, plain.len() as u64);
+    }
+
+    #[test]
+    fn a_log_time_ordered_read_of_chunks_in_order_holds_one_chunk() {
+        // 2000 odometry messages in order, 20 to a chunk: the ordered read is the plain read,
+        // and holds one chunk's messages at a time.
+        let bytes = recording(2000, 20);
+        let (plain, _) = handed(&bytes, false);
+        let (ordered, c) = handed(&bytes, true);
+        assert_eq!(c.report.mode, ReadMode::Indexed);
+        assert_eq!(ordered.len(), 2001);
+        assert_eq!(ordered, plain);
+        assert_eq!(c.report.held_peak_messages, 20);
+    }
+
     #[test]
     fn cut_last_chunk_gives_up_its_complete_records_unverified() {
         let n = 3000; // one chunk of about 2 MB of odometry
@@ -1643,7 +1889,7 @@ mod tests {
             // and attachments; no chunk.
             let summary_only = Counted::new(bytes.clone());
             let c = read_ranged(&summary_only, false, |_| panic!("no message")).unwrap();
-            let file = read_bytes_releasing(&bytes, false, |_| {}, None).unwrap();
+            let file = read_bytes_releasing(&bytes, false, false, |_| {}, None).unwrap();
             assert_eq!(
                 format!("{:?} {:?}", c.metadata, c.channels),
                 format!("{:?} {:?}", file.metadata, file.channels)
