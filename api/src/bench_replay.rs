@@ -18,6 +18,9 @@ use anyhow::{bail, Context, Result};
 use fieldcal_ingest::msgs::{LaserScan, RosMessage};
 use fieldcal_ingest::record::{self, Envelope, Item, ItemSource, RecorderOptions};
 use fieldcal_ingest::trial::{topics, TrialKind, TrialMetadata};
+use fieldcal_ingest::write::{
+    default_compression_threads, ChunkCompression, TrialWriter, WriterOptions,
+};
 
 /// The bridge's goal: this many times the Python copy's message rate.
 const GOAL_RATIO: f64 = 3.0;
@@ -122,7 +125,7 @@ fn free_port() -> Result<u16> {
 }
 
 /// One bridge replay of `src`: seconds from starting `publish` to the recorder's exit.
-fn replay_once(exe: &Path, src: &Path, out: &Path) -> Result<f64> {
+fn replay_once(exe: &Path, src: &Path, out: &Path, recorder_args: &[&str]) -> Result<f64> {
     let port = free_port()?;
     let addr = format!("tcp:127.0.0.1:{port}");
     let mut recorder = Command::new(exe)
@@ -130,6 +133,7 @@ fn replay_once(exe: &Path, src: &Path, out: &Path) -> Result<f64> {
         .arg(fieldcal_analysis::laser::KIND)
         .args(["--robot", "bench", "--trial-id", "replay", "--out"])
         .arg(out)
+        .args(recorder_args)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -176,6 +180,38 @@ fn children_peak_rss_mb() -> f64 {
     }
 }
 
+/// Every message of `path` as (topic, type, log time, payload), for the writer-alone runs.
+type Loaded = Vec<(String, String, u64, Vec<u8>)>;
+
+fn load_messages(path: &Path) -> Result<Loaded> {
+    let mut out = Vec::new();
+    fieldcal_ingest::read::read_file(path, |m| {
+        out.push((
+            m.channel.topic.clone(),
+            m.channel.type_name.clone(),
+            m.log_time_ns,
+            m.data.to_vec(),
+        ))
+    })
+    .with_context(|| format!("reading {}", path.display()))?;
+    Ok(out)
+}
+
+/// Seconds the recorder's writer alone takes to write `messages` into memory (no process,
+/// socket, queue or disk): what compression leaves of the bridge's time.
+fn writer_alone_s(messages: &Loaded, compression: ChunkCompression, threads: usize) -> Result<f64> {
+    let mut options = WriterOptions::uniform(compression);
+    options.compression_threads = threads;
+    let t = Instant::now();
+    let mut w = TrialWriter::new(std::io::Cursor::new(Vec::new()), &options)?;
+    for (topic, type_name, log_time_ns, data) in messages {
+        let id = w.channel(topic, type_name)?;
+        w.write_raw(id, *log_time_ns, *log_time_ns, data)?;
+    }
+    std::hint::black_box(w.finish()?);
+    Ok(t.elapsed().as_secs_f64())
+}
+
 pub fn bench_replay(scans: u64, runs: usize, json: bool) -> Result<ExitCode> {
     if scans == 0 || runs == 0 {
         bail!("--scans and --runs must be at least 1");
@@ -212,17 +248,40 @@ fn run_in(dir: &Path, exe: &Path, scans: u64, runs: usize, json: bool) -> Result
     let src_mb = std::fs::metadata(&src)?.len() as f64 / 1e6;
     let messages = count_messages(&src)?;
 
-    // The bridge, `runs` times: the best run counts (as the Python side's best run).
+    // The bridge, `runs` times: the best run counts (as the Python side's best run). Then the
+    // same with chunks stored uncompressed, for scale: what the bridge costs without zstd.
     let mut bridge_s = Vec::new();
+    let mut uncompressed_s = Vec::new();
     for k in 0..runs {
-        let out = dir.join(format!("replayed_{k}.mcap"));
-        bridge_s.push(replay_once(exe, &src, &out)?);
-        let n = count_messages(&out)?;
-        if n != messages {
-            bail!("the replayed recording holds {n} messages, the source {messages}");
+        for (args, times) in [
+            (&[][..], &mut bridge_s),
+            (&["--compression", "*=none"][..], &mut uncompressed_s),
+        ] {
+            let out = dir.join(format!("replayed_{k}.mcap"));
+            times.push(replay_once(exe, &src, &out, args)?);
+            let n = count_messages(&out)?;
+            if n != messages {
+                bail!("the replayed recording holds {n} messages, the source {messages}");
+            }
+            std::fs::remove_file(&out).ok();
         }
-        std::fs::remove_file(&out).ok();
     }
+    let uncompressed_best = uncompressed_s.iter().copied().fold(f64::INFINITY, f64::min);
+    // The recorder's writer alone, in memory, best of `runs`: zstd on one thread, on as many
+    // as the recorder uses by default, and no compression.
+    let loaded = load_messages(&src)?;
+    let threads = default_compression_threads();
+    let writer_best = |c, n| -> Result<f64> {
+        let mut best = f64::INFINITY;
+        for _ in 0..runs {
+            best = best.min(writer_alone_s(&loaded, c, n)?);
+        }
+        Ok(best)
+    };
+    let writer_zstd_1_s = writer_best(ChunkCompression::Zstd, 1)?;
+    let writer_zstd_n_s = writer_best(ChunkCompression::Zstd, threads)?;
+    let writer_none_s = writer_best(ChunkCompression::None, 1)?;
+    drop(loaded);
     let bridge_best = bridge_s.iter().copied().fold(f64::INFINITY, f64::min);
     let children_rss_mb = children_peak_rss_mb();
 
@@ -272,6 +331,11 @@ fn run_in(dir: &Path, exe: &Path, scans: u64, runs: usize, json: bool) -> Result
         "python_msg_per_s": python_rate,
         "ratio": ratio,
         "goal_ratio": GOAL_RATIO,
+        "bridge_uncompressed_seconds": uncompressed_s,
+        "writer_alone_zstd_1_thread_s": writer_zstd_1_s,
+        "writer_alone_zstd_threads": threads,
+        "writer_alone_zstd_s": writer_zstd_n_s,
+        "writer_alone_uncompressed_s": writer_none_s,
         "children_peak_rss_mb": children_rss_mb,
     });
     if json {
@@ -299,6 +363,18 @@ fn run_in(dir: &Path, exe: &Path, scans: u64, runs: usize, json: bool) -> Result
                 "  no Python with the `mcap` and `zstandard` packages (FIELDCAL_PYTHON, .venv, python3): the comparison is skipped"
             ),
         }
+        let scale = |s: f64| match python_best.is_finite() {
+            true => format!(", {:.2}x the Python copy", python_best / s),
+            false => String::new(),
+        };
+        println!(
+            "  the same with chunks stored uncompressed (--compression '*=none'): {:.0} msg/s ({uncompressed_best:.2} s{})",
+            messages as f64 / uncompressed_best,
+            scale(uncompressed_best)
+        );
+        println!(
+            "  the recorder's writer alone, in memory: zstd {writer_zstd_1_s:.2} s on 1 thread, {writer_zstd_n_s:.2} s on {threads}; uncompressed {writer_none_s:.2} s"
+        );
         println!("  peak resident set of the largest child process: {children_rss_mb:.0} MB");
     }
     Ok(ExitCode::SUCCESS)
