@@ -607,6 +607,32 @@ fn a_job_of_many_groups_waits_for_its_children_and_the_last_to_end_ends_it() {
             assert_eq!((q.status.as_str(), q.error.as_deref()), ("failed", Some("no group could be analysed")), "{be}");
             let statuses: Vec<&str> = q.result.as_ref().unwrap()["groups"].as_array().unwrap().iter().map(|g| g["status"].as_str().unwrap()).collect();
             assert_eq!(statuses, ["failed", "failed"], "{be}");
+
+            // Every child cancelled one by one: the parent ends cancelled, not failed; one
+            // cancelled and one failed: failed.
+            for (id, second_fails) in [("job-r", false), ("job-s", true)] {
+                store.create_job(id, &serde_json::json!({ "all": true })).await.unwrap();
+                let r = store.claim_job("h:1:a", LONG).await.unwrap().unwrap();
+                assert_eq!(r.job, id, "{be}");
+                store.fan_out(&r, &children_of(id, &["laser_box", "odometry"]), &serde_json::json!({})).await.unwrap();
+                let (_, changed) = store.cancel_job(&format!("{id}-g1")).await.unwrap().unwrap();
+                assert!(changed, "{be}");
+                assert_eq!(store.job(id).await.unwrap().unwrap().status, "waiting", "{be}");
+                if second_fails {
+                    let c = store.claim_job("h:1:a", LONG).await.unwrap().unwrap();
+                    store.finish_job(&c, "failed", &serde_json::json!({ "groups": [] }), Some("no scans")).await.unwrap();
+                } else {
+                    store.cancel_job(&format!("{id}-g2")).await.unwrap().unwrap();
+                }
+                let r = store.job(id).await.unwrap().unwrap();
+                let expected = if second_fails {
+                    ("failed", Some("no group could be analysed"))
+                } else {
+                    ("cancelled", Some("every group's job was cancelled"))
+                };
+                assert_eq!((r.status.as_str(), r.error.as_deref()), expected, "{be}: {id}");
+                assert_eq!(r.progress, 1.0, "{be}: {id}");
+            }
         }
         b.drop_pg().await;
     });

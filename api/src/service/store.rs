@@ -1114,7 +1114,7 @@ impl Store {
 /// child job that ran it; a child that ended without groups, cancelled or failed before
 /// analysing, gives its group with that status), the children's unreadable recordings, and
 /// the children's object-store reads added to the parent's. Done when some group was
-/// analysed, else failed.
+/// analysed, cancelled when every child was cancelled, else failed.
 fn gather_children(
     mut result: serde_json::Value,
     kids: &[JobRow],
@@ -1167,6 +1167,13 @@ fn gather_children(
     }
     if analysed {
         ("done", result, None)
+    } else if !kids.is_empty() && kids.iter().all(|k| k.status == "cancelled") {
+        // Every group was cancelled (one by one, or before any ran): nothing failed.
+        (
+            "cancelled",
+            result,
+            Some("every group's job was cancelled".into()),
+        )
     } else {
         ("failed", result, Some("no group could be analysed".into()))
     }
