@@ -37,7 +37,8 @@ pub const MAX_JSON_BODY: usize = 1 << 20;
 type S = State<Arc<AppState>>;
 
 /// How much of an upload refused mid-body (storage full, over the size limit) is still read
-/// and dropped before the error is sent, so the client gets to read it.
+/// and dropped before the error is sent, so the client gets to read it. The drain also ends
+/// after one body timeout in all (a client trickling bytes cannot hold it open longer).
 const DRAIN_BYTES: u64 = 64 << 20;
 
 #[derive(Debug)]
@@ -437,8 +438,9 @@ async fn upload(
             // error instead of a connection closed under its write (a broken pipe).
             drop(upload);
             let mut drained = 0u64;
+            let deadline = tokio::time::Instant::now() + s.body_timeout;
             while drained < DRAIN_BYTES {
-                match tokio::time::timeout(s.body_timeout, stream.next()).await {
+                match tokio::time::timeout_at(deadline, stream.next()).await {
                     Ok(Some(Ok(chunk))) => drained += chunk.len() as u64,
                     _ => break,
                 }

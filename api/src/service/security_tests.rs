@@ -452,6 +452,56 @@ async fn an_upload_that_stalls_is_a_408_and_leaves_nothing() {
     assert!(left.is_empty(), "the stalled upload left {left:?}");
 }
 
+#[tokio::test]
+async fn an_upload_refused_mid_body_is_answered_within_one_body_timeout_however_the_client_trickles(
+) {
+    // A chunked upload (no Content-Length) passes the 1 MiB limit, then the client keeps
+    // sending a byte every 100 ms, each well inside the 400 ms body timeout: the drain of
+    // the refused rest stops after one body timeout in all, and the 413 comes then.
+    let s = start(Duration::from_secs(10), Duration::from_millis(400)).await;
+    let c = TcpStream::connect(s.addr).await.unwrap();
+    let std = c.into_std().unwrap();
+    let mut w = TcpStream::from_std(std.try_clone().unwrap()).unwrap();
+    let mut c = TcpStream::from_std(std).unwrap();
+    let auth = format!("Bearer {TOKEN}");
+    let mut raw = request(
+        "POST",
+        "/v1/recordings",
+        &[("Authorization", &auth), ("Transfer-Encoding", "chunked")],
+        &[],
+    );
+    for _ in 0..18 {
+        raw.extend_from_slice(format!("{:x}\r\n", 64 << 10).as_bytes());
+        raw.extend_from_slice(&[0x89u8; 64 << 10]);
+        raw.extend_from_slice(b"\r\n");
+    }
+    w.write_all(&raw).await.unwrap();
+    let trickling = Instant::now();
+    let trickle = tokio::spawn(async move {
+        // Up to 10 s of trickling; ends early once the server stops reading.
+        for _ in 0..100 {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            if w.write_all(b"1\r\nx\r\n").await.is_err() {
+                break;
+            }
+        }
+    });
+    let r = read_reply(&mut c).await;
+    let waited = trickling.elapsed();
+    assert_eq!(
+        (r.status, r.json()["field"].as_str()),
+        (413, Some("body")),
+        "{}",
+        r.text()
+    );
+    assert!(
+        waited < Duration::from_secs(3),
+        "the 413 came {waited:?} after the client began trickling"
+    );
+    trickle.abort();
+    assert!(s.state.store.recordings(None).await.unwrap().is_empty());
+}
+
 // 4. Body limits.
 
 #[tokio::test]
