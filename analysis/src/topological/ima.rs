@@ -26,12 +26,18 @@
 //!   compared with a whole map is transformed once (panoramas of nearly the same width share
 //!   L). Per comparison this is
 //!   N_s · H · (L/2 + 1) complex multiply-adds and N_s inverse FFTs instead of
-//!   N_s · W_slot · H · W multiply-adds (4.4× fewer at 72x58 against 576 columns), all in
-//!   f64 (agrees with [`ima_reference`] to ~1e-13); the accumulation runs with AVX2 + FMA
+//!   N_s · W_slot · H · W multiply-adds (4.4× fewer at 72x58 against 576 columns). The
+//!   transforms and everything after the product run in f64; the spectra are stored, and
+//!   their products summed over the rows, in f32 (as OpenCV's matchTemplate computes): that
+//!   halves the work and the memory of the one step that dominates a large map, and
+//!   BEST_MATCH agrees with [`ima_reference`] to about 1e-8 (the tests require 1e-6 and the
+//!   same COL; the demo trial's tables, node estimates and findings do not change beyond
+//!   that). The accumulation runs with AVX2 + FMA
 //!   where the CPU has them (detected at run time), portable code otherwise. Both sides'
-//!   spectra are stored blocked by frequency (8 at a time, real parts then imaginary), so
-//!   the product reads each block's rows in order with four independent sums per frequency,
-//!   and [`ima_zoomed_all`] multiplies one block of an image's spectra (59 KB at 72x58) with
+//!   spectra are stored blocked by frequency (8 at a time, real parts then imaginary: one
+//!   cache line a row), so the product reads each block's rows in order with four sums per
+//!   frequency, even and odd rows apart (eight independent chains of one register each),
+//!   and [`ima_zoomed_all`] multiplies one block of an image's spectra (30 KB at 72x58) with
 //!   up to [`MAP_BATCH`] panoramas while it is in cache, asking for the next panorama's
 //!   block ahead (a large map's spectra come from memory); a last block of one or two
 //!   frequencies (576's Nyquist) is summed lane by lane instead of as a padded block. Each
@@ -421,7 +427,8 @@ macro_rules! simd {
     }};
 }
 /// Frequencies per block of the spectra's blocked layout: a block holds BLOCK real parts
-/// then BLOCK imaginary parts, so one row's block is two AVX2 registers of each.
+/// then BLOCK imaginary parts, so one row's block (f32) is one AVX2 register of each and
+/// one cache line.
 const BLOCK: usize = 8;
 
 /// A last block holding at most this many frequencies is summed lane by lane
@@ -443,13 +450,13 @@ fn blocks(nf: usize) -> usize {
 struct RowSpectra {
     l: usize,
     h: usize,
-    blk: Vec<f64>,
+    blk: Vec<f32>,
 }
 
 impl RowSpectra {
     fn new(rows: &[f64], w: usize, h: usize, l: usize) -> RowSpectra {
         let nf = l / 2 + 1;
-        let mut blk = vec![0.0f64; blocks(nf) * h * BLOCK_VALUES];
+        let mut blk = vec![0.0f32; blocks(nf) * h * BLOCK_VALUES];
         let plan = forward_plan(l);
         let mut input = plan.make_input_vec();
         let mut output = plan.make_output_vec();
@@ -463,8 +470,8 @@ impl RowSpectra {
                 .expect("realfft: buffers made by the plan");
             for (f, z) in output.iter().enumerate() {
                 let o = ((f / BLOCK) * h + r) * BLOCK_VALUES + f % BLOCK;
-                blk[o] = z.re;
-                blk[o + BLOCK] = z.im;
+                blk[o] = z.re as f32;
+                blk[o + BLOCK] = z.im as f32;
             }
         }
         RowSpectra { l, h, blk }
@@ -482,19 +489,19 @@ struct SlotSpectra {
     nf: usize,
     ssd_a: Vec<f64>,
     zero_a: Vec<bool>,
-    blk: Vec<f64>,
+    blk: Vec<f32>,
 }
 
 /// Spectra buffers of dropped [`SlotSpectra`], kept for the next ones: an image's spectra
 /// take megabytes, and on some machines touching fresh pages costs more than computing them
 /// (measured: 2.3 MB fresh per image, 1.0 ms of page faults against 0.5 ms of arithmetic).
-static SPARE_SPECTRA: std::sync::Mutex<Vec<Vec<f64>>> = std::sync::Mutex::new(Vec::new());
+static SPARE_SPECTRA: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
 
 /// At most this many spare buffers are kept (a localization step holds three images).
 const SPARE_SPECTRA_MAX: usize = 8;
 
 /// A zeroed buffer of `len` values, a spare one when there is one.
-fn spectra_buffer(len: usize) -> Vec<f64> {
+fn spectra_buffer(len: usize) -> Vec<f32> {
     let spare = SPARE_SPECTRA
         .lock()
         .unwrap_or_else(|e| e.into_inner())
@@ -505,7 +512,7 @@ fn spectra_buffer(len: usize) -> Vec<f64> {
             b.resize(len, 0.0);
             b
         }
-        None => vec![0.0f64; len],
+        None => vec![0.0f32; len],
     }
 }
 
@@ -598,6 +605,31 @@ impl SlotSpectra {
     }
 }
 
+/// One row's block of a spectra product into the sums `[re·re, im·im, re·im, im·re]`.
+#[inline(always)]
+fn product_row<const FUSED: bool>(
+    s: &mut [[f32; BLOCK]; 4],
+    a: &[f32; BLOCK_VALUES],
+    p: &[f32; BLOCK_VALUES],
+) {
+    for i in 0..BLOCK {
+        s[0][i] = maddf::<FUSED>(a[i], p[i], s[0][i]);
+        s[1][i] = maddf::<FUSED>(a[BLOCK + i], p[BLOCK + i], s[1][i]);
+        s[2][i] = maddf::<FUSED>(a[i], p[BLOCK + i], s[2][i]);
+        s[3][i] = maddf::<FUSED>(a[BLOCK + i], p[i], s[3][i]);
+    }
+}
+
+/// [`madd`] in f32 (the spectra products).
+#[inline(always)]
+fn maddf<const FUSED: bool>(x: f32, y: f32, acc: f32) -> f32 {
+    if FUSED {
+        x.mul_add(y, acc)
+    } else {
+        x * y + acc
+    }
+}
+
 /// `x · y + acc`, fused where the kernel is compiled for FMA.
 #[inline(always)]
 fn madd<const FUSED: bool>(x: f64, y: f64, acc: f64) -> f64 {
@@ -613,7 +645,7 @@ fn madd<const FUSED: bool>(x: f64, y: f64, acc: f64) -> f64 {
 /// twiddles `tw` (`[tap][BLOCK_VALUES]`), one row's block after the other into `out`. Even
 /// and odd taps sum apart (two dependency chains).
 #[inline(always)]
-fn taps_spectra<const FUSED: bool>(out: &mut [f64], alpha: &[f64], tw: &[f64]) {
+fn taps_spectra<const FUSED: bool>(out: &mut [f32], alpha: &[f64], tw: &[f64]) {
     let (t, _) = tw.as_chunks::<BLOCK_VALUES>();
     let n_taps = t.len();
     let (out, _) = out.as_chunks_mut::<BLOCK_VALUES>();
@@ -631,12 +663,12 @@ fn taps_spectra<const FUSED: bool>(out: &mut [f64], alpha: &[f64], tw: &[f64]) {
             }
         }
         for (x, (e, d)) in o.iter_mut().zip(even.iter().zip(&odd)) {
-            *x = e + d;
+            *x = (e + d) as f32;
         }
     }
 }
 
-avx2_kernel!(taps_spectra_avx2 = taps_spectra(out: &mut [f64], alpha: &[f64], tw: &[f64]));
+avx2_kernel!(taps_spectra_avx2 = taps_spectra(out: &mut [f32], alpha: &[f64], tw: &[f64]));
 
 /// An image prepared for table 1 against many panoramas: its slot spectra are made once per
 /// (slot count, FFT length) and shared by every panorama that uses that length.
@@ -692,7 +724,7 @@ impl Query {
 }
 
 /// Panoramas whose spectra products are made together, block by block of frequencies: an
-/// image's slot spectra of one block (N_s · H · BLOCK complex values, 59 KB at 72x58) stay
+/// image's slot spectra of one block (N_s · H · BLOCK complex values, 30 KB at 72x58) stay
 /// in cache while that block of up to this many panoramas is multiplied with them, so the
 /// image's spectra are read from memory once per batch instead of once per panorama.
 pub const MAP_BATCH: usize = 8;
@@ -700,8 +732,8 @@ pub const MAP_BATCH: usize = 8;
 /// For each panorama `(p, row0)` of a batch, `spec[slot][f] = Σ_r conj(A_slot,r(f)) ·
 /// P_row0+r(f)` for every live slot: block by block of frequencies, each panorama's rows of
 /// the block against each slot's rows of that block (read in order), with four sums per
-/// frequency (re·re, im·im, re·im, im·re) so every register's chain is one multiply-add per
-/// row.
+/// frequency (re·re, im·im, re·im, im·re) summed in f32, even and odd rows apart, so every
+/// register's chain is one multiply-add per second row.
 #[inline(always)]
 fn spectra_product<const FUSED: bool>(
     specs: &mut [realfft::num_complex::Complex<f64>],
@@ -720,7 +752,7 @@ fn spectra_product<const FUSED: bool>(
         blocks(nf)
     };
     // The rows of panorama `j`'s block `b`, the order the loops below read them in.
-    let chunk = |b: usize, j: usize| -> &[[f64; BLOCK_VALUES]] {
+    let chunk = |b: usize, j: usize| -> &[[f32; BLOCK_VALUES]] {
         let (p, row0) = ps[j];
         let o = (b * p.h + row0) * BLOCK_VALUES;
         p.blk[o..o + rows].as_chunks::<BLOCK_VALUES>().0
@@ -739,10 +771,12 @@ fn spectra_product<const FUSED: bool>(
                     // The block's sums for lane i, in the same order.
                     let (mut rr, mut ii, mut ri, mut ir) = (0.0, 0.0, 0.0, 0.0);
                     for (a, p) in ab.iter().zip(pb) {
-                        rr = madd::<FUSED>(a[i], p[i], rr);
-                        ii = madd::<FUSED>(a[BLOCK + i], p[BLOCK + i], ii);
-                        ri = madd::<FUSED>(a[i], p[BLOCK + i], ri);
-                        ir = madd::<FUSED>(a[BLOCK + i], p[i], ir);
+                        let (ar, ai) = (f64::from(a[i]), f64::from(a[BLOCK + i]));
+                        let (pr, pi) = (f64::from(p[i]), f64::from(p[BLOCK + i]));
+                        rr = madd::<FUSED>(ar, pr, rr);
+                        ii = madd::<FUSED>(ai, pi, ii);
+                        ri = madd::<FUSED>(ar, pi, ri);
+                        ir = madd::<FUSED>(ai, pr, ir);
                     }
                     spec[n * nf + b * BLOCK + i] =
                         realfft::num_complex::Complex::new(rr + ii, ri - ir);
@@ -759,8 +793,8 @@ fn spectra_product<const FUSED: bool>(
         {
             let pb = chunk(b, j);
             // The next chunk is asked for while this one is multiplied with the first slot:
-            // a map larger than the caches streams its spectra from memory, 7.4 KB per
-            // panorama and block at 72x58, and the next one is 275 KB away.
+            // a map larger than the caches streams its spectra from memory, 3.7 KB per
+            // panorama and block at 72x58, and the next one is 137 KB away.
             let next = if j + 1 < ps.len() {
                 Some(chunk(b, j + 1))
             } else if b + 1 < vector_blocks {
@@ -772,23 +806,29 @@ fn spectra_product<const FUSED: bool>(
                 let o = (b * slots + n) * rows;
                 let (ab, _) = q.blk[o..o + rows].as_chunks::<BLOCK_VALUES>();
                 let ahead = next.filter(|_| Some(n) == first_live);
-                let mut rr = [0.0f64; BLOCK];
-                let mut ii = [0.0f64; BLOCK];
-                let mut ri = [0.0f64; BLOCK];
-                let mut ir = [0.0f64; BLOCK];
-                for (r, (a, p)) in ab.iter().zip(pb).enumerate() {
-                    if let Some(row) = ahead.and_then(|c| c.get(r)) {
-                        // A block row is two cache lines (real parts, imaginary parts).
-                        prefetch(&row[0]);
-                        prefetch(&row[BLOCK]);
+                // Even and odd rows sum apart: eight independent chains of f32 multiply-adds,
+                // each one register of eight frequencies.
+                let mut even = [[0.0f32; BLOCK]; 4];
+                let mut odd = [[0.0f32; BLOCK]; 4];
+                let n_rows = ab.len().min(pb.len());
+                let mut r = 0;
+                while r < n_rows {
+                    if let Some(c) = ahead {
+                        // A block row is one cache line (real parts, imaginary parts).
+                        for row in c.iter().skip(r).take(2) {
+                            prefetch(&row[0]);
+                        }
                     }
-                    for i in 0..BLOCK {
-                        rr[i] = madd::<FUSED>(a[i], p[i], rr[i]);
-                        ii[i] = madd::<FUSED>(a[BLOCK + i], p[BLOCK + i], ii[i]);
-                        ri[i] = madd::<FUSED>(a[i], p[BLOCK + i], ri[i]);
-                        ir[i] = madd::<FUSED>(a[BLOCK + i], p[i], ir[i]);
+                    product_row::<FUSED>(&mut even, &ab[r], &pb[r]);
+                    if r + 1 < n_rows {
+                        product_row::<FUSED>(&mut odd, &ab[r + 1], &pb[r + 1]);
                     }
+                    r += 2;
                 }
+                let sum = |k: usize| -> [f64; BLOCK] {
+                    std::array::from_fn(|i| f64::from(even[k][i]) + f64::from(odd[k][i]))
+                };
+                let (rr, ii, ri, ir) = (sum(0), sum(1), sum(2), sum(3));
                 let f0 = b * BLOCK;
                 let out = &mut spec[n * nf + f0..n * nf + (f0 + BLOCK).min(nf)];
                 for (i, z) in out.iter_mut().enumerate() {
@@ -802,13 +842,13 @@ fn spectra_product<const FUSED: bool>(
 /// Asks the CPU to bring the cache line holding `x` into its caches (a hint: no effect on
 /// any value; nothing where the CPU has no such instruction).
 #[inline(always)]
-fn prefetch(x: &f64) {
+fn prefetch(x: &f32) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: the pointer comes from a reference; a prefetch reads nothing the program sees
     // and never faults.
     unsafe {
         std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
-            (x as *const f64).cast(),
+            (x as *const f32).cast(),
         );
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -1081,7 +1121,8 @@ impl Panorama {
         &self.img
     }
 
-    /// Table 1 without the black rule, fast: same `best_match` (to 1e-9 relative) and `col`
+    /// Table 1 without the black rule, fast: same `best_match` (to about 1e-8, see the
+    /// module notes) and `col`
     /// as `ima_reference(new, self.image() restricted to rows [row0, row0 + new.h), slots,
     /// false)`. Requires row0 + new.h <= height.
     ///
@@ -1771,8 +1812,13 @@ mod tests {
         }
     }
 
+    /// The fast path's spectra products run in f32 (its sums of 58 rows agree with the f64
+    /// reference to about 2e-8 in BEST_MATCH, which lies in [0, 1]): 1e-6 leaves a margin of
+    /// 50, and COL must be the same.
+    const SAME_BEST_MATCH: f64 = 1e-6;
+
     fn assert_same(fast: ImaOutput, reference: ImaOutput, what: &str) {
-        let tol = 1e-9 * reference.best_match.abs().max(1e-300);
+        let tol = SAME_BEST_MATCH;
         assert!(
             (fast.best_match - reference.best_match).abs() <= tol,
             "{what}: best_match fast {} vs reference {}",
@@ -1791,16 +1837,19 @@ mod tests {
     fn fast_equals_reference_on_random_images() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         // (new w, h, panorama w, slots): includes a width that is not a multiple of slots.
+        let mut worst = 0.0f64;
         for &(nw, h, pw, slots) in &[(72, 58, 576, 8), (43, 20, 150, 5), (30, 17, 31, 3)] {
-            for trial in 0..2 {
+            for trial in 0..12 {
                 let new = smooth_image(&mut rng, nw, h);
                 let pano = smooth_image(&mut rng, pw, h);
                 let fast = Panorama::new(pano.clone()).ima(&new, 0, slots);
                 let reference = ima_reference(&new, &pano, slots, false);
+                worst = worst.max((fast.best_match - reference.best_match).abs());
                 assert_same(fast, reference, &format!("{nw}×{h} vs {pw}, trial {trial}"));
                 assert!(fast.best_match > 0.0 && fast.best_match <= 1.0);
             }
         }
+        eprintln!("largest |BEST_MATCH fast - reference| over 36 pairs: {worst:.2e}");
     }
 
     #[test]
@@ -1952,8 +2001,9 @@ mod tests {
         let a = prepared.tables(&q, 0, 8, None, true).unwrap();
         let b = prepared.tables(&q, 0, 8, None, false).unwrap();
         assert_eq!(a.match_slot, b.match_slot);
+        // Both sum f32 products, fused or not: they agree far inside the reference tolerance.
         for (x, y) in a.match_val.iter().zip(&b.match_val) {
-            assert!((x - y).abs() < 1e-12, "{x} vs {y}");
+            assert!((x - y).abs() < SAME_BEST_MATCH, "{x} vs {y}");
         }
     }
 
