@@ -375,8 +375,30 @@ fn print_analyze(
         }
         for r in topo {
             println!(
-                "topological localization, {} thread(s), {} nodes (panoramas {} px wide, images 72x58): IMA with zoom against every panorama + Markov update {:.1} updates/s, best of 3 runs ({:.2} ms each; goals on one core: 200/s at 15 nodes, 5/s at 1000)",
-                r["threads"], r["nodes"], r["panorama_px"], r["updates_per_s"].as_f64().unwrap_or(0.0), r["ms_per_update"].as_f64().unwrap_or(0.0)
+                "topological localization, {} thread(s), {} nodes (panoramas {} px wide, images 72x58): IMA with zoom against every panorama + Markov update {:.1} updates/s, best of 3 runs ({:.2} ms each, {:.0} µs per node; goals on one core: 200/s at 15 nodes, 5/s at 1000)",
+                r["threads"], r["nodes"], r["panorama_px"], r["updates_per_s"].as_f64().unwrap_or(0.0), r["ms_per_update"].as_f64().unwrap_or(0.0), r["us_per_node_and_update"].as_f64().unwrap_or(0.0)
+            );
+        }
+        // The growth with map size: time per update = fixed + per node × nodes, fitted over
+        // the sizes measured on one core.
+        let one_core: Vec<(f64, f64)> = topo
+            .iter()
+            .filter(|r| r["threads"] == 1)
+            .filter_map(|r| Some((r["nodes"].as_f64()?, r["ms_per_update"].as_f64()?)))
+            .collect();
+        if one_core.len() > 1 {
+            let n = one_core.len() as f64;
+            let (mx, my) = one_core
+                .iter()
+                .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / n, b + y / n));
+            let sxx: f64 = one_core.iter().map(|(x, _)| (x - mx).powi(2)).sum();
+            let sxy: f64 = one_core.iter().map(|(x, y)| (x - mx) * (y - my)).sum();
+            let per_node_ms = sxy / sxx;
+            println!(
+                "topological localization: growth with the map, one core: time per update ≈ {:.2} ms + {:.0} µs × nodes (least squares over {} sizes): linear in nodes × panorama width, every node compared in full (no index)",
+                my - per_node_ms * mx,
+                per_node_ms * 1e3,
+                one_core.len()
             );
         }
         for r in rows {
@@ -647,6 +669,7 @@ fn bench_topological(map_sizes: &[usize]) -> Result<Vec<serde_json::Value>> {
             rows.push(serde_json::json!({
                 "threads": threads, "nodes": nodes, "panorama_px": width, "updates": updates,
                 "updates_per_s": updates as f64 / dt, "ms_per_update": dt * 1e3 / updates as f64,
+                "us_per_node_and_update": dt * 1e6 / (updates * nodes) as f64,
             }));
         }
     }
