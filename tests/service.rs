@@ -913,7 +913,7 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
         std::thread::sleep(Duration::from_millis(200));
     };
     logs.push(s.log.lock().unwrap().clone());
-    let status: BTreeMap<String, (String, String)> = all_jobs
+    let status: BTreeMap<String, (String, String, String)> = all_jobs
         .iter()
         .map(|j| {
             (
@@ -921,18 +921,20 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
                 (
                     j["status"].as_str().unwrap().to_string(),
                     j["error"].as_str().unwrap_or("").to_string(),
+                    // The groups with their own errors, so that a failure says why.
+                    j["result"]["groups"].to_string(),
                 ),
             )
         })
         .collect();
     let jobs = jobs.into_inner().unwrap();
     for id in &jobs {
-        let (st, err) = status
+        let (st, err, groups) = status
             .get(id)
             .unwrap_or_else(|| panic!("acknowledged job {id} is lost"));
         assert!(
             st == "done" || err.contains("gave up"),
-            "job {id}: {st} {err}"
+            "job {id}: {st} {err}; groups {groups}"
         );
         let finished = logs
             .iter()
@@ -953,7 +955,7 @@ fn sigkill_during_uploads_and_jobs_loses_nothing_and_does_nothing_twice() {
         "acknowledged uploads lost: {:?}",
         uploads.difference(&row_ids).collect::<Vec<_>>()
     );
-    let done = status.values().filter(|(st, _)| st == "done").count();
+    let done = status.values().filter(|(st, _, _)| st == "done").count();
     let retried = logs
         .iter()
         .map(|l| l.matches("(attempt 2)").count())

@@ -604,7 +604,11 @@ fn a_job_of_many_groups_waits_for_its_children_and_the_last_to_end_ends_it() {
                 store.finish_job(&c, "failed", &serde_json::json!({ "groups": [] }), Some("internal error; see the worker's log")).await.unwrap();
             }
             let q = store.job("job-q").await.unwrap().unwrap();
-            assert_eq!((q.status.as_str(), q.error.as_deref()), ("failed", Some("no group could be analysed")), "{be}");
+            assert_eq!(
+                (q.status.as_str(), q.error.as_deref()),
+                ("failed", Some("no group could be analysed (every group: internal error; see the worker's log)")),
+                "{be}"
+            );
             let statuses: Vec<&str> = q.result.as_ref().unwrap()["groups"].as_array().unwrap().iter().map(|g| g["status"].as_str().unwrap()).collect();
             assert_eq!(statuses, ["failed", "failed"], "{be}");
 

@@ -1114,7 +1114,8 @@ impl Store {
 /// child job that ran it; a child that ended without groups, cancelled or failed before
 /// analysing, gives its group with that status), the children's unreadable recordings, and
 /// the children's object-store reads added to the parent's. Done when some group was
-/// analysed, cancelled when every child was cancelled, else failed.
+/// analysed, cancelled when every child was cancelled, else failed (with the children's one
+/// error when they all failed alike).
 fn gather_children(
     mut result: serde_json::Value,
     kids: &[JobRow],
@@ -1175,7 +1176,16 @@ fn gather_children(
             Some("every group's job was cancelled".into()),
         )
     } else {
-        ("failed", result, Some("no group could be analysed".into()))
+        // When every group failed for the same reason (all gave up, say), the parent says it.
+        let errors: std::collections::BTreeSet<&str> =
+            kids.iter().filter_map(|k| k.error.as_deref()).collect();
+        let error = match errors.iter().next() {
+            Some(e) if errors.len() == 1 && kids.iter().all(|k| k.error.is_some()) => {
+                format!("no group could be analysed (every group: {e})")
+            }
+            _ => "no group could be analysed".into(),
+        };
+        ("failed", result, Some(error))
     }
 }
 
