@@ -386,7 +386,12 @@ fn print_analyze(
             .filter(|r| r["threads"] == 1)
             .filter_map(|r| Some((r["nodes"].as_f64()?, r["ms_per_update"].as_f64()?)))
             .collect();
-        if one_core.len() > 1 {
+        let distinct_sizes = one_core
+            .iter()
+            .map(|(x, _)| *x as u64)
+            .collect::<std::collections::BTreeSet<_>>()
+            .len();
+        if distinct_sizes > 1 {
             let n = one_core.len() as f64;
             let (mx, my) = one_core
                 .iter()

@@ -285,7 +285,9 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
     // Then the messages in log-time order, each sent as it is read: a recording with a summary
     // is held about one chunk at a time, not whole (read_file_in_log_time_order).
     let start = Instant::now();
-    let mut first_ns = None;
+    // Pacing counts from the first message handed out (a recording read linearly hands out
+    // nothing until it has been read whole).
+    let mut first: Option<(u64, Instant)> = None;
     let mut frame = Vec::with_capacity(64 << 10);
     let mut sent = 0u64;
     let mut failed: Option<std::io::Error> = None;
@@ -293,12 +295,12 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
         if failed.is_some() {
             return;
         }
-        let t0 = *first_ns.get_or_insert(m.log_time_ns);
+        let (t0, paced_from) = *first.get_or_insert_with(|| (m.log_time_ns, Instant::now()));
         if args.speed > 0.0 {
             let due = Duration::from_secs_f64(
                 m.log_time_ns.saturating_sub(t0) as f64 * 1e-9 / args.speed,
             );
-            if let Some(wait) = due.checked_sub(start.elapsed()) {
+            if let Some(wait) = due.checked_sub(paced_from.elapsed()) {
                 if let Err(e) = w.flush() {
                     failed = Some(e);
                     return;
@@ -321,7 +323,8 @@ pub fn publish(args: PublishArgs) -> Result<ExitCode> {
     })
     .with_context(|| format!("reading {}", args.file.display()))?;
     if let Some(e) = failed {
-        bail!("sending to tcp:{addr} after {sent} messages: {e}");
+        // `sent`: frames handed to the socket's buffer, not all of them delivered.
+        bail!("sending to tcp:{addr} failed after at most {sent} messages: {e}");
     }
     if !contents.report.damage.is_empty() {
         eprintln!(

@@ -12,7 +12,9 @@
 //! A closed zstd or lz4 chunk is compressed on a thread of its own while the next chunks
 //! fill. Up to [`WriterOptions::compression_threads`] chunks are compressed at once (closing
 //! one more first writes the oldest, waiting for it if need be), so a stream faster than one
-//! core compresses spreads over the cores. Finished chunks are written in the order they were
+//! core compresses spreads over the cores. A recording with an uncompressed topic (camera
+//! frames) gains less: opening its streamed chunk waits for every chunk in flight (nothing
+//! may land inside it), so there at most one is compressed while the frames stream. Finished chunks are written in the order they were
 //! closed, and every write of another record first waits for all of them, so the file holds
 //! records in the order they were closed and every offset is taken when its record is
 //! written. A flush waits for them too: after it returns, the chunks closed so far are with

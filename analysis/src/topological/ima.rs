@@ -32,10 +32,13 @@
 //!   halves the work and the memory of the one step that dominates a large map, and
 //!   BEST_MATCH agrees with [`ima_reference`] to about 1e-8 (the tests require 1e-6 and the
 //!   same COL; the demo trial's tables, node estimates and findings do not change beyond
-//!   that). The accumulation runs with AVX2 + FMA
+//!   that). The rounding error of a region's VAL grows as the panorama row's spread over the
+//!   region's: next to a nearly flat wall (grey-level SD 0.5 in a textured panorama) it was
+//!   8e-8 (the test allows 1e-5); a region flatter than `ZERO_VARIANCE_SSD_PER_PX` is
+//!   exactly 0.5. The accumulation runs with AVX2 + FMA
 //!   where the CPU has them (detected at run time), portable code otherwise. Both sides'
-//!   spectra are stored blocked by frequency (8 at a time, real parts then imaginary: one
-//!   cache line a row), so the product reads each block's rows in order with four sums per
+//!   spectra are stored blocked by frequency (8 at a time, real parts then imaginary: 64
+//!   bytes a row), so the product reads each block's rows in order with four sums per
 //!   frequency, even and odd rows apart (eight independent chains of one register each),
 //!   and [`ima_zoomed_all`] multiplies one block of an image's spectra (30 KB at 72x58) with
 //!   up to [`MAP_BATCH`] panoramas while it is in cache, asking for the next panorama's
@@ -427,8 +430,8 @@ macro_rules! simd {
     }};
 }
 /// Frequencies per block of the spectra's blocked layout: a block holds BLOCK real parts
-/// then BLOCK imaginary parts, so one row's block (f32) is one AVX2 register of each and
-/// one cache line.
+/// then BLOCK imaginary parts, so one row's block (f32) is one AVX2 register of each, 64
+/// bytes.
 const BLOCK: usize = 8;
 
 /// A last block holding at most this many frequencies is summed lane by lane
@@ -494,7 +497,8 @@ struct SlotSpectra {
 
 /// Spectra buffers of dropped [`SlotSpectra`], kept for the next ones: an image's spectra
 /// take megabytes, and on some machines touching fresh pages costs more than computing them
-/// (measured: 2.3 MB fresh per image, 1.0 ms of page faults against 0.5 ms of arithmetic).
+/// (measured with f64 spectra: 2.3 MB fresh per image, 1.0 ms of page faults against 0.5 ms
+/// of arithmetic; f32 spectra are half that size).
 static SPARE_SPECTRA: std::sync::Mutex<Vec<Vec<f32>>> = std::sync::Mutex::new(Vec::new());
 
 /// At most this many spare buffers are kept (a localization step holds three images).
@@ -814,7 +818,7 @@ fn spectra_product<const FUSED: bool>(
                 let mut r = 0;
                 while r < n_rows {
                     if let Some(c) = ahead {
-                        // A block row is one cache line (real parts, imaginary parts).
+                        // A block row is 64 bytes (real parts, imaginary parts).
                         for row in c.iter().skip(r).take(2) {
                             prefetch(&row[0]);
                         }
@@ -1813,8 +1817,8 @@ mod tests {
     }
 
     /// The fast path's spectra products run in f32 (its sums of 58 rows agree with the f64
-    /// reference to about 2e-8 in BEST_MATCH, which lies in [0, 1]): 1e-6 leaves a margin of
-    /// 50, and COL must be the same.
+    /// reference to about 1e-8 in BEST_MATCH, which lies in [0, 1]; 7.5e-9 at most over the
+    /// random pairs below): 1e-6 leaves a margin of 100, and COL must be the same.
     const SAME_BEST_MATCH: f64 = 1e-6;
 
     fn assert_same(fast: ImaOutput, reference: ImaOutput, what: &str) {
@@ -1867,6 +1871,37 @@ mod tests {
         let fast = Panorama::new(pano.clone()).ima(&new, 0, 6);
         let reference = ima_reference(&new, &pano, 6, false);
         assert_same(fast, reference, "black zone");
+    }
+
+    #[test]
+    fn fast_equals_reference_next_to_a_nearly_flat_zone() {
+        // f32 products err in proportion to the panorama row's spread over the region's: a
+        // wall of nearly one grey (SD about 0.5) in a textured panorama is the hard case short
+        // of exact zero variance. Images cut across its edge and inside it.
+        let mut rng = ChaCha8Rng::seed_from_u64(24);
+        let mut pano = smooth_image(&mut rng, 576, 58);
+        for r in 0..58 {
+            for c in 200..330 {
+                pano.px[r * 576 + c] = 120.0 + rng.gen_range(-0.9f32..0.9);
+            }
+        }
+        let prepared = Panorama::new(pano.clone());
+        let mut worst = 0.0f64;
+        for col in [150, 180, 220, 250, 290] {
+            let mut new = cut(&pano, col, 72, 0, 58);
+            add_noise(&mut rng, &mut new, 0.5);
+            let fast = prepared.ima(&new, 0, 8);
+            let reference = ima_reference(&new, &pano, 8, false);
+            worst = worst.max((fast.best_match - reference.best_match).abs());
+            assert!(
+                (fast.best_match - reference.best_match).abs() < 1e-5,
+                "cut at {col}: {} vs {}",
+                fast.best_match,
+                reference.best_match
+            );
+            assert_eq!(fast.col, reference.col, "cut at {col}");
+        }
+        eprintln!("next to a nearly flat zone: largest |BEST_MATCH fast - reference| {worst:.2e}");
     }
 
     #[test]

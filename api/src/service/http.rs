@@ -438,7 +438,9 @@ async fn upload(
             // error instead of a connection closed under its write (a broken pipe).
             drop(upload);
             let mut drained = 0u64;
-            let deadline = tokio::time::Instant::now() + s.body_timeout;
+            // (A body timeout beyond a day is taken as a day: no Instant overflow.)
+            let deadline = tokio::time::Instant::now()
+                + s.body_timeout.min(std::time::Duration::from_secs(86_400));
             while drained < DRAIN_BYTES {
                 match tokio::time::timeout_at(deadline, stream.next()).await {
                     Ok(Some(Ok(chunk))) => drained += chunk.len() as u64,
