@@ -89,9 +89,12 @@ impl Lm<'_> {
             .collect()
     }
     fn residuals_at(&self, u: &DVector<f64>) -> DVector<f64> {
+        self.residuals_of(&self.external(u))
+    }
+    /// Weighted residuals of the fitted rows at `params` (catalogue units).
+    fn residuals_of(&self, params: &[f64]) -> DVector<f64> {
         let mut pred = vec![0.0; self.problem.observed().len()];
-        self.problem
-            .predict(self.effects, &self.external(u), &mut pred);
+        self.problem.predict(self.effects, params, &mut pred);
         let y = self.problem.observed();
         DVector::from_iterator(
             self.rows.len(),
@@ -166,14 +169,26 @@ pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]
         sqrt_w,
         u: u0,
     };
-    let (lm, _report) = if lm.u.is_empty() {
-        (lm, None)
-    } else {
-        let (p, r) = LevenbergMarquardt::new().with_patience(60).minimize(lm);
-        (p, Some(r))
+    let linear = (!lm.u.is_empty() && problem.linear(effects))
+        .then(|| linear_solution(&lm))
+        .flatten();
+    let (lm, params) = match linear {
+        Some(params) => {
+            let mut lm = lm;
+            lm.u = DVector::from_iterator(
+                params.len(),
+                lm.specs.iter().zip(&params).map(|(s, &p)| to_internal(s, p)),
+            );
+            (lm, params)
+        }
+        None if lm.u.is_empty() => (lm, vec![]),
+        None => {
+            let (lm, _r) = LevenbergMarquardt::new().with_patience(60).minimize(lm);
+            let params = lm.external(&lm.u);
+            (lm, params)
+        }
     };
-    let params = lm.external(&lm.u);
-    let r = lm.residuals_at(&lm.u);
+    let r = lm.residuals_of(&params);
     let wrss = r.norm_squared();
     let at_bound = lm.specs.iter().zip(&params).any(|(s, &p)| {
         s.bounds
@@ -187,6 +202,41 @@ pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]
         wrss,
         at_bound,
     }
+}
+
+/// The weighted least-squares solution of a model that is affine in its parameters
+/// ([`Problem::linear`]): the predictions and closed-form Jacobian at the initial values,
+/// one SVD solve. `None` (fit by Levenberg–Marquardt instead) when a column is not given in
+/// closed form, the design is rank-deficient, or the solution is not strictly inside every
+/// bound (the logistic map cannot reach it; the iterative fit ends near the bound).
+fn linear_solution(lm: &Lm<'_>) -> Option<Vec<f64>> {
+    let p0: Vec<f64> = lm.specs.iter().map(|s| s.initial).collect();
+    let (jac, known) = known_columns(lm.problem, lm.effects, &p0);
+    if !known.iter().all(|k| *k) {
+        return None;
+    }
+    let n = lm.problem.observed().len();
+    let k = p0.len();
+    let b = -lm.residuals_of(&p0);
+    let mut a = DMatrix::zeros(lm.rows.len(), k);
+    for c in 0..k {
+        let col = &jac[c * n..(c + 1) * n];
+        for (r, (&i, &sw)) in lm.rows.iter().zip(&lm.sqrt_w).enumerate() {
+            a[(r, c)] = sw * col[i];
+        }
+    }
+    let svd = a.svd(true, true);
+    let sv = &svd.singular_values;
+    let full_rank = sv.min() > 1e-10 * sv.max();
+    if !full_rank {
+        return None;
+    }
+    let step = svd.solve(&b, 0.0).ok()?;
+    let params: Vec<f64> = p0.iter().zip(step.iter()).map(|(p, d)| p + d).collect();
+    let inside = lm.specs.iter().zip(&params).all(|(s, &p)| {
+        p.is_finite() && s.bounds.is_none_or(|(lo, hi)| p > lo && p < hi)
+    });
+    inside.then_some(params)
 }
 
 /// Cluster-robust sandwich covariance in external units:
@@ -253,6 +303,8 @@ mod tests {
         cands: Vec<Candidate>,
         /// Give the Jacobian in closed form (else the fit takes central differences).
         closed_form: bool,
+        /// Declare the model linear (the fit solves it directly).
+        linear: bool,
     }
 
     impl Problem for Line {
@@ -295,6 +347,89 @@ mod tests {
                 known[k] = true;
             }
         }
+        fn linear(&self, _effects: &[usize]) -> bool {
+            self.linear
+        }
+    }
+
+    /// A line of `n_groups` groups with a per-group shift, candidates bounded to ±`limit`.
+    fn bounded_line(seed: u64, a: f64, b: f64, limit: f64) -> Line {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n01 = Normal::new(0.0, 1.0).unwrap();
+        let mut p = Line {
+            x: vec![],
+            y: vec![],
+            w: vec![],
+            g: vec![],
+            cands: vec![
+                Candidate {
+                    name: "a".into(),
+                    params: vec![ParamSpec::bounded("a", 0.1, -limit, limit)],
+                },
+                Candidate {
+                    name: "b".into(),
+                    params: vec![ParamSpec::bounded("b", -0.1, -limit, limit)],
+                },
+            ],
+            closed_form: true,
+            linear: false,
+        };
+        for g in 0..20u32 {
+            let shift = 0.3 * n01.sample(&mut rng);
+            for i in 0..30 {
+                let x = i as f64 / 10.0;
+                p.x.push(x);
+                p.y.push(a + b * x + shift + 0.1 * n01.sample(&mut rng));
+                p.w.push(1.0 + (i % 3) as f64);
+                p.g.push(g);
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn a_linear_model_is_solved_directly_to_the_iterative_optimum() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for trial in 0..20 {
+            let (a, b) = (rng.gen_range(-3.0..3.0), rng.gen_range(-1.0..1.0));
+            let mut p = bounded_line(trial, a, b, 10.0);
+            let train: Vec<bool> = p.g.iter().map(|&g| g % 6 != (trial % 6) as u32).collect();
+            for rows in [None, Some(&train[..])] {
+                for effects in [&[0, 1][..], &[1], &[1, 0]] {
+                    p.linear = false;
+                    let iterative = fit_model(&p, effects, rows);
+                    p.linear = true;
+                    let direct = fit_model(&p, effects, rows);
+                    assert!(!direct.at_bound && !iterative.at_bound);
+                    // The iterative fit stops within its tolerance of the optimum (here up
+                    // to 1e-7 standard errors away); the direct one is the optimum itself.
+                    assert!(direct.wrss <= iterative.wrss * (1.0 + 1e-14), "{effects:?}");
+                    for k in 0..direct.params.len() {
+                        let (d, i, se) = (direct.params[k], iterative.params[k], direct.se[k]);
+                        assert!((d - i).abs() <= 1e-6 * se, "{effects:?}: {d} vs {i} (se {se})");
+                        let rel = (direct.se[k] - iterative.se[k]).abs() / se;
+                        assert!(rel <= 1e-9, "{effects:?}: se {se} vs {}", iterative.se[k]);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_linear_solution_outside_the_bounds_is_fitted_as_before() {
+        // The slope is 2, its bound ±1: the direct solution is outside, so the fit is the
+        // iterative one, ending at the bound.
+        let mut p = bounded_line(3, 0.5, 2.0, 1.0);
+        p.linear = false;
+        let iterative = fit_model(&p, &[0, 1], None);
+        p.linear = true;
+        let fallback = fit_model(&p, &[0, 1], None);
+        assert!(iterative.at_bound && fallback.at_bound);
+        assert_eq!(iterative.params, fallback.params);
+        assert_eq!(iterative.wrss, fallback.wrss);
     }
 
     #[test]
@@ -321,6 +456,7 @@ mod tests {
                     },
                 ],
                 closed_form: false,
+                linear: false,
             };
             for g in 0..20u32 {
                 let shift = 0.3 * n01.sample(&mut rng);

@@ -23,6 +23,8 @@
 mod fit;
 pub mod test;
 
+use std::cell::RefCell;
+
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -109,6 +111,13 @@ pub trait Problem: Sync {
     /// knows none. One pass through the model that gives every column costs about one
     /// `predict`, where central differences cost two per parameter.
     fn jacobian(&self, _effects: &[usize], _params: &[f64], _jac: &mut [f64], _known: &mut [bool]) {
+    }
+    /// True when the predictions of the model `effects` are affine in its parameters
+    /// (catalogue units) and [`Problem::jacobian`] gives every column in closed form. The fit
+    /// is then one weighted linear least-squares solve, not Levenberg–Marquardt: the same
+    /// optimum, checked against the bounds (a solution outside them is fitted as before).
+    fn linear(&self, _effects: &[usize]) -> bool {
+        false
     }
     /// True when candidate `general` contains candidate `special` as a special case (e.g. one
     /// scale per direction contains one scale for both): never a confound, the simpler wins.
@@ -420,6 +429,17 @@ pub struct Discovery {
     pub chosen: Vec<usize>,
     #[serde(skip)]
     pub params: Vec<f64>,
+    /// The held-out score of every model the search cross-validated.
+    #[serde(skip)]
+    pub scored: Vec<CvScore>,
+}
+
+impl Discovery {
+    /// The held-out score of the model `effects` (indices, in order) if the search computed
+    /// it: the same as [`cross_validate`] with the criteria's folds.
+    pub fn scored(&self, effects: &[usize]) -> Option<&CvScore> {
+        self.scored.iter().find(|s| s.effects == effects)
+    }
 }
 
 fn names(problem: &dyn Problem, effects: &[usize]) -> Vec<String> {
@@ -438,17 +458,48 @@ pub fn fmt_p(p: f64, replicates: usize) -> String {
     }
 }
 
-fn bic(problem: &dyn Problem, effects: &[usize]) -> (f64, Fit) {
-    let fit = fit_model(problem, effects, None);
-    let n = problem.observed().len() as f64;
-    let k = fit.params.len() as f64;
-    (n * (fit.wrss / n).max(1e-300).ln() + k * n.ln(), fit)
+/// The search's scores and full-data fits, each model (effect indices, in order) computed
+/// once: the search meets the same model again in later steps (a swap rebuilds a model the
+/// forward step scored; the final evidence refits the model without each effect), and a fit
+/// is deterministic, so the second time is a lookup.
+#[derive(Default)]
+struct Scored {
+    cv: RefCell<Vec<CvScore>>,
+    fits: RefCell<Vec<(Vec<usize>, f64, Fit)>>,
+}
+
+impl Scored {
+    fn cv(&self, problem: &dyn Problem, effects: &[usize], folds: usize) -> CvScore {
+        if let Some(s) = self.cv.borrow().iter().find(|s| s.effects == effects) {
+            return s.clone();
+        }
+        let s = cross_validate(problem, effects, folds);
+        self.cv.borrow_mut().push(s.clone());
+        s
+    }
+
+    /// BIC of the model fitted on all data, and that fit.
+    fn bic(&self, problem: &dyn Problem, effects: &[usize]) -> (f64, Fit) {
+        if let Some((_, b, f)) = self.fits.borrow().iter().find(|(e, _, _)| e == effects) {
+            return (*b, f.clone());
+        }
+        let fit = fit_model(problem, effects, None);
+        let n = problem.observed().len() as f64;
+        let k = fit.params.len() as f64;
+        let b = n * (fit.wrss / n).max(1e-300).ln() + k * n.ln();
+        self.fits
+            .borrow_mut()
+            .push((effects.to_vec(), b, fit.clone()));
+        (b, fit)
+    }
 }
 
 /// Run the search described in the module documentation.
 pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
     let cands = problem.candidates();
-    let cv = |effects: &[usize]| cross_validate(problem, effects, criteria.folds);
+    let scored = Scored::default();
+    let cv = |effects: &[usize]| scored.cv(problem, effects, criteria.folds);
+    let bic = |problem: &dyn Problem, effects: &[usize]| scored.bic(problem, effects);
     let base = cv(&[]);
     let mut steps = vec![Step {
         action: "baseline".into(),
@@ -852,6 +903,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         criteria: criteria.clone(),
         chosen: current.effects.clone(),
         params: fit.params,
+        scored: scored.cv.into_inner(),
     }
 }
 

@@ -116,3 +116,33 @@ fn noise_alone_gives_no_single_and_no_pair() {
         "{claims} of 20 noise-only problems claimed an effect"
     );
 }
+
+/// The search scores each model once and keeps the scores: each one equals a fresh
+/// cross-validation of its model, every model met in the steps is among them, none twice.
+#[test]
+fn each_model_is_scored_once_and_its_kept_score_is_a_fresh_one() {
+    let toy = Toy::new(2.0, 300);
+    let criteria = Criteria::default();
+    let d = discover(&toy, &criteria);
+    assert!(d.scored.len() >= 3, "{} models scored", d.scored.len());
+    for (i, s) in d.scored.iter().enumerate() {
+        assert!(
+            d.scored[..i].iter().all(|t| t.effects != s.effects),
+            "{:?} scored twice",
+            s.effects
+        );
+        let fresh = cross_validate(&toy, &s.effects, criteria.folds);
+        assert_eq!(fresh.rms, s.rms, "{:?}", s.effects);
+        assert_eq!(fresh.at_bound, s.at_bound);
+        let same = |a: &[f64], b: &[f64]| {
+            a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
+        };
+        assert!(same(&fresh.group_mse, &s.group_mse), "{:?}", s.effects);
+    }
+    let final_model = &d.chosen;
+    assert_eq!(
+        d.scored(final_model).map(|s| s.rms),
+        Some(d.final_heldout_rms)
+    );
+    assert_eq!(d.scored(&[]).map(|s| s.rms), Some(d.baseline_heldout_rms));
+}

@@ -57,6 +57,10 @@ pub struct LaserProblem {
     /// Index of the row's reported beam angle in `angles_rad` (the distinct θ values).
     angle_slot: Vec<u32>,
     angles_rad: Vec<f64>,
+    /// Index of the row's time since power-on in `times_s` (the distinct `t_s` values: the
+    /// beams of a pose share their scans, so a warm-up term needs one `exp` per pose).
+    time_slot: Vec<u32>,
+    times_s: Vec<f64>,
     /// The last ray casts, by the geometric parameters they were cast with (the fits vary
     /// the other parameters far more often, e.g. in every Jacobian column).
     casts: Mutex<Vec<(GeometryKey, Casts)>>,
@@ -108,6 +112,8 @@ impl LaserProblem {
             dir_in_map: vec![],
             angle_slot: vec![],
             angles_rad: vec![],
+            time_slot: vec![],
+            times_s: vec![],
             casts: Mutex::new(Vec::new()),
             worlds: trials.iter().map(|t| World::new(&t.env)).collect(),
             cands: candidates(table.t_powered_s.iter().copied().fold(0.0, f64::max)),
@@ -154,17 +160,34 @@ impl LaserProblem {
                 (c, s)
             })
             .collect();
-        let mut slot_of = std::collections::HashMap::new();
-        for &theta in &p.theta {
-            let next = slot_of.len() as u32;
-            let slot = *slot_of.entry(theta.to_bits()).or_insert_with(|| {
-                p.angles_rad.push(theta);
-                next
-            });
-            p.angle_slot.push(slot);
-        }
+        (p.angle_slot, p.angles_rad) = distinct(&p.theta);
+        (p.time_slot, p.times_s) = distinct(&p.t_s);
         p
     }
+
+    /// The warm-up's `exp(−t/τ)` of every distinct time (`times_s`).
+    fn warm_decay(&self, time_constant_s: f64) -> Vec<f64> {
+        self.times_s
+            .iter()
+            .map(|&t| effects::warmup_decay(t, time_constant_s))
+            .collect()
+    }
+}
+
+/// The distinct values of `values` (by bits, in order of appearance) and each one's index.
+fn distinct(values: &[f64]) -> (Vec<u32>, Vec<f64>) {
+    let mut slot_of = std::collections::HashMap::new();
+    let mut distinct = Vec::new();
+    let slots = values
+        .iter()
+        .map(|&v| {
+            *slot_of.entry(v.to_bits()).or_insert_with(|| {
+                distinct.push(v);
+                distinct.len() as u32 - 1
+            })
+        })
+        .collect();
+    (slots, distinct)
 }
 
 impl LaserProblem {
@@ -258,33 +281,23 @@ impl Problem for LaserProblem {
 
     fn predict(&self, effects: &[usize], params: &[f64], out: &mut [f64]) {
         let (fx, geometric) = effects_from(&self.cands, effects, params);
-        if geometric {
-            let casts = self.casts_for(&fx);
-            out.par_iter_mut()
-                .enumerate()
-                .with_min_len(1024)
-                .for_each(|(i, o)| {
-                    let c = &casts[i];
-                    *o = fx.range_from_secant_m(
-                        c.range_m,
-                        self.theta[i],
-                        c.secant_minus_1,
-                        self.t_s[i],
-                    );
-                });
+        let casts = geometric.then(|| self.casts_for(&fx));
+        let decay = if fx.warmup_amplitude_m != 0.0 {
+            self.warm_decay(fx.warmup_time_constant_s)
         } else {
-            out.par_iter_mut()
-                .enumerate()
-                .with_min_len(1024)
-                .for_each(|(i, o)| {
-                    *o = fx.range_from_secant_m(
-                        self.expected[i],
-                        self.theta[i],
-                        self.secant_minus_1[i],
-                        self.t_s[i],
-                    );
-                });
-        }
+            Vec::new()
+        };
+        out.par_iter_mut()
+            .enumerate()
+            .with_min_len(1024)
+            .for_each(|(i, o)| {
+                let (r_true, secant_minus_1) = match &casts {
+                    Some(c) => (c[i].range_m, c[i].secant_minus_1),
+                    None => (self.expected[i], self.secant_minus_1[i]),
+                };
+                let decay = decay.get(self.time_slot[i] as usize).copied().unwrap_or(0.0);
+                *o = fx.range_from_decay_m(r_true, self.theta[i], secant_minus_1, decay);
+            });
     }
 
     /// Every column in closed form. The range model is linear in offset, scale, incidence
@@ -298,7 +311,7 @@ impl Problem for LaserProblem {
         let n = self.y.len();
         let casts = geometric.then(|| self.casts_for(&fx));
         let range_factor = 1.0 + fx.range_scale_pct / 100.0;
-        // The warm-up's exp(−t/τ) of every row, once for all columns.
+        // The warm-up's exp(−t/τ) of every distinct time, once for all columns.
         let mut warm_decay: Vec<f64> = Vec::new();
         for k in 0..params.len() {
             let (dn, up, h) = effects::terms_around(&self.cands, effects, params, k);
@@ -323,7 +336,7 @@ impl Problem for LaserProblem {
             let warm = d_amplitude != 0.0 || (d_tau != 0.0 && fx.warmup_amplitude_m != 0.0);
             let (amplitude, tau) = (fx.warmup_amplitude_m, fx.warmup_time_constant_s);
             if warm && warm_decay.is_empty() {
-                warm_decay = self.t_s.iter().map(|t| (-t / tau).exp()).collect();
+                warm_decay = self.warm_decay(tau);
             }
             let warm_decay = &warm_decay;
             jac[k * n..(k + 1) * n]
@@ -347,7 +360,7 @@ impl Problem for LaserProblem {
                     let mut d = r_true * d_scale + d_offset + d_incidence * secant_minus_1 + side;
                     if warm {
                         let t = self.t_s[i];
-                        let e = warm_decay[i];
+                        let e = warm_decay[self.time_slot[i] as usize];
                         d += d_amplitude * e + amplitude * e * t / (tau * tau) * d_tau;
                     }
                     // (A beam-moving column always has casts: see the `continue` above.)
@@ -363,6 +376,27 @@ impl Problem for LaserProblem {
                 });
             known[k] = true;
         }
+    }
+
+    /// Affine when no parameter moves the beams or the warm-up: the range model is then
+    /// linear in offset, scale, incidence and side terms, and the casts are the expected ones.
+    fn linear(&self, effects: &[usize]) -> bool {
+        let params: Vec<f64> = effects
+            .iter()
+            .flat_map(|&e| self.cands[e].params.iter().map(|p| p.initial))
+            .collect();
+        (0..params.len()).all(|k| {
+            let (dn, up, _) = effects::terms_around(&self.cands, effects, &params, k);
+            let (dn, up) = (dn.laser, up.laser);
+            let linear_terms_only = LaserEffects {
+                range_offset_m: dn.range_offset_m,
+                range_scale_pct: dn.range_scale_pct,
+                incidence_bias_at_60deg_m: dn.incidence_bias_at_60deg_m,
+                side_left_minus_right_m: dn.side_left_minus_right_m,
+                ..up
+            };
+            linear_terms_only == dn
+        })
     }
 
     fn separation_hint(&self, a: usize, b: usize) -> String {

@@ -192,7 +192,9 @@ pub(super) fn assemble(
     // The DTU report's guess: "a slightly incorrect determination of the midpoint".
     let mut hypotheses = Vec::new();
     if let Some(idx) = cands.iter().position(|c| c.name == "reference_pose_offset") {
-        let alone = discovery::cross_validate(disc_problem, &[idx], opts.criteria.folds);
+        let alone = d.scored(&[idx]).cloned().unwrap_or_else(|| {
+            discovery::cross_validate(disc_problem, &[idx], opts.criteria.folds)
+        });
         let found: Vec<&str> = d.findings.iter().map(|f| f.effect.as_str()).collect();
         let verdict = if d.chosen.contains(&idx) {
             "supported: the engine itself chose a reference-pose offset".to_string()

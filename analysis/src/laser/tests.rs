@@ -328,3 +328,56 @@ fn closed_form_jacobian_matches_central_differences() {
          angular scale, reference dx and dy"
     );
 }
+
+/// The models the laser problem declares linear (the fit then solves them directly) are
+/// affine in their parameters: a random step moves every prediction by the Jacobian times
+/// the step, exactly. Models with a beam-moving or warm-up effect are not declared linear.
+#[test]
+fn models_declared_linear_are_affine_and_the_others_are_not_declared() {
+    use crate::discovery::Problem;
+    let mut sc = scenario(5, vec![]);
+    sc.laser.scans_per_pose = 2;
+    sc.laser.sweep_scans_per_heading = 2;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("trial.mcap");
+    write_items(&path, simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
+    let trials =
+        vec![super::extract::load(&fieldcal_ingest::recording::Recording::file(path)).unwrap()];
+    let table = super::extract::beam_table(&trials);
+    let p = super::model::LaserProblem::new(&trials, &table, 4);
+    let n = p.observed().len();
+    let cands = p.candidates();
+    let index = |name: &str| cands.iter().position(|c| c.name == name).unwrap();
+    let linear = ["range_offset", "range_scale", "incidence_bias", "side_asymmetry"].map(index);
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    for _ in 0..12 {
+        // A random non-empty subset of the linear effects, in random order.
+        let mut model: Vec<usize> = linear.iter().copied().filter(|_| rng.gen_bool(0.6)).collect();
+        if model.is_empty() {
+            model.push(linear[rng.gen_range(0..4)]);
+        }
+        let k = rng.gen_range(0..model.len());
+        model.swap(0, k);
+        assert!(p.linear(&model), "{model:?} is linear");
+        let specs: Vec<_> = model.iter().flat_map(|&e| cands[e].params.iter()).collect();
+        let p0: Vec<f64> = specs.iter().map(|s| s.initial).collect();
+        let step: Vec<f64> = specs.iter().map(|s| s.scale * rng.gen_range(-0.5..0.5)).collect();
+        let p1: Vec<f64> = p0.iter().zip(&step).map(|(a, d)| a + d).collect();
+        let (mut y0, mut y1) = (vec![0.0; n], vec![0.0; n]);
+        p.predict(&model, &p0, &mut y0);
+        p.predict(&model, &p1, &mut y1);
+        let mut jac = vec![0.0; n * p0.len()];
+        let mut known = vec![false; p0.len()];
+        p.jacobian(&model, &p0, &mut jac, &mut known);
+        assert!(known.iter().all(|k| *k));
+        for i in 0..n {
+            let moved: f64 = (0..p0.len()).map(|c| jac[c * n + i] * step[c]).sum();
+            let err = (y1[i] - y0[i] - moved).abs();
+            assert!(err < 1e-12 * y1[i].abs().max(1.0), "{model:?} row {i}: off by {err}");
+        }
+    }
+    for other in ["mount_yaw", "angular_scale", "warmup_drift", "reference_pose_offset"] {
+        assert!(!p.linear(&[index(other)]), "{other} is not linear");
+        assert!(!p.linear(&[linear[0], index(other)]), "{other} with an offset is not linear");
+    }
+}

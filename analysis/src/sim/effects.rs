@@ -1006,6 +1006,11 @@ impl Effect {
     }
 }
 
+/// The laser warm-up's decay `exp(−t/τ)`, `t_powered_s` after power-on.
+pub fn warmup_decay(t_powered_s: f64, time_constant_s: f64) -> f64 {
+    (-t_powered_s / time_constant_s).exp()
+}
+
 /// Laser effects in effect (zero = off). Angles in radians inside.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct LaserEffects {
@@ -1048,6 +1053,23 @@ impl LaserEffects {
         secant_minus_1: f64,
         t_powered_s: f64,
     ) -> f64 {
+        let decay = if self.warmup_amplitude_m != 0.0 {
+            warmup_decay(t_powered_s, self.warmup_time_constant_s)
+        } else {
+            0.0
+        };
+        self.range_from_decay_m(r_true_m, theta_reported_rad, secant_minus_1, decay)
+    }
+
+    /// [`Self::range_from_secant_m`] with the warm-up's decay `exp(−t/τ)` given (see
+    /// [`warmup_decay`]; the estimator computes it once per distinct time).
+    pub fn range_from_decay_m(
+        &self,
+        r_true_m: f64,
+        theta_reported_rad: f64,
+        secant_minus_1: f64,
+        warmup_decay: f64,
+    ) -> f64 {
         let mut r = r_true_m * (1.0 + self.range_scale_pct / 100.0) + self.range_offset_m;
         r += self.incidence_bias_at_60deg_m * secant_minus_1;
         if theta_reported_rad > 0.0 {
@@ -1056,7 +1078,7 @@ impl LaserEffects {
             r -= self.side_left_minus_right_m / 2.0;
         }
         if self.warmup_amplitude_m != 0.0 {
-            r += self.warmup_amplitude_m * (-t_powered_s / self.warmup_time_constant_s).exp();
+            r += self.warmup_amplitude_m * warmup_decay;
         }
         r
     }
