@@ -9,7 +9,7 @@ use rayon::prelude::*;
 use super::extract::{BeamTable, LaserTrial};
 use crate::discovery::{Candidate, Problem, ProblemData};
 use crate::sim::effects::{self, LaserEffects};
-use crate::sim::world::World;
+use crate::sim::world::{RayHit, World, RAYS};
 
 /// The laser catalogue as discovery candidates, in catalogue order, with the catalogue's
 /// physical bounds. `t_max_s` is the longest time since power-on in the data: a warm-up time
@@ -216,48 +216,77 @@ impl LaserProblem {
             })
             .collect();
         let cos_max = MAX_INCIDENCE_DEG.to_radians().cos();
-        let casts: Vec<Cast> = (0..self.theta.len())
-            .into_par_iter()
-            .with_min_len(1024)
-            .map(|i| {
-                let (c0, s0) = self.dir_in_map[i];
-                let (c1, s1) = turn[self.angle_slot[i] as usize];
-                let dir = Vector2::new(c0 * c1 - s0 * s1, s0 * c1 + c0 * s1);
-                let origin = Point2::new(
-                    self.x[i] + fx.reference_dx_m,
-                    self.y0[i] + fx.reference_dy_m,
-                );
-                let world = &self.worlds[self.trial[i] as usize];
-                match world.cast_dir_cos_with_derivatives(origin, dir) {
-                    // min(α, 85°) through its cosine: cos is decreasing on [0, π/2], and
-                    // the secant is constant beyond the cap.
-                    Some(hit) => {
-                        let cos_a = hit.cos_incidence.max(cos_max);
-                        let d_secant_d_heading = if hit.cos_incidence > cos_max {
-                            -hit.d_cos_d_heading / (cos_a * cos_a)
-                        } else {
-                            0.0
-                        };
-                        Cast {
-                            range_m: hit.range_m,
-                            secant_minus_1: 1.0 / cos_a - 1.0,
-                            d_range_d_heading: hit.d_range_d_heading,
-                            d_range_d_x: hit.d_range_d_origin.x,
-                            d_range_d_y: hit.d_range_d_origin.y,
-                            d_secant_d_heading,
-                        }
-                    }
-                    None => Cast {
-                        range_m: self.expected[i],
-                        secant_minus_1: self.secant_minus_1[i],
-                        d_range_d_heading: 0.0,
-                        d_range_d_x: 0.0,
-                        d_range_d_y: 0.0,
-                        d_secant_d_heading: 0.0,
-                    },
+        let ray = |i: usize| {
+            let (c0, s0) = self.dir_in_map[i];
+            let (c1, s1) = turn[self.angle_slot[i] as usize];
+            let dir = Vector2::new(c0 * c1 - s0 * s1, s0 * c1 + c0 * s1);
+            let origin = Point2::new(
+                self.x[i] + fx.reference_dx_m,
+                self.y0[i] + fx.reference_dy_m,
+            );
+            (origin, dir)
+        };
+        let cast = |i: usize, hit: Option<RayHit>| match hit {
+            // min(α, 85°) through its cosine: cos is decreasing on [0, π/2], and the secant
+            // is constant beyond the cap.
+            Some(hit) => {
+                let cos_a = hit.cos_incidence.max(cos_max);
+                let d_secant_d_heading = if hit.cos_incidence > cos_max {
+                    -hit.d_cos_d_heading / (cos_a * cos_a)
+                } else {
+                    0.0
+                };
+                Cast {
+                    range_m: hit.range_m,
+                    secant_minus_1: 1.0 / cos_a - 1.0,
+                    d_range_d_heading: hit.d_range_d_heading,
+                    d_range_d_x: hit.d_range_d_origin.x,
+                    d_range_d_y: hit.d_range_d_origin.y,
+                    d_secant_d_heading,
                 }
-            })
-            .collect();
+            }
+            None => Cast {
+                range_m: self.expected[i],
+                secant_minus_1: self.secant_minus_1[i],
+                d_range_d_heading: 0.0,
+                d_range_d_x: 0.0,
+                d_range_d_y: 0.0,
+                d_secant_d_heading: 0.0,
+            },
+        };
+        let n = self.theta.len();
+        let mut casts = vec![cast(0, None); n];
+        // Rays of one trial (one world) are cast [`RAYS`] at a time.
+        casts
+            .par_chunks_mut(RAYS)
+            .enumerate()
+            .with_min_len(16)
+            .for_each(|(chunk, out)| {
+                let rows = chunk * RAYS..chunk * RAYS + out.len();
+                let trial = self.trial[rows.start];
+                let mut hits = [None; RAYS];
+                let hits = &mut hits[..out.len()];
+                if self.trial[rows.clone()].iter().all(|&t| t == trial) {
+                    let mut xy = [[0.0; RAYS]; 4];
+                    for (k, i) in rows.clone().enumerate() {
+                        let (o, u) = ray(i);
+                        [xy[0][k], xy[1][k], xy[2][k], xy[3][k]] = [o.x, o.y, u.x, u.y];
+                    }
+                    let m = out.len();
+                    let [ox, oy, ux, uy] = &xy;
+                    self.worlds[trial as usize]
+                        .cast_rays_with_derivatives(&ox[..m], &oy[..m], &ux[..m], &uy[..m], hits);
+                } else {
+                    for (k, i) in rows.clone().enumerate() {
+                        let (o, u) = ray(i);
+                        hits[k] = self.worlds[self.trial[i] as usize]
+                            .cast_dir_cos_with_derivatives(o, u);
+                    }
+                }
+                for ((o, i), h) in out.iter_mut().zip(rows).zip(hits.iter()) {
+                    *o = cast(i, *h);
+                }
+            });
         let casts = Arc::new(casts);
         let mut kept = lock();
         if kept.len() >= CASTS_KEPT {

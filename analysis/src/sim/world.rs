@@ -75,18 +75,65 @@ impl World {
         dir_in_map: Vector2<f64>,
     ) -> Option<RayHit> {
         let (range_m, wall, cos_incidence) = self.nearest_along(origin_in_map, dir_in_map)?;
+        Some(self.hit_with_derivatives(range_m, wall, cos_incidence, dir_in_map))
+    }
+
+    /// The [`RayHit`] of a ray along `dir_in_map` that hits `wall` at `range_m`.
+    fn hit_with_derivatives(
+        &self,
+        range_m: f64,
+        wall: usize,
+        cos_incidence: f64,
+        dir_in_map: Vector2<f64>,
+    ) -> RayHit {
         let (_, d, n) = &self.walls[wall];
         // range = ((a − o) × d) / (dir × d); turning dir by dφ changes dir × d by −dir·d dφ.
         let denom = dir_in_map.x * d.y - dir_in_map.y * d.x;
         let along_normal = dir_in_map.dot(n);
         let dir_turned = Vector2::new(-dir_in_map.y, dir_in_map.x);
-        Some(RayHit {
+        RayHit {
             range_m,
             cos_incidence,
             d_range_d_heading: range_m * dir_in_map.dot(d) / denom,
             d_range_d_origin: Vector2::new(-d.y / denom, d.x / denom),
             d_cos_d_heading: along_normal.signum() * dir_turned.dot(n),
-        })
+        }
+    }
+
+    /// [`Self::cast_dir_cos_with_derivatives`] of up to [`RAYS`] rays at once, bit for bit
+    /// the same hits: ray `i` starts at (`ox[i]`, `oy[i]`) along the unit (`ux[i]`, `uy[i]`),
+    /// and its hit goes to `out[i]`. Every wall is tested against all rays in one branch-free
+    /// loop, which the compiler vectorizes (AVX2 where the CPU has it), where the ray-by-ray
+    /// cast takes a hard-to-predict branch per wall.
+    pub fn cast_rays_with_derivatives(
+        &self,
+        ox: &[f64],
+        oy: &[f64],
+        ux: &[f64],
+        uy: &[f64],
+        out: &mut [Option<RayHit>],
+    ) {
+        let n = out.len();
+        assert!(n <= RAYS && ox.len() == n && oy.len() == n && ux.len() == n && uy.len() == n);
+        let mut t = [f64::INFINITY; RAYS];
+        let mut wall = [0u64; RAYS];
+        let rays = Rays { ox, oy, ux, uy };
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            unsafe { nearest_of_rays_avx2(&self.walls, &rays, &mut t[..n], &mut wall[..n]) };
+        } else {
+            nearest_of_rays(&self.walls, &rays, &mut t[..n], &mut wall[..n]);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        nearest_of_rays(&self.walls, &rays, &mut t[..n], &mut wall[..n]);
+        for i in 0..n {
+            out[i] = t[i].is_finite().then(|| {
+                let dir = Vector2::new(ux[i], uy[i]);
+                let n = &self.walls[wall[i] as usize].2;
+                self.hit_with_derivatives(t[i], wall[i] as usize, dir.dot(n).abs().clamp(0.0, 1.0), dir)
+            });
+        }
     }
 
     /// (range, wall index, |cos| of the incidence in [0, 1]) of the nearest hit.
@@ -128,6 +175,52 @@ impl World {
     }
 }
 
+/// Rays per call of [`World::cast_rays_with_derivatives`].
+pub const RAYS: usize = 64;
+
+/// Rays by coordinate: origins (`ox`, `oy`) and unit directions (`ux`, `uy`).
+struct Rays<'a> {
+    ox: &'a [f64],
+    oy: &'a [f64],
+    ux: &'a [f64],
+    uy: &'a [f64],
+}
+
+type Wall = (Point2<f64>, Vector2<f64>, Vector2<f64>);
+
+/// The nearest wall of every ray: distance `t` (∞: none) and index `wall`. The same tests
+/// and arithmetic as [`World::nearest_along`], each wall against all rays without a branch;
+/// a strictly nearer hit replaces the one kept, so ties go to the first wall as there.
+#[inline(always)]
+fn nearest_of_rays(walls: &[Wall], r: &Rays<'_>, t: &mut [f64], wall: &mut [u64]) {
+    let n = t.len();
+    let (ox, oy, ux, uy) = (&r.ox[..n], &r.oy[..n], &r.ux[..n], &r.uy[..n]);
+    for (w, (a, d, _)) in walls.iter().enumerate() {
+        for i in 0..n {
+            let denom = ux[i] * d.y - uy[i] * d.x;
+            let (aox, aoy) = (a.x - ox[i], a.y - oy[i]);
+            let t_num = aox * d.y - aoy * d.x;
+            let tw = t_num / denom;
+            let u = (aox * uy[i] - aoy * ux[i]) / denom;
+            let hit = (denom.abs() >= 1e-12)
+                & (t_num != 0.0)
+                & ((t_num > 0.0) == (denom > 0.0))
+                & (tw > 1e-9)
+                & (tw < t[i])
+                & (0.0..=1.0).contains(&u);
+            t[i] = if hit { tw } else { t[i] };
+            wall[i] = if hit { w as u64 } else { wall[i] };
+        }
+    }
+}
+
+/// [`nearest_of_rays`] compiled for AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn nearest_of_rays_avx2(walls: &[Wall], r: &Rays<'_>, t: &mut [f64], wall: &mut [u64]) {
+    nearest_of_rays(walls, r, t, wall);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -160,6 +253,72 @@ mod tests {
     /// random origins and headings inside a rotated box: as built (walls counter-clockwise),
     /// with every wall reversed (the normals and the denominators change sign), and with a
     /// free-standing wall across the middle that rays hit from either side.
+    /// Rays cast together equal rays cast one at a time, bit for bit, in worlds with walls
+    /// reversed, a wall that rays meet from both sides, open sides where rays miss, rays
+    /// along walls and rays through corners (ties between two walls).
+    #[test]
+    fn rays_cast_together_equal_rays_cast_one_at_a_time() {
+        use fieldcal_ingest::trial::Wall;
+        use rand::{Rng, SeedableRng};
+        let boxed = Environment::square_box(2.0);
+        let mut reversed = boxed.clone();
+        for w in &mut reversed.walls {
+            std::mem::swap(&mut w.a, &mut w.b);
+        }
+        let mut divided = boxed.clone();
+        divided.walls.push(Wall {
+            id: "middle".into(),
+            a: [0.4, 1.0],
+            b: [1.6, 1.0],
+        });
+        let mut open = boxed.clone();
+        open.walls.truncate(2);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let (mut hits, mut misses) = (0, 0);
+        for env in [boxed, reversed, divided, open] {
+            let world = World::new(&env);
+            for round in 0..40 {
+                let n = rng.gen_range(1..=RAYS);
+                let mut rays: Vec<(Point2<f64>, Vector2<f64>)> = (0..n)
+                    .map(|_| {
+                        let o = Point2::new(rng.gen_range(-0.5..2.5), rng.gen_range(-0.5..2.5));
+                        let phi: f64 = rng.gen_range(-3.2..3.2);
+                        (o, Vector2::new(phi.cos(), phi.sin()))
+                    })
+                    .collect();
+                if round % 4 == 0 {
+                    // Along a wall, and from the centre through a corner.
+                    rays[0] = (Point2::new(0.5, 0.0), Vector2::new(1.0, 0.0));
+                    let s = std::f64::consts::FRAC_1_SQRT_2;
+                    rays[n - 1] = (Point2::new(1.0, 1.0), Vector2::new(s, s));
+                }
+                let col = |f: fn(&(Point2<f64>, Vector2<f64>)) -> f64| -> Vec<f64> {
+                    rays.iter().map(f).collect()
+                };
+                let (ox, oy) = (col(|r| r.0.x), col(|r| r.0.y));
+                let (ux, uy) = (col(|r| r.1.x), col(|r| r.1.y));
+                let mut together = vec![None; n];
+                world.cast_rays_with_derivatives(&ox, &oy, &ux, &uy, &mut together);
+                let rays_soa = Rays { ox: &ox, oy: &oy, ux: &ux, uy: &uy };
+                let (mut t, mut wall) = (vec![f64::INFINITY; n], vec![0u64; n]);
+                nearest_of_rays(&world.walls, &rays_soa, &mut t, &mut wall);
+                for (i, &(o, u)) in rays.iter().enumerate() {
+                    let alone = world.cast_dir_cos_with_derivatives(o, u);
+                    assert_eq!(together[i], alone, "ray {i} from {o:?} along {u:?}");
+                    let scalar = world.nearest_along(o, u);
+                    let portable = t[i].is_finite().then_some((t[i], wall[i] as usize));
+                    assert_eq!(portable, scalar.map(|(t, w, _)| (t, w)), "portable, ray {i}");
+                    if alone.is_some() {
+                        hits += 1;
+                    } else {
+                        misses += 1;
+                    }
+                }
+            }
+        }
+        assert!(hits > 1000 && misses > 50, "{hits} hits, {misses} misses");
+    }
+
     #[test]
     fn ray_derivatives_match_central_differences() {
         use fieldcal_ingest::trial::Wall;
