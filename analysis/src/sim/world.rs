@@ -115,18 +115,23 @@ impl World {
     ) {
         let n = out.len();
         assert!(n <= RAYS && ox.len() == n && oy.len() == n && ux.len() == n && uy.len() == n);
+        // Lanes past `n` stay zero: a ray of no direction hits nothing.
+        let mut rays = Rays::default();
+        rays.ox[..n].copy_from_slice(ox);
+        rays.oy[..n].copy_from_slice(oy);
+        rays.ux[..n].copy_from_slice(ux);
+        rays.uy[..n].copy_from_slice(uy);
         let mut t = [f64::INFINITY; RAYS];
         let mut wall = [0u64; RAYS];
-        let rays = Rays { ox, oy, ux, uy };
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            unsafe { nearest_of_rays_avx2(&self.walls, &rays, &mut t[..n], &mut wall[..n]) };
+            unsafe { nearest_of_rays_avx2(&self.walls, &rays, &mut t, &mut wall) };
         } else {
-            nearest_of_rays(&self.walls, &rays, &mut t[..n], &mut wall[..n]);
+            nearest_of_rays(&self.walls, &rays, &mut t, &mut wall);
         }
         #[cfg(not(target_arch = "x86_64"))]
-        nearest_of_rays(&self.walls, &rays, &mut t[..n], &mut wall[..n]);
+        nearest_of_rays(&self.walls, &rays, &mut t, &mut wall);
         for i in 0..n {
             out[i] = t[i].is_finite().then(|| {
                 let dir = Vector2::new(ux[i], uy[i]);
@@ -178,12 +183,24 @@ impl World {
 /// Rays per call of [`World::cast_rays_with_derivatives`].
 pub const RAYS: usize = 64;
 
-/// Rays by coordinate: origins (`ox`, `oy`) and unit directions (`ux`, `uy`).
-struct Rays<'a> {
-    ox: &'a [f64],
-    oy: &'a [f64],
-    ux: &'a [f64],
-    uy: &'a [f64],
+/// [`RAYS`] rays by coordinate: origins (`ox`, `oy`) and unit directions (`ux`, `uy`).
+struct Rays {
+    ox: [f64; RAYS],
+    oy: [f64; RAYS],
+    ux: [f64; RAYS],
+    uy: [f64; RAYS],
+}
+
+impl Default for Rays {
+    fn default() -> Self {
+        let zero = [0.0; RAYS];
+        Rays {
+            ox: zero,
+            oy: zero,
+            ux: zero,
+            uy: zero,
+        }
+    }
 }
 
 type Wall = (Point2<f64>, Vector2<f64>, Vector2<f64>);
@@ -192,16 +209,14 @@ type Wall = (Point2<f64>, Vector2<f64>, Vector2<f64>);
 /// and arithmetic as [`World::nearest_along`], each wall against all rays without a branch;
 /// a strictly nearer hit replaces the one kept, so ties go to the first wall as there.
 #[inline(always)]
-fn nearest_of_rays(walls: &[Wall], r: &Rays<'_>, t: &mut [f64], wall: &mut [u64]) {
-    let n = t.len();
-    let (ox, oy, ux, uy) = (&r.ox[..n], &r.oy[..n], &r.ux[..n], &r.uy[..n]);
+fn nearest_of_rays(walls: &[Wall], r: &Rays, t: &mut [f64; RAYS], wall: &mut [u64; RAYS]) {
     for (w, (a, d, _)) in walls.iter().enumerate() {
-        for i in 0..n {
-            let denom = ux[i] * d.y - uy[i] * d.x;
-            let (aox, aoy) = (a.x - ox[i], a.y - oy[i]);
+        for i in 0..RAYS {
+            let denom = r.ux[i] * d.y - r.uy[i] * d.x;
+            let (aox, aoy) = (a.x - r.ox[i], a.y - r.oy[i]);
             let t_num = aox * d.y - aoy * d.x;
             let tw = t_num / denom;
-            let u = (aox * uy[i] - aoy * ux[i]) / denom;
+            let u = (aox * r.uy[i] - aoy * r.ux[i]) / denom;
             let hit = (denom.abs() >= 1e-12)
                 & (t_num != 0.0)
                 & ((t_num > 0.0) == (denom > 0.0))
@@ -217,7 +232,7 @@ fn nearest_of_rays(walls: &[Wall], r: &Rays<'_>, t: &mut [f64], wall: &mut [u64]
 /// [`nearest_of_rays`] compiled for AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn nearest_of_rays_avx2(walls: &[Wall], r: &Rays<'_>, t: &mut [f64], wall: &mut [u64]) {
+fn nearest_of_rays_avx2(walls: &[Wall], r: &Rays, t: &mut [f64; RAYS], wall: &mut [u64; RAYS]) {
     nearest_of_rays(walls, r, t, wall);
 }
 
@@ -299,9 +314,14 @@ mod tests {
                 let (ux, uy) = (col(|r| r.1.x), col(|r| r.1.y));
                 let mut together = vec![None; n];
                 world.cast_rays_with_derivatives(&ox, &oy, &ux, &uy, &mut together);
-                let rays_soa = Rays { ox: &ox, oy: &oy, ux: &ux, uy: &uy };
-                let (mut t, mut wall) = (vec![f64::INFINITY; n], vec![0u64; n]);
-                nearest_of_rays(&world.walls, &rays_soa, &mut t, &mut wall);
+                let mut lanes = Rays::default();
+                lanes.ox[..n].copy_from_slice(&ox);
+                lanes.oy[..n].copy_from_slice(&oy);
+                lanes.ux[..n].copy_from_slice(&ux);
+                lanes.uy[..n].copy_from_slice(&uy);
+                let (mut t, mut wall) = ([f64::INFINITY; RAYS], [0u64; RAYS]);
+                nearest_of_rays(&world.walls, &lanes, &mut t, &mut wall);
+                assert!(t[n..].iter().all(|t| t.is_infinite()), "a lane of no ray hit");
                 for (i, &(o, u)) in rays.iter().enumerate() {
                     let alone = world.cast_dir_cos_with_derivatives(o, u);
                     assert_eq!(together[i], alone, "ray {i} from {o:?} along {u:?}");
