@@ -177,7 +177,10 @@ pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]
             let mut lm = lm;
             lm.u = DVector::from_iterator(
                 params.len(),
-                lm.specs.iter().zip(&params).map(|(s, &p)| to_internal(s, p)),
+                lm.specs
+                    .iter()
+                    .zip(&params)
+                    .map(|(s, &p)| to_internal(s, p)),
             );
             (lm, params)
         }
@@ -233,9 +236,11 @@ fn linear_solution(lm: &Lm<'_>) -> Option<Vec<f64>> {
     }
     let step = svd.solve(&b, 0.0).ok()?;
     let params: Vec<f64> = p0.iter().zip(step.iter()).map(|(p, d)| p + d).collect();
-    let inside = lm.specs.iter().zip(&params).all(|(s, &p)| {
-        p.is_finite() && s.bounds.is_none_or(|(lo, hi)| p > lo && p < hi)
-    });
+    let inside = lm
+        .specs
+        .iter()
+        .zip(&params)
+        .all(|(s, &p)| p.is_finite() && s.bounds.is_none_or(|(lo, hi)| p > lo && p < hi));
     inside.then_some(params)
 }
 
@@ -352,12 +357,18 @@ mod tests {
         }
     }
 
-    /// A line of `n_groups` groups with a per-group shift, candidates bounded to ±`limit`.
-    fn bounded_line(seed: u64, a: f64, b: f64, limit: f64) -> Line {
-        use rand::SeedableRng;
+    /// y = a + b·x + noise in 20 groups of 30, each group shifted at random (0.3 sd), with
+    /// candidates `a` and `b` as `specs`; weights 1, 2, 3 in turn when `weighted`.
+    fn line(
+        rng: &mut impl rand::Rng,
+        specs: [ParamSpec; 2],
+        a: f64,
+        b: f64,
+        weighted: bool,
+    ) -> Line {
         use rand_distr::{Distribution, Normal};
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let n01 = Normal::new(0.0, 1.0).unwrap();
+        let [spec_a, spec_b] = specs;
         let mut p = Line {
             x: vec![],
             y: vec![],
@@ -366,26 +377,39 @@ mod tests {
             cands: vec![
                 Candidate {
                     name: "a".into(),
-                    params: vec![ParamSpec::bounded("a", 0.1, -limit, limit)],
+                    params: vec![spec_a],
                 },
                 Candidate {
                     name: "b".into(),
-                    params: vec![ParamSpec::bounded("b", -0.1, -limit, limit)],
+                    params: vec![spec_b],
                 },
             ],
-            closed_form: true,
+            closed_form: false,
             linear: false,
         };
         for g in 0..20u32 {
-            let shift = 0.3 * n01.sample(&mut rng);
+            let shift = 0.3 * n01.sample(rng);
             for i in 0..30 {
                 let x = i as f64 / 10.0;
                 p.x.push(x);
-                p.y.push(a + b * x + shift + 0.1 * n01.sample(&mut rng));
-                p.w.push(1.0 + (i % 3) as f64);
+                p.y.push(a + b * x + shift + 0.1 * n01.sample(rng));
+                p.w.push(if weighted { 1.0 + (i % 3) as f64 } else { 1.0 });
                 p.g.push(g);
             }
         }
+        p
+    }
+
+    /// [`line`] with both candidates bounded to ±`limit`, the Jacobian in closed form.
+    fn bounded_line(seed: u64, a: f64, b: f64, limit: f64) -> Line {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let specs = [
+            ParamSpec::bounded("a", 0.1, -limit, limit),
+            ParamSpec::bounded("b", -0.1, -limit, limit),
+        ];
+        let mut p = line(&mut rng, specs, a, b, true);
+        p.closed_form = true;
         p
     }
 
@@ -409,7 +433,10 @@ mod tests {
                     assert!(direct.wrss <= iterative.wrss * (1.0 + 1e-14), "{effects:?}");
                     for k in 0..direct.params.len() {
                         let (d, i, se) = (direct.params[k], iterative.params[k], direct.se[k]);
-                        assert!((d - i).abs() <= 1e-6 * se, "{effects:?}: {d} vs {i} (se {se})");
+                        assert!(
+                            (d - i).abs() <= 1e-6 * se,
+                            "{effects:?}: {d} vs {i} (se {se})"
+                        );
                         let rel = (direct.se[k] - iterative.se[k]).abs() / se;
                         assert!(rel <= 1e-9, "{effects:?}: se {se} vs {}", iterative.se[k]);
                     }
@@ -435,39 +462,11 @@ mod tests {
     #[test]
     fn recovers_line_parameters_with_honest_intervals() {
         use rand::SeedableRng;
-        use rand_distr::{Distribution, Normal};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let n01 = Normal::new(0.0, 1.0).unwrap();
         let mut covered = 0;
         for _trial in 0..40 {
-            let mut p = Line {
-                x: vec![],
-                y: vec![],
-                w: vec![],
-                g: vec![],
-                cands: vec![
-                    Candidate {
-                        name: "a".into(),
-                        params: vec![ParamSpec::free("a", 1.0)],
-                    },
-                    Candidate {
-                        name: "b".into(),
-                        params: vec![ParamSpec::free("b", 1.0)],
-                    },
-                ],
-                closed_form: false,
-                linear: false,
-            };
-            for g in 0..20u32 {
-                let shift = 0.3 * n01.sample(&mut rng);
-                for i in 0..30 {
-                    let x = i as f64 / 10.0;
-                    p.x.push(x);
-                    p.y.push(2.0 + 0.5 * x + shift + 0.1 * n01.sample(&mut rng));
-                    p.w.push(1.0);
-                    p.g.push(g);
-                }
-            }
+            let specs = [ParamSpec::free("a", 1.0), ParamSpec::free("b", 1.0)];
+            let mut p = line(&mut rng, specs, 2.0, 0.5, false);
             let fit = fit_model(&p, &[0, 1], None);
             // The closed-form Jacobian leads to the same fit and the same intervals.
             p.closed_form = true;

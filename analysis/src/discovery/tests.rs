@@ -135,7 +135,9 @@ fn each_model_is_scored_once_and_its_kept_score_is_a_fresh_one() {
         assert_eq!(fresh.rms, s.rms, "{:?}", s.effects);
         assert_eq!(fresh.at_bound, s.at_bound);
         let same = |a: &[f64], b: &[f64]| {
-            a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
+            a.iter()
+                .zip(b)
+                .all(|(x, y)| x == y || (x.is_nan() && y.is_nan()))
         };
         assert!(same(&fresh.group_mse, &s.group_mse), "{:?}", s.effects);
     }

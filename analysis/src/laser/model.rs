@@ -274,13 +274,18 @@ impl LaserProblem {
                     }
                     let m = out.len();
                     let [ox, oy, ux, uy] = &xy;
-                    self.worlds[trial as usize]
-                        .cast_rays_with_derivatives(&ox[..m], &oy[..m], &ux[..m], &uy[..m], hits);
+                    self.worlds[trial as usize].cast_rays_with_derivatives(
+                        &ox[..m],
+                        &oy[..m],
+                        &ux[..m],
+                        &uy[..m],
+                        hits,
+                    );
                 } else {
                     for (k, i) in rows.clone().enumerate() {
                         let (o, u) = ray(i);
-                        hits[k] = self.worlds[self.trial[i] as usize]
-                            .cast_dir_cos_with_derivatives(o, u);
+                        hits[k] =
+                            self.worlds[self.trial[i] as usize].cast_dir_cos_with_derivatives(o, u);
                     }
                 }
                 for ((o, i), h) in out.iter_mut().zip(rows).zip(hits.iter()) {
@@ -324,7 +329,10 @@ impl Problem for LaserProblem {
                     Some(c) => (c[i].range_m, c[i].secant_minus_1),
                     None => (self.expected[i], self.secant_minus_1[i]),
                 };
-                let decay = decay.get(self.time_slot[i] as usize).copied().unwrap_or(0.0);
+                let decay = decay
+                    .get(self.time_slot[i] as usize)
+                    .copied()
+                    .unwrap_or(0.0);
                 *o = fx.range_from_decay_m(r_true, self.theta[i], secant_minus_1, decay);
             });
     }

@@ -247,14 +247,10 @@ fn a_design_that_cannot_separate_two_effects_says_so() {
     );
 }
 
-/// The closed-form columns equal central differences of the predictions, with every
-/// candidate on at a random point (so the non-geometric columns are taken on re-cast beams),
-/// the beam-moving ones included (rows whose beam a step moves across a corner are left out,
-/// and must be few). A wrong term fails it.
-#[test]
-fn closed_form_jacobian_matches_central_differences() {
-    use crate::discovery::Problem;
-    let mut sc = scenario(3, vec![]);
+/// The discovery problem of a short clean trial (2 scans per pose and heading), on every
+/// `beam_stride`-th beam.
+fn clean_problem(seed: u64, beam_stride: u32) -> super::model::LaserProblem {
+    let mut sc = scenario(seed, vec![]);
     sc.laser.scans_per_pose = 2;
     sc.laser.sweep_scans_per_heading = 2;
     let dir = tempfile::tempdir().unwrap();
@@ -263,7 +259,17 @@ fn closed_form_jacobian_matches_central_differences() {
     let trials =
         vec![super::extract::load(&fieldcal_ingest::recording::Recording::file(path)).unwrap()];
     let table = super::extract::beam_table(&trials);
-    let p = super::model::LaserProblem::new(&trials, &table, 8);
+    super::model::LaserProblem::new(&trials, &table, beam_stride)
+}
+
+/// The closed-form columns equal central differences of the predictions, with every
+/// candidate on at a random point (so the non-geometric columns are taken on re-cast beams),
+/// the beam-moving ones included (rows whose beam a step moves across a corner are left out,
+/// and must be few). A wrong term fails it.
+#[test]
+fn closed_form_jacobian_matches_central_differences() {
+    use crate::discovery::Problem;
+    let p = clean_problem(3, 8);
     let n = p.observed().len();
     let all: Vec<usize> = (0..p.candidates().len()).collect();
     let specs: Vec<_> = all
@@ -335,24 +341,25 @@ fn closed_form_jacobian_matches_central_differences() {
 #[test]
 fn models_declared_linear_are_affine_and_the_others_are_not_declared() {
     use crate::discovery::Problem;
-    let mut sc = scenario(5, vec![]);
-    sc.laser.scans_per_pose = 2;
-    sc.laser.sweep_scans_per_heading = 2;
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("trial.mcap");
-    write_items(&path, simulate(&sc).unwrap(), &WriterOptions::default()).unwrap();
-    let trials =
-        vec![super::extract::load(&fieldcal_ingest::recording::Recording::file(path)).unwrap()];
-    let table = super::extract::beam_table(&trials);
-    let p = super::model::LaserProblem::new(&trials, &table, 4);
+    let p = clean_problem(5, 4);
     let n = p.observed().len();
     let cands = p.candidates();
     let index = |name: &str| cands.iter().position(|c| c.name == name).unwrap();
-    let linear = ["range_offset", "range_scale", "incidence_bias", "side_asymmetry"].map(index);
+    let linear = [
+        "range_offset",
+        "range_scale",
+        "incidence_bias",
+        "side_asymmetry",
+    ]
+    .map(index);
     let mut rng = ChaCha8Rng::seed_from_u64(23);
     for _ in 0..12 {
         // A random non-empty subset of the linear effects, in random order.
-        let mut model: Vec<usize> = linear.iter().copied().filter(|_| rng.gen_bool(0.6)).collect();
+        let mut model: Vec<usize> = linear
+            .iter()
+            .copied()
+            .filter(|_| rng.gen_bool(0.6))
+            .collect();
         if model.is_empty() {
             model.push(linear[rng.gen_range(0..4)]);
         }
@@ -361,7 +368,10 @@ fn models_declared_linear_are_affine_and_the_others_are_not_declared() {
         assert!(p.linear(&model), "{model:?} is linear");
         let specs: Vec<_> = model.iter().flat_map(|&e| cands[e].params.iter()).collect();
         let p0: Vec<f64> = specs.iter().map(|s| s.initial).collect();
-        let step: Vec<f64> = specs.iter().map(|s| s.scale * rng.gen_range(-0.5..0.5)).collect();
+        let step: Vec<f64> = specs
+            .iter()
+            .map(|s| s.scale * rng.gen_range(-0.5..0.5))
+            .collect();
         let p1: Vec<f64> = p0.iter().zip(&step).map(|(a, d)| a + d).collect();
         let (mut y0, mut y1) = (vec![0.0; n], vec![0.0; n]);
         p.predict(&model, &p0, &mut y0);
@@ -373,11 +383,22 @@ fn models_declared_linear_are_affine_and_the_others_are_not_declared() {
         for i in 0..n {
             let moved: f64 = (0..p0.len()).map(|c| jac[c * n + i] * step[c]).sum();
             let err = (y1[i] - y0[i] - moved).abs();
-            assert!(err < 1e-12 * y1[i].abs().max(1.0), "{model:?} row {i}: off by {err}");
+            assert!(
+                err < 1e-12 * y1[i].abs().max(1.0),
+                "{model:?} row {i}: off by {err}"
+            );
         }
     }
-    for other in ["mount_yaw", "angular_scale", "warmup_drift", "reference_pose_offset"] {
+    for other in [
+        "mount_yaw",
+        "angular_scale",
+        "warmup_drift",
+        "reference_pose_offset",
+    ] {
         assert!(!p.linear(&[index(other)]), "{other} is not linear");
-        assert!(!p.linear(&[linear[0], index(other)]), "{other} with an offset is not linear");
+        assert!(
+            !p.linear(&[linear[0], index(other)]),
+            "{other} with an offset is not linear"
+        );
     }
 }

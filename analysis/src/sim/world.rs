@@ -136,7 +136,12 @@ impl World {
             out[i] = t[i].is_finite().then(|| {
                 let dir = Vector2::new(ux[i], uy[i]);
                 let n = &self.walls[wall[i] as usize].2;
-                self.hit_with_derivatives(t[i], wall[i] as usize, dir.dot(n).abs().clamp(0.0, 1.0), dir)
+                self.hit_with_derivatives(
+                    t[i],
+                    wall[i] as usize,
+                    dir.dot(n).abs().clamp(0.0, 1.0),
+                    dir,
+                )
             });
         }
     }
@@ -321,13 +326,20 @@ mod tests {
                 lanes.uy[..n].copy_from_slice(&uy);
                 let (mut t, mut wall) = ([f64::INFINITY; RAYS], [0u64; RAYS]);
                 nearest_of_rays(&world.walls, &lanes, &mut t, &mut wall);
-                assert!(t[n..].iter().all(|t| t.is_infinite()), "a lane of no ray hit");
+                assert!(
+                    t[n..].iter().all(|t| t.is_infinite()),
+                    "a lane of no ray hit"
+                );
                 for (i, &(o, u)) in rays.iter().enumerate() {
                     let alone = world.cast_dir_cos_with_derivatives(o, u);
                     assert_eq!(together[i], alone, "ray {i} from {o:?} along {u:?}");
                     let scalar = world.nearest_along(o, u);
                     let portable = t[i].is_finite().then_some((t[i], wall[i] as usize));
-                    assert_eq!(portable, scalar.map(|(t, w, _)| (t, w)), "portable, ray {i}");
+                    assert_eq!(
+                        portable,
+                        scalar.map(|(t, w, _)| (t, w)),
+                        "portable, ray {i}"
+                    );
                     if alone.is_some() {
                         hits += 1;
                     } else {
