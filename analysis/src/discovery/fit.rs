@@ -1,6 +1,7 @@
 //! Weighted non-linear least squares for one model (Levenberg–Marquardt from the
 //! `levenberg-marquardt` crate), with bounded parameters mapped through a logistic function,
-//! and the cluster-robust (by group) sandwich covariance of the fitted parameters.
+//! or one weighted linear least-squares solve for a model the problem declares linear; and
+//! the cluster-robust (by group) sandwich covariance of the fitted parameters.
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Owned};
@@ -220,6 +221,9 @@ fn linear_solution(lm: &Lm<'_>) -> Option<Vec<f64>> {
     }
     let n = lm.problem.observed().len();
     let k = p0.len();
+    if lm.rows.len() < k {
+        return None;
+    }
     let b = -lm.residuals_of(&p0);
     let mut a = DMatrix::zeros(lm.rows.len(), k);
     for c in 0..k {
@@ -228,9 +232,13 @@ fn linear_solution(lm: &Lm<'_>) -> Option<Vec<f64>> {
             a[(r, c)] = sw * col[i];
         }
     }
-    let svd = a.svd(true, true);
+    // (Non-finite entries would keep the SVD from converging.)
+    if !a.iter().chain(b.iter()).all(|v| v.is_finite()) {
+        return None;
+    }
+    let svd = a.try_svd(true, true, f64::EPSILON, 1000)?;
     let sv = &svd.singular_values;
-    let full_rank = sv.min() > 1e-10 * sv.max();
+    let full_rank = sv.len() == k && sv.min() > 1e-10 * sv.max();
     if !full_rank {
         return None;
     }
@@ -421,6 +429,7 @@ mod tests {
             let (a, b) = (rng.gen_range(-3.0..3.0), rng.gen_range(-1.0..1.0));
             let mut p = bounded_line(trial, a, b, 10.0);
             let train: Vec<bool> = p.g.iter().map(|&g| g % 6 != (trial % 6) as u32).collect();
+            let mut apart = 0;
             for rows in [None, Some(&train[..])] {
                 for effects in [&[0, 1][..], &[1], &[1, 0]] {
                     p.linear = false;
@@ -431,6 +440,7 @@ mod tests {
                     // The iterative fit stops within its tolerance of the optimum (here up
                     // to 1e-7 standard errors away); the direct one is the optimum itself.
                     assert!(direct.wrss <= iterative.wrss * (1.0 + 1e-14), "{effects:?}");
+                    apart += usize::from(direct.params != iterative.params);
                     for k in 0..direct.params.len() {
                         let (d, i, se) = (direct.params[k], iterative.params[k], direct.se[k]);
                         assert!(
@@ -442,6 +452,28 @@ mod tests {
                     }
                 }
             }
+            // The direct solve was taken: it does not stop where the iterations stop.
+            assert!(
+                apart > 0,
+                "trial {trial}: the direct fits equal the iterative ones"
+            );
+        }
+    }
+
+    #[test]
+    fn a_linear_model_with_too_few_rows_is_fitted_as_before() {
+        // No row to fit (a fold of a one-group design), and one row for two parameters.
+        let mut p = bounded_line(4, 0.5, 0.2, 10.0);
+        let none = vec![false; p.y.len()];
+        let mut one = none.clone();
+        one[7] = true;
+        for train in [&none, &one] {
+            p.linear = false;
+            let iterative = fit_model(&p, &[0, 1], Some(train));
+            p.linear = true;
+            let fallback = fit_model(&p, &[0, 1], Some(train));
+            assert_eq!(iterative.params, fallback.params);
+            assert_eq!(iterative.wrss, fallback.wrss);
         }
     }
 

@@ -462,29 +462,39 @@ pub fn fmt_p(p: f64, replicates: usize) -> String {
 /// once: the search meets the same model again in later steps (a swap rebuilds a model the
 /// forward step scored; the final evidence refits the model without each effect), and a fit
 /// is deterministic, so the second time is a lookup.
-#[derive(Default)]
-struct Scored {
+struct Scored<'a> {
+    problem: &'a dyn Problem,
+    folds: usize,
     cv: RefCell<Vec<CvScore>>,
     fits: RefCell<Vec<(Vec<usize>, f64, Fit)>>,
 }
 
-impl Scored {
-    fn cv(&self, problem: &dyn Problem, effects: &[usize], folds: usize) -> CvScore {
+impl<'a> Scored<'a> {
+    fn new(problem: &'a dyn Problem, folds: usize) -> Self {
+        Scored {
+            problem,
+            folds,
+            cv: RefCell::default(),
+            fits: RefCell::default(),
+        }
+    }
+
+    fn cv(&self, effects: &[usize]) -> CvScore {
         if let Some(s) = self.cv.borrow().iter().find(|s| s.effects == effects) {
             return s.clone();
         }
-        let s = cross_validate(problem, effects, folds);
+        let s = cross_validate(self.problem, effects, self.folds);
         self.cv.borrow_mut().push(s.clone());
         s
     }
 
     /// BIC of the model fitted on all data, and that fit.
-    fn bic(&self, problem: &dyn Problem, effects: &[usize]) -> (f64, Fit) {
+    fn bic(&self, effects: &[usize]) -> (f64, Fit) {
         if let Some((_, b, f)) = self.fits.borrow().iter().find(|(e, _, _)| e == effects) {
             return (*b, f.clone());
         }
-        let fit = fit_model(problem, effects, None);
-        let n = problem.observed().len() as f64;
+        let fit = fit_model(self.problem, effects, None);
+        let n = self.problem.observed().len() as f64;
         let k = fit.params.len() as f64;
         let b = n * (fit.wrss / n).max(1e-300).ln() + k * n.ln();
         self.fits
@@ -497,9 +507,9 @@ impl Scored {
 /// Run the search described in the module documentation.
 pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
     let cands = problem.candidates();
-    let scored = Scored::default();
-    let cv = |effects: &[usize]| scored.cv(problem, effects, criteria.folds);
-    let bic = |problem: &dyn Problem, effects: &[usize]| scored.bic(problem, effects);
+    let scored = Scored::new(problem, criteria.folds);
+    let cv = |effects: &[usize]| scored.cv(effects);
+    let bic = |effects: &[usize]| scored.bic(effects);
     let base = cv(&[]);
     let mut steps = vec![Step {
         action: "baseline".into(),
@@ -507,7 +517,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         heldout_rms: base.rms,
     }];
     let mut current = base.clone();
-    let (mut current_bic, mut current_fit) = bic(problem, &[]);
+    let (mut current_bic, mut current_fit) = bic(&[]);
     let mut step_no = 0u64;
     // Pairs the test accepted jointly: their parameters are expected to correlate (that is
     // why neither passes alone), so correlation does not make them a confound.
@@ -533,7 +543,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         // errors, not on a physical bound); the ones skipped are logged.
         let mut chosen = None;
         for t in tries {
-            let (t_bic, t_fit) = bic(problem, &t.effects);
+            let (t_bic, t_fit) = bic(&t.effects);
             let name = &cands[*t.effects.last().expect("one added")].name;
             if identifiable(problem, &t.effects, &t_fit) && !t_fit.at_bound {
                 chosen = Some((t, t_bic, t_fit));
@@ -601,7 +611,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 .find(|&s| {
                     let mut e = current.effects.clone();
                     e.push(s);
-                    let (_, f) = bic(problem, &e);
+                    let (_, f) = bic(&e);
                     if !identifiable(problem, &e, &f) || f.at_bound {
                         return false;
                     }
@@ -644,7 +654,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 let mut e = current.effects.clone();
                 e.push(s);
                 let sc = cv(&e);
-                let (b, f) = bic(problem, &e);
+                let (b, f) = bic(&e);
                 accepted = Some((sc, b, f));
             }
         }
@@ -665,7 +675,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                 if let Some(k) = best {
                     let mut e = current.effects.clone();
                     e.extend(&pairs[k]);
-                    let (b, f) = bic(problem, &e);
+                    let (b, f) = bic(&e);
                     // Again, with the noise fitted to the residuals of that pair's model.
                     let lin = Linear::new(
                         problem,
@@ -736,7 +746,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                     heldout_rms: s.rms,
                 });
                 current = s;
-                current_bic = bic(problem, &current.effects).0;
+                current_bic = bic(&current.effects).0;
                 changed = true;
                 break;
             }
@@ -767,7 +777,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
                         heldout_rms: s.rms,
                     });
                     current = s;
-                    current_bic = bic(problem, &current.effects).0;
+                    current_bic = bic(&current.effects).0;
                     changed = true;
                     break 'swap;
                 }
@@ -793,7 +803,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
     }
     let _ = current_bic;
     // Final fit and per-effect evidence.
-    let (full_bic, fit) = bic(problem, &current.effects);
+    let (full_bic, fit) = bic(&current.effects);
     let t_groups = crate::stats::t95((problem.n_groups().max(2) - 1) as f64);
     let mut findings = Vec::new();
     let mut offset = 0;
@@ -810,7 +820,7 @@ pub fn discover(problem: &dyn Problem, criteria: &Criteria) -> Discovery {
         let s = cv(&others);
         let (d, se) = paired_by(&s, &current, problem.paired_statistic());
         let gain = (s.rms - current.rms) / s.rms * 100.0;
-        let (others_bic, others_fit) = bic(problem, &others);
+        let (others_bic, others_fit) = bic(&others);
         let dbic = full_bic - others_bic;
         let p_value = {
             let lin = Linear::new(

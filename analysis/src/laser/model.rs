@@ -205,6 +205,7 @@ impl LaserProblem {
         if let Some((_, c)) = lock().iter().find(|(k, _)| *k == key) {
             return Arc::clone(c);
         }
+
         // The true direction is the reported one turned by θ·scale + mount yaw, so each
         // distinct θ needs one sin/cos, not each row.
         let turn: Vec<(f64, f64)> = self
@@ -255,7 +256,15 @@ impl LaserProblem {
             },
         };
         let n = self.theta.len();
-        let mut casts = vec![cast(0, None); n];
+        let unset = Cast {
+            range_m: 0.0,
+            secant_minus_1: 0.0,
+            d_range_d_heading: 0.0,
+            d_range_d_x: 0.0,
+            d_range_d_y: 0.0,
+            d_secant_d_heading: 0.0,
+        };
+        let mut casts = vec![unset; n];
         // Rays of one trial (one world) are cast [`RAYS`] at a time.
         casts
             .par_chunks_mut(RAYS)
@@ -417,11 +426,14 @@ impl Problem for LaserProblem {
 
     /// Affine when no parameter moves the beams or the warm-up: the range model is then
     /// linear in offset, scale, incidence and side terms, and the casts are the expected ones.
+    /// Each parameter must also write those terms linearly (its catalogue `apply`): equal
+    /// steps up and down from the initial values move every term by opposite amounts.
     fn linear(&self, effects: &[usize]) -> bool {
         let params: Vec<f64> = effects
             .iter()
             .flat_map(|&e| self.cands[e].params.iter().map(|p| p.initial))
             .collect();
+        let mid = effects::terms_of(&self.cands, effects, &params).0.laser;
         (0..params.len()).all(|k| {
             let (dn, up, _) = effects::terms_around(&self.cands, effects, &params, k);
             let (dn, up) = (dn.laser, up.laser);
@@ -432,7 +444,22 @@ impl Problem for LaserProblem {
                 side_left_minus_right_m: dn.side_left_minus_right_m,
                 ..up
             };
+            let straight = |d: f64, m: f64, u: f64| {
+                (u + d - 2.0 * m).abs() <= 1e-9 * (u - d).abs().max(f64::MIN_POSITIVE)
+            };
             linear_terms_only == dn
+                && straight(dn.range_offset_m, mid.range_offset_m, up.range_offset_m)
+                && straight(dn.range_scale_pct, mid.range_scale_pct, up.range_scale_pct)
+                && straight(
+                    dn.incidence_bias_at_60deg_m,
+                    mid.incidence_bias_at_60deg_m,
+                    up.incidence_bias_at_60deg_m,
+                )
+                && straight(
+                    dn.side_left_minus_right_m,
+                    mid.side_left_minus_right_m,
+                    up.side_left_minus_right_m,
+                )
         })
     }
 

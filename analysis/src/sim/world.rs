@@ -269,10 +269,6 @@ mod tests {
         assert!(w.cast(Point2::new(5.0, 5.0), 0.0).is_none());
     }
 
-    /// The closed-form derivatives against central differences of the cast itself, at
-    /// random origins and headings inside a rotated box: as built (walls counter-clockwise),
-    /// with every wall reversed (the normals and the denominators change sign), and with a
-    /// free-standing wall across the middle that rays hit from either side.
     /// Rays cast together equal rays cast one at a time, bit for bit, in worlds with walls
     /// reversed, a wall that rays meet from both sides, open sides where rays miss, rays
     /// along walls and rays through corners (ties between two walls).
@@ -351,6 +347,10 @@ mod tests {
         assert!(hits > 1000 && misses > 50, "{hits} hits, {misses} misses");
     }
 
+    /// The closed-form derivatives against central differences of the cast itself, at
+    /// random origins and headings inside a rotated box: as built (walls counter-clockwise),
+    /// with every wall reversed (the normals and the denominators change sign), and with a
+    /// free-standing wall across the middle that rays hit from either side.
     #[test]
     fn ray_derivatives_match_central_differences() {
         use fieldcal_ingest::trial::Wall;
