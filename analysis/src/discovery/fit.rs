@@ -92,6 +92,13 @@ impl Lm<'_> {
     fn residuals_at(&self, u: &DVector<f64>) -> DVector<f64> {
         self.residuals_of(&self.external(u))
     }
+    /// Column `c` of `j` (one row per fitted row): the prediction derivatives `col` (one per
+    /// observation) of the fitted rows, weighted, times `factor`.
+    fn put_column(&self, j: &mut DMatrix<f64>, c: usize, col: &[f64], factor: f64) {
+        for (r, (&i, &sw)) in self.rows.iter().zip(&self.sqrt_w).enumerate() {
+            j[(r, c)] = sw * col[i] * factor;
+        }
+    }
     /// Weighted residuals of the fitted rows at `params` (catalogue units).
     fn residuals_of(&self, params: &[f64]) -> DVector<f64> {
         let mut pred = vec![0.0; self.problem.observed().len()];
@@ -132,10 +139,7 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Lm<'_> {
         for k in 0..self.u.len() {
             if known[k] {
                 let d = external_per_internal(self.specs[k], self.u[k]);
-                let col = &jac[k * n..(k + 1) * n];
-                for (r, (&i, &sw)) in self.rows.iter().zip(&self.sqrt_w).enumerate() {
-                    j[(r, k)] = sw * col[i] * d;
-                }
+                self.put_column(&mut j, k, &jac[k * n..(k + 1) * n], d);
                 continue;
             }
             let mut up = self.u.clone();
@@ -227,10 +231,7 @@ fn linear_solution(lm: &Lm<'_>) -> Option<Vec<f64>> {
     let b = -lm.residuals_of(&p0);
     let mut a = DMatrix::zeros(lm.rows.len(), k);
     for c in 0..k {
-        let col = &jac[c * n..(c + 1) * n];
-        for (r, (&i, &sw)) in lm.rows.iter().zip(&lm.sqrt_w).enumerate() {
-            a[(r, c)] = sw * col[i];
-        }
+        lm.put_column(&mut a, c, &jac[c * n..(c + 1) * n], 1.0);
     }
     // (Non-finite entries would keep the SVD from converging.)
     if !a.iter().chain(b.iter()).all(|v| v.is_finite()) {
@@ -265,10 +266,7 @@ fn robust_covariance(lm: &Lm<'_>, params: &[f64], r: &DVector<f64>) -> (Vec<f64>
     let mut j = DMatrix::zeros(lm.rows.len(), k);
     for c in 0..k {
         if known[c] {
-            let col = &jac[c * n..(c + 1) * n];
-            for (r, (&i, &sw)) in lm.rows.iter().zip(&lm.sqrt_w).enumerate() {
-                j[(r, c)] = sw * col[i];
-            }
+            lm.put_column(&mut j, c, &jac[c * n..(c + 1) * n], 1.0);
             continue;
         }
         let spec = lm.specs[c];
