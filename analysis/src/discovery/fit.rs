@@ -95,8 +95,9 @@ impl Lm<'_> {
     /// Column `c` of `j` (one row per fitted row): the prediction derivatives `col` (one per
     /// observation) of the fitted rows, weighted, times `factor`.
     fn put_column(&self, j: &mut DMatrix<f64>, c: usize, col: &[f64], factor: f64) {
-        for (r, (&i, &sw)) in self.rows.iter().zip(&self.sqrt_w).enumerate() {
-            j[(r, c)] = sw * col[i] * factor;
+        let mut out = j.column_mut(c);
+        for (o, (&i, &sw)) in out.iter_mut().zip(self.rows.iter().zip(&self.sqrt_w)) {
+            *o = sw * col[i] * factor;
         }
     }
     /// Weighted residuals of the fitted rows at `params` (catalogue units).
@@ -130,26 +131,135 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for Lm<'_> {
         r.iter().all(|v| v.is_finite()).then_some(r)
     }
     fn jacobian(&self) -> Option<DMatrix<f64>> {
-        // The problem's closed-form columns, chained to internal units; the others by central
-        // differences in internal units (parameters are O(1) there).
-        let (jac, known) = known_columns(self.problem, self.effects, &self.external(&self.u));
+        self.jacobian_at(&self.u)
+    }
+}
+
+impl Lm<'_> {
+    /// The Jacobian of the weighted residuals by the internal parameters at `u`: the
+    /// problem's closed-form columns, chained to internal units; the others by central
+    /// differences in internal units (parameters are O(1) there). `None` if not finite.
+    fn jacobian_at(&self, u: &DVector<f64>) -> Option<DMatrix<f64>> {
+        let (jac, known) = known_columns(self.problem, self.effects, &self.external(u));
         let n = self.problem.observed().len();
         let h = 1e-4;
-        let mut j = DMatrix::zeros(self.rows.len(), self.u.len());
-        for k in 0..self.u.len() {
+        let mut j = DMatrix::zeros(self.rows.len(), u.len());
+        for k in 0..u.len() {
             if known[k] {
-                let d = external_per_internal(self.specs[k], self.u[k]);
+                let d = external_per_internal(self.specs[k], u[k]);
                 self.put_column(&mut j, k, &jac[k * n..(k + 1) * n], d);
                 continue;
             }
-            let mut up = self.u.clone();
-            let mut dn = self.u.clone();
+            let mut up = u.clone();
+            let mut dn = u.clone();
             up[k] += h;
             dn[k] -= h;
             let col = (self.residuals_at(&up) - self.residuals_at(&dn)) / (2.0 * h);
             j.set_column(k, &col);
         }
         j.iter().all(|v| v.is_finite()).then_some(j)
+    }
+}
+
+/// [`Lm`] handed to Levenberg–Marquardt as an equivalent problem of `p + 1` residuals
+/// instead of one per fitted row, for models whose Jacobian is all in closed form.
+///
+/// At each point `u` the residuals `r` (m rows) and the Jacobian `J` (m × p) are reduced to
+/// `r̃ = [S⁻ᵀ Jᵀr; √(‖r‖² − ‖S⁻ᵀ Jᵀr‖²)]` and `J̃ = [S; 0]`, with `SᵀS = JᵀJ` (from the
+/// symmetric eigen-decomposition of the column-equilibrated `JᵀJ`; `S⁻ᵀ` acts on its range).
+/// Then `‖r̃‖ = ‖r‖`, `J̃ᵀJ̃ = JᵀJ`, `J̃ᵀr̃ = Jᵀr` and the column norms of `J̃` are those of `J`:
+/// everything the MINPACK iteration reads of the problem (its pivoted QR of `J`, `Qᵀr`, the
+/// scaled gradient, the predicted and actual reductions). So the iterates are the same in
+/// exact arithmetic, while the crate's QR and norms run over `p + 1` rows, not ~10⁴. The cost
+/// is a Jacobian at every evaluation (also at rejected steps), kept for the crate's next call.
+struct Reduced<'a> {
+    lm: Lm<'a>,
+    /// The reduced Jacobian at the parameters it was computed for.
+    kept: std::cell::RefCell<Option<(DVector<f64>, ReducedJacobian)>>,
+}
+
+/// `J̃`, or `None` where `J` is not finite.
+type ReducedJacobian = Option<DMatrix<f64>>;
+
+impl Reduced<'_> {
+    /// `r̃` and `J̃` at the current parameters (`J̃` `None` when `J` is not finite, and then
+    /// `r̃` carries only the norm); `None` when the residuals are not finite.
+    fn reduce(&self) -> Option<(DVector<f64>, ReducedJacobian)> {
+        let u = &self.lm.u;
+        let r = self.lm.residuals_at(u);
+        if !r.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let p = u.len();
+        let r_norm2 = r.norm_squared();
+        let mut r_red = DVector::zeros(p + 1);
+        let Some(j) = self.lm.jacobian_at(u) else {
+            r_red[p] = r_norm2.sqrt();
+            return Some((r_red, None));
+        };
+        // Equilibrate: JᵀJ = D (Dₛ) D with D the column norms, so Dₛ has a unit diagonal.
+        let jtj = j.tr_mul(&j);
+        let jtr = j.tr_mul(&r);
+        let d: Vec<f64> = (0..p).map(|k| jtj[(k, k)].sqrt()).collect();
+        let scaled = DMatrix::from_fn(p, p, |a, b| {
+            if d[a] > 0.0 && d[b] > 0.0 {
+                jtj[(a, b)] / (d[a] * d[b])
+            } else {
+                0.0
+            }
+        });
+        let eig = scaled.symmetric_eigen();
+        let lambda_max = eig.eigenvalues.max().max(0.0);
+        let mut j_red = DMatrix::zeros(p + 1, p);
+        let mut explained2 = 0.0;
+        for k in 0..p {
+            let lambda = eig.eigenvalues[k];
+            if lambda <= 1e-14 * lambda_max {
+                continue;
+            }
+            let v = eig.eigenvectors.column(k);
+            let sqrt_l = lambda.sqrt();
+            // Row k of S = Λ^½ Vᵀ D; component k of S⁻ᵀ Jᵀr = Λ^-½ Vᵀ D⁻¹ Jᵀr.
+            let mut proj = 0.0;
+            for c in 0..p {
+                if d[c] > 0.0 {
+                    j_red[(k, c)] = sqrt_l * v[c] * d[c];
+                    proj += v[c] * jtr[c] / d[c];
+                }
+            }
+            r_red[k] = proj / sqrt_l;
+            explained2 += r_red[k] * r_red[k];
+        }
+        r_red[p] = (r_norm2 - explained2).max(0.0).sqrt();
+        Some((r_red, Some(j_red)))
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for Reduced<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, x: &DVector<f64>) {
+        self.lm.u.copy_from(x);
+    }
+    fn params(&self) -> DVector<f64> {
+        self.lm.u.clone()
+    }
+    fn residuals(&self) -> Option<DVector<f64>> {
+        let (r, j) = self.reduce()?;
+        *self.kept.borrow_mut() = Some((self.lm.u.clone(), j));
+        Some(r)
+    }
+    fn jacobian(&self) -> Option<DMatrix<f64>> {
+        if let Some((u, j)) = self.kept.borrow().as_ref() {
+            if *u == self.lm.u {
+                return j.clone();
+            }
+        }
+        // (Not met in the crate's order of calls; the reduction is deterministic, so it is
+        // the one the residuals of this point were reduced with.)
+        self.reduce().and_then(|(_, j)| j)
     }
 }
 
@@ -191,7 +301,18 @@ pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]
         }
         None if lm.u.is_empty() => (lm, vec![]),
         None => {
-            let (lm, _r) = LevenbergMarquardt::new().with_patience(60).minimize(lm);
+            let lm = if reducible(&lm) {
+                let reduced = Reduced {
+                    lm,
+                    kept: Default::default(),
+                };
+                let (reduced, _) = LevenbergMarquardt::new()
+                    .with_patience(60)
+                    .minimize(reduced);
+                reduced.lm
+            } else {
+                LevenbergMarquardt::new().with_patience(60).minimize(lm).0
+            };
             let params = lm.external(&lm.u);
             (lm, params)
         }
@@ -210,6 +331,18 @@ pub fn fit_model(problem: &dyn Problem, effects: &[usize], train: Option<&[bool]
         wrss,
         at_bound,
     }
+}
+
+/// Levenberg–Marquardt runs on the [`Reduced`] problem when every Jacobian column is in
+/// closed form (at the start; a column by differences would cost evaluations) and there are
+/// more fitted rows than `p + 1`.
+fn reducible(lm: &Lm<'_>) -> bool {
+    let p0 = lm.external(&lm.u);
+    lm.rows.len() > p0.len() + 1
+        && known_columns(lm.problem, lm.effects, &p0)
+            .1
+            .iter()
+            .all(|k| *k)
 }
 
 /// The weighted least-squares solution of a model that is affine in its parameters
@@ -455,6 +588,87 @@ mod tests {
                 apart > 0,
                 "trial {trial}: the direct fits equal the iterative ones"
             );
+        }
+    }
+
+    /// The [`Lm`] of `effects` on every row of `p`, at the internal parameters `u`.
+    fn lm_at<'a>(p: &'a Line, effects: &'a [usize], u: &[f64]) -> Lm<'a> {
+        Lm {
+            problem: p,
+            effects,
+            specs: effects.iter().map(|&e| &p.cands[e].params[0]).collect(),
+            rows: (0..p.y.len()).collect(),
+            sqrt_w: p.w.iter().map(|w| w.sqrt()).collect(),
+            u: DVector::from_column_slice(u),
+        }
+    }
+
+    #[test]
+    fn the_reduced_problem_keeps_what_levenberg_marquardt_reads() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let p = bounded_line(5, 0.7, -0.3, 10.0);
+        // Two parameters, and three with the intercept twice (JᵀJ singular).
+        for effects in [&[0, 1][..], &[0, 1, 0]] {
+            for _ in 0..10 {
+                let u: Vec<f64> = effects.iter().map(|_| rng.gen_range(-1.0..1.0)).collect();
+                let lm = lm_at(&p, effects, &u);
+                let (r, j) = (lm.residuals_at(&lm.u), lm.jacobian_at(&lm.u).unwrap());
+                let reduced = Reduced {
+                    lm,
+                    kept: Default::default(),
+                };
+                let (r_red, j_red) = reduced.reduce().unwrap();
+                let j_red = j_red.unwrap();
+                assert_eq!((r_red.len(), j_red.nrows()), (u.len() + 1, u.len() + 1));
+                let close = |a: f64, b: f64, scale: f64| (a - b).abs() <= 1e-10 * scale;
+                assert!(close(r_red.norm(), r.norm(), r.norm()), "‖r̃‖ ≠ ‖r‖");
+                let (jtj, jtj_red) = (j.tr_mul(&j), j_red.tr_mul(&j_red));
+                let (jtr, jtr_red) = (j.tr_mul(&r), j_red.tr_mul(&r_red));
+                let jj = jtj.amax();
+                for a in 0..u.len() {
+                    assert!(close(jtr[a], jtr_red[a], j.norm() * r.norm()), "Jᵀr");
+                    for b in 0..u.len() {
+                        assert!(close(jtj[(a, b)], jtj_red[(a, b)], jj), "JᵀJ");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn levenberg_marquardt_on_the_reduced_problem_ends_where_it_ends_on_all_rows() {
+        // Bounded (logistic-mapped) parameters: the fit is non-linear in them.
+        for seed in 0..6 {
+            let p = bounded_line(seed, 1.5 - seed as f64 * 0.4, 0.2 * seed as f64, 3.0);
+            let effects = [0, 1];
+            let start = [0.3, -0.2];
+            let lm = lm_at(&p, &effects, &start);
+            let (all_rows, all_report) = LevenbergMarquardt::new().with_patience(60).minimize(lm);
+            let reduced = Reduced {
+                lm: lm_at(&p, &effects, &start),
+                kept: Default::default(),
+            };
+            let (reduced, report) = LevenbergMarquardt::new()
+                .with_patience(60)
+                .minimize(reduced);
+            // The same steps; at the optimum the gradient is rounding, so the stopping test
+            // (gradient orthogonal to the residuals, or no relative reduction left) may fire
+            // one evaluation apart.
+            assert!(
+                report
+                    .number_of_evaluations
+                    .abs_diff(all_report.number_of_evaluations)
+                    <= 1,
+                "seed {seed}: {} evaluations vs {}",
+                report.number_of_evaluations,
+                all_report.number_of_evaluations
+            );
+            // (Rounding differs: the last steps, each a tiny reduction, amplify it.)
+            for (a, b) in reduced.lm.u.iter().zip(all_rows.u.iter()) {
+                assert!((a - b).abs() <= 1e-7, "seed {seed}: {a} vs {b}");
+            }
+            assert!(reduced.lm.u != DVector::from_column_slice(&start));
         }
     }
 

@@ -85,6 +85,9 @@ struct Cast {
 
 type Casts = Arc<Vec<Cast>>;
 
+/// Rows a parallel task of `predict` and `jacobian` takes.
+const ROWS_PER_TASK: usize = 2048;
+
 /// Ray casts kept per problem (one per geometry; a fit's folds run in parallel).
 const CASTS_KEPT: usize = 8;
 
@@ -330,19 +333,38 @@ impl Problem for LaserProblem {
         } else {
             Vec::new()
         };
-        out.par_iter_mut()
+        // In chunks, each a plain loop over slices (a closure per row is not inlined).
+        out.par_chunks_mut(ROWS_PER_TASK)
             .enumerate()
-            .with_min_len(1024)
-            .for_each(|(i, o)| {
-                let (r_true, secant_minus_1) = match &casts {
-                    Some(c) => (c[i].range_m, c[i].secant_minus_1),
-                    None => (self.expected[i], self.secant_minus_1[i]),
-                };
-                let decay = decay
-                    .get(self.time_slot[i] as usize)
-                    .copied()
-                    .unwrap_or(0.0);
-                *o = fx.range_from_decay_m(r_true, self.theta[i], secant_minus_1, decay);
+            .for_each(|(chunk, out)| {
+                let rows = chunk * ROWS_PER_TASK..chunk * ROWS_PER_TASK + out.len();
+                let theta = &self.theta[rows.clone()];
+                let slot = &self.time_slot[rows.clone()];
+                let decay_of = |k: usize| decay.get(slot[k] as usize).copied().unwrap_or(0.0);
+                match &casts {
+                    Some(c) => {
+                        for (k, (o, c)) in out.iter_mut().zip(&c[rows]).enumerate() {
+                            *o = fx.range_from_decay_m(
+                                c.range_m,
+                                theta[k],
+                                c.secant_minus_1,
+                                decay_of(k),
+                            );
+                        }
+                    }
+                    None => {
+                        let expected = &self.expected[rows.clone()];
+                        let secant = &self.secant_minus_1[rows];
+                        for (k, o) in out.iter_mut().enumerate() {
+                            *o = fx.range_from_decay_m(
+                                expected[k],
+                                theta[k],
+                                secant[k],
+                                decay_of(k),
+                            );
+                        }
+                    }
+                }
             });
     }
 
@@ -384,41 +406,56 @@ impl Problem for LaserProblem {
             if warm && warm_decay.is_empty() {
                 warm_decay = self.warm_decay(tau);
             }
-            let warm_decay = &warm_decay;
+            // Per distinct time: d/dA of the range (the decay), and amplitude · d/dτ / (dτ/dp).
+            let (d_warm_d_amplitude, d_warm_d_tau): (Vec<f64>, Vec<f64>) = if warm {
+                (
+                    warm_decay.iter().map(|&e| d_amplitude * e).collect(),
+                    warm_decay
+                        .iter()
+                        .zip(&self.times_s)
+                        .map(|(&e, &t)| amplitude * e * t / (tau * tau))
+                        .collect(),
+                )
+            } else {
+                (vec![], vec![])
+            };
+            // In chunks, each a plain loop (a closure per row is not inlined).
             jac[k * n..(k + 1) * n]
-                .par_iter_mut()
+                .par_chunks_mut(ROWS_PER_TASK)
                 .enumerate()
-                .with_min_len(1024)
-                .for_each(|(i, o)| {
-                    let cast = casts.as_ref().map(|c| &c[i]);
-                    let (r_true, secant_minus_1) = match cast {
-                        Some(c) => (c.range_m, c.secant_minus_1),
-                        None => (self.expected[i], self.secant_minus_1[i]),
-                    };
-                    let theta = self.theta[i];
-                    let side = if theta > 0.0 {
-                        d_half_side
-                    } else if theta < 0.0 {
-                        -d_half_side
-                    } else {
-                        0.0
-                    };
-                    let mut d = r_true * d_scale + d_offset + d_incidence * secant_minus_1 + side;
-                    if warm {
-                        let t = self.t_s[i];
-                        let e = warm_decay[self.time_slot[i] as usize];
-                        d += d_amplitude * e + amplitude * e * t / (tau * tau) * d_tau;
+                .for_each(|(chunk, out)| {
+                    let first = chunk * ROWS_PER_TASK;
+                    for (i, o) in (first..first + out.len()).zip(out.iter_mut()) {
+                        let cast = casts.as_ref().map(|c| &c[i]);
+                        let (r_true, secant_minus_1) = match cast {
+                            Some(c) => (c.range_m, c.secant_minus_1),
+                            None => (self.expected[i], self.secant_minus_1[i]),
+                        };
+                        let theta = self.theta[i];
+                        let side = if theta > 0.0 {
+                            d_half_side
+                        } else if theta < 0.0 {
+                            -d_half_side
+                        } else {
+                            0.0
+                        };
+                        let mut d =
+                            r_true * d_scale + d_offset + d_incidence * secant_minus_1 + side;
+                        if warm {
+                            let s = self.time_slot[i] as usize;
+                            d += d_warm_d_amplitude[s] + d_warm_d_tau[s] * d_tau;
+                        }
+                        // (A beam-moving column always has casts: see the `continue` above.)
+                        if let Some(c) = cast.filter(|_| moves_beams) {
+                            let d_heading = theta * d_heading_per_theta + d_yaw;
+                            let d_range = c.d_range_d_heading * d_heading
+                                + c.d_range_d_x * d_x
+                                + c.d_range_d_y * d_y;
+                            d += range_factor * d_range
+                                + fx.incidence_bias_at_60deg_m * c.d_secant_d_heading * d_heading;
+                        }
+                        *o = d;
                     }
-                    // (A beam-moving column always has casts: see the `continue` above.)
-                    if let Some(c) = cast.filter(|_| moves_beams) {
-                        let d_heading = theta * d_heading_per_theta + d_yaw;
-                        let d_range = c.d_range_d_heading * d_heading
-                            + c.d_range_d_x * d_x
-                            + c.d_range_d_y * d_y;
-                        d += range_factor * d_range
-                            + fx.incidence_bias_at_60deg_m * c.d_secant_d_heading * d_heading;
-                    }
-                    *o = d;
                 });
             known[k] = true;
         }
