@@ -165,8 +165,9 @@ impl Lm<'_> {
 /// instead of one per fitted row, for models whose Jacobian is all in closed form.
 ///
 /// At each point `u` the residuals `r` (m rows) and the Jacobian `J` (m × p) are reduced to
-/// `r̃ = [S⁻ᵀ Jᵀr; √(‖r‖² − ‖S⁻ᵀ Jᵀr‖²)]` and `J̃ = [S; 0]`, with `SᵀS = JᵀJ` (from the
-/// symmetric eigen-decomposition of the column-equilibrated `JᵀJ`; `S⁻ᵀ` acts on its range).
+/// `r̃ = [S⁻ᵀ Jᵀr; √(‖r‖² − ‖S⁻ᵀ Jᵀr‖²)]` and `J̃ = [S; 0]`, with `SᵀS = JᵀJ`: from the
+/// symmetric eigen-decomposition of the column-equilibrated `JᵀJ`, or, where that is
+/// ill-conditioned (λ_min ≤ 1e-10 λ_max, a zero column), `S = R` of a QR of `J`.
 /// Then `‖r̃‖ = ‖r‖`, `J̃ᵀJ̃ = JᵀJ`, `J̃ᵀr̃ = Jᵀr` and the column norms of `J̃` are those of `J`:
 /// everything the MINPACK iteration reads of the problem (its pivoted QR of `J`, `Qᵀr`, the
 /// scaled gradient, the predicted and actual reductions). So the iterates are the same in
@@ -197,41 +198,61 @@ impl Reduced<'_> {
             r_red[p] = r_norm2.sqrt();
             return Some((r_red, None));
         };
-        // Equilibrate: JᵀJ = D (Dₛ) D with D the column norms, so Dₛ has a unit diagonal.
-        let jtj = j.tr_mul(&j);
-        let jtr = j.tr_mul(&r);
-        let d: Vec<f64> = (0..p).map(|k| jtj[(k, k)].sqrt()).collect();
-        let scaled = DMatrix::from_fn(p, p, |a, b| {
-            if d[a] > 0.0 && d[b] > 0.0 {
-                jtj[(a, b)] / (d[a] * d[b])
-            } else {
-                0.0
+        // Equilibrate: J = Jₛ D with D the columns' largest magnitudes (no underflow in the
+        // products), then JᵀJ = D (JₛᵀJₛ) D.
+        let d: Vec<f64> = (0..p).map(|c| j.column(c).amax()).collect();
+        let mut js = j.clone();
+        for (c, &dc) in d.iter().enumerate() {
+            if dc > 0.0 {
+                js.column_mut(c).scale_mut(1.0 / dc);
             }
-        });
-        let eig = scaled.symmetric_eigen();
-        let lambda_max = eig.eigenvalues.max().max(0.0);
+        }
+        let eig = js.tr_mul(&js).symmetric_eigen();
+        let jtr = js.tr_mul(&r);
+        let (lambda_min, lambda_max) = (eig.eigenvalues.min(), eig.eigenvalues.max());
+        // Normal equations square the condition number: a nearly (or exactly) singular JᵀJ,
+        // e.g. a zero column, is reduced by a QR of J instead.
+        let well_conditioned = lambda_min > 1e-10 * lambda_max
+            && eig
+                .eigenvalues
+                .iter()
+                .chain(eig.eigenvectors.iter())
+                .all(|v| v.is_finite());
+        if !well_conditioned {
+            return Some(Self::reduce_by_qr(j, &r, r_norm2));
+        }
         let mut j_red = DMatrix::zeros(p + 1, p);
         let mut explained2 = 0.0;
         for k in 0..p {
-            let lambda = eig.eigenvalues[k];
-            if lambda <= 1e-14 * lambda_max {
-                continue;
-            }
             let v = eig.eigenvectors.column(k);
-            let sqrt_l = lambda.sqrt();
-            // Row k of S = Λ^½ Vᵀ D; component k of S⁻ᵀ Jᵀr = Λ^-½ Vᵀ D⁻¹ Jᵀr.
-            let mut proj = 0.0;
+            let sqrt_l = eig.eigenvalues[k].sqrt();
+            // Row k of S = Λ^½ Vᵀ D; component k of S⁻ᵀ Jᵀr = Λ^-½ Vᵀ (D⁻¹ Jᵀr).
             for c in 0..p {
-                if d[c] > 0.0 {
-                    j_red[(k, c)] = sqrt_l * v[c] * d[c];
-                    proj += v[c] * jtr[c] / d[c];
-                }
+                j_red[(k, c)] = sqrt_l * v[c] * d[c];
             }
-            r_red[k] = proj / sqrt_l;
+            r_red[k] = v.dot(&jtr) / sqrt_l;
             explained2 += r_red[k] * r_red[k];
         }
         r_red[p] = (r_norm2 - explained2).max(0.0).sqrt();
         Some((r_red, Some(j_red)))
+    }
+
+    /// The reduction through a Householder QR of `j` (J = QR, so S = R and S⁻ᵀJᵀr = Qᵀr),
+    /// which keeps the conditioning of J itself; for any rank.
+    fn reduce_by_qr(
+        j: DMatrix<f64>,
+        r: &DVector<f64>,
+        r_norm2: f64,
+    ) -> (DVector<f64>, ReducedJacobian) {
+        let p = j.ncols();
+        let qr = j.qr();
+        let qtr = qr.q().tr_mul(r);
+        let mut r_red = DVector::zeros(p + 1);
+        r_red.rows_mut(0, p).copy_from(&qtr);
+        r_red[p] = (r_norm2 - qtr.norm_squared()).max(0.0).sqrt();
+        let mut j_red = DMatrix::zeros(p + 1, p);
+        j_red.rows_mut(0, p).copy_from(&qr.r());
+        (r_red, Some(j_red))
     }
 }
 
@@ -608,7 +629,8 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let p = bounded_line(5, 0.7, -0.3, 10.0);
-        // Two parameters, and three with the intercept twice (JᵀJ singular).
+        // Two parameters (reduced through JᵀJ), and three with the intercept twice (JᵀJ
+        // singular: reduced through a QR of J).
         for effects in [&[0, 1][..], &[0, 1, 0]] {
             for _ in 0..10 {
                 let u: Vec<f64> = effects.iter().map(|_| rng.gen_range(-1.0..1.0)).collect();
