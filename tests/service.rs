@@ -1214,7 +1214,11 @@ impl Worker {
     fn start(data: &std::path::Path, database_url: &str, lease: &str) -> Worker {
         use std::io::BufRead;
         let mut child = std::process::Command::new(fieldcal_bin())
-            .args(["worker", "--drain", "--lease", lease, "--data"])
+            // (Polling every 50 ms: a child job of a second or two is then taken by an idle
+            // worker before the busy one comes back for it.)
+            .args([
+                "worker", "--drain", "--poll", "50ms", "--lease", lease, "--data",
+            ])
             .arg(data)
             .env("DATABASE_URL", database_url)
             .stdout(std::process::Stdio::null())

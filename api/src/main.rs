@@ -113,6 +113,9 @@ enum Command {
         /// for until its lease runs out, then run).
         #[arg(long)]
         drain: bool,
+        /// How often an idle worker looks for a job another process queued (default 1s).
+        #[arg(long, value_parser = humantime::parse_duration)]
+        poll: Option<std::time::Duration>,
     },
     /// Store local recordings as an upload would (validated, by content hash).
     Ingest {
@@ -275,11 +278,16 @@ fn main() -> ExitCode {
             }
             service::serve(c, reg.clone())
         }),
-        Command::Worker { svc, lease, drain } => svc.config().and_then(|mut c| {
+        Command::Worker {
+            svc,
+            lease,
+            drain,
+            poll,
+        } => svc.config().and_then(|mut c| {
             if let Some(l) = lease {
                 c.lease = l;
             }
-            service::work(c, reg.clone(), drain)
+            service::work(c, reg.clone(), drain, poll)
         }),
         Command::Ingest { svc, files, given } => given.given(&reg).and_then(|g| {
             svc.config()

@@ -581,7 +581,13 @@ pub fn reanalyze(
 /// `fieldcal worker`: run jobs from the store (shared with `serve` and other workers) until
 /// Ctrl-C or SIGTERM, or until the queue is empty (`drain`). A job it holds when it is
 /// stopped is given back at once.
-pub fn work(cfg: Config, reg: Arc<Registry>, drain: bool) -> Result<std::process::ExitCode> {
+/// `poll`: how often an idle worker looks for jobs (default [`jobs::WorkerOptions::new`]'s).
+pub fn work(
+    cfg: Config,
+    reg: Arc<Registry>,
+    drain: bool,
+    poll: Option<Duration>,
+) -> Result<std::process::ExitCode> {
     runtime()?.block_on(async move {
         if cfg.lease.is_zero() {
             bail!("lease is zero; give a duration like \"30s\"");
@@ -591,6 +597,9 @@ pub fn work(cfg: Config, reg: Arc<Registry>, drain: bool) -> Result<std::process
         storage.check().await?;
         let mut opts = jobs::WorkerOptions::new(cfg.lease);
         opts.drain = drain;
+        if let Some(poll) = poll.filter(|p| !p.is_zero()) {
+            opts.poll = poll;
+        }
         let name = opts.name.clone();
         jobs::release_dead_local(&store, &name).await?;
         eprintln!(
